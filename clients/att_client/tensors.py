@@ -83,8 +83,8 @@ def from_proto(
         raise TensorError(field, f"expected {ndim} dimensions, got shape {dims}")
     if shape is not None:
         if len(dims) != len(shape) or any(w is not None and w != d for w, d in zip(shape, dims, strict=False)):
-            want = ["*" if w is None else w for w in shape]
-            raise TensorError(field, f"expected shape {want}, got {dims}")
+            want = ", ".join("*" if w is None else str(w) for w in shape)
+            raise TensorError(field, f"expected shape [{want}], got {dims}")
     expected = math.prod(dims) * np_dtype.itemsize
     if expected > MAX_TENSOR_BYTES:
         raise TensorError(field, f"tensor of {expected} bytes exceeds the {MAX_TENSOR_BYTES}-byte limit")
