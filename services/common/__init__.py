@@ -1,0 +1,1 @@
+"""Shared gRPC server helpers: health, reflection, metrics, message limits, graceful shutdown, error mapping."""

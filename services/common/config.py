@@ -1,0 +1,96 @@
+"""Command-line options from configuration dataclasses, so each ``__main__.py`` only parses configuration.
+
+Fields become ``--name`` options (underscores as dashes) with the field's ``metadata["help"]``; a nested dataclass
+field (e.g. ``server: ServerConfig``) contributes ``--server-port``, ``--server-metrics-port``, ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from typing import Any
+
+_NONE_WORDS = {"", "none", "null"}
+
+
+def _scalar_type(tp: Any) -> tuple[Any, bool]:
+    """(the scalar type, whether None is allowed) of a field annotation like ``int | None``."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0], True
+    return tp, False
+
+
+def _parser_for(scalar: Any, optional: bool, name: str) -> Any:
+    def parse(text: str) -> Any:
+        if optional and text.strip().lower() in _NONE_WORDS:
+            return None
+        if scalar is bool:
+            low = text.strip().lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"--{name}: expected true/false, got {text!r}")
+        try:
+            return scalar(text)
+        except (TypeError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(f"--{name}: {exc}") from exc
+
+    return parse
+
+
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: str = "") -> None:
+    """Adds one option per field of ``cls`` (recursing into dataclass-typed fields)."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        name = f"{prefix}{f.name}".replace("_", "-")
+        if dataclasses.is_dataclass(tp):
+            add_dataclass_arguments(parser, tp, prefix=f"{prefix}{f.name}_")  # type: ignore[arg-type]
+            continue
+        scalar, optional = _scalar_type(tp)
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if typing.get_origin(scalar) in (tuple, list):
+            inner = typing.get_args(scalar)[0] if typing.get_args(scalar) else str
+            parser.add_argument(
+                f"--{name}", dest=f"{prefix}{f.name}", nargs="*", type=_parser_for(inner, False, name),
+                default=argparse.SUPPRESS, help=f.metadata.get("help", ""),
+            )  # fmt: skip
+            continue
+        parser.add_argument(
+            f"--{name}", dest=f"{prefix}{f.name}", type=_parser_for(scalar, optional, name),
+            default=argparse.SUPPRESS, help=f"{f.metadata.get('help', '')} (default: {default})",
+        )  # fmt: skip
+
+
+def dataclass_from_args[T](cls: type[T], args: argparse.Namespace, prefix: str = "") -> T:
+    """Builds ``cls`` from parsed options; unset options keep the dataclass defaults."""
+    hints = typing.get_type_hints(cls)
+    values = vars(args)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        tp = hints[f.name]
+        key = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(tp):
+            kwargs[f.name] = dataclass_from_args(tp, args, prefix=f"{key}_")  # type: ignore[arg-type]
+        elif key in values:
+            value = values[key]
+            kwargs[f.name] = tuple(value) if typing.get_origin(_scalar_type(tp)[0]) is tuple else value
+    return cls(**kwargs)
+
+
+def parse_config[T](cls: type[T], argv: list[str] | None = None, description: str = "") -> T:
+    """``argparse`` over ``cls`` in one call, for ``__main__.py``; configuration errors exit with a message."""
+    parser = argparse.ArgumentParser(description=description or cls.__doc__)
+    add_dataclass_arguments(parser, cls)
+    args = parser.parse_args(argv)
+    try:
+        return dataclass_from_args(cls, args)
+    except ValueError as exc:
+        parser.error(str(exc))
+        raise  # pragma: no cover

@@ -1,0 +1,272 @@
+"""Building a gRPC server the same way for every service.
+
+Every server gets grpc.health.v1 (each service NOT_SERVING until ``handle.mark_serving()``, i.e. until its
+model or bundle is loaded), server reflection, message size limits, a metrics interceptor with the
+go-grpc-prometheus names and, optionally, a Prometheus HTTP endpoint backed by a per-server registry (so several
+servers in one process, as in tests, never share or clash on metrics).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent import futures
+from dataclasses import dataclass, field
+from typing import Any
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+from prometheus_client import CollectorRegistry, Counter, Histogram, start_http_server
+
+logger = logging.getLogger(__name__)
+
+MiB = 1024 * 1024
+
+# Latency buckets in seconds, from sub-millisecond hops up to model calls of tens of seconds.
+LATENCY_BUCKETS_S = (
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
+)  # fmt: skip
+
+HEALTH_SERVICE_NAME = health_pb2.DESCRIPTOR.services_by_name["Health"].full_name
+
+
+@dataclass
+class ServerConfig:
+    """Where and how a gRPC server listens."""
+
+    host: str = field(default="127.0.0.1", metadata={"help": "address to bind (0.0.0.0 for all interfaces)"})
+    port: int = field(default=0, metadata={"help": "gRPC port; 0 picks a free one"})
+    metrics_port: int | None = field(
+        default=None,
+        metadata={"help": "Prometheus HTTP port; unset = no metrics endpoint, 0 = any free port"},
+    )
+    max_workers: int = field(default=8, metadata={"help": "threads serving requests concurrently"})
+    max_message_bytes: int = field(
+        default=16 * MiB, metadata={"help": "largest request or response message, in bytes"}
+    )
+    shutdown_grace_s: float = field(
+        default=5.0, metadata={"help": "seconds in-flight requests get to finish on SIGTERM"}
+    )
+
+    def __post_init__(self) -> None:
+        if not self.host:
+            raise ValueError("server.host: must not be empty")
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"server.port: must be in [0, 65535], got {self.port}")
+        if self.metrics_port is not None and not 0 <= self.metrics_port <= 65535:
+            raise ValueError(f"server.metrics_port: must be in [0, 65535] or unset, got {self.metrics_port}")
+        if self.max_workers < 1:
+            raise ValueError(f"server.max_workers: must be >= 1, got {self.max_workers}")
+        if self.max_message_bytes < 1024:
+            raise ValueError(f"server.max_message_bytes: must be >= 1024, got {self.max_message_bytes}")
+        if self.shutdown_grace_s < 0:
+            raise ValueError(f"server.shutdown_grace_s: must be >= 0, got {self.shutdown_grace_s}")
+
+
+def service_full_name(pb2_module: Any, service: str) -> str:
+    """'att.v1.Scoring' from a generated module and a service name, for health and reflection."""
+    return pb2_module.DESCRIPTOR.services_by_name[service].full_name
+
+
+class MetricsInterceptor(grpc.ServerInterceptor):
+    """Counts and times every RPC: grpc_server_started_total, grpc_server_handled_total{grpc_code},
+    grpc_server_handling_seconds (the go-grpc-prometheus names, so standard dashboards work)."""
+
+    def __init__(self, registry: CollectorRegistry):
+        labels = ("grpc_type", "grpc_service", "grpc_method")
+        self.started = Counter(
+            "grpc_server_started_total", "RPCs started on the server.", labels, registry=registry
+        )
+        self.handled = Counter(
+            "grpc_server_handled_total",
+            "RPCs completed on the server, regardless of success or failure.",
+            (*labels, "grpc_code"),
+            registry=registry,
+        )
+        self.handling = Histogram(
+            "grpc_server_handling_seconds",
+            "Response latency of RPCs handled by the server, in seconds.",
+            labels,
+            buckets=LATENCY_BUCKETS_S,
+            registry=registry,
+        )
+
+    def intercept_service(
+        self, continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler | None:  # fmt: skip
+        handler = continuation(handler_call_details)
+        if handler is None:
+            return None
+        service, _, method = handler_call_details.method.lstrip("/").rpartition("/")
+        if handler.request_streaming and handler.response_streaming:
+            kind, wrap, make = "bidi_stream", handler.stream_stream, grpc.stream_stream_rpc_method_handler
+        elif handler.request_streaming:
+            kind, wrap, make = "client_stream", handler.stream_unary, grpc.stream_unary_rpc_method_handler
+        elif handler.response_streaming:
+            kind, wrap, make = "server_stream", handler.unary_stream, grpc.unary_stream_rpc_method_handler
+        else:
+            kind, wrap, make = "unary", handler.unary_unary, grpc.unary_unary_rpc_method_handler
+        labels = (kind, service, method)
+
+        def finish(context: grpc.ServicerContext, start: float, failed: bool) -> None:
+            code = context.code()
+            if code is None:
+                code = grpc.StatusCode.UNKNOWN if failed else grpc.StatusCode.OK
+            self.handled.labels(*labels, code.name).inc()
+            self.handling.labels(*labels).observe(time.perf_counter() - start)
+
+        if handler.response_streaming:
+
+            def behaviour(request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
+                self.started.labels(*labels).inc()
+                start, failed = time.perf_counter(), True
+                try:
+                    yield from wrap(request, context)
+                    failed = False
+                finally:
+                    finish(context, start, failed)
+
+        else:
+
+            def behaviour(request: Any, context: grpc.ServicerContext) -> Any:  # type: ignore[misc]
+                self.started.labels(*labels).inc()
+                start, failed = time.perf_counter(), True
+                try:
+                    response = wrap(request, context)
+                    failed = False
+                    return response
+                finally:
+                    finish(context, start, failed)
+
+        return make(
+            behaviour,
+            request_deserializer=handler.request_deserializer,
+            response_serializer=handler.response_serializer,
+        )
+
+
+class ServerHandle:
+    """What a built server needs after construction: health state, metrics endpoint, shutdown."""
+
+    def __init__(
+        self,
+        server: grpc.Server,
+        health_servicer: health.HealthServicer,
+        service_names: Sequence[str],
+        registry: CollectorRegistry,
+    ):
+        self.server = server
+        self.health = health_servicer
+        self.service_names = tuple(service_names)
+        self.registry = registry
+        self.metrics_port: int | None = None
+        self._metrics_http: Any = None
+        self._stopped = threading.Event()
+        self._set_all(health_pb2.HealthCheckResponse.NOT_SERVING)
+
+    def _set_all(self, status: int) -> None:
+        for name in ("", *self.service_names):
+            self.health.set(name, status)
+
+    def mark_serving(self) -> None:
+        """Call once the model or bundle is loaded: health checks then answer SERVING."""
+        self._set_all(health_pb2.HealthCheckResponse.SERVING)
+        logger.info("serving %s", ", ".join(self.service_names))
+
+    def mark_not_serving(self) -> None:
+        self._set_all(health_pb2.HealthCheckResponse.NOT_SERVING)
+
+    def stop(self, grace_s: float | None = 0.0) -> None:
+        """Health NOT_SERVING, stop accepting new RPCs, give in-flight ones ``grace_s``, close the metrics port."""
+        if self._stopped.is_set():
+            return
+        self._stopped.set()
+        self.mark_not_serving()
+        self.health.enter_graceful_shutdown()
+        self.server.stop(grace_s).wait()
+        if self._metrics_http is not None:
+            self._metrics_http.shutdown()
+            self._metrics_http.server_close()
+            self._metrics_http = None
+
+    @property
+    def stopped(self) -> bool:
+        return self._stopped.is_set()
+
+
+def build_server(
+    config: ServerConfig,
+    register: Callable[[grpc.Server], None],
+    service_names: Sequence[str],
+    *,
+    registry: CollectorRegistry | None = None,
+    interceptors: Sequence[grpc.ServerInterceptor] = (),
+) -> tuple[grpc.Server, int, ServerHandle]:
+    """A started server with health (all NOT_SERVING), reflection, limits and metrics.
+
+    ``register`` adds the servicers; ``service_names`` are their full names (e.g. 'att.v1.Scoring').
+    Pass ``registry`` when the servicer has its own metrics, so they share the server's endpoint.
+    Returns (server, bound port, handle); call ``handle.mark_serving()`` once ready.
+    """
+    registry = registry if registry is not None else CollectorRegistry()
+    options = [
+        ("grpc.max_receive_message_length", config.max_message_bytes),
+        ("grpc.max_send_message_length", config.max_message_bytes),
+        # Without this, a second server could bind the same port on Linux and steal half the connections.
+        ("grpc.so_reuseport", 0),
+    ]
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=config.max_workers, thread_name_prefix="grpc-worker"),
+        interceptors=[MetricsInterceptor(registry), *interceptors],
+        options=options,
+        maximum_concurrent_rpcs=None,
+    )
+    register(server)
+    health_servicer = health.HealthServicer(experimental_non_blocking=True)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (*service_names, HEALTH_SERVICE_NAME, reflection.SERVICE_NAME), server
+    )
+    address = f"{config.host}:{config.port}"
+    port = server.add_insecure_port(address)
+    if port == 0:
+        raise OSError(f"server.port: could not bind {address}")
+    handle = ServerHandle(server, health_servicer, service_names, registry)
+    server.start()
+    if config.metrics_port is not None:
+        try:
+            http_server, _thread = start_http_server(config.metrics_port, addr=config.host, registry=registry)
+        except OSError:
+            server.stop(None)
+            raise
+        handle._metrics_http = http_server
+        handle.metrics_port = int(http_server.server_port)
+    logger.info(
+        "gRPC %s on %s:%d (metrics %s)", ", ".join(service_names), config.host, port,
+        f"{config.host}:{handle.metrics_port}" if handle.metrics_port is not None else "off",
+    )  # fmt: skip
+    return server, port, handle
+
+
+def serve_forever(server: grpc.Server, handle: ServerHandle, grace_s: float) -> None:
+    """Blocks until SIGTERM or SIGINT, then health NOT_SERVING and a graceful stop of ``grace_s`` seconds."""
+    stop_requested = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        logger.info("received %s: shutting down within %.1f s", signal.Signals(signum).name, grace_s)
+        stop_requested.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        while not stop_requested.wait(timeout=1.0):
+            if handle.stopped:
+                return
+        handle.stop(grace_s)
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
