@@ -1,0 +1,1 @@
+"""LIBERO / LIBERO-PRO simulation client (environments, episode runner, rollout collection, report)."""
