@@ -44,8 +44,12 @@ def test_list_tasks_base_and_variant() -> None:
 def test_quat_to_axis_angle() -> None:
     np.testing.assert_allclose(le.quat_to_axis_angle(np.array([0.0, 0.0, 0.0, 1.0])), np.zeros(3))
     half = np.sqrt(0.5)
-    np.testing.assert_allclose(le.quat_to_axis_angle(np.array([0.0, 0.0, half, half])), [0, 0, np.pi / 2], atol=1e-9)
-    np.testing.assert_allclose(le.quat_to_axis_angle(np.array([1.0, 0.0, 0.0, 0.0])), [np.pi, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(
+        le.quat_to_axis_angle(np.array([0.0, 0.0, half, half])), [0, 0, np.pi / 2], atol=1e-9
+    )
+    np.testing.assert_allclose(
+        le.quat_to_axis_angle(np.array([1.0, 0.0, 0.0, 0.0])), [np.pi, 0, 0], atol=1e-9
+    )
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +76,9 @@ def test_rendered_observation_mapping(rendered_env: le.LiberoEpisodeEnv) -> None
     state = obs["state"]
     assert state.shape == (8,) and state.dtype == np.float32
     np.testing.assert_allclose(state[:3], raw["robot0_eef_pos"], rtol=1e-6)
-    np.testing.assert_allclose(state[3:6], le.quat_to_axis_angle(raw["robot0_eef_quat"]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        state[3:6], le.quat_to_axis_angle(raw["robot0_eef_quat"]), rtol=1e-5, atol=1e-6
+    )
     np.testing.assert_allclose(state[6:], raw["robot0_gripper_qpos"], rtol=1e-5, atol=1e-7)
 
 

@@ -133,7 +133,9 @@ def list_tasks(suite: str, variant: str = "base") -> list[TaskSpec]:
 def get_task(suite: str, variant: str = "base", task_id: int = 0) -> TaskSpec:
     tasks = list_tasks(suite, variant)
     if not 0 <= task_id < len(tasks):
-        raise LiberoEnvError(f"task_id: {task_id} out of range [0, {len(tasks)}) for {benchmark_name(suite, variant)}")
+        raise LiberoEnvError(
+            f"task_id: {task_id} out of range [0, {len(tasks)}) for {benchmark_name(suite, variant)}"
+        )
     return tasks[task_id]
 
 
