@@ -1,0 +1,278 @@
+"""The simulation report (paper Table III) from episode records: markdown, JSON and CSV.
+
+Per suite and variant, for each mode that was run:
+
+- SR: success rate in %, mean and sample std (ddof=1) over seeds. Every planned episode counts in the
+  denominator; errored and abstained episodes are never successes. Errored episodes are also counted apart.
+- T_inf: mean episode inference time in seconds (first request to end, env steps included), errored
+  episodes left out.
+- TTFA: mean time to first action (episodes that got an action).
+- Routed only: PF, prevented failures = final abstentions on episodes whose baseline run failed (needs the
+  baseline of the same episode; None when it was not run); A (T) / Ab (T) = final Act and Abstain counts,
+  in parentheses those reached through Think; steps saved by abstaining (the suite step limit each) and the
+  time saved against the baseline of the same episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.sim.runner import EpisodeRecord
+
+SUITE_NAMES = {"libero_goal": "Goal", "libero_object": "Object", "libero_spatial": "Spatial", "libero_10": "Long",
+               "libero_90": "LIBERO-90"}  # fmt: skip
+# LIBERO-PRO suffix -> the paper's name of the shift.
+VARIANT_NAMES = {"base": "base", "object": "object", "swap": "position", "lan": "semantic", "task": "task"}
+SUITE_ORDER = ("libero_goal", "libero_object", "libero_spatial", "libero_10", "libero_90")
+VARIANT_ORDER = ("base", "object", "swap", "lan", "task")
+
+
+@dataclass
+class ModeStats:
+    episodes: int = 0
+    errored: int = 0
+    successes: int = 0
+    seeds: int = 0
+    sr_mean: float | None = None  # %
+    sr_std: float | None = None  # %
+    sr_per_seed: dict[str, float] = field(default_factory=dict)
+    t_inf_mean_s: float | None = None
+    ttfa_mean_s: float | None = None
+    steps_mean: float | None = None
+
+
+@dataclass
+class RoutedStats(ModeStats):
+    act: int = 0
+    act_through_think: int = 0
+    abstain: int = 0
+    abstain_through_think: int = 0
+    prevented_failures: int | None = None
+    abstain_on_baseline_success: int | None = None  # unnecessary abstentions
+    paired_with_baseline: int = 0
+    ttfa_act_mean_s: float | None = None  # Act straight away
+    ttfa_think_mean_s: float | None = None  # Act reached through Think
+    steps_saved: int = 0
+    time_saved_s: float | None = None  # vs the baseline run of the same episodes
+
+
+@dataclass
+class ReportRow:
+    suite: str
+    variant: str
+    baseline: ModeStats | None = None
+    routed: RoutedStats | None = None
+    ttfa_overhead_s: float | None = None  # routed TTFA (Act path) - baseline TTFA
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    return float(np.mean(values)) if len(values) else None
+
+
+def _fill_common(stats: ModeStats, recs: list[EpisodeRecord]) -> None:
+    stats.episodes = len(recs)
+    stats.errored = sum(r.errored for r in recs)
+    stats.successes = sum(bool(r.success) and not r.errored for r in recs)
+    by_seed: dict[int, list[EpisodeRecord]] = {}
+    for r in recs:
+        by_seed.setdefault(r.seed, []).append(r)
+    rates = {
+        s: 100.0 * sum(bool(r.success) and not r.errored for r in rs) / len(rs)
+        for s, rs in sorted(by_seed.items())
+    }
+    stats.seeds = len(rates)
+    stats.sr_per_seed = {str(s): v for s, v in rates.items()}
+    vals = list(rates.values())
+    stats.sr_mean = float(np.mean(vals)) if vals else None
+    stats.sr_std = float(np.std(vals, ddof=1)) if len(vals) > 1 else (0.0 if vals else None)
+    ok = [r for r in recs if not r.errored]
+    stats.t_inf_mean_s = _mean([r.inference_s for r in ok if r.inference_s is not None])
+    stats.ttfa_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None])
+    stats.steps_mean = _mean([float(r.steps) for r in ok])
+
+
+def build_report(records: Iterable[EpisodeRecord]) -> list[ReportRow]:
+    """Rows in the paper's order (Goal, Object, Spatial, Long; base, object, position, semantic, task)."""
+    recs = list(records)
+    groups: dict[tuple[str, str], dict[str, list[EpisodeRecord]]] = {}
+    for r in recs:
+        groups.setdefault((r.suite, r.variant), {"baseline": [], "routed": []})[r.mode].append(r)
+    baseline_by_pair = {r.pair_key: r for r in recs if r.mode == "baseline"}
+
+    def order(key: tuple[str, str]) -> tuple[int, str, int, str]:
+        s, v = key
+        return (
+            SUITE_ORDER.index(s) if s in SUITE_ORDER else 99,
+            s,
+            VARIANT_ORDER.index(v) if v in VARIANT_ORDER else 99,
+            v,
+        )
+
+    rows: list[ReportRow] = []
+    for key in sorted(groups, key=order):
+        g = groups[key]
+        row = ReportRow(suite=key[0], variant=key[1])
+        if g["baseline"]:
+            row.baseline = ModeStats()
+            _fill_common(row.baseline, g["baseline"])
+        if g["routed"]:
+            rs = RoutedStats()
+            _fill_common(rs, g["routed"])
+            ok = [r for r in g["routed"] if not r.errored]
+            for r in ok:
+                if r.decision == "act":
+                    rs.act += 1
+                    rs.act_through_think += int(r.through_think)
+                elif r.decision == "abstain":
+                    rs.abstain += 1
+                    rs.abstain_through_think += int(r.through_think)
+            rs.steps_saved = sum(r.saved_steps for r in ok if r.decision == "abstain")
+            rs.ttfa_act_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and not r.through_think])
+            rs.ttfa_think_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and r.through_think])
+            # PF and time saved need the baseline of the same episode, and a baseline that did not error.
+            paired = [(r, baseline_by_pair[r.pair_key]) for r in ok
+                      if r.pair_key in baseline_by_pair and not baseline_by_pair[r.pair_key].errored]  # fmt: skip
+            rs.paired_with_baseline = len(paired)
+            if paired:
+                rs.prevented_failures = sum(r.decision == "abstain" and not b.success for r, b in paired)
+                rs.abstain_on_baseline_success = sum(r.decision == "abstain" and b.success for r, b in paired)
+                saved = [b.inference_s - r.inference_s for r, b in paired
+                         if r.inference_s is not None and b.inference_s is not None]  # fmt: skip
+                rs.time_saved_s = float(np.sum(saved)) if saved else None
+            row.routed = rs
+        if row.baseline is not None and row.routed is not None:
+            if row.baseline.ttfa_mean_s is not None and row.routed.ttfa_act_mean_s is not None:
+                row.ttfa_overhead_s = row.routed.ttfa_act_mean_s - row.baseline.ttfa_mean_s
+        rows.append(row)
+    return rows
+
+
+def totals(rows: Sequence[ReportRow]) -> dict[str, Any]:
+    """Whole-run figures the paper quotes: added successes, abstentions that prevented failures."""
+    out: dict[str, Any] = {"episodes": {}, "errored": {}}
+    for mode in ("baseline", "routed"):
+        stats = [getattr(r, mode) for r in rows if getattr(r, mode) is not None]
+        out["episodes"][mode] = sum(s.episodes for s in stats)
+        out["errored"][mode] = sum(s.errored for s in stats)
+        out.setdefault("successes", {})[mode] = sum(s.successes for s in stats)
+    routed = [r.routed for r in rows if r.routed is not None]
+    out["abstentions"] = sum(s.abstain for s in routed)
+    pf = [s.prevented_failures for s in routed if s.prevented_failures is not None]
+    out["prevented_failures"] = sum(pf) if pf else None
+    both = [r for r in rows if r.baseline is not None and r.routed is not None]
+    if both:
+        out["added_successes"] = sum(r.routed.successes - r.baseline.successes for r in both)  # type: ignore[union-attr]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Output
+
+
+def _fmt(value: float | None, digits: int = 2) -> str:
+    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def _sr(stats: ModeStats | None) -> str:
+    if stats is None or stats.sr_mean is None:
+        return "–"
+    return f"{stats.sr_mean:.2f} ± {_fmt(stats.sr_std)}"
+
+
+def _decisions(rs: RoutedStats | None) -> str:
+    if rs is None:
+        return "–"
+    return f"{rs.act} ({rs.act_through_think}) / {rs.abstain} ({rs.abstain_through_think})"
+
+
+def to_markdown(rows: Sequence[ReportRow], title: str = "Simulation evaluation") -> str:
+    header = ("| Suite | Variant | Baseline SR (%) ↑ | Baseline T_inf (s) ↓ | Ours SR (%) ↑ | PF | A (T) / Ab (T) "
+              "| Ours T_inf (s) ↓ | TTFA base / ours (s) | Episodes (errored) base / ours |")  # fmt: skip
+    lines = [f"## {title}", "", header, "|" + "---|" * 10]
+    last_suite = None
+    for r in rows:
+        suite = SUITE_NAMES.get(r.suite, r.suite) if r.suite != last_suite else ""
+        last_suite = r.suite
+        variant = VARIANT_NAMES.get(r.variant, r.variant)
+        if variant != r.variant:
+            variant = f"{variant} (`{r.variant}`)"
+        b, o = r.baseline, r.routed
+        pf = "–" if o is None or o.prevented_failures is None else str(o.prevented_failures)
+        ttfa = f"{_fmt(b.ttfa_mean_s if b else None, 3)} / {_fmt(o.ttfa_mean_s if o else None, 3)}"
+        eps = (f"{b.episodes if b else 0} ({b.errored if b else 0}) / {o.episodes if o else 0} "
+               f"({o.errored if o else 0})")  # fmt: skip
+        lines.append(
+            f"| {suite} | {variant} | {_sr(b)} | {_fmt(b.t_inf_mean_s if b else None)} | {_sr(o)} | {pf} | "
+            f"{_decisions(o)} | {_fmt(o.t_inf_mean_s if o else None)} | {ttfa} | {eps} |"
+        )
+    t = totals(rows)
+    lines += ["", f"Totals: {json.dumps(t, sort_keys=True)}", "",
+              "SR over all planned episodes (errored and abstained count as not successful), mean ± std over seeds; "
+              "PF = final abstentions on episodes whose baseline run failed; A (T) / Ab (T) = final Act / Abstain, "
+              "in parentheses through Think; T_inf = mean episode time (first request to end, env steps included); "
+              "TTFA = time to first action."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+CSV_COLUMNS = (
+    "suite", "variant",
+    "baseline_episodes", "baseline_errored", "baseline_sr_mean", "baseline_sr_std", "baseline_t_inf_s", "baseline_ttfa_s",
+    "routed_episodes", "routed_errored", "routed_sr_mean", "routed_sr_std", "prevented_failures",
+    "act", "act_through_think", "abstain", "abstain_through_think", "routed_t_inf_s", "routed_ttfa_s",
+    "ttfa_act_s", "ttfa_think_s", "ttfa_overhead_s", "steps_saved", "time_saved_s",
+)  # fmt: skip
+
+
+def to_csv_rows(rows: Sequence[ReportRow]) -> list[dict[str, Any]]:
+    out = []
+    for r in rows:
+        b, o = r.baseline, r.routed
+        out.append({
+            "suite": r.suite, "variant": r.variant,
+            "baseline_episodes": b.episodes if b else "", "baseline_errored": b.errored if b else "",
+            "baseline_sr_mean": b.sr_mean if b else "", "baseline_sr_std": b.sr_std if b else "",
+            "baseline_t_inf_s": b.t_inf_mean_s if b else "", "baseline_ttfa_s": b.ttfa_mean_s if b else "",
+            "routed_episodes": o.episodes if o else "", "routed_errored": o.errored if o else "",
+            "routed_sr_mean": o.sr_mean if o else "", "routed_sr_std": o.sr_std if o else "",
+            "prevented_failures": o.prevented_failures if o and o.prevented_failures is not None else "",
+            "act": o.act if o else "", "act_through_think": o.act_through_think if o else "",
+            "abstain": o.abstain if o else "", "abstain_through_think": o.abstain_through_think if o else "",
+            "routed_t_inf_s": o.t_inf_mean_s if o else "", "routed_ttfa_s": o.ttfa_mean_s if o else "",
+            "ttfa_act_s": o.ttfa_act_mean_s if o else "", "ttfa_think_s": o.ttfa_think_mean_s if o else "",
+            "ttfa_overhead_s": r.ttfa_overhead_s if r.ttfa_overhead_s is not None else "",
+            "steps_saved": o.steps_saved if o else "", "time_saved_s": o.time_saved_s if o and o.time_saved_s is not None else "",
+        })  # fmt: skip
+        for k, v in out[-1].items():
+            if v is None:
+                out[-1][k] = ""
+    return out
+
+
+def to_json_dict(rows: Sequence[ReportRow], extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    return {"rows": [asdict(r) for r in rows], "totals": totals(rows), **(extra or {})}
+
+
+def write_report(records: Iterable[EpisodeRecord], out_dir: str | Path, *, extra: dict[str, Any] | None = None,
+                 title: str = "Simulation evaluation") -> dict[str, Path]:  # fmt: skip
+    """Writes report.md, report.json and report.csv into ``out_dir``; returns their paths."""
+    rows = build_report(records)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"markdown": out / "report.md", "json": out / "report.json", "csv": out / "report.csv"}
+    paths["markdown"].write_text(to_markdown(rows, title), encoding="utf-8")
+    paths["json"].write_text(
+        json.dumps(to_json_dict(rows, extra), indent=2, sort_keys=True), encoding="utf-8"
+    )
+    with paths["csv"].open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(CSV_COLUMNS))
+        writer.writeheader()
+        writer.writerows(to_csv_rows(rows))
+    return paths
