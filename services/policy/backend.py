@@ -1,0 +1,95 @@
+"""Where action chunks come from: the PolicyBackend protocol, and the lerobot (SmolVLA / pi0) backend.
+
+The policy service only talks to a ``PolicyBackend``. ``LerobotPolicyBackend`` runs lerobot's
+``predict_action_chunk`` on a loaded backbone; when that backbone is shared with an embedding service in the same
+process, the vision features the embedding pass computed for the same observation are reused (one vision pass).
+Developer E's ``RetrievalPolicyBackend`` (services/policy/retrieval.py) implements the same protocol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from clients.att_client.observation import DecodedObservation
+    from services.backbone.model import Backbone
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """What a policy backend expects and produces (mirrors att.v1.BackboneInfo)."""
+
+    backbone_id: str
+    cameras: tuple[str, ...]
+    state_dim: int
+    action_dim: int
+    chunk_length: int
+    image_height: int = 0  # 0: any size
+    image_width: int = 0
+    vision_dim: int = 0  # 0: the backend has no VLM (e.g. retrieval)
+    text_dim: int = 0
+
+
+@runtime_checkable
+class PolicyBackend(Protocol):
+    info: BackendInfo
+
+    def reset(self, episode_id: str) -> None:
+        """Starts ``episode_id`` afresh: forgets its per-episode state (queues, cached features)."""
+        ...
+
+    def predict_chunk(
+        self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
+    ) -> np.ndarray:
+        """float32 (T, action_dim) with T = chunk_length or info.chunk_length (never more than the latter)."""
+        ...
+
+
+def resolve_chunk_length(requested: int | None, configured: int) -> int:
+    """The number of actions to return; ``None`` or 0 means the configured chunk length."""
+    if requested is None or requested == 0:
+        return configured
+    if requested < 0:
+        raise ValueError(f"chunk_length: must be >= 0, got {requested}")
+    if requested > configured:
+        raise ValueError(f"chunk_length: at most {configured} actions per chunk, got {requested}")
+    return int(requested)
+
+
+class LerobotPolicyBackend:
+    """Action chunks from a lerobot VLA through ``predict_action_chunk`` (see services/backbone/model.py).
+
+    ``last_reused_vision`` tells whether the last chunk took its vision features from an Embed pass.
+    """
+
+    def __init__(self, backbone: Backbone, chunk_length: int | None = None):
+        self.backbone = backbone
+        full = backbone.chunk_size
+        self.chunk_length = resolve_chunk_length(chunk_length, full)
+        bi = backbone.info
+        self.info = BackendInfo(
+            backbone_id=bi.backbone_id, cameras=bi.cameras, state_dim=bi.state_dim, action_dim=bi.action_dim,
+            chunk_length=self.chunk_length, image_height=bi.image_height, image_width=bi.image_width,
+            vision_dim=bi.vision_dim, text_dim=bi.text_dim,
+        )  # fmt: skip
+        self.last_reused_vision = False
+
+    def reset(self, episode_id: str) -> None:
+        self.backbone.reset_episode(episode_id)
+
+    def predict_chunk(
+        self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
+    ) -> np.ndarray:
+        return self.predict_chunk_traced(episode_id, observation, chunk_length)[0]
+
+    def predict_chunk_traced(
+        self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
+    ) -> tuple[np.ndarray, bool]:
+        """The chunk, and whether its vision features were reused from an Embed pass (no vision forward)."""
+        n = resolve_chunk_length(chunk_length, self.chunk_length)
+        actions, reused = self.backbone.predict_chunk(episode_id, observation)
+        self.last_reused_vision = reused
+        return np.ascontiguousarray(actions[:n], dtype=np.float32), reused
