@@ -1,0 +1,316 @@
+"""The rollout dataset D (one ``.npz`` file, one row per rollout) and its episode-level splits.
+
+Format (read with ``numpy.load(path, allow_pickle=False)``):
+
+- ``z_vis`` float32 (N, Dv), ``z_text`` float32 (N, Dt): first-timestep vision / text embeddings.
+- ``z_text_think`` float32 (N, Dt), optional: embedding of the Think-enriched instruction, NaN rows where none.
+- ``outcome`` int8 (N,): 1 success, 0 failure.
+- ``episode_id``, ``suite``, ``variant``: unicode string arrays (N,).
+- ``meta_json``: 0-d unicode array holding a JSON object (backbone_id, vision_dim, text_dim, created_by, created_at).
+
+``z_fused`` is never stored: it is always derived by :func:`fuse`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import zipfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+logger = logging.getLogger(__name__)
+
+F32 = npt.NDArray[np.float32]
+
+REQUIRED_ARRAYS = ("z_vis", "z_text", "outcome", "episode_id", "suite", "variant", "meta_json")
+OPTIONAL_ARRAYS = ("z_text_think",)
+
+
+class DatasetError(ValueError):
+    """A dataset file or array breaks the format; ``array`` names the offending array."""
+
+    def __init__(self, array: str, problem: str) -> None:
+        self.array = array
+        self.problem = problem
+        super().__init__(f"{array}: {problem}")
+
+
+def fuse(z_vis: npt.ArrayLike, z_text: npt.ArrayLike) -> F32:
+    """Late fusion z_fused = [z_vis / |z_vis| || z_text / |z_text|] (paper Sec. III-A), float32 (B, Dv + Dt)."""
+    vis = np.asarray(z_vis, dtype=np.float32)
+    text = np.asarray(z_text, dtype=np.float32)
+    if vis.ndim != 2 or text.ndim != 2 or vis.shape[0] != text.shape[0]:
+        raise ValueError(f"fuse: need (B, Dv) and (B, Dt) with the same B, got {vis.shape} and {text.shape}")
+    # A zero vector stays zero instead of becoming NaN.
+    vis_norm = np.maximum(np.linalg.norm(vis, axis=1, keepdims=True), np.float32(1e-12))
+    text_norm = np.maximum(np.linalg.norm(text, axis=1, keepdims=True), np.float32(1e-12))
+    return np.concatenate([vis / vis_norm, text / text_norm], axis=1).astype(np.float32, copy=False)
+
+
+@dataclass
+class Dataset:
+    """Rollouts of D in memory; arrays are validated by :func:`validate_dataset`."""
+
+    z_vis: F32
+    z_text: F32
+    outcome: npt.NDArray[np.int8]
+    episode_id: npt.NDArray[np.str_]
+    suite: npt.NDArray[np.str_]
+    variant: npt.NDArray[np.str_]
+    meta: dict[str, Any] = field(default_factory=dict)
+    z_text_think: F32 | None = None
+    source_hash: str = ""
+
+    def __len__(self) -> int:
+        return int(self.z_vis.shape[0])
+
+    @property
+    def vision_dim(self) -> int:
+        return int(self.z_vis.shape[1])
+
+    @property
+    def text_dim(self) -> int:
+        return int(self.z_text.shape[1])
+
+    @property
+    def backbone_id(self) -> str:
+        return str(self.meta.get("backbone_id", ""))
+
+    @property
+    def z_fused(self) -> F32:
+        return fuse(self.z_vis, self.z_text)
+
+    @property
+    def has_think(self) -> npt.NDArray[np.bool_]:
+        """Rows with a Think-enriched text embedding."""
+        if self.z_text_think is None:
+            return np.zeros(len(self), dtype=bool)
+        return np.all(np.isfinite(self.z_text_think), axis=1)
+
+    def subset(self, rows: npt.ArrayLike) -> Dataset:
+        idx = np.asarray(rows)
+        return Dataset(
+            z_vis=self.z_vis[idx],
+            z_text=self.z_text[idx],
+            outcome=self.outcome[idx],
+            episode_id=self.episode_id[idx],
+            suite=self.suite[idx],
+            variant=self.variant[idx],
+            meta=dict(self.meta),
+            z_text_think=None if self.z_text_think is None else self.z_text_think[idx],
+            source_hash=self.source_hash,
+        )
+
+    def content_hash(self) -> str:
+        """sha256 over the arrays (the file hash when loaded from disk)."""
+        if self.source_hash:
+            return self.source_hash
+        digest = hashlib.sha256()
+        for array in (self.z_vis, self.z_text, self.outcome, self.episode_id, self.suite, self.variant):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        if self.z_text_think is not None:
+            digest.update(np.ascontiguousarray(self.z_text_think).tobytes())
+        return digest.hexdigest()
+
+
+def _check_float_matrix(
+    name: str, array: np.ndarray, n_rows: int | None, allow_nan_rows: bool = False
+) -> None:
+    if array.dtype != np.float32:
+        raise DatasetError(name, f"dtype must be float32, got {array.dtype}")
+    if array.ndim != 2:
+        raise DatasetError(name, f"must be 2-D (N, D), got shape {array.shape}")
+    if array.shape[1] == 0:
+        raise DatasetError(name, "has zero feature columns")
+    if n_rows is not None and array.shape[0] != n_rows:
+        raise DatasetError(name, f"has {array.shape[0]} rows but z_vis has {n_rows}")
+    finite = np.isfinite(array)
+    if allow_nan_rows:
+        # A row is either fully finite (Think ran) or fully NaN (no Think); Inf and partial rows are errors.
+        nan_rows = np.all(np.isnan(array), axis=1)
+        bad = ~(np.all(finite, axis=1) | nan_rows)
+        if bad.any():
+            raise DatasetError(
+                name,
+                f"row {int(np.flatnonzero(bad)[0])} mixes NaN/Inf with values (rows must be all-finite or all-NaN)",
+            )
+    elif not finite.all():
+        row = int(np.flatnonzero(~finite.all(axis=1))[0])
+        raise DatasetError(name, f"contains NaN or Inf (first at row {row})")
+
+
+def _check_strings(name: str, array: np.ndarray, n_rows: int) -> None:
+    if array.dtype.kind != "U":
+        raise DatasetError(name, f"must be a unicode string array, got dtype {array.dtype}")
+    if array.shape != (n_rows,):
+        raise DatasetError(name, f"must have shape ({n_rows},), got {array.shape}")
+
+
+def validate_dataset(ds: Dataset) -> None:
+    """Raise :class:`DatasetError` naming the first array that breaks the format."""
+    _check_float_matrix("z_vis", ds.z_vis, None)
+    n_rows = int(ds.z_vis.shape[0])
+    if n_rows == 0:
+        raise DatasetError("z_vis", "has no rows")
+    _check_float_matrix("z_text", ds.z_text, n_rows)
+    if ds.z_text_think is not None:
+        _check_float_matrix("z_text_think", ds.z_text_think, n_rows, allow_nan_rows=True)
+        if ds.z_text_think.shape[1] != ds.z_text.shape[1]:
+            raise DatasetError(
+                "z_text_think", f"has {ds.z_text_think.shape[1]} columns but z_text has {ds.z_text.shape[1]}"
+            )
+    if ds.outcome.dtype != np.int8:
+        raise DatasetError("outcome", f"dtype must be int8, got {ds.outcome.dtype}")
+    if ds.outcome.shape != (n_rows,):
+        raise DatasetError("outcome", f"must have shape ({n_rows},), got {ds.outcome.shape}")
+    if not np.isin(ds.outcome, (0, 1)).all():
+        raise DatasetError(
+            "outcome", f"values must be 0 or 1, got {sorted(set(np.unique(ds.outcome).tolist()))}"
+        )
+    for name in ("episode_id", "suite", "variant"):
+        _check_strings(name, getattr(ds, name), n_rows)
+    if len(np.unique(ds.episode_id)) != n_rows:
+        raise DatasetError("episode_id", "values must be unique (one row per rollout)")
+    for key, dim in (("vision_dim", ds.vision_dim), ("text_dim", ds.text_dim)):
+        if key in ds.meta and int(ds.meta[key]) != dim:
+            raise DatasetError("meta_json", f"{key}={ds.meta[key]} but the embeddings have {dim} columns")
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    """Read and validate a dataset ``.npz``; any format violation raises :class:`DatasetError` naming the array."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError("file", f"{path} does not exist")
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise DatasetError("file", f"{path} is not a readable .npz: {exc}") from exc
+    with npz:
+        names = set(npz.files)
+        for name in REQUIRED_ARRAYS:
+            if name not in names:
+                raise DatasetError(
+                    name, f"missing from {path.name} (has: {', '.join(sorted(names)) or 'nothing'})"
+                )
+        arrays: dict[str, np.ndarray] = {}
+        for name in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS):
+            if name not in names:
+                continue
+            try:
+                arrays[name] = npz[name]
+            except ValueError as exc:  # object arrays refuse to load without pickle
+                raise DatasetError(name, f"cannot be read without pickle (object array?): {exc}") from exc
+    meta_array = arrays["meta_json"]
+    if meta_array.dtype.kind != "U" or meta_array.shape != ():
+        raise DatasetError(
+            "meta_json", f"must be a 0-d unicode array, got dtype {meta_array.dtype} shape {meta_array.shape}"
+        )
+    try:
+        meta = json.loads(str(meta_array))
+    except json.JSONDecodeError as exc:
+        raise DatasetError("meta_json", f"is not valid JSON: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise DatasetError("meta_json", f"must hold a JSON object, got {type(meta).__name__}")
+    ds = Dataset(
+        z_vis=arrays["z_vis"],
+        z_text=arrays["z_text"],
+        outcome=arrays["outcome"],
+        episode_id=arrays["episode_id"],
+        suite=arrays["suite"],
+        variant=arrays["variant"],
+        meta=meta,
+        z_text_think=arrays.get("z_text_think"),
+        source_hash=_file_sha256(path),
+    )
+    validate_dataset(ds)
+    logger.info("loaded %s: %d rollouts, Dv=%d, Dt=%d", path, len(ds), ds.vision_dim, ds.text_dim)
+    return ds
+
+
+def save_dataset(
+    path: str | Path,
+    *,
+    z_vis: npt.ArrayLike,
+    z_text: npt.ArrayLike,
+    outcome: npt.ArrayLike,
+    episode_id: npt.ArrayLike,
+    suite: npt.ArrayLike,
+    variant: npt.ArrayLike,
+    meta: Mapping[str, Any] | None = None,
+    z_text_think: npt.ArrayLike | None = None,
+) -> Path:
+    """Validate and write a dataset ``.npz`` (compressed); ``meta`` gets vision_dim / text_dim filled in."""
+    vis = np.asarray(z_vis)
+    text = np.asarray(z_text)
+    meta_full = {"vision_dim": int(vis.shape[-1]), "text_dim": int(text.shape[-1]), **dict(meta or {})}
+    ds = Dataset(
+        z_vis=vis,
+        z_text=text,
+        outcome=np.asarray(outcome),
+        episode_id=np.asarray(episode_id),
+        suite=np.asarray(suite),
+        variant=np.asarray(variant),
+        meta=meta_full,
+        z_text_think=None if z_text_think is None else np.asarray(z_text_think),
+    )
+    validate_dataset(ds)
+    arrays: dict[str, np.ndarray] = {
+        "z_vis": ds.z_vis,
+        "z_text": ds.z_text,
+        "outcome": ds.outcome,
+        "episode_id": ds.episode_id,
+        "suite": ds.suite,
+        "variant": ds.variant,
+        "meta_json": np.array(json.dumps(meta_full, sort_keys=True)),
+    }
+    if ds.z_text_think is not None:
+        arrays["z_text_think"] = ds.z_text_think
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+    return path
+
+
+@dataclass(frozen=True)
+class Splits:
+    """Row indices of the detector / MLP / validation partitions (disjoint, one row per episode)."""
+
+    detector: npt.NDArray[np.int64]
+    mlp: npt.NDArray[np.int64]
+    validation: npt.NDArray[np.int64]
+
+
+def split_dataset(
+    outcome: npt.ArrayLike, seed: int, fractions: tuple[float, float, float] = (0.5, 0.25, 0.25)
+) -> Splits:
+    """Seeded 50/25/25 split stratified by outcome (each row is one episode, so this is episode-level)."""
+    labels = np.asarray(outcome)
+    if abs(sum(fractions) - 1.0) > 1e-9 or min(fractions) <= 0:
+        raise ValueError(f"fractions must be positive and sum to 1, got {fractions}")
+    rng = np.random.default_rng(seed)
+    parts: list[list[np.ndarray]] = [[], [], []]
+    for value in (0, 1):
+        rows = np.flatnonzero(labels == value)
+        rng.shuffle(rows)
+        n_det = int(round(fractions[0] * len(rows)))
+        n_mlp = int(round(fractions[1] * len(rows)))
+        parts[0].append(rows[:n_det])
+        parts[1].append(rows[n_det : n_det + n_mlp])
+        parts[2].append(rows[n_det + n_mlp :])
+    detector, mlp, validation = (np.sort(np.concatenate(p)).astype(np.int64) for p in parts)
+    return Splits(detector=detector, mlp=mlp, validation=validation)
