@@ -78,15 +78,39 @@ class SmolVLMArch:
 
 
 TINY_ARCH = SmolVLMArch(
-    vision_hidden=32, vision_intermediate=64, vision_layers=2, vision_heads=2, image_size=64, patch_size=16,
-    text_hidden=64, text_intermediate=128, text_layers=6, text_heads=4, text_kv_heads=2, head_dim=16,
-    scale_factor=2, vocab_size=None, num_vlm_layers=4,
+    vision_hidden=32,
+    vision_intermediate=64,
+    vision_layers=2,
+    vision_heads=2,
+    image_size=64,
+    patch_size=16,
+    text_hidden=64,
+    text_intermediate=128,
+    text_layers=6,
+    text_heads=4,
+    text_kv_heads=2,
+    head_dim=16,
+    scale_factor=2,
+    vocab_size=None,
+    num_vlm_layers=4,
 )
 # Public SmolVLM2-500M-Video-Instruct values (see shared/notes/environment.md).
 FULL_ARCH = SmolVLMArch(
-    vision_hidden=768, vision_intermediate=3072, vision_layers=12, vision_heads=12, image_size=512, patch_size=16,
-    text_hidden=960, text_intermediate=2560, text_layers=32, text_heads=15, text_kv_heads=5, head_dim=64,
-    scale_factor=4, vocab_size=49280, num_vlm_layers=16,
+    vision_hidden=768,
+    vision_intermediate=3072,
+    vision_layers=12,
+    vision_heads=12,
+    image_size=512,
+    patch_size=16,
+    text_hidden=960,
+    text_intermediate=2560,
+    text_layers=32,
+    text_heads=15,
+    text_kv_heads=5,
+    head_dim=64,
+    scale_factor=4,
+    vocab_size=49280,
+    num_vlm_layers=16,
 )
 
 
@@ -131,27 +155,45 @@ def build_vlm_dir(out_dir: Path, arch: SmolVLMArch) -> Path:
     tokenizer, vocab = _build_tokenizer(arch.vocab_size)
     image_token_id = tokenizer.convert_tokens_to_ids(_SPECIAL["image_token"])
     vision = SmolVLMVisionConfig(
-        hidden_size=arch.vision_hidden, intermediate_size=arch.vision_intermediate,
-        num_hidden_layers=arch.vision_layers, num_attention_heads=arch.vision_heads,
-        image_size=arch.image_size, patch_size=arch.patch_size,
+        hidden_size=arch.vision_hidden,
+        intermediate_size=arch.vision_intermediate,
+        num_hidden_layers=arch.vision_layers,
+        num_attention_heads=arch.vision_heads,
+        image_size=arch.image_size,
+        patch_size=arch.patch_size,
     )
     text = LlamaConfig(
-        vocab_size=vocab, hidden_size=arch.text_hidden, intermediate_size=arch.text_intermediate,
-        num_hidden_layers=arch.text_layers, num_attention_heads=arch.text_heads,
-        num_key_value_heads=arch.text_kv_heads, head_dim=arch.head_dim, rope_theta=arch.rope_theta,
-        rms_norm_eps=1e-5, max_position_embeddings=8192,
-        pad_token_id=tokenizer.pad_token_id, bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
+        vocab_size=vocab,
+        hidden_size=arch.text_hidden,
+        intermediate_size=arch.text_intermediate,
+        num_hidden_layers=arch.text_layers,
+        num_attention_heads=arch.text_heads,
+        num_key_value_heads=arch.text_kv_heads,
+        head_dim=arch.head_dim,
+        rope_theta=arch.rope_theta,
+        rms_norm_eps=1e-5,
+        max_position_embeddings=8192,
+        pad_token_id=tokenizer.pad_token_id,
+        bos_token_id=tokenizer.bos_token_id,
+        eos_token_id=tokenizer.eos_token_id,
     )
     config = SmolVLMConfig(
-        vision_config=vision, text_config=text, scale_factor=arch.scale_factor, image_token_id=image_token_id,
+        vision_config=vision,
+        text_config=text,
+        scale_factor=arch.scale_factor,
+        image_token_id=image_token_id,
         pad_token_id=tokenizer.pad_token_id,
     )
     config.save_pretrained(out_dir)
     image_seq_len = (arch.image_size // arch.patch_size) ** 2 // arch.scale_factor**2
     size = {"longest_edge": arch.image_size}
     image_processor = SmolVLMImageProcessor(
-        do_image_splitting=False, do_resize=True, size=size, max_image_size=size,
-        image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5],
+        do_image_splitting=False,
+        do_resize=True,
+        size=size,
+        max_image_size=size,
+        image_mean=[0.5, 0.5, 0.5],
+        image_std=[0.5, 0.5, 0.5],
     )
     video_processor = SmolVLMVideoProcessor(size=size, max_image_size=size)
     processor = SmolVLMProcessor(image_processor, tokenizer, video_processor, image_seq_len=image_seq_len)
@@ -163,17 +205,28 @@ def _dataset_stats(state_dim: int, action_dim: int) -> dict:
     import torch
 
     return {
-        "observation.state": {"mean": torch.zeros(state_dim), "std": torch.ones(state_dim),
-                              "min": -torch.ones(state_dim), "max": torch.ones(state_dim)},
-        "action": {"mean": torch.zeros(action_dim), "std": torch.full((action_dim,), 0.5),
-                   "min": -torch.ones(action_dim), "max": torch.ones(action_dim)},
+        "observation.state": {
+            "mean": torch.zeros(state_dim),
+            "std": torch.ones(state_dim),
+            "min": -torch.ones(state_dim),
+            "max": torch.ones(state_dim),
+        },
+        "action": {
+            "mean": torch.zeros(action_dim),
+            "std": torch.full((action_dim,), 0.5),
+            "min": -torch.ones(action_dim),
+            "max": torch.ones(action_dim),
+        },
     }
 
 
 def _features(cameras: tuple[str, ...], image_hw: tuple[int, int], state_dim: int, action_dim: int):
     from lerobot.configs import FeatureType, PolicyFeature
 
-    inputs = {f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw)) for c in cameras}
+    inputs = {
+        f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw))
+        for c in cameras
+    }
     inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
     outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))}
     return inputs, outputs
@@ -203,10 +256,17 @@ def build_smolvla(
     inputs, outputs = _features(tuple(cameras), hw, state_dim, action_dim)
     torch.manual_seed(seed)
     cfg = SmolVLAConfig(
-        vlm_model_name=str(vlm_dir.resolve()), load_vlm_weights=False, device="cpu",
-        input_features=inputs, output_features=outputs, chunk_size=chunk_size, n_action_steps=chunk_size,
-        num_steps=num_steps, resize_imgs_with_padding=(arch.image_size, arch.image_size),
-        num_vlm_layers=arch.num_vlm_layers, push_to_hub=False,
+        vlm_model_name=str(vlm_dir.resolve()),
+        load_vlm_weights=False,
+        device="cpu",
+        input_features=inputs,
+        output_features=outputs,
+        chunk_size=chunk_size,
+        n_action_steps=chunk_size,
+        num_steps=num_steps,
+        resize_imgs_with_padding=(arch.image_size, arch.image_size),
+        num_vlm_layers=arch.num_vlm_layers,
+        push_to_hub=False,
     )
     policy = SmolVLAPolicy(cfg)
     pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=_dataset_stats(state_dim, action_dim))
@@ -237,7 +297,11 @@ def build_tiny_pi0(out_dir: Path | str, *, seed: int = 0) -> Path:
     return build_pi0_checkpoint(Path(out_dir), seed=seed)
 
 
-_BUILDERS = {"tiny_smolvla": build_tiny_smolvla, "full_smolvla": build_full_smolvla, "tiny_pi0": build_tiny_pi0}
+_BUILDERS = {
+    "tiny_smolvla": build_tiny_smolvla,
+    "full_smolvla": build_full_smolvla,
+    "tiny_pi0": build_tiny_pi0,
+}
 
 
 def cached_checkpoint(kind: str, cache_dir: Path | str) -> Path:
@@ -301,7 +365,10 @@ def main(args: argparse.Namespace) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "kinds", nargs="*", default=["tiny_smolvla"], choices=sorted(_BUILDERS),
+        "kinds",
+        nargs="*",
+        default=["tiny_smolvla"],
+        choices=sorted(_BUILDERS),
         help="which checkpoints to build (default: tiny_smolvla)",
     )
     parser.add_argument("--out", default=None, help="cache directory (default: $ATT_CACHE_DIR/checkpoints)")

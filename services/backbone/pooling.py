@@ -20,7 +20,9 @@ def spatial_mean(hidden: torch.Tensor) -> torch.Tensor:
     return hidden.float().mean(dim=1)
 
 
-def vision_embedding(per_camera: Sequence[torch.Tensor], camera_masks: Sequence[torch.Tensor]) -> torch.Tensor:
+def vision_embedding(
+    per_camera: Sequence[torch.Tensor], camera_masks: Sequence[torch.Tensor]
+) -> torch.Tensor:
     """z_vis (B, D_v): patch mean per camera, then mean over the cameras present (mask True) in each sample.
 
     ``per_camera[c]`` is the ViT last hidden state (B, S_v, D_v) of camera c; ``camera_masks[c]`` is (B,) bool
@@ -29,7 +31,9 @@ def vision_embedding(per_camera: Sequence[torch.Tensor], camera_masks: Sequence[
     if not per_camera or len(per_camera) != len(camera_masks):
         raise ValueError("per_camera and camera_masks must be non-empty and of equal length")
     pooled = torch.stack([spatial_mean(h) for h in per_camera], dim=1)  # (B, C, D)
-    mask = torch.stack([m.to(device=pooled.device, dtype=torch.float32) for m in camera_masks], dim=1)  # (B, C)
+    mask = torch.stack(
+        [m.to(device=pooled.device, dtype=torch.float32) for m in camera_masks], dim=1
+    )  # (B, C)
     count = mask.sum(dim=1, keepdim=True)
     if bool((count == 0).any()):
         raise ValueError("camera_masks: a sample has no camera present")
@@ -39,7 +43,9 @@ def vision_embedding(per_camera: Sequence[torch.Tensor], camera_masks: Sequence[
 def masked_mean(hidden: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
     """z_text (B, D_t): mean of (B, S_t, D_t) over the positions where ``attention_mask`` is 1 (padding ignored)."""
     if hidden.ndim != 3 or attention_mask.shape != hidden.shape[:2]:
-        raise ValueError(f"masked_mean: hidden {tuple(hidden.shape)} and mask {tuple(attention_mask.shape)} disagree")
+        raise ValueError(
+            f"masked_mean: hidden {tuple(hidden.shape)} and mask {tuple(attention_mask.shape)} disagree"
+        )
     mask = attention_mask.to(device=hidden.device, dtype=torch.float32)
     count = mask.sum(dim=1, keepdim=True)
     if bool((count == 0).any()):
@@ -55,5 +61,7 @@ def l2_normalise(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:
 def fuse(z_vis: np.ndarray, z_text: np.ndarray) -> np.ndarray:
     """z_fused (B, D_v + D_t) = [l2norm(z_vis) || l2norm(z_text)] (Section III-A, late fusion)."""
     if z_vis.ndim != 2 or z_text.ndim != 2 or z_vis.shape[0] != z_text.shape[0]:
-        raise ValueError(f"fuse: z_vis {z_vis.shape} and z_text {z_text.shape} must be (B, D) with the same B")
+        raise ValueError(
+            f"fuse: z_vis {z_vis.shape} and z_text {z_text.shape} must be (B, D) with the same B"
+        )
     return np.concatenate([l2_normalise(z_vis), l2_normalise(z_text)], axis=1).astype(np.float32)

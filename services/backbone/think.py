@@ -69,11 +69,21 @@ def parse_think_output(raw_text: str, instruction: str) -> ThinkResult:
     objects = _clean(sections.get("objects", ""))
     target = _clean(sections.get("target", ""))
     steps = _split_steps(sections.get("steps", ""))
-    missing = [name for name, value in (("Objects", objects), ("Target", target), ("Steps", steps)) if not value]
+    missing = [
+        name for name, value in (("Objects", objects), ("Target", target), ("Steps", steps)) if not value
+    ]
     if missing:
-        problem = "no Objects/Target/Steps fields found" if len(missing) == 3 else f"missing or empty {', '.join(missing)}"
-        return ThinkResult(parsed=False, raw_text=text, objects=objects, target=target, steps=steps, parse_error=problem)
+        problem = (
+            "no Objects/Target/Steps fields found"
+            if len(missing) == 3
+            else f"missing or empty {', '.join(missing)}"
+        )
+        return ThinkResult(
+            parsed=False, raw_text=text, objects=objects, target=target, steps=steps, parse_error=problem
+        )
     enriched = ENRICHED_TEMPLATE.format(
         instruction=instruction.strip().rstrip("."), objects=objects, target=target, subgoals="; ".join(steps)
     )
-    return ThinkResult(parsed=True, raw_text=text, objects=objects, target=target, steps=steps, enriched_instruction=enriched)
+    return ThinkResult(
+        parsed=True, raw_text=text, objects=objects, target=target, steps=steps, enriched_instruction=enriched
+    )

@@ -1,0 +1,10 @@
+"""`python -m services.embedding --backbone-checkpoint DIR [--backbone-vlm-dtype bfloat16] [--serve-policy true] ...`"""
+
+import logging
+
+from services.common.config import parse_config
+from services.embedding.server import EmbeddingServiceConfig, serve
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    serve(parse_config(EmbeddingServiceConfig))

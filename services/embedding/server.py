@@ -1,0 +1,187 @@
+"""Embedding servicer (Embed, EmbedText, Think, GetBackboneInfo); optionally the Policy service on the same model.
+
+With ``serve_policy`` the one server also exposes att.v1.Policy backed by the same Backbone instance, so the
+vision features of an Embed call carrying episode ids are reused by that episode's next PredictChunk.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import grpc
+from prometheus_client import CollectorRegistry, Counter
+
+from clients.att_client.observation import ObservationSpec, observation_from_proto
+from clients.att_client.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
+from clients.att_client.tensors import to_proto
+from services.backbone.model import Backbone, BackboneConfig, BackboneInfo, load_backbone
+from services.common.errors import handle_errors
+from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever, service_full_name
+from services.embedding.core import EmbeddingCore, EmbeddingLimits, LimitExceeded
+
+logger = logging.getLogger(__name__)
+
+SERVICE_NAME = service_full_name(embedding_pb2, "Embedding")
+POLICY_SERVICE_NAME = service_full_name(policy_pb2, "Policy")
+ERRORS = {LimitExceeded: grpc.StatusCode.RESOURCE_EXHAUSTED}
+
+
+@dataclass
+class EmbeddingServiceConfig:
+    """The embedding service: which checkpoint, on what device, request limits, where to listen."""
+
+    backbone: BackboneConfig = field(default_factory=BackboneConfig, metadata={"help": "model"})
+    max_batch: int = field(default=32, metadata={"help": "most observations / texts in one request"})
+    max_text_chars: int = field(default=4096, metadata={"help": "longest text accepted by EmbedText"})
+    max_instruction_chars: int = field(default=1024, metadata={"help": "longest observation instruction"})
+    max_new_tokens: int = field(
+        default=512, metadata={"help": "largest Think token cap a request may ask for"}
+    )
+    serve_policy: bool = field(
+        default=False, metadata={"help": "also serve att.v1.Policy from the same model (one vision pass)"}
+    )
+    policy_chunk_length: int = field(
+        default=0, metadata={"help": "actions per chunk when serving Policy; 0: all"}
+    )
+    server: ServerConfig = field(
+        default_factory=lambda: ServerConfig(port=50052), metadata={"help": "gRPC server"}
+    )
+
+    def __post_init__(self) -> None:
+        for name in ("max_batch", "max_text_chars", "max_instruction_chars", "max_new_tokens"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.policy_chunk_length < 0:
+            raise ValueError(f"policy_chunk_length: must be >= 0, got {self.policy_chunk_length}")
+
+
+def backbone_info_proto(info: BackboneInfo) -> tensor_pb2.BackboneInfo:
+    return tensor_pb2.BackboneInfo(
+        backbone_id=info.backbone_id, vision_dim=info.vision_dim, text_dim=info.text_dim, cameras=list(info.cameras),
+        state_dim=info.state_dim, action_dim=info.action_dim, image_height=info.image_height,
+        image_width=info.image_width,
+    )  # fmt: skip
+
+
+def observation_spec(info: BackboneInfo, max_instruction_chars: int, require_state: bool) -> ObservationSpec:
+    return ObservationSpec(
+        cameras=info.cameras, image_shape=(info.image_height, info.image_width) if info.image_height else None,
+        state_dim=info.state_dim or None, require_state=require_state and info.state_dim > 0,
+        max_instruction_chars=max_instruction_chars,
+    )  # fmt: skip
+
+
+class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
+    def __init__(self, core: EmbeddingCore, max_instruction_chars: int, registry: CollectorRegistry):
+        self.core = core
+        self.info = core.backbone.info
+        self.spec = observation_spec(self.info, max_instruction_chars, require_state=False)
+        self.embedded = Counter(
+            "att_embedded_observations_total", "Observations embedded.", registry=registry
+        )
+        self.thinks = Counter(
+            "att_think_total", "Think generations by parse result.", ["result"], registry=registry
+        )
+
+    @handle_errors(extra=ERRORS)
+    def Embed(
+        self, request: embedding_pb2.EmbedRequest, context: grpc.ServicerContext
+    ) -> embedding_pb2.EmbedResponse:
+        self.core.check_batch("observations", len(request.observations))
+        observations = [
+            observation_from_proto(msg, self.spec, field=f"observations[{i}]")
+            for i, msg in enumerate(request.observations)
+        ]
+        result = self.core.embed(observations, list(request.episode_ids))
+        self.embedded.inc(len(observations))
+        return embedding_pb2.EmbedResponse(
+            z_vis=to_proto(result.z_vis), z_text=to_proto(result.z_text), z_fused=to_proto(result.z_fused),
+            backbone_id=self.info.backbone_id,
+        )  # fmt: skip
+
+    @handle_errors(extra=ERRORS)
+    def EmbedText(
+        self, request: embedding_pb2.EmbedTextRequest, context: grpc.ServicerContext
+    ) -> embedding_pb2.EmbedTextResponse:
+        z_text = self.core.embed_text(list(request.texts))
+        return embedding_pb2.EmbedTextResponse(z_text=to_proto(z_text), backbone_id=self.info.backbone_id)
+
+    @handle_errors(extra=ERRORS)
+    def Think(
+        self, request: embedding_pb2.ThinkRequest, context: grpc.ServicerContext
+    ) -> embedding_pb2.ThinkResponse:
+        if not request.HasField("observation"):
+            raise ValueError("observation: is required")
+        observation = observation_from_proto(request.observation, self.spec, field="observation")
+        result = self.core.think(observation, int(request.max_new_tokens))
+        self.thinks.labels("parsed" if result.parsed else "unparsed").inc()
+        response = embedding_pb2.ThinkResponse(
+            parsed=result.parsed, raw_text=result.raw_text, objects=result.objects, target=result.target,
+            steps=result.steps, enriched_instruction=result.enriched_instruction, backbone_id=self.info.backbone_id,
+            parse_error=result.parse_error,
+        )  # fmt: skip
+        if result.z_text is not None:
+            to_proto(result.z_text, out=response.z_text)
+        return response
+
+    @handle_errors()
+    def GetBackboneInfo(
+        self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
+    ) -> tensor_pb2.BackboneInfo:
+        return backbone_info_proto(self.info)
+
+
+@dataclass
+class EmbeddingServer:
+    server: grpc.Server
+    port: int
+    handle: ServerHandle
+    servicer: EmbeddingServicer
+    backbone: Backbone
+    policy_servicer: policy_pb2_grpc.PolicyServicer | None = None
+
+    def stop(self, grace_s: float | None = 0.0) -> None:
+        self.handle.stop(grace_s)
+
+
+def build_embedding_server(
+    config: EmbeddingServiceConfig, backbone: Backbone | None = None
+) -> EmbeddingServer:
+    """Loads the backbone (unless one is given to share), starts the server and marks it SERVING."""
+    from services.policy.backend import LerobotPolicyBackend
+    from services.policy.core import PolicyCore
+    from services.policy.server import PolicyServicer
+
+    backbone = backbone if backbone is not None else load_backbone(config.backbone)
+    limits = EmbeddingLimits(
+        max_batch=config.max_batch, max_text_chars=config.max_text_chars, max_new_tokens=config.max_new_tokens,
+        default_new_tokens=min(config.backbone.think_max_new_tokens, config.max_new_tokens),
+    )  # fmt: skip
+    registry = CollectorRegistry()
+    servicer = EmbeddingServicer(EmbeddingCore(backbone, limits), config.max_instruction_chars, registry)
+    policy_servicer = None
+    names = [SERVICE_NAME]
+    if config.serve_policy:
+        backend = LerobotPolicyBackend(backbone, config.policy_chunk_length or None)
+        policy_servicer = PolicyServicer(PolicyCore(backend), config.max_instruction_chars, registry)
+        names.append(POLICY_SERVICE_NAME)
+
+    def register(server: grpc.Server) -> None:
+        embedding_pb2_grpc.add_EmbeddingServicer_to_server(servicer, server)
+        if policy_servicer is not None:
+            policy_pb2_grpc.add_PolicyServicer_to_server(policy_servicer, server)
+
+    server, port, handle = build_server(config.server, register, names, registry=registry)
+    handle.mark_serving()
+    return EmbeddingServer(server, port, handle, servicer, backbone, policy_servicer)
+
+
+def create_server(config: EmbeddingServiceConfig) -> tuple[grpc.Server, int]:
+    built = build_embedding_server(config)
+    return built.server, built.port
+
+
+def serve(config: EmbeddingServiceConfig) -> None:
+    built = build_embedding_server(config)
+    serve_forever(built.server, built.handle, config.server.shutdown_grace_s)

@@ -1,0 +1,146 @@
+"""Policy servicer: Reset, PredictChunk, GetBackboneInfo over a PolicyBackend (lerobot VLA or retrieval)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import grpc
+from prometheus_client import CollectorRegistry, Counter
+
+from clients.att_client.observation import ObservationSpec, observation_from_proto
+from clients.att_client.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
+from clients.att_client.tensors import to_proto
+from services.backbone.model import BackboneConfig
+from services.common.errors import handle_errors
+from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever, service_full_name
+from services.policy.backend import PolicyBackend
+from services.policy.core import PolicyCore
+
+logger = logging.getLogger(__name__)
+
+SERVICE_NAME = service_full_name(policy_pb2, "Policy")
+BACKENDS = ("lerobot", "retrieval")
+
+
+@dataclass
+class PolicyServiceConfig:
+    """The policy service: which backend and checkpoint, chunk length, where to listen."""
+
+    backend: str = field(
+        default="lerobot", metadata={"help": f"where chunks come from: {' or '.join(BACKENDS)}"}
+    )
+    backbone: BackboneConfig = field(default_factory=BackboneConfig, metadata={"help": "lerobot model"})
+    chunk_length: int = field(default=0, metadata={"help": "actions per chunk; 0: the policy's chunk size"})
+    retrieval_library: str = field(
+        default="",
+        metadata={"help": "demonstration library of the retrieval backend (services/policy/retrieval.py)"},
+    )
+    max_instruction_chars: int = field(default=1024, metadata={"help": "longest observation instruction"})
+    server: ServerConfig = field(
+        default_factory=lambda: ServerConfig(port=50055), metadata={"help": "gRPC server"}
+    )
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend: must be one of {BACKENDS}, got {self.backend!r}")
+        if self.chunk_length < 0:
+            raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
+        if self.max_instruction_chars < 1:
+            raise ValueError(f"max_instruction_chars: must be >= 1, got {self.max_instruction_chars}")
+
+
+def backend_info_proto(backend: PolicyBackend) -> tensor_pb2.BackboneInfo:
+    info = backend.info
+    return tensor_pb2.BackboneInfo(
+        backbone_id=info.backbone_id, vision_dim=info.vision_dim, text_dim=info.text_dim, cameras=list(info.cameras),
+        state_dim=info.state_dim, action_dim=info.action_dim, image_height=info.image_height,
+        image_width=info.image_width,
+    )  # fmt: skip
+
+
+class PolicyServicer(policy_pb2_grpc.PolicyServicer):
+    def __init__(self, core: PolicyCore, max_instruction_chars: int, registry: CollectorRegistry):
+        self.core = core
+        info = core.backend.info
+        self.spec = ObservationSpec(
+            cameras=tuple(info.cameras), image_shape=(info.image_height, info.image_width) if info.image_height else None,
+            state_dim=info.state_dim or None, require_state=info.state_dim > 0,
+            max_instruction_chars=max_instruction_chars,
+        )  # fmt: skip
+        self.chunks = Counter(
+            "att_policy_chunks_total", "Action chunks served, by whether the vision pass was shared.", ["vision"],
+            registry=registry,
+        )  # fmt: skip
+
+    @handle_errors()
+    def Reset(
+        self, request: policy_pb2.ResetRequest, context: grpc.ServicerContext
+    ) -> policy_pb2.ResetResponse:
+        self.core.reset(request.episode_id)
+        return policy_pb2.ResetResponse()
+
+    @handle_errors()
+    def PredictChunk(
+        self, request: policy_pb2.PredictChunkRequest, context: grpc.ServicerContext
+    ) -> policy_pb2.PredictChunkResponse:
+        if not request.episode_id.strip():
+            raise ValueError("episode_id: must not be empty")
+        if not request.HasField("observation"):
+            raise ValueError("observation: is required")
+        observation = observation_from_proto(request.observation, self.spec, field="observation")
+        actions, reused = self.core.predict_chunk(request.episode_id, observation, int(request.chunk_length))
+        self.chunks.labels("shared" if reused else "own").inc()
+        return policy_pb2.PredictChunkResponse(actions=to_proto(actions), reused_vision_features=reused)
+
+    @handle_errors()
+    def GetBackboneInfo(
+        self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
+    ) -> tensor_pb2.BackboneInfo:
+        return backend_info_proto(self.core.backend)
+
+
+def make_backend(config: PolicyServiceConfig) -> PolicyBackend:
+    if config.backend == "lerobot":
+        from services.backbone.model import load_backbone
+        from services.policy.backend import LerobotPolicyBackend
+
+        return LerobotPolicyBackend(load_backbone(config.backbone), config.chunk_length or None)
+    # Developer E's backend; it builds itself from this configuration.
+    from services.policy.retrieval import create_backend  # type: ignore[attr-defined]
+
+    return create_backend(config)
+
+
+@dataclass
+class PolicyServer:
+    server: grpc.Server
+    port: int
+    handle: ServerHandle
+    servicer: PolicyServicer
+
+    def stop(self, grace_s: float | None = 0.0) -> None:
+        self.handle.stop(grace_s)
+
+
+def build_policy_server(config: PolicyServiceConfig, backend: PolicyBackend | None = None) -> PolicyServer:
+    """Builds the backend (unless one is given, e.g. sharing an embedding service's backbone), starts, SERVING."""
+    backend = backend if backend is not None else make_backend(config)
+    registry = CollectorRegistry()
+    servicer = PolicyServicer(PolicyCore(backend), config.max_instruction_chars, registry)
+    server, port, handle = build_server(
+        config.server, lambda s: policy_pb2_grpc.add_PolicyServicer_to_server(servicer, s), [SERVICE_NAME],
+        registry=registry,
+    )  # fmt: skip
+    handle.mark_serving()
+    return PolicyServer(server, port, handle, servicer)
+
+
+def create_server(config: PolicyServiceConfig) -> tuple[grpc.Server, int]:
+    built = build_policy_server(config)
+    return built.server, built.port
+
+
+def serve(config: PolicyServiceConfig) -> None:
+    built = build_policy_server(config)
+    serve_forever(built.server, built.handle, config.server.shutdown_grace_s)
