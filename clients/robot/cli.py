@@ -1,0 +1,263 @@
+"""`att robot`: drive an SO-ARM 101 follower through the gateway.
+
+    att robot --port /dev/ttyACM0 --robot-id my_follower --cameras front=0 wrist=2 \\
+        --instruction "put the red cube in the bowl" --episodes 3 --gateway 127.0.0.1:50051
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+from lerobot.robots.robot import Robot
+
+from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
+from clients.robot.runner import (
+    FAILED_STATUSES,
+    EpisodeResult,
+    RobotNotReadyError,
+    RobotRunner,
+    stop_on_sigint,
+)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class RobotClientConfig:
+    """Everything `att robot` needs."""
+
+    hardware: So101HardwareConfig = field(metadata={"help": "the arm, its calibration and cameras"})
+    instruction: str = field(metadata={"help": "the task, in words, as the policy was trained on"})
+    loop: ControlLoopConfig = field(default_factory=ControlLoopConfig, metadata={"help": "rate and safety"})
+    episodes: int = field(default=1, metadata={"help": "episodes to run with this instruction"})
+    gateway: str = field(default="127.0.0.1:50051", metadata={"help": "HOST:PORT of the gateway"})
+    start_timeout_s: float = field(
+        default=120.0, metadata={"help": "deadline of StartEpisode (embedding, routing and a possible Think)"}
+    )
+    step_timeout_s: float = field(
+        default=5.0, metadata={"help": "deadline of each Step; a missed deadline ends the episode, holding"}
+    )
+    image_size: tuple[int, int] | None = field(
+        default=None, metadata={"help": "HxW to resize camera frames to before sending; default: as captured"}
+    )
+    tags: dict[str, str] = field(default_factory=dict, metadata={"help": "extra episode tags (key=value)"})
+
+    def __post_init__(self) -> None:
+        if not self.instruction.strip():
+            raise ValueError("instruction must not be empty")
+        if self.episodes <= 0:
+            raise ValueError(f"episodes must be positive, got {self.episodes}")
+        if ":" not in self.gateway:
+            raise ValueError(f"gateway must be HOST:PORT, got {self.gateway!r}")
+        if not (self.start_timeout_s > 0 and self.step_timeout_s > 0):
+            raise ValueError("start_timeout_s and step_timeout_s must be positive")
+        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) <= 0):
+            raise ValueError(f"image_size must be (height, width) > 0, got {self.image_size}")
+
+
+class DeadlineGateway:
+    """One GatewayClient per deadline: a generous one for StartEpisode / EndEpisode, a tight one for Step."""
+
+    def __init__(self, target: str, start_timeout_s: float, step_timeout_s: float) -> None:
+        from clients.att_client.client import GatewayClient
+
+        self._start = GatewayClient(target, timeout_s=start_timeout_s)
+        self._step = GatewayClient(target, timeout_s=step_timeout_s)
+
+    def start_episode(self, observation: dict, tags: dict[str, str] | None = None) -> Any:
+        return self._start.start_episode(observation, tags=tags)
+
+    def step(self, episode_id: str, observation: dict) -> np.ndarray:
+        return self._step.step(episode_id, observation)
+
+    def end_episode(self, episode_id: str, success: bool) -> Any:
+        return self._start.end_episode(episode_id, success)
+
+    def close(self) -> None:
+        self._start.close()
+        self._step.close()
+
+
+def _help(cls: type, name: str) -> str:
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    default = f.default if f.default is not dataclasses.MISSING else None
+    text = f.metadata.get("help", "")
+    return f"{text} (default: {default})" if default not in (None, False, ()) else text
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--image-size: expected HxW, e.g. 256x256, got {text!r}") from None
+    return h, w
+
+
+def _tag(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--tag: expected key=value, got {text!r}")
+    return key, value
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "robot",
+        help="drive an SO-ARM 101 through the gateway",
+        description="Run routed episodes on an SO-ARM 101 follower (lerobot, Feetech bus, OpenCV cameras).",
+    )
+    hw, loop, top = So101HardwareConfig, ControlLoopConfig, RobotClientConfig
+    p.add_argument("--port", required=True, help=_help(hw, "port"))
+    p.add_argument("--robot-id", default=None, help=_help(hw, "robot_id"))
+    p.add_argument("--calibration", type=Path, default=None, help=_help(hw, "calibration"))
+    p.add_argument(
+        "--cameras", nargs="+", default=[], metavar="NAME=INDEX[:WxH][@FPS]",
+        help="OpenCV cameras, e.g. front=0 wrist=/dev/video2:640x480@30; names must match the policy's",
+    )  # fmt: skip
+    p.add_argument("--instruction", required=True, help=_help(top, "instruction"))
+    p.add_argument("--episodes", type=int, default=1, help=_help(top, "episodes"))
+    p.add_argument("--gateway", default="127.0.0.1:50051", metavar="HOST:PORT", help=_help(top, "gateway"))
+    p.add_argument("--fps", type=float, default=loop.fps, help=_help(loop, "fps"))
+    p.add_argument(
+        "--max-steps", type=int, default=ControlLoopConfig.max_steps, help=_help(loop, "max_steps")
+    )
+    p.add_argument(
+        "--max-joint-step-deg", type=float, default=ControlLoopConfig.max_joint_step_deg,
+        help=_help(loop, "max_joint_step_deg"),
+    )  # fmt: skip
+    p.add_argument("--chunk-steps", type=int, default=None, help=_help(loop, "chunk_steps"))
+    p.add_argument("--dry-run", action="store_true", help=_help(loop, "dry_run"))
+    p.add_argument(
+        "--disable-torque-on-stop", action="store_true", help=_help(loop, "disable_torque_on_stop")
+    )
+    p.add_argument(
+        "--keep-torque-on-exit", action="store_true",
+        help="leave the motors holding with torque on when the program ends (default: torque off, as lerobot)",
+    )  # fmt: skip
+    p.add_argument("--calibrate", action="store_true", help=_help(hw, "run_lerobot_calibration"))
+    p.add_argument("--no-confirm", action="store_true", help="start each episode without waiting for ENTER")
+    p.add_argument(
+        "--start-timeout-s", type=float, default=top.start_timeout_s, help=_help(top, "start_timeout_s")
+    )
+    p.add_argument(
+        "--step-timeout-s", type=float, default=top.step_timeout_s, help=_help(top, "step_timeout_s")
+    )
+    p.add_argument(
+        "--image-size", type=_image_size, default=None, metavar="HxW", help=_help(top, "image_size")
+    )
+    p.add_argument(
+        "--tag", type=_tag, action="append", default=[], metavar="KEY=VALUE", help=_help(top, "tags")
+    )
+    p.set_defaults(func=main)
+
+
+def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
+    hardware = So101HardwareConfig(
+        port=args.port,
+        cameras=tuple(CameraSpec.parse(c) for c in args.cameras),
+        robot_id=args.robot_id,
+        calibration=args.calibration,
+        run_lerobot_calibration=args.calibrate,
+        disable_torque_on_disconnect=not args.keep_torque_on_exit,
+    )
+    loop = ControlLoopConfig(
+        fps=args.fps,
+        max_steps=args.max_steps,
+        max_joint_step_deg=args.max_joint_step_deg,
+        chunk_steps=args.chunk_steps,
+        dry_run=args.dry_run,
+        disable_torque_on_stop=args.disable_torque_on_stop,
+        confirm_start=not args.no_confirm,
+    )
+    return RobotClientConfig(
+        hardware=hardware,
+        instruction=args.instruction,
+        loop=loop,
+        episodes=args.episodes,
+        gateway=args.gateway,
+        start_timeout_s=args.start_timeout_s,
+        step_timeout_s=args.step_timeout_s,
+        image_size=args.image_size,
+        tags=dict(args.tag),
+    )
+
+
+def _summary(results: list[EpisodeResult]) -> str:
+    lines = ["episode  status           decision  steps  clamped  outcome"]
+    for r in results:
+        outcome = {True: "success", False: "failure", None: "-"}[r.success]
+        lines.append(
+            f"{r.index + 1:7d}  {r.status:15s}  {r.decision or '-':8s}  {r.steps:5d}  {r.clamped_steps:7d}  "
+            f"{outcome}{'' if r.recorded or r.success is None else ' (not recorded)'}"
+        )
+    return "\n".join(lines)
+
+
+def run(
+    config: RobotClientConfig,
+    *,
+    robot_factory: Callable[[So101HardwareConfig], Robot] = make_so101_robot,
+    gateway_factory: Callable[[RobotClientConfig], Any] | None = None,
+    ask: Callable[[str], str] = input,
+    say: Callable[[str], None] = print,
+) -> int:
+    """Connects, runs the episodes, disconnects. 0: all went as routed; 1: an episode failed; 2: not ready."""
+    gateway = (
+        gateway_factory(config)
+        if gateway_factory is not None
+        else DeadlineGateway(config.gateway, config.start_timeout_s, config.step_timeout_s)
+    )
+    robot = robot_factory(config.hardware)
+    tags = {"client": "att-robot", "robot": robot.name, "robot_id": str(robot.id), **config.tags}
+    try:
+        say(f"Connecting {robot} on {config.hardware.port} ...")
+        robot.connect(calibrate=config.hardware.run_lerobot_calibration)
+        runner = RobotRunner(
+            robot, gateway, config.loop, tags=tags, image_size=config.image_size, ask=ask, say=say
+        )
+        try:
+            runner.check_ready()
+        except RobotNotReadyError as exc:
+            say(f"Refusing to run: {exc}")
+            return 2
+        mode = "DRY RUN (nothing will move)" if config.loop.dry_run else "LIVE"
+        say(
+            f"{mode}: '{config.instruction}' x{config.episodes} via {config.gateway}, {config.loop.fps:g} Hz, "
+            f"at most {config.loop.max_steps} steps, joint step limit {config.loop.max_joint_step_deg:g} deg. "
+            "Ctrl-C stops safely."
+        )
+        in_main = threading.current_thread() is threading.main_thread()
+        if in_main:
+            with stop_on_sigint(runner):
+                results = runner.run(config.instruction, config.episodes)
+        else:
+            results = runner.run(config.instruction, config.episodes)
+        say(_summary(results))
+        return 1 if any(r.status in FAILED_STATUSES for r in results) else 0
+    except grpc.RpcError as exc:  # e.g. GetBackboneInfo or a close on a dead gateway
+        say(f"Gateway error: {exc.code().name}: {exc.details()}")
+        return 1
+    finally:
+        if robot.is_connected:
+            robot.disconnect()
+        close = getattr(gateway, "close", None)
+        if close is not None:
+            close()
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        logger.error("%s", exc)
+        return 2
+    return run(config)

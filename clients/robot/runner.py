@@ -1,0 +1,388 @@
+"""The control loop: a lerobot robot driven through the gateway, one episode at a time.
+
+Per episode: StartEpisode with the instruction and the first observation; on Abstain nothing is sent to the
+robot, the reason is printed and the episode ends; on Act the first chunk is executed, then the loop sends
+the current observation with Step whenever the chunk is used up, at ``fps`` until ``max_steps`` actions.
+The operator then types the outcome (y/n), which EndEpisode records for the next calibration.
+
+Safety: nothing is read or sent unless the robot reports connected and calibrated; every joint target is
+clamped to ``current ± max_joint_step_deg``; any gateway error, missed deadline, malformed chunk or robot
+error ends the episode with the arm holding its current position (or torque off, if asked); Ctrl-C
+(through :func:`stop_on_sigint`) finishes the current step, then holds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import signal
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import grpc
+import numpy as np
+from lerobot.robots.robot import Robot
+
+from clients.robot.config import ControlLoopConfig
+from clients.robot.mapping import (
+    MappingError,
+    RobotLayout,
+    clamp_joint_step,
+    joint_positions,
+    to_observation,
+    to_robot_action,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class GatewaySession(Protocol):
+    """The part of the SDK's GatewayClient the loop uses."""
+
+    def start_episode(self, observation: dict, tags: dict[str, str] | None = None) -> Any: ...
+
+    def step(self, episode_id: str, observation: dict) -> np.ndarray: ...
+
+    def end_episode(self, episode_id: str, success: bool) -> Any: ...
+
+
+class RobotNotReadyError(RuntimeError):
+    """The robot is not connected or not calibrated: nothing may move."""
+
+
+# Episode statuses. Only "completed" and "stopped" episodes get an operator outcome.
+COMPLETED = "completed"  # ran to max_steps
+STOPPED = "stopped"  # the operator pressed Ctrl-C
+ABSTAINED = "abstained"
+GATEWAY_ERROR = "gateway_error"
+DEADLINE_MISSED = "deadline_missed"
+ROBOT_ERROR = "robot_error"
+FAILED_STATUSES = (GATEWAY_ERROR, DEADLINE_MISSED, ROBOT_ERROR)
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    status: str
+    episode_id: str | None = None
+    decision: str | None = None
+    reason: str = ""
+    steps: int = 0  # actions executed (printed, in a dry run)
+    clamped_steps: int = 0  # steps where the joint-motion limit changed the policy's target
+    success: bool | None = None  # the operator's answer; None when not asked or skipped
+    recorded: bool = False  # EndEpisode accepted the outcome
+    message: str = ""
+    actions: list[dict[str, float]] = field(default_factory=list)  # what was sent (or printed)
+
+
+class _EpisodeAbort(Exception):
+    def __init__(self, status: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+def _rpc_abort(exc: grpc.RpcError, what: str) -> _EpisodeAbort:
+    code = exc.code() if hasattr(exc, "code") else None
+    details = exc.details() if hasattr(exc, "details") else str(exc)
+    if code == grpc.StatusCode.DEADLINE_EXCEEDED:
+        return _EpisodeAbort(DEADLINE_MISSED, f"{what} missed its deadline")
+    name = code.name if code is not None else "UNKNOWN"
+    return _EpisodeAbort(GATEWAY_ERROR, f"{what} failed: {name}: {details}")
+
+
+def _format_action(action: Mapping[str, float]) -> str:
+    return " ".join(f"{k.removesuffix('.pos')}={v:+8.2f}" for k, v in action.items())
+
+
+class RobotRunner:
+    """Runs routed episodes on ``robot`` through ``gateway``.
+
+    ``ask(prompt) -> str`` reads the operator's answers (``input`` by default), ``say`` prints;
+    ``sleep`` and ``clock`` pace the loop. ``image_size`` = (H, W) resizes camera frames for the gateway.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        gateway: GatewaySession,
+        loop: ControlLoopConfig,
+        *,
+        tags: Mapping[str, str] | None = None,
+        image_size: tuple[int, int] | None = None,
+        ask: Callable[[str], str] = input,
+        say: Callable[[str], None] = print,
+        sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.robot = robot
+        self.gateway = gateway
+        self.loop = loop
+        self.tags = dict(tags or {})
+        self.image_size = image_size
+        self.ask = ask
+        self.say = say
+        self.sleep = sleep
+        self.clock = clock
+        self.layout = RobotLayout.of(robot)
+        self._stop = False
+
+    # -- stopping ---------------------------------------------------------------------------------------
+    def request_stop(self) -> None:
+        """Ends the current episode after the step in progress (what Ctrl-C does)."""
+        self._stop = True
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop
+
+    # -- checks -----------------------------------------------------------------------------------------
+    def check_ready(self) -> None:
+        """Raises RobotNotReadyError unless the robot is connected and calibrated."""
+        if not self.robot.is_connected:
+            raise RobotNotReadyError(f"{self.robot} is not connected: connect it before running episodes")
+        if not self.robot.is_calibrated:
+            raise RobotNotReadyError(
+                f"{self.robot} is not calibrated: run lerobot-calibrate for this robot id, then try again"
+            )
+
+    # -- episodes ---------------------------------------------------------------------------------------
+    def run(self, instruction: str, episodes: int = 1) -> list[EpisodeResult]:
+        """Up to ``episodes`` episodes; stops early after Ctrl-C or any failure."""
+        if not instruction.strip():
+            raise ValueError("instruction must not be empty")
+        if episodes <= 0:
+            raise ValueError(f"episodes must be positive, got {episodes}")
+        self.check_ready()
+        results: list[EpisodeResult] = []
+        for index in range(episodes):
+            if self._stop:
+                break
+            if self.loop.confirm_start:
+                try:
+                    self.ask(f"Episode {index + 1}/{episodes}: reset the scene, then press ENTER to start ")
+                except EOFError:
+                    self.say("No operator input: stopping.")
+                    break
+                if self._stop:
+                    break
+            result = self.run_episode(instruction, index)
+            results.append(result)
+            if result.status in FAILED_STATUSES or result.status == STOPPED:
+                break
+        return results
+
+    def run_episode(self, instruction: str, index: int = 0) -> EpisodeResult:
+        self.check_ready()
+        result = EpisodeResult(index=index, status=COMPLETED)
+        try:
+            try:
+                self._run_episode(instruction, result)
+            except MappingError as exc:  # the robot's own observation did not fit its features
+                raise _EpisodeAbort(ROBOT_ERROR, str(exc)) from None
+        except _EpisodeAbort as abort:
+            result.status, result.message = abort.status, abort.message
+            self.say(f"Episode {index + 1}: {abort.message}.")
+            if result.steps > 0:
+                self._hold(abort.message)
+            else:  # no target was ever sent: the arm is where it was
+                self.say("Nothing was sent to the robot.")
+            return result
+        except KeyboardInterrupt:
+            # A second Ctrl-C: hold, then let the program end.
+            self._hold("interrupted")
+            raise
+        if result.status == STOPPED:
+            self._hold("stopped by the operator")
+        if result.decision == "act":
+            if result.steps == 0:
+                self.say("No action was executed: outcome not recorded.")
+            else:
+                self._record_outcome(result)
+        return result
+
+    def _run_episode(self, instruction: str, result: EpisodeResult) -> None:
+        raw = self._read()
+        first = to_observation(raw, self.layout, instruction, self.image_size)
+        try:
+            start = self.gateway.start_episode(first, tags=self.tags)
+        except grpc.RpcError as exc:
+            raise _rpc_abort(exc, "StartEpisode") from None
+        result.episode_id = start.episode_id
+        result.decision = start.decision
+        result.reason = start.reason
+        self._say_decision(result, start)
+        if start.decision != "act":
+            result.status = ABSTAINED
+            self.say(
+                f"ABSTAIN: {start.reason or 'no reason given'}. Holding position; nothing was sent to the robot."
+            )
+            self._close_abstained(result)
+            return
+        queue = self._chunk_rows(start.first_chunk, "StartEpisode.first_chunk")
+        period = 1.0 / self.loop.fps
+        next_tick = self.clock()
+        while result.steps < self.loop.max_steps:
+            if self._stop:
+                result.status = STOPPED
+                return
+            raw = self._read()
+            if not queue:
+                observation = to_observation(raw, self.layout, instruction, self.image_size)
+                try:
+                    chunk = self.gateway.step(result.episode_id, observation)
+                except grpc.RpcError as exc:
+                    raise _rpc_abort(exc, f"Step at step {result.steps}") from None
+                queue = self._chunk_rows(chunk, f"Step at step {result.steps}")
+                if self._stop:  # Ctrl-C while waiting for the chunk
+                    result.status = STOPPED
+                    return
+            target = queue.pop(0)
+            current = joint_positions(raw, self.layout)
+            safe, clamped = clamp_joint_step(target, current, self.loop.max_joint_step_deg)
+            action = to_robot_action(safe, self.layout)
+            if clamped.any():
+                result.clamped_steps += 1
+                logger.info(
+                    "step %d: joint-motion limit clamped %s",
+                    result.steps,
+                    [k for k, c in zip(self.layout.action_keys, clamped, strict=True) if c],
+                )
+            if self.loop.dry_run:
+                self.say(f"[dry run] step {result.steps:4d}: {_format_action(action)}")
+            else:
+                self._send(action)
+            result.actions.append(action)
+            result.steps += 1
+            next_tick += period
+            delay = next_tick - self.clock()
+            if delay > 0:
+                self.sleep(delay)
+            elif -delay > period:
+                # Far behind (a slow Step): restart the schedule rather than rushing to catch up.
+                next_tick = self.clock()
+        result.status = COMPLETED
+
+    # -- pieces -----------------------------------------------------------------------------------------
+    def _read(self) -> dict[str, Any]:
+        try:
+            return self.robot.get_observation()
+        except Exception as exc:  # bus and camera errors come in many types; all end the episode
+            raise _EpisodeAbort(
+                ROBOT_ERROR, f"reading the robot failed: {type(exc).__name__}: {exc}"
+            ) from None
+
+    def _send(self, action: dict[str, float]) -> None:
+        try:
+            self.robot.send_action(action)
+        except Exception as exc:
+            raise _EpisodeAbort(
+                ROBOT_ERROR, f"sending the action failed: {type(exc).__name__}: {exc}"
+            ) from None
+
+    def _chunk_rows(self, chunk: np.ndarray | None, what: str) -> list[np.ndarray]:
+        if chunk is None:
+            raise _EpisodeAbort(GATEWAY_ERROR, f"{what}: the gateway sent no actions")
+        arr = np.asarray(chunk)
+        if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] != self.layout.action_dim:
+            raise _EpisodeAbort(
+                GATEWAY_ERROR,
+                f"{what}: actions have shape {list(arr.shape)}, expected [T>0, {self.layout.action_dim}] "
+                f"for {self.layout.action_keys}",
+            )
+        if not np.all(np.isfinite(arr)):
+            raise _EpisodeAbort(GATEWAY_ERROR, f"{what}: actions are not finite")
+        rows = [row.astype(np.float64) for row in arr]
+        return rows[: self.loop.chunk_steps] if self.loop.chunk_steps else rows
+
+    def _hold(self, why: str) -> None:
+        """Keeps the arm where it is: torque off if asked, else its current position as the goal."""
+        if self.loop.dry_run:
+            self.say("[dry run] nothing was sent; the robot did not move.")
+            return
+        try:
+            if self.loop.disable_torque_on_stop:
+                bus = getattr(self.robot, "bus", None)
+                if bus is None or not hasattr(bus, "disable_torque"):
+                    logger.error("%s has no motor bus to turn the torque off; holding instead", self.robot)
+                else:
+                    bus.disable_torque()
+                    self.say(f"{why}: torque off. Support the arm.")
+                    return
+            raw = self.robot.get_observation()
+            self.robot.send_action({k: float(raw[k]) for k in self.layout.action_keys})
+            self.say(f"{why}: holding the current position.")
+        except Exception as exc:  # the robot itself failed: nothing more can be commanded
+            logger.error("could not hold %s: %s: %s", self.robot, type(exc).__name__, exc)
+            self.say(f"{why}: could not command the robot ({type(exc).__name__}); check it.")
+
+    def _say_decision(self, result: EpisodeResult, start: Any) -> None:
+        probs = getattr(start, "probabilities", None)
+        p = ""
+        if probs is not None and len(probs) == 3:
+            p = f" p(act, think, abstain) = ({probs[0]:.2f}, {probs[1]:.2f}, {probs[2]:.2f})"
+        initial = getattr(start, "initial_decision", None)
+        via = f" (first {initial})" if initial and initial != start.decision else ""
+        self.say(f"Episode {result.index + 1} [{start.episode_id}]: {str(start.decision).upper()}{via}.{p}")
+        think = getattr(start, "think", None)
+        if think and think.get("ran"):
+            self.say(f"  Think: {think.get('enriched_instruction') or think.get('raw_text') or '(no text)'}")
+
+    def _close_abstained(self, result: EpisodeResult) -> None:
+        # The gateway records acted episodes only; EndEpisode here just closes the episode.
+        assert result.episode_id is not None
+        try:
+            self.gateway.end_episode(result.episode_id, False)
+        except grpc.RpcError as exc:
+            logger.warning("EndEpisode for abstained episode %s failed: %s", result.episode_id, exc.code())
+
+    def _ask_outcome(self, result: EpisodeResult) -> bool | None:
+        prompt = f"Episode {result.index + 1}: did the robot succeed? [y/n, s = skip recording] "
+        while True:
+            try:
+                answer = self.ask(prompt).strip().lower()
+            except EOFError:
+                return None
+            if answer in ("y", "yes"):
+                return True
+            if answer in ("n", "no"):
+                return False
+            if answer in ("s", "skip"):
+                return None
+            self.say("Please type y or n (or s to skip).")
+
+    def _record_outcome(self, result: EpisodeResult) -> None:
+        assert result.episode_id is not None
+        if self.loop.dry_run:
+            self.say("[dry run] outcome not recorded.")
+            return
+        result.success = self._ask_outcome(result)
+        if result.success is None:
+            self.say("Outcome not recorded.")
+            return
+        try:
+            self.gateway.end_episode(result.episode_id, result.success)
+        except grpc.RpcError as exc:
+            self.say(f"EndEpisode failed ({exc.code().name}): outcome not recorded.")
+            return
+        result.recorded = True
+        self.say(f"Recorded: {'success' if result.success else 'failure'}.")
+
+
+@contextlib.contextmanager
+def stop_on_sigint(runner: RobotRunner) -> Iterator[None]:
+    """First Ctrl-C: finish the step, hold, ask the outcome, stop. Second Ctrl-C: KeyboardInterrupt."""
+
+    def handler(signum: int, frame: Any) -> None:
+        if runner.stop_requested:
+            raise KeyboardInterrupt
+        runner.request_stop()
+        runner.say("\nCtrl-C: stopping after this step (Ctrl-C again to abort).")
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
