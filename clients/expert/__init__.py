@@ -1,0 +1,1 @@
+"""Scripted pick-and-place expert on LIBERO privileged state, and demonstration recording."""

@@ -1,0 +1,10 @@
+"""`python -m clients.expert --root DIR ...`: record expert demonstrations."""
+
+import logging
+import sys
+
+from clients.expert.record import cli
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO)
+    sys.exit(cli())

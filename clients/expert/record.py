@@ -1,0 +1,327 @@
+"""Record scripted-expert demonstrations on LIBERO as a LeRobotDataset (offline, local root).
+
+Each demonstration is solved first in a camera-less env (fast, ~8 ms per step); only successful ones are
+replayed action by action in a rendered env (same physics, same initial state, same settle steps) to capture
+the upright ``image`` / ``wrist_image`` frames, the 8-dim state and the instruction. The replay must reach
+success too, or the demonstration is dropped (it would teach a failure).
+
+Layout of ``root``: a lerobot v3 dataset (``meta/info.json``, ``data/...parquet``, images as PNG inside the
+parquet files when ``use_videos=False``) plus ``meta/att_demonstrations.json`` with, per episode index, the
+suite, variant, task id, init-state index and step count (the retrieval policy and the bench read it).
+
+    python -m clients.expert.record --root .cache/demos --suites libero_spatial,libero_object --init-states 0-4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.expert.expert import ExpertConfig, UnsupportedTask, parse_goal, run_expert
+from clients.sim.libero_env import CAMERAS, LiberoEpisodeEnv, TaskSpec, list_tasks
+
+logger = logging.getLogger(__name__)
+
+FPS = 20  # LIBERO control frequency
+META_FILE = "att_demonstrations.json"
+REPO_ID = "att/libero_expert"
+
+
+@dataclass
+class RecordConfig:
+    root: str = field(metadata={"help": "local directory of the LeRobotDataset (created; must not exist)"})
+    suites: tuple[str, ...] = field(default=("libero_spatial", "libero_object"), metadata={"help": "suites"})
+    variant: str = field(default="base", metadata={"help": "LIBERO-PRO variant of the recorded scenes"})
+    task_ids: tuple[int, ...] | None = field(default=None, metadata={"help": "task ids (None = all)"})
+    init_states: tuple[int, ...] = field(default=(0, 1, 2, 3, 4), metadata={"help": "official init states"})
+    image_size: int = field(default=128, metadata={"help": "square camera resolution of the recorded frames"})
+    seed: int = field(default=0, metadata={"help": "env seed"})
+    use_videos: bool = field(default=False, metadata={"help": "store frames as MP4 (needs a codec)"})
+    repo_id: str = field(default=REPO_ID, metadata={"help": "dataset repo id stored in the metadata"})
+
+    def __post_init__(self) -> None:
+        if not self.suites:
+            raise ValueError("suites: at least one suite")
+        if not self.init_states or min(self.init_states) < 0:
+            raise ValueError("init_states: non-empty, non-negative")
+        if not 16 <= self.image_size <= 512:
+            raise ValueError(f"image_size: {self.image_size} outside [16, 512]")
+
+
+@dataclass
+class DemoRecord:
+    episode_index: int
+    suite: str
+    variant: str
+    task_id: int
+    task_name: str
+    instruction: str
+    init_state_index: int
+    steps: int
+
+
+@dataclass
+class RecordSummary:
+    root: str
+    episodes: list[DemoRecord]
+    skipped: list[dict[str, Any]]  # {suite, task_id, init_state_index?, reason}
+
+    def to_json(self) -> dict[str, Any]:
+        return {"root": self.root, "episodes": [asdict(e) for e in self.episodes], "skipped": self.skipped}
+
+
+def dataset_features(image_size: int, use_videos: bool) -> dict[str, dict[str, Any]]:
+    img = {
+        "dtype": "video" if use_videos else "image",
+        "shape": (image_size, image_size, 3),
+        "names": ["height", "width", "channels"],
+    }
+    return {
+        "observation.images.image": dict(img),
+        "observation.images.wrist_image": dict(img),
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (8,),
+            "names": ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_l", "gripper_r"],
+        },
+        "action": {
+            "dtype": "float32",
+            "shape": (7,),
+            "names": ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"],
+        },
+    }
+
+
+def replay(
+    env: LiberoEpisodeEnv, init_state_index: int, actions: np.ndarray
+) -> tuple[list[dict[str, Any]], bool]:
+    """Replay ``actions`` from an init state; the observations each action was taken on, and success."""
+    obs = env.reset(init_state_index)
+    frames: list[dict[str, Any]] = []
+    success = False
+    for a in actions:
+        frames.append(obs)
+        obs, success, done = env.step(a)
+        if done:
+            break
+    return frames, success
+
+
+def record_demonstrations(config: RecordConfig, *, progress: bool = True) -> RecordSummary:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    root = Path(config.root)
+    if root.exists():
+        raise FileExistsError(f"root: {root} exists; remove it or choose another directory")
+    dataset = LeRobotDataset.create(
+        repo_id=config.repo_id,
+        fps=FPS,
+        features=dataset_features(config.image_size, config.use_videos),
+        root=root,
+        robot_type="panda",
+        use_videos=config.use_videos,
+    )
+    episodes: list[DemoRecord] = []
+    skipped: list[dict[str, Any]] = []
+    jobs: list[tuple[TaskSpec, int]] = []
+    for suite in config.suites:
+        for task in list_tasks(suite, config.variant):
+            if config.task_ids is not None and task.task_id not in config.task_ids:
+                continue
+            jobs.extend((task, i) for i in config.init_states if i < task.n_init_states)
+    bar = tqdm(total=len(jobs), desc="expert demos", disable=not progress)
+    try:
+        by_task: dict[tuple[str, int], list[int]] = {}
+        tasks: dict[tuple[str, int], TaskSpec] = {}
+        for task, i in jobs:
+            by_task.setdefault((task.suite, task.task_id), []).append(i)
+            tasks[(task.suite, task.task_id)] = task
+        for key, inits in by_task.items():
+            task = tasks[key]
+            fast = LiberoEpisodeEnv(task, render=False, seed=config.seed)
+            try:
+                parse_goal(fast.raw_env)
+            except UnsupportedTask as exc:
+                skipped.append({"suite": task.suite, "task_id": task.task_id, "reason": str(exc)})
+                fast.close()
+                bar.update(len(inits))
+                continue
+            rendered = LiberoEpisodeEnv(task, render=True, image_size=config.image_size, seed=config.seed)
+            try:
+                for i in inits:
+                    result = run_expert(fast, i, config=ExpertConfig())
+                    if not result.success:
+                        skipped.append(
+                            {
+                                "suite": task.suite,
+                                "task_id": task.task_id,
+                                "init_state_index": i,
+                                "reason": f"expert failed: {result.failure}",
+                            }
+                        )
+                        bar.update(1)
+                        continue
+                    frames, ok = replay(rendered, i, result.actions)
+                    if not ok:
+                        skipped.append(
+                            {
+                                "suite": task.suite,
+                                "task_id": task.task_id,
+                                "init_state_index": i,
+                                "reason": "rendered replay did not reach success",
+                            }
+                        )
+                        bar.update(1)
+                        continue
+                    for obs, a in zip(frames, result.actions[: len(frames)], strict=True):
+                        dataset.add_frame(
+                            {
+                                "observation.images.image": obs["images"]["image"],
+                                "observation.images.wrist_image": obs["images"]["wrist_image"],
+                                "observation.state": obs["state"],
+                                "action": np.asarray(a, dtype=np.float32),
+                                "task": task.language,
+                            }
+                        )
+                    dataset.save_episode()
+                    episodes.append(
+                        DemoRecord(
+                            len(episodes),
+                            task.suite,
+                            task.variant,
+                            task.task_id,
+                            task.name,
+                            task.language,
+                            i,
+                            len(frames),
+                        )
+                    )
+                    bar.update(1)
+            finally:
+                fast.close()
+                rendered.close()
+    finally:
+        bar.close()
+        dataset.finalize()
+    summary = RecordSummary(str(root), episodes, skipped)
+    meta = root / "meta" / META_FILE
+    meta.write_text(json.dumps(summary.to_json(), indent=1))
+    return summary
+
+
+@dataclass
+class Demonstration:
+    episode_index: int
+    instruction: str
+    first_images: dict[str, np.ndarray]  # camera -> HxWx3 uint8, upright
+    first_state: np.ndarray  # (8,) float32
+    actions: np.ndarray  # (T, 7) float32
+    meta: dict[str, Any]
+
+
+def load_demonstrations(root: str | os.PathLike[str]) -> list[Demonstration]:
+    """The recorded demonstrations: first frame, instruction and the whole action sequence per episode."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    meta_path = root / "meta" / META_FILE
+    if not meta_path.is_file():
+        raise FileNotFoundError(
+            f"root: {meta_path} missing; not a demonstration dataset from clients.expert.record"
+        )
+    meta = {int(e["episode_index"]): e for e in json.loads(meta_path.read_text())["episodes"]}
+    info = json.loads((root / "meta" / "info.json").read_text())
+    ds = LeRobotDataset(info.get("repo_id", REPO_ID) if "repo_id" in info else REPO_ID, root=root)
+    hf = ds.hf_dataset.with_format(None)
+    ep_col = np.asarray(hf["episode_index"])
+    actions_all = np.asarray(hf["action"], dtype=np.float32)
+    demos: list[Demonstration] = []
+    for ep in sorted(set(ep_col.tolist())):
+        idx = np.flatnonzero(ep_col == ep)
+        first = ds[int(idx[0])]
+        images = {}
+        for cam in CAMERAS:
+            t = first[f"observation.images.{cam}"]  # (3, H, W) float in [0, 1]
+            images[cam] = (np.asarray(t).transpose(1, 2, 0) * 255.0 + 0.5).clip(0, 255).astype(np.uint8)
+        demos.append(
+            Demonstration(
+                episode_index=int(ep),
+                instruction=str(first["task"]),
+                first_images=images,
+                first_state=np.asarray(first["observation.state"], dtype=np.float32),
+                actions=actions_all[idx],
+                meta=meta.get(int(ep), {}),
+            )
+        )
+    return demos
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out.extend(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return tuple(out)
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("demos", help="record scripted-expert LIBERO demonstrations (LeRobotDataset)")
+    _fill_parser(p)
+    p.set_defaults(func=main)
+    return p
+
+
+def _fill_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--root", required=True, help="dataset directory (must not exist; --overwrite removes it)")
+    p.add_argument("--suites", default="libero_spatial,libero_object", help="comma-separated suites")
+    p.add_argument("--variant", default="base", help="LIBERO-PRO variant")
+    p.add_argument("--tasks", default="", help="task ids, e.g. 0-9 or 0,3 (default all)")
+    p.add_argument("--init-states", default="0-4", help="init-state indices, e.g. 0-4")
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.overwrite and os.path.isdir(args.root):
+        shutil.rmtree(args.root)
+    cfg = RecordConfig(
+        root=args.root,
+        suites=tuple(s for s in args.suites.split(",") if s),
+        variant=args.variant,
+        task_ids=_int_list(args.tasks) if args.tasks else None,
+        init_states=_int_list(args.init_states),
+        image_size=args.image_size,
+        seed=args.seed,
+    )
+    summary = record_demonstrations(cfg)
+    print(
+        f"recorded {len(summary.episodes)} demonstrations into {summary.root}; skipped {len(summary.skipped)}"
+    )
+    for s in summary.skipped:
+        print("  skipped:", s)
+    return 0
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m clients.expert.record", description=__doc__)
+    _fill_parser(parser)
+    return main(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO)
+    raise SystemExit(cli())
