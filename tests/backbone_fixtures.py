@@ -22,7 +22,9 @@ torch.set_num_threads(1)
 
 def checkpoint_cache_dir() -> Path:
     root = os.environ.get("ATT_CACHE_DIR")
-    return Path(root) / "checkpoints" if root else Path(tempfile.gettempdir()) / "att-test-cache" / "checkpoints"
+    return (
+        Path(root) / "checkpoints" if root else Path(tempfile.gettempdir()) / "att-test-cache" / "checkpoints"
+    )
 
 
 def make_observation(seed: int, instruction: str = "pick up the black bowl and place it on the plate",
@@ -40,4 +42,6 @@ def tiny_checkpoint() -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_backbone(tiny_checkpoint: Path) -> Backbone:
-    return load_backbone(BackboneConfig(checkpoint=str(tiny_checkpoint), noise_seed=0, think_max_new_tokens=16))
+    return load_backbone(
+        BackboneConfig(checkpoint=str(tiny_checkpoint), noise_seed=0, think_max_new_tokens=16)
+    )

@@ -24,7 +24,9 @@ def _text_hidden(backbone, text: str) -> torch.Tensor:
     tok = backbone.tokenizer([text + "\n"], return_tensors="pt")
     text_model = backbone.policy.model.vlm_with_expert.vlm.model.text_model
     with torch.no_grad():
-        return text_model(input_ids=tok["input_ids"], attention_mask=tok["attention_mask"]).last_hidden_state[0]
+        return text_model(input_ids=tok["input_ids"], attention_mask=tok["attention_mask"]).last_hidden_state[
+            0
+        ]
 
 
 def test_info_describes_the_checkpoint(tiny_backbone):
@@ -180,14 +182,18 @@ def test_think_parsed_generation_gives_enriched_instruction_and_its_embedding(ti
         return "Objects: [black, bowl], [white, plate]\nTarget: black bowl\nSteps:\n1. grasp the bowl\n2. place it on the plate"
 
     monkeypatch.setattr(tiny_backbone, "_generate_think", fake_generate)
-    result = tiny_backbone.think(make_observation(15, instruction="put the bowl on the plate"), max_new_tokens=40)
+    result = tiny_backbone.think(
+        make_observation(15, instruction="put the bowl on the plate"), max_new_tokens=40
+    )
     assert seen["cap"] == 40 and 'The task is: "put the bowl on the plate"' in seen["prompt"]
     assert result.parsed
     assert result.enriched_instruction == (
         "put the bowl on the plate. Objects: [black, bowl], [white, plate]. Target: black bowl. "
         "Plan: grasp the bowl; place it on the plate."
     )
-    np.testing.assert_allclose(result.z_text, tiny_backbone.embed_text([result.enriched_instruction]), rtol=1e-5)
+    np.testing.assert_allclose(
+        result.z_text, tiny_backbone.embed_text([result.enriched_instruction]), rtol=1e-5
+    )
 
 
 def test_bf16_vlm_loads_and_serves(tiny_checkpoint):

@@ -9,7 +9,9 @@ from services.backbone.think import ENRICHED_TEMPLATE, THINK_PROMPT, parse_think
 
 def test_prompt_is_the_fig2_template():
     prompt = think_prompt("  put the bowl on the plate ")
-    assert prompt.startswith("You are the reasoning module of a robot.\nThe task is: \"put the bowl on the plate\"")
+    assert prompt.startswith(
+        'You are the reasoning module of a robot.\nThe task is: "put the bowl on the plate"'
+    )
     for line in ("Objects: <[color, type] of relevant objects>", "Target: <the object the task refers to>",
                  "Steps: <list of task subgoals>", "Be concrete and brief. Do not add anything else."):  # fmt: skip
         assert line in prompt
@@ -32,7 +34,10 @@ def test_good_generation_with_numbered_steps():
 @pytest.mark.parametrize(
     "raw, steps",
     [
-        ("**Objects:** bowl\n**Target:** bowl\n**Steps:** grasp bowl; lift bowl", ["grasp bowl", "lift bowl"]),
+        (
+            "**Objects:** bowl\n**Target:** bowl\n**Steps:** grasp bowl; lift bowl",
+            ["grasp bowl", "lift bowl"],
+        ),
         ("objects: bowl\ntarget: the bowl.\nsteps: - grasp\n- lift\n- place", ["grasp", "lift", "place"]),
         ("Objects: bowl\nTarget: bowl\nSteps: 1. grasp 2. lift 3) place", ["grasp", "lift", "place"]),
         ("Objects: bowl\nTarget: bowl\nPlan: grasp", ["grasp"]),
@@ -65,7 +70,9 @@ def test_partial_generations_are_parse_failures(raw, problem):
     assert r.enriched_instruction == "" and r.raw_text == raw
 
 
-@pytest.mark.parametrize("raw", ["", "asdkj 2392 ;;;", "\x00\ufffd\ufffd", "Objects Target Steps", "::::\n\n"])
+@pytest.mark.parametrize(
+    "raw", ["", "asdkj 2392 ;;;", "\x00\ufffd\ufffd", "Objects Target Steps", "::::\n\n"]
+)
 def test_garbage_is_a_parse_failure_not_an_exception(raw):
     r = parse_think_output(raw, "t")
     assert not r.parsed and r.parse_error and r.raw_text == raw

@@ -210,7 +210,7 @@ class Backbone:
                 raise ValueError(
                     f"observation.images[{camera!r}]: must be HxWx3 uint8, got {img.dtype} {img.shape}"
                 )
-            frame[key] = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
+            frame[key] = torch.from_numpy(np.array(img, copy=True)).permute(2, 0, 1).float().div_(255.0)
         if self.state_dim:
             if observation.state is None and require_state:
                 raise ValueError("observation.state: is required by this policy")
