@@ -1,5 +1,6 @@
 """Backbone on a tiny random SmolVLA: Section III-A embeddings, the shared vision pass, chunks, Think."""
 
+# ruff: noqa: F811  (pytest fixtures imported from backbone_fixtures)
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,6 @@
 """The Embedding gRPC service on loopback port 0 with the tiny SmolVLA: answers, and every bad request."""
 
+# ruff: noqa: F811  (pytest fixtures imported from backbone_fixtures)
 from __future__ import annotations
 
 import grpc

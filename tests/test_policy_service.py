@@ -1,5 +1,6 @@
 """The Policy gRPC service, alone and co-hosted with Embedding on one model (one vision pass)."""
 
+# ruff: noqa: F811  (pytest fixtures imported from backbone_fixtures)
 from __future__ import annotations
 
 import grpc

@@ -357,7 +357,7 @@ def default_cache_dir() -> Path:
 
 def main(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_cache_dir()
-    for kind in args.kinds:
+    for kind in args.kinds or ["tiny_smolvla"]:
         policy_dir = cached_checkpoint(kind, out)
         print(f"{kind}: {policy_dir}")
     return 0
