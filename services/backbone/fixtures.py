@@ -367,7 +367,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "kinds",
         nargs="*",
-        default=["tiny_smolvla"],
+        default=None,
         choices=sorted(_BUILDERS),
         help="which checkpoints to build (default: tiny_smolvla)",
     )
