@@ -123,6 +123,7 @@ class EpisodeRecord:
     error_stage: str = ""  # "policy" | "gateway" | "embedding" | "env" | "chunk"
     embedding_file: str = ""  # relative to the cache's directory; "" when not collected
     finished_at: float = 0.0
+    worker_pid: int = 0
 
     @property
     def key(self) -> str:
@@ -463,6 +464,7 @@ class EpisodeWorker:
         else:
             record = self._run_routed(spec, env, obs, embeddings)
         record.finished_at = time.time()
+        record.worker_pid = os.getpid()
         if self.config.collect and embeddings and not record.errored:
             record.embedding_file = self._save_embeddings(record, embeddings)
         return record

@@ -1,0 +1,150 @@
+"""Sim client benchmark: LIBERO env step time with and without rendering, and episodes per minute of the
+parallel runner against a single process.
+
+The runner part uses a trivial policy: an in-process gRPC Policy server (loopback, port 0) answering every
+PredictChunk with a zero-motion chunk, so the figures measure the runner (env processes, stepping, rendering,
+observation transport), not a model. Episodes are capped with --max-steps. Env construction is included in
+the episode rate (each worker builds its own env), and reported apart.
+
+    .venv/bin/python bench/bench_sim.py [--steps 20] [--image-size 128] [--episodes 4] [--max-steps 20] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from concurrent import futures
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import grpc  # noqa: E402
+import numpy as np  # noqa: E402
+
+from clients.att_client.pb import policy_pb2, policy_pb2_grpc  # noqa: E402
+from clients.att_client.tensors import to_proto  # noqa: E402
+from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
+from clients.sim.runner import EpisodeSpec, RunConfig, run_episodes  # noqa: E402
+
+ZERO = np.zeros(7, np.float64)
+ZERO[6] = -1.0
+
+
+class ZeroPolicy(policy_pb2_grpc.PolicyServicer):
+    def __init__(self, chunk_length: int) -> None:
+        chunk = np.zeros((chunk_length, 7), np.float32)
+        chunk[:, 6] = -1.0
+        self.response = policy_pb2.PredictChunkResponse(actions=to_proto(chunk))
+
+    def Reset(self, request, context):  # noqa: N802 (generated servicer name)
+        return policy_pb2.ResetResponse()
+
+    def PredictChunk(self, request, context):  # noqa: N802
+        return self.response
+
+
+def bench_env_steps(task, image_size: int, steps: int) -> dict[str, dict[str, float]]:
+    out: dict[str, dict[str, float]] = {}
+    for render in (False, True):
+        t0 = time.perf_counter()
+        env = LiberoEpisodeEnv(
+            task, render=render, image_size=image_size, settle_steps=2, max_steps=steps + 5
+        )
+        build = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        env.reset(0)
+        reset = time.perf_counter() - t0
+        env.step(ZERO)  # the first step of a process pays numba / renderer warm-up
+        times = []
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            env.step(ZERO)
+            times.append(time.perf_counter() - t0)
+        env.close()
+        name = f"render {image_size}px x2 cameras" if render else "no rendering"
+        out[name] = {"build_s": build, "reset_s": reset, "step_median_ms": 1e3 * statistics.median(times),
+                     "step_mean_ms": 1e3 * statistics.fmean(times)}  # fmt: skip
+    return out
+
+
+def bench_runner(
+    args: argparse.Namespace, target: str, workers: int, specs: list[EpisodeSpec]
+) -> dict[str, float]:
+    with tempfile.TemporaryDirectory() as tmp:
+        config = RunConfig(
+            suites=specs[0].suite, variants="base", modes="baseline", workers=workers, image_size=args.image_size,
+            max_steps=args.max_steps, settle_steps=2, policy=target, cache_path=str(Path(tmp) / "episodes.jsonl"),
+            progress=False, timeout_s=60.0,
+        )  # fmt: skip
+        summary = run_episodes(config, specs)
+    if summary.errored:
+        raise RuntimeError(
+            f"{summary.errored} episodes errored: {[r.error for r in summary.records if r.errored]}"
+        )
+    per_ep = [r.inference_s for r in summary.records if r.inference_s is not None]
+    return {"episodes": len(specs), "wall_s": summary.wall_s, "episodes_per_min": 60 * len(specs) / summary.wall_s,
+            "episode_mean_s": statistics.fmean(per_ep), "steps": sum(r.steps for r in summary.records)}  # fmt: skip
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--suite", default="libero_object")
+    parser.add_argument("--steps", type=int, default=20, help="timed env steps per setting")
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--episodes", type=int, default=4, help="episodes per runner setting")
+    parser.add_argument("--max-steps", type=int, default=20, help="env steps per episode")
+    parser.add_argument("--chunk", type=int, default=10, help="zero-policy chunk length")
+    parser.add_argument("--workers", type=int, default=2, help="env processes of the parallel setting")
+    parser.add_argument("--skip-runner", action="store_true")
+    args = parser.parse_args()
+
+    tasks = list_tasks(args.suite)
+    print(
+        f"== env step time ({args.suite} task 0, {args.steps} steps after one warm-up step, cpu count {os.cpu_count()})"
+    )
+    for name, r in bench_env_steps(tasks[0], args.image_size, args.steps).items():
+        print(f"  {name:28s} step median {r['step_median_ms']:7.1f} ms  mean {r['step_mean_ms']:7.1f} ms"
+              f"  (build {r['build_s']:.1f} s, reset {r['reset_s']:.1f} s)")  # fmt: skip
+    if args.skip_runner:
+        return 0
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=8))
+    policy_pb2_grpc.add_PolicyServicer_to_server(ZeroPolicy(args.chunk), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    target = f"127.0.0.1:{port}"
+    # two tasks, so that the parallel setting has one task per worker (each worker builds one env)
+    specs = [
+        EpisodeSpec(args.suite, "base", t, e, 0, "baseline")
+        for t in (0, 1)
+        for e in range(args.episodes // 2)
+    ]
+    print(f"== runner, baseline mode, zero-action gRPC policy, {len(specs)} episodes x {args.max_steps} steps, "
+          f"{args.image_size}px, env builds included")  # fmt: skip
+    try:
+        results = {}
+        for label, workers in (
+            ("single process (in-process)", 0),
+            (f"parallel ({args.workers} spawn workers)", args.workers),
+        ):
+            r = bench_runner(args, target, workers, specs)
+            results[label] = r
+            print(f"  {label:30s} {r['episodes_per_min']:6.2f} episodes/min  (wall {r['wall_s']:.1f} s, "
+                  f"episode mean {r['episode_mean_s']:.2f} s, {r['steps']} steps)")  # fmt: skip
+        single, parallel = results.values()
+        print(f"  speed-up {parallel['episodes_per_min'] / single['episodes_per_min']:.2f}x")
+    finally:
+        server.stop(None)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
