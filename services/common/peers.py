@@ -1,0 +1,43 @@
+"""What cores see of a remote peer's failure, without importing gRPC (servicer adapters translate RpcErrors)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import TypeVar
+
+T = TypeVar("T")
+
+# A peer's failure, classified for the fail-safe: the peer could not be reached, ran past its deadline, refused
+# our input, or failed in some other way.
+PEER_FAILURE_KINDS = ("unavailable", "deadline", "invalid", "failed")
+
+
+class PeerError(RuntimeError):
+    """A call to ``peer`` failed; ``kind`` is one of PEER_FAILURE_KINDS, ``code`` the remote status name."""
+
+    def __init__(self, peer: str, kind: str, detail: str, code: str = ""):
+        if kind not in PEER_FAILURE_KINDS:
+            raise ValueError(f"kind: must be one of {PEER_FAILURE_KINDS}, got {kind!r}")
+        super().__init__(f"{peer} {kind}: {detail}")
+        self.peer = peer
+        self.kind = kind
+        self.detail = detail
+        self.code = code
+
+
+class Deadline:
+    """The time left for a request, so every outbound call gets min(its own timeout, what is left)."""
+
+    def __init__(self, remaining_s: float | None, clock: Callable[[], float] = time.monotonic):
+        self._clock = clock
+        self._end = None if remaining_s is None else clock() + remaining_s
+
+    def timeout(self, configured_s: float, margin_s: float = 0.0) -> float:
+        """Seconds for the next call; <= 0 means no time is left."""
+        if self._end is None:
+            return configured_s
+        return min(configured_s, self._end - self._clock() - margin_s)
+
+    def remaining(self) -> float | None:
+        return None if self._end is None else self._end - self._clock()

@@ -1,0 +1,178 @@
+"""Scoring against a calibration bundle, with atomic hot reload (no gRPC here).
+
+A request takes one reference to the current bundle and uses it to the end, so a reload never changes the bundle
+under a request in flight; reloads are serialised and swap the reference only after the new bundle has loaded and
+passed the expectation check (backbone id and embedding sizes), so a bad bundle never replaces a good one.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+
+class BundleMismatch(ValueError):
+    """A bundle does not fit the backbone this service expects (id or embedding sizes), or cannot be used."""
+
+
+class BundleMissing(LookupError):
+    """No bundle file at the path given."""
+
+
+@dataclass(frozen=True)
+class BundleExpectation:
+    """What a bundle must match; None = whatever the first bundle loaded says (then pinned for reloads)."""
+
+    backbone_id: str | None = None
+    vision_dim: int | None = None
+    text_dim: int | None = None
+
+    def check(self, bundle: Any, path: str) -> None:
+        problems = []
+        if self.backbone_id is not None and bundle.backbone_id != self.backbone_id:
+            problems.append(f"backbone_id {bundle.backbone_id!r} != expected {self.backbone_id!r}")
+        if self.vision_dim is not None and int(bundle.vision_dim) != self.vision_dim:
+            problems.append(f"vision_dim {bundle.vision_dim} != expected {self.vision_dim}")
+        if self.text_dim is not None and int(bundle.text_dim) != self.text_dim:
+            problems.append(f"text_dim {bundle.text_dim} != expected {self.text_dim}")
+        if problems:
+            raise BundleMismatch(f"bundle {path}: " + "; ".join(problems))
+
+    def pinned_to(self, bundle: Any) -> BundleExpectation:
+        return BundleExpectation(
+            backbone_id=self.backbone_id if self.backbone_id is not None else str(bundle.backbone_id),
+            vision_dim=self.vision_dim if self.vision_dim is not None else int(bundle.vision_dim),
+            text_dim=self.text_dim if self.text_dim is not None else int(bundle.text_dim),
+        )
+
+
+def load_bundle(path: str | Path, expectation: BundleExpectation) -> Any:
+    """``services.detector.CalibrationBundle.load`` plus our own expectation check.
+
+    Raises BundleMissing when there is no file, BundleMismatch for any bundle that cannot serve here.
+    """
+    from services.detector import BundleError, CalibrationBundle
+
+    p = Path(path)
+    if not str(path) or not p.exists():
+        raise BundleMissing(f"path: no bundle at {str(path)!r}")
+    try:
+        bundle = CalibrationBundle.load(
+            p,
+            backbone_id=expectation.backbone_id,
+            vision_dim=expectation.vision_dim,
+            text_dim=expectation.text_dim,
+        )
+    except BundleError as exc:
+        raise BundleMismatch(f"bundle {p}: {exc}") from exc
+    expectation.check(bundle, str(p))
+    return bundle
+
+
+def bundle_info(bundle: Any, path: str) -> dict[str, Any]:
+    """The BundleInfo fields of a loaded bundle."""
+    manifest = getattr(bundle, "manifest", {}) or {}
+    return {
+        "bundle_id": str(bundle.bundle_id),
+        "path": path,
+        "config": str(bundle.config),
+        "backbone_id": str(bundle.backbone_id),
+        "vision_dim": int(bundle.vision_dim),
+        "text_dim": int(bundle.text_dim),
+        "manifest_json": json.dumps(manifest, sort_keys=True, default=str),
+    }
+
+
+@dataclass(frozen=True)
+class LoadedBundle:
+    """A bundle and where it came from; replaced as a whole on reload."""
+
+    bundle: Any
+    path: str
+    info: dict[str, Any] = field(hash=False)
+
+
+class BundleHolder:
+    """The current bundle behind one reference, swapped atomically by ``reload``."""
+
+    def __init__(self, path: str | Path, expectation: BundleExpectation):
+        bundle = load_bundle(path, expectation)
+        self._expectation = expectation.pinned_to(bundle)
+        self._current = LoadedBundle(bundle, str(path), bundle_info(bundle, str(path)))
+        self._reload_lock = threading.Lock()
+        logger.info(
+            "bundle %s (%s, %s) loaded from %s", bundle.bundle_id, bundle.config, bundle.backbone_id, path
+        )
+
+    @property
+    def current(self) -> LoadedBundle:
+        return self._current  # one attribute read: atomic under the GIL
+
+    @property
+    def expectation(self) -> BundleExpectation:
+        return self._expectation
+
+    def reload(self, path: str | Path) -> LoadedBundle:
+        with self._reload_lock:
+            bundle = load_bundle(path, self._expectation)
+            loaded = LoadedBundle(bundle, str(path), bundle_info(bundle, str(path)))
+            previous = self._current
+            self._current = loaded
+        logger.info(
+            "bundle reloaded: %s -> %s (%s)", previous.info["bundle_id"], loaded.info["bundle_id"], path
+        )
+        return loaded
+
+
+@dataclass(frozen=True)
+class ScoreResult:
+    detector_scores: np.ndarray  # float32 (B, 4), DETECTOR_NAMES order
+    detector_names: tuple[str, ...]
+    score_vector: np.ndarray  # float32 (B, k)
+    score_vector_names: tuple[str, ...]
+    bundle_id: str
+
+
+class Scorer:
+    """Scores embedding batches with the holder's current bundle."""
+
+    def __init__(self, holder: BundleHolder, max_batch: int = 1024):
+        self.holder = holder
+        self.max_batch = max_batch
+
+    def check_batch(self, z_vis: np.ndarray, z_text: np.ndarray) -> None:
+        exp = self.holder.expectation
+        if z_vis.shape[0] != z_text.shape[0]:
+            raise ValueError(f"z_text: {z_text.shape[0]} rows but z_vis has {z_vis.shape[0]}")
+        if z_vis.shape[0] == 0:
+            raise ValueError("z_vis: empty batch")
+        if z_vis.shape[0] > self.max_batch:
+            raise ValueError(f"z_vis: batch of {z_vis.shape[0]} exceeds the limit of {self.max_batch}")
+        if exp.vision_dim is not None and z_vis.shape[1] != exp.vision_dim:
+            raise ValueError(f"z_vis: expected {exp.vision_dim} columns, got {z_vis.shape[1]}")
+        if exp.text_dim is not None and z_text.shape[1] != exp.text_dim:
+            raise ValueError(f"z_text: expected {exp.text_dim} columns, got {z_text.shape[1]}")
+
+    def score(self, z_vis: np.ndarray, z_text: np.ndarray) -> ScoreResult:
+        from services.detector import DETECTOR_NAMES
+
+        self.check_batch(z_vis, z_text)
+        loaded = self.holder.current
+        bundle = loaded.bundle
+        detector_scores = np.asarray(bundle.detector_scores(z_vis, z_text), dtype=np.float32)
+        score_vector = np.asarray(bundle.score_vector(z_vis, z_text), dtype=np.float32)
+        return ScoreResult(
+            detector_scores=detector_scores,
+            detector_names=tuple(DETECTOR_NAMES),
+            score_vector=score_vector,
+            score_vector_names=tuple(bundle.score_vector_names),
+            bundle_id=str(bundle.bundle_id),
+        )

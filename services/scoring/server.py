@@ -1,0 +1,142 @@
+"""Scoring servicer: Score, ReloadBundle (atomic, refuses mismatched bundles), GetBundleInfo."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import grpc
+from prometheus_client import CollectorRegistry, Counter, Histogram
+
+from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
+from clients.att_client.tensors import from_proto, to_proto
+from services.common.errors import handle_errors
+from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever, service_full_name
+from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatch, BundleMissing, Scorer
+
+logger = logging.getLogger(__name__)
+
+SERVICE_NAME = service_full_name(scoring_pb2, "Scoring")
+
+# Detector scores are distances (Mahalanobis, Euclidean in PCA space): spread buckets over three decades.
+SCORE_BUCKETS = (0.25, 0.5, 1, 2, 3, 4, 5, 6, 8, 10, 12, 15, 20, 30, 50, 100, 200, 500, 1000)
+
+BUNDLE_ERRORS = {
+    BundleMissing: grpc.StatusCode.NOT_FOUND,
+    BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION,
+}
+
+
+@dataclass
+class ScoringServiceConfig:
+    """The scoring service: which bundle, what it must match, where to listen."""
+
+    bundle: str = field(default="", metadata={"help": "calibration bundle path (required)"})
+    backbone_id: str | None = field(
+        default=None, metadata={"help": "refuse bundles of another backbone; unset = pin the first bundle's"}
+    )
+    vision_dim: int | None = field(default=None, metadata={"help": "expected Dv; unset = the first bundle's"})
+    text_dim: int | None = field(default=None, metadata={"help": "expected Dt; unset = the first bundle's"})
+    max_batch: int = field(default=1024, metadata={"help": "largest batch one Score call may carry"})
+    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
+
+    def __post_init__(self) -> None:
+        if not self.bundle:
+            raise ValueError("bundle: a calibration bundle path is required")
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch: must be >= 1, got {self.max_batch}")
+        for name in ("vision_dim", "text_dim"):
+            value = getattr(self, name)
+            if value is not None and value <= 0:
+                raise ValueError(f"{name}: must be positive, got {value}")
+
+
+class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
+    def __init__(self, scorer: Scorer, registry: CollectorRegistry):
+        self.scorer = scorer
+        self.detector_score = Histogram(
+            "att_detector_score", "Detector scores of scored embeddings (paper Eq. 4 entries).", ["detector"],
+            buckets=SCORE_BUCKETS, registry=registry,
+        )  # fmt: skip
+        self.reloads = Counter(
+            "att_bundle_reloads_total", "Bundle reload requests by result.", ["result"], registry=registry
+        )
+        self.scored = Counter("att_scored_embeddings_total", "Embeddings scored.", registry=registry)
+
+    @handle_errors()
+    def Score(
+        self, request: scoring_pb2.ScoreRequest, context: grpc.ServicerContext
+    ) -> scoring_pb2.ScoreResponse:
+        z_vis = from_proto(request.z_vis, "z_vis", dtype="float32", ndim=2, finite=True)
+        z_text = from_proto(request.z_text, "z_text", dtype="float32", ndim=2, finite=True)
+        result = self.scorer.score(z_vis, z_text)
+        for column, name in enumerate(result.detector_names):
+            hist = self.detector_score.labels(name)
+            for value in result.detector_scores[:, column]:
+                hist.observe(float(value))
+        self.scored.inc(len(z_vis))
+        return scoring_pb2.ScoreResponse(
+            detector_scores=to_proto(result.detector_scores),
+            detector_names=result.detector_names,
+            score_vector=to_proto(result.score_vector),
+            score_vector_names=result.score_vector_names,
+            bundle_id=result.bundle_id,
+        )
+
+    @handle_errors(extra=BUNDLE_ERRORS)
+    def ReloadBundle(
+        self, request: scoring_pb2.ReloadBundleRequest, context: grpc.ServicerContext
+    ) -> scoring_pb2.BundleInfo:
+        if not request.path:
+            self.reloads.labels("refused").inc()
+            raise ValueError("path: must not be empty")
+        try:
+            loaded = self.scorer.holder.reload(request.path)
+        except (BundleMissing, BundleMismatch):
+            self.reloads.labels("refused").inc()
+            raise
+        self.reloads.labels("loaded").inc()
+        return scoring_pb2.BundleInfo(**loaded.info)
+
+    @handle_errors()
+    def GetBundleInfo(
+        self, request: scoring_pb2.GetBundleInfoRequest, context: grpc.ServicerContext
+    ) -> scoring_pb2.BundleInfo:
+        return scoring_pb2.BundleInfo(**self.scorer.holder.current.info)
+
+
+@dataclass
+class ScoringServer:
+    server: grpc.Server
+    port: int
+    handle: ServerHandle
+    servicer: ScoringServicer
+
+    def stop(self, grace_s: float | None = 0.0) -> None:
+        self.handle.stop(grace_s)
+
+
+def build_scoring_server(config: ScoringServiceConfig) -> ScoringServer:
+    """Loads the bundle (raising if it cannot serve), then starts the server and marks it SERVING."""
+    expectation = BundleExpectation(config.backbone_id, config.vision_dim, config.text_dim)
+    holder = BundleHolder(config.bundle, expectation)
+    registry = CollectorRegistry()
+    servicer = ScoringServicer(Scorer(holder, max_batch=config.max_batch), registry)
+    server, port, handle = build_server(
+        config.server,
+        lambda s: scoring_pb2_grpc.add_ScoringServicer_to_server(servicer, s),
+        [SERVICE_NAME],
+        registry=registry,
+    )
+    handle.mark_serving()
+    return ScoringServer(server, port, handle, servicer)
+
+
+def create_server(config: ScoringServiceConfig) -> tuple[grpc.Server, int]:
+    built = build_scoring_server(config)
+    return built.server, built.port
+
+
+def serve(config: ScoringServiceConfig) -> None:
+    built = build_scoring_server(config)
+    serve_forever(built.server, built.handle, config.server.shutdown_grace_s)

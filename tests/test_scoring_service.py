@@ -1,0 +1,189 @@
+"""Scoring service on loopback: scores equal the bundle's, bad inputs named, atomic reload, mismatch refused."""
+
+from __future__ import annotations
+
+import os
+import threading
+import urllib.request
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+import torch
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
+from clients.att_client.tensors import from_proto, to_proto
+from services.common.server import ServerConfig
+from services.common.synthetic import SyntheticBackbone, cached_synthetic_bundle
+from services.detector import DETECTOR_NAMES, CalibrationBundle
+from services.scoring.core import BundleMismatch
+from services.scoring.server import ScoringServiceConfig, build_scoring_server
+
+torch.set_num_threads(1)
+CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+BACKBONE = SyntheticBackbone()
+OTHER_BACKBONE = SyntheticBackbone(backbone_id="synthetic:other", vision_dim=10)
+
+
+@pytest.fixture(scope="module")
+def bundles() -> dict[str, Path]:
+    return {
+        "a": cached_synthetic_bundle(CACHE, BACKBONE, seed=0),
+        "b": cached_synthetic_bundle(CACHE, BACKBONE, seed=1),
+        "other": cached_synthetic_bundle(CACHE, OTHER_BACKBONE, seed=0),
+    }
+
+
+@pytest.fixture
+def scoring(bundles):
+    built = build_scoring_server(
+        ScoringServiceConfig(bundle=str(bundles["a"]), server=ServerConfig(metrics_port=0))
+    )
+    channel = grpc.insecure_channel(f"127.0.0.1:{built.port}")
+    yield built, scoring_pb2_grpc.ScoringStub(channel), channel
+    channel.close()
+    built.stop()
+
+
+def _batch(n: int, seed: int = 0, dv: int = BACKBONE.vision_dim, dt: int = BACKBONE.text_dim):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(n, dv)).astype(np.float32) * 2, rng.normal(size=(n, dt)).astype(np.float32) * 2
+
+
+def _score(stub, z_vis, z_text):
+    return stub.Score(scoring_pb2.ScoreRequest(z_vis=to_proto(z_vis), z_text=to_proto(z_text)), timeout=10)
+
+
+def test_serving_and_bundle_info(scoring, bundles):
+    _built, stub, channel = scoring
+    health = health_pb2_grpc.HealthStub(channel)
+    status = health.Check(health_pb2.HealthCheckRequest(service="att.v1.Scoring"), timeout=5).status
+    assert status == health_pb2.HealthCheckResponse.SERVING
+    info = stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5)
+    bundle = CalibrationBundle.load(bundles["a"])
+    assert info.bundle_id == bundle.bundle_id
+    assert info.backbone_id == BACKBONE.backbone_id
+    assert (info.vision_dim, info.text_dim) == (BACKBONE.vision_dim, BACKBONE.text_dim)
+    assert info.config == "gmm_fused" and info.path == str(bundles["a"])
+    assert '"bundle_id"' in info.manifest_json
+
+
+def test_scores_equal_the_bundles(scoring, bundles):
+    _built, stub, _channel = scoring
+    z_vis, z_text = _batch(5)
+    response = _score(stub, z_vis, z_text)
+    bundle = CalibrationBundle.load(bundles["a"])
+    detector_scores = from_proto(response.detector_scores, "d", dtype="float32", shape=(5, 4))
+    u = from_proto(response.score_vector, "u", dtype="float32", shape=(5, None))
+    np.testing.assert_array_equal(detector_scores, bundle.detector_scores(z_vis, z_text))
+    np.testing.assert_array_equal(u, bundle.score_vector(z_vis, z_text))
+    assert tuple(response.detector_names) == DETECTOR_NAMES
+    assert tuple(response.score_vector_names) == bundle.score_vector_names == ("gmm_fused",)
+    assert response.bundle_id == bundle.bundle_id
+
+
+def test_bad_inputs_are_named_and_the_server_keeps_serving(scoring):
+    _built, stub, _channel = scoring
+    z_vis, z_text = _batch(2)
+    nan = z_vis.copy()
+    nan[1, 3] = np.nan
+    cases = [
+        (z_vis[:, :5], z_text, "z_vis", "columns"),
+        (z_vis, z_text[:, :3], "z_text", "columns"),
+        (nan, z_text, "z_vis", "NaN"),
+        (z_vis.astype(np.float64), z_text, "z_vis", "dtype"),
+        (z_vis, z_text[:1], "z_text", "rows"),
+        (z_vis[:0], z_text[:0], "z_vis", "empty"),
+        (z_vis[0], z_text, "z_vis", "dimensions"),
+    ]
+    for vis, text, field, word in cases:
+        with pytest.raises(grpc.RpcError) as err:
+            _score(stub, vis, text)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (field, word)
+        assert err.value.details().startswith(field) and word in err.value.details(), err.value.details()
+    with pytest.raises(grpc.RpcError) as err:
+        stub.Score(scoring_pb2.ScoreRequest(z_vis=to_proto(z_vis)), timeout=5)  # no z_text at all
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "z_text" in err.value.details()
+    assert _score(stub, z_vis, z_text).bundle_id
+
+
+def test_reload_swaps_and_refuses_mismatched_bundles(scoring, bundles):
+    built, stub, _channel = scoring
+    a = CalibrationBundle.load(bundles["a"])
+    b = CalibrationBundle.load(bundles["b"])
+    assert a.bundle_id != b.bundle_id
+    z_vis, z_text = _batch(3, seed=4)
+    info = stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(bundles["b"])), timeout=30)
+    assert info.bundle_id == b.bundle_id
+    response = _score(stub, z_vis, z_text)
+    assert response.bundle_id == b.bundle_id
+    np.testing.assert_array_equal(from_proto(response.score_vector, "u"), b.score_vector(z_vis, z_text))
+
+    with pytest.raises(grpc.RpcError) as err:
+        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(bundles["other"])), timeout=30)
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+    assert "synthetic:other" in err.value.details() or "vision_dim" in err.value.details()
+    with pytest.raises(grpc.RpcError) as err:
+        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(bundles["a"]) + "-missing"), timeout=30)
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND and err.value.details().startswith("path")
+    with pytest.raises(grpc.RpcError) as err:
+        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=""), timeout=30)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    # The refused bundles changed nothing.
+    assert stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5).bundle_id == b.bundle_id
+    assert _score(stub, z_vis, z_text).bundle_id == b.bundle_id
+
+    text = (
+        urllib.request.urlopen(f"http://127.0.0.1:{built.handle.metrics_port}/metrics", timeout=5)
+        .read()
+        .decode()
+    )
+    assert 'att_bundle_reloads_total{result="loaded"} 1.0' in text
+    assert 'att_bundle_reloads_total{result="refused"} 3.0' in text
+    assert 'att_detector_score_count{detector="gmm_fused"} 6.0' in text
+
+
+def test_reload_under_load_never_mixes_bundles(scoring, bundles):
+    """Scores in flight while bundles swap back and forth always match the bundle named in their response."""
+    _built, stub, _channel = scoring
+    loaded = {
+        CalibrationBundle.load(p).bundle_id: CalibrationBundle.load(p) for p in (bundles["a"], bundles["b"])
+    }
+    z_vis, z_text = _batch(64, seed=9)
+    expected = {bid: b.score_vector(z_vis, z_text) for bid, b in loaded.items()}
+    failures: list[str] = []
+    seen: set[str] = set()
+    stop = threading.Event()
+
+    def hammer() -> None:
+        while not stop.is_set():
+            try:
+                response = _score(stub, z_vis, z_text)
+            except grpc.RpcError as exc:  # noqa: PERF203
+                failures.append(f"{exc.code()}: {exc.details()}")
+                return
+            seen.add(response.bundle_id)
+            if not np.array_equal(from_proto(response.score_vector, "u"), expected[response.bundle_id]):
+                failures.append(f"scores of {response.bundle_id} do not match that bundle")
+
+    threads = [threading.Thread(target=hammer) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for i in range(6):
+        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(bundles["ab"[i % 2 == 0]])), timeout=30)
+    stop.set()
+    for t in threads:
+        t.join(timeout=30)
+    assert not failures, failures[:3]
+    assert seen  # requests did run during the reloads
+
+
+def test_refuses_to_start_on_a_mismatched_bundle(bundles):
+    with pytest.raises(BundleMismatch, match="vision_dim"):
+        build_scoring_server(ScoringServiceConfig(bundle=str(bundles["a"]), vision_dim=99))
+    with pytest.raises(BundleMismatch, match="backbone"):
+        build_scoring_server(ScoringServiceConfig(bundle=str(bundles["a"]), backbone_id="smolvla:elsewhere"))
+    with pytest.raises(ValueError, match="bundle"):
+        ScoringServiceConfig(bundle="")
