@@ -1,0 +1,244 @@
+"""The first-timestep decision of an episode (paper Sec. III-C), with no gRPC here.
+
+``route``: score (scoring peer) -> MLP probabilities and argmax (Eq. 5-6) -> on Think, run Think once (thinking
+peer: the Fig. 2 prompt, the enriched instruction and its text embedding) -> ``services.detector.resolve_think``
+re-scores and re-classifies: Act only if that says Act, anything else Abstain. Every failure on the way, and
+anything that is not clear evidence for Act, resolves to Abstain with the reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from services.common.peers import Deadline, PeerError
+from services.scoring.core import BundleHolder, ScoreResult
+
+logger = logging.getLogger(__name__)
+
+ACT, THINK, ABSTAIN = 0, 1, 2  # services.detector.Decision values (paper Eq. 6 order)
+DECISION_NAMES = ("act", "think", "abstain")
+
+
+class AlreadyRouted(RuntimeError):
+    """Route was called twice for one episode: Think runs at most once per episode."""
+
+
+class ScoringPeer(Protocol):
+    def score(self, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> ScoreResult: ...
+
+
+@dataclass(frozen=True)
+class ThinkOutput:
+    """What the thinking peer answered (att.v1.ThinkResponse, decoded)."""
+
+    parsed: bool
+    raw_text: str
+    enriched_instruction: str
+    z_text: np.ndarray | None  # float32 (1, Dt) when parsed
+    parse_error: str = ""
+
+
+class ThinkingPeer(Protocol):
+    def think(self, observation: Any, timeout_s: float) -> ThinkOutput: ...
+
+
+@dataclass
+class ThinkTraceData:
+    ran: bool = False
+    parsed: bool = False
+    raw_text: str = ""
+    enriched_instruction: str = ""
+    parse_error: str = ""
+    score_vector_before: np.ndarray | None = None
+    score_vector_after: np.ndarray | None = None
+    score_vector_after_names: tuple[str, ...] = ()
+    probabilities_before: np.ndarray | None = None
+    probabilities_after: np.ndarray | None = None
+    decision_after: int | None = None
+    z_text_think: np.ndarray | None = None
+
+
+@dataclass
+class RouteResult:
+    decision: int  # ACT or ABSTAIN
+    initial_decision: int | None  # None when no classification happened (e.g. scoring unavailable)
+    reason: str
+    bundle_id: str
+    score_vector: np.ndarray | None = None
+    score_vector_names: tuple[str, ...] = ()
+    probabilities: np.ndarray | None = None
+    detector_scores: np.ndarray | None = None
+    detector_names: tuple[str, ...] = ()
+    think: ThinkTraceData = field(default_factory=ThinkTraceData)
+    timings: dict[str, float] = field(default_factory=dict)
+    # Set when the decision came from a failure rather than from the detectors, e.g. "scoring unavailable".
+    failure: str = ""
+
+
+@dataclass(frozen=True)
+class RouterSettings:
+    score_timeout_s: float = 2.0
+    think_timeout_s: float = 120.0
+    think_max_new_tokens: int = 0
+    fail_with_error: bool = False  # raise PeerError instead of abstaining when scoring is unreachable
+    remembered_episodes: int = 100_000
+
+
+def classify(bundle: Any, score_vector: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """MLP probabilities (B, 3) and argmax decisions (B,) for score vectors (B, k)."""
+    k = len(bundle.score_vector_names)
+    if score_vector.ndim != 2 or score_vector.shape[1] != k:
+        raise ValueError(
+            f"score_vector: expected shape [*, {k}] ({', '.join(bundle.score_vector_names)}), got {list(score_vector.shape)}"
+        )
+    if score_vector.shape[0] == 0:
+        raise ValueError("score_vector: empty batch")
+    probabilities = np.asarray(bundle.classify(score_vector), dtype=np.float32)
+    decisions = np.argmax(probabilities, axis=1)
+    # Evidence only: a row whose probabilities are not finite can never Act.
+    decisions[~np.isfinite(probabilities).all(axis=1)] = ABSTAIN
+    return probabilities, decisions
+
+
+class Router:
+    def __init__(
+        self, holder: BundleHolder, scoring: ScoringPeer, thinking: ThinkingPeer, settings: RouterSettings
+    ):
+        self.holder = holder
+        self.scoring = scoring
+        self.thinking = thinking
+        self.settings = settings
+        self._routed: OrderedDict[str, None] = OrderedDict()
+        self._routed_lock = threading.Lock()
+
+    def _claim(self, episode_id: str) -> None:
+        with self._routed_lock:
+            if episode_id in self._routed:
+                raise AlreadyRouted(
+                    f"episode_id: {episode_id!r} was already routed (Think runs at most once per episode)"
+                )
+            self._routed[episode_id] = None
+            while len(self._routed) > self.settings.remembered_episodes:
+                self._routed.popitem(last=False)
+
+    def route(
+        self, episode_id: str, observation: Any, z_vis: np.ndarray, z_text: np.ndarray, deadline: Deadline
+    ) -> RouteResult:
+        if not episode_id:
+            raise ValueError("episode_id: must not be empty")
+        if z_vis.shape[0] != 1 or z_text.shape[0] != 1:
+            raise ValueError(
+                f"z_vis: Route takes one episode (1 row), got {z_vis.shape[0]} and {z_text.shape[0]}"
+            )
+        exp = self.holder.expectation
+        if exp.vision_dim is not None and z_vis.shape[1] != exp.vision_dim:
+            raise ValueError(f"z_vis: expected {exp.vision_dim} columns, got {z_vis.shape[1]}")
+        if exp.text_dim is not None and z_text.shape[1] != exp.text_dim:
+            raise ValueError(f"z_text: expected {exp.text_dim} columns, got {z_text.shape[1]}")
+        self._claim(episode_id)
+        start = time.perf_counter()
+        loaded = self.holder.current  # one bundle for the whole decision, even if a reload lands meanwhile
+        bundle = loaded.bundle
+        bundle_id = str(bundle.bundle_id)
+        timings = {"score": 0.0, "route": 0.0, "think": 0.0}
+
+        def done(result: RouteResult) -> RouteResult:
+            timings["total"] = time.perf_counter() - start
+            result.timings = timings
+            logger.info("episode %s: %s (%s)", episode_id, DECISION_NAMES[result.decision], result.reason)
+            return result
+
+        t = time.perf_counter()
+        try:
+            scored = self.scoring.score(z_vis, z_text, deadline.timeout(self.settings.score_timeout_s))
+        except PeerError as exc:
+            if self.settings.fail_with_error:
+                raise
+            timings["score"] = time.perf_counter() - t
+            return done(
+                RouteResult(ABSTAIN, None, f"no evidence: {exc}", bundle_id, failure=f"scoring {exc.kind}")
+            )
+        timings["score"] = time.perf_counter() - t
+        base = {
+            "bundle_id": bundle_id,
+            "score_vector": scored.score_vector[0],
+            "score_vector_names": scored.score_vector_names,
+            "detector_scores": scored.detector_scores[0],
+            "detector_names": scored.detector_names,
+        }
+        if scored.bundle_id != bundle_id:
+            reason = f"no evidence: scoring uses bundle {scored.bundle_id!r} but the router has {bundle_id!r}"
+            return done(RouteResult(ABSTAIN, None, reason, failure="bundle mismatch", **base))
+
+        t = time.perf_counter()
+        probabilities, decisions = classify(bundle, scored.score_vector)
+        timings["route"] += time.perf_counter() - t
+        initial = int(decisions[0])
+        p = probabilities[0]
+        base["probabilities"] = p
+        if initial == ACT:
+            return done(RouteResult(ACT, ACT, f"in distribution: Act (p_act={p[ACT]:.3f})", **base))
+        if initial == ABSTAIN:
+            return done(
+                RouteResult(
+                    ABSTAIN, ABSTAIN, f"out of distribution: Abstain (p_abstain={p[ABSTAIN]:.3f})", **base
+                )
+            )
+
+        # Think (paper Sec. III-C): a transitional state, resolved here, once.
+        trace = ThinkTraceData(ran=True, score_vector_before=scored.score_vector[0], probabilities_before=p)
+        t = time.perf_counter()
+        try:
+            thought = self.thinking.think(observation, deadline.timeout(self.settings.think_timeout_s))
+        except PeerError as exc:
+            timings["think"] = time.perf_counter() - t
+            return done(RouteResult(ABSTAIN, THINK, f"Think failed, abstaining: {exc}", think=trace,
+                                    failure=f"think {exc.kind}", **base))  # fmt: skip
+        timings["think"] = time.perf_counter() - t
+        trace.parsed = thought.parsed
+        trace.raw_text = thought.raw_text
+        trace.enriched_instruction = thought.enriched_instruction
+        trace.parse_error = thought.parse_error
+        if not thought.parsed or thought.z_text is None:
+            why = thought.parse_error or "the output did not follow the Objects/Target/Steps format"
+            return done(
+                RouteResult(
+                    ABSTAIN, THINK, f"Think output not usable, abstaining: {why}", think=trace, **base
+                )
+            )
+        z_think = np.asarray(thought.z_text, dtype=np.float32)
+        if z_think.shape != z_text.shape or not np.isfinite(z_think).all():
+            why = f"Think embedding has shape {list(z_think.shape)} (want {list(z_text.shape)}) or non-finite values"
+            return done(
+                RouteResult(
+                    ABSTAIN, THINK, f"Think output not usable, abstaining: {why}", think=trace, **base
+                )
+            )
+        trace.z_text_think = z_think
+
+        from services.detector import resolve_think
+
+        t = time.perf_counter()
+        resolution = resolve_think(bundle, z_vis, z_think)
+        timings["route"] += time.perf_counter() - t
+        after = np.asarray(resolution.probabilities, dtype=np.float32).reshape(-1)
+        trace.probabilities_after = after
+        trace.score_vector_after = np.asarray(resolution.score_vector, dtype=np.float32).reshape(-1)
+        trace.score_vector_after_names = tuple(getattr(bundle, "think_score_vector_names", ()) or ())
+        post = int(np.argmax(after)) if np.isfinite(after).all() else ABSTAIN
+        resolved = int(resolution.decision)
+        # resolve_think already says Act only on a post-Think Act; re-check, so nothing else can ever Act here.
+        final = ACT if (resolved == ACT and post == ACT) else ABSTAIN
+        trace.decision_after = final
+        if final == ACT:
+            reason = f"Think resolved to Act (post-Think p_act={after[ACT]:.3f})"
+        else:
+            reason = f"Think resolved to Abstain (post-Think classification {DECISION_NAMES[post]})"
+        return done(RouteResult(final, THINK, reason, think=trace, **base))

@@ -1,0 +1,322 @@
+"""Router servicer: Classify, Route (with the Think orchestration), ReloadBundle, GetBundleInfo."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+from prometheus_client import CollectorRegistry, Counter, Histogram
+
+from clients.att_client.pb import (
+    embedding_pb2,
+    embedding_pb2_grpc,
+    router_pb2,
+    router_pb2_grpc,
+    scoring_pb2,
+    scoring_pb2_grpc,
+    tensor_pb2,
+)
+from clients.att_client.tensors import from_proto, to_proto
+from services.common.channel import create_channel
+from services.common.errors import handle_errors
+from services.common.grpc_peers import call_peer
+from services.common.peers import Deadline, PeerError
+from services.common.server import (
+    LATENCY_BUCKETS_S,
+    ServerConfig,
+    ServerHandle,
+    build_server,
+    serve_forever,
+    service_full_name,
+)
+from services.router.core import (
+    DECISION_NAMES,
+    AlreadyRouted,
+    Router,
+    RouteResult,
+    RouterSettings,
+    ThinkOutput,
+    classify,
+)
+from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatch, BundleMissing, ScoreResult
+
+logger = logging.getLogger(__name__)
+
+SERVICE_NAME = service_full_name(router_pb2, "Router")
+SCORING_SERVICE = service_full_name(scoring_pb2, "Scoring")
+EMBEDDING_SERVICE = service_full_name(embedding_pb2, "Embedding")
+# Idempotent calls the router makes; Think is not retried (it is the expensive one, and may sample).
+IDEMPOTENT = [
+    (SCORING_SERVICE, "Score"),
+    (SCORING_SERVICE, "GetBundleInfo"),
+    (EMBEDDING_SERVICE, "GetBackboneInfo"),
+]
+
+PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
+
+
+def decision_to_proto(decision: int | None) -> int:
+    """services.detector.Decision (ACT=0, THINK=1, ABSTAIN=2) -> att.v1.Decision (ACT=1, THINK=2, ABSTAIN=3)."""
+    return tensor_pb2.DECISION_UNSPECIFIED if decision is None else int(decision) + 1
+
+
+@dataclass
+class RouterServiceConfig:
+    """The router service: its bundle, its peers, their deadlines, where to listen."""
+
+    bundle: str = field(
+        default="", metadata={"help": "calibration bundle path (required; the scoring service's)"}
+    )
+    scoring_target: str = field(default="127.0.0.1:50053", metadata={"help": "scoring service host:port"})
+    embedding_target: str = field(
+        default="127.0.0.1:50052", metadata={"help": "embedding service (Think) host:port"}
+    )
+    score_timeout_s: float = field(default=2.0, metadata={"help": "deadline of a Score call, seconds"})
+    think_timeout_s: float = field(default=120.0, metadata={"help": "deadline of a Think call, seconds"})
+    think_max_new_tokens: int = field(
+        default=0, metadata={"help": "Think generation cap; 0 = the server's default"}
+    )
+    on_scoring_failure: str = field(
+        default="abstain",
+        metadata={"help": "'abstain' (answer Abstain with the reason) or 'error' (fail the RPC)"},
+    )
+    backbone_id: str | None = field(default=None, metadata={"help": "refuse bundles of another backbone"})
+    vision_dim: int | None = field(default=None, metadata={"help": "expected Dv; unset = the first bundle's"})
+    text_dim: int | None = field(default=None, metadata={"help": "expected Dt; unset = the first bundle's"})
+    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
+
+    def __post_init__(self) -> None:
+        if not self.bundle:
+            raise ValueError("bundle: a calibration bundle path is required")
+        if self.on_scoring_failure not in ("abstain", "error"):
+            raise ValueError(
+                f"on_scoring_failure: must be 'abstain' or 'error', got {self.on_scoring_failure!r}"
+            )
+        for name in ("score_timeout_s", "think_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.think_max_new_tokens < 0:
+            raise ValueError(f"think_max_new_tokens: must be >= 0, got {self.think_max_new_tokens}")
+        for name in ("scoring_target", "embedding_target"):
+            if not getattr(self, name):
+                raise ValueError(f"{name}: must not be empty")
+
+
+class GrpcScoringPeer:
+    def __init__(self, channel: grpc.Channel):
+        self.stub = scoring_pb2_grpc.ScoringStub(channel)
+
+    def score(self, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> ScoreResult:
+        request = scoring_pb2.ScoreRequest(z_vis=to_proto(z_vis), z_text=to_proto(z_text))
+        response = call_peer("scoring", timeout_s, lambda t: self.stub.Score(request, timeout=t))
+        n = z_vis.shape[0]
+        try:
+            det = from_proto(
+                response.detector_scores, "detector_scores", dtype="float32", shape=(n, None), finite=True
+            )
+            u = from_proto(
+                response.score_vector, "score_vector", dtype="float32", shape=(n, None), finite=True
+            )
+        except ValueError as exc:
+            raise PeerError("scoring", "failed", f"malformed response: {exc}") from None
+        return ScoreResult(
+            det, tuple(response.detector_names), u, tuple(response.score_vector_names), response.bundle_id
+        )
+
+
+class GrpcThinkingPeer:
+    def __init__(self, channel: grpc.Channel, max_new_tokens: int = 0):
+        self.stub = embedding_pb2_grpc.EmbeddingStub(channel)
+        self.max_new_tokens = max_new_tokens
+
+    def think(self, observation: tensor_pb2.Observation, timeout_s: float) -> ThinkOutput:
+        request = embedding_pb2.ThinkRequest(observation=observation, max_new_tokens=self.max_new_tokens)
+        response = call_peer("think", timeout_s, lambda t: self.stub.Think(request, timeout=t))
+        z_text = None
+        if response.parsed and response.HasField("z_text"):
+            try:
+                z_text = from_proto(response.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
+            except ValueError as exc:
+                raise PeerError("think", "failed", f"malformed response: {exc}") from None
+        return ThinkOutput(
+            parsed=response.parsed,
+            raw_text=response.raw_text,
+            enriched_instruction=response.enriched_instruction,
+            z_text=z_text,
+            parse_error=response.parse_error,
+        )
+
+
+def _floats(array: np.ndarray | None) -> list[float]:
+    return [] if array is None else [float(x) for x in np.asarray(array).reshape(-1)]
+
+
+def route_result_to_proto(result: RouteResult) -> router_pb2.RouteResponse:
+    trace = result.think
+    think = router_pb2.ThinkTrace(
+        ran=trace.ran,
+        parsed=trace.parsed,
+        raw_text=trace.raw_text,
+        enriched_instruction=trace.enriched_instruction,
+        score_vector_before=_floats(trace.score_vector_before),
+        score_vector_after=_floats(trace.score_vector_after),
+        probabilities_before=_floats(trace.probabilities_before),
+        probabilities_after=_floats(trace.probabilities_after),
+        decision_after=decision_to_proto(trace.decision_after),
+        score_vector_after_names=list(trace.score_vector_after_names),
+        parse_error=trace.parse_error,
+    )
+    if trace.z_text_think is not None:
+        think.z_text_think.CopyFrom(to_proto(trace.z_text_think))
+    t = result.timings
+    return router_pb2.RouteResponse(
+        decision=decision_to_proto(result.decision),
+        initial_decision=decision_to_proto(result.initial_decision),
+        score_vector=_floats(result.score_vector),
+        score_vector_names=list(result.score_vector_names),
+        probabilities=_floats(result.probabilities),
+        detector_scores=_floats(result.detector_scores),
+        detector_names=list(result.detector_names),
+        think=think,
+        reason=result.reason,
+        timings=tensor_pb2.StageTimings(
+            score_seconds=t.get("score", 0.0),
+            route_seconds=t.get("route", 0.0),
+            think_seconds=t.get("think", 0.0),
+            total_seconds=t.get("total", 0.0),
+        ),
+        bundle_id=result.bundle_id,
+    )
+
+
+class RouterServicer(router_pb2_grpc.RouterServicer):
+    def __init__(self, router: Router, registry: CollectorRegistry):
+        self.router = router
+        self.decisions = Counter(
+            "att_router_decisions_total", "Router decisions: the MLP's initial one and the final one.",
+            ["stage", "decision"], registry=registry,
+        )  # fmt: skip
+        self.think_resolutions = Counter(
+            "att_router_think_resolutions_total", "How Think resolved (act or abstain).", ["resolution"],
+            registry=registry,
+        )  # fmt: skip
+        self.failures = Counter(
+            "att_router_failsafe_abstains_total", "Abstains caused by a failure, not by the detectors.", ["reason"],
+            registry=registry,
+        )  # fmt: skip
+        self.stage = Histogram(
+            "att_router_stage_duration_seconds", "Time per routing stage.", ["stage"], buckets=LATENCY_BUCKETS_S,
+            registry=registry,
+        )  # fmt: skip
+
+    @handle_errors()
+    def Classify(
+        self, request: router_pb2.ClassifyRequest, context: grpc.ServicerContext
+    ) -> router_pb2.ClassifyResponse:
+        u = from_proto(request.score_vector, "score_vector", dtype="float32", ndim=2, finite=True)
+        probabilities, decisions = classify(self.router.holder.current.bundle, u)
+        return router_pb2.ClassifyResponse(
+            probabilities=to_proto(probabilities), decisions=[decision_to_proto(int(d)) for d in decisions]
+        )
+
+    @handle_errors(extra={AlreadyRouted: grpc.StatusCode.FAILED_PRECONDITION})
+    def Route(
+        self, request: router_pb2.RouteRequest, context: grpc.ServicerContext
+    ) -> router_pb2.RouteResponse:
+        if not request.HasField("observation"):
+            raise ValueError("observation: required (Think looks at it)")
+        z_vis = from_proto(request.z_vis, "z_vis", dtype="float32", shape=(1, None), finite=True)
+        z_text = from_proto(request.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
+        try:
+            result = self.router.route(
+                request.episode_id, request.observation, z_vis, z_text, Deadline(context.time_remaining())
+            )
+        except PeerError as exc:  # only in on_scoring_failure="error" mode
+            context.abort(PEER_STATUS.get(exc.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
+        if result.initial_decision is not None:
+            self.decisions.labels("initial", DECISION_NAMES[result.initial_decision]).inc()
+        self.decisions.labels("final", DECISION_NAMES[result.decision]).inc()
+        if result.think.ran and result.think.decision_after is not None:
+            self.think_resolutions.labels(DECISION_NAMES[result.think.decision_after]).inc()
+        elif result.think.ran:
+            self.think_resolutions.labels("abstain").inc()
+        if result.failure:
+            self.failures.labels(result.failure).inc()
+        for stage in ("score", "route", "think", "total"):
+            if result.timings.get(stage):
+                self.stage.labels(stage).observe(result.timings[stage])
+        return route_result_to_proto(result)
+
+    @handle_errors(
+        extra={BundleMissing: grpc.StatusCode.NOT_FOUND, BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION}
+    )
+    def ReloadBundle(
+        self, request: scoring_pb2.ReloadBundleRequest, context: grpc.ServicerContext
+    ) -> scoring_pb2.BundleInfo:
+        if not request.path:
+            raise ValueError("path: must not be empty")
+        return scoring_pb2.BundleInfo(**self.router.holder.reload(request.path).info)
+
+    @handle_errors()
+    def GetBundleInfo(
+        self, request: scoring_pb2.GetBundleInfoRequest, context: grpc.ServicerContext
+    ) -> scoring_pb2.BundleInfo:
+        return scoring_pb2.BundleInfo(**self.router.holder.current.info)
+
+
+@dataclass
+class RouterServer:
+    server: grpc.Server
+    port: int
+    handle: ServerHandle
+    servicer: RouterServicer
+    channels: tuple[grpc.Channel, ...] = ()
+
+    def stop(self, grace_s: float | None = 0.0) -> None:
+        self.handle.stop(grace_s)
+        for channel in self.channels:
+            channel.close()
+
+
+def build_router_server(config: RouterServiceConfig) -> RouterServer:
+    """Loads the bundle, opens the peer channels (connecting lazily), starts, and marks SERVING."""
+    holder = BundleHolder(
+        config.bundle, BundleExpectation(config.backbone_id, config.vision_dim, config.text_dim)
+    )
+    max_bytes = config.server.max_message_bytes
+    scoring_channel = create_channel(
+        config.scoring_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes
+    )
+    embedding_channel = create_channel(
+        config.embedding_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes
+    )
+    settings = RouterSettings(
+        score_timeout_s=config.score_timeout_s,
+        think_timeout_s=config.think_timeout_s,
+        think_max_new_tokens=config.think_max_new_tokens,
+        fail_with_error=config.on_scoring_failure == "error",
+    )
+    router = Router(
+        holder, GrpcScoringPeer(scoring_channel), GrpcThinkingPeer(embedding_channel, config.think_max_new_tokens),
+        settings,
+    )  # fmt: skip
+    registry = CollectorRegistry()
+    servicer = RouterServicer(router, registry)
+    server, port, handle = build_server(
+        config.server, lambda s: router_pb2_grpc.add_RouterServicer_to_server(servicer, s), [SERVICE_NAME],
+        registry=registry,
+    )  # fmt: skip
+    handle.mark_serving()
+    return RouterServer(server, port, handle, servicer, (scoring_channel, embedding_channel))
+
+
+def create_server(config: RouterServiceConfig) -> tuple[grpc.Server, int]:
+    built = build_router_server(config)
+    return built.server, built.port
+
+
+def serve(config: RouterServiceConfig) -> None:
+    built = build_router_server(config)
+    serve_forever(built.server, built.handle, config.server.shutdown_grace_s)

@@ -1,0 +1,219 @@
+"""Router service on loopback: Classify, and Route through Act, Abstain, Think -> Act, Think -> Abstain, failures."""
+
+from __future__ import annotations
+
+import os
+import uuid
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+import torch
+
+from clients.att_client.observation import observation_dict_to_proto
+from clients.att_client.pb import router_pb2, router_pb2_grpc, scoring_pb2, tensor_pb2
+from clients.att_client.tensors import from_proto, to_proto
+from services.common.server import ServerConfig
+from services.common.synthetic import (
+    SyntheticBackbone,
+    cached_synthetic_bundle,
+    embeddings_by_decision,
+    start_synthetic_embedding,
+    think_texts_by_resolution,
+)
+from services.detector import CalibrationBundle, resolve_think
+from services.router.server import RouterServiceConfig, build_router_server
+from services.scoring.server import ScoringServiceConfig, build_scoring_server
+
+torch.set_num_threads(1)
+CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+ACT, THINK, ABSTAIN = tensor_pb2.DECISION_ACT, tensor_pb2.DECISION_THINK, tensor_pb2.DECISION_ABSTAIN
+
+
+@pytest.fixture(scope="module")
+def world():
+    backbone = SyntheticBackbone()
+    path_a = cached_synthetic_bundle(CACHE, backbone, seed=0)
+    path_b = cached_synthetic_bundle(CACHE, backbone, seed=1)
+    bundle = CalibrationBundle.load(path_a)
+    cases = embeddings_by_decision(bundle, backbone)
+    assert sorted(cases) == [0, 1, 2], "the synthetic bundle must make all three decisions"
+    think_vis = cases[1][0]
+    texts = think_texts_by_resolution(bundle, think_vis, backbone)
+    assert sorted(texts) == [0, 2]
+    backbone.thoughts["think and act"] = ("think and act. Objects: a. Target: a. Plan: 1. act.", texts[0])
+    backbone.thoughts["think and abstain"] = (
+        "think and abstain. Objects: b. Target: b. Plan: 1. stop.",
+        texts[2],
+    )
+    return {
+        "backbone": backbone,
+        "bundle": bundle,
+        "path_a": path_a,
+        "path_b": path_b,
+        "cases": cases,
+        "texts": texts,
+    }
+
+
+@pytest.fixture
+def services(world):
+    embedding = start_synthetic_embedding(world["backbone"])
+    scoring = build_scoring_server(ScoringServiceConfig(bundle=str(world["path_a"])))
+    router = build_router_server(
+        RouterServiceConfig(
+            bundle=str(world["path_a"]),
+            scoring_target=f"127.0.0.1:{scoring.port}",
+            embedding_target=embedding.target,
+            score_timeout_s=2.0,
+            think_timeout_s=1.0,
+            server=ServerConfig(),
+        )  # fmt: skip
+    )
+    channel = grpc.insecure_channel(f"127.0.0.1:{router.port}")
+    yield {
+        "embedding": embedding,
+        "scoring": scoring,
+        "router": router,
+        "stub": router_pb2_grpc.RouterStub(channel),
+    }
+    channel.close()
+    router.stop()
+    scoring.stop()
+    embedding.stop()
+
+
+def _route(stub, world, case: int, instruction: str = "pick the bowl", episode_id: str | None = None):
+    z_vis, z_text = world["cases"][case]
+    obs = observation_dict_to_proto(world["backbone"].observation(instruction))
+    request = router_pb2.RouteRequest(
+        episode_id=episode_id or uuid.uuid4().hex, observation=obs,
+        z_vis=to_proto(z_vis.reshape(1, -1)), z_text=to_proto(z_text.reshape(1, -1)),
+    )  # fmt: skip
+    return stub.Route(request, timeout=10)
+
+
+def test_classify_matches_the_bundle(services, world):
+    stub = services["stub"]
+    u = np.array([[0.5], [3.0], [9.0]], np.float32)
+    response = stub.Classify(router_pb2.ClassifyRequest(score_vector=to_proto(u)), timeout=5)
+    probabilities = from_proto(response.probabilities, "p", dtype="float32", shape=(3, 3))
+    np.testing.assert_allclose(probabilities, world["bundle"].classify(u), rtol=1e-6)
+    assert list(response.decisions) == [int(d) + 1 for d in np.argmax(probabilities, axis=1)]
+    for bad, word in (
+        (np.ones((2, 2), np.float32), "score_vector"),
+        (np.full((1, 1), np.nan, np.float32), "NaN"),
+    ):
+        with pytest.raises(grpc.RpcError) as err:
+            stub.Classify(router_pb2.ClassifyRequest(score_vector=to_proto(bad)), timeout=5)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and word in err.value.details()
+
+
+def test_route_act_and_abstain_without_think(services, world):
+    stub, controls = services["stub"], services["embedding"].controls
+    act = _route(stub, world, 0)
+    assert (act.decision, act.initial_decision) == (ACT, ACT)
+    assert not act.think.ran and "Act" in act.reason
+    assert act.bundle_id == world["bundle"].bundle_id
+    assert list(act.score_vector_names) == ["gmm_fused"] and len(act.score_vector) == 1
+    assert len(act.detector_scores) == 4 and len(act.probabilities) == 3
+    assert act.timings.score_seconds > 0 and act.timings.total_seconds >= act.timings.score_seconds
+    abstain = _route(stub, world, 2)
+    assert (abstain.decision, abstain.initial_decision) == (ABSTAIN, ABSTAIN)
+    assert not abstain.think.ran
+    assert controls.calls.get("Think", 0) == 0
+
+
+def test_think_resolves_to_act(services, world):
+    stub, controls = services["stub"], services["embedding"].controls
+    response = _route(stub, world, 1, instruction="think and act")
+    assert (response.initial_decision, response.decision) == (THINK, ACT)
+    trace = response.think
+    assert trace.ran and trace.parsed and trace.decision_after == ACT
+    assert trace.enriched_instruction.startswith("think and act. Objects:")
+    z_think = from_proto(trace.z_text_think, "z", dtype="float32", shape=(1, None))
+    np.testing.assert_array_equal(z_think[0], world["texts"][0])
+    expected = resolve_think(world["bundle"], world["cases"][1][0], world["texts"][0])
+    np.testing.assert_allclose(trace.probabilities_after, expected.probabilities, rtol=1e-6)
+    np.testing.assert_allclose(trace.score_vector_after, expected.score_vector, rtol=1e-6)
+    assert list(trace.score_vector_after_names) == ["gmm_fused"]
+    assert int(np.argmax(trace.probabilities_before)) == 1
+    assert controls.calls["Think"] == 1
+    assert response.timings.think_seconds > 0
+
+
+def test_think_resolves_to_abstain(services, world):
+    stub = services["stub"]
+    response = _route(stub, world, 1, instruction="think and abstain")
+    assert (response.initial_decision, response.decision) == (THINK, ABSTAIN)
+    assert response.think.ran and response.think.parsed and response.think.decision_after == ABSTAIN
+    assert "Think resolved to Abstain" in response.reason
+    unparsed = _route(stub, world, 1, instruction="an instruction Think cannot parse")
+    assert (unparsed.initial_decision, unparsed.decision) == (THINK, ABSTAIN)
+    assert unparsed.think.ran and not unparsed.think.parsed and unparsed.think.raw_text == "I am not sure."
+    assert "not usable" in unparsed.reason
+
+
+def test_think_runs_at_most_once_per_episode(services, world):
+    stub, controls = services["stub"], services["embedding"].controls
+    episode_id = uuid.uuid4().hex
+    first = _route(stub, world, 1, instruction="think and act", episode_id=episode_id)
+    assert first.think.ran
+    with pytest.raises(grpc.RpcError) as err:
+        _route(stub, world, 1, instruction="think and act", episode_id=episode_id)
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "at most once" in err.value.details()
+    assert controls.calls["Think"] == 1
+
+
+def test_failures_abstain_with_the_reason(services, world):
+    stub, embedding = services["stub"], services["embedding"]
+    # Think hangs past the router's think deadline (1 s).
+    embedding.controls.release.clear()
+    hung = _route(stub, world, 1, instruction="think and act")
+    embedding.controls.release.set()
+    assert (hung.initial_decision, hung.decision) == (THINK, ABSTAIN)
+    assert "think deadline" in hung.reason
+    # Think answers an error.
+    embedding.controls.fail_code = grpc.StatusCode.INTERNAL
+    failed = _route(stub, world, 1, instruction="think and act")
+    embedding.controls.fail_code = None
+    assert failed.decision == ABSTAIN and "think failed" in failed.reason
+    # The router's bundle differs from the scoring service's: no evidence.
+    services["router"].servicer.router.holder.reload(world["path_b"])
+    mismatch = _route(stub, world, 0)
+    assert mismatch.decision == ABSTAIN and "bundle" in mismatch.reason
+    assert mismatch.initial_decision == tensor_pb2.DECISION_UNSPECIFIED
+    info = stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5)
+    assert info.bundle_id == CalibrationBundle.load(world["path_b"]).bundle_id
+    stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(world["path_a"])), timeout=30)
+    assert _route(stub, world, 0).decision == ACT
+    # Scoring goes away: Abstain, never Act.
+    services["scoring"].stop()
+    gone = _route(stub, world, 0)
+    assert gone.decision == ABSTAIN and "scoring unavailable" in gone.reason
+    assert gone.initial_decision == tensor_pb2.DECISION_UNSPECIFIED
+
+
+def test_bad_route_requests(services, world):
+    stub = services["stub"]
+    z_vis, z_text = world["cases"][0]
+    obs = observation_dict_to_proto(world["backbone"].observation("x"))
+    good = {
+        "episode_id": "e1",
+        "observation": obs,
+        "z_vis": to_proto(z_vis[None]),
+        "z_text": to_proto(z_text[None]),
+    }
+    cases = {
+        "episode_id": {**good, "episode_id": ""},
+        "observation": {k: v for k, v in good.items() if k != "observation"},
+        "z_vis": {**good, "z_vis": to_proto(np.ones((1, 3), np.float32))},
+        "z_text": {**good, "z_text": to_proto(np.ones((2, z_text.size), np.float32))},
+    }
+    for field, kwargs in cases.items():
+        with pytest.raises(grpc.RpcError) as err:
+            stub.Route(router_pb2.RouteRequest(**kwargs), timeout=5)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, field
+        assert err.value.details().startswith(field), err.value.details()
+    assert _route(stub, world, 0).decision == ACT
