@@ -1,0 +1,1 @@
+"""Gateway service: the episode API (StartEpisode / Step / EndEpisode) robot controllers call."""

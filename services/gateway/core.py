@@ -1,0 +1,482 @@
+"""The episode API's logic (no gRPC here): StartEpisode -> Step* -> EndEpisode over four peers.
+
+StartEpisode: validate -> Embed -> Route (score, MLP, Think once) -> on Act, Reset + first PredictChunk.
+Fail-safe: if embedding or router is unreachable or past its deadline, the episode Abstains with the reason
+(or, configured so, the call fails); the first chunk failing also Abstains. Act needs the router's Act.
+Step: only for acting episodes; a policy failure ends that episode, others go on.
+EndEpisode: records the first-timestep embeddings and the outcome of acted episodes in the episode store.
+Episodes not touched for ``episode_ttl_s`` expire; ended ones are remembered for a while to answer precisely.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import threading
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from clients.att_client.observation import DecodedObservation, ObservationSpec, observation_from_proto
+from clients.att_client.pb import router_pb2, tensor_pb2
+from services.common.peers import Deadline, PeerError
+from services.gateway.store import EpisodeRecord, EpisodeStore
+
+logger = logging.getLogger(__name__)
+
+DECISION_NAMES = {
+    tensor_pb2.DECISION_ACT: "act",
+    tensor_pb2.DECISION_THINK: "think",
+    tensor_pb2.DECISION_ABSTAIN: "abstain",
+    tensor_pb2.DECISION_UNSPECIFIED: "unspecified",
+}
+STAGES = ("embed", "score", "route", "think", "policy", "total")
+MAX_TAGS = 64
+MAX_TAG_CHARS = 256
+
+
+class EpisodeNotFound(LookupError):
+    """No such episode (never started, or expired)."""
+
+
+class EpisodeStateError(RuntimeError):
+    """The episode exists but cannot do this (abstained, ended, failed)."""
+
+
+class TooManyEpisodes(RuntimeError):
+    """The episode table is full."""
+
+
+class DownstreamFailure(RuntimeError):
+    """A peer failed and the gateway is configured to fail the call instead of abstaining."""
+
+    def __init__(self, error: PeerError):
+        super().__init__(str(error))
+        self.error = error
+
+
+class PolicyFailure(RuntimeError):
+    """The policy failed during Step; the episode has been ended."""
+
+    def __init__(self, episode_id: str, error: PeerError):
+        super().__init__(f"{error}; episode {episode_id} is ended (start a new one)")
+        self.episode_id = episode_id
+        self.error = error
+
+
+class EpisodeState(enum.Enum):
+    ACTING = "acting"
+    ABSTAINED = "abstained"
+    POLICY_FAILED = "policy_failed"
+    ENDED = "ended"
+
+
+class EmbeddingPeer(Protocol):
+    def embed(
+        self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
+    ) -> tuple[np.ndarray, np.ndarray, str]:
+        """(z_vis (1, Dv), z_text (1, Dt), backbone_id)."""
+        ...
+
+
+class RouterPeer(Protocol):
+    def route(
+        self,
+        episode_id: str,
+        observation: tensor_pb2.Observation,
+        z_vis: np.ndarray,
+        z_text: np.ndarray,
+        timeout_s: float,
+    ) -> router_pb2.RouteResponse: ...
+
+
+class PolicyPeer(Protocol):
+    def reset(self, episode_id: str, timeout_s: float) -> None: ...
+
+    def predict_chunk(
+        self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
+    ) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class GatewaySettings:
+    embed_timeout_s: float = 30.0
+    route_timeout_s: float = 180.0
+    policy_timeout_s: float = 60.0
+    reset_timeout_s: float = 5.0
+    fail_with_error: bool = False
+    episode_ttl_s: float = 600.0
+    ended_ttl_s: float = 600.0
+    max_episodes: int = 10_000
+    chunk_length: int = 0
+    act_with_enriched_instruction: bool = True
+
+
+@dataclass
+class Episode:
+    episode_id: str
+    state: EpisodeState
+    decision: int
+    initial_decision: int
+    reason: str
+    instruction: str
+    policy_instruction: str
+    tags: dict[str, str]
+    started_at: float
+    last_seen: float
+    bundle_id: str = ""
+    backbone_id: str = ""
+    z_vis: np.ndarray | None = None
+    z_text: np.ndarray | None = None
+    z_text_think: np.ndarray | None = None
+    enriched_instruction: str = ""
+    steps: int = 0
+    failure: str = ""
+    outcome: str = ""
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+
+@dataclass
+class StartResult:
+    episode_id: str
+    decision: int  # att.v1.Decision
+    initial_decision: int
+    reason: str
+    route: router_pb2.RouteResponse | None
+    first_chunk: np.ndarray | None
+    timings: dict[str, float]
+    failure: str = ""  # "embedding unavailable", "policy deadline", ... when a failure decided
+
+
+@dataclass
+class StepResult:
+    actions: np.ndarray
+    step_index: int
+    timings: dict[str, float]
+
+
+@dataclass
+class EndResult:
+    recorded: bool
+    decision: int
+    reason: str
+    steps: int
+    outcome: str  # success | failure | abstained | policy_failed
+    timings: dict[str, float]
+
+
+def check_tags(tags: Mapping[str, str]) -> dict[str, str]:
+    if len(tags) > MAX_TAGS:
+        raise ValueError(f"tags: at most {MAX_TAGS} tags, got {len(tags)}")
+    for key, value in tags.items():
+        if not key or len(key) > MAX_TAG_CHARS or len(value) > MAX_TAG_CHARS:
+            raise ValueError(
+                f"tags[{key[:40]!r}]: keys must be 1-{MAX_TAG_CHARS} characters, values at most {MAX_TAG_CHARS}"
+            )
+    return dict(tags)
+
+
+def check_chunk(actions: np.ndarray, action_dim: int | None) -> np.ndarray:
+    """The policy's answer must be a finite float32 (T >= 1, action_dim) chunk; anything else is a policy failure."""
+    if actions.dtype != np.float32 or actions.ndim != 2 or actions.shape[0] == 0:
+        raise PeerError(
+            "policy", "failed", f"returned {actions.dtype} {list(actions.shape)}, not float32 (T>=1, A)"
+        )
+    if action_dim and actions.shape[1] != action_dim:
+        raise PeerError("policy", "failed", f"returned {actions.shape[1]}-dim actions, expected {action_dim}")
+    if not np.isfinite(actions).all():
+        raise PeerError("policy", "failed", "returned NaN or Inf actions")
+    return actions
+
+
+class Gateway:
+    def __init__(
+        self,
+        embedding: EmbeddingPeer,
+        router: RouterPeer,
+        policy: PolicyPeer,
+        spec: ObservationSpec,
+        settings: GatewaySettings,
+        *,
+        action_dim: int | None = None,
+        store: EpisodeStore | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+        on_episode_closed: Callable[[str], None] | None = None,
+    ):
+        self.embedding = embedding
+        self.router = router
+        self.policy = policy
+        self.spec = spec
+        self.settings = settings
+        self.action_dim = action_dim
+        self.store = store
+        self.clock = clock
+        self.wall_clock = wall_clock
+        self.on_episode_closed = on_episode_closed or (lambda outcome: None)
+        self._episodes: dict[str, Episode] = {}
+        self._lock = threading.Lock()
+        self._last_sweep = clock()
+
+    # ---- episode table -------------------------------------------------------------------------------------
+    def _sweep(self, now: float, force: bool = False) -> None:
+        """Drops live episodes idle past the TTL (they count as 'expired') and old ended ones."""
+        if not force and now - self._last_sweep < min(1.0, self.settings.episode_ttl_s / 4):
+            return
+        self._last_sweep = now
+        expired: list[Episode] = []
+        with self._lock:
+            for eid, ep in list(self._episodes.items()):
+                idle = now - ep.last_seen
+                if ep.state is EpisodeState.ENDED:
+                    if idle > self.settings.ended_ttl_s:
+                        del self._episodes[eid]
+                elif idle > self.settings.episode_ttl_s:
+                    del self._episodes[eid]
+                    expired.append(ep)
+        for ep in expired:
+            logger.info(
+                "episode %s expired after %.0f s idle (%s)", ep.episode_id, now - ep.last_seen, ep.state.value
+            )
+            self.on_episode_closed("expired")
+
+    def expire_now(self) -> None:
+        self._sweep(self.clock(), force=True)
+
+    def open_episodes(self) -> int:
+        with self._lock:
+            return sum(1 for ep in self._episodes.values() if ep.state is not EpisodeState.ENDED)
+
+    def _lookup(self, episode_id: str) -> Episode:
+        if not episode_id:
+            raise ValueError("episode_id: must not be empty")
+        now = self.clock()
+        self._sweep(now)
+        with self._lock:
+            ep = self._episodes.get(episode_id)
+        if ep is None:
+            raise EpisodeNotFound(f"episode_id: no episode {episode_id!r} (never started, or expired)")
+        return ep
+
+    # ---- StartEpisode --------------------------------------------------------------------------------------
+    def _fail_or_abstain(self, error: PeerError) -> str:
+        if self.settings.fail_with_error:
+            raise DownstreamFailure(error)
+        return f"{error.peer} {error.kind}"
+
+    def start_episode(
+        self, observation: tensor_pb2.Observation, tags: Mapping[str, str], deadline: Deadline
+    ) -> StartResult:
+        start = time.perf_counter()
+        decoded = observation_from_proto(observation, self.spec, field="observation")
+        tags = check_tags(tags)
+        now = self.clock()
+        self._sweep(now)
+        if self.open_episodes() >= self.settings.max_episodes:
+            raise TooManyEpisodes(f"episodes: {self.settings.max_episodes} episodes are open; end some first")
+        episode_id = uuid.uuid4().hex
+        timings = dict.fromkeys(STAGES, 0.0)
+        route: router_pb2.RouteResponse | None = None
+        z_vis = z_text = None
+        backbone_id = ""
+        failure = ""
+        decision = initial = tensor_pb2.DECISION_ABSTAIN
+        reason = ""
+
+        t = time.perf_counter()
+        try:
+            z_vis, z_text, backbone_id = self.embedding.embed(
+                observation, episode_id, deadline.timeout(self.settings.embed_timeout_s)
+            )
+        except PeerError as exc:
+            if exc.kind == "invalid":  # the embedding service refused this observation: the client's problem
+                raise ValueError(exc.detail.split(": ", 1)[-1]) from None
+            failure = self._fail_or_abstain(exc)
+            initial = tensor_pb2.DECISION_UNSPECIFIED
+            reason = f"no evidence, abstaining: {exc}"
+        timings["embed"] = time.perf_counter() - t
+
+        if z_vis is not None and z_text is not None:
+            try:
+                route = self.router.route(
+                    episode_id, observation, z_vis, z_text, deadline.timeout(self.settings.route_timeout_s)
+                )
+            except PeerError as exc:
+                failure = self._fail_or_abstain(exc)
+                initial = tensor_pb2.DECISION_UNSPECIFIED
+                reason = f"no evidence, abstaining: {exc}"
+            if route is not None:
+                timings["score"] = route.timings.score_seconds
+                timings["route"] = route.timings.route_seconds
+                timings["think"] = route.timings.think_seconds
+                initial = route.initial_decision
+                reason = route.reason
+                # Act only on the router's explicit Act; THINK or UNSPECIFIED here would be a router bug.
+                if route.decision == tensor_pb2.DECISION_ACT:
+                    decision = tensor_pb2.DECISION_ACT
+                elif route.decision != tensor_pb2.DECISION_ABSTAIN:
+                    reason = (
+                        f"router answered {DECISION_NAMES.get(route.decision, route.decision)}, abstaining"
+                    )
+
+        policy_instruction = decoded.instruction
+        if route is not None and route.think.ran and route.think.enriched_instruction:
+            if self.settings.act_with_enriched_instruction:
+                policy_instruction = route.think.enriched_instruction
+        first_chunk = None
+        if decision == tensor_pb2.DECISION_ACT:
+            t = time.perf_counter()
+            try:
+                self.policy.reset(episode_id, deadline.timeout(self.settings.reset_timeout_s))
+                first_chunk = check_chunk(
+                    self.policy.predict_chunk(
+                        episode_id, self._policy_observation(observation, decoded, policy_instruction),
+                        self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s),
+                    ),
+                    self.action_dim,
+                )  # fmt: skip
+            except PeerError as exc:
+                failure = self._fail_or_abstain(exc)
+                decision = tensor_pb2.DECISION_ABSTAIN
+                reason = f"policy failed on the first chunk, abstaining: {exc}"
+            timings["policy"] = time.perf_counter() - t
+
+        timings["total"] = time.perf_counter() - start
+        episode = Episode(
+            episode_id=episode_id,
+            state=EpisodeState.ACTING if decision == tensor_pb2.DECISION_ACT else EpisodeState.ABSTAINED,
+            decision=decision,
+            initial_decision=initial,
+            reason=reason,
+            instruction=decoded.instruction,
+            policy_instruction=policy_instruction,
+            tags=tags,
+            started_at=self.wall_clock(),
+            last_seen=self.clock(),
+            bundle_id=route.bundle_id if route is not None else "",
+            backbone_id=backbone_id,
+            z_vis=None if z_vis is None else np.array(z_vis[0], dtype=np.float32),
+            z_text=None if z_text is None else np.array(z_text[0], dtype=np.float32),
+            enriched_instruction=route.think.enriched_instruction if route is not None else "",
+            failure=failure,
+        )
+        if route is not None and route.think.HasField("z_text_think") and route.think.z_text_think.data:
+            from clients.att_client.tensors import from_proto
+
+            episode.z_text_think = np.array(
+                from_proto(route.think.z_text_think, "think.z_text_think", dtype="float32", shape=(1, None))[
+                    0
+                ]
+            )
+        with self._lock:
+            self._episodes[episode_id] = episode
+        logger.info("episode %s started: %s (%s)", episode_id, DECISION_NAMES[decision], reason)
+        return StartResult(episode_id, decision, initial, reason, route, first_chunk, timings, failure)
+
+    def _policy_observation(
+        self, observation: tensor_pb2.Observation, decoded: DecodedObservation, instruction: str
+    ) -> tensor_pb2.Observation:
+        if instruction == decoded.instruction:
+            return observation
+        # Think resolved to Act: the policy runs on the enriched prompt that the re-check accepted (Fig. 2).
+        swapped = tensor_pb2.Observation()
+        swapped.CopyFrom(observation)
+        swapped.instruction = instruction
+        return swapped
+
+    # ---- Step ----------------------------------------------------------------------------------------------
+    def step(self, episode_id: str, observation: tensor_pb2.Observation, deadline: Deadline) -> StepResult:
+        start = time.perf_counter()
+        ep = self._lookup(episode_id)
+        decoded = observation_from_proto(observation, self.spec, field="observation")
+        with ep.lock:  # one Step at a time per episode: the policy's per-episode state is sequential
+            self._check_can_step(ep)
+            if decoded.instruction != ep.instruction:
+                raise ValueError(
+                    "observation.instruction: differs from the episode's instruction (its routing decision covers only that one)"
+                )
+            t = time.perf_counter()
+            try:
+                actions = check_chunk(
+                    self.policy.predict_chunk(
+                        episode_id, self._policy_observation(observation, decoded, ep.policy_instruction),
+                        self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s),
+                    ),
+                    self.action_dim,
+                )  # fmt: skip
+            except PeerError as exc:
+                if exc.kind == "invalid":
+                    raise ValueError(exc.detail.split(": ", 1)[-1]) from None
+                ep.state = EpisodeState.POLICY_FAILED
+                ep.failure = str(exc)
+                ep.last_seen = self.clock()
+                logger.warning("episode %s: policy failed at step %d: %s", episode_id, ep.steps + 1, exc)
+                raise PolicyFailure(episode_id, exc) from None
+            policy_s = time.perf_counter() - t
+            ep.steps += 1
+            ep.last_seen = self.clock()
+            step_index = ep.steps
+        timings = dict.fromkeys(STAGES, 0.0)
+        timings["policy"] = policy_s
+        timings["total"] = time.perf_counter() - start
+        return StepResult(actions, step_index, timings)
+
+    @staticmethod
+    def _check_can_step(ep: Episode) -> None:
+        if ep.state is EpisodeState.ACTING:
+            return
+        if ep.state is EpisodeState.ABSTAINED:
+            raise EpisodeStateError(
+                f"episode_id: episode {ep.episode_id} abstained ({ep.reason}); it has no actions"
+            )
+        if ep.state is EpisodeState.POLICY_FAILED:
+            raise EpisodeStateError(
+                f"episode_id: episode {ep.episode_id} ended after a policy failure: {ep.failure}"
+            )
+        raise EpisodeStateError(f"episode_id: episode {ep.episode_id} has ended ({ep.outcome})")
+
+    # ---- EndEpisode ----------------------------------------------------------------------------------------
+    def end_episode(self, episode_id: str, success: bool | None) -> EndResult:
+        start = time.perf_counter()
+        ep = self._lookup(episode_id)
+        with ep.lock:
+            if ep.state is EpisodeState.ENDED:
+                raise EpisodeStateError(f"episode_id: episode {episode_id} has already ended ({ep.outcome})")
+            recorded, reason = False, ""
+            if ep.state is EpisodeState.ACTING:
+                if success is None:
+                    raise ValueError("outcome: must be EPISODE_OUTCOME_SUCCESS or EPISODE_OUTCOME_FAILURE")
+                outcome = "success" if success else "failure"
+                if self.store is None:
+                    reason = "no episode store configured"
+                elif ep.z_vis is None or ep.z_text is None:
+                    reason = "the episode has no embeddings"
+                else:
+                    self.store.append(
+                        EpisodeRecord(
+                            episode_id=ep.episode_id, z_vis=ep.z_vis, z_text=ep.z_text, success=bool(success),
+                            z_text_think=ep.z_text_think, decision=DECISION_NAMES[ep.decision],
+                            initial_decision=DECISION_NAMES.get(ep.initial_decision, "unspecified"),
+                            bundle_id=ep.bundle_id, backbone_id=ep.backbone_id, instruction=ep.instruction,
+                            enriched_instruction=ep.enriched_instruction, steps=ep.steps, tags=ep.tags,
+                            started_at=ep.started_at, ended_at=self.wall_clock(),
+                        )
+                    )  # fmt: skip
+                    recorded = True
+            elif ep.state is EpisodeState.ABSTAINED:
+                outcome = "abstained"
+                reason = "the episode abstained: the policy never ran, so its outcome says nothing about the policy"
+            else:
+                outcome = "policy_failed"
+                reason = f"the policy failed: {ep.failure}"
+            ep.state = EpisodeState.ENDED
+            ep.outcome = outcome
+            ep.last_seen = self.clock()
+        self.on_episode_closed(outcome)
+        timings = dict.fromkeys(STAGES, 0.0)
+        timings["total"] = time.perf_counter() - start
+        return EndResult(recorded, ep.decision, reason, ep.steps, outcome, timings)

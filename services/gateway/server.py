@@ -1,0 +1,498 @@
+"""Gateway servicer: StartEpisode / Step / EndEpisode / GetBackboneInfo, the robot controller's one API."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from clients.att_client.observation import DEFAULT_MAX_INSTRUCTION_CHARS, ObservationSpec
+from clients.att_client.pb import (
+    embedding_pb2,
+    embedding_pb2_grpc,
+    gateway_pb2,
+    gateway_pb2_grpc,
+    policy_pb2,
+    policy_pb2_grpc,
+    router_pb2,
+    router_pb2_grpc,
+    scoring_pb2,
+    tensor_pb2,
+)
+from clients.att_client.tensors import from_proto, to_proto
+from services.common.channel import create_channel
+from services.common.errors import handle_errors
+from services.common.grpc_peers import call_peer
+from services.common.peers import Deadline, PeerError
+from services.common.server import (
+    LATENCY_BUCKETS_S,
+    ServerConfig,
+    ServerHandle,
+    build_server,
+    serve_forever,
+    service_full_name,
+)
+from services.gateway.core import (
+    DECISION_NAMES,
+    DownstreamFailure,
+    EpisodeNotFound,
+    EpisodeStateError,
+    Gateway,
+    GatewaySettings,
+    PolicyFailure,
+    TooManyEpisodes,
+)
+from services.gateway.store import EpisodeStore
+
+logger = logging.getLogger(__name__)
+
+SERVICE_NAME = service_full_name(gateway_pb2, "Gateway")
+EMBEDDING_SERVICE = service_full_name(embedding_pb2, "Embedding")
+POLICY_SERVICE = service_full_name(policy_pb2, "Policy")
+ROUTER_SERVICE = service_full_name(router_pb2, "Router")
+SCORING_SERVICE = service_full_name(scoring_pb2, "Scoring")
+# Retried on UNAVAILABLE by the channel: calls with no side effects, or whose repetition changes nothing
+# (Reset of a fresh episode). Route (Think once, claims the episode) and PredictChunk (advances the policy's
+# per-episode state) are never retried.
+IDEMPOTENT = [
+    (EMBEDDING_SERVICE, "Embed"),
+    (EMBEDDING_SERVICE, "EmbedText"),
+    (EMBEDDING_SERVICE, "GetBackboneInfo"),
+    (POLICY_SERVICE, "Reset"),
+    (POLICY_SERVICE, "GetBackboneInfo"),
+    (ROUTER_SERVICE, "Classify"),
+    (ROUTER_SERVICE, "GetBundleInfo"),
+    (SCORING_SERVICE, "GetBundleInfo"),
+]
+PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
+ERRORS = {
+    EpisodeNotFound: grpc.StatusCode.NOT_FOUND,
+    EpisodeStateError: grpc.StatusCode.FAILED_PRECONDITION,
+    TooManyEpisodes: grpc.StatusCode.RESOURCE_EXHAUSTED,
+}
+OUTCOMES = {gateway_pb2.EPISODE_OUTCOME_SUCCESS: True, gateway_pb2.EPISODE_OUTCOME_FAILURE: False}
+
+
+@dataclass
+class GatewayServiceConfig:
+    """The gateway: its four peers, their deadlines, the episode table, the episode store, where to listen."""
+
+    embedding_target: str = field(default="127.0.0.1:50052", metadata={"help": "embedding service host:port"})
+    router_target: str = field(default="127.0.0.1:50054", metadata={"help": "router service host:port"})
+    policy_target: str = field(default="127.0.0.1:50055", metadata={"help": "policy service host:port"})
+    scoring_target: str = field(
+        default="", metadata={"help": "scoring service host:port; only to wait for it at startup (optional)"}
+    )
+    embed_timeout_s: float = field(default=30.0, metadata={"help": "deadline of an Embed call, seconds"})
+    route_timeout_s: float = field(
+        default=180.0, metadata={"help": "deadline of a Route call (scoring, MLP and any Think), seconds"}
+    )
+    policy_timeout_s: float = field(
+        default=60.0, metadata={"help": "deadline of a PredictChunk call, seconds"}
+    )
+    reset_timeout_s: float = field(default=5.0, metadata={"help": "deadline of a policy Reset call, seconds"})
+    on_downstream_failure: str = field(
+        default="abstain",
+        metadata={
+            "help": "at StartEpisode: 'abstain' (answer Abstain with the reason) or 'error' (fail the RPC)"
+        },
+    )
+    episode_ttl_s: float = field(default=600.0, metadata={"help": "an episode idle this long expires"})
+    ended_ttl_s: float = field(
+        default=600.0, metadata={"help": "ended episodes are remembered this long (then NOT_FOUND)"}
+    )
+    max_episodes: int = field(default=10_000, metadata={"help": "open episodes at most"})
+    chunk_length: int = field(
+        default=0, metadata={"help": "actions per chunk asked of the policy; 0 = its own"}
+    )
+    act_with_enriched_instruction: bool = field(
+        default=True,
+        metadata={"help": "after Think resolves to Act, run the policy on the enriched instruction"},
+    )
+    episode_store: str = field(
+        default="", metadata={"help": "directory of the append-only episode store; empty = do not record"}
+    )
+    max_instruction_chars: int = field(
+        default=DEFAULT_MAX_INSTRUCTION_CHARS, metadata={"help": "longest instruction accepted"}
+    )
+    startup_timeout_s: float = field(
+        default=900.0, metadata={"help": "how long to wait for the peers to be SERVING at startup, seconds"}
+    )
+    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
+
+    def __post_init__(self) -> None:
+        for name in ("embedding_target", "router_target", "policy_target"):
+            if not getattr(self, name):
+                raise ValueError(f"{name}: must not be empty")
+        for name in (
+            "embed_timeout_s", "route_timeout_s", "policy_timeout_s", "reset_timeout_s", "episode_ttl_s",
+            "ended_ttl_s", "startup_timeout_s",
+        ):  # fmt: skip
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.on_downstream_failure not in ("abstain", "error"):
+            raise ValueError(
+                f"on_downstream_failure: must be 'abstain' or 'error', got {self.on_downstream_failure!r}"
+            )
+        if self.max_episodes < 1:
+            raise ValueError(f"max_episodes: must be >= 1, got {self.max_episodes}")
+        if self.chunk_length < 0:
+            raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
+        if self.max_instruction_chars < 1:
+            raise ValueError(f"max_instruction_chars: must be >= 1, got {self.max_instruction_chars}")
+
+
+# ---- peers over gRPC ---------------------------------------------------------------------------------------
+class GrpcEmbeddingPeer:
+    def __init__(self, channel: grpc.Channel):
+        self.stub = embedding_pb2_grpc.EmbeddingStub(channel)
+
+    def embed(
+        self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
+    ) -> tuple[np.ndarray, np.ndarray, str]:
+        request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
+        response = call_peer("embedding", timeout_s, lambda t: self.stub.Embed(request, timeout=t))
+        try:
+            z_vis = from_proto(response.z_vis, "z_vis", dtype="float32", shape=(1, None), finite=True)
+            z_text = from_proto(response.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
+        except ValueError as exc:
+            raise PeerError("embedding", "failed", f"malformed response: {exc}") from None
+        return z_vis, z_text, response.backbone_id
+
+
+class GrpcRouterPeer:
+    def __init__(self, channel: grpc.Channel):
+        self.stub = router_pb2_grpc.RouterStub(channel)
+
+    def route(
+        self,
+        episode_id: str,
+        observation: tensor_pb2.Observation,
+        z_vis: np.ndarray,
+        z_text: np.ndarray,
+        timeout_s: float,
+    ) -> router_pb2.RouteResponse:
+        request = router_pb2.RouteRequest(
+            episode_id=episode_id, observation=observation, z_vis=to_proto(z_vis), z_text=to_proto(z_text)
+        )
+        return call_peer("router", timeout_s, lambda t: self.stub.Route(request, timeout=t))
+
+
+class GrpcPolicyPeer:
+    def __init__(self, channel: grpc.Channel):
+        self.stub = policy_pb2_grpc.PolicyStub(channel)
+
+    def reset(self, episode_id: str, timeout_s: float) -> None:
+        call_peer(
+            "policy",
+            timeout_s,
+            lambda t: self.stub.Reset(policy_pb2.ResetRequest(episode_id=episode_id), timeout=t),
+        )
+
+    def predict_chunk(
+        self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
+    ) -> np.ndarray:
+        request = policy_pb2.PredictChunkRequest(
+            episode_id=episode_id, observation=observation, chunk_length=chunk_length
+        )
+        response = call_peer("policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t))
+        try:
+            return from_proto(response.actions, "actions", ndim=2)
+        except ValueError as exc:
+            raise PeerError("policy", "failed", f"malformed response: {exc}") from None
+
+
+def wait_until_serving(channel: grpc.Channel, service: str, timeout_s: float) -> None:
+    """Blocks until ``service`` answers SERVING on grpc.health.v1 (Watch), or raises TimeoutError."""
+    stub = health_pb2_grpc.HealthStub(channel)
+    end = time.monotonic() + timeout_s
+    last = "no answer"
+    while time.monotonic() < end:
+        try:
+            for response in stub.Watch(
+                health_pb2.HealthCheckRequest(service=service),
+                timeout=end - time.monotonic(),
+                wait_for_ready=True,
+            ):
+                if response.status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+                last = health_pb2.HealthCheckResponse.ServingStatus.Name(response.status)
+        except grpc.RpcError as exc:
+            last = f"{exc.code().name}: {exc.details()}" if isinstance(exc, grpc.Call) else str(exc)
+            if isinstance(exc, grpc.Call) and exc.code() == grpc.StatusCode.UNIMPLEMENTED:
+                return  # a peer without health checking: GetBackboneInfo below tells whether it works
+            if isinstance(exc, grpc.Call) and exc.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
+                break
+    raise TimeoutError(f"{service} not SERVING after {timeout_s:.0f} s ({last})")
+
+
+def observation_spec(
+    embedding: tensor_pb2.BackboneInfo, policy: tensor_pb2.BackboneInfo, max_chars: int
+) -> ObservationSpec:
+    """What the gateway accepts: the cameras, image size and state the backbone services need."""
+    cams_e, cams_p = tuple(sorted(embedding.cameras)), tuple(sorted(policy.cameras))
+    if cams_e and cams_p and cams_e != cams_p:
+        raise RuntimeError(
+            f"cameras: embedding service wants {list(cams_e)} but policy service wants {list(cams_p)}"
+        )
+    cameras = cams_e or cams_p
+    sizes = {(i.image_height, i.image_width) for i in (embedding, policy) if i.image_height and i.image_width}
+    if len(sizes) > 1:
+        raise RuntimeError(f"image size: the embedding and policy services disagree: {sorted(sizes)}")
+    state_dim = policy.state_dim or embedding.state_dim or None
+    return ObservationSpec(
+        cameras=cameras,
+        image_shape=next(iter(sizes)) if sizes else None,
+        state_dim=state_dim,
+        require_state=bool(policy.state_dim),
+        max_instruction_chars=max_chars,
+    )
+
+
+# ---- servicer ----------------------------------------------------------------------------------------------
+def _timings(t: dict[str, float]) -> tensor_pb2.StageTimings:
+    return tensor_pb2.StageTimings(
+        embed_seconds=t.get("embed", 0.0), score_seconds=t.get("score", 0.0), route_seconds=t.get("route", 0.0),
+        think_seconds=t.get("think", 0.0), policy_seconds=t.get("policy", 0.0), total_seconds=t.get("total", 0.0),
+    )  # fmt: skip
+
+
+class GatewayMetrics:
+    def __init__(self, registry: CollectorRegistry):
+        self.decisions = Counter(
+            "att_decisions_total", "Final episode decisions.", ["decision"], registry=registry
+        )
+        self.initial_decisions = Counter(
+            "att_initial_decisions_total", "The router MLP's first decisions (before Think).", ["decision"],
+            registry=registry,
+        )  # fmt: skip
+        self.think = Counter(
+            "att_think_resolutions_total", "How Think resolved.", ["resolution"], registry=registry
+        )
+        self.failsafe = Counter(
+            "att_failsafe_abstains_total", "Abstains caused by an unavailable or late downstream service.",
+            ["reason"], registry=registry,
+        )  # fmt: skip
+        self.stage = Histogram(
+            "att_stage_duration_seconds", "Time per stage of gateway requests.", ["stage"],
+            buckets=LATENCY_BUCKETS_S, registry=registry,
+        )  # fmt: skip
+        self.ttfa = Histogram(
+            "att_time_to_first_action_seconds", "StartEpisode latency of acting episodes, up to the first chunk.",
+            buckets=LATENCY_BUCKETS_S, registry=registry,
+        )  # fmt: skip
+        self.episodes = Counter(
+            "att_episodes_total", "Closed episodes by outcome (success, failure, abstained, policy_failed, expired).",
+            ["outcome"], registry=registry,
+        )  # fmt: skip
+        self.steps = Counter("att_steps_total", "Action chunks served by Step.", registry=registry)
+        self.open = Gauge("att_open_episodes", "Episodes currently open.", registry=registry)
+
+    def observe_stages(self, timings: dict[str, float], stages: tuple[str, ...]) -> None:
+        for stage in stages:
+            if timings.get(stage):
+                self.stage.labels(stage).observe(timings[stage])
+
+
+class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
+    def __init__(self, gateway: Gateway, metrics: GatewayMetrics, backbone_info: tensor_pb2.BackboneInfo):
+        self.gateway = gateway
+        self.metrics = metrics
+        self.backbone_info = backbone_info
+        metrics.open.set_function(gateway.open_episodes)
+
+    @handle_errors(extra=ERRORS)
+    def StartEpisode(
+        self, request: gateway_pb2.StartEpisodeRequest, context: grpc.ServicerContext
+    ) -> gateway_pb2.StartEpisodeResponse:
+        if not request.HasField("observation"):
+            raise ValueError("observation: required")
+        try:
+            result = self.gateway.start_episode(
+                request.observation, request.tags, Deadline(context.time_remaining())
+            )
+        except DownstreamFailure as exc:
+            self.metrics.failsafe.labels(f"{exc.error.peer} {exc.error.kind}").inc()
+            context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
+        m = self.metrics
+        m.decisions.labels(DECISION_NAMES[result.decision]).inc()
+        if result.initial_decision != tensor_pb2.DECISION_UNSPECIFIED:
+            m.initial_decisions.labels(DECISION_NAMES[result.initial_decision]).inc()
+        if result.failure:
+            m.failsafe.labels(result.failure).inc()
+        route = result.route
+        if route is not None and route.think.ran:
+            m.think.labels(
+                "act" if route.think.decision_after == tensor_pb2.DECISION_ACT else "abstain"
+            ).inc()
+        m.observe_stages(result.timings, ("embed", "score", "route", "think", "policy", "total"))
+        if result.decision == tensor_pb2.DECISION_ACT:
+            m.ttfa.observe(result.timings["total"])
+        response = gateway_pb2.StartEpisodeResponse(
+            episode_id=result.episode_id,
+            decision=result.decision,
+            initial_decision=result.initial_decision,
+            reason=result.reason,
+            timings=_timings(result.timings),
+        )
+        if route is not None:
+            response.score_vector.extend(route.score_vector)
+            response.score_vector_names.extend(route.score_vector_names)
+            response.probabilities.extend(route.probabilities)
+            response.detector_scores.extend(route.detector_scores)
+            response.detector_names.extend(route.detector_names)
+            response.think.CopyFrom(route.think)
+            response.bundle_id = route.bundle_id
+        if result.first_chunk is not None:
+            to_proto(result.first_chunk, out=response.first_chunk)
+        return response
+
+    @handle_errors(extra=ERRORS)
+    def Step(
+        self, request: gateway_pb2.StepRequest, context: grpc.ServicerContext
+    ) -> gateway_pb2.StepResponse:
+        if not request.HasField("observation"):
+            raise ValueError("observation: required")
+        try:
+            result = self.gateway.step(
+                request.episode_id, request.observation, Deadline(context.time_remaining())
+            )
+        except PolicyFailure as exc:
+            code = {
+                "unavailable": grpc.StatusCode.UNAVAILABLE,
+                "deadline": grpc.StatusCode.DEADLINE_EXCEEDED,
+            }.get(exc.error.kind, grpc.StatusCode.INTERNAL)
+            context.abort(code, f"policy failed: {exc}")
+        self.metrics.steps.inc()
+        self.metrics.observe_stages(result.timings, ("policy",))
+        return gateway_pb2.StepResponse(
+            actions=to_proto(result.actions), timings=_timings(result.timings), step_index=result.step_index
+        )
+
+    @handle_errors(extra=ERRORS)
+    def EndEpisode(
+        self, request: gateway_pb2.EndEpisodeRequest, context: grpc.ServicerContext
+    ) -> gateway_pb2.EndEpisodeResponse:
+        if request.outcome not in OUTCOMES and request.outcome != gateway_pb2.EPISODE_OUTCOME_UNSPECIFIED:
+            raise ValueError(f"outcome: unknown value {request.outcome}")
+        result = self.gateway.end_episode(request.episode_id, OUTCOMES.get(request.outcome))
+        return gateway_pb2.EndEpisodeResponse(
+            recorded=result.recorded, decision=result.decision, timings=_timings(result.timings), reason=result.reason,
+            steps=result.steps,
+        )  # fmt: skip
+
+    @handle_errors()
+    def GetBackboneInfo(
+        self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
+    ) -> tensor_pb2.BackboneInfo:
+        return self.backbone_info
+
+
+@dataclass
+class GatewayServer:
+    server: grpc.Server
+    port: int
+    handle: ServerHandle
+    servicer: GatewayServicer
+    channels: tuple[grpc.Channel, ...] = ()
+
+    @property
+    def gateway(self) -> Gateway:
+        return self.servicer.gateway
+
+    def stop(self, grace_s: float | None = 0.0) -> None:
+        self.handle.stop(grace_s)
+        for channel in self.channels:
+            channel.close()
+
+
+def build_gateway_server(
+    config: GatewayServiceConfig, *, clock: Callable[[], float] = time.monotonic
+) -> GatewayServer:
+    """Waits for the peers to be SERVING, learns the observation format from them, starts, marks SERVING."""
+    max_bytes = config.server.max_message_bytes
+    channels = {
+        name: create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes)
+        for name, target in (
+            ("embedding", config.embedding_target), ("router", config.router_target),
+            ("policy", config.policy_target), ("scoring", config.scoring_target),
+        ) if target
+    }  # fmt: skip
+    try:
+        services = {
+            "embedding": EMBEDDING_SERVICE,
+            "router": ROUTER_SERVICE,
+            "policy": POLICY_SERVICE,
+            "scoring": SCORING_SERVICE,
+        }
+        for name, channel in channels.items():
+            wait_until_serving(channel, services[name], config.startup_timeout_s)
+        request = tensor_pb2.GetBackboneInfoRequest()
+        embedding_info = embedding_pb2_grpc.EmbeddingStub(channels["embedding"]).GetBackboneInfo(
+            request, timeout=30
+        )
+        policy_info = policy_pb2_grpc.PolicyStub(channels["policy"]).GetBackboneInfo(request, timeout=30)
+        bundle_info = router_pb2_grpc.RouterStub(channels["router"]).GetBundleInfo(
+            scoring_pb2.GetBundleInfoRequest(), timeout=30
+        )
+        if (
+            bundle_info.backbone_id
+            and embedding_info.backbone_id
+            and bundle_info.backbone_id != embedding_info.backbone_id
+        ):
+            logger.warning(
+                "the router's bundle %s was calibrated on %r but the embedding service runs %r",
+                bundle_info.bundle_id, bundle_info.backbone_id, embedding_info.backbone_id,
+            )  # fmt: skip
+        spec = observation_spec(embedding_info, policy_info, config.max_instruction_chars)
+        info = tensor_pb2.BackboneInfo()
+        info.CopyFrom(embedding_info)
+        if not info.cameras:
+            info.cameras.extend(spec.cameras)
+        info.state_dim = spec.state_dim or 0
+        info.action_dim = policy_info.action_dim
+        settings = GatewaySettings(
+            embed_timeout_s=config.embed_timeout_s, route_timeout_s=config.route_timeout_s,
+            policy_timeout_s=config.policy_timeout_s, reset_timeout_s=config.reset_timeout_s,
+            fail_with_error=config.on_downstream_failure == "error", episode_ttl_s=config.episode_ttl_s,
+            ended_ttl_s=config.ended_ttl_s, max_episodes=config.max_episodes, chunk_length=config.chunk_length,
+            act_with_enriched_instruction=config.act_with_enriched_instruction,
+        )  # fmt: skip
+        registry = CollectorRegistry()
+        metrics = GatewayMetrics(registry)
+        gateway = Gateway(
+            GrpcEmbeddingPeer(channels["embedding"]), GrpcRouterPeer(channels["router"]),
+            GrpcPolicyPeer(channels["policy"]), spec, settings, action_dim=policy_info.action_dim or None,
+            store=EpisodeStore(config.episode_store) if config.episode_store else None, clock=clock,
+            on_episode_closed=lambda outcome: metrics.episodes.labels(outcome).inc(),
+        )  # fmt: skip
+        servicer = GatewayServicer(gateway, metrics, info)
+        server, port, handle = build_server(
+            config.server, lambda s: gateway_pb2_grpc.add_GatewayServicer_to_server(servicer, s), [SERVICE_NAME],
+            registry=registry,
+        )  # fmt: skip
+    except BaseException:
+        for channel in channels.values():
+            channel.close()
+        raise
+    handle.mark_serving()
+    logger.info(
+        "gateway accepts cameras %s, image %s, state %s", spec.cameras, spec.image_shape, spec.state_dim
+    )
+    return GatewayServer(server, port, handle, servicer, tuple(channels.values()))
+
+
+def create_server(config: GatewayServiceConfig) -> tuple[grpc.Server, int]:
+    built = build_gateway_server(config)
+    return built.server, built.port
+
+
+def serve(config: GatewayServiceConfig) -> None:
+    built = build_gateway_server(config)
+    serve_forever(built.server, built.handle, config.server.shutdown_grace_s)

@@ -1,0 +1,177 @@
+"""The append-only episode store: one small ``.npz`` per ended episode, exported as the detector's dataset.
+
+Each EndEpisode of an acted episode writes one shard (temporary file, then an atomic rename), never modified
+afterwards, so a crash can lose at most the episode being written and readers never see half a file.
+``export`` gathers the shards into the rollout dataset format of ``services.detector.dataset`` (via
+``save_dataset``), ready for the next calibration. No pickle: string arrays and a JSON string only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import tempfile
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+SHARD_SUFFIX = ".npz"
+_SAFE = re.compile(r"[^A-Za-z0-9_.-]")
+
+
+@dataclass
+class EpisodeRecord:
+    """One ended episode: its first-timestep embeddings, its outcome and how it was routed."""
+
+    episode_id: str
+    z_vis: np.ndarray  # float32 (Dv,)
+    z_text: np.ndarray  # float32 (Dt,)
+    success: bool
+    z_text_think: np.ndarray | None = None  # float32 (Dt,) when Think produced an enriched instruction
+    decision: str = ""
+    initial_decision: str = ""
+    bundle_id: str = ""
+    backbone_id: str = ""
+    instruction: str = ""
+    enriched_instruction: str = ""
+    steps: int = 0
+    tags: Mapping[str, str] = field(default_factory=dict)
+    started_at: float = 0.0
+    ended_at: float = 0.0
+
+
+class EpisodeStore:
+    """Shards under ``directory``; ``append`` from any thread, ``export`` to a dataset file."""
+
+    def __init__(self, directory: str | Path):
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+
+    def append(self, record: EpisodeRecord) -> Path:
+        z_vis = np.asarray(record.z_vis, dtype=np.float32).reshape(-1)
+        z_text = np.asarray(record.z_text, dtype=np.float32).reshape(-1)
+        if record.z_text_think is None:
+            z_think = np.full_like(z_text, np.nan)
+        else:
+            z_think = np.asarray(record.z_text_think, dtype=np.float32).reshape(-1)
+            if z_think.shape != z_text.shape:
+                raise ValueError(f"z_text_think: shape {z_think.shape} differs from z_text's {z_text.shape}")
+        info = {
+            "decision": record.decision,
+            "initial_decision": record.initial_decision,
+            "bundle_id": record.bundle_id,
+            "backbone_id": record.backbone_id,
+            "instruction": record.instruction,
+            "enriched_instruction": record.enriched_instruction,
+            "steps": int(record.steps),
+            "tags": dict(record.tags),
+            "started_at": record.started_at,
+            "ended_at": record.ended_at,
+        }
+        arrays = {
+            "episode_id": np.array(record.episode_id),
+            "z_vis": z_vis,
+            "z_text": z_text,
+            "z_text_think": z_think,
+            "outcome": np.array(1 if record.success else 0, dtype=np.int8),
+            "info_json": np.array(json.dumps(info, sort_keys=True)),
+        }
+        name = f"{time.time_ns():020d}-{_SAFE.sub('_', record.episode_id)}{SHARD_SUFFIX}"
+        fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=".tmp-", suffix=SHARD_SUFFIX)
+        try:
+            with os.fdopen(fd, "wb") as handle:
+                np.savez(handle, **arrays)  # type: ignore[arg-type]
+            final = self.directory / name
+            os.replace(tmp, final)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return final
+
+    def shards(self) -> list[Path]:
+        return sorted(p for p in self.directory.glob(f"*{SHARD_SUFFIX}") if not p.name.startswith(".tmp-"))
+
+    def records(self) -> Iterator[dict[str, Any]]:
+        """Every shard as a dict (arrays plus the decoded info), oldest first."""
+        for path in self.shards():
+            with np.load(path, allow_pickle=False) as npz:
+                row = {key: npz[key] for key in npz.files}
+            info = json.loads(str(row.pop("info_json")))
+            yield {
+                "episode_id": str(row["episode_id"]),
+                "z_vis": row["z_vis"],
+                "z_text": row["z_text"],
+                "z_text_think": row["z_text_think"],
+                "outcome": int(row["outcome"]),
+                **info,
+            }
+
+    def __len__(self) -> int:
+        return len(self.shards())
+
+    def export(self, path: str | Path, *, backbone_id: str | None = None) -> Path:
+        """Writes the detector dataset (``services.detector.dataset`` format) of all shards of one backbone.
+
+        Shards of several backbones cannot share a dataset: pass ``backbone_id`` to pick one.
+        """
+        from services.detector.dataset import save_dataset
+
+        rows = list(self.records())
+        if backbone_id is not None:
+            rows = [r for r in rows if r["backbone_id"] == backbone_id]
+        if not rows:
+            raise ValueError(
+                f"store: no recorded episodes in {self.directory}"
+                + (f" for {backbone_id!r}" if backbone_id else "")
+            )
+        backbones = sorted({r["backbone_id"] for r in rows})
+        if len(backbones) > 1:
+            raise ValueError(
+                f"backbone_id: the store mixes backbones {backbones}; pass backbone_id to pick one"
+            )
+        tags = [r.get("tags", {}) for r in rows]
+        return save_dataset(
+            path,
+            z_vis=np.stack([r["z_vis"] for r in rows]).astype(np.float32),
+            z_text=np.stack([r["z_text"] for r in rows]).astype(np.float32),
+            z_text_think=np.stack([r["z_text_think"] for r in rows]).astype(np.float32),
+            outcome=np.array([r["outcome"] for r in rows], dtype=np.int8),
+            episode_id=np.array([r["episode_id"] for r in rows], dtype=str),
+            suite=np.array([t.get("suite", "") for t in tags], dtype=str),
+            variant=np.array([t.get("variant", "") for t in tags], dtype=str),
+            meta={
+                "backbone_id": backbones[0],
+                "created_by": "gateway episode store",
+                "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "source": str(self.directory),
+                "bundle_ids": sorted({r["bundle_id"] for r in rows}),
+            },
+        )
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """`att episodes export --store DIR --out FILE [--backbone-id ID]`."""
+    parser = subparsers.add_parser("episodes", help="the gateway's recorded episodes")
+    sub = parser.add_subparsers(dest="episodes_command", required=True)
+    export = sub.add_parser("export", help="write the recorded episodes as a detector dataset (.npz)")
+    export.add_argument("--store", required=True, help="the gateway's --episode-store directory")
+    export.add_argument("--out", required=True, help="dataset file to write")
+    export.add_argument("--backbone-id", default=None, help="keep only episodes of this backbone")
+    parser.set_defaults(func=main)
+    return parser
+
+
+def main(args: argparse.Namespace) -> int:
+    store = EpisodeStore(args.store)
+    path = store.export(args.out, backbone_id=args.backbone_id)
+    print(f"wrote {path} from {len(store)} recorded episodes")
+    return 0

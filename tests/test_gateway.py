@@ -1,0 +1,434 @@
+"""Gateway on loopback, in front of real scoring and router services and synthetic embedding / policy peers
+(plus one full chain with the real tiny SmolVLA embedding and policy services, marked slow)."""
+
+from __future__ import annotations
+
+import os
+import threading
+import urllib.request
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+import torch
+
+from clients.att_client.client import EpisodeNotActing, GatewayClient, RoutedPolicy
+from clients.att_client.observation import observation_dict_to_proto
+from clients.att_client.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
+from clients.att_client.tensors import to_proto
+from services.common.server import ServerConfig
+from services.common.synthetic import (
+    SyntheticBackbone,
+    cached_synthetic_bundle,
+    embeddings_by_decision,
+    start_synthetic_embedding,
+    start_synthetic_policy,
+    think_texts_by_resolution,
+)
+from services.detector import CalibrationBundle, load_dataset
+from services.gateway.server import GatewayServiceConfig, build_gateway_server
+from services.gateway.store import EpisodeStore
+from services.router.server import RouterServiceConfig, build_router_server
+from services.scoring.server import ScoringServiceConfig, build_scoring_server
+
+torch.set_num_threads(1)
+CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+ENRICHED_ACT = "think and act. Objects: red bowl. Target: red bowl. Plan: 1. grasp 2. place."
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture(scope="module")
+def world():
+    backbone = SyntheticBackbone()
+    path = cached_synthetic_bundle(CACHE, backbone, seed=0)
+    bundle = CalibrationBundle.load(path)
+    cases = embeddings_by_decision(bundle, backbone)
+    assert sorted(cases) == [0, 1, 2]
+    texts = think_texts_by_resolution(bundle, cases[1][0], backbone)
+    assert sorted(texts) == [0, 2]
+    backbone.embeddings.update(
+        {
+            "act task": cases[0],
+            "abstain task": cases[2],
+            "think and act": cases[1],
+            "think and abstain": cases[1],
+        }
+    )
+    backbone.thoughts["think and act"] = (ENRICHED_ACT, texts[0])
+    backbone.thoughts["think and abstain"] = (
+        "think and abstain. Objects: ?. Target: ?. Plan: 1. ?.",
+        texts[2],
+    )
+    return {"backbone": backbone, "bundle_path": path, "cases": cases, "texts": texts}
+
+
+def _start_stack(world, tmp_path, clock=None, **gateway_options):
+    backbone = world["backbone"]
+    embedding = start_synthetic_embedding(backbone)
+    policy = start_synthetic_policy(backbone)
+    scoring = build_scoring_server(ScoringServiceConfig(bundle=str(world["bundle_path"])))
+    router = build_router_server(
+        RouterServiceConfig(
+            bundle=str(world["bundle_path"]),
+            scoring_target=f"127.0.0.1:{scoring.port}",
+            embedding_target=embedding.target,
+            think_timeout_s=2.0,
+        )  # fmt: skip
+    )
+    options = {
+        "embedding_target": embedding.target, "router_target": f"127.0.0.1:{router.port}",
+        "policy_target": policy.target, "scoring_target": f"127.0.0.1:{scoring.port}",
+        "embed_timeout_s": 1.0, "route_timeout_s": 3.0, "policy_timeout_s": 1.0,
+        "episode_store": str(tmp_path / "episodes"), "startup_timeout_s": 30.0,
+        "server": ServerConfig(metrics_port=0, max_message_bytes=1024 * 1024),
+        **gateway_options,
+    }  # fmt: skip
+    gateway = build_gateway_server(GatewayServiceConfig(**options), **({"clock": clock} if clock else {}))
+    stack = {
+        "embedding": embedding,
+        "policy": policy,
+        "scoring": scoring,
+        "router": router,
+        "gateway": gateway,
+    }
+    return stack, GatewayClient(f"127.0.0.1:{gateway.port}", timeout_s=5.0)
+
+
+def _stop_stack(stack, client):
+    client.close()
+    for name in ("gateway", "router", "scoring", "embedding", "policy"):
+        stack[name].stop()
+
+
+@pytest.fixture
+def stack(world, tmp_path):
+    stack, client = _start_stack(world, tmp_path)
+    yield stack, client
+    _stop_stack(stack, client)
+
+
+def _metrics(stack) -> str:
+    port = stack["gateway"].handle.metrics_port
+    return urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+
+
+def test_full_chain_act_step_end_records_the_episode(stack, world, tmp_path):
+    stack, client = stack
+    obs = world["backbone"].observation("act task")
+    start = client.start_episode(obs, tags={"suite": "libero_spatial", "variant": "base", "task": "3"})
+    assert start.decision == "act" and start.initial_decision == "act" and start.acts
+    assert (
+        start.first_chunk is not None
+        and start.first_chunk.shape == (10, 7)
+        and start.first_chunk.dtype == np.float32
+    )
+    assert start.think is None and start.bundle_id
+    assert start.score_vector_names == ("gmm_fused",) and start.probabilities.shape == (3,)
+    assert start.detector_names == ("gmm_vision", "gmm_text", "gmm_fused", "knn_vision")
+    t = start.timings
+    assert min(t["embed"], t["score"], t["route"], t["policy"]) > 0 and t["think"] == 0
+    assert t["total"] >= t["embed"] + t["policy"]
+    assert stack["policy"].servicer.resets == [start.episode_id]
+
+    raw = gateway_pb2_grpc.GatewayStub(client.channel)
+    for i in (1, 2):
+        step = raw.Step(
+            gateway_pb2.StepRequest(episode_id=start.episode_id, observation=observation_dict_to_proto(obs)),
+            timeout=5,
+        )
+        assert step.step_index == i and step.timings.policy_seconds > 0
+    assert client.step(start.episode_id, obs).shape == (10, 7)
+    end = client.end_episode(start.episode_id, success=True)
+    assert end.recorded and end.decision == "act" and end.steps == 3
+
+    store = EpisodeStore(tmp_path / "episodes")
+    assert len(store) == 1
+    dataset = load_dataset(store.export(tmp_path / "next_calibration.npz"))
+    assert len(dataset) == 1 and dataset.backbone_id == world["backbone"].backbone_id
+    np.testing.assert_array_equal(dataset.z_vis[0], world["cases"][0][0])
+    np.testing.assert_array_equal(dataset.z_text[0], world["cases"][0][1])
+    assert dataset.outcome.tolist() == [1] and dataset.suite.tolist() == ["libero_spatial"]
+    assert dataset.episode_id.tolist() == [start.episode_id]
+    assert not dataset.has_think.any()
+
+    text = _metrics(stack)
+    assert 'att_decisions_total{decision="act"} 1.0' in text
+    assert 'att_episodes_total{outcome="success"} 1.0' in text
+    assert "att_time_to_first_action_seconds_count 1.0" in text
+    assert 'att_stage_duration_seconds_count{stage="embed"} 1.0' in text
+    assert (
+        'grpc_server_handled_total{grpc_code="OK",grpc_method="Step",grpc_service="att.v1.Gateway",grpc_type="unary"} 3.0'
+        in text
+    )
+
+
+def test_abstain_has_no_actions(stack, world):
+    stack, client = stack
+    start = client.start_episode(world["backbone"].observation("abstain task"))
+    assert (start.decision, start.initial_decision) == ("abstain", "abstain")
+    assert start.first_chunk is None and "Abstain" in start.reason
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(start.episode_id, world["backbone"].observation("abstain task"))
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "abstained" in err.value.details()
+    end = client.end_episode(start.episode_id, success=False)
+    assert not end.recorded and "abstained" in end.reason
+    assert stack["policy"].controls.calls.get("PredictChunk", 0) == 0
+    assert 'att_episodes_total{outcome="abstained"} 1.0' in _metrics(stack)
+
+
+def test_think_resolving_to_act_runs_the_policy_on_the_enriched_instruction(stack, world, tmp_path):
+    stack, client = stack
+    obs = world["backbone"].observation("think and act")
+    start = client.start_episode(obs)
+    assert (start.initial_decision, start.decision) == ("think", "act")
+    assert start.think is not None and start.think["parsed"] and start.think["decision_after"] == "act"
+    assert start.think["enriched_instruction"] == ENRICHED_ACT
+    np.testing.assert_array_equal(start.think["z_text_think"][0], world["texts"][0])
+    assert start.timings["think"] > 0 and start.first_chunk is not None
+    assert stack["policy"].servicer.instructions == [ENRICHED_ACT]
+    client.step(start.episode_id, obs)  # the robot keeps sending its own instruction
+    assert stack["policy"].servicer.instructions == [ENRICHED_ACT, ENRICHED_ACT]
+    assert client.end_episode(start.episode_id, success=False).recorded
+    dataset = load_dataset(EpisodeStore(tmp_path / "episodes").export(tmp_path / "d.npz"))
+    np.testing.assert_array_equal(dataset.z_text_think[0], world["texts"][0])
+    assert dataset.outcome.tolist() == [0]
+    assert 'att_think_resolutions_total{resolution="act"} 1.0' in _metrics(stack)
+
+
+def test_think_resolving_to_abstain(stack, world):
+    stack, client = stack
+    start = client.start_episode(world["backbone"].observation("think and abstain"))
+    assert (start.initial_decision, start.decision) == ("think", "abstain")
+    assert start.think["ran"] and start.think["decision_after"] == "abstain"
+    assert start.first_chunk is None
+    assert stack["policy"].controls.calls.get("PredictChunk", 0) == 0
+    assert 'att_think_resolutions_total{resolution="abstain"} 1.0' in _metrics(stack)
+
+
+def _raw_start(stub, observation: tensor_pb2.Observation, **kwargs):
+    return stub.StartEpisode(gateway_pb2.StartEpisodeRequest(observation=observation, **kwargs), timeout=5)
+
+
+def test_bad_inputs_each_get_their_status(stack, world):
+    stack, client = stack
+    backbone = world["backbone"]
+    stub = gateway_pb2_grpc.GatewayStub(client.channel)
+    good = backbone.observation("act task")
+
+    def proto(**changes):
+        obs = {**good, **changes}
+        return observation_dict_to_proto(obs)
+
+    wrong_cameras = proto(images={"image": good["images"]["image"]})
+    extra_camera = proto(images={**good["images"], "third": good["images"]["image"]})
+    wrong_shape = proto(images={**good["images"], "wrist_image": np.zeros((16, 16, 3), np.uint8)})
+    wrong_dtype = proto()
+    to_proto(good["images"]["image"].astype(np.float32), out=wrong_dtype.images["image"].raw)
+    short_bytes = proto()
+    short_bytes.images["image"].raw.data = short_bytes.images["image"].raw.data[:-5]
+    nan_state = proto(state=np.full(8, np.nan, np.float32))
+    wrong_state = proto(state=np.zeros(5, np.float32))
+    no_state = proto()
+    no_state.ClearField("state")
+    cases = [
+        (wrong_cameras, "observation.images", "missing"),
+        (extra_camera, "observation.images", "unexpected"),
+        (wrong_shape, "observation.images['wrist_image'].raw", "shape"),
+        (wrong_dtype, "observation.images['image'].raw", "dtype"),
+        (short_bytes, "observation.images['image'].raw", "bytes"),
+        (nan_state, "observation.state", "NaN"),
+        (wrong_state, "observation.state", "shape"),
+        (no_state, "observation.state", "required"),
+        (proto(instruction=""), "observation.instruction", "empty"),
+        (proto(instruction="x" * 1025), "observation.instruction", "characters"),
+    ]
+    for observation, field, word in cases:
+        with pytest.raises(grpc.RpcError) as err:
+            _raw_start(stub, observation)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, field
+        assert err.value.details().startswith(field) and word in err.value.details(), err.value.details()
+    with pytest.raises(grpc.RpcError) as err:
+        stub.StartEpisode(gateway_pb2.StartEpisodeRequest(), timeout=5)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and err.value.details().startswith(
+        "observation"
+    )
+    with pytest.raises(grpc.RpcError) as err:
+        _raw_start(stub, proto(), tags={f"k{i}": "v" for i in range(65)})
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and err.value.details().startswith("tags")
+    huge = proto(images={**good["images"], "image": np.zeros((600, 600, 3), np.uint8)})
+    with pytest.raises(grpc.RpcError) as err:
+        _raw_start(stub, huge)
+    assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+
+    # Episode-level errors.
+    for call in (
+        lambda: client.step("no-such-episode", good),
+        lambda: client.end_episode("no-such-episode", True),
+    ):
+        with pytest.raises(grpc.RpcError) as err:
+            call()
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND and err.value.details().startswith("episode_id")
+    with pytest.raises(grpc.RpcError) as err:
+        client.step("", good)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    start = client.start_episode(good)
+    assert start.acts
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(start.episode_id, {**good, "instruction": "another task"})
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "instruction" in err.value.details()
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(start.episode_id, {**good, "state": np.zeros(3, np.float32)})
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and err.value.details().startswith(
+        "observation.state"
+    )
+    with pytest.raises(grpc.RpcError) as err:
+        stub.EndEpisode(gateway_pb2.EndEpisodeRequest(episode_id=start.episode_id), timeout=5)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and err.value.details().startswith("outcome")
+    assert client.end_episode(start.episode_id, True).recorded
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(start.episode_id, good)
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "ended" in err.value.details()
+    with pytest.raises(grpc.RpcError) as err:
+        client.end_episode(start.episode_id, True)
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "already ended" in err.value.details()
+
+    # And the gateway keeps serving.
+    again = client.start_episode(good)
+    assert again.acts and client.step(again.episode_id, good).shape == (10, 7)
+    assert client.backbone_info()["cameras"] == ("image", "wrist_image")
+
+
+def test_downstream_failures_abstain_within_the_deadline(stack, world):
+    stack, client = stack
+    obs = world["backbone"].observation("act task")
+    # Embedding hangs past the gateway's 1 s embed deadline.
+    stack["embedding"].controls.release.clear()
+    hung = client.start_episode(obs)
+    stack["embedding"].controls.release.set()
+    assert hung.decision == "abstain" and hung.initial_decision == "unspecified"
+    assert "embedding deadline" in hung.reason and hung.first_chunk is None
+    # Policy fails on the first chunk: Abstain too.
+    stack["policy"].controls.fail_code = grpc.StatusCode.UNAVAILABLE
+    no_policy = client.start_episode(obs)
+    stack["policy"].controls.fail_code = None
+    assert no_policy.decision == "abstain" and "policy failed on the first chunk" in no_policy.reason
+    assert no_policy.initial_decision == "act"
+    # The router goes away mid-test.
+    stack["router"].stop()
+    no_router = client.start_episode(obs)
+    assert no_router.decision == "abstain" and "router unavailable" in no_router.reason
+    # The embedding service goes away.
+    stack["embedding"].stop()
+    no_embedding = client.start_episode(obs)
+    assert no_embedding.decision == "abstain" and "embedding unavailable" in no_embedding.reason
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(no_embedding.episode_id, obs)
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+    text = _metrics(stack)
+    assert 'att_failsafe_abstains_total{reason="embedding unavailable"} 1.0' in text
+    assert 'att_decisions_total{decision="abstain"} 4.0' in text
+
+
+def test_error_mode_fails_the_call_instead(world, tmp_path):
+    stack, client = _start_stack(world, tmp_path, on_downstream_failure="error")
+    try:
+        obs = world["backbone"].observation("act task")
+        assert client.start_episode(obs).acts
+        stack["router"].stop()
+        with pytest.raises(grpc.RpcError) as err:
+            client.start_episode(obs)
+        assert err.value.code() == grpc.StatusCode.UNAVAILABLE and "router unavailable" in err.value.details()
+    finally:
+        _stop_stack(stack, client)
+
+
+def test_policy_failure_ends_only_that_episode(stack, world):
+    stack, client = stack
+    obs = world["backbone"].observation("act task")
+    doomed = client.start_episode(obs)
+    survivor = client.start_episode(obs)
+    stack["policy"].controls.fail_code = grpc.StatusCode.INTERNAL
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(doomed.episode_id, obs)
+    stack["policy"].controls.fail_code = None
+    assert err.value.code() == grpc.StatusCode.INTERNAL
+    assert "policy failed" in err.value.details() and doomed.episode_id in err.value.details()
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(doomed.episode_id, obs)
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "policy failure" in err.value.details()
+    assert client.step(survivor.episode_id, obs).shape == (10, 7)
+    end = client.end_episode(doomed.episode_id, success=False)
+    assert not end.recorded and "policy failed" in end.reason
+    assert client.end_episode(survivor.episode_id, success=True).recorded
+    text = _metrics(stack)
+    assert 'att_episodes_total{outcome="policy_failed"} 1.0' in text
+
+
+def test_abandoned_episodes_expire(world, tmp_path):
+    clock = FakeClock()
+    stack, client = _start_stack(world, tmp_path, clock=clock, episode_ttl_s=60.0, ended_ttl_s=60.0)
+    try:
+        obs = world["backbone"].observation("act task")
+        abandoned = client.start_episode(obs)
+        kept = client.start_episode(obs)
+        clock.now += 45
+        client.step(kept.episode_id, obs)  # touching an episode keeps it alive
+        clock.now += 30
+        with pytest.raises(grpc.RpcError) as err:
+            client.step(abandoned.episode_id, obs)
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND and "expired" in err.value.details()
+        assert client.step(kept.episode_id, obs).shape == (10, 7)
+        client.end_episode(kept.episode_id, True)
+        clock.now += 61
+        stack["gateway"].gateway.expire_now()
+        with pytest.raises(grpc.RpcError) as err:
+            client.end_episode(kept.episode_id, True)
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND
+        assert 'att_episodes_total{outcome="expired"} 1.0' in _metrics(stack)
+        assert stack["gateway"].gateway.open_episodes() == 0
+    finally:
+        _stop_stack(stack, client)
+
+
+def test_routed_policy_and_concurrent_episodes(stack, world):
+    stack, client = stack
+    backbone = world["backbone"]
+    policy = RoutedPolicy(client, tags={"suite": "test"})
+    with pytest.raises(EpisodeNotActing):
+        policy.infer(backbone.observation("act task"))
+    start = policy.start(backbone.observation("act task"))
+    assert start.acts and policy.acting
+    assert policy.infer(backbone.observation("act task", seed=1)).shape == (10, 7)
+    assert policy.end(True).recorded and not policy.acting
+    policy.start(backbone.observation("abstain task"))
+    with pytest.raises(EpisodeNotActing, match="abstained"):
+        policy.infer(backbone.observation("abstain task"))
+    policy.end(False)
+
+    errors: list[BaseException] = []
+
+    def episode(i: int) -> None:
+        try:
+            obs = backbone.observation("act task", seed=i)
+            s = client.start_episode(obs)
+            assert s.acts
+            for _ in range(3):
+                client.step(s.episode_id, obs)
+            assert client.end_episode(s.episode_id, i % 2 == 0).recorded
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=episode, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert not errors, errors[:2]
