@@ -1,0 +1,199 @@
+# The five att services, Prometheus and Grafana. Same ports as `make up` (gateway 50051, embedding 50052,
+# scoring 50053, router 50054, policy 50055; metrics 9101-9105), Prometheus 9090, Grafana 3000.
+#
+#   docker compose up -d          # or docker-compose (1.29+) up -d
+#
+# Embedding and policy reserve one NVIDIA GPU each (NVIDIA Container Toolkit). With no ATT_CHECKPOINT /
+# ATT_BUNDLE set, the one-shot `bootstrap` service builds the offline tiny SmolVLA and the bootstrap bundle
+# (labelled by source, not by outcome: see services/stack_bootstrap.py) into the shared att-cache volume;
+# set both to paths inside that volume (or a mounted one) to serve a real checkpoint and calibration.
+# Validated without an engine by `docker-compose -f docker-compose.yml config` (tests/test_deploy.py).
+
+x-att-service: &att-service
+  restart: unless-stopped
+  environment: &att-env
+    HF_HUB_OFFLINE: "1"
+    ATT_CACHE_DIR: /var/cache/att
+    ATT_CHECKPOINT: ${ATT_CHECKPOINT:-}
+    ATT_BUNDLE: ${ATT_BUNDLE:-}
+  volumes:
+    - att-cache:/var/cache/att
+  stop_grace_period: 15s
+
+x-gpu: &gpu
+  resources:
+    reservations:
+      devices:
+        - driver: nvidia
+          count: 1
+          capabilities: [gpu]
+
+services:
+  bootstrap:
+    <<: *att-service
+    image: att-embedding:latest
+    build:
+      context: .
+      dockerfile: deploy/docker/embedding.Dockerfile
+    restart: "no"
+    entrypoint: ["python", "-m", "services.stack_bootstrap", "--unless-configured"]
+    command: []
+    healthcheck:
+      disable: true
+
+  embedding:
+    <<: *att-service
+    image: att-embedding:latest
+    build:
+      context: .
+      dockerfile: deploy/docker/embedding.Dockerfile
+    command:
+      - --server-host=0.0.0.0
+      - --server-port=50052
+      - --server-metrics-port=9102
+      - --backbone-device=cuda
+    ports: ["50052:50052", "9102:9102"]
+    deploy: *gpu
+    depends_on:
+      bootstrap:
+        condition: service_completed_successfully
+    healthcheck:
+      test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50052", "-connect-timeout=2s", "-rpc-timeout=2s"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 300s
+
+  policy:
+    <<: *att-service
+    image: att-policy:latest
+    build:
+      context: .
+      dockerfile: deploy/docker/policy.Dockerfile
+    command:
+      - --server-host=0.0.0.0
+      - --server-port=50055
+      - --server-metrics-port=9105
+      - --backend=lerobot
+      - --backbone-device=cuda
+    ports: ["50055:50055", "9105:9105"]
+    deploy: *gpu
+    depends_on:
+      bootstrap:
+        condition: service_completed_successfully
+    healthcheck:
+      test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50055", "-connect-timeout=2s", "-rpc-timeout=2s"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 300s
+
+  scoring:
+    <<: *att-service
+    image: att-scoring:latest
+    build:
+      context: .
+      dockerfile: deploy/docker/scoring.Dockerfile
+    command:
+      - --server-host=0.0.0.0
+      - --server-port=50053
+      - --server-metrics-port=9103
+    ports: ["50053:50053", "9103:9103"]
+    depends_on:
+      bootstrap:
+        condition: service_completed_successfully
+    healthcheck:
+      test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50053", "-connect-timeout=2s", "-rpc-timeout=2s"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
+
+  router:
+    <<: *att-service
+    image: att-router:latest
+    build:
+      context: .
+      dockerfile: deploy/docker/router.Dockerfile
+    command:
+      - --server-host=0.0.0.0
+      - --server-port=50054
+      - --server-metrics-port=9104
+      - --scoring-target=scoring:50053
+      - --embedding-target=embedding:50052
+    ports: ["50054:50054", "9104:9104"]
+    depends_on:
+      bootstrap:
+        condition: service_completed_successfully
+      scoring:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50054", "-connect-timeout=2s", "-rpc-timeout=2s"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
+
+  gateway:
+    <<: *att-service
+    image: att-gateway:latest
+    build:
+      context: .
+      dockerfile: deploy/docker/gateway.Dockerfile
+    command:
+      - --server-host=0.0.0.0
+      - --server-port=50051
+      - --server-metrics-port=9101
+      - --embedding-target=embedding:50052
+      - --scoring-target=scoring:50053
+      - --router-target=router:50054
+      - --policy-target=policy:50055
+      - --episode-store=/var/cache/att/episodes
+    ports: ["50051:50051", "9101:9101"]
+    depends_on:
+      embedding:
+        condition: service_healthy
+      scoring:
+        condition: service_healthy
+      router:
+        condition: service_healthy
+      policy:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50051", "-connect-timeout=2s", "-rpc-timeout=2s"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 120s
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    restart: unless-stopped
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --web.enable-lifecycle
+    volumes:
+      - ./deploy/prometheus:/etc/prometheus:ro
+      - prometheus-data:/prometheus
+    ports: ["9090:9090"]
+    depends_on: [gateway, embedding, scoring, router, policy]
+
+  grafana:
+    image: grafana/grafana:11.1.0
+    restart: unless-stopped
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/att/dashboard.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboard.json:/var/lib/grafana/dashboards/att/dashboard.json:ro
+      - grafana-data:/var/lib/grafana
+    ports: ["3000:3000"]
+    depends_on: [prometheus]
+
+volumes:
+  att-cache:
+  prometheus-data:
+  grafana-data:
