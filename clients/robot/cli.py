@@ -23,6 +23,7 @@ from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareCon
 from clients.robot.runner import (
     FAILED_STATUSES,
     EpisodeResult,
+    IncompatiblePolicyError,
     RobotNotReadyError,
     RobotRunner,
     stop_on_sigint,
@@ -47,7 +48,13 @@ class RobotClientConfig:
         default=5.0, metadata={"help": "deadline of each Step; a missed deadline ends the episode, holding"}
     )
     image_size: tuple[int, int] | None = field(
-        default=None, metadata={"help": "HxW to resize camera frames to before sending; default: as captured"}
+        default=None,
+        metadata={
+            "help": "HxW to resize camera frames to before sending; default: the size the gateway asks for"
+        },
+    )
+    jpeg_quality: int | None = field(
+        default=None, metadata={"help": "send frames as JPEG of this quality (1-100); default: raw pixels"}
     )
     tags: dict[str, str] = field(default_factory=dict, metadata={"help": "extra episode tags (key=value)"})
 
@@ -60,6 +67,8 @@ class RobotClientConfig:
             raise ValueError(f"gateway must be HOST:PORT, got {self.gateway!r}")
         if not (self.start_timeout_s > 0 and self.step_timeout_s > 0):
             raise ValueError("start_timeout_s and step_timeout_s must be positive")
+        if self.jpeg_quality is not None and not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) <= 0):
             raise ValueError(f"image_size must be (height, width) > 0, got {self.image_size}")
 
@@ -67,11 +76,16 @@ class RobotClientConfig:
 class DeadlineGateway:
     """One GatewayClient per deadline: a generous one for StartEpisode / EndEpisode, a tight one for Step."""
 
-    def __init__(self, target: str, start_timeout_s: float, step_timeout_s: float) -> None:
+    def __init__(
+        self, target: str, start_timeout_s: float, step_timeout_s: float, jpeg_quality: int | None = None
+    ) -> None:
         from clients.att_client.client import GatewayClient
 
-        self._start = GatewayClient(target, timeout_s=start_timeout_s)
-        self._step = GatewayClient(target, timeout_s=step_timeout_s)
+        self._start = GatewayClient(target, timeout_s=start_timeout_s, jpeg_quality=jpeg_quality)
+        self._step = GatewayClient(target, timeout_s=step_timeout_s, jpeg_quality=jpeg_quality)
+
+    def backbone_info(self) -> dict[str, Any]:
+        return self._start.backbone_info()
 
     def start_episode(self, observation: dict, tags: dict[str, str] | None = None) -> Any:
         return self._start.start_episode(observation, tags=tags)
@@ -154,6 +168,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--image-size", type=_image_size, default=None, metavar="HxW", help=_help(top, "image_size")
     )
+    p.add_argument("--jpeg-quality", type=int, default=None, help=_help(top, "jpeg_quality"))
     p.add_argument(
         "--tag", type=_tag, action="append", default=[], metavar="KEY=VALUE", help=_help(top, "tags")
     )
@@ -187,6 +202,7 @@ def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
         start_timeout_s=args.start_timeout_s,
         step_timeout_s=args.step_timeout_s,
         image_size=args.image_size,
+        jpeg_quality=args.jpeg_quality,
         tags=dict(args.tag),
     )
 
@@ -214,19 +230,22 @@ def run(
     gateway = (
         gateway_factory(config)
         if gateway_factory is not None
-        else DeadlineGateway(config.gateway, config.start_timeout_s, config.step_timeout_s)
+        else DeadlineGateway(
+            config.gateway, config.start_timeout_s, config.step_timeout_s, config.jpeg_quality
+        )
     )
     robot = robot_factory(config.hardware)
     tags = {"client": "att-robot", "robot": robot.name, "robot_id": str(robot.id), **config.tags}
     try:
-        say(f"Connecting {robot} on {config.hardware.port} ...")
-        robot.connect(calibrate=config.hardware.run_lerobot_calibration)
         runner = RobotRunner(
             robot, gateway, config.loop, tags=tags, image_size=config.image_size, ask=ask, say=say
         )
         try:
+            runner.check_compatible()  # before connecting: a mismatched policy never gets the arm
+            say(f"Connecting {robot} on {config.hardware.port} ...")
+            robot.connect(calibrate=config.hardware.run_lerobot_calibration)
             runner.check_ready()
-        except RobotNotReadyError as exc:
+        except (RobotNotReadyError, IncompatiblePolicyError) as exc:
             say(f"Refusing to run: {exc}")
             return 2
         mode = "DRY RUN (nothing will move)" if config.loop.dry_run else "LIVE"
@@ -243,7 +262,7 @@ def run(
             results = runner.run(config.instruction, config.episodes)
         say(_summary(results))
         return 1 if any(r.status in FAILED_STATUSES for r in results) else 0
-    except grpc.RpcError as exc:  # e.g. GetBackboneInfo or a close on a dead gateway
+    except grpc.RpcError as exc:  # GetBackboneInfo on an unreachable gateway
         say(f"Gateway error: {exc.code().name}: {exc.details()}")
         return 1
     finally:

@@ -47,9 +47,15 @@ class GatewaySession(Protocol):
 
     def end_episode(self, episode_id: str, success: bool) -> Any: ...
 
+    def backbone_info(self) -> dict[str, Any]: ...
+
 
 class RobotNotReadyError(RuntimeError):
     """The robot is not connected or not calibrated: nothing may move."""
+
+
+class IncompatiblePolicyError(ValueError):
+    """The gateway's policy expects other cameras, state or actions than this robot has."""
 
 
 # Episode statuses. Only "completed" and "stopped" episodes get an operator outcome.
@@ -148,6 +154,44 @@ class RobotRunner:
                 f"{self.robot} is not calibrated: run lerobot-calibrate for this robot id, then try again"
             )
 
+    def check_compatible(self) -> None:
+        """Compares the gateway's BackboneInfo with the robot; adopts its image size unless one was given.
+
+        Raises IncompatiblePolicyError on a mismatch. A gateway without GetBackboneInfo is trusted (warning).
+        """
+        try:
+            info = self.gateway.backbone_info()
+        except grpc.RpcError as exc:
+            if exc.code() == grpc.StatusCode.UNIMPLEMENTED:
+                logger.warning("the gateway does not tell its backbone; cameras and sizes are not checked")
+                return
+            raise
+        problems = []
+        action_dim, state_dim = int(info.get("action_dim") or 0), int(info.get("state_dim") or 0)
+        if action_dim and action_dim != self.layout.action_dim:
+            problems.append(
+                f"the policy outputs {action_dim} actions, the robot takes {self.layout.action_dim} "
+                f"{list(self.layout.action_keys)}"
+            )
+        if state_dim and state_dim != len(self.layout.state_keys):
+            problems.append(
+                f"the policy reads a {state_dim}-dim state, the robot has {len(self.layout.state_keys)}"
+            )
+        cameras = set(info.get("cameras") or ())
+        if cameras and cameras != set(self.layout.camera_keys):
+            problems.append(
+                f"the policy expects cameras {sorted(cameras)}, the robot has {sorted(self.layout.camera_keys)} "
+                "(name them with --cameras NAME=INDEX)"
+            )
+        if problems:
+            raise IncompatiblePolicyError(
+                f"gateway backbone {info.get('backbone_id', '?')!r}: " + "; ".join(problems)
+            )
+        height, width = int(info.get("image_height") or 0), int(info.get("image_width") or 0)
+        if self.image_size is None and height and width:
+            self.image_size = (height, width)
+            self.say(f"Camera frames are resized to {height}x{width}, as the gateway expects.")
+
     # -- episodes ---------------------------------------------------------------------------------------
     def run(self, instruction: str, episodes: int = 1) -> list[EpisodeResult]:
         """Up to ``episodes`` episodes; stops early after Ctrl-C or any failure."""
@@ -156,6 +200,7 @@ class RobotRunner:
         if episodes <= 0:
             raise ValueError(f"episodes must be positive, got {episodes}")
         self.check_ready()
+        self.check_compatible()
         results: list[EpisodeResult] = []
         for index in range(episodes):
             if self._stop:
@@ -363,12 +408,18 @@ class RobotRunner:
             self.say("Outcome not recorded.")
             return
         try:
-            self.gateway.end_episode(result.episode_id, result.success)
+            end = self.gateway.end_episode(result.episode_id, result.success)
         except grpc.RpcError as exc:
             self.say(f"EndEpisode failed ({exc.code().name}): outcome not recorded.")
             return
-        result.recorded = True
-        self.say(f"Recorded: {'success' if result.success else 'failure'}.")
+        result.recorded = bool(getattr(end, "recorded", True))
+        word = "success" if result.success else "failure"
+        if result.recorded:
+            self.say(f"Recorded: {word}.")
+        else:
+            self.say(
+                f"Outcome {word} sent; the gateway did not record it: {getattr(end, 'reason', '') or '?'}"
+            )
 
 
 @contextlib.contextmanager
