@@ -12,9 +12,10 @@ chosen from the collision geoms (as oriented boxes) of the object and its neighb
 choosing among candidates the one with the most clearance to the other geoms (the hand is ~20 cm wide along
 the finger axis). Up to ``max_retries`` regrasps when a lift shows the object did not come along.
 
-Supported goals: one ``on`` or ``in`` predicate whose first argument is a movable object and whose target is
-an object, an object's region (e.g. ``basket_1_contain_region``) or a fixture's top region. Other goals (open a
-drawer, turn on the stove, several predicates, 'in' a fixture's drawer) raise :class:`UnsupportedTask`.
+Supported goals: ``on`` / ``in`` predicates (solved one after the other) whose first argument is a movable object
+and whose target is an object, an object's region (e.g. ``basket_1_contain_region``) or a fixture's or the
+table's region. Other goals (open a drawer, turn on the stove, close the microwave, 'in' a fixture's drawer)
+raise :class:`UnsupportedTask`.
 """
 
 from __future__ import annotations
@@ -50,27 +51,32 @@ class PickPlaceGoal:
     target_is_site: bool
 
 
-def parse_goal(raw_env: Any) -> PickPlaceGoal:
-    """The single on/in predicate of a LIBERO task, or UnsupportedTask with the reason."""
+def parse_goals(raw_env: Any) -> tuple[PickPlaceGoal, ...]:
+    """The task's on/in predicates in order, or UnsupportedTask with the reason."""
     env = raw_env.env if hasattr(raw_env, "env") else raw_env
     goal = env.parsed_problem["goal_state"]
-    if len(goal) != 1:
-        raise UnsupportedTask(f"goal has {len(goal)} predicates {goal}; only single pick-and-place goals")
-    pred = [str(p).lower() for p in goal[0]]
-    if len(pred) != 3 or pred[0] not in ("on", "in"):
-        raise UnsupportedTask(f"goal predicate {goal[0]} is not an 'on'/'in' placement")
-    rel, obj, target = pred
-    if obj not in env.objects_dict:
-        raise UnsupportedTask(f"goal object {obj!r} is not a movable object")
-    if target in env.objects_dict:
-        return PickPlaceGoal(rel, obj, target, target_is_site=False)
-    sites = env.object_sites_dict
-    if target not in sites:
-        raise UnsupportedTask(f"goal target {target!r} is neither an object nor a known region")
-    owner = _site_owner(env, target)
-    if rel == "in" and owner in env.fixtures_dict:
-        raise UnsupportedTask(f"'in' {target!r} of fixture {owner!r} (drawer/microwave) needs opening first")
-    return PickPlaceGoal(rel, obj, target, target_is_site=True)
+    if not goal:
+        raise UnsupportedTask("goal is empty")
+    out = []
+    for raw in goal:
+        pred = [str(p).lower() for p in raw]
+        if len(pred) != 3 or pred[0] not in ("on", "in"):
+            raise UnsupportedTask(f"goal predicate {raw} is not an 'on'/'in' placement")
+        rel, obj, target = pred
+        if obj not in env.objects_dict:
+            raise UnsupportedTask(f"goal object {obj!r} is not a movable object")
+        if target in env.objects_dict:
+            out.append(PickPlaceGoal(rel, obj, target, target_is_site=False))
+            continue
+        if target not in env.object_sites_dict:
+            raise UnsupportedTask(f"goal target {target!r} is neither an object nor a known region")
+        owner = _site_owner(env, target)
+        if rel == "in" and owner in env.fixtures_dict:
+            raise UnsupportedTask(
+                f"'in' {target!r} of fixture {owner!r} (drawer/microwave) needs opening first"
+            )
+        out.append(PickPlaceGoal(rel, obj, target, target_is_site=True))
+    return tuple(out)
 
 
 def _site_owner(env: Any, site: str) -> str | None:
@@ -192,7 +198,8 @@ class PickPlaceExpert:
     def __init__(self, raw_env: Any, config: ExpertConfig | None = None) -> None:
         self.cfg = config or ExpertConfig()
         self.env = raw_env.env if hasattr(raw_env, "env") else raw_env
-        self.goal = parse_goal(raw_env)
+        self.goals = parse_goals(raw_env)
+        self.goal_index = 0
         self.model = self.env.sim.model
         self.data = self.env.sim.data
         self._obj_geoms = {
@@ -223,6 +230,10 @@ class PickPlaceExpert:
         self._carry_z = 0.0
         self.finished = False
         self.failure: str | None = None
+
+    @property
+    def goal(self) -> PickPlaceGoal:
+        return self.goals[self.goal_index]
 
     # ------------------------------------------------------------------------------------- scene queries
     def _corners(self, name: str) -> np.ndarray:
@@ -467,6 +478,11 @@ class PickPlaceExpert:
             return a
 
         if self.phase == "wait":
+            if self.failure is None and self.goal_index + 1 < len(self.goals):
+                self.goal_index += 1  # next placement of a multi-object task
+                self.retries = 0
+                self._set("start")
+                return self._step(raw_obs, pos)
             self.finished = True
             return self._move(raw_obs, self._release_pos + np.array([0.0, 0.0, 0.08]), plan.yaw, -1.0)
 

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.expert.expert import ExpertConfig, UnsupportedTask, parse_goal, run_expert
+from clients.expert.expert import ExpertConfig, UnsupportedTask, parse_goals, run_expert
 from clients.sim.libero_env import CAMERAS, LiberoEpisodeEnv, TaskSpec, list_tasks
 
 logger = logging.getLogger(__name__)
@@ -150,7 +150,7 @@ def record_demonstrations(config: RecordConfig, *, progress: bool = True) -> Rec
             task = tasks[key]
             fast = LiberoEpisodeEnv(task, render=False, seed=config.seed)
             try:
-                parse_goal(fast.raw_env)
+                parse_goals(fast.raw_env)
             except UnsupportedTask as exc:
                 skipped.append({"suite": task.suite, "task_id": task.task_id, "reason": str(exc)})
                 fast.close()

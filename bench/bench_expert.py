@@ -1,0 +1,122 @@
+"""Scripted-expert success on LIBERO official initial states, per suite and per task (camera-less envs).
+
+    .venv/bin/python bench/bench_expert.py --suites libero_spatial,libero_object --init-states 0-4 --workers 2
+
+Success is the environment's own predicate within the suite's step limit. Tasks whose goal is not a single
+pick-and-place predicate are listed as unsupported with the reason (they are not counted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _int_list(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out.extend(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return out
+
+
+def run_task(job: tuple[str, str, int, list[int], bool]) -> dict[str, Any]:
+    suite, variant, task_id, inits, hard_reset = job
+    from clients.expert.expert import UnsupportedTask, parse_goals, run_expert
+    from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks
+
+    task = list_tasks(suite, variant)[task_id]
+    env = LiberoEpisodeEnv(task, render=False, hard_reset=hard_reset)
+    out: dict[str, Any] = {"suite": suite, "variant": variant, "task_id": task_id, "language": task.language}
+    try:
+        try:
+            parse_goals(env.raw_env)
+        except UnsupportedTask as exc:
+            out["unsupported"] = str(exc)
+            return out
+        episodes = []
+        for i in inits:
+            t0 = time.perf_counter()
+            r = run_expert(env, i)
+            episodes.append(
+                {"init": i, "success": r.success, "steps": r.steps, "retries": r.retries,
+                 "failure": r.failure, "seconds": time.perf_counter() - t0}
+            )  # fmt: skip
+        out["episodes"] = episodes
+        return out
+    finally:
+        env.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suites", default="libero_spatial,libero_object")
+    p.add_argument("--variant", default="base", help="LIBERO-PRO variant (base, swap, ...)")
+    p.add_argument("--tasks", default="0-9", help="task ids")
+    p.add_argument("--init-states", default="0-4", help="official init-state indices")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (this machine: at most 2)")
+    p.add_argument(
+        "--soft-reset", action="store_true", help="reuse the MuJoCo model between episodes (faster)"
+    )
+    p.add_argument("--json", default="", help="also write the per-episode results here")
+    args = p.parse_args(argv)
+    from tqdm import tqdm
+
+    inits = _int_list(args.init_states)
+    jobs = [
+        (s, args.variant, t, inits, not args.soft_reset)
+        for s in args.suites.split(",")
+        if s
+        for t in _int_list(args.tasks)
+    ]
+    t0 = time.perf_counter()
+    results: list[dict[str, Any]] = []
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(max(1, min(args.workers, len(jobs)))) as pool:
+        for r in tqdm(pool.imap_unordered(run_task, jobs), total=len(jobs), desc="tasks"):
+            results.append(r)
+    wall = time.perf_counter() - t0
+    results.sort(key=lambda r: (r["suite"], r["task_id"]))
+
+    print(f"\nScripted expert, variant={args.variant}, init states {args.init_states}, wall {wall:.0f} s\n")
+    print(f"| {'suite':<16} | task | {'success':>7} | {'mean steps':>10} | failures / note")
+    print(f"|{'-' * 18}|------|{'-' * 9}|{'-' * 12}|----------------")
+    per_suite: dict[str, list[int]] = {}
+    for r in results:
+        if "unsupported" in r:
+            print(
+                f"| {r['suite']:<16} | {r['task_id']:>4} | {'-':>7} | {'-':>10} | unsupported: {r['unsupported']}"
+            )
+            continue
+        eps = r["episodes"]
+        ok = sum(e["success"] for e in eps)
+        per_suite.setdefault(r["suite"], [0, 0])
+        per_suite[r["suite"]][0] += ok
+        per_suite[r["suite"]][1] += len(eps)
+        fails = "; ".join(f"init {e['init']}: {e['failure']}" for e in eps if not e["success"])
+        steps = sum(e["steps"] for e in eps) / max(len(eps), 1)
+        print(f"| {r['suite']:<16} | {r['task_id']:>4} | {ok:>3}/{len(eps):<3} | {steps:>10.0f} | {fails}")
+    print("\n| suite | variant | episodes | success rate |\n|---|---|---|---|")
+    for s, (ok, n) in per_suite.items():
+        print(f"| {s} | {args.variant} | {n} | {ok}/{n} = {100.0 * ok / max(n, 1):.1f}% |")
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps({"args": vars(args), "wall_s": wall, "results": results}, indent=1)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
