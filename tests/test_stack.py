@@ -1,0 +1,315 @@
+"""The local stack (`att stack up|down|status`): five real service processes on free ports in a temp run dir."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from services import stack
+from services.common.config import add_dataclass_arguments, dataclass_from_args
+from services.stack import (
+    DEFAULT_METRICS_PORTS,
+    DEFAULT_PORTS,
+    SERVICE_NAMES,
+    Artifacts,
+    StackConfig,
+    StackError,
+    resolve_ports,
+    service_argv,
+)
+
+FREE = {name: 0 for name in SERVICE_NAMES}
+
+
+def all_free(run_dir: Path, **kw: object) -> StackConfig:
+    return StackConfig(run_dir=str(run_dir), ports=dict(FREE), metrics_ports=dict(FREE), **kw)  # type: ignore[arg-type]
+
+
+# ---- configuration, no processes -----------------------------------------------------------------------------
+
+
+def test_ports_default_then_env_then_flag(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in SERVICE_NAMES:
+        monkeypatch.delenv(f"ATT_{name.upper()}_PORT", raising=False)
+        monkeypatch.delenv(f"ATT_{name.upper()}_METRICS_PORT", raising=False)
+    ports, metrics = resolve_ports(StackConfig())
+    assert ports == DEFAULT_PORTS and metrics == DEFAULT_METRICS_PORTS
+    assert ports == {"gateway": 50051, "embedding": 50052, "scoring": 50053, "router": 50054, "policy": 50055}
+    assert list(metrics.values()) == [9101, 9102, 9103, 9104, 9105]
+    monkeypatch.setenv("ATT_ROUTER_PORT", "6054")
+    monkeypatch.setenv("ATT_SCORING_METRICS_PORT", "7103")
+    ports, metrics = resolve_ports(StackConfig(ports={"gateway": 6051}))
+    assert ports["router"] == 6054 and metrics["scoring"] == 7103 and ports["gateway"] == 6051
+    # A flag beats the environment.
+    ports, _ = resolve_ports(StackConfig(ports={"router": 6999}))
+    assert ports["router"] == 6999
+    monkeypatch.setenv("ATT_POLICY_PORT", "fifty")
+    with pytest.raises(ValueError, match="ATT_POLICY_PORT"):
+        resolve_ports(StackConfig())
+
+
+def test_port_zero_becomes_distinct_free_ports_and_duplicates_are_refused() -> None:
+    ports, metrics = resolve_ports(StackConfig(ports=dict(FREE), metrics_ports=dict(FREE)))
+    chosen = list(ports.values()) + list(metrics.values())
+    assert 0 not in chosen and len(set(chosen)) == 10
+    with pytest.raises(StackError, match="also used by"):
+        resolve_ports(StackConfig(ports={"gateway": 6100, "router": 6100}))
+    with pytest.raises(ValueError, match="ports: unknown service 'gatewy'"):
+        StackConfig(ports={"gatewy": 1})
+    with pytest.raises(ValueError, match=r"metrics_ports\['policy'\]"):
+        StackConfig(metrics_ports={"policy": 70000})
+
+
+def parse_service_flags(name: str, argv: list[str]) -> object:
+    """Parses the stack's flags with the service's own config dataclass, as its __main__ does."""
+    import importlib
+
+    module = importlib.import_module(f"services.{name}.server")
+    cls = getattr(module, f"{name.capitalize()}ServiceConfig")
+    parser = argparse.ArgumentParser()
+    add_dataclass_arguments(parser, cls)
+    return dataclass_from_args(cls, parser.parse_args(argv))
+
+
+def test_every_service_accepts_the_flags_the_stack_passes(tmp_path: Path) -> None:
+    config = StackConfig(run_dir=str(tmp_path), extra_args={"gateway": ["--episode-ttl-s", "30"]})
+    ports = {n: 7000 + i for i, n in enumerate(SERVICE_NAMES)}
+    metrics = {n: 8000 + i for i, n in enumerate(SERVICE_NAMES)}
+    artifacts = Artifacts(
+        checkpoint=str(tmp_path / "ckpt"), bundle=str(tmp_path / "bundle"), bundle_kind="bootstrap"
+    )
+    parsed = {}
+    for name in SERVICE_NAMES:
+        argv = service_argv(name, config, ports, metrics, artifacts)
+        assert argv[1:3] == ["-m", f"services.{name}"]
+        parsed[name] = cfg = parse_service_flags(name, argv[3:])
+        assert cfg.server.port == ports[name] and cfg.server.metrics_port == metrics[name]  # type: ignore[attr-defined]
+        assert cfg.server.host == "127.0.0.1"  # type: ignore[attr-defined]
+    gateway = parsed["gateway"]
+    assert gateway.embedding_target == f"127.0.0.1:{ports['embedding']}"  # type: ignore[attr-defined]
+    assert gateway.router_target == f"127.0.0.1:{ports['router']}"  # type: ignore[attr-defined]
+    assert gateway.policy_target == f"127.0.0.1:{ports['policy']}"  # type: ignore[attr-defined]
+    assert gateway.episode_ttl_s == 30  # type: ignore[attr-defined]
+    assert gateway.episode_store == str(tmp_path / "episodes")  # type: ignore[attr-defined]
+    assert parsed["router"].scoring_target == f"127.0.0.1:{ports['scoring']}"  # type: ignore[attr-defined]
+    assert parsed["scoring"].bundle == parsed["router"].bundle == artifacts.bundle  # type: ignore[attr-defined]
+    for name in ("embedding", "policy"):
+        assert parsed[name].backbone.checkpoint == artifacts.checkpoint  # type: ignore[attr-defined]
+        assert parsed[name].backbone.num_threads == 1  # type: ignore[attr-defined]
+    assert parsed["policy"].backend == "lerobot"  # type: ignore[attr-defined]
+
+
+def test_serve_fills_in_stack_defaults_but_keeps_given_flags(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("ATT_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("ATT_GATEWAY_PORT", "6061")
+    argv = stack.serve_argv("gateway", ["--router-target=router:1", "--server-host", "0.0.0.0"])
+    cfg = parse_service_flags("gateway", argv)
+    assert cfg.server.port == 6061 and cfg.server.metrics_port == DEFAULT_METRICS_PORTS["gateway"]  # type: ignore[attr-defined]
+    assert cfg.server.host == "0.0.0.0" and cfg.router_target == "router:1"  # type: ignore[attr-defined]
+    assert cfg.policy_target == f"127.0.0.1:{DEFAULT_PORTS['policy']}"  # type: ignore[attr-defined]
+    # A given bundle is used as is: nothing is built.
+    bundle = tmp_path / "given-bundle"
+    argv = stack.serve_argv("scoring", ["--bundle", str(bundle)])
+    assert parse_service_flags("scoring", argv).bundle == str(bundle)  # type: ignore[attr-defined]
+    assert not (tmp_path / "bootstrap").exists()
+
+
+def test_a_checkpoint_without_a_bundle_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(StackError, match="bundle: a checkpoint was given without a bundle"):
+        stack.resolve_bundle(StackConfig(checkpoint=str(tmp_path)), str(tmp_path))
+    with pytest.raises(ValueError, match="checkpoint: .* does not exist"):
+        StackConfig(checkpoint=str(tmp_path / "missing"))
+
+
+def test_a_busy_port_is_reported_before_anything_starts(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        config = all_free(tmp_path)
+        config.ports["router"] = port
+        with pytest.raises(
+            StackError, match=rf"router port 127\.0\.0\.1:{port} is already in use.*ATT_ROUTER_PORT"
+        ):
+            stack.stack_up(config)
+    assert not (tmp_path / "stack.json").exists() and not (tmp_path / "logs").exists()
+
+
+def test_status_and_down_without_a_stack(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert stack.stack_status(tmp_path) == []
+    assert stack.stack_down(tmp_path) == []
+    parser = argparse.ArgumentParser()
+    stack.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["stack", "status", "--run-dir", str(tmp_path)])
+    assert args.func(args) == 1
+    assert "no stack recorded" in capsys.readouterr().out
+
+
+def test_a_recycled_pid_is_not_ours(tmp_path: Path) -> None:
+    # stack.json naming this very test process (not a services.* module) must never be signalled.
+    record = stack.ServiceProcess("gateway", os.getpid(), 1, 2, str(tmp_path / "log"), ["python"])
+    (tmp_path / "stack.json").write_text(json.dumps({"services": [record.__dict__], "host": "127.0.0.1"}))
+    assert stack.running_services(tmp_path) == []
+    assert stack.stack_down(tmp_path, grace_s=0.1) == []
+    assert not (tmp_path / "stack.json").exists()
+
+
+# ---- the real thing --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def artifacts() -> Artifacts:
+    """The offline tiny checkpoint and the cached bootstrap bundle (built on first use: a few minutes)."""
+    return stack.resolve_artifacts(StackConfig(), progress=False)
+
+
+def pids_alive(pids: list[int]) -> list[int]:
+    return [pid for pid in pids if stack._pid_alive(pid)]
+
+
+@pytest.fixture
+def started_pids(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Pids of every process the stack starts during the test (its own records are gone after a failure)."""
+    pids: list[int] = []
+    original = stack._start_process
+
+    def recording(*args: object, **kwargs: object) -> stack.ServiceProcess:
+        proc = original(*args, **kwargs)  # type: ignore[arg-type]
+        pids.append(proc.pid)
+        return proc
+
+    monkeypatch.setattr(stack, "_start_process", recording)
+    return pids
+
+
+@pytest.fixture
+def up(tmp_path: Path, artifacts: Artifacts) -> Iterator[stack.Stack]:
+    config = all_free(tmp_path / "run", bundle=artifacts.bundle, startup_timeout_s=600, stop_grace_s=10)
+    running = stack.stack_up(config, progress=False)
+    try:
+        yield running
+    finally:
+        stack.stop_processes(running.services, 5)
+
+
+def test_bootstrap_bundle_says_it_is_a_bootstrap(artifacts: Artifacts) -> None:
+    from services.detector import CalibrationBundle
+    from services.stack_bootstrap import BOOTSTRAP_NOTE
+
+    bundle = CalibrationBundle.load(artifacts.bundle)
+    assert bundle.manifest["calibration"] == BOOTSTRAP_NOTE == "bootstrap: labelled by source, not by outcome"
+    info = bundle.manifest["bootstrap"]
+    assert (
+        info["act_rows"] > 0
+        and info["abstain_rows"] > 0
+        and info["rows"] == info["act_rows"] + info["abstain_rows"]
+    )
+    dataset = np.load(Path(artifacts.bundle).parent / "dataset.npz", allow_pickle=False)
+    variants, outcome = dataset["variant"], dataset["outcome"]
+    assert set(variants[outcome == 1]) == {"base"} and set(variants[outcome == 0]) == {"swap", "task"}
+    assert bundle.backbone_id.startswith("smolvla:")
+
+
+@pytest.mark.slow
+def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: stack.Stack) -> None:
+    from clients.att_client.client import GatewayClient
+
+    run_dir = up.run_dir
+    state = json.loads((run_dir / "stack.json").read_text())
+    assert [s["name"] for s in state["services"]] == list(SERVICE_NAMES)
+    for proc in up.services:
+        assert (run_dir / f"{proc.name}.pid").read_text().strip() == str(proc.pid)
+        assert Path(proc.log).is_file() and proc.port != DEFAULT_PORTS[proc.name]
+        assert stack.health_status(f"127.0.0.1:{proc.port}") == "SERVING"
+    rows = stack.stack_status(run_dir)
+    assert [r["health"] for r in rows] == ["SERVING"] * 5
+    assert (run_dir / "prometheus.yml").is_file()
+    text = stack.describe(up)
+    assert "bootstrap bundle" in text and up.target("gateway") in text
+
+    # Metrics endpoints answer on the chosen ports.
+    import urllib.request
+
+    with urllib.request.urlopen(
+        f"http://127.0.0.1:{up.by_name('gateway').metrics_port}/metrics", timeout=5
+    ) as r:
+        assert b"grpc_server_handled_total" in r.read()
+
+    with GatewayClient(up.target("gateway"), timeout_s=120) as client:
+        info = client.backbone_info()
+        rng = np.random.default_rng(0)
+        observation = {
+            "images": {
+                cam: rng.integers(0, 256, (info["image_height"], info["image_width"], 3), dtype=np.uint8)
+                for cam in info["cameras"]
+            },
+            "state": rng.normal(size=info["state_dim"]).astype(np.float32),
+            "instruction": "pick up the black bowl and place it on the plate",
+        }
+        start = client.start_episode(observation, tags={"suite": "test"})
+        assert start.episode_id and start.decision in ("act", "abstain") and start.reason
+        assert start.bundle_id and start.timings["embed"] > 0
+        if start.acts:
+            assert start.first_chunk is not None and start.first_chunk.shape[1] == info["action_dim"]
+            chunk = client.step(start.episode_id, observation)
+            assert chunk.ndim == 2 and chunk.shape[1] == info["action_dim"] and np.isfinite(chunk).all()
+        else:
+            with pytest.raises(grpc.RpcError) as err:
+                client.step(start.episode_id, observation)
+            assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        client.end_episode(start.episode_id, success=False)
+
+    pids = [p.pid for p in up.services]
+    stopped = stack.stack_down(run_dir, grace_s=10)
+    assert sorted(p.name for p in stopped) == sorted(SERVICE_NAMES)
+    assert pids_alive(pids) == []
+    assert not (run_dir / "stack.json").exists()
+    assert not any(run_dir.glob("*.pid"))
+    for proc in up.services:
+        assert stack.health_status(f"127.0.0.1:{proc.port}", timeout_s=0.5) == "UNREACHABLE"
+
+
+@pytest.mark.slow
+def test_a_service_that_dies_is_named_with_its_log_and_nothing_is_left(
+    tmp_path: Path, artifacts: Artifacts, started_pids: list[int]
+) -> None:
+    # The last --bundle wins: scoring gets a path that does not exist and exits.
+    config = all_free(
+        tmp_path,
+        bundle=artifacts.bundle,
+        extra_args={"scoring": ["--bundle", str(tmp_path / "no-such-bundle")]},
+    )
+    started = time.monotonic()
+    with pytest.raises(StackError) as err:
+        stack.stack_up(config, progress=False)
+    message = str(err.value)
+    assert message.startswith("scoring exited with code")
+    assert str(tmp_path / "logs" / "scoring.log") in message and "no-such-bundle" in message
+    assert time.monotonic() - started < 300
+    assert len(started_pids) == 5 and pids_alive(started_pids) == []
+    assert not (tmp_path / "stack.json").exists()
+
+
+@pytest.mark.slow
+def test_a_service_past_the_deadline_is_named_and_everything_is_stopped(
+    tmp_path: Path, artifacts: Artifacts, started_pids: list[int]
+) -> None:
+    config = all_free(tmp_path, bundle=artifacts.bundle, startup_timeout_s=0.5, stop_grace_s=5)
+    with pytest.raises(StackError, match=r"did not report SERVING within 0\.5 s .*log: .*\.log") as err:
+        stack.stack_up(config, progress=False)
+    named = str(err.value).split(" ", 1)[0]
+    assert named in SERVICE_NAMES and str(tmp_path / "logs" / f"{named}.log") in str(err.value)
+    logged = {p.name for p in (tmp_path / "logs").iterdir()}
+    assert logged == {f"{n}.log" for n in SERVICE_NAMES}
+    assert len(started_pids) == 5 and pids_alive(started_pids) == []
