@@ -844,3 +844,17 @@ def test_real_gateway_dying_mid_episode_leaves_the_robot_holding(
     for _ in range(3):
         arm.get_observation()
     assert np.allclose(arm.goal, held) and np.allclose(arm.position, held) and arm.bus.torque
+
+
+def test_cli_without_the_arm_plugged_in_says_so(
+    tmp_path: Path, stack: Stack, capsys: pytest.CaptureFixture
+) -> None:
+    calib = tmp_path / "my_follower.json"
+    write_calibration(calib)
+    args = parse_robot_args(
+        ["--port", str(tmp_path / "ttyACM-missing"), "--calibration", str(calib), "--cameras", "front=0",
+         "--instruction", "pick", "--gateway", stack.target, "--no-confirm"]
+    )  # fmt: skip
+    code = robot_cli.run(robot_cli.config_from_args(args), ask=Operator())  # the real SO101Follower
+    assert code == 2 and "Could not connect the robot" in capsys.readouterr().out
+    assert stack.servicer.starts == []

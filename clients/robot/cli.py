@@ -248,6 +248,9 @@ def run(
         except (RobotNotReadyError, IncompatiblePolicyError) as exc:
             say(f"Refusing to run: {exc}")
             return 2
+        except ConnectionError as exc:  # lerobot: port missing / busy, camera not found
+            say(f"Could not connect the robot: {str(exc).strip()}")
+            return 2
         mode = "DRY RUN (nothing will move)" if config.loop.dry_run else "LIVE"
         say(
             f"{mode}: '{config.instruction}' x{config.episodes} via {config.gateway}, {config.loop.fps:g} Hz, "
