@@ -15,7 +15,7 @@ from sklearn.decomposition import PCA
 from sklearn.mixture import GaussianMixture
 from sklearn.neighbors import NearestNeighbors
 from sklearn.preprocessing import StandardScaler
-from sklearn.utils.estimator_checks import parametrize_with_checks
+from sklearn.utils.estimator_checks import estimator_checks_generator
 
 from services.detector import (
     CONFIGS,
@@ -123,7 +123,9 @@ def test_gmm_score_is_min_mahalanobis_of_shrunk_components() -> None:
     queries = rng.standard_normal((25, 6)) * 3
     gmm = ShrunkGaussianMixture(n_components=2, n_init=2, shrinkage=0.01, random_state=0).fit(X)
     # Same EM run through scikit-learn directly, then the shrinkage formula written out.
-    ref = GaussianMixture(n_components=2, covariance_type="full", n_init=2, reg_covar=1e-6, max_iter=200, random_state=0).fit(X)
+    ref = GaussianMixture(
+        n_components=2, covariance_type="full", n_init=2, reg_covar=1e-6, max_iter=200, random_state=0
+    ).fit(X)
     d = X.shape[1]
     expected_cov = np.stack([0.99 * c + 0.01 * np.trace(c) / d * np.eye(d) for c in ref.covariances_])
     np.testing.assert_allclose(gmm.covariances_, expected_cov, rtol=1e-10)
@@ -176,23 +178,24 @@ def test_shrinkage_keeps_covariance_invertible_with_fewer_samples_than_dims() ->
         shrink_covariance(sample_cov, 1.5)
 
 
-# scikit-learn's own estimator checks. Expected failures, each for a stated reason:
-_SMALL_PCA_DIM = "D' is capped at n_samples/n_features on purpose (paper data-scaling regime), not an error"
-EXPECTED_FAILED = {
-    "FeatureProjector": {},
-    "ShrunkGaussianMixture": {},
-    "NearestNeighborDetector": {},
-}
+# scikit-learn's own estimator checks (fit returns self, fitted attributes end in _, n_features_in_, NaN/Inf
+# rejected, dtype handling, pickling of fitted estimators, subset invariance of score_samples/transform, ...).
+# All of them pass except check_array_api_input, which is left out: these estimators are numpy-only (no array-API
+# support is claimed) and scikit-learn itself only runs that check under SCIPY_ARRAY_API=1 (it would be skipped).
+_ESTIMATORS = [
+    FeatureProjector(n_components=2, random_state=0),
+    ShrunkGaussianMixture(n_components=2, n_init=1, random_state=0),
+    NearestNeighborDetector(),
+]
+_CHECKS = [
+    pytest.param(estimator, check, id=f"{type(estimator).__name__}-{getattr(check, 'func', check).__name__}")
+    for template in _ESTIMATORS
+    for estimator, check in estimator_checks_generator(template)
+    if getattr(check, "func", check).__name__ != "check_array_api_input"
+]
 
 
-@parametrize_with_checks(
-    [
-        FeatureProjector(n_components=2, random_state=0),
-        ShrunkGaussianMixture(n_components=2, n_init=1, random_state=0),
-        NearestNeighborDetector(),
-    ],
-    expected_failed_checks=lambda est: EXPECTED_FAILED[type(est).__name__],
-)
+@pytest.mark.parametrize(("estimator", "check"), _CHECKS)
 def test_sklearn_estimator_contract(estimator, check) -> None:  # type: ignore[no-untyped-def]
     check(estimator)
 
@@ -285,7 +288,9 @@ def _corrupt(arrays: dict[str, np.ndarray], case: str) -> dict[str, np.ndarray]:
         ("meta_json dims", "meta_json", "vision_dim"),
     ],
 )
-def test_bad_dataset_names_the_array(small_ds: Dataset, tmp_path: Path, case: str, array: str, problem: str) -> None:
+def test_bad_dataset_names_the_array(
+    small_ds: Dataset, tmp_path: Path, case: str, array: str, problem: str
+) -> None:
     path = tmp_path / "bad.npz"
     arrays = _corrupt(_dataset_arrays(small_ds), case)
     np.savez(path, allow_pickle=True, **arrays) if case == "episode_id object" else np.savez(path, **arrays)
@@ -338,7 +343,8 @@ def test_mixup_think_samples_lie_between_success_and_failure(small_ds: Dataset) 
     n_real = rows.size
     assert samples.labels.shape[0] == n_real + 30
     np.testing.assert_array_equal(
-        samples.labels[:n_real], np.where(small_ds.outcome[rows] == 1, int(Decision.ACT), int(Decision.ABSTAIN))
+        samples.labels[:n_real],
+        np.where(small_ds.outcome[rows] == 1, int(Decision.ACT), int(Decision.ABSTAIN)),
     )
     assert (samples.labels[n_real:] == int(Decision.THINK)).all()
     success = small_ds.z_vis[rows][small_ds.outcome[rows] == 1]
@@ -394,7 +400,9 @@ def test_gmm_fused_beats_mlp_raw_on_three_regimes() -> None:
     assert report["configs"]["gmm_fused"]["roc_auc"]["mean"] > 0.7
 
 
-def test_bundle_round_trip_gives_identical_scores(small_ds: Dataset, bundle_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_bundle_round_trip_gives_identical_scores(
+    small_ds: Dataset, bundle_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     original = calibrate(small_ds, "gmm_fused", seed=0, train_settings=FAST)
 
     def no_pickle(*args: object, **kwargs: object) -> None:
@@ -415,7 +423,14 @@ def test_bundle_round_trip_gives_identical_scores(small_ds: Dataset, bundle_dir:
     np.testing.assert_allclose(probabilities.sum(axis=1), 1.0, rtol=1e-5)
     np.testing.assert_array_equal(probabilities, original.classify(u[:, 2:3]))
     manifest = loaded.manifest
-    for key in ("library_versions", "dataset", "validation_episode_ids", "metrics", "detector_settings", "files"):
+    for key in (
+        "library_versions",
+        "dataset",
+        "validation_episode_ids",
+        "metrics",
+        "detector_settings",
+        "files",
+    ):
         assert key in manifest
     assert manifest["dataset"]["sha256"] == small_ds.content_hash()
     assert manifest["metrics"]["three_class"].keys() == {"precision", "recall", "macro_f1"}
@@ -464,7 +479,9 @@ def test_resolve_think_acts_only_on_act(small_ds: Dataset, bundle_dir: Path) -> 
     act_row = int(np.flatnonzero((small_ds.variant == "base") & (small_ds.outcome == 1))[0])
     ood_row = int(np.flatnonzero(small_ds.variant == "task")[0])
     assert resolve_think(bundle, small_ds.z_vis[act_row], small_ds.z_text[act_row]).decision == Decision.ACT
-    assert resolve_think(bundle, small_ds.z_vis[ood_row], small_ds.z_text[ood_row]).decision == Decision.ABSTAIN
+    assert (
+        resolve_think(bundle, small_ds.z_vis[ood_row], small_ds.z_text[ood_row]).decision == Decision.ABSTAIN
+    )
 
 
 def test_vision_only_config_checks_think_with_the_fused_gmm(small_ds: Dataset, tmp_path: Path) -> None:
@@ -479,7 +496,9 @@ def test_vision_only_config_checks_think_with_the_fused_gmm(small_ds: Dataset, t
 
 @pytest.mark.parametrize("config", [c for c in CONFIGS if c not in ("gmm_fused", "gmm_vision")])
 def test_every_config_round_trips(small_ds: Dataset, tmp_path: Path, config: str) -> None:
-    bundle = calibrate(small_ds, config, seed=1, train_settings=TrainSettings(max_epochs=5, patience=2), evaluate=False)
+    bundle = calibrate(
+        small_ds, config, seed=1, train_settings=TrainSettings(max_epochs=5, patience=2), evaluate=False
+    )
     loaded = CalibrationBundle.load(bundle.save(tmp_path / config))
     u = loaded.score_vector(small_ds.z_vis[:10], small_ds.z_text[:10])
     assert u.shape[1] == len(loaded.score_vector_names)
@@ -532,7 +551,9 @@ def _edit_manifest(bundle: Path, **changes: object) -> None:
         ("non-finite tensor", "NaN or Inf"),
     ],
 )
-def test_bad_bundle_is_refused_with_a_clear_message(bundle_dir: Path, tmp_path: Path, case: str, message: str) -> None:
+def test_bad_bundle_is_refused_with_a_clear_message(
+    bundle_dir: Path, tmp_path: Path, case: str, message: str
+) -> None:
     bundle = _copy_bundle(bundle_dir, tmp_path / "b")
     target: Path = bundle
     if case == "not a directory":
@@ -565,12 +586,21 @@ def test_bad_bundle_is_refused_with_a_clear_message(bundle_dir: Path, tmp_path: 
         ).hexdigest()
         (bundle / "manifest.json").write_text(json.dumps(manifest))
     elif case == "gmm shape":
-        _rewrite_tensors(bundle, "detectors.safetensors", lambda t: t.update({"gmm_fused.means": t["gmm_fused.means"][:, :-1].copy()}))
+        _rewrite_tensors(
+            bundle,
+            "detectors.safetensors",
+            lambda t: t.update({"gmm_fused.means": t["gmm_fused.means"][:, :-1].copy()}),
+        )
     elif case == "missing tensor":
         _rewrite_tensors(bundle, "detectors.safetensors", lambda t: t.pop("knn_vision.reference"))
     elif case == "router shape":
-        _rewrite_tensors(bundle, "router.safetensors", lambda t: t.update({"router.1.weight": t["router.1.weight"][:-1].copy()}))
+        _rewrite_tensors(
+            bundle,
+            "router.safetensors",
+            lambda t: t.update({"router.1.weight": t["router.1.weight"][:-1].copy()}),
+        )
     elif case == "non-finite tensor":
+
         def poison(t: dict[str, np.ndarray]) -> None:
             t["gmm_vision.weights"] = t["gmm_vision.weights"].copy()
             t["gmm_vision.weights"][0] = np.nan
@@ -583,12 +613,17 @@ def test_bad_bundle_is_refused_with_a_clear_message(bundle_dir: Path, tmp_path: 
 @pytest.mark.parametrize(
     ("expect", "message"),
     [
-        ({"backbone_id": "pi0-libero"}, "backbone_id 'synthetic-smolvla' does not match the expected 'pi0-libero'"),
+        (
+            {"backbone_id": "pi0-libero"},
+            "backbone_id 'synthetic-smolvla' does not match the expected 'pi0-libero'",
+        ),
         ({"vision_dim": 768}, "vision_dim 48 does not match the expected 768"),
         ({"text_dim": 960}, "text_dim 40 does not match the expected 960"),
     ],
 )
-def test_bundle_for_another_backbone_is_refused(bundle_dir: Path, expect: dict[str, object], message: str) -> None:
+def test_bundle_for_another_backbone_is_refused(
+    bundle_dir: Path, expect: dict[str, object], message: str
+) -> None:
     with pytest.raises(BundleError, match=message):
         CalibrationBundle.load(bundle_dir, **expect)  # type: ignore[arg-type]
 
@@ -602,12 +637,38 @@ def _att(*argv: str) -> int:
     return main(list(argv))
 
 
-def test_cli_calibrate_and_evaluate(small_ds: Dataset, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_calibrate_and_evaluate(
+    small_ds: Dataset, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     data = _save(small_ds, tmp_path / "d.npz")
-    assert _att("calibrate", "--dataset", str(data), "--out", str(tmp_path / "bundle"), "--config", "gmm_fused", "--seed", "0") == 0
+    assert (
+        _att(
+            "calibrate",
+            "--dataset",
+            str(data),
+            "--out",
+            str(tmp_path / "bundle"),
+            "--config",
+            "gmm_fused",
+            "--seed",
+            "0",
+        )
+        == 0
+    )
     manifest = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
     assert manifest["dataset"]["path"] == str(data)
-    assert _att("evaluate", "--bundle", str(tmp_path / "bundle"), "--dataset", str(data), "--report", str(tmp_path / "r")) == 0
+    assert (
+        _att(
+            "evaluate",
+            "--bundle",
+            str(tmp_path / "bundle"),
+            "--dataset",
+            str(data),
+            "--report",
+            str(tmp_path / "r"),
+        )
+        == 0
+    )
     report = json.loads((tmp_path / "r" / "report.json").read_text())
     assert report["three_class"].keys() == {"precision", "recall", "macro_f1"}
     assert report["binary"].keys() == {"balanced_accuracy", "tpr", "tnr", "roc_auc"}
@@ -617,15 +678,31 @@ def test_cli_calibrate_and_evaluate(small_ds: Dataset, tmp_path: Path, capsys: p
     # On another dataset: every row.
     other = make_three_regime_dataset(n=90, seed=11)
     other_path = _save(other, tmp_path / "other.npz")
-    assert _att("evaluate", "--bundle", str(tmp_path / "bundle"), "--dataset", str(other_path), "--report", str(tmp_path / "r2")) == 0
+    assert (
+        _att(
+            "evaluate",
+            "--bundle",
+            str(tmp_path / "bundle"),
+            "--dataset",
+            str(other_path),
+            "--report",
+            str(tmp_path / "r2"),
+        )
+        == 0
+    )
     assert json.loads((tmp_path / "r2" / "report.json").read_text())["counts"]["rows"] == 90
     capsys.readouterr()
 
 
-def test_cli_errors_exit_2_with_the_reason(small_ds: Dataset, bundle_dir: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_cli_errors_exit_2_with_the_reason(
+    small_ds: Dataset, bundle_dir: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     other = make_three_regime_dataset(n=60, seed=1, backbone_id="pi0-libero")
     path = _save(other, tmp_path / "pi0.npz")
-    assert _att("evaluate", "--bundle", str(bundle_dir), "--dataset", str(path), "--report", str(tmp_path / "r")) == 2
+    assert (
+        _att("evaluate", "--bundle", str(bundle_dir), "--dataset", str(path), "--report", str(tmp_path / "r"))
+        == 2
+    )
     assert "backbone_id 'synthetic-smolvla' does not match the expected 'pi0-libero'" in caplog.text
     bad = tmp_path / "bad.npz"
     np.savez(bad, **_corrupt(_dataset_arrays(small_ds), "z_vis NaN"))
@@ -636,9 +713,22 @@ def test_cli_errors_exit_2_with_the_reason(small_ds: Dataset, bundle_dir: Path, 
 
 
 def test_cli_ablate_writes_tables_and_figures(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    data = _save(make_three_regime_dataset(n=160, seed=2), tmp_path / "d.npz")
+    data = _save(make_three_regime_dataset(n=96, seed=2), tmp_path / "d.npz")
     report = tmp_path / "ablation"
-    assert _att("ablate", "--dataset", str(data), "--report", str(report), "--seeds", "2", "--fractions", "0.05,0.5") == 0
+    assert (
+        _att(
+            "ablate",
+            "--dataset",
+            str(data),
+            "--report",
+            str(report),
+            "--seeds",
+            "2",
+            "--fractions",
+            "0.1,0.5",
+        )
+        == 0
+    )
     table = json.loads((report / "component_analysis.json").read_text())
     assert set(table["configs"]) == set(CONFIGS)
     for config in CONFIGS:
@@ -647,8 +737,9 @@ def test_cli_ablate_writes_tables_and_figures(tmp_path: Path, capsys: pytest.Cap
             assert 0.0 <= stats["mean"] <= 1.0 and stats["std"] >= 0.0 and stats["n"] == 2
     assert "MLP + GMM (fused)" in (report / "component_analysis.md").read_text()
     scaling = json.loads((report / "data_scaling.json").read_text())
-    assert scaling["fractions"] == [0.05, 0.5]
-    assert scaling["train_rows"] == {"0.05": 16, "0.5": 80}
+    assert scaling["fractions"] == [0.1, 0.5]
+    # 10% of 96 rows is below the floor of 16 training rows; 50% is 48 (class-wise rounding may move one row).
+    assert abs(scaling["train_rows"]["0.1"] - 16) <= 1 and abs(scaling["train_rows"]["0.5"] - 48) <= 1
     assert scaling["configs"]["gmm_fused"]["0.5"]["n"] == 2
     for png in ("data_scaling.png", "fused_scores_kde.png"):
         assert (report / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

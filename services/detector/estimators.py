@@ -75,15 +75,15 @@ class FeatureProjector(TransformerMixin, BaseEstimator):
         self.random_state = random_state
 
     def fit(self, X: npt.ArrayLike, y: object = None) -> FeatureProjector:
-        X = validate_data(self, X, dtype=[np.float64, np.float32])
-        _need_two_samples(type(self).__name__, X.shape[0])
+        data: Array = validate_data(self, X, dtype=[np.float64, np.float32])
+        _need_two_samples(type(self).__name__, data.shape[0])
         if int(self.n_components) < 1:
             raise ValueError(f"n_components must be >= 1, got {self.n_components}")
-        scaler = StandardScaler(with_std=self.with_std).fit(X)
-        n_components = min(int(self.n_components), X.shape[0], X.shape[1])
+        scaler = StandardScaler(with_std=self.with_std).fit(data)
+        n_components = min(int(self.n_components), data.shape[0], data.shape[1])
         pca = PCA(n_components=n_components, svd_solver="full", random_state=self.random_state)
-        pca.fit(scaler.transform(X))
-        scale = np.asarray(scaler.scale_ if self.with_std else np.ones(X.shape[1]), dtype=np.float64)
+        pca.fit(scaler.transform(data))
+        scale = np.asarray(scaler.scale_ if self.with_std else np.ones(data.shape[1]), dtype=np.float64)
         components = pca.components_.astype(np.float64)
         self.mean_ = scaler.mean_.astype(np.float64)
         self.scale_ = scale
@@ -113,8 +113,8 @@ class FeatureProjector(TransformerMixin, BaseEstimator):
 
     def transform(self, X: npt.ArrayLike) -> Array:
         check_is_fitted(self, "weight_")
-        X = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
-        return self.project(X)
+        data: Array = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
+        return self.project(data)
 
     def project(self, X: Array) -> Array:
         """``transform`` without input validation: the hot path for already-checked arrays."""
@@ -154,11 +154,11 @@ class ShrunkGaussianMixture(BaseEstimator):
         self.random_state = random_state
 
     def fit(self, X: npt.ArrayLike, y: object = None) -> ShrunkGaussianMixture:
-        X = validate_data(self, X, dtype=[np.float64, np.float32])
-        _need_two_samples(type(self).__name__, X.shape[0])
+        data: Array = validate_data(self, X, dtype=[np.float64, np.float32])
+        _need_two_samples(type(self).__name__, data.shape[0])
         if not 0.0 <= float(self.shrinkage) <= 1.0:
             raise ValueError(f"shrinkage must be in [0, 1], got {self.shrinkage}")
-        n_components = max(1, min(int(self.n_components), X.shape[0]))
+        n_components = max(1, min(int(self.n_components), data.shape[0]))
         mixture = GaussianMixture(
             n_components=n_components,
             covariance_type="full",
@@ -167,7 +167,7 @@ class ShrunkGaussianMixture(BaseEstimator):
             max_iter=self.max_iter,
             tol=self.tol,
             random_state=self.random_state,
-        ).fit(X.astype(np.float64))
+        ).fit(data.astype(np.float64))
         self.converged_ = bool(mixture.converged_)
         self.n_iter_ = int(mixture.n_iter_)
         self.set_params_from_arrays(
@@ -203,7 +203,8 @@ class ShrunkGaussianMixture(BaseEstimator):
     def component_distances(self, X: Array) -> npt.NDArray[np.float64]:
         """D_M (Eq. 1) of every row to every component, (B, K); no input validation."""
         projected = np.asarray(X, dtype=np.float64) @ self._stacked_factors - self._stacked_offsets
-        squared = np.einsum("bkd,bkd->bk", *(projected.reshape(X.shape[0], self.n_components_, -1),) * 2)
+        blocks = projected.reshape(projected.shape[0], self.n_components_, -1)
+        squared = np.einsum("bkd,bkd->bk", blocks, blocks)
         return np.sqrt(np.maximum(squared, 0.0))
 
     def distances(self, X: Array) -> npt.NDArray[np.float64]:
@@ -213,8 +214,8 @@ class ShrunkGaussianMixture(BaseEstimator):
     def gmm_score(self, X: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """S_GMM (Eq. 2): Mahalanobis distance to the closest component (higher = more novel)."""
         check_is_fitted(self, "means_")
-        X = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
-        return self.distances(X)
+        data: Array = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
+        return self.distances(data)
 
     def score_samples(self, X: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """scikit-learn convention (higher = more typical): -S_GMM."""
@@ -236,14 +237,14 @@ class NearestNeighborDetector(BaseEstimator):
         self.chunk_size = chunk_size
 
     def fit(self, X: npt.ArrayLike, y: object = None) -> NearestNeighborDetector:
-        X = validate_data(self, X, dtype=[np.float64, np.float32])
+        data: Array = validate_data(self, X, dtype=[np.float64, np.float32])
         if int(self.n_neighbors) != 1:
             raise ValueError(f"only 1-NN is implemented (paper Eq. 3), got n_neighbors={self.n_neighbors}")
         if self.algorithm not in ("gemm", "sklearn"):
             raise ValueError(f"algorithm must be 'gemm' or 'sklearn', got {self.algorithm!r}")
         if int(self.chunk_size) < 1:
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
-        self.set_reference(X)
+        self.set_reference(data)
         return self
 
     def set_reference(self, reference: npt.ArrayLike) -> None:
@@ -285,8 +286,8 @@ class NearestNeighborDetector(BaseEstimator):
     def knn_score(self, X: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """S_kNN (Eq. 3): Euclidean distance to the nearest reference row (higher = more novel)."""
         check_is_fitted(self, "reference_")
-        X = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
-        return self.distances(X)
+        data: Array = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
+        return self.distances(data)
 
     def score_samples(self, X: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """scikit-learn convention (higher = more typical): -S_kNN."""

@@ -82,8 +82,8 @@ class TrainSettings:
 
     learning_rate: float = 1e-3
     batch_size: int = 64
-    max_epochs: int = 300
-    patience: int = 25
+    max_epochs: int = 200
+    patience: int = 15
     holdout_fraction: float = 0.15
     weight_decay: float = 0.0
     dropout: float = 0.3
