@@ -613,16 +613,24 @@ def test_ctrl_c_stops_holds_asks_and_can_disable_torque(tmp_path: Path, stack: S
     assert stack.servicer.ends == [("ep-1", gateway_pb2.EPISODE_OUTCOME_FAILURE)]
 
 
-def test_sigint_handler_requests_stop_then_interrupts(tmp_path: Path, stack: Stack) -> None:
+def test_ctrl_c_in_an_episode_finishes_the_step_then_holds(tmp_path: Path, stack: Stack) -> None:
     arm = make_arm(tmp_path)
-    runner = make_runner(arm, stack.client(), Operator(), [])
+    operator = Operator("", "y")
+    lines: list[str] = []
+    runner = make_runner(arm, stack.client(), operator, lines, max_steps=40)
+    arm.on_send = lambda a: signal.raise_signal(signal.SIGINT) if len(a.sent) == 5 else None
     before = signal.getsignal(signal.SIGINT)
     with stop_on_sigint(runner):
-        signal.raise_signal(signal.SIGINT)
-        assert runner.stop_requested
-        with pytest.raises(KeyboardInterrupt):
+        results = runner.run("stack the cubes", episodes=2)
+        assert not runner.in_episode
+        with pytest.raises(KeyboardInterrupt):  # outside an episode Ctrl-C interrupts at once
             signal.raise_signal(signal.SIGINT)
     assert signal.getsignal(signal.SIGINT) is before
+    assert [(r.status, r.steps) for r in results] == [(STOPPED, 5)]
+    # the fifth action completed, then one hold at the current position; torque stays on
+    assert len(arm.sent) == 6 and np.allclose(arm.goal, positions_of(arm.sent[-1])) and arm.bus.torque
+    assert any("holding the current position" in line for line in lines)
+    assert stack.servicer.ends == [("ep-1", gateway_pb2.EPISODE_OUTCOME_SUCCESS)]
 
 
 @pytest.mark.parametrize(

@@ -265,6 +265,9 @@ def run(
             results = runner.run(config.instruction, config.episodes)
         say(_summary(results))
         return 1 if any(r.status in FAILED_STATUSES for r in results) else 0
+    except KeyboardInterrupt:
+        say("Interrupted.")
+        return 130
     except grpc.RpcError as exc:  # GetBackboneInfo on an unreachable gateway
         say(f"Gateway error: {exc.code().name}: {exc.details()}")
         return 1

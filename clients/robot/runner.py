@@ -134,6 +134,7 @@ class RobotRunner:
         self.clock = clock
         self.layout = RobotLayout.of(robot)
         self._stop = False
+        self._in_episode = False
 
     # -- stopping ---------------------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -143,6 +144,11 @@ class RobotRunner:
     @property
     def stop_requested(self) -> bool:
         return self._stop
+
+    @property
+    def in_episode(self) -> bool:
+        """True from StartEpisode to the end of the control loop (where Ctrl-C must not cut a bus write)."""
+        return self._in_episode
 
     # -- checks -----------------------------------------------------------------------------------------
     def check_ready(self) -> None:
@@ -223,10 +229,13 @@ class RobotRunner:
         self.check_ready()
         result = EpisodeResult(index=index, status=COMPLETED)
         try:
+            self._in_episode = True
             try:
                 self._run_episode(instruction, result)
             except MappingError as exc:  # the robot's own observation did not fit its features
                 raise _EpisodeAbort(ROBOT_ERROR, str(exc)) from None
+            finally:
+                self._in_episode = False
         except _EpisodeAbort as abort:
             result.status, result.message = abort.status, abort.message
             self.say(f"Episode {index + 1}: {abort.message}.")
@@ -276,11 +285,16 @@ class RobotRunner:
             raw = self._read()
             if not queue:
                 observation = to_observation(raw, self.layout, instruction, self.image_size)
+                asked = self.clock()
                 try:
                     chunk = self.gateway.step(result.episode_id, observation)
                 except grpc.RpcError as exc:
                     raise _rpc_abort(exc, f"Step at step {result.steps}") from None
                 queue = self._chunk_rows(chunk, f"Step at step {result.steps}")
+                self.say(
+                    f"  step {result.steps}/{self.loop.max_steps}: next chunk of {len(queue)} actions in "
+                    f"{(self.clock() - asked) * 1e3:.0f} ms ({result.clamped_steps} steps clamped so far)"
+                )
                 if self._stop:  # Ctrl-C while waiting for the chunk
                     result.status = STOPPED
                     return
@@ -424,10 +438,11 @@ class RobotRunner:
 
 @contextlib.contextmanager
 def stop_on_sigint(runner: RobotRunner) -> Iterator[None]:
-    """First Ctrl-C: finish the step, hold, ask the outcome, stop. Second Ctrl-C: KeyboardInterrupt."""
+    """Ctrl-C in an episode: finish the step, hold, ask the outcome, stop; a second Ctrl-C, or one outside an
+    episode (at a prompt), raises KeyboardInterrupt."""
 
     def handler(signum: int, frame: Any) -> None:
-        if runner.stop_requested:
+        if runner.stop_requested or not runner.in_episode:
             raise KeyboardInterrupt
         runner.request_stop()
         runner.say("\nCtrl-C: stopping after this step (Ctrl-C again to abort).")
