@@ -441,7 +441,13 @@ def load_backbone(config: BackboneConfig) -> Backbone:
         from services.backbone.pi0 import prepare_pi0_config
 
         pre_overrides.update(prepare_pi0_config(policy_cfg, config))
-    policy = policy_cls.from_pretrained(config.checkpoint, config=policy_cfg)
+    if kind == "pi0":
+        from services.backbone.pi0 import pi0_build_context
+
+        with pi0_build_context(config.checkpoint):
+            policy = policy_cls.from_pretrained(config.checkpoint, config=policy_cfg)
+    else:
+        policy = policy_cls.from_pretrained(config.checkpoint, config=policy_cfg)
     pre, post = make_pre_post_processors(
         policy_cfg, pretrained_path=config.checkpoint, preprocessor_overrides=pre_overrides,
         postprocessor_overrides={"device_processor": {"device": "cpu"}},

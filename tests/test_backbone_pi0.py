@@ -1,0 +1,80 @@
+# ruff: noqa: F811  (pytest fixtures imported from backbone_fixtures)
+"""pi0's PaliGemma backbone (SigLIP + Gemma) on a tiny random pi0 built offline through lerobot."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from backbone_fixtures import checkpoint_cache_dir, make_observation
+
+from services.backbone.fixtures import tiny_pi0_checkpoint
+from services.backbone.model import BackboneConfig, load_backbone
+from services.backbone.pi0 import Pi0Backbone
+from services.policy.backend import LerobotPolicyBackend
+
+
+@pytest.fixture(scope="module")
+def pi0_checkpoint():
+    return tiny_pi0_checkpoint(checkpoint_cache_dir())
+
+
+@pytest.fixture(scope="module")
+def pi0(pi0_checkpoint):
+    return load_backbone(BackboneConfig(checkpoint=str(pi0_checkpoint), noise_seed=0))
+
+
+def test_info(pi0):
+    assert isinstance(pi0, Pi0Backbone)
+    assert pi0.info.backbone_id == "pi0:fixture/tiny_pi0-v1"
+    assert (pi0.info.vision_dim, pi0.info.text_dim, pi0.info.action_dim, pi0.info.state_dim) == (32, 64, 7, 8)
+
+
+def test_z_vis_from_siglip_and_z_text_from_gemma(pi0):
+    obs = make_observation(30)
+    z_vis, z_text = pi0.embed([obs])
+    tower = pi0.policy.model.paligemma_with_expert.paligemma.model.vision_tower
+    lm = pi0.policy.model.paligemma_with_expert.paligemma.model.language_model
+    with torch.no_grad():
+        per_cam = []
+        for cam in ("image", "wrist_image"):
+            px = torch.from_numpy(obs.images[cam]).permute(2, 0, 1).float()[None] / 255.0 * 2.0 - 1.0
+            per_cam.append(tower(px).last_hidden_state[0].mean(0))
+        tok = pi0.tokenizer([obs.instruction + "\n"], return_tensors="pt")
+        text = (
+            lm(input_ids=tok["input_ids"], attention_mask=tok["attention_mask"]).last_hidden_state[0].mean(0)
+        )
+    np.testing.assert_allclose(z_vis[0], torch.stack(per_cam).mean(0).numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(z_text[0], text.numpy(), rtol=1e-4, atol=1e-5)
+    # Text alone: independent of the image; padding in a batch does not change it.
+    z_other = pi0.embed([make_observation(31, instruction=obs.instruction)])[1]
+    np.testing.assert_allclose(z_other[0], z_text[0], rtol=1e-5, atol=1e-6)
+    both = pi0.embed_text([obs.instruction, "open the drawer"])
+    np.testing.assert_allclose(both[1], pi0.embed_text(["open the drawer"])[0], rtol=1e-4, atol=1e-5)
+
+
+def test_shared_vision_pass_gives_the_same_actions(pi0):
+    obs = make_observation(32)
+    own, reused = pi0.predict_chunk("own", obs)
+    assert not reused
+    pi0.embed([obs], ["shared"])
+    count = pi0.vision_forward_count
+    shared, reused = pi0.predict_chunk("shared", obs)
+    assert reused and pi0.vision_forward_count == count
+    np.testing.assert_allclose(shared, own, rtol=1e-5, atol=1e-6)
+    assert LerobotPolicyBackend(pi0, chunk_length=4).predict_chunk("x", obs).shape == (4, 7)
+
+
+def test_think_never_raises_on_random_weights(pi0):
+    result = pi0.think(make_observation(33), max_new_tokens=6)
+    assert not result.parsed and result.parse_error and result.z_text is None
+
+
+def test_bf16_through_lerobot_pi0_dtype(pi0_checkpoint):
+    bb = load_backbone(BackboneConfig(checkpoint=str(pi0_checkpoint), vlm_dtype="bfloat16", noise_seed=0))
+    paligemma = bb.policy.model.paligemma_with_expert.paligemma
+    assert paligemma.model.language_model.layers[0].mlp.gate_proj.weight.dtype == torch.bfloat16
+    obs = make_observation(34)
+    z_vis, z_text = bb.embed([obs], ["e"])
+    actions, reused = bb.predict_chunk("e", obs)
+    assert reused and np.isfinite(actions).all() and np.isfinite(z_text).all() and np.isfinite(z_vis).all()
