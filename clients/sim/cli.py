@@ -52,7 +52,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", default="127.0.0.1:50055", help="policy service HOST:PORT (baseline)")
     p.add_argument("--embedding", default="127.0.0.1:50052", help="embedding service HOST:PORT (--collect)")
     p.add_argument("--workers", type=int, default=1, help="parallel env processes (0: in this process)")
-    p.add_argument("--image-size", type=int, default=256, help="camera height = width in pixels")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="camera height = width in pixels (default: what the services expect, else 256)")  # fmt: skip
     p.add_argument("--max-steps", type=int, default=None, help="cap on env steps (below the suite limit)")
     p.add_argument("--settle-steps", type=int, default=10, help="no-op steps after the init state")
     p.add_argument(
@@ -60,6 +61,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--timeout", type=float, default=60.0, help="deadline of each policy / gateway call (s)")
     p.add_argument("--retry-errored", action="store_true", help="rerun episodes cached as errored")
+    p.add_argument("--video-dir", type=Path, default=None,
+                   help="mp4 clips of the first episode (seed 0, first init state) of each task and mode")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
 
@@ -68,7 +71,14 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from clients.sim.report import write_report
-    from clients.sim.runner import RunConfig, RunnerError, plan_episodes, run_episodes, write_collection
+    from clients.sim.runner import (
+        RunConfig,
+        RunnerError,
+        plan_episodes,
+        preflight,
+        run_episodes,
+        write_collection,
+    )
 
     report_dir: Path = args.report
     try:
@@ -76,11 +86,23 @@ def main(args: argparse.Namespace) -> int:
         config = RunConfig(
             suites=args.suite, variants=args.variants, episodes=args.episodes, seeds=args.seeds, tasks=tasks,
             modes=args.mode, gateway=args.gateway, policy=args.policy, embedding=args.embedding,
-            workers=args.workers, image_size=args.image_size, max_steps=args.max_steps,
+            workers=args.workers, image_size=args.image_size or 256, max_steps=args.max_steps,
             settle_steps=args.settle_steps, actions_per_chunk=args.actions_per_chunk, timeout_s=args.timeout,
             cache_path=str(report_dir / "episodes.jsonl"), collect=args.collect is not None,
             retry_errored=args.retry_errored, progress=not args.no_progress,
+            video_dir=None if args.video_dir is None else str(args.video_dir),
         )  # fmt: skip
+        infos = preflight(config, check_image_size=args.image_size is not None)
+        if args.image_size is None:
+            sizes = {
+                (int(i["image_height"]), int(i["image_width"]))
+                for i in infos.values()
+                if i.get("image_height")
+            }
+            if len(sizes) == 1 and (size := sizes.pop())[0] == size[1]:
+                logger.info("rendering %dx%d frames, as the services expect", *size)
+                config.image_size = size[0]
+            preflight(config)
         specs = plan_episodes(config)
     except (RunnerError, ValueError) as exc:
         logger.error("%s", exc)

@@ -122,6 +122,8 @@ class EpisodeRecord:
     error: str = ""
     error_stage: str = ""  # "policy" | "gateway" | "embedding" | "env" | "chunk"
     embedding_file: str = ""  # relative to the cache's directory; "" when not collected
+    video_file: str = ""
+    backbone_id: str = ""  # of the Embedding service that gave the collected embeddings
     finished_at: float = 0.0
     worker_pid: int = 0
 
@@ -238,6 +240,12 @@ class RunConfig:
     collect: bool = field(default=False, metadata={"help": "store first-timestep embeddings per episode"})
     retry_errored: bool = field(default=False, metadata={"help": "rerun episodes the cache holds as errored"})
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
+    video_dir: str | None = field(
+        default=None,
+        metadata={
+            "help": "write mp4 clips of the first episode (seed 0, first init state) of each task and mode"
+        },
+    )
 
     def __post_init__(self) -> None:
         self.suites = _csv(self.suites)
@@ -366,7 +374,8 @@ class EpisodeWorker:
         self._policy: Any = None
         self._gateway: Any = None
         self._embedding: Any = None
-        self.embedding_meta: dict[str, Any] = {}
+        self._video: Any = None
+        self._embedding_info: dict[str, Any] | None = None
 
     # clients are created lazily, in the process that uses them (gRPC channels must not cross a fork)
     @property
@@ -459,15 +468,49 @@ class EpisodeWorker:
             except Exception as exc:  # the rollout is worthless for D without its embeddings
                 return record_for(spec, status=STATUS_ERRORED, error=_describe(exc), error_stage="embedding",
                                   max_steps=env.max_steps, instruction=env.instruction, finished_at=time.time())  # fmt: skip
-        if spec.mode == "baseline":
-            record = self._run_baseline(spec, env, obs)
-        else:
-            record = self._run_routed(spec, env, obs, embeddings)
+        self._video = self._video_for(spec)
+        if self._video is not None:
+            self._video.label = spec.mode
+            self._video.add(obs)
+        try:
+            if spec.mode == "baseline":
+                record = self._run_baseline(spec, env, obs)
+            else:
+                record = self._run_routed(spec, env, obs, embeddings)
+        finally:
+            video, self._video = self._video, None
+            if video is not None:
+                video.close()
+        if video is not None and video.frames:
+            record.video_file = str(video.path)
+            if record.inference_s is not None:  # encoding is not inference
+                record.inference_s = max(record.inference_s - video.seconds, 0.0)
         record.finished_at = time.time()
         record.worker_pid = os.getpid()
         if self.config.collect and embeddings and not record.errored:
             record.embedding_file = self._save_embeddings(record, embeddings)
+            record.backbone_id = str(self._embedding_backbone().get("backbone_id", ""))
         return record
+
+    def _embedding_backbone(self) -> dict[str, Any]:
+        """The Embedding service's BackboneInfo, asked once per worker; {} when it cannot tell."""
+        if self._embedding_info is None:
+            try:
+                self._embedding_info = dict(self.embedding.backbone_info())
+            except Exception as exc:  # only metadata: the dataset is still valid without it
+                logger.warning(
+                    "Embedding.GetBackboneInfo failed (%s); backbone_id left empty", _describe(exc)
+                )
+                self._embedding_info = {}
+        return self._embedding_info
+
+    def _video_for(self, spec: EpisodeSpec) -> Any:
+        if not self.config.video_dir or spec.seed != 0 or spec.init_index != 0:
+            return None
+        from clients.sim.video import EpisodeVideo
+
+        name = f"{spec.suite}_{spec.variant}_task{spec.task_id}_init{spec.init_index}_seed{spec.seed}_{spec.mode}.mp4"
+        return EpisodeVideo(Path(self.config.video_dir) / name)
 
     def _execute(self, env: Any, chunk: np.ndarray, record: EpisodeRecord) -> tuple[dict[str, Any], bool]:
         """Steps the env through (part of) a chunk; returns the last observation and whether the episode ended."""
@@ -480,6 +523,8 @@ class EpisodeWorker:
         for action in chunk[:n]:
             obs, success, done = env.step(action)
             record.steps += 1
+            if self._video is not None:
+                self._video.add(obs)
             if done:
                 record.success = bool(success)
                 return obs, True
@@ -537,7 +582,12 @@ class EpisodeWorker:
                 raise ChunkError(
                     f"StartEpisode.decision: expected 'act' or 'abstain', got {record.decision!r}"
                 )
+            if self._video is not None:
+                label = "think -> " if record.initial_decision == "think" else ""
+                self._video.label = f"routed: {label}{record.decision}"
             if record.decision == "abstain":
+                if self._video is not None:
+                    self._video.add(obs, repeat=20)  # the scene it refused, for one second
                 # Never Act without evidence: the episode ends here, and the whole step budget is saved.
                 record.saved_steps = env.max_steps
                 record.inference_s = time.perf_counter() - t0
@@ -687,6 +737,51 @@ class RunSummary:
     wall_s: float
 
 
+def preflight(
+    config: RunConfig, cameras: Sequence[str] = ("image", "wrist_image"), check_image_size: bool = True
+) -> dict[str, Any]:
+    """What the services expect (BackboneInfo of the gateway for routed runs, of the policy for baseline ones),
+    checked against the run: image size, cameras, state and action sizes. RunnerError names the mismatch.
+
+    A service that cannot answer (down, or without GetBackboneInfo) is only logged: its episodes will be
+    marked errored and the run goes on.
+    """
+    from clients.att_client.client import GatewayClient, PolicyClient
+
+    infos: dict[str, Any] = {}
+    for mode, target, cls in (
+        ("routed", config.gateway, GatewayClient),
+        ("baseline", config.policy, PolicyClient),
+    ):
+        if mode not in config.modes:
+            continue
+        client = cls(target, timeout_s=min(config.timeout_s, 10.0))
+        try:
+            info = client.backbone_info()
+        except Exception as exc:
+            logger.warning("%s at %s: GetBackboneInfo failed (%s); not checked", mode, target, _describe(exc))
+            continue
+        finally:
+            client.close()
+        infos[mode] = info
+        h, w = int(info.get("image_height", 0)), int(info.get("image_width", 0))
+        if check_image_size and (h or w) and (h, w) != (config.image_size, config.image_size):
+            raise RunnerError(
+                f"image_size: the {mode} service at {target} expects {h}x{w} camera frames, the run renders "
+                f"{config.image_size}x{config.image_size}"
+            )
+        want = tuple(info.get("cameras", ()) or ())
+        if want and set(want) != set(cameras):
+            raise RunnerError(
+                f"cameras: the {mode} service expects {sorted(want)}, LIBERO gives {sorted(cameras)}"
+            )
+        for key, ours in (("state_dim", 8), ("action_dim", ACTION_DIM)):
+            theirs = int(info.get(key, 0) or 0)
+            if theirs and theirs != ours:
+                raise RunnerError(f"{key}: the {mode} service expects {theirs}, LIBERO has {ours}")
+    return infos
+
+
 def run_episodes(config: RunConfig, specs: Iterable[EpisodeSpec] | None = None,
                  env_factory: Callable[..., Any] | None = None) -> RunSummary:  # fmt: skip
     """Runs every planned episode that the cache does not hold yet; returns all records of the plan."""
@@ -745,6 +840,7 @@ def write_collection(records: Iterable[EpisodeRecord], cache_path: str | Path, o
                                                   "suite", "variant")}  # fmt: skip
     skipped = {"errored": 0, "abstained": 0, "missing": 0}
     any_think = False
+    backbones: set[str] = set()
     for rec in records:
         if rec.errored:
             skipped["errored"] += 1
@@ -762,6 +858,7 @@ def write_collection(records: Iterable[EpisodeRecord], cache_path: str | Path, o
                 np.asarray(npz["z_text_think"], np.float32).reshape(-1) if "z_text_think" in npz else None
             )
         any_think |= z_think is not None
+        backbones.add(rec.backbone_id)
         rows["z_vis"].append(z_vis)
         rows["z_text"].append(z_text)
         rows["z_text_think"].append(z_think)
@@ -781,7 +878,12 @@ def write_collection(records: Iterable[EpisodeRecord], cache_path: str | Path, o
         for i, z in enumerate(rows["z_text_think"]):
             if z is not None:
                 think[i] = z
-    full_meta = {"created_by": "clients.sim", "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    if len(backbones - {""}) > 1:
+        raise RunnerError(
+            f"backbone_id: the episodes were embedded by different backbones {sorted(backbones)}"
+        )
+    backbone = next(iter(backbones - {""}), "")
+    full_meta = {"created_by": "clients.sim", "backbone_id": backbone, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                  "embedding_source": "Embedding.Embed on the first observation", **(meta or {})}  # fmt: skip
     summary.path = save_dataset(
         out_path,

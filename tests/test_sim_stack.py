@@ -1,0 +1,225 @@
+"""LIBERO episodes through the real gateway, router and scoring services (loopback, port 0).
+
+The embedding and policy peers are the project's synthetic ones (services.common.synthetic: embeddings from a
+table per instruction, zero-motion chunks), so that the real router, fed a real calibration bundle, makes a
+chosen decision per task: Act on libero_object task 0, Abstain on task 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from clients import cli as att_cli  # noqa: E402
+from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
+from clients.sim.report import build_report  # noqa: E402
+from clients.sim.runner import (  # noqa: E402
+    EpisodeSpec,
+    RunConfig,
+    RunnerError,
+    preflight,
+    run_episodes,
+    write_collection,
+)
+from services.common.synthetic import (  # noqa: E402
+    SyntheticBackbone,
+    cached_synthetic_bundle,
+    embeddings_by_decision,
+    start_synthetic_embedding,
+    start_synthetic_policy,
+)
+from services.detector.dataset import load_dataset  # noqa: E402
+
+SIM_BACKBONE = SyntheticBackbone(image_shape=(64, 64), state_dim=8, action_dim=7, chunk_length=4)
+CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+MAX_STEPS = 5
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    from services.detector import CalibrationBundle
+    from services.gateway.server import GatewayServiceConfig, build_gateway_server
+    from services.router.server import RouterServiceConfig, build_router_server
+    from services.scoring.server import ScoringServiceConfig, build_scoring_server
+
+    bundle = cached_synthetic_bundle(CACHE, SIM_BACKBONE)
+    found = embeddings_by_decision(CalibrationBundle.load(bundle), SIM_BACKBONE)
+    assert 0 in found and 2 in found, "the synthetic bundle must yield an Act and an Abstain embedding"
+    tasks = list_tasks("libero_object")
+    backbone = dataclasses.replace(
+        SIM_BACKBONE, embeddings={tasks[0].language: found[0], tasks[1].language: found[2]}
+    )
+    stoppers: list[Callable[[], None]] = []
+    try:
+        embedding = start_synthetic_embedding(backbone)
+        stoppers.append(embedding.stop)
+        policy = start_synthetic_policy(backbone)
+        stoppers.append(policy.stop)
+        scoring = build_scoring_server(ScoringServiceConfig(bundle=str(bundle)))
+        stoppers.append(lambda: scoring.stop(None))
+        router = build_router_server(
+            RouterServiceConfig(
+                bundle=str(bundle), scoring_target=f"127.0.0.1:{scoring.port}", embedding_target=embedding.target
+            )
+        )  # fmt: skip
+        stoppers.append(lambda: router.stop(None))
+        gateway = build_gateway_server(
+            GatewayServiceConfig(
+                embedding_target=embedding.target, router_target=f"127.0.0.1:{router.port}",
+                policy_target=policy.target, episode_store=str(tmp_path_factory.mktemp("store")),
+                startup_timeout_s=60.0,
+            )
+        )  # fmt: skip
+        stoppers.append(lambda: gateway.stop(None))
+        yield {
+            "gateway": f"127.0.0.1:{gateway.port}",
+            "policy": policy,
+            "embedding": embedding,
+            "found": found,
+        }
+    finally:
+        for stop in reversed(stoppers):
+            stop()
+
+
+class SharedEnv:
+    """The real env of one task, kept across episodes (built once per module); ``on_step(init, step)`` hook."""
+
+    def __init__(self, env: LiberoEpisodeEnv) -> None:
+        self.env = env
+        self.init = -1
+        self.on_step: Callable[[int, int], None] | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.env, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "seed":
+            self.env.seed = value
+        else:
+            super().__setattr__(name, value)
+
+    def reset(self, index: int) -> dict[str, Any]:
+        self.init = index
+        return self.env.reset(index)
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], bool, bool]:
+        out = self.env.step(action)
+        if self.on_step is not None:
+            self.on_step(self.init, self.env.steps)
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def envs() -> Iterator[dict[int, SharedEnv]]:
+    tasks = list_tasks("libero_object")
+    shared = {
+        t: SharedEnv(LiberoEpisodeEnv(tasks[t], image_size=64, settle_steps=2, max_steps=MAX_STEPS))
+        for t in (0, 1)
+    }
+    yield shared
+    for s in shared.values():
+        s.env.close()
+
+
+def test_routed_and_baseline_through_the_real_gateway(stack, envs, tmp_path: Path) -> None:
+    config = RunConfig(
+        suites="libero_object", variants="base", tasks=(0, 1), modes="baseline,routed", workers=0, image_size=64,
+        max_steps=MAX_STEPS, settle_steps=2, gateway=stack["gateway"], policy=stack["policy"].target,
+        embedding=stack["embedding"].target, timeout_s=20.0, cache_path=str(tmp_path / "episodes.jsonl"),
+        collect=True, progress=False,
+    )  # fmt: skip
+    infos = preflight(config)
+    assert infos["routed"]["image_height"] == 64 and infos["baseline"]["backbone_id"] == "synthetic:loopback"
+    specs = [EpisodeSpec("libero_object", "base", t, 0, 0, m) for m in ("baseline", "routed") for t in (0, 1)]
+    specs.append(EpisodeSpec("libero_object", "base", 0, 1, 0, "routed"))  # the policy dies after 2 steps
+
+    def kill_policy(init: int, step: int) -> None:
+        if init == 1 and step == 2:
+            stack["policy"].controls.fail_code = grpc.StatusCode.UNAVAILABLE
+
+    envs[0].on_step = kill_policy
+    try:
+        summary = run_episodes(config, specs, env_factory=lambda task, *a: envs[task.task_id])
+    finally:
+        envs[0].on_step = None
+        stack["policy"].controls.fail_code = None
+    recs = {r.key: r for r in summary.records}
+    base0, base1 = recs["libero_object/base/0/0/0/baseline"], recs["libero_object/base/1/0/0/baseline"]
+    assert (base0.status, base0.steps, base0.success, base0.n_chunks) == ("ok", MAX_STEPS, False, 2)
+    assert (base1.status, base1.steps) == ("ok", MAX_STEPS)
+    act, abstain = recs["libero_object/base/0/0/0/routed"], recs["libero_object/base/1/0/0/routed"]
+    assert (act.status, act.decision, act.steps, act.n_chunks) == ("ok", "act", MAX_STEPS, 2)
+    assert act.bundle_id and act.gateway_timings["total"] > 0 and act.ttfa_s is not None
+    assert (abstain.status, abstain.decision, abstain.steps, abstain.saved_steps) == (
+        "ok",
+        "abstain",
+        0,
+        MAX_STEPS,
+    )
+    assert abstain.reason
+    dead = recs["libero_object/base/0/1/0/routed"]
+    assert (dead.status, dead.error_stage, dead.success, dead.decision) == (
+        "errored",
+        "gateway",
+        False,
+        "act",
+    )
+    assert dead.steps == 4  # the first chunk ran; the Step after it failed
+
+    row = build_report(summary.records)[0]
+    assert row.routed is not None and row.baseline is not None
+    assert (row.routed.act, row.routed.abstain, row.routed.errored, row.routed.prevented_failures) == (
+        1,
+        1,
+        1,
+        1,
+    )
+    assert row.baseline.errored == 0 and row.routed.time_saved_s is not None
+
+    # rollout collection: the first-observation embeddings from the Embedding service, real outcomes
+    coll = write_collection(summary.records, config.cache_path, tmp_path / "D.npz")
+    assert (coll.rows, coll.skipped_abstained, coll.skipped_errored) == (3, 1, 1)
+    ds = load_dataset(tmp_path / "D.npz")
+    assert ds.backbone_id == "synthetic:loopback" and ds.vision_dim == SIM_BACKBONE.vision_dim
+    rows = {str(e): i for i, e in enumerate(ds.episode_id)}
+    np.testing.assert_allclose(ds.z_vis[rows[act.key]], stack["found"][0][0], rtol=1e-6)
+    np.testing.assert_allclose(ds.z_vis[rows[base1.key]], stack["found"][2][0], rtol=1e-6)
+    assert ds.outcome.tolist() == [0, 0, 0]
+
+
+def test_preflight_refuses_a_wrong_image_size(stack) -> None:
+    config = RunConfig(modes="routed", gateway=stack["gateway"], image_size=128, progress=False)
+    with pytest.raises(RunnerError, match="image_size: the routed service .* expects 64x64"):
+        preflight(config)
+
+
+def test_att_sim_command_adopts_the_image_size_and_writes_the_report(stack, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "report"
+    argv = ["sim", "--suite", "libero_object", "--variants", "base", "--tasks", "1", "--episodes", "1",
+            "--seeds", "1", "--mode", "routed", "--report", str(out), "--gateway", stack["gateway"],
+            "--workers", "0", "--max-steps", "3", "--settle-steps", "1", "--no-progress"]  # fmt: skip
+    assert att_cli.main(argv) == 0
+    data = json.loads((out / "report.json").read_text())
+    assert data["run"]["config"]["image_size"] == 64  # no --image-size: the gateway's
+    (row,) = data["rows"]
+    assert (row["suite"], row["variant"], row["routed"]["abstain"], row["routed"]["episodes"]) == (
+        "libero_object", "base", 1, 1)  # fmt: skip
+    assert (out / "report.md").is_file() and (out / "report.csv").is_file()
+    assert "| Object | base |" in capsys.readouterr().out
+    assert att_cli.main(argv) == 0  # resumes: nothing left to run
+    assert json.loads((out / "report.json").read_text())["run"]["ran"] == 0
