@@ -374,7 +374,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="cache directory (default: $ATT_CACHE_DIR/checkpoints)")
 
 
-def register(subparsers) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:
     """Adds `att fixtures`."""
     parser = subparsers.add_parser("fixtures", help="build offline random-weight SmolVLA / pi0 checkpoints")
     add_arguments(parser)

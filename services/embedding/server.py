@@ -44,9 +44,7 @@ class EmbeddingServiceConfig:
     policy_chunk_length: int = field(
         default=0, metadata={"help": "actions per chunk when serving Policy; 0: all"}
     )
-    server: ServerConfig = field(
-        default_factory=lambda: ServerConfig(port=50052), metadata={"help": "gRPC server"}
-    )
+    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
 
     def __post_init__(self) -> None:
         for name in ("max_batch", "max_text_chars", "max_instruction_chars", "max_new_tokens"):

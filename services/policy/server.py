@@ -37,9 +37,7 @@ class PolicyServiceConfig:
         metadata={"help": "demonstration library of the retrieval backend (services/policy/retrieval.py)"},
     )
     max_instruction_chars: int = field(default=1024, metadata={"help": "longest observation instruction"})
-    server: ServerConfig = field(
-        default_factory=lambda: ServerConfig(port=50055), metadata={"help": "gRPC server"}
-    )
+    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
