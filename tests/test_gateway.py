@@ -1,3 +1,4 @@
+# ruff: noqa: F811  (pytest fixtures imported from backbone_fixtures)
 """Gateway on loopback, in front of real scoring and router services and synthetic embedding / policy peers
 (plus one full chain with the real tiny SmolVLA embedding and policy services, marked slow)."""
 
@@ -12,6 +13,7 @@ import grpc
 import numpy as np
 import pytest
 import torch
+from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 
 from clients.att_client.client import EpisodeNotActing, GatewayClient, RoutedPolicy
 from clients.att_client.observation import observation_dict_to_proto
@@ -432,3 +434,111 @@ def test_routed_policy_and_concurrent_episodes(stack, world):
     for t in threads:
         t.join(timeout=60)
     assert not errors, errors[:2]
+
+
+# ---- the whole chain with the real tiny SmolVLA embedding and policy services --------------------------------
+ID_INSTRUCTIONS = (
+    "pick up the black bowl and place it on the plate",
+    "pick up the black bowl next to the plate and place it on the plate",
+    "pick up the black bowl on the cookie box and place it on the plate",
+    "pick up the black bowl in the top drawer and place it on the plate",
+)
+OOD_INSTRUCTIONS = (
+    "open the top drawer of the cabinet",
+    "turn on the stove and put the moka pot on it",
+    "put both the alphabet soup and the tomato sauce in the basket",
+    "push the plate to the front of the stove",
+)
+
+
+@pytest.mark.slow
+def test_full_chain_with_the_real_tiny_backbone(tiny_backbone, tiny_checkpoint, tmp_path):
+    from services.backbone.model import BackboneConfig
+    from services.detector import DetectorSettings, TrainSettings, calibrate, save_dataset
+    from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
+
+    backbone = tiny_backbone
+    info = backbone.info
+    # A bundle calibrated on this backbone's own embeddings: the ID instructions succeeded, others failed.
+    success = [make_observation(i, ID_INSTRUCTIONS[i % 4]) for i in range(40)]
+    failure = [make_observation(100 + i, OOD_INSTRUCTIONS[i % 4]) for i in range(40)]
+    rows = [backbone.embed(success[i : i + 8]) for i in range(0, 40, 8)] + [
+        backbone.embed(failure[i : i + 8]) for i in range(0, 40, 8)
+    ]
+    z_vis = np.concatenate([r[0] for r in rows])
+    z_text = np.concatenate([r[1] for r in rows])
+    data = save_dataset(
+        tmp_path / "tiny.npz", z_vis=z_vis, z_text=z_text, outcome=np.r_[np.ones(40), np.zeros(40)].astype(np.int8),
+        episode_id=np.array([f"e{i}" for i in range(80)]), suite=np.array(["libero_spatial"] * 80),
+        variant=np.array(["base"] * 40 + ["task"] * 40), meta={"backbone_id": info.backbone_id},
+    )  # fmt: skip
+    bundle = calibrate(
+        load_dataset(data), "gmm_fused", seed=0, detector_settings=DetectorSettings(pca_dim=4, n_init=1),
+        train_settings=TrainSettings(max_epochs=60), evaluate=False,
+    )  # fmt: skip
+    bundle.save(tmp_path / "bundle")
+    bundle = CalibrationBundle.load(tmp_path / "bundle", backbone_id=info.backbone_id)
+
+    # Observations the bundle Acts on and Abstains on, judged locally from the backbone's own embeddings.
+    candidates = [make_observation(500 + i, ID_INSTRUCTIONS[i % 4]) for i in range(6)] + [
+        make_observation(600 + i, OOD_INSTRUCTIONS[i % 4]) for i in range(6)
+    ]
+    cz_vis, cz_text = backbone.embed(candidates)
+    local = np.argmax(bundle.classify(bundle.score_vector(cz_vis, cz_text)), axis=1)
+    assert (local == 0).any() and (local == 2).any(), (
+        f"the bundle should Act on some and Abstain on others: {local}"
+    )
+
+    embedding = build_embedding_server(
+        EmbeddingServiceConfig(backbone=BackboneConfig(checkpoint=str(tiny_checkpoint), think_max_new_tokens=8),
+                               serve_policy=True),
+        backbone=backbone,
+    )  # fmt: skip
+    scoring = build_scoring_server(
+        ScoringServiceConfig(bundle=str(tmp_path / "bundle"), backbone_id=info.backbone_id)
+    )
+    router = build_router_server(
+        RouterServiceConfig(bundle=str(tmp_path / "bundle"), scoring_target=f"127.0.0.1:{scoring.port}",
+                            embedding_target=f"127.0.0.1:{embedding.port}")
+    )  # fmt: skip
+    target = f"127.0.0.1:{embedding.port}"
+    gateway = build_gateway_server(
+        GatewayServiceConfig(embedding_target=target, policy_target=target, router_target=f"127.0.0.1:{router.port}",
+                             episode_store=str(tmp_path / "episodes"))
+    )  # fmt: skip
+    client = GatewayClient(f"127.0.0.1:{gateway.port}", timeout_s=120)
+    try:
+        assert client.backbone_info()["image_height"] == info.image_height
+        names = {0: "act", 1: "think", 2: "abstain"}
+        acted = 0
+        for i, obs in enumerate(candidates):
+            plain = obs.as_dict()
+            start = client.start_episode(plain, tags={"suite": "libero_spatial", "variant": "base"})
+            assert start.initial_decision == names[int(local[i])], (i, start.reason)
+            np.testing.assert_allclose(
+                start.score_vector,
+                bundle.score_vector(cz_vis[i : i + 1], cz_text[i : i + 1])[0],
+                rtol=1e-3,
+                atol=1e-3,
+            )
+            if start.initial_decision == "think":
+                assert start.think is not None and start.think["ran"]  # the real (tiny) Think ran once
+            else:
+                assert start.decision == start.initial_decision and start.think is None
+            if start.decision == "act":
+                acted += 1
+                assert start.first_chunk.shape == (info.chunk_size, info.action_dim)
+                chunk = client.step(start.episode_id, plain)
+                assert chunk.shape == (info.chunk_size, info.action_dim) and np.isfinite(chunk).all()
+                assert client.end_episode(start.episode_id, success=True).recorded
+            else:
+                assert start.first_chunk is None
+                assert not client.end_episode(start.episode_id, success=False).recorded
+        assert acted >= int((local == 0).sum()) >= 1
+        dataset = load_dataset(EpisodeStore(tmp_path / "episodes").export(tmp_path / "next.npz"))
+        assert len(dataset) == acted and dataset.backbone_id == info.backbone_id
+        assert dataset.vision_dim == info.vision_dim and dataset.text_dim == info.text_dim
+    finally:
+        client.close()
+        for s in (gateway, router, scoring, embedding):
+            s.stop()

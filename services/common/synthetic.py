@@ -350,3 +350,43 @@ def cached_synthetic_bundle(
 
         shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m services.common.synthetic embedding|policy --port N [--bundle DIR]` (for benchmarks)."""
+    import argparse
+    import logging
+
+    from services.common.server import serve_forever
+
+    parser = argparse.ArgumentParser(description="a synthetic, model-free embedding or policy service")
+    parser.add_argument("role", choices=("embedding", "policy"))
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--max-workers", type=int, default=16)
+    parser.add_argument(
+        "--bundle", default="", help="map --act-instruction to embeddings this bundle Acts on"
+    )
+    parser.add_argument("--act-instruction", default="act task")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    backbone = SyntheticBackbone()
+    if args.bundle:
+        from services.detector import CalibrationBundle
+
+        backbone.embeddings[args.act_instruction] = embeddings_by_decision(
+            CalibrationBundle.load(args.bundle), backbone
+        )[0]
+    config = ServerConfig(host=args.host, port=args.port, max_workers=args.max_workers)
+    peer = (start_synthetic_embedding if args.role == "embedding" else start_synthetic_policy)(
+        backbone, config
+    )
+    print(peer.port, flush=True)
+    serve_forever(peer.handle.server, peer.handle, grace_s=1.0)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -95,7 +95,9 @@ class RouterPeer(Protocol):
 
 
 class PolicyPeer(Protocol):
-    def reset(self, episode_id: str, timeout_s: float) -> None: ...
+    def reset_async(self, episode_id: str, timeout_s: float) -> Callable[[], None]:
+        """Starts Reset and returns a wait() that raises PeerError if it failed (overlaps Embed and Route)."""
+        ...
 
     def predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
@@ -287,6 +289,16 @@ class Gateway:
         decision = initial = tensor_pb2.DECISION_ABSTAIN
         reason = ""
 
+        # Reset of a fresh episode id is idempotent and cheap: run it alongside Embed and Route, off the
+        # critical path; only an Act waits for it.
+        try:
+            wait_reset = self.policy.reset_async(episode_id, deadline.timeout(self.settings.reset_timeout_s))
+        except PeerError as exc:
+            reset_error = exc
+
+            def wait_reset() -> None:
+                raise reset_error
+
         t = time.perf_counter()
         try:
             z_vis, z_text, backbone_id = self.embedding.embed(
@@ -331,7 +343,7 @@ class Gateway:
         if decision == tensor_pb2.DECISION_ACT:
             t = time.perf_counter()
             try:
-                self.policy.reset(episode_id, deadline.timeout(self.settings.reset_timeout_s))
+                wait_reset()
                 first_chunk = check_chunk(
                     self.policy.predict_chunk(
                         episode_id, self._policy_observation(observation, decoded, policy_instruction),

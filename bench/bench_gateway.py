@@ -1,0 +1,295 @@
+"""Gateway overhead on loopback: everything that is not model compute.
+
+Real gateway, router and scoring services (with a real bundle calibrated on synthetic embeddings) in front of
+synthetic embedding and policy services that answer in microseconds, on 127.0.0.1: by default each service is
+its own process, as deployed (``--in-process`` runs them all as threads of this one, sharing its GIL). So a
+StartEpisode's latency here is the non-model overhead: the hops client -> gateway -> embedding, router ->
+scoring, policy (Reset + PredictChunk), observation validation, GMM scoring and the MLP.
+
+Prints: StartEpisode p50 / p99 (target p99 <= 5 ms), the gateway's own stage timings, Step over a direct
+policy call, and N concurrent episodes (errors must be 0).
+
+    .venv/bin/python bench/bench_gateway.py [--episodes 300] [--steps 200] [--concurrency 64] [--in-process]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from clients.att_client.client import GatewayClient, PolicyClient  # noqa: E402
+from services.common.server import ServerConfig  # noqa: E402
+from services.common.synthetic import (  # noqa: E402
+    SyntheticBackbone,
+    cached_synthetic_bundle,
+    embeddings_by_decision,
+    start_synthetic_embedding,
+    start_synthetic_policy,
+)
+from services.gateway.server import GatewayServiceConfig, build_gateway_server, wait_until_serving  # noqa: E402
+from services.router.server import RouterServiceConfig, build_router_server  # noqa: E402
+from services.scoring.server import ScoringServiceConfig, build_scoring_server  # noqa: E402
+
+
+def percentiles(samples: list[float]) -> str:
+    ms = np.asarray(samples) * 1e3
+    return f"p50 {np.percentile(ms, 50):6.2f} ms  p90 {np.percentile(ms, 90):6.2f} ms  p99 {np.percentile(ms, 99):6.2f} ms  (n={len(ms)})"
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with contextlib.closing(socket.socket()) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class ProcessStack:
+    """The five services as processes (`python -m ...`), like `att stack up` runs them."""
+
+    def __init__(self, bundle_path: Path, workers: int, store: str):
+        self.ports = {name: free_port() for name in ("embedding", "policy", "scoring", "router", "gateway")}
+        t = {name: f"127.0.0.1:{port}" for name, port in self.ports.items()}
+        server = lambda name: ["--server-port", str(self.ports[name]), "--server-max-workers", str(workers)]  # noqa: E731
+        commands = {
+            "embedding": ["services.common.synthetic", "embedding", "--port", str(self.ports["embedding"]),
+                          "--bundle", str(bundle_path), "--max-workers", str(workers)],
+            "policy": ["services.common.synthetic", "policy", "--port", str(self.ports["policy"]),
+                       "--max-workers", str(workers)],
+            "scoring": ["services.scoring", "--bundle", str(bundle_path), *server("scoring")],
+            "router": ["services.router", "--bundle", str(bundle_path), "--scoring-target", t["scoring"],
+                       "--embedding-target", t["embedding"], *server("router")],
+            "gateway": ["services.gateway", "--embedding-target", t["embedding"], "--router-target", t["router"],
+                        "--policy-target", t["policy"], "--scoring-target", t["scoring"], "--episode-store", store,
+                        *server("gateway")],
+        }  # fmt: skip
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+        self.logs = {name: open(Path(store) / f"{name}.log", "wb") for name in commands}  # noqa: SIM115
+        self.procs = {
+            name: subprocess.Popen(
+                [sys.executable, "-m", *cmd],
+                cwd=ROOT,
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=self.logs[name],
+            )
+            for name, cmd in commands.items()
+        }
+        import grpc
+
+        services = {"embedding": "att.v1.Embedding", "policy": "att.v1.Policy", "scoring": "att.v1.Scoring",
+                    "router": "att.v1.Router", "gateway": "att.v1.Gateway"}  # fmt: skip
+        for name, service in services.items():
+            with grpc.insecure_channel(t[name]) as channel:
+                wait_until_serving(channel, service, 300.0)
+        self.targets = t
+
+    def stop(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        for log in self.logs.values():
+            log.close()
+
+
+class ThreadStack:
+    """The five services as servers inside this process."""
+
+    def __init__(self, backbone: SyntheticBackbone, bundle_path: Path, workers: int, store: str):
+        server = ServerConfig(max_workers=workers)
+        self.embedding = start_synthetic_embedding(backbone, server)
+        self.policy = start_synthetic_policy(backbone, server)
+        self.scoring = build_scoring_server(ScoringServiceConfig(bundle=str(bundle_path), server=server))
+        self.router = build_router_server(
+            RouterServiceConfig(
+                bundle=str(bundle_path),
+                scoring_target=f"127.0.0.1:{self.scoring.port}",
+                embedding_target=self.embedding.target,
+                server=server,
+            )  # fmt: skip
+        )
+        self.gateway = build_gateway_server(
+            GatewayServiceConfig(
+                embedding_target=self.embedding.target,
+                router_target=f"127.0.0.1:{self.router.port}",
+                policy_target=self.policy.target,
+                episode_store=store,
+                server=server,
+            )  # fmt: skip
+        )
+        self.targets = {"gateway": f"127.0.0.1:{self.gateway.port}", "policy": self.policy.target}
+
+    def stop(self) -> None:
+        for s in (self.gateway, self.router, self.scoring, self.embedding, self.policy):
+            s.stop()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--episodes", type=int, default=300, help="sequential StartEpisode calls measured")
+    parser.add_argument(
+        "--steps", type=int, default=200, help="sequential Step / direct PredictChunk calls measured"
+    )
+    parser.add_argument("--concurrency", type=int, default=64, help="concurrent episodes")
+    parser.add_argument("--concurrent-steps", type=int, default=10, help="Steps per concurrent episode")
+    parser.add_argument("--warmup", type=int, default=30, help="unmeasured calls first")
+    parser.add_argument("--in-process", action="store_true", help="all services as threads of this process")
+    args = parser.parse_args()
+
+    import torch
+
+    torch.set_num_threads(1)
+    cache = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+    backbone = SyntheticBackbone()
+    bundle_path = cached_synthetic_bundle(cache, backbone, seed=0)
+    from services.detector import CalibrationBundle
+
+    cases = embeddings_by_decision(CalibrationBundle.load(bundle_path), backbone)
+    backbone.embeddings["act task"] = cases[0]
+
+    workers = max(8, args.concurrency)
+    with tempfile.TemporaryDirectory() as store:
+        t0 = time.perf_counter()
+        stack = (
+            ThreadStack(backbone, bundle_path, workers, store) if args.in_process
+            else ProcessStack(bundle_path, workers, store)
+        )  # fmt: skip
+        startup = time.perf_counter() - t0
+        client = GatewayClient(stack.targets["gateway"], timeout_s=30)
+        direct = PolicyClient(stack.targets["policy"], timeout_s=30)
+        obs = backbone.observation("act task")
+        try:
+            mode = "threads of one process" if args.in_process else "one process per service"
+            load = os.getloadavg()[0]
+            print(f"bench_gateway: loopback, {mode} (up in {startup:.1f} s), {os.cpu_count()} CPU cores, "
+                  f"load average {load:.1f} at start; synthetic backbone "
+                  f"(cameras {backbone.cameras} {backbone.image_shape[0]}x{backbone.image_shape[1]}, "
+                  f"Dv={backbone.vision_dim}, Dt={backbone.text_dim}), bundle {bundle_path.name} (gmm_fused)")  # fmt: skip
+
+            # 0. What one bare gRPC round trip costs here now (a health Check on the gateway's server): the
+            # StartEpisode path has 5 sequential round trips (client->gateway->embedding, ->router->scoring,
+            # ->policy; Reset overlaps), so its overhead is about 5 of these plus the scoring and the MLP.
+            import grpc
+            from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+            with grpc.insecure_channel(stack.targets["gateway"]) as channel:
+                health = health_pb2_grpc.HealthStub(channel)
+                request = health_pb2.HealthCheckRequest(service="att.v1.Gateway")
+                for _ in range(args.warmup):
+                    health.Check(request, timeout=5)
+                hops = []
+                for _ in range(args.episodes):
+                    t = time.perf_counter()
+                    health.Check(request, timeout=5)
+                    hops.append(time.perf_counter() - t)
+            print(f"bare gRPC round trip (health Check): {percentiles(hops)}")
+
+            # 1. StartEpisode overhead.
+            for _ in range(args.warmup):
+                s = client.start_episode(obs)
+                client.end_episode(s.episode_id, True)
+            latencies, stages = [], {k: [] for k in ("embed", "score", "route", "policy", "total")}
+            for _ in range(args.episodes):
+                t = time.perf_counter()
+                s = client.start_episode(obs)
+                latencies.append(time.perf_counter() - t)
+                assert s.acts, s.reason
+                for k in stages:
+                    stages[k].append(s.timings[k])
+                client.end_episode(s.episode_id, True)
+            p99 = float(np.percentile(latencies, 99)) * 1e3
+            print(f"StartEpisode (client round trip, Act with first chunk): {percentiles(latencies)}"
+                  f"  -> target p99 <= 5 ms: {'met' if p99 <= 5.0 else 'NOT met'}")  # fmt: skip
+            for k, v in stages.items():
+                print(f"  gateway stage {k:7s}: {percentiles(v)}")
+
+            # 2. Step over a direct policy call.
+            episode = client.start_episode(obs)
+            direct.reset("direct")
+            for _ in range(args.warmup):
+                client.step(episode.episode_id, obs)
+                direct.predict_chunk("direct", obs)
+            step_lat, direct_lat = [], []
+            for _ in range(args.steps):
+                t = time.perf_counter()
+                client.step(episode.episode_id, obs)
+                step_lat.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                direct.predict_chunk("direct", obs)
+                direct_lat.append(time.perf_counter() - t)
+            client.end_episode(episode.episode_id, True)
+            print(f"Step via gateway:        {percentiles(step_lat)}")
+            print(f"PredictChunk direct:     {percentiles(direct_lat)}")
+            print(f"Step overhead (p50 diff): {(np.median(step_lat) - np.median(direct_lat)) * 1e3:.2f} ms")
+
+            # 3. Concurrent episodes.
+            errors: list[str] = []
+            per_call: list[float] = []
+            lock = threading.Lock()
+            barrier = threading.Barrier(args.concurrency)
+
+            def run_episode(i: int) -> None:
+                local: list[float] = []
+                try:
+                    o = backbone.observation("act task", seed=i)
+                    barrier.wait(timeout=60)
+                    t = time.perf_counter()
+                    s = client.start_episode(o)
+                    local.append(time.perf_counter() - t)
+                    if not s.acts:
+                        raise RuntimeError(f"abstained: {s.reason}")
+                    for _ in range(args.concurrent_steps):
+                        t = time.perf_counter()
+                        client.step(s.episode_id, o)
+                        local.append(time.perf_counter() - t)
+                    if not client.end_episode(s.episode_id, i % 2 == 0).recorded:
+                        raise RuntimeError("not recorded")
+                except Exception as exc:  # noqa: BLE001 - counted and printed
+                    with lock:
+                        errors.append(f"{type(exc).__name__}: {exc}")
+                with lock:
+                    per_call.extend(local)
+
+            threads = [threading.Thread(target=run_episode, args=(i,)) for i in range(args.concurrency)]
+            t0 = time.perf_counter()
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            wall = time.perf_counter() - t0
+            calls = args.concurrency * (2 + args.concurrent_steps)
+            print(f"{args.concurrency} concurrent episodes x (Start + {args.concurrent_steps} Steps + End): "
+                  f"{len(errors)} errors, {wall:.2f} s wall, {calls / wall:.0f} calls/s; "
+                  f"Start/Step latency {percentiles(per_call)}")  # fmt: skip
+            for e in errors[:5]:
+                print("  error:", e)
+            return 1 if errors else 0
+        finally:
+            client.close()
+            direct.close()
+            stack.stop()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
