@@ -79,6 +79,9 @@ def parse_goals(raw_env: Any) -> tuple[PickPlaceGoal, ...]:
     return tuple(out)
 
 
+_CLOSED_CONTAINERS = ("cabinet", "microwave", "drawer", "fridge")
+
+
 def _site_owner(env: Any, site: str) -> str | None:
     for name in list(env.objects_dict) + list(env.fixtures_dict):
         if site.startswith(name + "_"):
