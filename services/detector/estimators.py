@@ -252,7 +252,11 @@ class NearestNeighborDetector(BaseEstimator):
         self.n_features_in_ = int(self.reference_.shape[1])
         self.n_samples_fit_ = int(self.reference_.shape[0])
         self.reference_sqnorm_ = np.einsum("ij,ij->i", self.reference_, self.reference_)
-        self._reference_t = np.ascontiguousarray(self.reference_.T)
+        # [x, 1] @ [-2 R^T ; ||r||^2] = ||r||^2 - 2 r.x in one GEMM, so ranking needs a single pass (argmin).
+        self._ranking_matrix = np.ascontiguousarray(
+            np.concatenate([-2.0 * self.reference_.T, self.reference_sqnorm_[None, :]], axis=0),
+            dtype=np.float32,
+        )
         self.index_ = NearestNeighbors(n_neighbors=1, algorithm="brute").fit(self.reference_)
 
     @classmethod
@@ -270,12 +274,13 @@ class NearestNeighborDetector(BaseEstimator):
             )
         out = np.empty(queries.shape[0], dtype=np.int64)
         step = int(self.chunk_size)
+        augmented = np.empty((min(step, queries.shape[0]), queries.shape[1] + 1), dtype=np.float32)
+        augmented[:, -1] = 1.0
         for start in range(0, queries.shape[0], step):
-            block = queries[start : start + step] @ self._reference_t
+            rows = min(step, queries.shape[0] - start)
+            augmented[:rows, :-1] = queries[start : start + rows]
             # ||x||^2 is constant per query, so ||r||^2 - 2 r.x ranks the reference rows.
-            block *= -2.0
-            block += self.reference_sqnorm_
-            out[start : start + step] = np.argmin(block, axis=1)
+            out[start : start + rows] = np.argmin(augmented[:rows] @ self._ranking_matrix, axis=1)
         return out
 
     def distances(self, X: Array) -> npt.NDArray[np.float64]:
