@@ -230,3 +230,17 @@ def test_sigterm_stops_gracefully():
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+@dataclass
+class _BusyServiceConfig:
+    server: ServerConfig = field(
+        default_factory=lambda: ServerConfig(max_workers=32), metadata={"help": "gRPC server"}
+    )
+
+
+def test_parse_config_keeps_a_nested_default_factory():
+    assert parse_config(_BusyServiceConfig, []).server.max_workers == 32
+    cfg = parse_config(_BusyServiceConfig, ["--server-port", "5"])
+    assert (cfg.server.max_workers, cfg.server.port) == (32, 5)
+    assert parse_config(_BusyServiceConfig, ["--server-max-workers", "4"]).server.max_workers == 4

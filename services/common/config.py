@@ -69,18 +69,31 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: 
 
 
 def dataclass_from_args[T](cls: type[T], args: argparse.Namespace, prefix: str = "") -> T:
-    """Builds ``cls`` from parsed options; unset options keep the dataclass defaults."""
+    """Builds ``cls`` from parsed options; unset options keep the dataclass defaults.
+
+    A nested dataclass field starts from its ``default_factory`` instance (so a service can default to, e.g.,
+    more server workers than ServerConfig does) and takes only the options given.
+    """
+    return _from_args(cls, args, prefix, base=None)
+
+
+def _from_args(cls: Any, args: argparse.Namespace, prefix: str, base: Any) -> Any:
     hints = typing.get_type_hints(cls)
     values = vars(args)
     kwargs: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+    for f in dataclasses.fields(cls):
         tp = hints[f.name]
         key = f"{prefix}{f.name}"
         if dataclasses.is_dataclass(tp):
-            kwargs[f.name] = dataclass_from_args(tp, args, prefix=f"{key}_")  # type: ignore[arg-type]
+            nested_base = getattr(base, f.name) if base is not None else None
+            if nested_base is None and f.default_factory is not dataclasses.MISSING:
+                nested_base = f.default_factory()
+            kwargs[f.name] = _from_args(tp, args, f"{key}_", nested_base)
         elif key in values:
             value = values[key]
             kwargs[f.name] = tuple(value) if typing.get_origin(_scalar_type(tp)[0]) is tuple else value
+    if base is not None:
+        return dataclasses.replace(base, **kwargs)
     return cls(**kwargs)
 
 

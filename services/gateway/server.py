@@ -124,7 +124,10 @@ class GatewayServiceConfig:
     startup_timeout_s: float = field(
         default=900.0, metadata={"help": "how long to wait for the peers to be SERVING at startup, seconds"}
     )
-    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
+    # Each request waits on its peers (a Think may take seconds), so more threads than ServerConfig's default.
+    server: ServerConfig = field(
+        default_factory=lambda: ServerConfig(max_workers=64), metadata={"help": "gRPC server"}
+    )
 
     def __post_init__(self) -> None:
         for name in ("embedding_target", "router_target", "policy_target"):

@@ -85,7 +85,10 @@ class RouterServiceConfig:
     backbone_id: str | None = field(default=None, metadata={"help": "refuse bundles of another backbone"})
     vision_dim: int | None = field(default=None, metadata={"help": "expected Dv; unset = the first bundle's"})
     text_dim: int | None = field(default=None, metadata={"help": "expected Dt; unset = the first bundle's"})
-    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
+    # Each request waits on its peers (a Think may take seconds), so more threads than ServerConfig's default.
+    server: ServerConfig = field(
+        default_factory=lambda: ServerConfig(max_workers=32), metadata={"help": "gRPC server"}
+    )
 
     def __post_init__(self) -> None:
         if not self.bundle:
