@@ -323,6 +323,10 @@ def test_downstream_failures_abstain_within_the_deadline(stack, world):
     stack["policy"].controls.fail_code = None
     assert no_policy.decision == "abstain" and "policy failed on the first chunk" in no_policy.reason
     assert no_policy.initial_decision == "act"
+    # Scoring goes away mid-test: the router has no evidence, so the episode abstains.
+    stack["scoring"].stop()
+    no_scoring = client.start_episode(obs)
+    assert no_scoring.decision == "abstain" and "scoring unavailable" in no_scoring.reason
     # The router goes away mid-test.
     stack["router"].stop()
     no_router = client.start_episode(obs)
@@ -336,7 +340,8 @@ def test_downstream_failures_abstain_within_the_deadline(stack, world):
     assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
     text = _metrics(stack)
     assert 'att_failsafe_abstains_total{reason="embedding unavailable"} 1.0' in text
-    assert 'att_decisions_total{decision="abstain"} 4.0' in text
+    assert 'att_failsafe_abstains_total{reason="scoring unavailable"} 1.0' in text
+    assert 'att_decisions_total{decision="abstain"} 5.0' in text
 
 
 def test_error_mode_fails_the_call_instead(world, tmp_path):
@@ -344,6 +349,10 @@ def test_error_mode_fails_the_call_instead(world, tmp_path):
     try:
         obs = world["backbone"].observation("act task")
         assert client.start_episode(obs).acts
+        stack["scoring"].stop()
+        with pytest.raises(grpc.RpcError) as err:
+            client.start_episode(obs)
+        assert err.value.code() == grpc.StatusCode.UNAVAILABLE and "scoring" in err.value.details()
         stack["router"].stop()
         with pytest.raises(grpc.RpcError) as err:
             client.start_episode(obs)

@@ -321,6 +321,13 @@ class Gateway:
                 failure = self._fail_or_abstain(exc)
                 initial = tensor_pb2.DECISION_UNSPECIFIED
                 reason = f"no evidence, abstaining: {exc}"
+            if route is not None and route.failure:
+                # The router abstained because one of its peers failed (scoring, Think): a downstream failure too.
+                peer, _, kind = route.failure.rpartition(" ")
+                failure = route.failure
+                if self.settings.fail_with_error:
+                    kind = kind if kind in ("unavailable", "deadline") else "failed"
+                    raise DownstreamFailure(PeerError(peer or "router", kind, route.reason))
             if route is not None:
                 timings["score"] = route.timings.score_seconds
                 timings["route"] = route.timings.route_seconds

@@ -191,6 +191,7 @@ def route_result_to_proto(result: RouteResult) -> router_pb2.RouteResponse:
             total_seconds=t.get("total", 0.0),
         ),
         bundle_id=result.bundle_id,
+        failure=result.failure,
     )
 
 

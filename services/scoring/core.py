@@ -168,11 +168,16 @@ class Scorer:
         loaded = self.holder.current
         bundle = loaded.bundle
         detector_scores = np.asarray(bundle.detector_scores(z_vis, z_text), dtype=np.float32)
-        score_vector = np.asarray(bundle.score_vector(z_vis, z_text), dtype=np.float32)
+        names = tuple(bundle.score_vector_names)
+        if set(names) <= set(DETECTOR_NAMES):
+            # A score configuration's u is a subset of the detector scores (Eq. 4): no need to score twice.
+            score_vector = detector_scores[:, [DETECTOR_NAMES.index(n) for n in names]]
+        else:  # baseline configurations feed features, not scores
+            score_vector = np.asarray(bundle.score_vector(z_vis, z_text), dtype=np.float32)
         return ScoreResult(
             detector_scores=detector_scores,
             detector_names=tuple(DETECTOR_NAMES),
             score_vector=score_vector,
-            score_vector_names=tuple(bundle.score_vector_names),
+            score_vector_names=names,
             bundle_id=str(bundle.bundle_id),
         )
