@@ -551,3 +551,40 @@ def test_full_chain_with_the_real_tiny_backbone(tiny_backbone, tiny_checkpoint, 
         client.close()
         for s in (gateway, router, scoring, embedding):
             s.stop()
+
+
+def test_episode_store_exports_the_detector_dataset(tmp_path, capsys):
+    import argparse
+
+    from services.gateway import store as store_module
+    from services.gateway.store import EpisodeRecord
+
+    store = EpisodeStore(tmp_path / "episodes")
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        store.append(
+            EpisodeRecord(
+                episode_id=f"ep/{i}", z_vis=rng.normal(size=6).astype(np.float32), z_text=rng.normal(size=4).astype(np.float32),
+                success=i != 1, z_text_think=rng.normal(size=4).astype(np.float32) if i == 2 else None,
+                backbone_id="bb:one", tags={"suite": "libero_object", "variant": "swap"},
+            )
+        )  # fmt: skip
+    assert len(store) == 3 and not list((tmp_path / "episodes").glob(".tmp-*"))
+    with pytest.raises(ValueError, match="z_text_think"):
+        store.append(EpisodeRecord("bad", np.zeros(6), np.zeros(4), True, z_text_think=np.zeros(3)))
+    parser = argparse.ArgumentParser()
+    store_module.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(
+        ["episodes", "export", "--store", str(tmp_path / "episodes"), "--out", str(tmp_path / "d.npz")]
+    )
+    assert args.func(args) == 0 and "3 recorded episodes" in capsys.readouterr().out
+    dataset = load_dataset(tmp_path / "d.npz")
+    assert dataset.outcome.tolist() == [1, 0, 1] and dataset.episode_id.tolist() == ["ep/0", "ep/1", "ep/2"]
+    assert dataset.has_think.tolist() == [False, False, True] and dataset.variant.tolist() == ["swap"] * 3
+    assert dataset.backbone_id == "bb:one" and (dataset.vision_dim, dataset.text_dim) == (6, 4)
+    store.append(
+        EpisodeRecord("other", np.zeros(6, np.float32), np.zeros(4, np.float32), True, backbone_id="bb:two")
+    )
+    with pytest.raises(ValueError, match="mixes backbones"):
+        store.export(tmp_path / "mixed.npz")
+    assert len(load_dataset(store.export(tmp_path / "two.npz", backbone_id="bb:two"))) == 1

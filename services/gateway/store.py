@@ -158,8 +158,8 @@ class EpisodeStore:
         )
 
 
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """`att episodes export --store DIR --out FILE [--backbone-id ID]`."""
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """`att episodes export --store DIR --out FILE [--backbone-id ID]` (clients/cli.py convention)."""
     parser = subparsers.add_parser("episodes", help="the gateway's recorded episodes")
     sub = parser.add_subparsers(dest="episodes_command", required=True)
     export = sub.add_parser("export", help="write the recorded episodes as a detector dataset (.npz)")
@@ -168,6 +168,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     export.add_argument("--backbone-id", default=None, help="keep only episodes of this backbone")
     parser.set_defaults(func=main)
     return parser
+
+
+add_parser = register
 
 
 def main(args: argparse.Namespace) -> int:
