@@ -29,12 +29,11 @@ def _parser(selected: str | None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="att", description="Act / Think / Abstain for VLA policies.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    registered: set[str] = set()
-    for name, (module, help_text) in COMMANDS.items():
-        if name == selected and module not in registered:
-            importlib.import_module(module).register(subparsers)
-            registered.add(module)
-        elif name != selected:
+    if selected is not None:
+        # The module may register sibling commands too (stack + serve); those keep their real parsers.
+        importlib.import_module(COMMANDS[selected][0]).register(subparsers)
+    for name, (_, help_text) in COMMANDS.items():
+        if name not in subparsers.choices:
             subparsers.add_parser(name, help=help_text, add_help=False)
     return parser
 
