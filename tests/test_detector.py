@@ -494,7 +494,9 @@ def test_vision_only_config_checks_think_with_the_fused_gmm(small_ds: Dataset, t
     np.testing.assert_array_equal(loaded.classify_think(u), bundle.classify_think(u))
 
 
-@pytest.mark.parametrize("config", [c for c in CONFIGS if c not in ("gmm_fused", "gmm_vision")])
+@pytest.mark.parametrize(
+    "config", [c for c in CONFIGS if c not in ("gmm_fused", "gmm_vision")] + ["u:knn_vision+gmm_text"]
+)
 def test_every_config_round_trips(small_ds: Dataset, tmp_path: Path, config: str) -> None:
     bundle = calibrate(
         small_ds, config, seed=1, train_settings=TrainSettings(max_epochs=5, patience=2), evaluate=False
@@ -504,6 +506,21 @@ def test_every_config_round_trips(small_ds: Dataset, tmp_path: Path, config: str
     assert u.shape[1] == len(loaded.score_vector_names)
     np.testing.assert_array_equal(u, bundle.score_vector(small_ds.z_vis[:10], small_ds.z_text[:10]))
     np.testing.assert_array_equal(loaded.classify(u), bundle.classify(u))
+
+
+def test_any_subset_of_u_can_be_chosen(small_ds: Dataset, tmp_path: Path) -> None:
+    bundle = calibrate(small_ds, "u:knn_vision+gmm_vision", seed=0, train_settings=FAST, evaluate=False)
+    assert bundle.config == "u:gmm_vision+knn_vision"
+    assert bundle.score_vector_names == ("gmm_vision", "knn_vision")
+    assert bundle.think_score_vector_names == ("gmm_fused",)  # vision-only: post-Think check on the fused GMM
+    loaded = CalibrationBundle.load(bundle.save(tmp_path / "custom"))
+    u = loaded.score_vector(small_ds.z_vis[:4], small_ds.z_text[:4])
+    np.testing.assert_array_equal(
+        u, loaded.detector_scores(small_ds.z_vis[:4], small_ds.z_text[:4])[:, [0, 3]]
+    )
+    for bad in ("u:", "u:gmm_magic", "u:gmm_text+gmm_text", "gmm_everything"):
+        with pytest.raises(ValueError, match="config"):
+            calibrate(small_ds, bad, seed=0, evaluate=False)
 
 
 # ----------------------------------------------------------------------------- bad bundles
@@ -541,7 +558,7 @@ def _edit_manifest(bundle: Path, **changes: object) -> None:
         ("bad json", "not valid JSON"),
         ("format version", "format"),
         ("missing key", "lacks the key 'backbone_id'"),
-        ("unknown config", "is not one of"),
+        ("unknown config", "manifest config: unknown .gmm_magic."),
         ("tampered detectors", "detectors.safetensors sha256"),
         ("missing router file", "router.safetensors is missing"),
         ("truncated detectors", "not a readable safetensors"),

@@ -5,7 +5,7 @@ A plain library (no gRPC); the scoring and router services wrap it. See INTERFAC
 
 from services.detector.bundle import BundleError, CalibrationBundle, DetectorBank
 from services.detector.calibrate import DetectorSettings, calibrate, fit_detectors, labelled_samples
-from services.detector.constants import CONFIG_SCORES, CONFIGS, DETECTOR_NAMES, Decision
+from services.detector.constants import CONFIG_SCORES, CONFIGS, DETECTOR_NAMES, Decision, config_scores
 from services.detector.dataset import (
     Dataset,
     DatasetError,
@@ -44,6 +44,7 @@ __all__ = [
     "ThinkResolution",
     "TrainSettings",
     "calibrate",
+    "config_scores",
     "evaluate_rows",
     "fit_detectors",
     "fuse",

@@ -28,10 +28,10 @@ from safetensors.numpy import load_file, save_file
 
 from services.detector.constants import (
     BASELINE_FEATURES,
-    CONFIG_SCORES,
-    CONFIGS,
     DETECTOR_NAMES,
-    VISION_ONLY_CONFIGS,
+    canonical_config,
+    config_scores,
+    is_vision_only,
 )
 from services.detector.dataset import fuse
 from services.detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
@@ -184,13 +184,14 @@ class RouterSpec:
 
 def input_names(config: str, vision_dim: int, text_dim: int, pca_dim: int) -> tuple[str, ...]:
     """Names of the MLP inputs of a configuration (score names, or feature names for the baselines)."""
-    if config in CONFIG_SCORES:
-        return CONFIG_SCORES[config]
+    scores = config_scores(config)
+    if scores is not None:
+        return scores
     if config == "mlp_raw":
         return tuple(f"z_fused[{i}]" for i in range(vision_dim + text_dim))
     if config == "mlp_pca":
         return tuple(f"pca_fused[{i}]" for i in range(pca_dim))
-    raise ValueError(f"unknown config {config!r}; choose from {', '.join(CONFIGS)}")
+    raise ValueError(f"config: unknown {config!r}")
 
 
 class CalibrationBundle:
@@ -206,9 +207,7 @@ class CalibrationBundle:
         backbone_id: str,
         manifest: dict[str, Any] | None = None,
     ) -> None:
-        if config not in CONFIGS:
-            raise ValueError(f"config: unknown {config!r}; choose from {', '.join(CONFIGS)}")
-        self.config = config
+        self.config = canonical_config(config)
         self.detectors = detectors
         self.router = router
         self.think_router = think_router
@@ -366,8 +365,10 @@ class CalibrationBundle:
             if key not in manifest:
                 raise BundleError(f"{where}: {MANIFEST} lacks the key {key!r}")
         config = manifest["config"]
-        if config not in CONFIGS:
-            raise BundleError(f"{where}: manifest config {config!r} is not one of {', '.join(CONFIGS)}")
+        try:
+            config = canonical_config(str(config))
+        except ValueError as exc:
+            raise BundleError(f"{where}: manifest {exc}") from exc
         bundle_dims = {"vision_dim": manifest["vision_dim"], "text_dim": manifest["text_dim"]}
         if backbone_id is not None and manifest["backbone_id"] != backbone_id:
             raise BundleError(
@@ -503,4 +504,4 @@ class CalibrationBundle:
 
 
 def needs_think_router(config: str) -> bool:
-    return config in VISION_ONLY_CONFIGS
+    return is_vision_only(config)

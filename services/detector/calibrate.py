@@ -20,7 +20,7 @@ from services.detector.bundle import (
     input_names,
     needs_think_router,
 )
-from services.detector.constants import BASELINE_FEATURES, CONFIG_SCORES, CONFIGS, Decision
+from services.detector.constants import BASELINE_FEATURES, Decision, canonical_config, config_scores
 from services.detector.dataset import Dataset, DatasetError, Splits, fuse, split_dataset
 from services.detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
 from services.detector.router import TrainSettings, mix, mixup_pairs, network_arrays, train_network
@@ -136,8 +136,9 @@ def labelled_samples(
 
 
 def router_inputs(config: str, bank: DetectorBank, z_vis: F32, z_text: F32) -> F32:
-    if config in CONFIG_SCORES:
-        return bank.scores(z_vis, z_text, CONFIG_SCORES[config])
+    scores = config_scores(config)
+    if scores is not None:
+        return bank.scores(z_vis, z_text, scores)
     return bank.features(BASELINE_FEATURES[config], z_vis, z_text)
 
 
@@ -156,8 +157,7 @@ def calibrate(
     progress: bool = False,
 ) -> CalibrationBundle:
     """Fit a bundle for ``config``; ``splits`` / ``detectors`` let the ablation reuse one split and detector fit."""
-    if config not in CONFIGS:
-        raise ValueError(f"config: unknown {config!r}; choose from {', '.join(CONFIGS)}")
+    config = canonical_config(config)
     detector_settings = detector_settings or DetectorSettings()
     train_settings = train_settings or TrainSettings()
     splits = splits or split_dataset(dataset.outcome, seed)

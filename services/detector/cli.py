@@ -22,6 +22,15 @@ def _fractions(text: str) -> tuple[float, ...]:
     return values
 
 
+def _config(text: str) -> str:
+    from services.detector.constants import canonical_config
+
+    try:
+        return canonical_config(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -62,7 +71,12 @@ def _add_calibrate(subparsers: argparse._SubParsersAction, configs: tuple[str, .
         "--dataset", required=True, type=Path, help="rollout dataset .npz (README: dataset format)"
     )
     cal.add_argument("--out", required=True, type=Path, help="bundle directory to write")
-    cal.add_argument("--config", default="gmm_fused", choices=configs, help="score configuration (Table I)")
+    cal.add_argument(
+        "--config",
+        default="gmm_fused",
+        type=_config,
+        help=f"score configuration: one of {', '.join(configs)} (Table I), or any subset of u as 'u:gmm_vision+knn_vision'",
+    )
     cal.add_argument("--seed", default=0, type=int, help="seed of the split, EM starts, mixup and MLP")
     cal.set_defaults(func=calibrate_main)
 

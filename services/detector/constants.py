@@ -28,9 +28,6 @@ CONFIG_SCORES: dict[str, tuple[str, ...]] = {
 }
 # Baselines feed features, not scores, to the (larger) baseline MLP.
 BASELINE_FEATURES: dict[str, str] = {"mlp_raw": "z_fused", "mlp_pca": "pca_fused"}
-# Configurations whose scores ignore the text, so re-prompting cannot change them: the post-Think check uses
-# the fused GMM instead (paper Sec. III-C).
-VISION_ONLY_CONFIGS: frozenset[str] = frozenset({"gmm_vision", "knn_vision"})
 
 
 class Decision(enum.IntEnum):
@@ -39,3 +36,44 @@ class Decision(enum.IntEnum):
     ACT = 0
     THINK = 1
     ABSTAIN = 2
+
+
+CUSTOM_PREFIX = "u:"
+_VISION_SCORES = frozenset({"gmm_vision", "knn_vision"})
+
+
+def config_scores(config: str) -> tuple[str, ...] | None:
+    """The score subset a configuration feeds the router, or None for the feature baselines.
+
+    Besides the Table I names, any non-empty subset of u can be chosen as ``"u:<name>+<name>..."``, e.g.
+    ``"u:gmm_vision+knn_vision"``; it is put in DETECTOR_NAMES order. Unknown names raise ValueError.
+    """
+    if config in CONFIG_SCORES:
+        return CONFIG_SCORES[config]
+    if config in BASELINE_FEATURES:
+        return None
+    if config.startswith(CUSTOM_PREFIX):
+        names = [n.strip() for n in config[len(CUSTOM_PREFIX) :].split("+") if n.strip()]
+        unknown = [n for n in names if n not in DETECTOR_NAMES]
+        if not names or unknown or len(set(names)) != len(names):
+            raise ValueError(
+                f"config: {config!r} must name distinct scores from {', '.join(DETECTOR_NAMES)} joined by '+'"
+            )
+        return tuple(n for n in DETECTOR_NAMES if n in names)
+    raise ValueError(
+        f"config: unknown {config!r}; choose from {', '.join(CONFIGS)} or 'u:<score>+<score>...'"
+    )
+
+
+def canonical_config(config: str) -> str:
+    """Validated configuration name (custom subsets in DETECTOR_NAMES order)."""
+    scores = config_scores(config)
+    if config.startswith(CUSTOM_PREFIX) and scores is not None:
+        return CUSTOM_PREFIX + "+".join(scores)
+    return config
+
+
+def is_vision_only(config: str) -> bool:
+    """Scores that ignore the text: the post-Think check then uses the fused GMM (paper Sec. III-C)."""
+    scores = config_scores(config)
+    return scores is not None and set(scores) <= _VISION_SCORES
