@@ -34,7 +34,7 @@ def _rec(mode: str, seed: int, init: int, *, success: bool = False, decision: st
     rec = record_for(spec, success=success and not errored, decision=decision, initial_decision=initial or decision,
                      inference_s=t, ttfa_s=ttfa, steps=5, max_steps=300)  # fmt: skip
     if decision == "abstain":
-        rec.saved_steps, rec.ttfa_s = 300, None
+        rec.saved_steps, rec.ttfa_s, rec.steps = 300, None, 0
     if errored:
         rec.status, rec.error, rec.error_stage = "errored", "UNAVAILABLE: policy down", "policy"
     return rec
@@ -84,6 +84,18 @@ def test_report_rows_match_hand_computed_figures() -> None:
     assert o.paired_with_baseline == 5  # the errored routed episode is left out
     assert o.steps_saved == 900
     assert o.time_saved_s == pytest.approx((40 - 42) + (50 - 55) + (150 - 0.8) + (45 - 2.0) + (160 - 0.7))
+    executed = [
+        (40, 5),
+        (50, 5),
+        (150, 5),
+        (45, 5),
+        (160, 5),
+        (42, 5),
+        (55, 5),
+    ]  # (inference_s, steps), ok ones
+    assert o.time_saved_est_s == pytest.approx(
+        900 * sum(t for t, _ in executed) / sum(n for _, n in executed)
+    )
     assert o.ttfa_act_mean_s == pytest.approx(0.9) and o.ttfa_think_mean_s == pytest.approx(2.1)
     assert base.ttfa_overhead_s == pytest.approx(0.9 - 0.5)
     swap = rows[1]

@@ -62,6 +62,8 @@ class RoutedStats(ModeStats):
     ttfa_think_mean_s: float | None = None  # Act reached through Think
     steps_saved: int = 0
     time_saved_s: float | None = None  # vs the baseline run of the same episodes
+    # steps_saved x the run's mean time per executed step: an estimate where no baseline was run
+    time_saved_est_s: float | None = None
 
 
 @dataclass
@@ -106,6 +108,9 @@ def build_report(records: Iterable[EpisodeRecord]) -> list[ReportRow]:
     for r in recs:
         groups.setdefault((r.suite, r.variant), {"baseline": [], "routed": []})[r.mode].append(r)
     baseline_by_pair = {r.pair_key: r for r in recs if r.mode == "baseline"}
+    executed = [r for r in recs if not r.errored and r.steps > 0 and r.inference_s is not None]
+    total_steps = sum(r.steps for r in executed)
+    s_per_step = sum(float(r.inference_s or 0.0) for r in executed) / total_steps if total_steps else None
 
     def order(key: tuple[str, str]) -> tuple[int, str, int, str]:
         s, v = key
@@ -135,6 +140,7 @@ def build_report(records: Iterable[EpisodeRecord]) -> list[ReportRow]:
                     rs.abstain += 1
                     rs.abstain_through_think += int(r.through_think)
             rs.steps_saved = sum(r.saved_steps for r in ok if r.decision == "abstain")
+            rs.time_saved_est_s = rs.steps_saved * s_per_step if s_per_step is not None else None
             rs.ttfa_act_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and not r.through_think])
             rs.ttfa_think_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and r.through_think])
             # PF and time saved need the baseline of the same episode, and a baseline that did not error.
@@ -227,7 +233,7 @@ CSV_COLUMNS = (
     "baseline_episodes", "baseline_errored", "baseline_sr_mean", "baseline_sr_std", "baseline_t_inf_s", "baseline_ttfa_s",
     "routed_episodes", "routed_errored", "routed_sr_mean", "routed_sr_std", "prevented_failures",
     "act", "act_through_think", "abstain", "abstain_through_think", "routed_t_inf_s", "routed_ttfa_s",
-    "ttfa_act_s", "ttfa_think_s", "ttfa_overhead_s", "steps_saved", "time_saved_s",
+    "ttfa_act_s", "ttfa_think_s", "ttfa_overhead_s", "steps_saved", "time_saved_s", "time_saved_est_s",
 )  # fmt: skip
 
 
@@ -248,7 +254,8 @@ def to_csv_rows(rows: Sequence[ReportRow]) -> list[dict[str, Any]]:
             "routed_t_inf_s": o.t_inf_mean_s if o else "", "routed_ttfa_s": o.ttfa_mean_s if o else "",
             "ttfa_act_s": o.ttfa_act_mean_s if o else "", "ttfa_think_s": o.ttfa_think_mean_s if o else "",
             "ttfa_overhead_s": r.ttfa_overhead_s if r.ttfa_overhead_s is not None else "",
-            "steps_saved": o.steps_saved if o else "", "time_saved_s": o.time_saved_s if o and o.time_saved_s is not None else "",
+            "steps_saved": o.steps_saved if o else "",
+            "time_saved_est_s": o.time_saved_est_s if o and o.time_saved_est_s is not None else "", "time_saved_s": o.time_saved_s if o and o.time_saved_s is not None else "",
         })  # fmt: skip
         for k, v in out[-1].items():
             if v is None:
