@@ -588,3 +588,28 @@ def test_episode_store_exports_the_detector_dataset(tmp_path, capsys):
     with pytest.raises(ValueError, match="mixes backbones"):
         store.export(tmp_path / "mixed.npz")
     assert len(load_dataset(store.export(tmp_path / "two.npz", backbone_id="bb:two"))) == 1
+
+
+def test_a_hung_peer_still_gets_an_answer_within_the_callers_deadline(world, tmp_path):
+    """Peer timeouts far longer than the robot's deadline: the gateway answers before that deadline anyway."""
+    stack, client = _start_stack(
+        world, tmp_path, embed_timeout_s=30.0, route_timeout_s=30.0, policy_timeout_s=30.0
+    )
+    short = GatewayClient(f"127.0.0.1:{stack['gateway'].port}", timeout_s=1.5)
+    try:
+        obs = world["backbone"].observation("act task")
+        stack["embedding"].controls.release.clear()
+        start = short.start_episode(obs)  # would raise DEADLINE_EXCEEDED if the gateway answered late
+        stack["embedding"].controls.release.set()
+        assert start.decision == "abstain" and "embedding deadline" in start.reason
+        acting = short.start_episode(obs)
+        assert acting.acts
+        stack["policy"].controls.release.clear()
+        with pytest.raises(grpc.RpcError) as err:
+            short.step(acting.episode_id, obs)
+        stack["policy"].controls.release.set()
+        assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert "policy failed" in err.value.details()  # the gateway's answer, not the client's own timeout
+    finally:
+        short.close()
+        _stop_stack(stack, client)

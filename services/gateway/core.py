@@ -116,6 +116,8 @@ class GatewaySettings:
     max_episodes: int = 10_000
     chunk_length: int = 0
     act_with_enriched_instruction: bool = True
+    # Time kept back from the caller's deadline so that a failing peer still leaves time to answer Abstain.
+    answer_margin_s: float = 0.1
 
 
 @dataclass
@@ -292,7 +294,9 @@ class Gateway:
         # Reset of a fresh episode id is idempotent and cheap: run it alongside Embed and Route, off the
         # critical path; only an Act waits for it.
         try:
-            wait_reset = self.policy.reset_async(episode_id, deadline.timeout(self.settings.reset_timeout_s))
+            wait_reset = self.policy.reset_async(
+                episode_id, deadline.timeout(self.settings.reset_timeout_s, self.settings.answer_margin_s)
+            )
         except PeerError as exc:
             reset_error = exc
 
@@ -302,7 +306,9 @@ class Gateway:
         t = time.perf_counter()
         try:
             z_vis, z_text, backbone_id = self.embedding.embed(
-                observation, episode_id, deadline.timeout(self.settings.embed_timeout_s)
+                observation,
+                episode_id,
+                deadline.timeout(self.settings.embed_timeout_s, self.settings.answer_margin_s),
             )
         except PeerError as exc:
             if exc.kind == "invalid":  # the embedding service refused this observation: the client's problem
@@ -315,7 +321,11 @@ class Gateway:
         if z_vis is not None and z_text is not None:
             try:
                 route = self.router.route(
-                    episode_id, observation, z_vis, z_text, deadline.timeout(self.settings.route_timeout_s)
+                    episode_id,
+                    observation,
+                    z_vis,
+                    z_text,
+                    deadline.timeout(self.settings.route_timeout_s, self.settings.answer_margin_s),
                 )
             except PeerError as exc:
                 failure = self._fail_or_abstain(exc)
@@ -354,7 +364,7 @@ class Gateway:
                 first_chunk = check_chunk(
                     self.policy.predict_chunk(
                         episode_id, self._policy_observation(observation, decoded, policy_instruction),
-                        self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s),
+                        self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
                     ),
                     self.action_dim,
                 )  # fmt: skip
@@ -423,7 +433,7 @@ class Gateway:
                 actions = check_chunk(
                     self.policy.predict_chunk(
                         episode_id, self._policy_observation(observation, decoded, ep.policy_instruction),
-                        self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s),
+                        self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
                     ),
                     self.action_dim,
                 )  # fmt: skip

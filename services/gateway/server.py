@@ -115,6 +115,10 @@ class GatewayServiceConfig:
         default=True,
         metadata={"help": "after Think resolves to Act, run the policy on the enriched instruction"},
     )
+    answer_margin_s: float = field(
+        default=0.1,
+        metadata={"help": "seconds kept from the caller's deadline to answer Abstain if a peer hangs"},
+    )
     episode_store: str = field(
         default="", metadata={"help": "directory of the append-only episode store; empty = do not record"}
     )
@@ -147,6 +151,8 @@ class GatewayServiceConfig:
             raise ValueError(f"max_episodes: must be >= 1, got {self.max_episodes}")
         if self.chunk_length < 0:
             raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
+        if not 0 <= self.answer_margin_s < self.embed_timeout_s:
+            raise ValueError(f"answer_margin_s: must be in [0, embed_timeout_s), got {self.answer_margin_s}")
         if self.max_instruction_chars < 1:
             raise ValueError(f"max_instruction_chars: must be >= 1, got {self.max_instruction_chars}")
 
@@ -472,6 +478,7 @@ def build_gateway_server(
             fail_with_error=config.on_downstream_failure == "error", episode_ttl_s=config.episode_ttl_s,
             ended_ttl_s=config.ended_ttl_s, max_episodes=config.max_episodes, chunk_length=config.chunk_length,
             act_with_enriched_instruction=config.act_with_enriched_instruction,
+            answer_margin_s=config.answer_margin_s,
         )  # fmt: skip
         registry = CollectorRegistry()
         metrics = GatewayMetrics(registry)

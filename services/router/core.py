@@ -89,6 +89,8 @@ class RouterSettings:
     think_max_new_tokens: int = 0
     fail_with_error: bool = False  # raise PeerError instead of abstaining when scoring is unreachable
     remembered_episodes: int = 100_000
+    # Time kept back from the caller's deadline so that a failing peer still leaves time to answer Abstain.
+    answer_margin_s: float = 0.05
 
 
 def classify(bundle: Any, score_vector: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +159,9 @@ class Router:
 
         t = time.perf_counter()
         try:
-            scored = self.scoring.score(z_vis, z_text, deadline.timeout(self.settings.score_timeout_s))
+            scored = self.scoring.score(
+                z_vis, z_text, deadline.timeout(self.settings.score_timeout_s, self.settings.answer_margin_s)
+            )
         except PeerError as exc:
             if self.settings.fail_with_error:
                 raise
@@ -196,7 +200,9 @@ class Router:
         trace = ThinkTraceData(ran=True, score_vector_before=scored.score_vector[0], probabilities_before=p)
         t = time.perf_counter()
         try:
-            thought = self.thinking.think(observation, deadline.timeout(self.settings.think_timeout_s))
+            thought = self.thinking.think(
+                observation, deadline.timeout(self.settings.think_timeout_s, self.settings.answer_margin_s)
+            )
         except PeerError as exc:
             timings["think"] = time.perf_counter() - t
             return done(RouteResult(ABSTAIN, THINK, f"Think failed, abstaining: {exc}", think=trace,
