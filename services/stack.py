@@ -636,6 +636,15 @@ def stack_status(run_dir: Path | None = None) -> list[dict[str, Any]]:
     return rows
 
 
+def bundle_is_bootstrap(bundle: str) -> bool:
+    """Whether a bundle's manifest marks it as the source-labelled bootstrap (see services.stack_bootstrap)."""
+    try:
+        manifest = json.loads((Path(bundle) / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and str(manifest.get("calibration", "")).startswith("bootstrap")
+
+
 def describe(stack: Stack) -> str:
     lines = [f"att stack is up (run dir {stack.run_dir}):"]
     for proc in stack.services:
@@ -645,7 +654,7 @@ def describe(stack: Stack) -> str:
         )
     lines.append(f"  checkpoint {stack.artifacts.checkpoint}")
     lines.append(f"  bundle     {stack.artifacts.bundle} ({stack.artifacts.bundle_kind})")
-    if stack.artifacts.bundle_kind == "bootstrap":
+    if stack.artifacts.bundle_kind == "bootstrap" or bundle_is_bootstrap(stack.artifacts.bundle):
         lines.append(
             "  NOTE: bootstrap bundle, labelled by source (LIBERO base = Act, PRO swap/task = Abstain),"
         )
@@ -770,7 +779,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     argv = list(args.args)
     if argv[:1] == ["--"]:
         argv = argv[1:]
-    argv = serve_argv(args.name, argv) if not args.no_defaults else argv
+    if not args.no_defaults and not {"-h", "--help"} & set(argv):
+        argv = serve_argv(args.name, argv)
     logger.info("serving %s with %s", args.name, " ".join(argv))
     import runpy
 
@@ -833,3 +843,16 @@ def running_stack(config: StackConfig, *, progress: bool = False) -> Iterator[St
     finally:
         stop_processes(stack.services, config.stop_grace_s)
         _clear_state(stack.run_dir, stack.services)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m services.stack stack up`` / ``... serve NAME``: the same commands without the `att` dispatcher."""
+    parser = argparse.ArgumentParser(prog="python -m services.stack")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

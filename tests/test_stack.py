@@ -234,7 +234,15 @@ def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: stack.Stack) 
         assert stack.health_status(f"127.0.0.1:{proc.port}") == "SERVING"
     rows = stack.stack_status(run_dir)
     assert [r["health"] for r in rows] == ["SERVING"] * 5
-    assert (run_dir / "prometheus.yml").is_file()
+    # The run dir's scrape config for this stack passes promtool and points at the chosen metrics ports.
+    import subprocess
+
+    check = subprocess.run(
+        ["promtool", "check", "config", str(run_dir / "prometheus.yml")], capture_output=True, text=True
+    )
+    assert check.returncode == 0, check.stdout + check.stderr
+    scrape = (run_dir / "prometheus.yml").read_text()
+    assert all(f"127.0.0.1:{p.metrics_port}" in scrape for p in up.services)
     text = stack.describe(up)
     assert "bootstrap bundle" in text and up.target("gateway") in text
 
