@@ -439,6 +439,34 @@ def test_bundle_round_trip_gives_identical_scores(
     assert CalibrationBundle.load(again).bundle_id == loaded.bundle_id
 
 
+def test_detector_scores_match_the_estimators_in_float64(small_ds: Dataset, bundle_dir: Path) -> None:
+    bundle = CalibrationBundle.load(bundle_dir)
+    bank = bundle.detectors
+    vis, text = small_ds.z_vis.astype(np.float64), small_ds.z_text.astype(np.float64)
+    fused = np.concatenate(
+        [
+            vis / np.linalg.norm(vis, axis=1, keepdims=True),
+            text / np.linalg.norm(text, axis=1, keepdims=True),
+        ],
+        axis=1,
+    )
+    vision_pca = bank.projectors["gmm_vision"].transform(vis)
+    expected = np.stack(
+        [
+            bank.mixtures["gmm_vision"].gmm_score(vision_pca),
+            bank.mixtures["gmm_text"].gmm_score(bank.projectors["gmm_text"].transform(text)),
+            bank.mixtures["gmm_fused"].gmm_score(bank.projectors["gmm_fused"].transform(fused)),
+            np.sqrt(
+                ((vision_pca[:, None, :] - bank.knn.reference_[None].astype(np.float64)) ** 2).sum(-1)
+            ).min(axis=1),
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(
+        bundle.detector_scores(small_ds.z_vis, small_ds.z_text), expected, rtol=1e-4, atol=1e-3
+    )
+
+
 def test_one_sample_scores_match_batch(small_ds: Dataset, bundle_dir: Path) -> None:
     bundle = CalibrationBundle.load(bundle_dir)
     batch = bundle.detector_scores(small_ds.z_vis[:8], small_ds.z_text[:8])

@@ -80,24 +80,49 @@ class DetectorBank:
     def project(self, name: str, features: F32) -> F32:
         return np.asarray(self.projectors[name].project(features), dtype=np.float32)
 
+    def _fused_half(self, modality: str) -> F32:
+        """Rows of the fused PCA map that multiply one modality's half of z_fused (contiguous, cached)."""
+        cache: dict[str, F32] = self.__dict__.setdefault("_fused_halves", {})
+        if modality not in cache:
+            weight = self.projectors["gmm_fused"]._weight32
+            half = weight[: self.vision_dim] if modality == "vision" else weight[self.vision_dim :]
+            cache[modality] = np.ascontiguousarray(half)
+        return cache[modality]
+
+    def projections(self, z_vis: F32, z_text: F32, names: tuple[str, ...]) -> dict[str, F32]:
+        """PCA-space inputs of the requested detectors for pre-validated float32 batches.
+
+        The fused projection is computed without materialising z_fused: with W = [W_v ; W_t] (rows split by
+        modality), fuse(v, t) @ W = (v @ W_v) / |v| + (t @ W_t) / |t|. Each block is its own GEMM, so a detector's
+        score does not depend on which other detectors were requested.
+        """
+        out: dict[str, F32] = {}
+        if "gmm_vision" in names or "knn_vision" in names:
+            out["gmm_vision"] = self.project("gmm_vision", z_vis)
+        if "gmm_text" in names:
+            out["gmm_text"] = self.project("gmm_text", z_text)
+        if "gmm_fused" in names:
+            # Same zero-norm guard as fuse().
+            inv_vis = 1.0 / np.maximum(np.linalg.norm(z_vis, axis=1, keepdims=True), np.float32(1e-12))
+            inv_text = 1.0 / np.maximum(np.linalg.norm(z_text, axis=1, keepdims=True), np.float32(1e-12))
+            fused = (z_vis @ self._fused_half("vision")) * inv_vis
+            fused += (z_text @ self._fused_half("text")) * inv_text
+            fused += self.projectors["gmm_fused"]._bias32
+            out["gmm_fused"] = fused
+        return out
+
     def scores(self, z_vis: F32, z_text: F32, names: tuple[str, ...] = DETECTOR_NAMES) -> F32:
         """Requested columns of u for pre-validated float32 (B, Dv) / (B, Dt) batches."""
+        unknown = [name for name in names if name not in DETECTOR_NAMES]
+        if unknown:
+            raise ValueError(f"unknown detector {unknown[0]!r}; choose from {DETECTOR_NAMES}")
+        projected = self.projections(z_vis, z_text, names)
         out = np.empty((z_vis.shape[0], len(names)), dtype=np.float32)
-        vision_pca: F32 | None = None
         for column, name in enumerate(names):
-            if name in ("gmm_vision", "knn_vision"):
-                if vision_pca is None:
-                    vision_pca = self.project("gmm_vision", z_vis)
-                if name == "gmm_vision":
-                    out[:, column] = self.mixtures[name].distances(vision_pca)
-                else:
-                    out[:, column] = self.knn.distances(vision_pca)
-            elif name == "gmm_text":
-                out[:, column] = self.mixtures[name].distances(self.project(name, z_text))
-            elif name == "gmm_fused":
-                out[:, column] = self.mixtures[name].distances(self.project(name, fuse(z_vis, z_text)))
+            if name == "knn_vision":
+                out[:, column] = self.knn.distances(projected["gmm_vision"])
             else:
-                raise ValueError(f"unknown detector {name!r}; choose from {DETECTOR_NAMES}")
+                out[:, column] = self.mixtures[name].distances(projected[name])
         return out
 
     def features(self, kind: str, z_vis: F32, z_text: F32) -> F32:
