@@ -207,7 +207,6 @@ def test_bad_route_requests(services, world):
     }
     cases = {
         "episode_id": {**good, "episode_id": ""},
-        "observation": {k: v for k, v in good.items() if k != "observation"},
         "z_vis": {**good, "z_vis": to_proto(np.ones((1, 3), np.float32))},
         "z_text": {**good, "z_text": to_proto(np.ones((2, z_text.size), np.float32))},
     }
@@ -217,3 +216,48 @@ def test_bad_route_requests(services, world):
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, field
         assert err.value.details().startswith(field), err.value.details()
     assert _route(stub, world, 0).decision == ACT
+
+
+def test_two_phase_route_asks_for_the_observation_only_when_it_thinks(services, world):
+    stub, controls = services["stub"], services["embedding"].controls
+
+    def phase_one(case: int, episode_id: str):
+        z_vis, z_text = world["cases"][case]
+        request = router_pb2.RouteRequest(
+            episode_id=episode_id,
+            z_vis=to_proto(z_vis.reshape(1, -1)),
+            z_text=to_proto(z_text.reshape(1, -1)),
+        )
+        return stub.Route(request, timeout=10)
+
+    act = phase_one(0, "two-phase-act")
+    assert act.decision == ACT and not act.observation_needed
+    thinking = phase_one(1, "two-phase-think")
+    assert (thinking.decision, thinking.initial_decision) == (THINK, THINK) and thinking.observation_needed
+    assert not thinking.think.ran and controls.calls.get("Think", 0) == 0
+    obs = observation_dict_to_proto(world["backbone"].observation("think and act"))
+    resolved = stub.ContinueRoute(
+        router_pb2.ContinueRouteRequest(episode_id="two-phase-think", observation=obs), timeout=10
+    )
+    assert (resolved.initial_decision, resolved.decision) == (THINK, ACT) and not resolved.observation_needed
+    assert resolved.think.ran and resolved.think.decision_after == ACT and controls.calls["Think"] == 1
+    assert list(resolved.score_vector) == list(thinking.score_vector)
+    for episode_id in (
+        "two-phase-think",
+        "two-phase-act",
+        "never-routed",
+    ):  # Think at most once, and only if asked
+        with pytest.raises(grpc.RpcError) as err:
+            stub.ContinueRoute(
+                router_pb2.ContinueRouteRequest(episode_id=episode_id, observation=obs), timeout=10
+            )
+        assert (
+            err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+            and "no Think is waiting" in err.value.details()
+        )
+    with pytest.raises(grpc.RpcError) as err:
+        stub.ContinueRoute(router_pb2.ContinueRouteRequest(episode_id="x"), timeout=10)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and err.value.details().startswith(
+        "observation"
+    )
+    assert controls.calls["Think"] == 1

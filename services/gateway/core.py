@@ -87,10 +87,14 @@ class RouterPeer(Protocol):
     def route(
         self,
         episode_id: str,
-        observation: tensor_pb2.Observation,
+        observation: tensor_pb2.Observation | None,
         z_vis: np.ndarray,
         z_text: np.ndarray,
         timeout_s: float,
+    ) -> router_pb2.RouteResponse: ...
+
+    def continue_route(
+        self, episode_id: str, observation: tensor_pb2.Observation, timeout_s: float
     ) -> router_pb2.RouteResponse: ...
 
 
@@ -319,17 +323,27 @@ class Gateway:
         timings["embed"] = time.perf_counter() - t
 
         if z_vis is not None and z_text is not None:
+            route_deadline = Deadline(
+                deadline.timeout(self.settings.route_timeout_s, self.settings.answer_margin_s)
+            )
             try:
+                # Without the observation (it is large, and most episodes never Think); only a Think verdict
+                # asks for it, in a second call that runs Think once and resolves.
                 route = self.router.route(
-                    episode_id,
-                    observation,
-                    z_vis,
-                    z_text,
-                    deadline.timeout(self.settings.route_timeout_s, self.settings.answer_margin_s),
+                    episode_id, None, z_vis, z_text, route_deadline.timeout(float("inf"))
                 )
+                if route.observation_needed:
+                    first = route
+                    route = self.router.continue_route(
+                        episode_id, observation, route_deadline.timeout(float("inf"))
+                    )
+                    route.timings.score_seconds = first.timings.score_seconds
+                    route.timings.route_seconds += first.timings.route_seconds
+                    route.timings.total_seconds += first.timings.total_seconds
             except PeerError as exc:
                 failure = self._fail_or_abstain(exc)
-                initial = tensor_pb2.DECISION_UNSPECIFIED
+                initial = tensor_pb2.DECISION_UNSPECIFIED if route is None else route.initial_decision
+                route = None
                 reason = f"no evidence, abstaining: {exc}"
             if route is not None and route.failure:
                 # The router abstained because one of its peers failed (scoring, Think): a downstream failure too.

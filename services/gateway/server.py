@@ -182,15 +182,23 @@ class GrpcRouterPeer:
     def route(
         self,
         episode_id: str,
-        observation: tensor_pb2.Observation,
+        observation: tensor_pb2.Observation | None,
         z_vis: np.ndarray,
         z_text: np.ndarray,
         timeout_s: float,
     ) -> router_pb2.RouteResponse:
         request = router_pb2.RouteRequest(
-            episode_id=episode_id, observation=observation, z_vis=to_proto(z_vis), z_text=to_proto(z_text)
+            episode_id=episode_id, z_vis=to_proto(z_vis), z_text=to_proto(z_text)
         )
+        if observation is not None:
+            request.observation.CopyFrom(observation)
         return call_peer("router", timeout_s, lambda t: self.stub.Route(request, timeout=t))
+
+    def continue_route(
+        self, episode_id: str, observation: tensor_pb2.Observation, timeout_s: float
+    ) -> router_pb2.RouteResponse:
+        request = router_pb2.ContinueRouteRequest(episode_id=episode_id, observation=observation)
+        return call_peer("router", timeout_s, lambda t: self.stub.ContinueRoute(request, timeout=t))
 
 
 class GrpcPolicyPeer:

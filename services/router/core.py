@@ -67,7 +67,7 @@ class ThinkTraceData:
 
 @dataclass
 class RouteResult:
-    decision: int  # ACT or ABSTAIN
+    decision: int  # ACT or ABSTAIN (THINK only with observation_needed)
     initial_decision: int | None  # None when no classification happened (e.g. scoring unavailable)
     reason: str
     bundle_id: str
@@ -80,6 +80,8 @@ class RouteResult:
     timings: dict[str, float] = field(default_factory=dict)
     # Set when the decision came from a failure rather than from the detectors, e.g. "scoring unavailable".
     failure: str = ""
+    # Phase 1 of a two-phase Route said Think: decision is THINK (not final) until continue_think.
+    observation_needed: bool = False
 
 
 @dataclass(frozen=True)
@@ -89,6 +91,7 @@ class RouterSettings:
     think_max_new_tokens: int = 0
     fail_with_error: bool = False  # raise PeerError instead of abstaining when scoring is unreachable
     remembered_episodes: int = 100_000
+    pending_think_ttl_s: float = 600.0
     # Time kept back from the caller's deadline so that a failing peer still leaves time to answer Abstain.
     answer_margin_s: float = 0.05
 
@@ -109,19 +112,46 @@ def classify(bundle: Any, score_vector: np.ndarray) -> tuple[np.ndarray, np.ndar
     return probabilities, decisions
 
 
+class NoThinkPending(RuntimeError):
+    """A Think continuation for an episode that has no Think waiting for its observation."""
+
+
+@dataclass
+class PendingThink:
+    """What phase 1 of a two-phase Route keeps until the observation for Think arrives."""
+
+    bundle: Any
+    z_vis: np.ndarray
+    z_text: np.ndarray
+    base: dict[str, Any]
+    probabilities: np.ndarray
+    created: float
+
+
 class Router:
+    """``route`` decides; when Think is needed and the caller sent no observation (it is large, and most
+    episodes never Think), the answer is THINK with ``observation_needed`` and ``continue_think`` finishes
+    the same episode once the observation arrives. Either way Think runs at most once per episode."""
+
     def __init__(
-        self, holder: BundleHolder, scoring: ScoringPeer, thinking: ThinkingPeer, settings: RouterSettings
+        self,
+        holder: BundleHolder,
+        scoring: ScoringPeer,
+        thinking: ThinkingPeer,
+        settings: RouterSettings,
+        clock: Any = time.monotonic,
     ):
         self.holder = holder
         self.scoring = scoring
         self.thinking = thinking
         self.settings = settings
+        self.clock = clock
         self._routed: OrderedDict[str, None] = OrderedDict()
-        self._routed_lock = threading.Lock()
+        self._pending: OrderedDict[str, PendingThink] = OrderedDict()
+        self._lock = threading.Lock()
 
     def _claim(self, episode_id: str) -> None:
-        with self._routed_lock:
+        with self._lock:
             if episode_id in self._routed:
                 raise AlreadyRouted(
                     f"episode_id: {episode_id!r} was already routed (Think runs at most once per episode)"
@@ -130,8 +160,32 @@ class Router:
             while len(self._routed) > self.settings.remembered_episodes:
                 self._routed.popitem(last=False)
 
+    def _park(self, episode_id: str, pending: PendingThink) -> None:
+        with self._lock:
+            now = self.clock()
+            while self._pending:  # drop continuations nobody came back for
+                oldest = next(iter(self._pending.values()))
+                if now - oldest.created <= self.settings.pending_think_ttl_s and len(self._pending) < 10_000:
+                    break
+                self._pending.popitem(last=False)
+            self._pending[episode_id] = pending
+
+    def pending_thinks(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+    def _log(self, episode_id: str, result: RouteResult) -> RouteResult:
+        what = "think (observation needed)" if result.observation_needed else DECISION_NAMES[result.decision]
+        logger.info("episode %s: %s (%s)", episode_id, what, result.reason)
+        return result
+
     def route(
-        self, episode_id: str, observation: Any, z_vis: np.ndarray, z_text: np.ndarray, deadline: Deadline
+        self,
+        episode_id: str,
+        observation: Any | None,
+        z_vis: np.ndarray,
+        z_text: np.ndarray,
+        deadline: Deadline,
     ) -> RouteResult:
         if not episode_id:
             raise ValueError("episode_id: must not be empty")
@@ -154,8 +208,7 @@ class Router:
         def done(result: RouteResult) -> RouteResult:
             timings["total"] = time.perf_counter() - start
             result.timings = timings
-            logger.info("episode %s: %s (%s)", episode_id, DECISION_NAMES[result.decision], result.reason)
-            return result
+            return self._log(episode_id, result)
 
         t = time.perf_counter()
         try:
@@ -195,9 +248,44 @@ class Router:
                     ABSTAIN, ABSTAIN, f"out of distribution: Abstain (p_abstain={p[ABSTAIN]:.3f})", **base
                 )
             )
+        if observation is None:
+            self._park(episode_id, PendingThink(bundle, z_vis, z_text, base, p, self.clock()))
+            reason = f"partially out of distribution: Think (p_think={p[THINK]:.3f}); send the observation"
+            return done(RouteResult(THINK, THINK, reason, observation_needed=True, **base))
+        return done(self._think(episode_id, observation, bundle, z_vis, z_text, base, p, deadline, timings))
 
-        # Think (paper Sec. III-C): a transitional state, resolved here, once.
-        trace = ThinkTraceData(ran=True, score_vector_before=scored.score_vector[0], probabilities_before=p)
+    def continue_think(self, episode_id: str, observation: Any, deadline: Deadline) -> RouteResult:
+        """Phase 2: Think on ``observation`` for an episode that ``route`` left waiting, then resolve."""
+        if not episode_id:
+            raise ValueError("episode_id: must not be empty")
+        with self._lock:
+            pending = self._pending.pop(episode_id, None)
+        if pending is None:
+            raise NoThinkPending(f"episode_id: no Think is waiting for episode {episode_id!r}")
+        start = time.perf_counter()
+        timings = {"score": 0.0, "route": 0.0, "think": 0.0}
+        result = self._think(
+            episode_id, observation, pending.bundle, pending.z_vis, pending.z_text, dict(pending.base),
+            pending.probabilities, deadline, timings,
+        )  # fmt: skip
+        timings["total"] = time.perf_counter() - start
+        result.timings = timings
+        return self._log(episode_id, result)
+
+    def _think(
+        self,
+        episode_id: str,
+        observation: Any,
+        bundle: Any,
+        z_vis: np.ndarray,
+        z_text: np.ndarray,
+        base: dict[str, Any],
+        p: np.ndarray,
+        deadline: Deadline,
+        timings: dict[str, float],
+    ) -> RouteResult:
+        """Think (paper Sec. III-C): a transitional state, resolved here, once."""
+        trace = ThinkTraceData(ran=True, score_vector_before=base["score_vector"], probabilities_before=p)
         t = time.perf_counter()
         try:
             thought = self.thinking.think(
@@ -205,8 +293,8 @@ class Router:
             )
         except PeerError as exc:
             timings["think"] = time.perf_counter() - t
-            return done(RouteResult(ABSTAIN, THINK, f"Think failed, abstaining: {exc}", think=trace,
-                                    failure=f"think {exc.kind}", **base))  # fmt: skip
+            return RouteResult(ABSTAIN, THINK, f"Think failed, abstaining: {exc}", think=trace,
+                               failure=f"think {exc.kind}", **base)  # fmt: skip
         timings["think"] = time.perf_counter() - t
         trace.parsed = thought.parsed
         trace.raw_text = thought.raw_text
@@ -214,18 +302,14 @@ class Router:
         trace.parse_error = thought.parse_error
         if not thought.parsed or thought.z_text is None:
             why = thought.parse_error or "the output did not follow the Objects/Target/Steps format"
-            return done(
-                RouteResult(
-                    ABSTAIN, THINK, f"Think output not usable, abstaining: {why}", think=trace, **base
-                )
+            return RouteResult(
+                ABSTAIN, THINK, f"Think output not usable, abstaining: {why}", think=trace, **base
             )
         z_think = np.asarray(thought.z_text, dtype=np.float32)
         if z_think.shape != z_text.shape or not np.isfinite(z_think).all():
             why = f"Think embedding has shape {list(z_think.shape)} (want {list(z_text.shape)}) or non-finite values"
-            return done(
-                RouteResult(
-                    ABSTAIN, THINK, f"Think output not usable, abstaining: {why}", think=trace, **base
-                )
+            return RouteResult(
+                ABSTAIN, THINK, f"Think output not usable, abstaining: {why}", think=trace, **base
             )
         trace.z_text_think = z_think
 
@@ -247,4 +331,4 @@ class Router:
             reason = f"Think resolved to Act (post-Think p_act={after[ACT]:.3f})"
         else:
             reason = f"Think resolved to Abstain (post-Think classification {DECISION_NAMES[post]})"
-        return done(RouteResult(final, THINK, reason, think=trace, **base))
+        return RouteResult(final, THINK, reason, think=trace, **base)

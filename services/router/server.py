@@ -32,8 +32,10 @@ from services.common.server import (
     service_full_name,
 )
 from services.router.core import (
+    ABSTAIN,
     DECISION_NAMES,
     AlreadyRouted,
+    NoThinkPending,
     Router,
     RouteResult,
     RouterSettings,
@@ -192,6 +194,7 @@ def route_result_to_proto(result: RouteResult) -> router_pb2.RouteResponse:
         ),
         bundle_id=result.bundle_id,
         failure=result.failure,
+        observation_needed=result.observation_needed,
     )
 
 
@@ -225,33 +228,46 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             probabilities=to_proto(probabilities), decisions=[decision_to_proto(int(d)) for d in decisions]
         )
 
-    @handle_errors(extra={AlreadyRouted: grpc.StatusCode.FAILED_PRECONDITION})
-    def Route(
-        self, request: router_pb2.RouteRequest, context: grpc.ServicerContext
-    ) -> router_pb2.RouteResponse:
-        if not request.HasField("observation"):
-            raise ValueError("observation: required (Think looks at it)")
-        z_vis = from_proto(request.z_vis, "z_vis", dtype="float32", shape=(1, None), finite=True)
-        z_text = from_proto(request.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
-        try:
-            result = self.router.route(
-                request.episode_id, request.observation, z_vis, z_text, Deadline(context.time_remaining())
-            )
-        except PeerError as exc:  # only in on_scoring_failure="error" mode
-            context.abort(PEER_STATUS.get(exc.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
-        if result.initial_decision is not None:
+    def _observe(self, result: RouteResult, first_phase: bool) -> router_pb2.RouteResponse:
+        if first_phase and result.initial_decision is not None:
             self.decisions.labels("initial", DECISION_NAMES[result.initial_decision]).inc()
-        self.decisions.labels("final", DECISION_NAMES[result.decision]).inc()
-        if result.think.ran and result.think.decision_after is not None:
-            self.think_resolutions.labels(DECISION_NAMES[result.think.decision_after]).inc()
-        elif result.think.ran:
-            self.think_resolutions.labels("abstain").inc()
+        if not result.observation_needed:
+            self.decisions.labels("final", DECISION_NAMES[result.decision]).inc()
+        if result.think.ran:
+            after = result.think.decision_after
+            self.think_resolutions.labels(DECISION_NAMES[ABSTAIN if after is None else after]).inc()
         if result.failure:
             self.failures.labels(result.failure).inc()
         for stage in ("score", "route", "think", "total"):
             if result.timings.get(stage):
                 self.stage.labels(stage).observe(result.timings[stage])
         return route_result_to_proto(result)
+
+    @handle_errors(extra={AlreadyRouted: grpc.StatusCode.FAILED_PRECONDITION})
+    def Route(
+        self, request: router_pb2.RouteRequest, context: grpc.ServicerContext
+    ) -> router_pb2.RouteResponse:
+        z_vis = from_proto(request.z_vis, "z_vis", dtype="float32", shape=(1, None), finite=True)
+        z_text = from_proto(request.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
+        observation = request.observation if request.HasField("observation") else None
+        try:
+            result = self.router.route(
+                request.episode_id, observation, z_vis, z_text, Deadline(context.time_remaining())
+            )
+        except PeerError as exc:  # only in on_scoring_failure="error" mode
+            context.abort(PEER_STATUS.get(exc.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
+        return self._observe(result, first_phase=True)
+
+    @handle_errors(extra={NoThinkPending: grpc.StatusCode.FAILED_PRECONDITION})
+    def ContinueRoute(
+        self, request: router_pb2.ContinueRouteRequest, context: grpc.ServicerContext
+    ) -> router_pb2.RouteResponse:
+        if not request.HasField("observation"):
+            raise ValueError("observation: required (Think looks at it)")
+        result = self.router.continue_think(
+            request.episode_id, request.observation, Deadline(context.time_remaining())
+        )
+        return self._observe(result, first_phase=False)
 
     @handle_errors(
         extra={BundleMissing: grpc.StatusCode.NOT_FOUND, BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION}
