@@ -61,15 +61,15 @@ def free_port() -> int:
 class ProcessStack:
     """The five services as processes (`python -m ...`), like `att stack up` runs them."""
 
-    def __init__(self, bundle_path: Path, workers: int, store: str):
+    def __init__(self, bundle_path: Path, workers: int, store: str, image_size: int):
         self.ports = {name: free_port() for name in ("embedding", "policy", "scoring", "router", "gateway")}
         t = {name: f"127.0.0.1:{port}" for name, port in self.ports.items()}
         server = lambda name: ["--server-port", str(self.ports[name]), "--server-max-workers", str(workers)]  # noqa: E731
         commands = {
             "embedding": ["services.common.synthetic", "embedding", "--port", str(self.ports["embedding"]),
-                          "--bundle", str(bundle_path), "--max-workers", str(workers)],
+                          "--bundle", str(bundle_path), "--max-workers", str(workers), "--image-size", str(image_size)],
             "policy": ["services.common.synthetic", "policy", "--port", str(self.ports["policy"]),
-                       "--max-workers", str(workers)],
+                       "--max-workers", str(workers), "--image-size", str(image_size)],
             "scoring": ["services.scoring", "--bundle", str(bundle_path), *server("scoring")],
             "router": ["services.router", "--bundle", str(bundle_path), "--scoring-target", t["scoring"],
                        "--embedding-target", t["embedding"], *server("router")],
@@ -155,13 +155,16 @@ def main() -> int:
     parser.add_argument("--concurrent-steps", type=int, default=10, help="Steps per concurrent episode")
     parser.add_argument("--warmup", type=int, default=30, help="unmeasured calls first")
     parser.add_argument("--in-process", action="store_true", help="all services as threads of this process")
+    parser.add_argument(
+        "--image-size", type=int, default=32, help="camera frames (two cameras) are SIZE x SIZE"
+    )
     args = parser.parse_args()
 
     import torch
 
     torch.set_num_threads(1)
     cache = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
-    backbone = SyntheticBackbone()
+    backbone = SyntheticBackbone(image_shape=(args.image_size, args.image_size))
     bundle_path = cached_synthetic_bundle(cache, backbone, seed=0)
     from services.detector import CalibrationBundle
 
@@ -173,7 +176,7 @@ def main() -> int:
         t0 = time.perf_counter()
         stack = (
             ThreadStack(backbone, bundle_path, workers, store) if args.in_process
-            else ProcessStack(bundle_path, workers, store)
+            else ProcessStack(bundle_path, workers, store, args.image_size)
         )  # fmt: skip
         startup = time.perf_counter() - t0
         client = GatewayClient(stack.targets["gateway"], timeout_s=30)

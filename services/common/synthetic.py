@@ -368,9 +368,10 @@ def main(argv: list[str] | None = None) -> int:
         "--bundle", default="", help="map --act-instruction to embeddings this bundle Acts on"
     )
     parser.add_argument("--act-instruction", default="act task")
+    parser.add_argument("--image-size", type=int, default=32, help="height and width of the camera frames")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    backbone = SyntheticBackbone()
+    backbone = SyntheticBackbone(image_shape=(args.image_size, args.image_size))
     if args.bundle:
         from services.detector import CalibrationBundle
 
