@@ -63,7 +63,7 @@ def _already_aborted(context: grpc.ServicerContext) -> bool:
 @contextlib.contextmanager
 def rpc_errors(
     context: grpc.ServicerContext,
-    extra: Mapping[type[BaseException], grpc.StatusCode] | None = None,
+    extra: Mapping[type[Exception], grpc.StatusCode] | None = None,
 ) -> Iterator[None]:
     """Maps exceptions raised inside the block to statuses (see the module docstring)."""
     try:
@@ -86,7 +86,7 @@ def rpc_errors(
         context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(exc).__name__}: {_message(exc)}")
 
 
-def handle_errors(extra: Mapping[type[BaseException], grpc.StatusCode] | None = None) -> Callable[[F], F]:
+def handle_errors(extra: Mapping[type[Exception], grpc.StatusCode] | None = None) -> Callable[[F], F]:
     """Decorator form of ``rpc_errors`` for servicer methods ``(self, request, context)``."""
 
     def decorate(method: F) -> F:
