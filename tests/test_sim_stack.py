@@ -208,18 +208,26 @@ def test_preflight_refuses_a_wrong_image_size(stack) -> None:
         preflight(config)
 
 
-def test_att_sim_command_adopts_the_image_size_and_writes_the_report(stack, tmp_path: Path, capsys) -> None:
+def test_att_sim_command_baseline_then_routed_into_one_report(stack, tmp_path: Path, capsys) -> None:
     out = tmp_path / "report"
-    argv = ["sim", "--suite", "libero_object", "--variants", "base", "--tasks", "1", "--episodes", "1",
-            "--seeds", "1", "--mode", "routed", "--report", str(out), "--gateway", stack["gateway"],
-            "--workers", "0", "--max-steps", "3", "--settle-steps", "1", "--no-progress"]  # fmt: skip
-    assert att_cli.main(argv) == 0
+    common = ["sim", "--suite", "libero_object", "--variants", "base", "--tasks", "1", "--episodes", "1",
+              "--seeds", "1", "--report", str(out), "--gateway", stack["gateway"], "--policy", stack["policy"].target,
+              "--workers", "0", "--max-steps", "3", "--settle-steps", "1", "--no-progress"]  # fmt: skip
+    assert att_cli.main([*common, "--mode", "baseline"]) == 0
+    assert att_cli.main([*common, "--mode", "routed"]) == 0
     data = json.loads((out / "report.json").read_text())
-    assert data["run"]["config"]["image_size"] == 64  # no --image-size: the gateway's
+    assert data["run"]["config"]["image_size"] == 64  # no --image-size: the services' size
     (row,) = data["rows"]
-    assert (row["suite"], row["variant"], row["routed"]["abstain"], row["routed"]["episodes"]) == (
-        "libero_object", "base", 1, 1)  # fmt: skip
+    assert (row["suite"], row["variant"]) == ("libero_object", "base")
+    assert row["baseline"]["episodes"] == 1 and row["baseline"]["successes"] == 0
+    # the routed run abstained on the task the baseline failed: one prevented failure, next to the baseline
+    assert (row["routed"]["episodes"], row["routed"]["abstain"], row["routed"]["prevented_failures"]) == (
+        1,
+        1,
+        1,
+    )
+    assert row["routed"]["steps_saved"] == 3
     assert (out / "report.md").is_file() and (out / "report.csv").is_file()
     assert "| Object | base |" in capsys.readouterr().out
-    assert att_cli.main(argv) == 0  # resumes: nothing left to run
+    assert att_cli.main([*common, "--mode", "routed"]) == 0  # resumes: nothing left to run
     assert json.loads((out / "report.json").read_text())["run"]["ran"] == 0

@@ -11,6 +11,7 @@ so an interrupted run continues. The report is always rebuilt from every cached 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -72,10 +73,12 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from clients.sim.report import write_report
     from clients.sim.runner import (
+        MODES,
         RunConfig,
         RunnerError,
         plan_episodes,
         preflight,
+        read_cache,
         run_episodes,
         write_collection,
     )
@@ -110,6 +113,11 @@ def main(args: argparse.Namespace) -> int:
     summary = run_episodes(config, specs)
     logger.info("ran %d episodes (%d errored), %d from the cache, in %.1f s",
                 summary.ran, summary.errored, summary.cached, summary.wall_s)  # fmt: skip
+    # The report (and D) cover every cached episode of this plan under either mode: a baseline run and a
+    # routed run into the same REPORT end up side by side.
+    cache = read_cache(config.cache_path)
+    both = plan_episodes(dataclasses.replace(config, modes=MODES))
+    records = [cache[s.key] for s in both if s.key in cache]
     run_info = {
         "config": config.to_dict(),
         "ran": summary.ran,
@@ -117,14 +125,14 @@ def main(args: argparse.Namespace) -> int:
         "wall_s": summary.wall_s,
     }
     if args.collect is not None:
-        collected = write_collection(summary.records, config.cache_path, args.collect,
+        collected = write_collection(records, config.cache_path, args.collect,
                                      include_abstained=args.collect_abstained)  # fmt: skip
         run_info["collection"] = {"path": str(collected.path) if collected.path else None, "rows": collected.rows,
                                   "skipped_errored": collected.skipped_errored,
                                   "skipped_abstained": collected.skipped_abstained,
                                   "skipped_missing_embeddings": collected.skipped_missing}  # fmt: skip
         logger.info("collection: %s", json.dumps(run_info["collection"]))
-    paths = write_report(summary.records, report_dir, extra={"run": run_info})
+    paths = write_report(records, report_dir, extra={"run": run_info})
     print(paths["markdown"].read_text(encoding="utf-8"))
     logger.info("report: %s", ", ".join(str(p) for p in paths.values()))
     return 0
