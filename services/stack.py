@@ -115,7 +115,7 @@ class StackConfig:
         default=600.0, metadata={"help": "seconds to wait for every service to report SERVING"}
     )
     stop_grace_s: float = field(
-        default=10.0, metadata={"help": "seconds between SIGTERM and SIGKILL on stop"}
+        default=20.0, metadata={"help": "seconds between SIGTERM and SIGKILL on stop"}
     )
     extra_args: dict[str, list[str]] = field(
         default_factory=dict,
@@ -478,6 +478,12 @@ def stop_processes(procs: Sequence[ServiceProcess], grace_s: float) -> list[str]
         logger.warning("%s (pid %d) did not stop within %.1f s: SIGKILL", proc.name, proc.pid, grace_s)
         _signal(proc, signal.SIGKILL)
         killed.append(proc.name)
+    # SIGKILL is not instant either: return only once they are gone (or clearly unkillable).
+    deadline = time.monotonic() + 5.0
+    while live and time.monotonic() < deadline:
+        live = [p for p in live if _exited(p) is None and _pid_alive(p.pid)]
+        if live:
+            time.sleep(0.05)
     for proc in procs:
         popen = _CHILDREN.pop(proc.pid, None)
         if popen is not None:
@@ -607,7 +613,7 @@ def _clear_state(run_dir: Path, procs: Sequence[ServiceProcess]) -> None:
         (run_dir / STATE_FILE).unlink()
 
 
-def stack_down(run_dir: Path | None = None, grace_s: float = 10.0) -> list[ServiceProcess]:
+def stack_down(run_dir: Path | None = None, grace_s: float = 20.0) -> list[ServiceProcess]:
     """Stops the stack recorded in ``run_dir``; returns the processes that were still running."""
     run_dir = run_dir or default_run_dir()
     procs = read_state(run_dir)
@@ -818,7 +824,8 @@ def register(subparsers: Any) -> None:
             "--cpu-threads", type=int, default=1, help="torch threads of embedding / policy on CPU"
         )
         stack.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for SERVING")
-        stack.add_argument("--grace", type=float, default=10.0, help="seconds between SIGTERM and SIGKILL")
+        # Services take their own shutdown grace (5 s) plus interpreter teardown (torch): seconds on a busy CPU.
+        stack.add_argument("--grace", type=float, default=20.0, help="seconds between SIGTERM and SIGKILL")
         stack.add_argument("--service-arg", action="append", type=_extra_arg, metavar="NAME=FLAG",
                            help="extra flag for one service, repeatable (e.g. gateway=--episode-ttl-s=60)")  # fmt: skip
         stack.set_defaults(func=_cmd_stack)

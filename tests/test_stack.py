@@ -195,7 +195,7 @@ def started_pids(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 
 @pytest.fixture
 def up(tmp_path: Path, artifacts: Artifacts) -> Iterator[stack.Stack]:
-    config = all_free(tmp_path / "run", bundle=artifacts.bundle, startup_timeout_s=600, stop_grace_s=10)
+    config = all_free(tmp_path / "run", bundle=artifacts.bundle, startup_timeout_s=600, stop_grace_s=20)
     running = stack.stack_up(config, progress=False)
     try:
         yield running
@@ -203,6 +203,7 @@ def up(tmp_path: Path, artifacts: Artifacts) -> Iterator[stack.Stack]:
         stack.stop_processes(running.services, 5)
 
 
+@pytest.mark.slow
 def test_bootstrap_bundle_says_it_is_a_bootstrap(artifacts: Artifacts) -> None:
     from services.detector import CalibrationBundle
     from services.stack_bootstrap import BOOTSTRAP_NOTE
@@ -279,7 +280,7 @@ def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: stack.Stack) 
         client.end_episode(start.episode_id, success=False)
 
     pids = [p.pid for p in up.services]
-    stopped = stack.stack_down(run_dir, grace_s=10)
+    stopped = stack.stack_down(run_dir, grace_s=20)
     assert sorted(p.name for p in stopped) == sorted(SERVICE_NAMES)
     assert pids_alive(pids) == []
     assert not (run_dir / "stack.json").exists()
