@@ -173,9 +173,9 @@ def totals(rows: Sequence[ReportRow]) -> dict[str, Any]:
     out["abstentions"] = sum(s.abstain for s in routed)
     pf = [s.prevented_failures for s in routed if s.prevented_failures is not None]
     out["prevented_failures"] = sum(pf) if pf else None
-    both = [r for r in rows if r.baseline is not None and r.routed is not None]
+    both = [(r.baseline, r.routed) for r in rows if r.baseline is not None and r.routed is not None]
     if both:
-        out["added_successes"] = sum(r.routed.successes - r.baseline.successes for r in both)  # type: ignore[union-attr]
+        out["added_successes"] = sum(o.successes - b.successes for b, o in both)
     return out
 
 

@@ -643,7 +643,7 @@ class EpisodeWorker:
         out_dir.mkdir(parents=True, exist_ok=True)
         name = hashlib.sha1(record.key.encode()).hexdigest()[:16] + ".npz"
         tmp = out_dir / (name + ".tmp.npz")
-        np.savez(tmp, **embeddings)
+        np.savez(tmp, **embeddings)  # type: ignore[arg-type]
         os.replace(tmp, out_dir / name)
         return str(Path("embeddings") / name)
 
