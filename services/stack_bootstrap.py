@@ -8,7 +8,8 @@ SmolVLA by default), calibrated with the detector library, and its manifest says
 
     manifest["calibration"] == "bootstrap: labelled by source, not by outcome"
 
-It is small (40 first frames from 8 scenes: a few minutes on 2 CPU cores), built once, and
+It is small (40 first frames from 8 scenes: about 3 minutes on 2 idle CPU cores, estimated from per-reset
+timings; 12 minutes measured on 2 cores shared with ~8 other jobs), built once, and
 cached under ``$ATT_CACHE_DIR/bootstrap/<key>/`` where the key hashes the recipe and the checkpoint, so a
 changed recipe or backbone builds a new one. Concurrent builders wait on a lock file instead of racing.
 
