@@ -544,6 +544,11 @@ def test_full_chain_with_the_real_tiny_backbone(tiny_backbone, tiny_checkpoint, 
                 assert start.first_chunk is None
                 assert not client.end_episode(start.episode_id, success=False).recorded
         assert acted >= int((local == 0).sum()) >= 1
+        # Reset ran before Embed, so each first chunk reused the vision features of the Embed pass (one vision
+        # pass for routing and acting); the Steps after it ran their own.
+        registry = embedding.handle.registry
+        assert registry.get_sample_value("att_policy_chunks_total", {"vision": "shared"}) == acted
+        assert registry.get_sample_value("att_policy_chunks_total", {"vision": "own"}) == acted
         dataset = load_dataset(EpisodeStore(tmp_path / "episodes").export(tmp_path / "next.npz"))
         assert len(dataset) == acted and dataset.backbone_id == info.backbone_id
         assert dataset.vision_dim == info.vision_dim and dataset.text_dim == info.text_dim

@@ -99,9 +99,7 @@ class RouterPeer(Protocol):
 
 
 class PolicyPeer(Protocol):
-    def reset_async(self, episode_id: str, timeout_s: float) -> Callable[[], None]:
-        """Starts Reset and returns a wait() that raises PeerError if it failed (overlaps Embed and Route)."""
-        ...
+    def reset(self, episode_id: str, timeout_s: float) -> None: ...
 
     def predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
@@ -295,17 +293,18 @@ class Gateway:
         decision = initial = tensor_pb2.DECISION_ABSTAIN
         reason = ""
 
-        # Reset of a fresh episode id is idempotent and cheap: run it alongside Embed and Route, off the
-        # critical path; only an Act waits for it.
+        # Reset before Embed, not after: a co-hosted policy forgets the episode's cached vision features on
+        # Reset, and Embed caches the ones the first chunk reuses (one vision pass for both). A failed Reset
+        # only matters if the episode acts.
+        t = time.perf_counter()
+        reset_error: PeerError | None = None
         try:
-            wait_reset = self.policy.reset_async(
+            self.policy.reset(
                 episode_id, deadline.timeout(self.settings.reset_timeout_s, self.settings.answer_margin_s)
             )
         except PeerError as exc:
             reset_error = exc
-
-            def wait_reset() -> None:
-                raise reset_error
+        timings["policy"] = time.perf_counter() - t
 
         t = time.perf_counter()
         try:
@@ -374,7 +373,8 @@ class Gateway:
         if decision == tensor_pb2.DECISION_ACT:
             t = time.perf_counter()
             try:
-                wait_reset()
+                if reset_error is not None:
+                    raise reset_error
                 first_chunk = check_chunk(
                     self.policy.predict_chunk(
                         episode_id, self._policy_observation(observation, decoded, policy_instruction),
@@ -386,7 +386,7 @@ class Gateway:
                 failure = self._fail_or_abstain(exc)
                 decision = tensor_pb2.DECISION_ABSTAIN
                 reason = f"policy failed on the first chunk, abstaining: {exc}"
-            timings["policy"] = time.perf_counter() - t
+            timings["policy"] += time.perf_counter() - t
 
         timings["total"] = time.perf_counter() - start
         episode = Episode(

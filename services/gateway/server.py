@@ -28,7 +28,7 @@ from clients.att_client.pb import (
 from clients.att_client.tensors import from_proto, to_proto
 from services.common.channel import create_channel
 from services.common.errors import handle_errors
-from services.common.grpc_peers import call_peer, peer_error
+from services.common.grpc_peers import call_peer
 from services.common.peers import Deadline, PeerError
 from services.common.server import (
     LATENCY_BUCKETS_S,
@@ -205,18 +205,9 @@ class GrpcPolicyPeer:
     def __init__(self, channel: grpc.Channel):
         self.stub = policy_pb2_grpc.PolicyStub(channel)
 
-    def reset_async(self, episode_id: str, timeout_s: float) -> Callable[[], None]:
-        if timeout_s <= 0:
-            raise PeerError("policy", "deadline", "no time left for the call", code="DEADLINE_EXCEEDED")
-        future = self.stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
-
-        def wait() -> None:
-            try:
-                future.result()
-            except grpc.RpcError as exc:
-                raise peer_error("policy", exc) from None
-
-        return wait
+    def reset(self, episode_id: str, timeout_s: float) -> None:
+        request = policy_pb2.ResetRequest(episode_id=episode_id)
+        call_peer("policy", timeout_s, lambda t: self.stub.Reset(request, timeout=t))
 
     def predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
