@@ -60,6 +60,25 @@ def run_task(job: tuple[str, str, int, list[int], bool]) -> dict[str, Any]:
         env.close()
 
 
+def _print_row(r: dict[str, Any], per_suite: dict[str, list[int]]) -> None:
+    if "unsupported" in r:
+        print(
+            f"| {r['suite']:<16} | {r['task_id']:>4} | {'-':>7} | {'-':>10} | unsupported: {r['unsupported']}"
+        )
+        return
+    eps = r["episodes"]
+    ok = sum(e["success"] for e in eps)
+    tally = per_suite.setdefault(r["suite"], [0, 0])
+    tally[0] += ok
+    tally[1] += len(eps)
+    fails = "; ".join(f"init {e['init']}: {e['failure']}" for e in eps if not e["success"])
+    steps = sum(e["steps"] for e in eps) / max(len(eps), 1)
+    print(
+        f"| {r['suite']:<16} | {r['task_id']:>4} | {ok:>3}/{len(eps):<3} | {steps:>10.0f} | {fails}",
+        flush=True,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suites", default="libero_spatial,libero_object")
@@ -81,33 +100,23 @@ def main(argv: list[str] | None = None) -> int:
         if s
         for t in _int_list(args.tasks)
     ]
+    jobs.sort(key=lambda j: (j[2], j[0]))  # alternate suites so that a partial run covers each
     t0 = time.perf_counter()
     results: list[dict[str, Any]] = []
+    per_suite: dict[str, list[int]] = {}
+    print(f"Scripted expert, variant={args.variant}, init states {args.init_states}, workers {args.workers}")
+    print(f"| {'suite':<16} | task | {'success':>7} | {'mean steps':>10} | failures / note", flush=True)
+    print(f"|{'-' * 18}|------|{'-' * 9}|{'-' * 12}|----------------", flush=True)
     ctx = mp.get_context("spawn")
+    # Rows print as tasks finish (an interrupted run still reports what it measured).
     with ctx.Pool(max(1, min(args.workers, len(jobs)))) as pool:
         for r in tqdm(pool.imap_unordered(run_task, jobs), total=len(jobs), desc="tasks"):
             results.append(r)
+            _print_row(r, per_suite)
+            if args.json:
+                Path(args.json).write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
     wall = time.perf_counter() - t0
-    results.sort(key=lambda r: (r["suite"], r["task_id"]))
-
-    print(f"\nScripted expert, variant={args.variant}, init states {args.init_states}, wall {wall:.0f} s\n")
-    print(f"| {'suite':<16} | task | {'success':>7} | {'mean steps':>10} | failures / note")
-    print(f"|{'-' * 18}|------|{'-' * 9}|{'-' * 12}|----------------")
-    per_suite: dict[str, list[int]] = {}
-    for r in results:
-        if "unsupported" in r:
-            print(
-                f"| {r['suite']:<16} | {r['task_id']:>4} | {'-':>7} | {'-':>10} | unsupported: {r['unsupported']}"
-            )
-            continue
-        eps = r["episodes"]
-        ok = sum(e["success"] for e in eps)
-        per_suite.setdefault(r["suite"], [0, 0])
-        per_suite[r["suite"]][0] += ok
-        per_suite[r["suite"]][1] += len(eps)
-        fails = "; ".join(f"init {e['init']}: {e['failure']}" for e in eps if not e["success"])
-        steps = sum(e["steps"] for e in eps) / max(len(eps), 1)
-        print(f"| {r['suite']:<16} | {r['task_id']:>4} | {ok:>3}/{len(eps):<3} | {steps:>10.0f} | {fails}")
+    print(f"\nwall {wall:.0f} s")
     print("\n| suite | variant | episodes | success rate |\n|---|---|---|---|")
     for s, (ok, n) in per_suite.items():
         print(f"| {s} | {args.variant} | {n} | {ok}/{n} = {100.0 * ok / max(n, 1):.1f}% |")
