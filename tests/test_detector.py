@@ -757,6 +757,7 @@ def test_cli_errors_exit_2_with_the_reason(
         _att("ablate", "--dataset", str(bad), "--report", str(tmp_path / "a"), "--fractions", "0,2")
 
 
+@pytest.mark.slow
 def test_cli_ablate_writes_tables_and_figures(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     data = _save(make_three_regime_dataset(n=96, seed=2), tmp_path / "d.npz")
     report = tmp_path / "ablation"

@@ -42,19 +42,11 @@ COMMAND_NAMES = ("calibrate", "evaluate", "ablate")
 
 
 def register(subparsers: argparse._SubParsersAction, names: tuple[str, ...] | None = None) -> None:  # type: ignore[type-arg]
-    """Add the detector sub-commands ``names`` (all three by default) to ``subparsers``.
-
-    clients/cli.py adds a placeholder parser for every command it does not run, in COMMANDS order, and calls
-    ``register`` for the selected one; adding all three then collides with those placeholders. So with
-    ``names=None`` only the first of our commands not yet present is added (that is the selected one there);
-    pass ``names=COMMAND_NAMES`` to get all three on a fresh parser.
-    """
+    """Add the detector sub-commands ``names`` (default: all three, skipping any already registered)."""
     from services.detector.constants import CONFIGS
 
     if names is None:
-        missing = [n for n in COMMAND_NAMES if n not in subparsers.choices]
-        names = tuple(missing[:1])
-
+        names = tuple(n for n in COMMAND_NAMES if n not in subparsers.choices)
     if "calibrate" in names:
         _add_calibrate(subparsers, CONFIGS)
     if "evaluate" in names:
