@@ -1,8 +1,10 @@
 """The episode API's logic (no gRPC here): StartEpisode -> Step* -> EndEpisode over four peers.
 
-StartEpisode: validate -> Embed -> Route (score, MLP, Think once) -> on Act, Reset + first PredictChunk.
-Fail-safe: if embedding or router is unreachable or past its deadline, the episode Abstains with the reason
-(or, configured so, the call fails); the first chunk failing also Abstains. Act needs the router's Act.
+StartEpisode: validate -> policy Reset -> Embed -> Route without the observation (score, MLP) -> only on a
+Think verdict, ContinueRoute with the observation (Think once, re-score, resolve) -> on Act, first PredictChunk
+(reusing the Embed pass's vision features when the policy shares the backbone).
+Fail-safe: if embedding, scoring or router is unreachable or past its deadline, the episode Abstains with the
+reason (or, configured so, the call fails); the first chunk failing also Abstains. Act needs the router's Act.
 Step: only for acting episodes; a policy failure ends that episode, others go on.
 EndEpisode: records the first-timestep embeddings and the outcome of acted episodes in the episode store.
 Episodes not touched for ``episode_ttl_s`` expire; ended ones are remembered for a while to answer precisely.
