@@ -618,3 +618,36 @@ def test_a_hung_peer_still_gets_an_answer_within_the_callers_deadline(world, tmp
     finally:
         short.close()
         _stop_stack(stack, client)
+
+
+def test_gateway_waits_for_its_peers_to_be_serving(world, tmp_path):
+    backbone = world["backbone"]
+    embedding = start_synthetic_embedding(backbone)
+    policy = start_synthetic_policy(backbone)
+    scoring = build_scoring_server(ScoringServiceConfig(bundle=str(world["bundle_path"])))
+    router = build_router_server(
+        RouterServiceConfig(
+            bundle=str(world["bundle_path"]),
+            scoring_target=f"127.0.0.1:{scoring.port}",
+            embedding_target=embedding.target,
+        )
+    )
+    config = GatewayServiceConfig(
+        embedding_target=embedding.target, router_target=f"127.0.0.1:{router.port}", policy_target=policy.target,
+        startup_timeout_s=1.0,
+    )  # fmt: skip
+    try:
+        embedding.handle.mark_not_serving()  # e.g. still loading its model
+        with pytest.raises(TimeoutError, match="att.v1.Embedding not SERVING"):
+            build_gateway_server(config)
+        embedding.handle.mark_serving()
+        gateway = build_gateway_server(config)
+        try:
+            with GatewayClient(f"127.0.0.1:{gateway.port}", timeout_s=5) as client:
+                assert client.backbone_info()["state_dim"] == backbone.state_dim
+                assert client.start_episode(backbone.observation("act task")).acts
+        finally:
+            gateway.stop()
+    finally:
+        for s in (router, scoring, embedding, policy):
+            s.stop()
