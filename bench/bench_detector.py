@@ -26,6 +26,7 @@ import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from services.detector.bundle import CalibrationBundle, DetectorBank, RouterSpec  # noqa: E402
+from services.detector.constants import DETECTOR_NAMES  # noqa: E402
 from services.detector.dataset import fuse  # noqa: E402
 from services.detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture  # noqa: E402
 from services.detector.router import expected_shapes  # noqa: E402
@@ -54,15 +55,25 @@ def build_bank(reference_rows: int, vision_dim: int, text_dim: int, fit_rows: in
     return DetectorBank(projectors, mixtures, knn, vision_dim, text_dim)
 
 
+# Process CPU time, besides wall time: on a shared machine the wall clock also counts time spent waiting for
+# the core, while one thread's CPU time is what the scoring itself costs. Medians land in MEDIAN_CPU, in call order.
+
+
 def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
+    """Median wall seconds of ``fn``; its median process CPU seconds is appended to MEDIAN_CPU."""
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        cpu.append(time.process_time() - start_cpu)
+        wall.append(time.perf_counter() - start)
+    MEDIAN_CPU.append(statistics.median(cpu))
+    return statistics.median(wall)
+
+
+MEDIAN_CPU: list[float] = []
 
 
 def main() -> int:
@@ -102,10 +113,8 @@ def main() -> int:
         basis_t = rng.standard_normal((96, args.text_dim)).astype(np.float32)
         z_vis = _embeddings(rng, args.batch, args.vision_dim, basis_v)
         z_text = _embeddings(rng, args.batch, args.text_dim, basis_t)
-        fused = fuse(z_vis, z_text)
-        p_vis = bank.project("gmm_vision", z_vis)
-        p_text = bank.project("gmm_text", z_text)
-        p_fused = bank.project("gmm_fused", fused)
+        projected = bank.projections(z_vis, z_text, DETECTOR_NAMES)
+        p_vis, p_text, p_fused = projected["gmm_vision"], projected["gmm_text"], projected["gmm_fused"]
 
         def stage_scores() -> None:
             bank.mixtures["gmm_vision"].distances(p_vis)
@@ -118,13 +127,8 @@ def main() -> int:
             "detector_scores_unchecked_ms": median_seconds(
                 lambda: bundle.detector_scores(z_vis, z_text, check_finite=False), args.repeats
             ),
-            "fuse_and_3_projections_ms": median_seconds(
-                lambda: (
-                    bank.project("gmm_vision", z_vis),
-                    bank.project("gmm_text", z_text),
-                    bank.project("gmm_fused", fuse(z_vis, z_text)),
-                ),
-                args.repeats,
+            "3_projections_ms": median_seconds(
+                lambda: bank.projections(z_vis, z_text, DETECTOR_NAMES), args.repeats
             ),
             "3_gmms_on_projected_ms": median_seconds(
                 lambda: [
@@ -135,6 +139,10 @@ def main() -> int:
             ),
             "knn_on_projected_ms": median_seconds(lambda: bank.knn.distances(p_vis), args.repeats),
             "3_gmms_and_knn_on_projected_ms": median_seconds(stage_scores, args.repeats),
+        }
+        batch_cpu = {
+            k.replace("_ms", "_cpu_ms"): c * 1e3
+            for k, c in zip(batch, MEDIAN_CPU[-len(batch) :], strict=True)
         }
         batch = {k: v * 1e3 for k, v in batch.items()}
         one_v, one_t = z_vis[:1], z_text[:1]
@@ -151,18 +159,26 @@ def main() -> int:
                 lambda: bank.knn.distances(p_vis[:1]), args.single_repeats, 50
             ),
         }
+        single_cpu = {
+            k.replace("_us", "_cpu_us"): c * 1e6
+            for k, c in zip(single, MEDIAN_CPU[-len(single) :], strict=True)
+        }
         single = {k: v * 1e6 for k, v in single.items()}
 
     print(
         f"detector scoring, one core ({platform.processor() or platform.machine()}), Dv={args.vision_dim} "
         f"Dt={args.text_dim} D'=64 K=3, kNN reference {args.reference_rows} rows"
     )
-    print(f"batch of {args.batch} (median of {args.repeats}):")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"({os.cpu_count()} CPUs, 1-min load average {load:.1f}; wall = elapsed, cpu = this process's CPU time)"
+    )
+    print(f"batch of {args.batch} (median of {args.repeats}):{'wall':>22}{'cpu':>12}")
     for key, value in batch.items():
-        print(f"  {key:<34} {value:9.1f} ms")
-    print(f"one sample (median of {args.single_repeats}):")
+        print(f"  {key:<34} {value:9.1f} ms {batch_cpu[key.replace('_ms', '_cpu_ms')]:9.1f} ms")
+    print(f"one sample (median of {args.single_repeats}):{'wall':>19}{'cpu':>12}")
     for key, value in single.items():
-        print(f"  {key:<34} {value:9.1f} us")
+        print(f"  {key:<34} {value:9.1f} us {single_cpu[key.replace('_us', '_cpu_us')]:9.1f} us")
     targets = {
         "batch_target_ms": 100.0,
         "single_target_us": 200.0,
@@ -175,8 +191,11 @@ def main() -> int:
         "reference_rows": args.reference_rows,
         "vision_dim": args.vision_dim,
         "text_dim": args.text_dim,
+        "load_average_1min": round(load, 2),
         **{k: round(v, 3) for k, v in batch.items()},
+        **{k: round(v, 3) for k, v in batch_cpu.items()},
         **{k: round(v, 2) for k, v in single.items()},
+        **{k: round(v, 2) for k, v in single_cpu.items()},
         **targets,
     }
     print(json.dumps(record))
