@@ -138,7 +138,7 @@ def test_full_chain_act_step_end_records_the_episode(stack, world, tmp_path):
     t = start.timings
     assert min(t["embed"], t["score"], t["route"], t["policy"]) > 0 and t["think"] == 0
     assert t["total"] >= t["embed"] + t["policy"]
-    assert stack["policy"].servicer.resets == [start.episode_id]
+    assert stack["policy"].servicer.resets == []  # a fresh episode id has no policy state to reset
 
     raw = gateway_pb2_grpc.GatewayStub(client.channel)
     for i in (1, 2):
@@ -150,6 +150,7 @@ def test_full_chain_act_step_end_records_the_episode(stack, world, tmp_path):
     assert client.step(start.episode_id, obs).shape == (10, 7)
     end = client.end_episode(start.episode_id, success=True)
     assert end.recorded and end.decision == "act" and end.steps == 3
+    assert stack["policy"].servicer.resets == [start.episode_id]  # the end frees the policy's episode state
 
     store = EpisodeStore(tmp_path / "episodes")
     assert len(store) == 1

@@ -1,12 +1,13 @@
 """The episode API's logic (no gRPC here): StartEpisode -> Step* -> EndEpisode over four peers.
 
-StartEpisode: validate -> policy Reset -> Embed -> Route without the observation (score, MLP) -> only on a
+StartEpisode: validate -> Embed -> Route without the observation (score, MLP) -> only on a
 Think verdict, ContinueRoute with the observation (Think once, re-score, resolve) -> on Act, first PredictChunk
 (reusing the Embed pass's vision features when the policy shares the backbone).
 Fail-safe: if embedding, scoring or router is unreachable or past its deadline, the episode Abstains with the
 reason (or, configured so, the call fails); the first chunk failing also Abstains. Act needs the router's Act.
 Step: only for acting episodes; a policy failure ends that episode, others go on.
-EndEpisode: records the first-timestep embeddings and the outcome of acted episodes in the episode store.
+EndEpisode: records the first-timestep embeddings and the outcome of acted episodes in the episode store,
+and Resets the policy's state of the episode (expiry too).
 Episodes not touched for ``episode_ttl_s`` expire; ended ones are remembered for a while to answer precisely.
 """
 
@@ -102,6 +103,10 @@ class RouterPeer(Protocol):
 
 class PolicyPeer(Protocol):
     def reset(self, episode_id: str, timeout_s: float) -> None: ...
+
+    def reset_in_background(self, episode_id: str, timeout_s: float) -> None:
+        """Reset without waiting (failures are logged): for episodes that expire."""
+        ...
 
     def predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
@@ -250,6 +255,7 @@ class Gateway:
             logger.info(
                 "episode %s expired after %.0f s idle (%s)", ep.episode_id, now - ep.last_seen, ep.state.value
             )
+            self.policy.reset_in_background(ep.episode_id, self.settings.reset_timeout_s)
             self.on_episode_closed("expired")
 
     def expire_now(self) -> None:
@@ -294,19 +300,6 @@ class Gateway:
         failure = ""
         decision = initial = tensor_pb2.DECISION_ABSTAIN
         reason = ""
-
-        # Reset before Embed, not after: a co-hosted policy forgets the episode's cached vision features on
-        # Reset, and Embed caches the ones the first chunk reuses (one vision pass for both). A failed Reset
-        # only matters if the episode acts.
-        t = time.perf_counter()
-        reset_error: PeerError | None = None
-        try:
-            self.policy.reset(
-                episode_id, deadline.timeout(self.settings.reset_timeout_s, self.settings.answer_margin_s)
-            )
-        except PeerError as exc:
-            reset_error = exc
-        timings["policy"] = time.perf_counter() - t
 
         t = time.perf_counter()
         try:
@@ -375,8 +368,6 @@ class Gateway:
         if decision == tensor_pb2.DECISION_ACT:
             t = time.perf_counter()
             try:
-                if reset_error is not None:
-                    raise reset_error
                 first_chunk = check_chunk(
                     self.policy.predict_chunk(
                         episode_id, self._policy_observation(observation, decoded, policy_instruction),
@@ -388,7 +379,7 @@ class Gateway:
                 failure = self._fail_or_abstain(exc)
                 decision = tensor_pb2.DECISION_ABSTAIN
                 reason = f"policy failed on the first chunk, abstaining: {exc}"
-            timings["policy"] += time.perf_counter() - t
+            timings["policy"] = time.perf_counter() - t
 
         timings["total"] = time.perf_counter() - start
         episode = Episode(
@@ -485,7 +476,9 @@ class Gateway:
         raise EpisodeStateError(f"episode_id: episode {ep.episode_id} has ended ({ep.outcome})")
 
     # ---- EndEpisode ----------------------------------------------------------------------------------------
-    def end_episode(self, episode_id: str, success: bool | None) -> EndResult:
+    def end_episode(
+        self, episode_id: str, success: bool | None, deadline: Deadline | None = None
+    ) -> EndResult:
         start = time.perf_counter()
         ep = self._lookup(episode_id)
         with ep.lock:
@@ -521,6 +514,19 @@ class Gateway:
             ep.state = EpisodeState.ENDED
             ep.outcome = outcome
             ep.last_seen = self.clock()
+        # Episode ids are fresh UUIDs, so a new episode has no policy state to clear and StartEpisode needs no
+        # Reset (which would also drop the vision features Embed cached for the first chunk). Reset here frees
+        # what the episode left in the policy (feature cache, retrieval state); failing to is not the caller's
+        # problem.
+        try:
+            self.policy.reset(
+                episode_id,
+                (deadline or Deadline(None)).timeout(
+                    self.settings.reset_timeout_s, self.settings.answer_margin_s
+                ),
+            )
+        except PeerError as exc:
+            logger.warning("episode %s: policy Reset after the end failed: %s", episode_id, exc)
         self.on_episode_closed(outcome)
         timings = dict.fromkeys(STAGES, 0.0)
         timings["total"] = time.perf_counter() - start

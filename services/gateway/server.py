@@ -209,6 +209,15 @@ class GrpcPolicyPeer:
         request = policy_pb2.ResetRequest(episode_id=episode_id)
         call_peer("policy", timeout_s, lambda t: self.stub.Reset(request, timeout=t))
 
+    def reset_in_background(self, episode_id: str, timeout_s: float) -> None:
+        future = self.stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
+
+        def done(f: grpc.Future) -> None:
+            if f.exception() is not None:
+                logger.warning("episode %s: policy Reset failed: %s", episode_id, f.exception())
+
+        future.add_done_callback(done)
+
     def predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
     ) -> np.ndarray:
@@ -395,7 +404,9 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
     ) -> gateway_pb2.EndEpisodeResponse:
         if request.outcome not in OUTCOMES and request.outcome != gateway_pb2.EPISODE_OUTCOME_UNSPECIFIED:
             raise ValueError(f"outcome: unknown value {request.outcome}")
-        result = self.gateway.end_episode(request.episode_id, OUTCOMES.get(request.outcome))
+        result = self.gateway.end_episode(
+            request.episode_id, OUTCOMES.get(request.outcome), Deadline(context.time_remaining())
+        )
         return gateway_pb2.EndEpisodeResponse(
             recorded=result.recorded, decision=result.decision, timings=_timings(result.timings), reason=result.reason,
             steps=result.steps,
