@@ -31,10 +31,12 @@ from services.detector.dataset import fuse  # noqa: E402
 from services.detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture  # noqa: E402
 from services.detector.router import expected_shapes  # noqa: E402
 
+LATENT_SCALE = np.ones(96, dtype=np.float32)
+
 
 def _embeddings(rng: np.random.Generator, n: int, dim: int, basis: np.ndarray) -> np.ndarray:
-    # Low-rank structure plus noise, like pooled transformer features.
-    latent = rng.standard_normal((n, basis.shape[0])).astype(np.float32)
+    # Low-rank structure plus noise, like pooled transformer features; LATENT_SCALE sets the spectrum.
+    latent = rng.standard_normal((n, basis.shape[0])).astype(np.float32) * LATENT_SCALE
     return (latent @ basis + 0.1 * rng.standard_normal((n, dim)).astype(np.float32) + 1.0).astype(np.float32)
 
 
@@ -83,11 +85,19 @@ def main() -> int:
     parser.add_argument("--fit-rows", type=int, default=4_000, help="rows the PCA / GMMs are fitted on")
     parser.add_argument("--vision-dim", type=int, default=768)
     parser.add_argument("--text-dim", type=int, default=960)
+    parser.add_argument(
+        "--spectrum",
+        choices=("flat", "power"),
+        default="flat",
+        help="latent variances: flat (pessimistic for the one-sample kNN pruning) or power law 1/k^2",
+    )
     parser.add_argument("--repeats", type=int, default=7, help="repeats of the batch figures (median)")
     parser.add_argument(
         "--single-repeats", type=int, default=2000, help="repeats of the one-sample figures (median)"
     )
     args = parser.parse_args()
+    if args.spectrum == "power":
+        LATENT_SCALE[:] = 1.0 / np.arange(1, LATENT_SCALE.size + 1, dtype=np.float32)
 
     with threadpool_limits(limits=1):
         try:
@@ -167,7 +177,7 @@ def main() -> int:
 
     print(
         f"detector scoring, one core ({platform.processor() or platform.machine()}), Dv={args.vision_dim} "
-        f"Dt={args.text_dim} D'=64 K=3, kNN reference {args.reference_rows} rows"
+        f"Dt={args.text_dim} D'=64 K=3, kNN reference {args.reference_rows} rows, {args.spectrum} spectrum"
     )
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
@@ -191,6 +201,7 @@ def main() -> int:
         "reference_rows": args.reference_rows,
         "vision_dim": args.vision_dim,
         "text_dim": args.text_dim,
+        "spectrum": args.spectrum,
         "load_average_1min": round(load, 2),
         **{k: round(v, 3) for k, v in batch.items()},
         **{k: round(v, 3) for k, v in batch_cpu.items()},

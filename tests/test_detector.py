@@ -158,6 +158,22 @@ def test_knn_score_is_distance_to_nearest_reference_row(algorithm: str) -> None:
     np.testing.assert_allclose(knn.score_samples(queries[:3]), -direct[:3], rtol=1e-5)
 
 
+def test_single_query_knn_pruning_is_exact() -> None:
+    rng = np.random.default_rng(5)
+    scale = 1.0 / np.arange(1, 33)  # steep spectrum: the leading coordinates hold most of the variance
+    reference = (rng.standard_normal((3000, 32)) * scale).astype(np.float32)
+    queries = (rng.standard_normal((60, 32)) * scale * 1.5).astype(np.float32)
+    knn = NearestNeighborDetector().fit(reference)
+    assert knn.prefix_variance_share_ > 0.9 and knn._prune
+    direct = np.sqrt(((queries[:, None, :].astype(np.float64) - reference[None]) ** 2).sum(-1)).min(axis=1)
+    one_by_one = np.array([knn.distances(q[None])[0] for q in queries])
+    np.testing.assert_allclose(one_by_one, direct, rtol=1e-6)
+    np.testing.assert_allclose(knn.distances(queries[:10]), direct[:10], rtol=1e-6)  # few-query batch
+    assert sum(knn._nearest_one(q) is not None for q in queries) > 30  # the pruned path did the work
+    flat = NearestNeighborDetector().fit(rng.standard_normal((500, 32)).astype(np.float32))
+    assert not flat._prune  # flat spectrum: the lower bound would admit most rows, so the full scan is used
+
+
 def test_shrinkage_keeps_covariance_invertible_with_fewer_samples_than_dims() -> None:
     rng = np.random.default_rng(4)
     n, d = 6, 20

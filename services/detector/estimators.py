@@ -23,6 +23,15 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 Array = npt.NDArray[np.floating]
 
+# Single-query kNN pruning (NearestNeighborDetector._nearest_one): leading PCA coordinates used for the lower
+# bound, the most candidate rows searched exactly before falling back to the full scan, the batch size up to
+# which queries take that path (larger batches are GEMM-bound and scan everything), and the share of the
+# reference variance the leading coordinates must hold for pruning to be switched on.
+_PREFIX_DIM = 16
+_MAX_CANDIDATES = 256
+_FEW_QUERIES = 16
+_MIN_PREFIX_SHARE = 0.9
+
 
 def _need_two_samples(name: str, n_samples: int) -> None:
     if n_samples < 2:
@@ -257,6 +266,19 @@ class NearestNeighborDetector(BaseEstimator):
             np.concatenate([-2.0 * self.reference_.T, self.reference_sqnorm_[None, :]], axis=0),
             dtype=np.float32,
         )
+        # The same for the leading PCA coordinates only: a lower bound on the squared distance (see _nearest_one).
+        self._prefix_dim = min(_PREFIX_DIM, self.n_features_in_)
+        prefix = self.reference_[:, : self._prefix_dim]
+        self._prefix_matrix = np.ascontiguousarray(
+            np.concatenate([-2.0 * prefix.T, np.einsum("ij,ij->i", prefix, prefix)[None, :]], axis=0),
+            dtype=np.float32,
+        )
+        # Pruning pays only when the leading coordinates hold most of the spread (steep PCA spectrum); else the
+        # lower bound admits too many rows and the full scan is cheaper.
+        variance = self.reference_.var(axis=0, dtype=np.float64)
+        share = float(variance[: self._prefix_dim].sum() / max(variance.sum(), 1e-300))
+        self.prefix_variance_share_ = share
+        self._prune = self._prefix_dim < self.n_features_in_ and share >= _MIN_PREFIX_SHARE
         self.index_ = NearestNeighbors(n_neighbors=1, algorithm="brute").fit(self.reference_)
 
     @classmethod
@@ -272,6 +294,10 @@ class NearestNeighborDetector(BaseEstimator):
             return self.index_.kneighbors(queries, n_neighbors=1, return_distance=False)[:, 0].astype(
                 np.int64
             )
+        if queries.shape[0] <= _FEW_QUERIES and self._prune:
+            found = [self._nearest_one(query) for query in queries]
+            if all(index is not None for index in found):
+                return np.array(found, dtype=np.int64)
         out = np.empty(queries.shape[0], dtype=np.int64)
         step = int(self.chunk_size)
         augmented = np.empty((min(step, queries.shape[0]), queries.shape[1] + 1), dtype=np.float32)
@@ -282,6 +308,32 @@ class NearestNeighborDetector(BaseEstimator):
             # ||x||^2 is constant per query, so ||r||^2 - 2 r.x ranks the reference rows.
             out[start : start + rows] = np.argmin(augmented[:rows] @ self._ranking_matrix, axis=1)
         return out
+
+    def _nearest_one(self, query: npt.NDArray[np.float32]) -> int | None:
+        """Exact 1-NN of one query that reads the full reference rows only where it must.
+
+        The first m PCA coordinates give lb_i = ||q_m - r_m||^2 <= ||q - r_i||^2 from a matrix m/D' the size
+        (cache-resident). Take i0 = argmin lb and its true distance U; a row with lb_i >= U cannot beat i0, so the
+        nearest row is among {lb_i < U}, searched exactly. PCA orders coordinates by variance, so with a decaying
+        spectrum that set is small; when it is not (> _MAX_CANDIDATES rows) return None for the full search.
+        """
+        m = self._prefix_dim
+        head = query[:m]
+        lower = head @ self._prefix_matrix[:m]
+        lower += self._prefix_matrix[m]
+        lower += head @ head
+        first = int(np.argmin(lower))
+        diff = self.reference_[first] - query
+        bound = float(diff @ diff)
+        # The slack covers float32 rounding of the GEMM-form lower bound.
+        inside = lower <= bound * (1.0 + 1e-5) + 1e-6
+        if np.count_nonzero(inside) > _MAX_CANDIDATES:
+            return None
+        candidates = np.flatnonzero(inside)
+        rest = self.reference_[candidates] - query
+        squared = np.einsum("ij,ij->i", rest, rest)
+        best = int(np.argmin(squared))
+        return int(candidates[best]) if squared[best] < bound else first
 
     def distances(self, X: Array) -> npt.NDArray[np.float64]:
         """S_kNN (Eq. 3) without input validation: the hot path."""
