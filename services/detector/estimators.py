@@ -269,6 +269,7 @@ class NearestNeighborDetector(BaseEstimator):
         # The same for the leading PCA coordinates only: a lower bound on the squared distance (see _nearest_one).
         self._prefix_dim = min(_PREFIX_DIM, self.n_features_in_)
         prefix = self.reference_[:, : self._prefix_dim]
+        self._prefix_max_sqnorm = float(np.max(np.einsum("ij,ij->i", prefix, prefix), initial=0.0))
         self._prefix_matrix = np.ascontiguousarray(
             np.concatenate([-2.0 * prefix.T, np.einsum("ij,ij->i", prefix, prefix)[None, :]], axis=0),
             dtype=np.float32,
@@ -325,11 +326,14 @@ class NearestNeighborDetector(BaseEstimator):
         first = int(np.argmin(lower))
         diff = self.reference_[first] - query
         bound = float(diff @ diff)
-        # The slack covers float32 rounding of the GEMM-form lower bound.
-        inside = lower <= bound * (1.0 + 1e-5) + 1e-6
+        # The slack covers float32 rounding of the GEMM-form lower bound, which scales with the squared norms.
+        head_sqnorm = float(head @ head)
+        inside = lower <= bound + 1e-5 * (head_sqnorm + self._prefix_max_sqnorm) + 1e-6
         if np.count_nonzero(inside) > _MAX_CANDIDATES:
             return None
         candidates = np.flatnonzero(inside)
+        if candidates.size == 0:
+            return first
         rest = self.reference_[candidates] - query
         squared = np.einsum("ij,ij->i", rest, rest)
         best = int(np.argmin(squared))
