@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("services.detector.cli", "fit a calibration bundle (PCA + GMM/kNN + router MLP) on a dataset D"),
     "evaluate": ("services.detector.cli", "three-class and binary metrics of a bundle on a dataset"),
     "ablate": ("services.detector.cli", "Table I component analysis, data-scaling sweep and score KDE plot"),
+    "episodes": ("services.gateway.store", "export the gateway's recorded episodes as a detector dataset D"),
     "stack": ("services.stack", "start / stop the local five-service stack (`att stack up|down|status`)"),
     "serve": ("services.stack", "run one service in the foreground (`att serve gateway ...`)"),
     "fixtures": ("services.backbone.fixtures", "build offline random-weight SmolVLA / pi0 checkpoints"),
