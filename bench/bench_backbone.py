@@ -164,7 +164,10 @@ def main() -> int:
     t0 = time.perf_counter()
     checkpoint = args.checkpoint or str(cached_checkpoint("full_smolvla", default_cache_dir()))
     print(f"checkpoint {checkpoint} ready in {time.perf_counter() - t0:.1f}s; torch threads {args.threads}")
-    rows = [latency(checkpoint, d, args.repeats, args.think_tokens) for d in args.dtypes]
+    rows = []
+    for dtype in args.dtypes:  # each row also goes out as JSON at once: the full model is slow on a busy CPU
+        rows.append(latency(checkpoint, dtype, args.repeats, args.think_tokens))
+        print(json.dumps({"latency_row": rows[-1]}), flush=True)
     print(
         f"\nLatency, full-size SmolVLA (random weights), CPU, median of {args.repeats}, 2 cameras 256x256 -> 512:"
     )
