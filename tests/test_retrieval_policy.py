@@ -157,20 +157,25 @@ def test_recorded_demonstration_replays_to_success_in_libero(tmp_path) -> None:
     task = list_tasks("libero_object")[2]
     assert demos[0].instruction == task.language
     backend = RetrievalPolicyBackend(demos, pixel_embed, chunk_length=20)
-    env = LiberoEpisodeEnv(task, render=True, image_size=32)
+    rendered = LiberoEpisodeEnv(task, render=True, image_size=32)
     try:
-        obs = env.reset(0)
-        # The stored first frame is the env's first observation (PNG round trip is lossless).
-        np.testing.assert_array_equal(demos[0].first_images["image"], obs["images"]["image"])
+        first = rendered.reset(0)
+    finally:
+        rendered.close()
+    # The stored first frame is the env's first observation (PNG round trip is lossless).
+    np.testing.assert_array_equal(demos[0].first_images["image"], first["images"]["image"])
+    query = DecodedObservation(first["images"], first["state"], first["instruction"])
+    # Rendering does not change the physics: the actions are played in a camera-less env of the same scene.
+    env = LiberoEpisodeEnv(task, render=False)
+    try:
+        env.reset(0)
         done = success = False
         while not done:
-            chunk = backend.predict_chunk(
-                "e", DecodedObservation(obs["images"], obs["state"], obs["instruction"])
-            )
-            for a in chunk:
-                obs, success, done = env.step(a)
+            for a in backend.predict_chunk("e", query):  # open loop: later observations are not looked at
+                _, success, done = env.step(a)
                 if done:
                     break
         assert success
+        assert backend.match("e") is not None and backend.match("e").similarity > 0.999
     finally:
         env.close()
