@@ -62,7 +62,6 @@ def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int) -> dic
         bb.predict_chunk("warmup", obs)  # first-call allocations out of the figures
         vision = _median_s(lambda: bb._vision_pass([obs]), repeats)
         text = _median_s(lambda: bb.embed_text([obs.instruction]), repeats)
-        chunk = _median_s(lambda: bb.predict_chunk("own", obs), repeats)
         counter = iter(range(10**6))
 
         def routed_shared() -> None:
@@ -75,8 +74,15 @@ def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int) -> dic
             bb.embed([obs])
             bb.predict_chunk("separate", obs)
 
-        ttfa_shared = _median_s(routed_shared, repeats)
-        ttfa_separate = _median_s(routed_separate, repeats)
+        # Interleaved, so that a change in the machine's load hits the three variants alike.
+        runs: dict[str, list[float]] = {"own": [], "shared": [], "separate": []}
+        for _ in range(repeats):
+            for name, fn in (("own", lambda: bb.predict_chunk("own", obs)), ("shared", routed_shared),
+                             ("separate", routed_separate)):  # fmt: skip
+                runs[name].append(_median_s(fn, 1))
+        chunk, ttfa_shared, ttfa_separate = (
+            statistics.median(runs[k]) for k in ("own", "shared", "separate")
+        )
         think = _median_s(lambda: bb.think(obs, think_tokens), 1) if think_tokens else float("nan")
     return {
         "dtype": dtype, "load_s": load_s, "vision_s": vision, "text_s": text, "chunk_s": chunk, "think_s": think,
@@ -150,6 +156,7 @@ def main() -> int:
     parser.add_argument(
         "--checkpoint", default="", help="policy dir (default: build full_smolvla in the cache)"
     )
+    parser.add_argument("--skip-rss", action="store_true", help="latency only (no memory comparison)")
     parser.add_argument("--rss-child", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
@@ -180,6 +187,9 @@ def main() -> int:
                  f"{r['ttfa_routed_shared_s'] * 1e3:.0f} ms", f"{r['overhead_shared_pct']:+.1f}%",
                  f"{r['ttfa_routed_separate_s'] * 1e3:.0f} ms", f"{r['overhead_separate_pct']:+.1f}%"]  # fmt: skip
         print(" | ".join(f"{c:>13}" for c in cells))
+    if args.skip_rss:
+        print(json.dumps({"latency": rows}))
+        return 0
     mem = peak_rss(checkpoint, args.rss_dtype, args.threads)
     print(f"\nPeak RSS (VLM {mem['dtype']}): one process Embedding+Policy {mem['one_process_mib']:.0f} MiB; "
           f"two processes {mem['two_processes_mib']:.0f} MiB (embedding {mem['embedding_process_mib']:.0f} + "
