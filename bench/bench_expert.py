@@ -61,8 +61,10 @@ def run_task(job: tuple[str, str, int, list[int], bool]) -> dict[str, Any]:
 
 
 def _print_row(r: dict[str, Any], per_suite: dict[str, list[int]]) -> None:
+    from tqdm import tqdm  # rows go between progress-bar refreshes
+
     if "unsupported" in r:
-        print(
+        tqdm.write(
             f"| {r['suite']:<16} | {r['task_id']:>4} | {'-':>7} | {'-':>10} | unsupported: {r['unsupported']}"
         )
         return
@@ -73,10 +75,7 @@ def _print_row(r: dict[str, Any], per_suite: dict[str, list[int]]) -> None:
     tally[1] += len(eps)
     fails = "; ".join(f"init {e['init']}: {e['failure']}" for e in eps if not e["success"])
     steps = sum(e["steps"] for e in eps) / max(len(eps), 1)
-    print(
-        f"| {r['suite']:<16} | {r['task_id']:>4} | {ok:>3}/{len(eps):<3} | {steps:>10.0f} | {fails}",
-        flush=True,
-    )
+    tqdm.write(f"| {r['suite']:<16} | {r['task_id']:>4} | {ok:>3}/{len(eps):<3} | {steps:>10.0f} | {fails}")
 
 
 def main(argv: list[str] | None = None) -> int:
