@@ -51,6 +51,8 @@ STAGES = ("checkpoint", "demos", "collect", "calibrate", "sim", "evaluate", "abl
 STATE_FILE = "stages.json"
 # Bump when a stage's recipe changes in a way its configuration does not capture, so caches rebuild.
 RECIPE_VERSION = 1
+# Steps an episode may run past the longest demonstration (max_steps=-1): objects settle, then nothing moves.
+HOLD_MARGIN_STEPS = 30
 
 
 def _csv(value: str | Sequence[str]) -> tuple[str, ...]:
@@ -85,7 +87,13 @@ class DemoConfig:
     )
     workers: int = field(default=2, metadata={"help": "parallel environment processes of att sim"})
     image_size: int = field(default=0, metadata={"help": "camera pixels (square); 0: the backbone's size"})
-    max_steps: int = field(default=0, metadata={"help": "cap on env steps per episode; 0: the suite limit"})
+    max_steps: int = field(
+        default=-1,
+        metadata={
+            "help": "cap on env steps per episode; 0: the suite limit; -1: the longest demonstration + "
+            f"{HOLD_MARGIN_STEPS} (past its demonstration the retrieval policy holds still)"
+        },
+    )
     detector_config: str = field(default="gmm_fused", metadata={"help": "att calibrate --config"})
     calibration_seed: int = field(default=0, metadata={"help": "att calibrate --seed"})
     ablate_seeds: int = field(default=3, metadata={"help": "att ablate --seeds"})
@@ -126,8 +134,8 @@ class DemoConfig:
             raise ValueError(f"workers: must be >= 0, got {self.workers}")
         if self.image_size != 0 and not 16 <= self.image_size <= 512:
             raise ValueError(f"image_size: {self.image_size} outside [16, 512] (0: the backbone's)")
-        if self.max_steps < 0:
-            raise ValueError(f"max_steps: must be >= 0, got {self.max_steps}")
+        if self.max_steps < -1:
+            raise ValueError(f"max_steps: must be >= -1 (-1: auto, 0: suite limit), got {self.max_steps}")
         if not self.ablate_fractions or any(not 0.0 < f <= 1.0 for f in self.ablate_fractions):
             raise ValueError(f"ablate_fractions: each in (0, 1], got {self.ablate_fractions}")
         if self.timeout_s <= 0:
@@ -181,6 +189,7 @@ class Demo:
         self.state: dict[str, Any] = {}
         self.checkpoint = ""
         self.image_size = 0
+        self.max_steps = 0  # resolved cap passed to att sim (0: the suite limits)
         self._child: subprocess.Popen[bytes] | None = None
         self._stack: Any = None
         self.started = time.time()
@@ -302,7 +311,11 @@ class Demo:
             code = self._child.wait()
             self._child = None
         if code != 0:
-            raise StageFailed(f"`{' '.join(argv[2:5])} ...` exited with code {code}; log {log_path}")
+            reason = _last_error(log_path)
+            raise StageFailed(
+                f"`{' '.join(argv[2:5])} ...` exited with code {code}{': ' + reason if reason else ''}; "
+                f"log {log_path}"
+            )
 
     def att(self, result: StageResult, *args: str, log_name: str | None = None) -> None:
         self.command(result, [self.python, "-m", "clients.cli", *args], log_name)
@@ -359,8 +372,8 @@ class Demo:
                 "--image-size", str(self.image_size), "--timeout", str(c.timeout_s),
                 "--gateway", stack.target("gateway"), "--policy", stack.target("policy"),
                 "--embedding", stack.target("embedding")]  # fmt: skip
-        if c.max_steps:
-            args += ["--max-steps", str(c.max_steps)]
+        if self.max_steps:
+            args += ["--max-steps", str(self.max_steps)]
         return args
 
     # stages ------------------------------------------------------------------------------------------------
@@ -389,15 +402,28 @@ class Demo:
         key = self._key("demos", [c.suites, c.task_ids, c.demo_init_states, self.image_size])
         meta = root / "meta" / "att_demonstrations.json"
         if self.cached(result, key, {"demos": str(root), "meta": str(meta)}):
+            note = result.message
+            self._demos_ready(result, meta)
+            result.message = f"{note}; {result.message}"
             return
         _remove(root)
         self.command(result, [self.python, "-m", "clients.expert", "--root", str(root),
                               "--suites", ",".join(c.suites), "--tasks", c.task_ids,
                               "--init-states", c.demo_init_states, "--image-size", str(self.image_size)])  # fmt: skip
+        self._demos_ready(result, meta)
+
+    def _demos_ready(self, result: StageResult, meta: Path) -> None:
+        """Checks the library and resolves the step cap from its longest demonstration."""
         if not meta.is_file():
             raise StageFailed(f"the expert wrote no {meta}; log {result.log}")
-        recorded = len(json.loads(meta.read_text()).get("episodes", []))
-        if recorded == 0:
+        episodes = json.loads(meta.read_text()).get("episodes", [])
+        if self.config.max_steps == -1 and episodes:
+            self.max_steps = max(int(e["steps"]) for e in episodes) + HOLD_MARGIN_STEPS
+        else:
+            self.max_steps = max(self.config.max_steps, 0)
+        result.message = (f"{len(episodes)} demonstrations; episodes capped at "
+                          f"{self.max_steps or 'the suite limit'} steps")  # fmt: skip
+        if not episodes:
             raise StageFailed(
                 f"the expert recorded no demonstration (see {meta}); the retrieval policy needs one"
             )
@@ -409,7 +435,7 @@ class Demo:
         report = self.path("collect")
         dataset = self.path("D.npz")
         key = self._key("collect", [c.suites, c.unseen_suites, c.task_ids, c.init_states, c.seeds,
-                                    self.image_size, c.max_steps])  # fmt: skip
+                                    self.image_size, self.max_steps])  # fmt: skip
         if self.cached(result, key, {"dataset": str(dataset), "report": str(report / "report.json")}):
             return
         _remove(report)
@@ -452,7 +478,7 @@ class Demo:
         report = self.path("sim")
         # The episode cache of att sim stays valid while policy, bundle and rendering are unchanged; the plan
         # (variants, seeds, ...) may grow, and att sim runs only what its cache lacks.
-        cache_key = self._key("sim", [self.image_size, c.max_steps])
+        cache_key = self._key("sim", [self.image_size, self.max_steps])
         key = config_key([cache_key, c.suites, c.variants, c.task_ids, c.init_states, c.seeds])
         if self.cached(
             result, key, {"report": str(report / "report.json"), "markdown": str(report / "report.md")}
@@ -503,6 +529,20 @@ class Demo:
         lacking = [n for n in names if not (report / n).is_file()]
         if lacking:
             raise StageFailed(f"att ablate did not write {', '.join(lacking)}; log {result.log}")
+
+
+def _last_error(log_path: Path) -> str:
+    """The last ERROR line (or traceback's last line) a child logged, for the index."""
+    try:
+        lines = [ln.strip() for ln in log_path.read_text(errors="replace").replace("\r", "\n").splitlines()]
+    except OSError:
+        return ""
+    for ln in reversed(lines):
+        if " ERROR " in ln:
+            return ln.split(" ERROR ", 1)[1].split(": ", 1)[-1][:300]
+        if ln.split(":", 1)[0].endswith(("Error", "Exception", "error")):
+            return ln[:300]
+    return ""
 
 
 def _remove(path: Path) -> None:
@@ -633,7 +673,11 @@ def index_blocks(demo: Demo) -> list[Block]:
                         "scripted demonstration by the backbone's fused first-frame embedding, replayed open loop). "
                         f"Seen suites (demonstrated): {', '.join(c.suites)}; unseen suites in D (no "
                         f"demonstration): {', '.join(c.unseen_suites) or 'none'}; first {c.tasks_per_suite} tasks "
-                        f"each; {c.init_states} episode(s) per task and seed, {c.seeds} seed(s)."))  # fmt: skip
+                        f"each; {c.init_states} episode(s) per task and seed, {c.seeds} seed(s); episodes capped at "
+                        f"{demo.max_steps or 'the suite limits of'} steps"
+                        + (" (the longest demonstration + "
+                           f"{HOLD_MARGIN_STEPS}: past its demonstration the retrieval policy holds still)."
+                           if c.max_steps == -1 and demo.max_steps else ".")))  # fmt: skip
     rows = []
     for r in demo.results.values():
         links = ", ".join(

@@ -1,7 +1,8 @@
 """`make demo` end to end in a tiny setting: real expert, real LIBERO, real five-service stack, real detector.
 
-The tiny setting: one libero_object task demonstrated on 4 initial states (2 per seed, 2 seeds), the same task
-of libero_spatial undemonstrated (its rollouts are the failures of D), base and swap evaluated.
+The tiny setting: one libero_object task demonstrated on 6 initial states (3 per seed, 2 seeds), the same task
+of libero_spatial undemonstrated (its rollouts are the failures of D), base and swap evaluated. 12 rows is about
+the smallest D the detector calibrates on (its MLP split needs 4 samples).
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ from clients.demo import DemoConfig, expert_summary, routing_rows, to_html, to_m
 from services.detector.dataset import load_dataset
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = ["--tasks-per-suite", "1", "--init-states", "2", "--seeds", "2", "--variants", "base,swap",
-        "--workers", "1", "--ablate-seeds", "1", "--ablate-fractions", "0.5,0.75"]  # fmt: skip
+TINY = ["--tasks-per-suite", "1", "--init-states", "3", "--seeds", "2", "--variants", "base,swap",
+        "--workers", "2", "--ablate-seeds", "1", "--ablate-fractions", "0.5,0.75"]  # fmt: skip
 
 
 def _env() -> dict[str, str]:
@@ -83,32 +84,32 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     assert {name: s["status"] for name, s in summary["stages"].items()} == dict.fromkeys(
         ("checkpoint", "demos", "collect", "calibrate", "sim", "evaluate", "ablate"), "done"
     )
-    # Expert: one task, four init states attempted on libero_object.
+    # Expert: one task, six init states attempted on libero_object.
     (expert,) = summary["expert"]
-    assert expert["suite"] == "libero_object" and expert["recorded"] + expert["failed"] == 4
+    assert expert["suite"] == "libero_object" and expert["recorded"] + expert["failed"] == 6
     assert expert["recorded"] >= 1
 
     # D: the demonstrated base task and the undemonstrated libero_spatial task, no LIBERO-PRO row.
     dataset = load_dataset(out / "D.npz")
-    assert len(dataset) == 8
+    assert len(dataset) == 12
     assert set(dataset.variant.tolist()) == {"base"}
     assert set(dataset.suite.tolist()) == {"libero_object", "libero_spatial"}
     assert set(np.unique(dataset.outcome).tolist()) == {0, 1}
 
     manifest = json.loads((out / "bundle" / "manifest.json").read_text())
-    assert manifest["dataset"]["rows"] == 8
+    assert manifest["dataset"]["rows"] == 12
 
-    # The simulation report: base and swap, baseline and routed, 4 episodes each, nothing errored.
+    # The simulation report: base and swap, baseline and routed, 6 episodes each, nothing errored.
     report = json.loads((out / "sim" / "report.json").read_text())
     rows = {(r["suite"], r["variant"]): r for r in routing_rows(report)}
     assert set(rows) == {("libero_object", "base"), ("libero_object", "swap")}
     for row in rows.values():
-        assert row["baseline_n"] == 4 and row["routed_n"] == 4
+        assert row["baseline_n"] == 6 and row["routed_n"] == 6
         assert row["baseline_errored"] == 0 and row["routed_errored"] == 0
-        assert row["act"] + row["abstain"] == 4
+        assert row["act"] + row["abstain"] == 6
         assert 0 <= row["pf"] + row["unnecessary"] <= row["abstain"]
     # The retrieval policy replays the recorded demonstrations on their own scenes: each one succeeds.
-    assert rows[("libero_object", "base")]["baseline_sr"] >= 100.0 * expert["recorded"] / 4 - 1e-9
+    assert rows[("libero_object", "base")]["baseline_sr"] >= 100.0 * expert["recorded"] / 6 - 1e-9
 
     evaluation = json.loads((out / "evaluate" / "report.json").read_text())
     assert set(evaluation["binary"]) >= {"balanced_accuracy", "tpr", "tnr", "roc_auc"}
