@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stack": ("services.stack", "start / stop the local five-service stack (`att stack up|down|status`)"),
     "serve": ("services.stack", "run one service in the foreground (`att serve gateway ...`)"),
     "fixtures": ("services.backbone.fixtures", "build offline random-weight SmolVLA / pi0 checkpoints"),
+    "demos": ("clients.expert.record", "record scripted-expert LIBERO demonstrations (a LeRobotDataset)"),
     "sim": ("clients.sim.cli", "run LIBERO / LIBERO-PRO episodes (baseline or routed), collect rollouts, report"),
     "robot": ("clients.robot.cli", "drive an SO-ARM 101 through the gateway"),
     "demo": ("clients.demo", "the whole loop on this machine: demonstrations, rollouts, calibration, report"),

@@ -284,6 +284,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
+def register(subparsers: Any) -> None:
+    """Adds `att demos` (the `att` dispatcher's entry point)."""
+    add_parser(subparsers)
+
+
 def _fill_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root", required=True, help="dataset directory (must not exist; --overwrite removes it)")
     p.add_argument("--suites", default="libero_spatial,libero_object", help="comma-separated suites")
