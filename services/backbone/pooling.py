@@ -9,8 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
 import torch
+
+# z_fused has one definition, shared with the detector that consumes it; re-exported here.
+from services.detector.dataset import fuse
+
+__all__ = ["fuse", "masked_mean", "spatial_mean", "vision_embedding"]
 
 
 def spatial_mean(hidden: torch.Tensor) -> torch.Tensor:
@@ -51,17 +55,3 @@ def masked_mean(hidden: torch.Tensor, attention_mask: torch.Tensor) -> torch.Ten
     if bool((count == 0).any()):
         raise ValueError("attention_mask: a sequence has no real token")
     return (hidden.float() * mask[:, :, None]).sum(dim=1) / count
-
-
-def l2_normalise(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:
-    x = np.asarray(x, dtype=np.float32)
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), eps)
-
-
-def fuse(z_vis: np.ndarray, z_text: np.ndarray) -> np.ndarray:
-    """z_fused (B, D_v + D_t) = [l2norm(z_vis) || l2norm(z_text)] (Section III-A, late fusion)."""
-    if z_vis.ndim != 2 or z_text.ndim != 2 or z_vis.shape[0] != z_text.shape[0]:
-        raise ValueError(
-            f"fuse: z_vis {z_vis.shape} and z_text {z_text.shape} must be (B, D) with the same B"
-        )
-    return np.concatenate([l2_normalise(z_vis), l2_normalise(z_text)], axis=1).astype(np.float32)
