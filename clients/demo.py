@@ -6,9 +6,9 @@ Stages (each one skipped when its output exists for the same configuration, so a
 2. ``demos``       scripted-expert demonstrations on the seen suites (``python -m clients.expert``), recorded
                    on exactly the initial states the simulation visits, at the backbone's image size.
 3. ``collect``     the stack with the retrieval policy (``--backend retrieval``); ``att sim --mode baseline
-                   --collect``: the seen suites' base tasks (demonstrated) and the unseen suites' base tasks
-                   (not demonstrated: the policy replays a wrong demonstration) into D.npz. LIBERO-PRO stays
-                   out of D, as in the paper.
+                   --collect``: the seen suites' first N base tasks (demonstrated) and their next K base tasks
+                   (not demonstrated: the policy replays a wrong demonstration), plus any unseen suites, into
+                   D.npz. LIBERO-PRO stays out of D, as in the paper.
 4. ``calibrate``   ``att calibrate`` on D (the bundle; published as $ATT_CACHE_DIR/demo/bundle for the
                    default output folder, which ``att stack up`` then serves).
 5. ``sim``         the stack restarted with that bundle; ``att sim --mode baseline,routed`` on the seen suites'
@@ -21,8 +21,11 @@ Stages (each one skipped when its output exists for the same configuration, so a
 The stack always stops at the end (also on error and Ctrl-C). A failed stage is marked in the index, later
 stages that need it are marked as not run, and the command exits non-zero. No figure is ever filled in.
 
-    att demo [--suites libero_object] [--unseen-suites libero_spatial] [--tasks-per-suite 5]
-             [--init-states 1] [--seeds 3] [--variants base,swap,task,lan] [--workers 2] [--out DIR]
+    att demo [--suites libero_object] [--tasks-per-suite 2] [--unseen-tasks 4] [--unseen-suites '']
+             [--init-states 1] [--seeds 3] [--variants base,swap,task] [--workers 2] [--out DIR]
+
+The default size finishes within 30 minutes on 2 CPU cores; scale up with e.g. ``--tasks-per-suite 5
+--unseen-tasks 5 --variants base,swap,task,lan,object --suites libero_object,libero_spatial``.
 """
 
 from __future__ import annotations
@@ -74,15 +77,21 @@ class DemoConfig:
         default=("libero_object",),
         metadata={"help": "seen suites: demonstrations recorded, base + LIBERO-PRO variants evaluated"},
     )
-    unseen_suites: tuple[str, ...] = field(
-        default=("libero_spatial",),
-        metadata={"help": "suites whose base tasks go into D without demonstrations (failures); '' for none"},
+    tasks_per_suite: int = field(
+        default=2, metadata={"help": "first N tasks of every seen suite: demonstrated and evaluated"}
     )
-    tasks_per_suite: int = field(default=5, metadata={"help": "first N tasks of every suite"})
+    unseen_tasks: int = field(
+        default=4,
+        metadata={"help": "the next K tasks of every seen suite go into D without demonstrations (failures)"},
+    )
+    unseen_suites: tuple[str, ...] = field(
+        default=(),
+        metadata={"help": "whole suites without demonstrations whose first N+K base tasks also go into D"},
+    )
     init_states: int = field(default=1, metadata={"help": "episodes (initial states) per task and seed"})
     seeds: int = field(default=3, metadata={"help": "seeds S; seed s visits init states s*N .. s*N+N-1"})
     variants: tuple[str, ...] = field(
-        default=("base", "swap", "task", "lan"),
+        default=("base", "swap", "task"),
         metadata={"help": "evaluated variants: base and LIBERO-PRO lan, object, swap, task"},
     )
     workers: int = field(default=2, metadata={"help": "parallel environment processes of att sim"})
@@ -127,6 +136,8 @@ class DemoConfig:
         bad = [v for v in self.variants if v not in VARIANTS]
         if bad or not self.variants:
             raise ValueError(f"variants: {bad or 'none'}; expected some of {', '.join(VARIANTS)}")
+        if self.unseen_tasks < 0:
+            raise ValueError(f"unseen_tasks: must be >= 0, got {self.unseen_tasks}")
         for name in ("tasks_per_suite", "init_states", "seeds", "ablate_seeds"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
@@ -148,6 +159,10 @@ class DemoConfig:
     @property
     def task_ids(self) -> str:
         return ",".join(str(t) for t in range(self.tasks_per_suite))
+
+    @property
+    def collect_task_ids(self) -> str:
+        return ",".join(str(t) for t in range(self.tasks_per_suite + self.unseen_tasks))
 
     @property
     def demo_init_states(self) -> str:
@@ -238,7 +253,7 @@ class Demo:
                 if missing:
                     result.status, result.message = "not run", f"needs {', '.join(missing)}"
                     continue
-                print(f"\n== att demo [{i}/{len(stages)}] {name}", file=sys.stderr, flush=True)
+                _say(f"\n== att demo [{i}/{len(stages)}] {name}")
                 t0 = time.perf_counter()
                 try:
                     fn(result)
@@ -268,9 +283,9 @@ class Demo:
             self._stop_stack()
         index = write_index(self)
         failed = [r.name for r in self.results.values() if r.status not in ("done", "cached")]
-        print(f"\natt demo: {'FAILED stages: ' + ', '.join(failed) if failed else 'all stages ok'}; "
-              f"wall time {time.time() - self.started:.0f} s", file=sys.stderr)  # fmt: skip
-        print(f"att demo: index at {index} (and {index.with_suffix('.html')})")
+        _say(f"\natt demo: {'FAILED stages: ' + ', '.join(failed) if failed else 'all stages ok'}; "
+             f"wall time {time.time() - self.started:.0f} s")  # fmt: skip
+        _say(f"att demo: index at {index} (and {index.with_suffix('.html')})", stream=sys.stdout)
         if interrupted:
             return 130
         return 1 if failed else 0
@@ -284,7 +299,7 @@ class Demo:
             result.status = "cached"
             result.wall_s = 0.0
             result.message = f"cached (ran {prev.get('finished', '?')} in {prev.get('wall_s') or 0:.0f} s)"
-            print(f"   {result.message}", file=sys.stderr)
+            _say(f"   {result.message}")
             return True
         return False
 
@@ -306,8 +321,10 @@ class Demo:
             while chunk := os.read(self._child.stdout.fileno(), 65536):
                 log.write(chunk)
                 log.flush()
-                sys.stderr.buffer.write(chunk)
-                sys.stderr.flush()
+                # The terminal may be gone (closed pipe): the log still gets everything.
+                with contextlib.suppress(OSError, ValueError):
+                    sys.stderr.buffer.write(chunk)
+                    sys.stderr.flush()
             code = self._child.wait()
             self._child = None
         if code != 0:
@@ -345,7 +362,7 @@ class Demo:
         except (StackError, ValueError) as exc:
             raise StageFailed(f"the stack did not start: {exc}") from exc
         text = describe(self._stack)
-        print(text, file=sys.stderr)
+        _say(text)
         with open(self.path("logs", f"{result.name}.stack.log"), "a") as handle:
             handle.write(text + "\n")
         result.outputs["stack_logs"] = str(self.path("stack", "logs"))
@@ -359,15 +376,15 @@ class Demo:
         if stack is not None:
             from services.stack import _clear_state, stop_processes
 
-            print("   stopping the stack", file=sys.stderr)
             stop_processes(stack.services, 10.0)
             _clear_state(stack.run_dir, stack.services)
+            _say("   stack stopped")
 
     def _sim_args(self, stack: Any, suites: Sequence[str], variants: Sequence[str], mode: str,
-                  report: Path) -> list[str]:  # fmt: skip
+                  report: Path, tasks: str) -> list[str]:  # fmt: skip
         c = self.config
         args = ["sim", "--suite", ",".join(suites), "--variants", ",".join(variants),
-                "--episodes", str(c.init_states), "--seeds", str(c.seeds), "--tasks", c.task_ids,
+                "--episodes", str(c.init_states), "--seeds", str(c.seeds), "--tasks", tasks,
                 "--mode", mode, "--report", str(report), "--workers", str(c.workers),
                 "--image-size", str(self.image_size), "--timeout", str(c.timeout_s),
                 "--gateway", stack.target("gateway"), "--policy", stack.target("policy"),
@@ -386,10 +403,12 @@ class Demo:
         except Exception as exc:  # whatever broke the builder, the demo cannot go on without a backbone
             raise StageFailed(f"tiny SmolVLA checkpoint: {type(exc).__name__}: {exc}") from exc
         self.image_size = self.config.image_size or backbone_image_size(Path(self.checkpoint))
-        result.key = config_key([RECIPE_VERSION, self.checkpoint, _fingerprint(Path(self.checkpoint))])
-        result.outputs = {"checkpoint": self.checkpoint}
-        result.message = f"{self.checkpoint} (camera images {self.image_size}x{self.image_size})"
-        print(f"   {result.message}", file=sys.stderr)
+        key = config_key([RECIPE_VERSION, self.checkpoint, _fingerprint(Path(self.checkpoint))])
+        # The builder caches the checkpoint itself; "cached" here means the same files as the last run.
+        cached = self.cached(result, key, {"checkpoint": self.checkpoint})
+        result.message = (f"{'cached: ' if cached else ''}{self.checkpoint} "
+                          f"(camera images {self.image_size}x{self.image_size})")  # fmt: skip
+        _say(f"   {result.message}")
 
     def _key(self, name: str, payload: Any) -> str:
         upstream = {"checkpoint": [], "demos": ["checkpoint"], "collect": ["demos"], "calibrate": ["collect"],
@@ -434,7 +453,7 @@ class Demo:
         c = self.config
         report = self.path("collect")
         dataset = self.path("D.npz")
-        key = self._key("collect", [c.suites, c.unseen_suites, c.task_ids, c.init_states, c.seeds,
+        key = self._key("collect", [c.suites, c.unseen_suites, c.collect_task_ids, c.init_states, c.seeds,
                                     self.image_size, self.max_steps])  # fmt: skip
         if self.cached(result, key, {"dataset": str(dataset), "report": str(report / "report.json")}):
             return
@@ -444,7 +463,7 @@ class Demo:
         bundle = str(demo_bundle_path()) if (demo_bundle_path() / "manifest.json").exists() else ""
         with self.stack(result, bundle) as stack:
             suites = (*c.suites, *c.unseen_suites)
-            self.att(result, *self._sim_args(stack, suites, ["base"], "baseline", report),
+            self.att(result, *self._sim_args(stack, suites, ["base"], "baseline", report, c.collect_task_ids),
                      "--collect", str(dataset))  # fmt: skip
         if not dataset.is_file():
             raise StageFailed(f"att sim wrote no {dataset}; log {result.log}")
@@ -471,7 +490,7 @@ class Demo:
         from services.stack import demo_bundle_path
 
         if bundle.resolve() == demo_bundle_path().resolve():
-            print(f"   `att stack up` now serves this bundle ({bundle})", file=sys.stderr)
+            _say(f"   `att stack up` now serves this bundle ({bundle})")
 
     def stage_sim(self, result: StageResult) -> None:
         c = self.config
@@ -495,7 +514,9 @@ class Demo:
             if collected.is_file():
                 shutil.copyfile(collected, report / "episodes.jsonl")
         with self.stack(result, str(self.path("bundle"))) as stack:
-            self.att(result, *self._sim_args(stack, c.suites, c.variants, "baseline,routed", report))
+            self.att(
+                result, *self._sim_args(stack, c.suites, c.variants, "baseline,routed", report, c.task_ids)
+            )
         sim = _read_json(report / "report.json")
         if not sim:
             raise StageFailed(f"att sim wrote no report in {report}; log {result.log}")
@@ -529,6 +550,12 @@ class Demo:
         lacking = [n for n in names if not (report / n).is_file()]
         if lacking:
             raise StageFailed(f"att ablate did not write {', '.join(lacking)}; log {result.log}")
+
+
+def _say(text: str, stream: Any = None) -> None:
+    """A line for the terminal; a closed terminal (broken pipe) must not stop the cleanup."""
+    with contextlib.suppress(OSError, ValueError):
+        print(text, file=stream or sys.stderr, flush=True)
 
 
 def _last_error(log_path: Path) -> str:
@@ -671,9 +698,9 @@ def index_blocks(demo: Demo) -> list[Block]:
     blocks.append(("p", f"Backbone: offline tiny SmolVLA with random weights (`{demo.checkpoint or '?'}`), camera "
                         f"images {demo.image_size}x{demo.image_size}. Policy: the retrieval backend (nearest "
                         "scripted demonstration by the backbone's fused first-frame embedding, replayed open loop). "
-                        f"Seen suites (demonstrated): {', '.join(c.suites)}; unseen suites in D (no "
-                        f"demonstration): {', '.join(c.unseen_suites) or 'none'}; first {c.tasks_per_suite} tasks "
-                        f"each; {c.init_states} episode(s) per task and seed, {c.seeds} seed(s); episodes capped at "
+                        f"Seen suites: {', '.join(c.suites)}, tasks 0..{c.tasks_per_suite - 1} demonstrated and "
+                        f"evaluated, tasks {c.tasks_per_suite}..{c.tasks_per_suite + c.unseen_tasks - 1} in D without "
+                        f"demonstrations; unseen suites in D: {', '.join(c.unseen_suites) or 'none'}; {c.init_states} episode(s) per task and seed, {c.seeds} seed(s); episodes capped at "
                         f"{demo.max_steps or 'the suite limits of'} steps"
                         + (" (the longest demonstration + "
                            f"{HOLD_MARGIN_STEPS}: past its demonstration the retrieval policy holds still)."
