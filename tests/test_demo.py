@@ -1,15 +1,17 @@
 """`make demo` end to end in a tiny setting: real expert, real LIBERO, real five-service stack, real detector.
 
-The tiny setting: one libero_object task demonstrated on 6 initial states (3 per seed, 2 seeds), the same task
-of libero_spatial undemonstrated (its rollouts are the failures of D), base and swap evaluated. 12 rows is about
-the smallest D the detector calibrates on (its MLP split needs 4 samples).
+The tiny setting: libero_object task 0 demonstrated on 6 initial states (3 per seed, 2 seeds), task 1 not
+demonstrated (its rollouts are the failures of D), base and swap evaluated. 12 rows is about the smallest D the
+detector calibrates on (its MLP split needs 4 samples).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +23,7 @@ from clients.demo import DemoConfig, expert_summary, routing_rows, to_html, to_m
 from services.detector.dataset import load_dataset
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = ["--tasks-per-suite", "1", "--init-states", "3", "--seeds", "2", "--variants", "base,swap",
+TINY = ["--tasks-per-suite", "1", "--unseen-tasks", "1", "--init-states", "3", "--seeds", "2", "--variants", "base,swap",
         "--workers", "2", "--ablate-seeds", "1", "--ablate-fractions", "0.5,0.75"]  # fmt: skip
 
 
@@ -38,7 +40,17 @@ def _demo(args: list[str]) -> subprocess.CompletedProcess[str]:
         argv = ["make", "-s", "-o", "install", "demo", f"DEMO_ARGS={' '.join(args)}"]
     else:
         argv = [sys.executable, "-m", "clients.cli", "demo", *args]
-    return subprocess.run(argv, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=3600)
+    # A session of its own, so that a failing or timed-out test takes the demo (and its stack) down with it.
+    proc = subprocess.Popen(argv, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)  # fmt: skip
+    try:
+        stdout, stderr = proc.communicate()
+    except BaseException:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=60)
+        raise
+    return subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr)
 
 
 def test_config_errors_name_the_field() -> None:
@@ -73,6 +85,7 @@ def test_index_renders_tables_links_and_escapes() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     proc = _demo([*TINY, "--out", str(out)])
@@ -89,12 +102,14 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     assert expert["suite"] == "libero_object" and expert["recorded"] + expert["failed"] == 6
     assert expert["recorded"] >= 1
 
-    # D: the demonstrated base task and the undemonstrated libero_spatial task, no LIBERO-PRO row.
+    # D: the demonstrated base task and the undemonstrated one, no LIBERO-PRO row.
     dataset = load_dataset(out / "D.npz")
     assert len(dataset) == 12
-    assert set(dataset.variant.tolist()) == {"base"}
-    assert set(dataset.suite.tolist()) == {"libero_object", "libero_spatial"}
+    assert set(dataset.variant.tolist()) == {"base"} and set(dataset.suite.tolist()) == {"libero_object"}
+    task_of = np.array([int(e.split("/")[2]) for e in dataset.episode_id.tolist()])
+    assert sorted(task_of.tolist()) == [0] * 6 + [1] * 6
     assert set(np.unique(dataset.outcome).tolist()) == {0, 1}
+    assert dataset.outcome[task_of == 1].sum() == 0, "an undemonstrated task replays a wrong demonstration"
 
     manifest = json.loads((out / "bundle" / "manifest.json").read_text())
     assert manifest["dataset"]["rows"] == 12
