@@ -13,7 +13,10 @@ import sys
 
 # command -> (module that registers it, one-line help). Kept static so `att --help` imports nothing heavy.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "calibrate": ("services.detector.cli", "fit a calibration bundle (PCA + GMM/kNN + router MLP) on a dataset D"),
+    "calibrate": (
+        "services.detector.cli",
+        "fit a calibration bundle (PCA + GMM/kNN + router MLP) on a dataset D",
+    ),
     "evaluate": ("services.detector.cli", "three-class and binary metrics of a bundle on a dataset"),
     "ablate": ("services.detector.cli", "Table I component analysis, data-scaling sweep and score KDE plot"),
     "episodes": ("services.gateway.store", "export the gateway's recorded episodes as a detector dataset D"),
@@ -21,7 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("services.stack", "run one service in the foreground (`att serve gateway ...`)"),
     "fixtures": ("services.backbone.fixtures", "build offline random-weight SmolVLA / pi0 checkpoints"),
     "demos": ("clients.expert.record", "record scripted-expert LIBERO demonstrations (a LeRobotDataset)"),
-    "sim": ("clients.sim.cli", "run LIBERO / LIBERO-PRO episodes (baseline or routed), collect rollouts, report"),
+    "sim": (
+        "clients.sim.cli",
+        "run LIBERO / LIBERO-PRO episodes (baseline or routed), collect rollouts, report",
+    ),
     "robot": ("clients.robot.cli", "drive an SO-ARM 101 through the gateway"),
     "demo": ("clients.demo", "the whole loop on this machine: demonstrations, rollouts, calibration, report"),
 }

@@ -13,7 +13,9 @@ from clients.att_client.pb import tensor_pb2
 from clients.att_client.tensors import TensorError, from_proto, to_proto
 
 
-@pytest.mark.parametrize("dtype", ["uint8", "int8", "int32", "int64", "float16", "float32", "float64", "bool"])
+@pytest.mark.parametrize(
+    "dtype", ["uint8", "int8", "int32", "int64", "float16", "float32", "float64", "bool"]
+)
 def test_tensor_round_trip_keeps_dtype_shape_and_values(dtype):
     rng = np.random.default_rng(0)
     arr = (rng.normal(size=(3, 4, 2)) * 10).astype(dtype)
@@ -89,7 +91,11 @@ def test_observation_round_trip_raw_and_jpeg():
     ("mutate", "field", "problem"),
     [
         (lambda m: m.images.pop("wrist_image"), r"observation\.images", "missing \\['wrist_image'\\]"),
-        (lambda m: m.images["extra"].CopyFrom(m.images["image"]), r"observation\.images", "unexpected \\['extra'\\]"),
+        (
+            lambda m: m.images["extra"].CopyFrom(m.images["image"]),
+            r"observation\.images",
+            "unexpected \\['extra'\\]",
+        ),
         (
             lambda m: to_proto(np.zeros((8, 5, 3), np.uint8), out=m.images["image"].raw),
             r"observation\.images\['image'\]\.raw",
@@ -115,7 +121,11 @@ def test_observation_round_trip_raw_and_jpeg():
             r"observation\.state",
             "NaN or Inf",
         ),
-        (lambda m: to_proto(np.zeros(7, np.float32), out=m.state), r"observation\.state", "expected shape \\[8\\]"),
+        (
+            lambda m: to_proto(np.zeros(7, np.float32), out=m.state),
+            r"observation\.state",
+            "expected shape \\[8\\]",
+        ),
         (lambda m: setattr(m, "instruction", "   "), r"observation\.instruction", "must not be empty"),
         (lambda m: setattr(m, "instruction", "x" * 5000), r"observation\.instruction", "more than 1024"),
     ],

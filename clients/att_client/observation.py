@@ -25,8 +25,12 @@ DEFAULT_MAX_INSTRUCTION_CHARS = 1024
 class ObservationSpec:
     """What a server accepts. None means 'any'."""
 
-    cameras: tuple[str, ...] = field(default=(), metadata={"help": "camera names that must be present, exactly"})
-    image_shape: tuple[int, int] | None = field(default=None, metadata={"help": "(height, width) of raw frames"})
+    cameras: tuple[str, ...] = field(
+        default=(), metadata={"help": "camera names that must be present, exactly"}
+    )
+    image_shape: tuple[int, int] | None = field(
+        default=None, metadata={"help": "(height, width) of raw frames"}
+    )
     state_dim: int | None = field(default=None, metadata={"help": "length of the state vector; None: any"})
     require_state: bool = field(default=False, metadata={"help": "refuse observations without a state"})
     max_instruction_chars: int = field(
@@ -37,7 +41,9 @@ class ObservationSpec:
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"ObservationSpec.cameras has duplicates: {self.cameras}")
         if self.image_shape is not None and (len(self.image_shape) != 2 or min(self.image_shape) <= 0):
-            raise ValueError(f"ObservationSpec.image_shape must be (height, width) > 0, got {self.image_shape}")
+            raise ValueError(
+                f"ObservationSpec.image_shape must be (height, width) > 0, got {self.image_shape}"
+            )
         if self.state_dim is not None and self.state_dim <= 0:
             raise ValueError(f"ObservationSpec.state_dim must be positive, got {self.state_dim}")
         if self.max_instruction_chars <= 0:
@@ -103,7 +109,9 @@ def observation_to_proto(
 
 def observation_dict_to_proto(obs: Mapping, *, jpeg_quality: int | None = None) -> tensor_pb2.Observation:
     """The plain-dict form used by the sim and robot clients."""
-    return observation_to_proto(obs["images"], obs.get("state"), obs["instruction"], jpeg_quality=jpeg_quality)
+    return observation_to_proto(
+        obs["images"], obs.get("state"), obs["instruction"], jpeg_quality=jpeg_quality
+    )
 
 
 def observation_from_proto(
@@ -131,7 +139,9 @@ def observation_from_proto(
             fname = f"{field}.images[{name!r}].jpeg"
             img = decode_jpeg(cam.jpeg, fname)
             if spec.image_shape and img.shape[:2] != tuple(spec.image_shape):
-                raise TensorError(fname, f"expected {spec.image_shape[0]}x{spec.image_shape[1]}, got {img.shape[:2]}")
+                raise TensorError(
+                    fname, f"expected {spec.image_shape[0]}x{spec.image_shape[1]}, got {img.shape[:2]}"
+                )
         else:
             raise TensorError(f"{field}.images[{name!r}]", "neither raw nor jpeg payload is set")
         if img.shape[0] == 0 or img.shape[1] == 0:
@@ -140,7 +150,9 @@ def observation_from_proto(
     state: np.ndarray | None = None
     if msg.HasField("state"):
         want_state = (spec.state_dim,) if spec.state_dim else (None,)
-        state = from_proto(msg.state, f"{field}.state", dtype=("float32", "float64"), shape=want_state, finite=True)
+        state = from_proto(
+            msg.state, f"{field}.state", dtype=("float32", "float64"), shape=want_state, finite=True
+        )
         state = state.astype(np.float32)
     elif spec.require_state:
         raise TensorError(f"{field}.state", "is required")
@@ -149,6 +161,7 @@ def observation_from_proto(
         raise TensorError(f"{field}.instruction", "must not be empty")
     if len(instruction) > spec.max_instruction_chars:
         raise TensorError(
-            f"{field}.instruction", f"has {len(instruction)} characters, more than {spec.max_instruction_chars}"
+            f"{field}.instruction",
+            f"has {len(instruction)} characters, more than {spec.max_instruction_chars}",
         )
     return DecodedObservation(images=images, state=state, instruction=instruction)

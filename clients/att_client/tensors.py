@@ -82,7 +82,9 @@ def from_proto(
     if ndim is not None and len(dims) != ndim:
         raise TensorError(field, f"expected {ndim} dimensions, got shape {dims}")
     if shape is not None:
-        if len(dims) != len(shape) or any(w is not None and w != d for w, d in zip(shape, dims, strict=False)):
+        if len(dims) != len(shape) or any(
+            w is not None and w != d for w, d in zip(shape, dims, strict=False)
+        ):
             want = ", ".join("*" if w is None else str(w) for w in shape)
             raise TensorError(field, f"expected shape [{want}], got {dims}")
     expected = math.prod(dims) * np_dtype.itemsize
