@@ -73,7 +73,8 @@ def from_proto(
         name = tensor_pb2.DType.Name(msg.dtype) if msg.dtype in tensor_pb2.DType.values() else str(msg.dtype)
         raise TensorError(field, f"unsupported dtype {name}")
     if dtype is not None:
-        allowed = [np.dtype(d) for d in (dtype if isinstance(dtype, (list, tuple)) else [dtype])]
+        wanted: Sequence[np.dtype | str] = dtype if isinstance(dtype, (list, tuple)) else [dtype]  # type: ignore[list-item]
+        allowed = [np.dtype(d) for d in wanted]
         if np_dtype not in allowed:
             raise TensorError(field, f"dtype must be {' or '.join(str(a) for a in allowed)}, got {np_dtype}")
     dims = list(msg.shape)
