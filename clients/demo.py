@@ -21,11 +21,11 @@ Stages (each one skipped when its output exists for the same configuration, so a
 The stack always stops at the end (also on error and Ctrl-C). A failed stage is marked in the index, later
 stages that need it are marked as not run, and the command exits non-zero. No figure is ever filled in.
 
-    att demo [--suites libero_object] [--tasks-per-suite 2] [--unseen-tasks 4] [--unseen-suites '']
-             [--init-states 1] [--seeds 3] [--variants base,swap,task] [--workers 2] [--out DIR]
+    att demo [--suites libero_object] [--tasks-per-suite 2] [--unseen-tasks 2] [--unseen-suites '']
+             [--init-states 1] [--seeds 3] [--variants base,swap] [--max-steps 150] [--workers 2] [--out DIR]
 
 The default size finishes within 30 minutes on 2 CPU cores; scale up with e.g. ``--tasks-per-suite 5
---unseen-tasks 5 --variants base,swap,task,lan,object --suites libero_object,libero_spatial``.
+--unseen-tasks 5 --variants base,swap,task,lan,object --max-steps 0 --suites libero_object,libero_spatial``.
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ STATE_FILE = "stages.json"
 RECIPE_VERSION = 1
 # Steps an episode may run past the longest demonstration (max_steps=-1): objects settle, then nothing moves.
 HOLD_MARGIN_STEPS = 30
+DEFAULT_MAX_STEPS = 150
 
 
 def _csv(value: str | Sequence[str]) -> tuple[str, ...]:
@@ -81,7 +82,7 @@ class DemoConfig:
         default=2, metadata={"help": "first N tasks of every seen suite: demonstrated and evaluated"}
     )
     unseen_tasks: int = field(
-        default=4,
+        default=2,
         metadata={"help": "the next K tasks of every seen suite go into D without demonstrations (failures)"},
     )
     unseen_suites: tuple[str, ...] = field(
@@ -91,16 +92,17 @@ class DemoConfig:
     init_states: int = field(default=1, metadata={"help": "episodes (initial states) per task and seed"})
     seeds: int = field(default=3, metadata={"help": "seeds S; seed s visits init states s*N .. s*N+N-1"})
     variants: tuple[str, ...] = field(
-        default=("base", "swap", "task"),
+        default=("base", "swap"),
         metadata={"help": "evaluated variants: base and LIBERO-PRO lan, object, swap, task"},
     )
     workers: int = field(default=2, metadata={"help": "parallel environment processes of att sim"})
     image_size: int = field(default=0, metadata={"help": "camera pixels (square); 0: the backbone's size"})
     max_steps: int = field(
-        default=-1,
+        default=DEFAULT_MAX_STEPS,
         metadata={
-            "help": "cap on env steps per episode; 0: the suite limit; -1: the longest demonstration + "
-            f"{HOLD_MARGIN_STEPS} (past its demonstration the retrieval policy holds still)"
+            "help": "cap on env steps per episode (the default keeps the demo within 30 min on 2 cores; the "
+            "expert solves most libero_object scenes in 110-125 steps); 0: the suite limit; -1: the longest "
+            f"demonstration + {HOLD_MARGIN_STEPS} (past its demonstration the retrieval policy holds still)"
         },
     )
     detector_config: str = field(default="gmm_fused", metadata={"help": "att calibrate --config"})
@@ -316,7 +318,11 @@ class Demo:
         with open(log_path, "ab") as log:
             log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n".encode())
             log.flush()
-            self._child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+            # A process group of its own: on Ctrl-C / SIGTERM / failure the whole group (att sim and its env
+            # worker processes) is stopped by _kill_child, not just its leader.
+            self._child = subprocess.Popen(
+                argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            )
             assert self._child.stdout is not None
             while chunk := os.read(self._child.stdout.fileno(), 65536):
                 log.write(chunk)
@@ -339,13 +345,15 @@ class Demo:
 
     def _kill_child(self) -> None:
         child, self._child = self._child, None
-        if child is not None and child.poll() is None:
-            child.terminate()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                child.wait(timeout=15)
-            if child.poll() is None:
-                child.kill()
-                child.wait()
+        if child is None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.pid, signal.SIGTERM)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            child.wait(timeout=15)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.pid, signal.SIGKILL)  # what is left of the group (e.g. pool workers)
+        child.wait()
 
     @contextlib.contextmanager
     def stack(self, result: StageResult, bundle: str) -> Iterator[Any]:
