@@ -20,16 +20,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-
-def _int_list(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        if "-" in part:
-            a, b = part.split("-")
-            out.extend(range(int(a), int(b) + 1))
-        elif part:
-            out.append(int(part))
-    return out
+from clients.expert.record import int_ranges  # noqa: E402  (after the path setup above)
 
 
 def run_task(job: tuple[str, str, int, list[int], bool]) -> dict[str, Any]:
@@ -92,12 +83,12 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     from tqdm import tqdm
 
-    inits = _int_list(args.init_states)
+    inits = list(int_ranges(args.init_states))
     jobs = [
         (s, args.variant, t, inits, not args.soft_reset)
         for s in args.suites.split(",")
         if s
-        for t in _int_list(args.tasks)
+        for t in list(int_ranges(args.tasks))
     ]
     jobs.sort(key=lambda j: (j[2], j[0]))  # alternate suites so that a partial run covers each
     t0 = time.perf_counter()

@@ -266,7 +266,8 @@ def load_demonstrations(root: str | os.PathLike[str]) -> list[Demonstration]:
     return demos
 
 
-def _int_list(text: str) -> tuple[int, ...]:
+def int_ranges(text: str) -> tuple[int, ...]:
+    """Parses "0-4" / "0,3,7" / "0-2,5" into the listed integers, in order."""
     out: list[int] = []
     for part in text.split(","):
         if "-" in part:
@@ -307,8 +308,8 @@ def main(args: argparse.Namespace) -> int:
         root=args.root,
         suites=tuple(s for s in args.suites.split(",") if s),
         variant=args.variant,
-        task_ids=_int_list(args.tasks) if args.tasks else None,
-        init_states=_int_list(args.init_states),
+        task_ids=int_ranges(args.tasks) if args.tasks else None,
+        init_states=int_ranges(args.init_states),
         image_size=args.image_size,
         seed=args.seed,
     )
