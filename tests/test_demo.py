@@ -151,7 +151,9 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
 
     # A stage that fails is reported as failed, the stages needing it as not run, and the exit code says so.
     broken = _demo([*TINY, "--detector-config", "no_such_config", "--out", str(out)])
-    assert broken.returncode == 1
+    # `att demo` exits 1; run through make, make reports a failed recipe with its own status 2.
+    assert broken.returncode == (2 if broken.args[0] == "make" else 1), broken.stderr[-3000:]
+    assert "FAILED stages: calibrate, sim, evaluate" in broken.stdout + broken.stderr
     stages = json.loads((out / "summary.json").read_text())["stages"]
     assert stages["calibrate"]["status"] == "failed"
     assert stages["sim"]["status"] == stages["evaluate"]["status"] == "not run"
