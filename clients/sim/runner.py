@@ -83,11 +83,15 @@ class EpisodeSpec:
     @property
     def pair_key(self) -> str:
         """The key without the mode: the same episode under the other mode shares it."""
-        return f"{self.suite}/{self.variant}/{self.task_id}/{self.init_index}/{self.seed}"
+        return episode_pair_key(self.suite, self.variant, self.task_id, self.init_index, self.seed)
+
+
+def episode_pair_key(suite: str, variant: str, task_id: int, init_index: int, seed: int) -> str:
+    return f"{suite}/{variant}/{task_id}/{init_index}/{seed}"
 
 
 def episode_key(suite: str, variant: str, task_id: int, init_index: int, seed: int, mode: str) -> str:
-    return f"{suite}/{variant}/{task_id}/{init_index}/{seed}/{mode}"
+    return f"{episode_pair_key(suite, variant, task_id, init_index, seed)}/{mode}"
 
 
 @dataclass
@@ -133,7 +137,8 @@ class EpisodeRecord:
 
     @property
     def pair_key(self) -> str:
-        return f"{self.suite}/{self.variant}/{self.task_id}/{self.init_index}/{self.seed}"
+        """The key without the mode: the same episode under the other mode shares it."""
+        return episode_pair_key(self.suite, self.variant, self.task_id, self.init_index, self.seed)
 
     @property
     def errored(self) -> bool:
