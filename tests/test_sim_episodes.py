@@ -165,6 +165,7 @@ class RecordingEnv:
         self.resets: list[dict[str, Any]] = []
         self.actions: list[list[np.ndarray]] = []
         self.after: list[list[dict[str, Any]]] = []
+        self.rendered: list[list[bool]] = []
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.env, name)
@@ -180,11 +181,13 @@ class RecordingEnv:
         self.resets.append(obs)
         self.actions.append([])
         self.after.append([])
+        self.rendered.append([])
         return obs
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], bool, bool]:
+    def step(self, action: np.ndarray, *, render: bool = True) -> tuple[dict[str, Any], bool, bool]:
         self.actions[-1].append(np.array(action))
-        obs, success, done = self.env.step(action)
+        self.rendered[-1].append(render)
+        obs, success, done = self.env.step(action, render=render)
         self.after[-1].append(obs)
         return obs, success, done
 
@@ -374,3 +377,14 @@ def test_videos_of_first_episodes(run) -> None:
         cap.release()
         assert ok and frame.shape == (64, 64, 3)
     assert recs["libero_object/base/0/2/0/routed"].video_file == ""  # only init state 0 is filmed
+
+
+def test_cameras_render_only_at_chunk_boundaries(run) -> None:
+    env: RecordingEnv = run["env"]
+    # order of resets: baseline 0, 2, 3, then routed 0, 1, 2 (abstained: no step), 3
+    filmed, plain = env.rendered[0], env.rendered[1]
+    assert filmed == [True] * MAX_STEPS  # the video needs every frame
+    # chunk 0 (steps 1-4): only its last frame goes to the policy; chunk 1 ends at the step limit (no request)
+    assert plain == [False, False, False, True, False, False]
+    assert all(o["images"] == {} for o, r in zip(env.after[1], plain, strict=True) if not r)
+    assert set(env.after[1][CHUNK - 1]["images"]) == {"image", "wrist_image"}

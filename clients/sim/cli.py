@@ -64,6 +64,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--retry-errored", action="store_true", help="rerun episodes cached as errored")
     p.add_argument("--video-dir", type=Path, default=None,
                    help="mp4 clips of the first episode (seed 0, first init state) of each task and mode")  # fmt: skip
+    p.add_argument("--render-every-step", action="store_true",
+                   help="render the cameras on every step (default: only the frames sent to a service)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
 
@@ -94,6 +96,7 @@ def main(args: argparse.Namespace) -> int:
             cache_path=str(report_dir / "episodes.jsonl"), collect=args.collect is not None,
             retry_errored=args.retry_errored, progress=not args.no_progress,
             video_dir=None if args.video_dir is None else str(args.video_dir),
+            render_every_step=args.render_every_step,
         )  # fmt: skip
         infos = preflight(config, check_image_size=args.image_size is not None)
         if args.image_size is None:

@@ -13,6 +13,14 @@ with a few no-op settle steps after the official initial state is loaded.
 
 ``render=False`` builds a camera-less env (no offscreen renderer, ~8 ms per step) whose observations carry
 an empty ``images`` dict; scripted experts and success checks use it.
+
+Rendering only where somebody looks: with cameras, ``step(action, render=False)`` (and the settle steps of
+``reset``) skip the two camera renders, which are ~90% of a rendered step's time on this CPU (llvmpipe), and
+return an observation with an empty ``images`` dict. A rendered step is byte-identical to the same step of a
+fully rendered run: robosuite samples every observable (state and cameras alike) once per control step, at a
+fixed sub-step, and rendering reads the physics without changing it, so the gate below only decides whether the
+camera sensor draws at that moment or answers with a blank that never leaves this module. The policy runners
+render at chunk boundaries only (the first frame and each frame a new chunk is asked for).
 """
 
 from __future__ import annotations
@@ -104,16 +112,48 @@ def _benchmark(suite: str, variant: str) -> Any:
         return benchmark.get_benchmark(name)(task_order_index=0)
 
 
+def bddl_language(bddl_file: str) -> str:
+    """The instruction a BDDL problem file states (its ``(:language ...)``), as LIBERO's parser reads it."""
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    words = robosuite_parse_problem(bddl_file).get("language_instruction") or []
+    return " ".join(words) if isinstance(words, list) else str(words)
+
+
+def _instruction(task: Any, bddl: str, base_bddl: str | None) -> str:
+    """The benchmark's instruction (from the file name, as lerobot uses it) unless the variant rewrote it.
+
+    LIBERO-PRO keeps the base file names: its language (``lan``) and task (``task``) perturbations live only in
+    the BDDL's ``(:language ...)``, so a name-derived instruction would be the unperturbed base one (for ``task``
+    even naming another goal than the one the success predicate checks). When the variant's BDDL states another
+    instruction than the base task's BDDL, that one is the instruction; otherwise (swap, object) the base one.
+    """
+    if base_bddl is None or not os.path.isfile(base_bddl):
+        return str(task.language)
+    ours = bddl_language(bddl)
+    if " ".join(ours.lower().split()) != " ".join(bddl_language(base_bddl).lower().split()):
+        return ours
+    return str(task.language)
+
+
 def list_tasks(suite: str, variant: str = "base") -> list[TaskSpec]:
     """All tasks of ``suite`` under ``variant``, in the benchmark's default task order."""
     from libero.libero import get_libero_path
 
     bench = _benchmark(suite, variant)
     root = get_libero_path("bddl_files")
+    base_folder: dict[str, str] = {}
+    if variant != "base":
+        base = _benchmark(suite, "base")
+        base_folder = {
+            base.get_task(i).bddl_file: base.get_task(i).problem_folder for i in range(base.n_tasks)
+        }
     tasks: list[TaskSpec] = []
     for i in range(bench.n_tasks):
         task = bench.get_task(i)
         bddl = os.path.normpath(os.path.join(root, task.problem_folder, task.bddl_file))
+        folder = base_folder.get(task.bddl_file)
+        base_bddl = os.path.normpath(os.path.join(root, folder, task.bddl_file)) if folder else None
         n_init = int(bench.get_task_init_states(i).shape[0])
         tasks.append(
             TaskSpec(
@@ -122,7 +162,7 @@ def list_tasks(suite: str, variant: str = "base") -> list[TaskSpec]:
                 benchmark=bench.name if hasattr(bench, "name") else benchmark_name(suite, variant),
                 task_id=i,
                 name=task.name,
-                language=task.language,
+                language=_instruction(task, bddl, base_bddl),
                 bddl_file=bddl,
                 n_init_states=n_init,
             )
@@ -169,6 +209,62 @@ def state_from_raw(raw_obs: dict[str, Any]) -> np.ndarray:
     ).astype(np.float32)
 
 
+class CameraGate:
+    """Decides whether robosuite's camera sensors render when robosuite samples them.
+
+    Installed on the camera observables of one robosuite env (modality ``image``). While ``open`` a camera
+    sensor renders as usual and stamps ``tick`` into ``rendered_tick``; while closed it returns a black frame of
+    the same shape without rendering (robosuite's sampling clock runs on unchanged, so the next rendered sample
+    falls on the same sub-step as in a fully rendered run). Counters say how often each happened.
+    """
+
+    def __init__(self) -> None:
+        self.open = True
+        self.tick = 0  # which env step is running (LiberoEpisodeEnv advances it)
+        self.renders = 0  # camera sensor calls that rendered
+        self.skipped = 0  # camera sensor calls answered without rendering
+        self.rendered_tick: dict[str, int] = {}
+        self.cameras: tuple[str, ...] = ()
+
+    def install(self, robosuite_env: Any) -> None:
+        """Wraps the env's current camera sensors (robosuite replaces its sensors on every hard reset)."""
+        observables = getattr(robosuite_env, "_observables", None)
+        if not isinstance(observables, dict):
+            raise LiberoEnvError("render: this robosuite version has no _observables to gate")
+        names = []
+        for name, observable in observables.items():
+            if observable.modality != "image":
+                continue
+            inner = observable._sensor
+            if isinstance(inner, _GatedSensor):
+                inner = inner.inner
+            observable._sensor = _GatedSensor(self, name, inner, tuple(observable._data_shape))
+            names.append(name)
+        self.cameras = tuple(names)
+        self.rendered_tick = {}
+
+    def fresh(self, names: Any) -> bool:
+        """Whether each of ``names`` rendered during the current tick."""
+        return all(self.rendered_tick.get(n) == self.tick for n in names)
+
+
+class _GatedSensor:
+    """A robosuite camera sensor behind a :class:`CameraGate` (keeps robosuite's ``__modality__`` marker)."""
+
+    def __init__(self, gate: CameraGate, name: str, inner: Any, shape: tuple[int, ...]) -> None:
+        self.gate, self.name, self.inner = gate, name, inner
+        self.__modality__ = inner.__modality__
+        self._blank = np.zeros(shape, dtype=np.uint8)
+
+    def __call__(self, obs_cache: dict[str, Any]) -> Any:
+        if self.gate.open:
+            self.gate.renders += 1
+            self.gate.rendered_tick[self.name] = self.gate.tick
+            return self.inner(obs_cache)
+        self.gate.skipped += 1
+        return self._blank
+
+
 def upright(image: np.ndarray) -> np.ndarray:
     """LIBERO renders upside down; lerobot flips both H and W. Contiguous copy."""
     return np.ascontiguousarray(np.asarray(image)[::-1, ::-1])
@@ -180,6 +276,9 @@ class LiberoEpisodeEnv:
     reset(i) loads official initial state i, runs ``settle_steps`` no-op steps and returns the first
     observation; step(action) returns (observation, success, done) with done at the suite's step limit or at
     success (the env's own predicate). Settle steps do not count toward the limit.
+
+    With cameras (``render=True``), ``step(a, render=False)`` / ``reset(i, render=False)`` return the
+    observation without images and skip rendering; ``gate.renders`` / ``gate.skipped`` count camera samples.
     """
 
     def __init__(
@@ -214,6 +313,7 @@ class LiberoEpisodeEnv:
         self.done = True
         self.success = False
         self.last_raw_obs: dict[str, Any] | None = None
+        self.gate = CameraGate()
         self.raw_env = self._build(hard_reset)
 
     def _build(self, hard_reset: bool) -> Any:
@@ -245,30 +345,69 @@ class LiberoEpisodeEnv:
     def instruction(self) -> str:
         return self.task.language
 
-    def observation_from_raw(self, raw_obs: dict[str, Any]) -> dict[str, Any]:
-        images: dict[str, np.ndarray] = {}
-        if self.render:
+    def observation_from_raw(self, raw_obs: dict[str, Any], images: bool | None = None) -> dict[str, Any]:
+        """The plain observation; camera frames when ``images`` (default: whether the env has cameras)."""
+        frames: dict[str, np.ndarray] = {}
+        if self.render if images is None else images:
             for cam, key in CAMERAS.items():
-                images[cam] = upright(raw_obs[key]).astype(np.uint8, copy=False)
-        return {"images": images, "state": state_from_raw(raw_obs), "instruction": self.task.language}
+                frames[cam] = upright(raw_obs[key]).astype(np.uint8, copy=False)
+        return {"images": frames, "state": state_from_raw(raw_obs), "instruction": self.task.language}
 
-    def reset(self, init_state_index: int = 0) -> dict[str, Any]:
+    def _wants(self, render: bool | None) -> bool:
+        if render and not self.render:
+            raise LiberoEnvError("render: this env was built without cameras (render=False)")
+        return self.render if render is None else bool(render)
+
+    def _raw_step(self, action: np.ndarray, render: bool) -> dict[str, Any]:
+        """One control step with the camera gate set for it; camera keys dropped from an unrendered raw obs."""
+        self.gate.tick += 1
+        self.gate.open = render
+        try:
+            raw, _, _, _ = self.raw_env.step(action)
+        finally:
+            self.gate.open = True
+        return self._checked(raw, render)
+
+    def _checked(self, raw: dict[str, Any], render: bool) -> dict[str, Any]:
+        if not self.render:
+            return raw
+        if render and not self.gate.fresh(CAMERAS.values()):
+            # robosuite sampled the cameras outside this step: its frames would be another step's.
+            raise RuntimeError(f"render: camera frames of tick {self.gate.tick} were not rendered in it")
+        if not render:
+            raw = {k: v for k, v in raw.items() if k not in self.gate.cameras and k != "image-state"}
+        return raw
+
+    def reset(self, init_state_index: int = 0, *, render: bool | None = None) -> dict[str, Any]:
+        """Loads an init state and settles; the first observation (rendered when ``render``, default: cameras)."""
         if not 0 <= int(init_state_index) < self.n_init_states:
             raise LiberoEnvError(
                 f"init_state_index: {init_state_index} out of range [0, {self.n_init_states}) for {self.task.name}"
             )
+        want = self._wants(render)
         self.raw_env.seed(self.seed)
         self.raw_env.reset()
-        raw = self.raw_env.set_init_state(self._init_states[int(init_state_index)])
-        for _ in range(self.settle_steps):
-            raw, _, _, _ = self.raw_env.step(NOOP_ACTION)
+        if self.render:
+            self.gate.install(self.raw_env.env)
+        # Only the frame after the last settle step is ever looked at (no settle steps: the loaded state's).
+        self.gate.tick += 1
+        self.gate.open = want and self.settle_steps == 0
+        try:
+            raw = self._checked(
+                self.raw_env.set_init_state(self._init_states[int(init_state_index)]), self.gate.open
+            )
+        finally:
+            self.gate.open = True
+        for k in range(self.settle_steps):
+            raw = self._raw_step(NOOP_ACTION, want and k == self.settle_steps - 1)
         self.steps = 0
         self.done = False
         self.success = False
         self.last_raw_obs = raw
-        return self.observation_from_raw(raw)
+        return self.observation_from_raw(raw, want)
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], bool, bool]:
+    def step(self, action: np.ndarray, *, render: bool | None = None) -> tuple[dict[str, Any], bool, bool]:
+        """One action; (observation, success, done). ``render=False`` skips the cameras (no images)."""
         if self.done:
             raise RuntimeError("step() after the episode ended; call reset() first")
         a = np.asarray(action, dtype=np.float64)
@@ -276,12 +415,13 @@ class LiberoEpisodeEnv:
             raise LiberoEnvError(f"action: expected shape ({ACTION_DIM},), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise LiberoEnvError("action: contains NaN or Inf")
-        raw, _, _, _ = self.raw_env.step(a)
+        want = self._wants(render)
+        raw = self._raw_step(a, want)
         self.steps += 1
         self.success = bool(self.raw_env.check_success())
         self.done = self.success or self.steps >= self.max_steps
         self.last_raw_obs = raw
-        return self.observation_from_raw(raw), self.success, self.done
+        return self.observation_from_raw(raw, want), self.success, self.done
 
     def close(self) -> None:
         env, self.raw_env = getattr(self, "raw_env", None), None

@@ -17,6 +17,11 @@ Time accounting (per episode, wall clock, ``time.perf_counter``):
 A policy or gateway call that fails (gRPC error, timeout, malformed chunk) marks the episode ``errored``,
 never successful, and the run goes on with the next episode.
 
+Rendering: the cameras render only for the observations a service gets (the first frame, and the frame after
+the last executed action of each chunk that is followed by another request) and for videos; the other env steps
+skip the renderer (~8 ms instead of ~130 ms per step at 64 px on this CPU) and the frames sent are the ones a
+fully rendered run would send (``clients.sim.libero_env``, tests/test_sim_render.py).
+
 Rollout collection: with ``collect_dir`` set, every finished episode also stores its first-timestep
 embeddings (z_vis, z_text from the Embedding service on the first observation, and z_text_think from the
 gateway's Think trace where Think ran) in a small ``.npz`` next to the cache; :func:`write_collection` turns
@@ -245,6 +250,10 @@ class RunConfig:
     collect: bool = field(default=False, metadata={"help": "store first-timestep embeddings per episode"})
     retry_errored: bool = field(default=False, metadata={"help": "rerun episodes the cache holds as errored"})
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
+    render_every_step: bool = field(
+        default=False,
+        metadata={"help": "render the cameras on every env step, not only for the frames sent (benchmarks)"},
+    )
     video_dir: str | None = field(
         default=None,
         metadata={
@@ -367,7 +376,8 @@ class EpisodeWorker:
     """Runs episodes one after the other; owns one LIBERO env (rebuilt when the task changes) and its channels.
 
     ``env_factory(task, image_size, seed, settle_steps, max_steps)`` builds the env; the default builds
-    :class:`clients.sim.libero_env.LiberoEpisodeEnv`.
+    :class:`clients.sim.libero_env.LiberoEpisodeEnv`; the runner calls ``env.reset(i)`` (rendered) and
+    ``env.step(action, render=...)``, asking for camera frames only at chunk boundaries (and for videos).
     """
 
     def __init__(self, config: RunConfig, env_factory: Callable[..., Any] | None = None) -> None:
@@ -525,8 +535,15 @@ class EpisodeWorker:
             else min(len(chunk), self.config.actions_per_chunk)
         )
         obs: dict[str, Any] = {}
-        for action in chunk[:n]:
-            obs, success, done = env.step(action)
+        for i, action in enumerate(chunk[:n]):
+            # The cameras render only for the frame the next request carries (the last action of the chunk,
+            # unless the step limit ends the episode there) and for videos; the services see the same frames.
+            render = (
+                self.config.render_every_step
+                or self._video is not None
+                or (i == n - 1 and record.steps + 1 < env.max_steps)
+            )
+            obs, success, done = env.step(action, render=render)
             record.steps += 1
             if self._video is not None:
                 self._video.add(obs)
