@@ -4,12 +4,22 @@ Scores a batch of 10,000 samples (Dv=768, Dt=960, the paper's SmolVLA dims) thro
 text, fused; D'=64, K=3) and the 1-NN detector against a 16k-row reference set, then one sample at a time.
 Targets (issue 3): batch < 100 ms, one sample < 200 us. Prints median figures and a final JSON line.
 
-    .venv/bin/python bench/bench_detector.py [--batch 10000] [--reference-rows 16000] [--repeats 7]
+The embeddings are low-rank Gaussian features plus noise. With ``--structure scenes`` (default) they are drawn
+the way first frames of rollouts look: a finite set of scenes (40: four LIBERO suites x ten tasks), each a
+cluster of initial states; the reference set and the fitting rows are seen-scene rows. The scored batch mixes
+new initial states of seen scenes, shifted states of seen scenes (LIBERO-PRO's position shifts: ``--shift`` x
+the spread of initial states; share ``--shifted-share``) and rows of scenes never seen (``--unseen-share``).
+The 1-NN search is exact for all of them, but only rows near a seen scene let it skip most of the reference
+set: a row of an unseen scene is about as far from many scenes, and ``--structure none`` (every row drawn
+independently, no clusters) makes every query a full scan, the worst case for any exact index.
+
+    .venv/bin/python bench/bench_detector.py [--structure scenes|none] [--unseen-share 0.5] [--batch 10000]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -17,6 +27,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -26,27 +37,83 @@ import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from services.detector.bundle import CalibrationBundle, DetectorBank, RouterSpec  # noqa: E402
-from services.detector.constants import DETECTOR_NAMES  # noqa: E402
 from services.detector.dataset import fuse  # noqa: E402
 from services.detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture  # noqa: E402
 from services.detector.router import expected_shapes  # noqa: E402
 
-LATENT_SCALE = np.ones(96, dtype=np.float32)
+LATENT_DIM = 96
+LATENT_SCALE = np.ones(LATENT_DIM, dtype=np.float32)
 
 
-def _embeddings(rng: np.random.Generator, n: int, dim: int, basis: np.ndarray) -> np.ndarray:
-    # Low-rank structure plus noise, like pooled transformer features; LATENT_SCALE sets the spectrum.
-    latent = rng.standard_normal((n, basis.shape[0])).astype(np.float32) * LATENT_SCALE
-    return (latent @ basis + 0.1 * rng.standard_normal((n, dim)).astype(np.float32) + 1.0).astype(np.float32)
+@dataclass(frozen=True)
+class Structure:
+    """How rows are drawn: independently (``scenes == 0``) or around scene centres."""
+
+    scenes: int
+    jitter: float  # spread of one scene's initial states, relative to the spread between scenes
+    shift: float  # spread of shifted states, in units of the jitter
+    shifted_share: float  # of the scored batch: shifted states of seen scenes
+    unseen_share: float  # of the scored batch: states of unseen scenes
 
 
-def build_bank(reference_rows: int, vision_dim: int, text_dim: int, fit_rows: int, seed: int) -> DetectorBank:
+class Generator:
+    """Vision and text embeddings of seen, shifted and unseen scenes, per :class:`Structure`."""
+
+    def __init__(self, structure: Structure, vision_dim: int, text_dim: int, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.structure = structure
+        self.bases = {
+            "vision": self.rng.standard_normal((LATENT_DIM, vision_dim)).astype(np.float32),
+            "text": self.rng.standard_normal((LATENT_DIM, text_dim)).astype(np.float32),
+        }
+        self.centres = {
+            kind: {modality: self._latent(max(structure.scenes, 1)) for modality in self.bases}
+            for kind in ("seen", "unseen")
+        }
+
+    def _latent(self, n: int) -> np.ndarray:
+        return self.rng.standard_normal((n, LATENT_DIM)).astype(np.float32) * LATENT_SCALE
+
+    def _rows(self, n: int, modality: str, kind: str, spread: float) -> np.ndarray:
+        latent = self._latent(n)
+        if self.structure.scenes:
+            centres = self.centres[kind][modality]
+            latent = centres[self.rng.integers(0, len(centres), n)] + spread * latent
+        # Low-rank structure plus noise, like pooled transformer features; LATENT_SCALE sets the spectrum.
+        basis = self.bases[modality]
+        noise = 0.1 * self.rng.standard_normal((n, basis.shape[1])).astype(np.float32)
+        return (latent @ basis + noise + 1.0).astype(np.float32)
+
+    def draw(self, n: int, scored: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` rows of seen scenes, or with ``scored`` the batch mix of seen, shifted and unseen rows."""
+        s = self.structure
+        n_shifted = int(round(n * s.shifted_share)) if scored and s.scenes else 0
+        n_unseen = int(round(n * s.unseen_share)) if scored and s.scenes else 0
+        parts = (
+            ("seen", n - n_shifted - n_unseen, s.jitter),
+            ("seen", n_shifted, s.jitter * s.shift),
+            ("unseen", n_unseen, s.jitter),
+        )
+        vision, text = (
+            np.concatenate([self._rows(count, modality, kind, spread) for kind, count, spread in parts])
+            for modality in ("vision", "text")
+        )
+        return vision, text
+
+
+def describe(structure: Structure) -> str:
+    if structure.scenes == 0:
+        return "independent rows (no scenes)"
+    seen = 1.0 - structure.shifted_share - structure.unseen_share
+    return (
+        f"{structure.scenes} scenes (jitter {structure.jitter}); batch {seen:.0%} seen, "
+        f"{structure.shifted_share:.0%} shifted (x{structure.shift}), {structure.unseen_share:.0%} unseen scenes"
+    )
+
+
+def build_bank(generator: Generator, reference_rows: int, fit_rows: int, seed: int) -> DetectorBank:
     """Fitted detectors: PCA and GMMs on ``fit_rows`` samples, the kNN index on ``reference_rows`` of them."""
-    rng = np.random.default_rng(seed)
-    basis_v = rng.standard_normal((96, vision_dim)).astype(np.float32)
-    basis_t = rng.standard_normal((96, text_dim)).astype(np.float32)
-    vis = _embeddings(rng, reference_rows, vision_dim, basis_v)
-    text = _embeddings(rng, reference_rows, text_dim, basis_t)
+    vis, text = generator.draw(reference_rows)
     references = {"gmm_vision": vis, "gmm_text": text, "gmm_fused": fuse(vis, text)}
     projectors, mixtures = {}, {}
     for name, reference in references.items():
@@ -54,7 +121,7 @@ def build_bank(reference_rows: int, vision_dim: int, text_dim: int, fit_rows: in
         projected = projectors[name].project(reference[:fit_rows])
         mixtures[name] = ShrunkGaussianMixture(3, n_init=5, random_state=seed).fit(projected)
     knn = NearestNeighborDetector().fit(projectors["gmm_vision"].project(vis))
-    return DetectorBank(projectors, mixtures, knn, vision_dim, text_dim)
+    return DetectorBank(projectors, mixtures, knn, vis.shape[1], text.shape[1])
 
 
 # Process CPU time, besides wall time: on a shared machine the wall clock also counts time spent waiting for
@@ -89,8 +156,21 @@ def main() -> int:
         "--spectrum",
         choices=("flat", "power"),
         default="flat",
-        help="latent variances: flat (pessimistic for the one-sample kNN pruning) or power law 1/k^2",
+        help="latent variances: flat or power law 1/k^2",
     )
+    parser.add_argument(
+        "--structure",
+        choices=("scenes", "none"),
+        default="scenes",
+        help="scenes: rows cluster by scene, like first frames of rollouts; none: every row independent",
+    )
+    parser.add_argument("--scenes", type=int, default=40, help="seen scenes (and as many unseen ones)")
+    parser.add_argument(
+        "--jitter", type=float, default=0.25, help="initial-state spread / between-scene spread"
+    )
+    parser.add_argument("--shift", type=float, default=3.0, help="spread of shifted states, in jitters")
+    parser.add_argument("--shifted-share", type=float, default=0.5, help="batch share of shifted seen states")
+    parser.add_argument("--unseen-share", type=float, default=0.0, help="batch share of unseen-scene states")
     parser.add_argument("--repeats", type=int, default=7, help="repeats of the batch figures (median)")
     parser.add_argument(
         "--single-repeats", type=int, default=2000, help="repeats of the one-sample figures (median)"
@@ -98,6 +178,15 @@ def main() -> int:
     args = parser.parse_args()
     if args.spectrum == "power":
         LATENT_SCALE[:] = 1.0 / np.arange(1, LATENT_SCALE.size + 1, dtype=np.float32)
+    if not 0.0 <= args.shifted_share + args.unseen_share <= 1.0:
+        parser.error("--shifted-share + --unseen-share must lie in [0, 1]")
+    structure = Structure(
+        args.scenes if args.structure == "scenes" else 0,
+        args.jitter,
+        args.shift,
+        args.shifted_share,
+        args.unseen_share,
+    )
 
     with threadpool_limits(limits=1):
         try:
@@ -106,7 +195,8 @@ def main() -> int:
             torch.set_num_threads(1)
         except ImportError:
             pass
-        bank = build_bank(args.reference_rows, args.vision_dim, args.text_dim, args.fit_rows, seed=0)
+        generator = Generator(structure, args.vision_dim, args.text_dim, seed=0)
+        bank = build_bank(generator, args.reference_rows, args.fit_rows, seed=0)
         shapes = expected_shapes("router", 1)
         rng = np.random.default_rng(1)
         router = RouterSpec(
@@ -119,11 +209,8 @@ def main() -> int:
             config="gmm_fused", detectors=bank, router=router, think_router=None, backbone_id="bench"
         )
 
-        basis_v = rng.standard_normal((96, args.vision_dim)).astype(np.float32)
-        basis_t = rng.standard_normal((96, args.text_dim)).astype(np.float32)
-        z_vis = _embeddings(rng, args.batch, args.vision_dim, basis_v)
-        z_text = _embeddings(rng, args.batch, args.text_dim, basis_t)
-        projected = bank.projections(z_vis, z_text, DETECTOR_NAMES)
+        z_vis, z_text = generator.draw(args.batch, scored=True)
+        projected = bank.projections(z_vis, z_text)
         p_vis, p_text, p_fused = projected["gmm_vision"], projected["gmm_text"], projected["gmm_fused"]
 
         def stage_scores() -> None:
@@ -137,9 +224,7 @@ def main() -> int:
             "detector_scores_unchecked_ms": median_seconds(
                 lambda: bundle.detector_scores(z_vis, z_text, check_finite=False), args.repeats
             ),
-            "3_projections_ms": median_seconds(
-                lambda: bank.projections(z_vis, z_text, DETECTOR_NAMES), args.repeats
-            ),
+            "3_projections_ms": median_seconds(lambda: bank.projections(z_vis, z_text), args.repeats),
             "3_gmms_on_projected_ms": median_seconds(
                 lambda: [
                     bank.mixtures[n].distances(p)
@@ -155,19 +240,19 @@ def main() -> int:
             for k, c in zip(batch, MEDIAN_CPU[-len(batch) :], strict=True)
         }
         batch = {k: v * 1e3 for k, v in batch.items()}
-        one_v, one_t = z_vis[:1], z_text[:1]
-        u = bundle.score_vector(one_v, one_t)
+        # One-sample figures cycle through 64 rows spread over the batch, so they see its mix of rows.
+        picks = np.linspace(0, args.batch - 1, 64).astype(int)
+        samples = itertools.cycle([(z_vis[i : i + 1], z_text[i : i + 1], p_vis[i : i + 1]) for i in picks])
+        u = bundle.score_vector(z_vis[:1], z_text[:1])
+
+        def one(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], object]) -> float:
+            return median_seconds(lambda: fn(*next(samples)), args.single_repeats, 50)
+
         single = {
-            "detector_scores_us": median_seconds(
-                lambda: bundle.detector_scores(one_v, one_t), args.single_repeats, 50
-            ),
-            "score_vector_and_classify_us": median_seconds(
-                lambda: bundle.classify(bundle.score_vector(one_v, one_t)), args.single_repeats, 50
-            ),
-            "classify_us": median_seconds(lambda: bundle.classify(u), args.single_repeats, 50),
-            "knn_on_projected_us": median_seconds(
-                lambda: bank.knn.distances(p_vis[:1]), args.single_repeats, 50
-            ),
+            "detector_scores_us": one(lambda v, t, _: bundle.detector_scores(v, t)),
+            "score_vector_and_classify_us": one(lambda v, t, _: bundle.classify(bundle.score_vector(v, t))),
+            "classify_us": one(lambda *_: bundle.classify(u)),
+            "knn_on_projected_us": one(lambda _v, _t, p: bank.knn.distances(p)),
         }
         single_cpu = {
             k.replace("_us", "_cpu_us"): c * 1e6
@@ -177,7 +262,8 @@ def main() -> int:
 
     print(
         f"detector scoring, one core ({platform.processor() or platform.machine()}), Dv={args.vision_dim} "
-        f"Dt={args.text_dim} D'=64 K=3, kNN reference {args.reference_rows} rows, {args.spectrum} spectrum"
+        f"Dt={args.text_dim} D'=64 K=3, kNN reference {args.reference_rows} rows in "
+        f"{len(bank.knn.cluster_radius_)} cells, {args.spectrum} spectrum, {describe(structure)}"
     )
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
@@ -202,6 +288,13 @@ def main() -> int:
         "vision_dim": args.vision_dim,
         "text_dim": args.text_dim,
         "spectrum": args.spectrum,
+        "structure": args.structure,
+        **(
+            {k: getattr(structure, k) for k in ("scenes", "jitter", "shift", "shifted_share", "unseen_share")}
+            if structure.scenes
+            else {}
+        ),
+        "knn_cells": len(bank.knn.cluster_radius_),
         "load_average_1min": round(load, 2),
         **{k: round(v, 3) for k, v in batch.items()},
         **{k: round(v, 3) for k, v in batch_cpu.items()},

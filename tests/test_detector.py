@@ -145,7 +145,7 @@ def test_gmm_score_is_min_mahalanobis_of_shrunk_components() -> None:
     np.testing.assert_allclose(gmm.distances(queries.astype(np.float32)), direct.min(axis=1), rtol=1e-5)
 
 
-@pytest.mark.parametrize("algorithm", ["gemm", "sklearn"])
+@pytest.mark.parametrize("algorithm", ["ivf", "brute", "sklearn"])
 def test_knn_score_is_distance_to_nearest_reference_row(algorithm: str) -> None:
     rng = np.random.default_rng(3)
     reference, queries = rng.standard_normal((300, 8)), rng.standard_normal((150, 8))
@@ -158,20 +158,70 @@ def test_knn_score_is_distance_to_nearest_reference_row(algorithm: str) -> None:
     np.testing.assert_allclose(knn.score_samples(queries[:3]), -direct[:3], rtol=1e-5)
 
 
-def test_single_query_knn_pruning_is_exact() -> None:
-    rng = np.random.default_rng(5)
-    scale = 1.0 / np.arange(1, 33)  # steep spectrum: the leading coordinates hold most of the variance
-    reference = (rng.standard_normal((3000, 32)) * scale).astype(np.float32)
-    queries = (rng.standard_normal((60, 32)) * scale * 1.5).astype(np.float32)
+def _scene_rows(rng: np.random.Generator, centres: np.ndarray, n: int, spread: float) -> np.ndarray:
+    return centres[rng.integers(0, len(centres), n)] + spread * rng.standard_normal((n, centres.shape[1]))
+
+
+def _counting_scans(knn: NearestNeighborDetector, monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Pairs (query, reference row) the index compares, appended per nearest() call."""
+    scanned = [0]
+    scan = knn._scan
+
+    def counted(queries, rows, start, stop, best, arg):  # type: ignore[no-untyped-def]
+        scanned[0] += rows.size * max(stop - start, 0)
+        return scan(queries, rows, start, stop, best, arg)
+
+    monkeypatch.setattr(knn, "_scan", counted)
+    return scanned
+
+
+def test_ivf_knn_is_exact_and_reads_few_rows_near_seen_scenes(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(11)
+    seen, unseen = rng.standard_normal((30, 16)) * 3.0, rng.standard_normal((30, 16)) * 3.0
+    reference = _scene_rows(rng, seen, 3000, 0.3).astype(np.float32)
+    near = _scene_rows(rng, seen, 200, 0.9)  # new and shifted states of seen scenes
+    far = _scene_rows(rng, unseen, 100, 0.3)  # scenes the reference never saw
     knn = NearestNeighborDetector().fit(reference)
-    assert knn.prefix_variance_share_ > 0.9 and knn._prune
-    direct = np.sqrt(((queries[:, None, :].astype(np.float64) - reference[None]) ** 2).sum(-1)).min(axis=1)
-    one_by_one = np.array([knn.distances(q[None])[0] for q in queries])
-    np.testing.assert_allclose(one_by_one, direct, rtol=1e-6)
-    np.testing.assert_allclose(knn.distances(queries[:10]), direct[:10], rtol=1e-6)  # few-query batch
-    assert sum(knn._nearest_one(q) is not None for q in queries) > 30  # the pruned path did the work
-    flat = NearestNeighborDetector().fit(rng.standard_normal((500, 32)).astype(np.float32))
-    assert not flat._prune  # flat spectrum: the lower bound would admit most rows, so the full scan is used
+    assert len(knn.cluster_radius_) == round(np.sqrt(3000) / 2)
+    scanned = _counting_scans(knn, monkeypatch)
+    for queries in (near, far, np.concatenate([near, far, reference[:7]])):
+        direct = np.sqrt(((queries[:, None, :] - reference[None].astype(np.float64)) ** 2).sum(-1)).min(
+            axis=1
+        )
+        np.testing.assert_allclose(knn.distances(queries.astype(np.float32)), direct, rtol=1e-5, atol=1e-6)
+        one_by_one = [knn.distances(q[None].astype(np.float32))[0] for q in queries[:20]]
+        np.testing.assert_allclose(one_by_one, direct[:20], rtol=1e-5, atol=1e-6)
+    scanned[0] = 0
+    knn.nearest(near.astype(np.float32))
+    assert scanned[0] < 0.2 * near.shape[0] * reference.shape[0]  # the bound skipped most cells
+
+
+def test_ivf_knn_stays_exact_without_structure_and_with_duplicate_rows() -> None:
+    rng = np.random.default_rng(12)
+    flat = rng.standard_normal((2000, 24)).astype(np.float32)
+    queries = rng.standard_normal((300, 24)).astype(np.float32)
+    for reference in (flat, np.repeat(flat[:5], 40, axis=0)):  # 200 rows, 5 distinct: empty k-means cells
+        knn = NearestNeighborDetector().fit(reference)
+        direct = np.sqrt(((queries[:, None, :] - reference[None].astype(np.float64)) ** 2).sum(-1)).min(
+            axis=1
+        )
+        np.testing.assert_allclose(knn.distances(queries), direct, rtol=1e-5)
+    np.testing.assert_allclose(NearestNeighborDetector().fit(flat[:1]).distances(queries[:3]),
+                               np.linalg.norm(queries[:3] - flat[0], axis=1), rtol=1e-6)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ({"n_neighbors": 2}, "only 1-NN"),
+        ({"algorithm": "annoy"}, "algorithm must be one of"),
+        ({"n_clusters": 0}, "n_clusters must be >= 1"),
+        ({"chunk_size": 0}, "chunk_size must be >= 1"),
+    ],
+)
+def test_knn_rejects_bad_hyper_parameters(params: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        NearestNeighborDetector(**params).fit(np.zeros((4, 2)))
 
 
 def test_shrinkage_keeps_covariance_invertible_with_fewer_samples_than_dims() -> None:
@@ -806,3 +856,17 @@ def test_cli_ablate_writes_tables_and_figures(tmp_path: Path, capsys: pytest.Cap
     for png in ("data_scaling.png", "fused_scores_kde.png"):
         assert (report / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     capsys.readouterr()
+
+
+def test_embedding_check_finds_every_non_finite_entry_and_passes_huge_finite_ones() -> None:
+    from services.detector.bundle import check_embeddings
+
+    rows = np.ones((4, 6), dtype=np.float32)
+    for bad in (np.nan, np.inf, -np.inf):
+        broken = rows.copy()
+        broken[2, 5] = bad
+        with pytest.raises(ValueError, match="z_vis: contains NaN or Inf"):
+            check_embeddings("z_vis", broken, 6)
+        assert check_embeddings("z_vis", broken, 6, check_finite=False).shape == (4, 6)
+    huge = rows * np.float32(1e30)  # squared norms overflow, the entries are finite
+    np.testing.assert_array_equal(check_embeddings("z_vis", huge, 6), huge)

@@ -62,8 +62,11 @@ def check_embeddings(name: str, array: npt.ArrayLike, dim: int, *, check_finite:
         values = values[None, :]
     if values.ndim != 2 or values.shape[1] != dim:
         raise ValueError(f"{name}: expected shape (B, {dim}), got {np.shape(array)}")
-    if check_finite and not np.isfinite(values).all():
-        raise ValueError(f"{name}: contains NaN or Inf")
+    # A row's squared norm is finite exactly when its entries are, unless squaring overflows (|x| > 1e19):
+    # one pass over the rows instead of an elementwise mask, with the exact check only where it is not finite.
+    if check_finite and not np.isfinite(np.einsum("ij,ij->i", values, values)).all():
+        if not np.isfinite(values).all():
+            raise ValueError(f"{name}: contains NaN or Inf")
     return values
 
 
@@ -80,43 +83,54 @@ class DetectorBank:
     def project(self, name: str, features: F32) -> F32:
         return np.asarray(self.projectors[name].project(features), dtype=np.float32)
 
-    def _fused_half(self, modality: str) -> F32:
-        """Rows of the fused PCA map that multiply one modality's half of z_fused (contiguous, cached)."""
-        cache: dict[str, F32] = self.__dict__.setdefault("_fused_halves", {})
-        if modality not in cache:
-            weight = self.projectors["gmm_fused"]._weight32
-            half = weight[: self.vision_dim] if modality == "vision" else weight[self.vision_dim :]
-            cache[modality] = np.ascontiguousarray(half)
-        return cache[modality]
+    def _stacked_weights(self) -> tuple[F32, F32]:
+        """[W_v | W_fv] and [W_t | W_ft]: each modality's PCA map beside its rows of the fused map (cached)."""
+        cached = self.__dict__.get("_stacked")
+        if cached is None:
+            fused = self.projectors["gmm_fused"]._weight32
+            cached = (
+                np.ascontiguousarray(
+                    np.concatenate(
+                        [self.projectors["gmm_vision"]._weight32, fused[: self.vision_dim]], axis=1
+                    )
+                ),
+                np.ascontiguousarray(
+                    np.concatenate([self.projectors["gmm_text"]._weight32, fused[self.vision_dim :]], axis=1)
+                ),
+            )
+            self.__dict__["_stacked"] = cached
+        return cached
 
-    def projections(self, z_vis: F32, z_text: F32, names: tuple[str, ...]) -> dict[str, F32]:
-        """PCA-space inputs of the requested detectors for pre-validated float32 batches.
+    def projections(self, z_vis: F32, z_text: F32) -> dict[str, F32]:
+        """PCA-space inputs of the three GMMs (the kNN uses the vision one) for pre-validated float32 batches.
 
-        The fused projection is computed without materialising z_fused: with W = [W_v ; W_t] (rows split by
-        modality), fuse(v, t) @ W = (v @ W_v) / |v| + (t @ W_t) / |t|. Each block is its own GEMM, so a detector's
+        Two GEMMs give all three without materialising z_fused: with the fused map's rows split by modality,
+        W_f = [W_fv ; W_ft], fuse(v, t) @ W_f = (v @ W_fv) / |v| + (t @ W_ft) / |t|, so v @ [W_v | W_fv] and
+        t @ [W_t | W_ft] hold every projection. All three are always computed the same way, so a detector's
         score does not depend on which other detectors were requested.
         """
-        out: dict[str, F32] = {}
-        if "gmm_vision" in names or "knn_vision" in names:
-            out["gmm_vision"] = self.project("gmm_vision", z_vis)
-        if "gmm_text" in names:
-            out["gmm_text"] = self.project("gmm_text", z_text)
-        if "gmm_fused" in names:
-            # Same zero-norm guard as fuse().
-            inv_vis = 1.0 / np.maximum(np.linalg.norm(z_vis, axis=1, keepdims=True), np.float32(1e-12))
-            inv_text = 1.0 / np.maximum(np.linalg.norm(z_text, axis=1, keepdims=True), np.float32(1e-12))
-            fused = (z_vis @ self._fused_half("vision")) * inv_vis
-            fused += (z_text @ self._fused_half("text")) * inv_text
-            fused += self.projectors["gmm_fused"]._bias32
-            out["gmm_fused"] = fused
-        return out
+        vis_weight, text_weight = self._stacked_weights()
+        vis_dim = self.projectors["gmm_vision"].n_components_
+        text_dim = self.projectors["gmm_text"].n_components_
+        by_vis, by_text = z_vis @ vis_weight, z_text @ text_weight
+        # Same zero-norm guard as fuse().
+        inv_vis = 1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", z_vis, z_vis)), np.float32(1e-12))
+        inv_text = 1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", z_text, z_text)), np.float32(1e-12))
+        fused = by_vis[:, vis_dim:] * inv_vis[:, None]
+        fused += by_text[:, text_dim:] * inv_text[:, None]
+        fused += self.projectors["gmm_fused"]._bias32
+        return {
+            "gmm_vision": by_vis[:, :vis_dim] + self.projectors["gmm_vision"]._bias32,
+            "gmm_text": by_text[:, :text_dim] + self.projectors["gmm_text"]._bias32,
+            "gmm_fused": fused,
+        }
 
     def scores(self, z_vis: F32, z_text: F32, names: tuple[str, ...] = DETECTOR_NAMES) -> F32:
         """Requested columns of u for pre-validated float32 (B, Dv) / (B, Dt) batches."""
         unknown = [name for name in names if name not in DETECTOR_NAMES]
         if unknown:
             raise ValueError(f"unknown detector {unknown[0]!r}; choose from {DETECTOR_NAMES}")
-        projected = self.projections(z_vis, z_text, names)
+        projected = self.projections(z_vis, z_text)
         out = np.empty((z_vis.shape[0], len(names)), dtype=np.float32)
         for column, name in enumerate(names):
             if name == "knn_vision":

@@ -11,11 +11,15 @@ Following scikit-learn, ``score_samples`` is "higher = more typical", i.e. the n
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import numpy.typing as npt
 from scipy.linalg import cholesky, solve_triangular
 from sklearn.base import BaseEstimator, TransformerMixin
+from sklearn.cluster import KMeans
 from sklearn.decomposition import PCA
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 from sklearn.neighbors import NearestNeighbors
 from sklearn.preprocessing import StandardScaler
@@ -23,14 +27,13 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 Array = npt.NDArray[np.floating]
 
-# Single-query kNN pruning (NearestNeighborDetector._nearest_one): leading PCA coordinates used for the lower
-# bound, the most candidate rows searched exactly before falling back to the full scan, the batch size up to
-# which queries take that path (larger batches are GEMM-bound and scan everything), and the share of the
-# reference variance the leading coordinates must hold for pruning to be switched on.
-_PREFIX_DIM = 16
-_MAX_CANDIDATES = 256
-_FEW_QUERIES = 16
-_MIN_PREFIX_SHARE = 0.9
+KNN_ALGORITHMS = ("ivf", "brute", "sklearn")
+# The "ivf" index: at most this many k-means cells (sqrt(n) / 2 by default), fitted with few Lloyd iterations
+# (the partition only has to be reasonable: the search is exact for any partition).
+_MAX_CELLS = 256
+_KMEANS_ITERATIONS = 20
+# Batches up to this size are searched one query at a time (less bookkeeping than the grouped batch path).
+_FEW_QUERIES = 8
 
 
 def _need_two_samples(name: str, n_samples: int) -> None:
@@ -200,6 +203,10 @@ class ShrunkGaussianMixture(BaseEstimator):
         # Stack the K factors so one GEMM gives every (z - mu_k) U_k: z @ [U_1 .. U_K] - [mu_1 U_1 .. mu_K U_K].
         self._stacked_factors = np.ascontiguousarray(np.concatenate(list(self.precisions_cholesky_), axis=1))
         self._stacked_offsets = np.einsum("kd,kde->ke", self.means_, self.precisions_cholesky_).reshape(-1)
+        # float32 copies for float32 batches (the serving path): PCA-space inputs are centred, so the
+        # z U_k - mu_k U_k difference loses nothing that matters at float32 precision.
+        self._stacked_factors32 = self._stacked_factors.astype(np.float32)
+        self._stacked_offsets32 = self._stacked_offsets.astype(np.float32)
 
     @classmethod
     def from_arrays(
@@ -209,24 +216,35 @@ class ShrunkGaussianMixture(BaseEstimator):
         mixture.set_params_from_arrays(means, covariances, weights)
         return mixture
 
-    def component_distances(self, X: Array) -> npt.NDArray[np.float64]:
-        """D_M (Eq. 1) of every row to every component, (B, K); no input validation."""
-        projected = np.asarray(X, dtype=np.float64) @ self._stacked_factors - self._stacked_offsets
+    def _squared_distances(self, X: Array) -> Array:
+        """D_M^2 of every row to every component, (B, K): one GEMM gives every (z - mu_k) U_k.
+
+        float32 input is scored in float32 (the serving hot path), anything else in float64.
+        """
+        if X.dtype == np.float32:
+            projected = X @ self._stacked_factors32
+            projected -= self._stacked_offsets32
+        else:
+            projected = np.asarray(X, dtype=np.float64) @ self._stacked_factors
+            projected -= self._stacked_offsets
         blocks = projected.reshape(projected.shape[0], self.n_components_, -1)
-        squared = np.einsum("bkd,bkd->bk", blocks, blocks)
-        return np.sqrt(np.maximum(squared, 0.0))
+        return np.einsum("bkd,bkd->bk", blocks, blocks)
 
-    def distances(self, X: Array) -> npt.NDArray[np.float64]:
+    def component_distances(self, X: Array) -> Array:
+        """D_M (Eq. 1) of every row to every component, (B, K); no input validation."""
+        return np.sqrt(self._squared_distances(X))
+
+    def distances(self, X: Array) -> Array:
         """S_GMM (Eq. 2) without input validation: the hot path."""
-        return self.component_distances(X).min(axis=1)
+        return np.sqrt(self._squared_distances(X).min(axis=1))
 
-    def gmm_score(self, X: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    def gmm_score(self, X: npt.ArrayLike) -> Array:
         """S_GMM (Eq. 2): Mahalanobis distance to the closest component (higher = more novel)."""
         check_is_fitted(self, "means_")
         data: Array = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
         return self.distances(data)
 
-    def score_samples(self, X: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    def score_samples(self, X: npt.ArrayLike) -> Array:
         """scikit-learn convention (higher = more typical): -S_GMM."""
         return -self.gmm_score(X)
 
@@ -234,53 +252,90 @@ class ShrunkGaussianMixture(BaseEstimator):
 class NearestNeighborDetector(BaseEstimator):
     """1-NN detector: ``knn_score(X)`` is S_kNN (Eq. 3), the Euclidean distance to the nearest reference row.
 
-    ``algorithm="gemm"`` (default) ranks the reference rows with chunked float32 GEMMs against cached squared
-    norms (||r||^2 - 2 r.x): on one core it is about 2x faster than scikit-learn's brute-force search, which
-    ``algorithm="sklearn"`` uses instead (``NearestNeighbors``, always fitted as ``index_``). Either way the
-    returned distance is recomputed exactly from the chosen neighbour.
+    ``algorithm`` chooses how the nearest row is found; all three are exact and return the same distance,
+    recomputed from the chosen row's coordinates:
+
+    - ``"ivf"`` (default): a k-means partition of the reference rows (scikit-learn ``KMeans``, ``n_clusters``
+      cells). A query scans its nearest cell first, which gives an upper bound U on its 1-NN distance. By the
+      triangle inequality a row x of cell j is at least ||q - c_j|| - ||x - c_j|| away, so only the rows with
+      ||x - c_j|| > ||q - c_j|| - U can beat U; each cell keeps its rows sorted by ||x - c_j||, descending, so
+      those rows are a prefix of the cell, scanned with one GEMM per cell for all the queries that need it.
+      Queries whose bound admits more than half of the cells are scanned in full instead. Reference sets of
+      first frames cluster by scene, and then few cells are read; on unstructured data it costs a full scan.
+    - ``"brute"``: every row, ranked by chunked float32 GEMMs against cached squared norms (||r||^2 - 2 r.x).
+    - ``"sklearn"``: scikit-learn's ``NearestNeighbors(algorithm="brute")``, the reference implementation.
     """
 
-    def __init__(self, n_neighbors: int = 1, algorithm: str = "gemm", chunk_size: int = 512) -> None:
+    def __init__(
+        self,
+        n_neighbors: int = 1,
+        algorithm: str = "ivf",
+        n_clusters: int | None = None,
+        chunk_size: int = 256,
+        random_state: int | None = 0,
+    ) -> None:
         self.n_neighbors = n_neighbors
         self.algorithm = algorithm
+        self.n_clusters = n_clusters
         self.chunk_size = chunk_size
+        self.random_state = random_state
 
     def fit(self, X: npt.ArrayLike, y: object = None) -> NearestNeighborDetector:
         data: Array = validate_data(self, X, dtype=[np.float64, np.float32])
         if int(self.n_neighbors) != 1:
             raise ValueError(f"only 1-NN is implemented (paper Eq. 3), got n_neighbors={self.n_neighbors}")
-        if self.algorithm not in ("gemm", "sklearn"):
-            raise ValueError(f"algorithm must be 'gemm' or 'sklearn', got {self.algorithm!r}")
+        if self.algorithm not in KNN_ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {KNN_ALGORITHMS}, got {self.algorithm!r}")
         if int(self.chunk_size) < 1:
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
+        if self.n_clusters is not None and int(self.n_clusters) < 1:
+            raise ValueError(f"n_clusters must be >= 1 or None (automatic), got {self.n_clusters}")
         self.set_reference(data)
         return self
 
     def set_reference(self, reference: npt.ArrayLike) -> None:
+        """Install the reference rows (used by ``fit`` and when loading a bundle) and build the index."""
         self.reference_ = np.ascontiguousarray(reference, dtype=np.float32)
-        self.n_features_in_ = int(self.reference_.shape[1])
-        self.n_samples_fit_ = int(self.reference_.shape[0])
-        self.reference_sqnorm_ = np.einsum("ij,ij->i", self.reference_, self.reference_)
-        # [x, 1] @ [-2 R^T ; ||r||^2] = ||r||^2 - 2 r.x in one GEMM, so ranking needs a single pass (argmin).
+        n_rows, self.n_features_in_ = (int(n) for n in self.reference_.shape)
+        self.n_samples_fit_ = n_rows
+        if self.algorithm == "sklearn":
+            self.index_ = NearestNeighbors(n_neighbors=1, algorithm="brute").fit(self.reference_)
+        wanted = self.n_clusters if self.n_clusters is not None else round(np.sqrt(n_rows) / 2)
+        n_cells = int(min(max(1, wanted), _MAX_CELLS, n_rows)) if self.algorithm == "ivf" else 1
+        if n_cells > 1:
+            with warnings.catch_warnings():  # duplicate rows may leave fewer distinct cells: harmless here
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                kmeans = KMeans(
+                    n_cells, n_init=1, max_iter=_KMEANS_ITERATIONS, random_state=self.random_state
+                )
+                labels = kmeans.fit_predict(self.reference_)
+        else:
+            labels = np.zeros(n_rows, dtype=np.int64)
+        # Cells left empty (duplicate rows) are dropped, so every cell has a row to scan.
+        labels = np.unique(labels, return_inverse=True)[1].reshape(-1)
+        n_cells = int(labels.max(initial=0)) + 1
+        rows64 = self.reference_.astype(np.float64)
+        counts = np.bincount(labels, minlength=n_cells)
+        centers = np.zeros((n_cells, self.n_features_in_))
+        np.add.at(centers, labels, rows64)
+        centers /= np.maximum(counts, 1)[:, None]
+        row_radius = np.linalg.norm(rows64 - centers[labels], axis=1)
+        # Sorted by cell, then by distance to the cell's centre, descending: the rows a bound admits are a prefix.
+        order = np.lexsort((-row_radius, labels))
+        self.cluster_centers_ = centers
+        self.cluster_radius_ = np.zeros(n_cells)
+        np.maximum.at(self.cluster_radius_, labels, row_radius)
+        self._order = order
+        self._cell_starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._sorted_rows = np.ascontiguousarray(self.reference_[order])
+        sqnorm = np.einsum("ij,ij->i", self._sorted_rows, self._sorted_rows)
+        # [q, 1] @ [-2 R^T ; ||r||^2] = ||r||^2 - 2 r.q in one GEMM; ||q||^2 is constant per query, so this
+        # ranks the rows and the argmin needs a single pass over the GEMM's output.
         self._ranking_matrix = np.ascontiguousarray(
-            np.concatenate([-2.0 * self.reference_.T, self.reference_sqnorm_[None, :]], axis=0),
-            dtype=np.float32,
+            np.concatenate([-2.0 * self._sorted_rows.T, sqnorm[None, :]], axis=0), dtype=np.float32
         )
-        # The same for the leading PCA coordinates only: a lower bound on the squared distance (see _nearest_one).
-        self._prefix_dim = min(_PREFIX_DIM, self.n_features_in_)
-        prefix = self.reference_[:, : self._prefix_dim]
-        self._prefix_max_sqnorm = float(np.max(np.einsum("ij,ij->i", prefix, prefix), initial=0.0))
-        self._prefix_matrix = np.ascontiguousarray(
-            np.concatenate([-2.0 * prefix.T, np.einsum("ij,ij->i", prefix, prefix)[None, :]], axis=0),
-            dtype=np.float32,
-        )
-        # Pruning pays only when the leading coordinates hold most of the spread (steep PCA spectrum); else the
-        # lower bound admits too many rows and the full scan is cheaper.
-        variance = self.reference_.var(axis=0, dtype=np.float64)
-        share = float(variance[: self._prefix_dim].sum() / max(variance.sum(), 1e-300))
-        self.prefix_variance_share_ = share
-        self._prune = self._prefix_dim < self.n_features_in_ and share >= _MIN_PREFIX_SHARE
-        self.index_ = NearestNeighbors(n_neighbors=1, algorithm="brute").fit(self.reference_)
+        self._sorted_radius = row_radius[order]
+        self._centers_sqnorm = np.einsum("ij,ij->i", centers, centers)
 
     @classmethod
     def from_reference(cls, reference: npt.ArrayLike) -> NearestNeighborDetector:
@@ -292,52 +347,110 @@ class NearestNeighborDetector(BaseEstimator):
         """Index of the nearest reference row for each query row; no input validation."""
         queries = np.ascontiguousarray(X, dtype=np.float32)
         if self.algorithm == "sklearn":
-            return self.index_.kneighbors(queries, n_neighbors=1, return_distance=False)[:, 0].astype(
-                np.int64
-            )
-        if queries.shape[0] <= _FEW_QUERIES and self._prune:
-            found = [self._nearest_one(query) for query in queries]
-            if all(index is not None for index in found):
-                return np.array(found, dtype=np.int64)
-        out = np.empty(queries.shape[0], dtype=np.int64)
-        step = int(self.chunk_size)
-        augmented = np.empty((min(step, queries.shape[0]), queries.shape[1] + 1), dtype=np.float32)
+            found = self.index_.kneighbors(queries, n_neighbors=1, return_distance=False)[:, 0]
+            return np.asarray(found, dtype=np.int64)
+        n_queries = queries.shape[0]
+        best = np.full(n_queries, np.inf, dtype=np.float32)  # ||r||^2 - 2 r.q of the best row so far
+        arg = np.zeros(n_queries, dtype=np.int64)  # its position in the sorted rows
+        augmented = np.empty((n_queries, queries.shape[1] + 1), dtype=np.float32)
+        augmented[:, :-1] = queries
         augmented[:, -1] = 1.0
-        for start in range(0, queries.shape[0], step):
-            rows = min(step, queries.shape[0] - start)
-            augmented[:rows, :-1] = queries[start : start + rows]
-            # ||x||^2 is constant per query, so ||r||^2 - 2 r.x ranks the reference rows.
-            out[start : start + rows] = np.argmin(augmented[:rows] @ self._ranking_matrix, axis=1)
-        return out
+        if len(self._cell_starts) == 2 or n_queries == 0:
+            self._scan(augmented, np.arange(n_queries), 0, self.n_samples_fit_, best, arg)
+            return self._order[arg]
+        if n_queries <= _FEW_QUERIES:
+            return self._order[[self._nearest_one(row) for row in augmented]]
+        q64 = queries.astype(np.float64)
+        q_sqnorm = np.einsum("ij,ij->i", q64, q64)
+        to_center = q_sqnorm[:, None] - 2.0 * q64 @ self.cluster_centers_.T + self._centers_sqnorm
+        to_center = np.sqrt(np.maximum(to_center, 0.0))
+        own = np.argmin(to_center, axis=1)
+        # Pass 1: each query's own cell gives the upper bound U.
+        by_cell = np.argsort(own, kind="stable")
+        bounds = np.searchsorted(own[by_cell], np.arange(len(self._cell_starts)))
+        for cell in np.flatnonzero(bounds[1:] > bounds[:-1]):
+            self._scan_cell(augmented, by_cell[bounds[cell] : bounds[cell + 1]], int(cell), None, best, arg)
+        upper = np.linalg.norm(q64 - self._sorted_rows[arg], axis=1)
+        # Rows of cell j that can beat U have ||x - c_j|| > ||q - c_j|| - U; the margin absorbs float rounding.
+        threshold = to_center - upper[:, None] - (1e-6 * (to_center + upper[:, None]) + 1e-9)
+        needed = self.cluster_radius_[None, :] > threshold
+        needed[np.arange(n_queries), own] = False
+        full = needed.sum(axis=1) * 2 > needed.shape[1]
+        if full.any():
+            self._scan(augmented, np.flatnonzero(full), 0, self.n_samples_fit_, best, arg)
+            needed[full] = False
+        # Pass 2: the admitted prefix of every other cell, one GEMM per cell for all queries that need it.
+        for cell in np.flatnonzero(needed.any(axis=0)):
+            rows = np.flatnonzero(needed[:, cell])
+            self._scan_cell(augmented, rows, int(cell), float(threshold[rows, cell].min()), best, arg)
+        return self._order[arg]
 
-    def _nearest_one(self, query: npt.NDArray[np.float32]) -> int | None:
-        """Exact 1-NN of one query that reads the full reference rows only where it must.
+    def _nearest_one(self, augmented: npt.NDArray[np.float32]) -> int:
+        """The search of ``nearest`` for one [q, 1] row, without the batch path's per-cell grouping."""
+        query = augmented[:-1].astype(np.float64)
+        to_center = query @ query - 2.0 * (self.cluster_centers_ @ query) + self._centers_sqnorm
+        to_center = np.sqrt(np.maximum(to_center, 0.0))
+        own = int(np.argmin(to_center))
+        starts, ranking = self._cell_starts, self._ranking_matrix
+        start = int(starts[own])
+        ranked = augmented @ ranking[:, start : starts[own + 1]]
+        arg = start + int(np.argmin(ranked))
+        best = ranked[arg - start]
+        diff = query - self._sorted_rows[arg]
+        upper = np.sqrt(diff @ diff)
+        threshold = to_center - upper - (1e-6 * (to_center + upper) + 1e-9)
+        needed = self.cluster_radius_ > threshold
+        needed[own] = False
+        cells = np.flatnonzero(needed)
+        if cells.size * 2 > needed.size:
+            return int(np.argmin(augmented @ ranking))
+        for cell in cells:
+            start = int(starts[cell])
+            stop = start + int(
+                np.count_nonzero(self._sorted_radius[start : starts[cell + 1]] > threshold[cell])
+            )
+            ranked = augmented @ ranking[:, start:stop]
+            local = int(np.argmin(ranked))
+            if ranked[local] < best:
+                best, arg = ranked[local], start + local
+        return arg
 
-        The first m PCA coordinates give lb_i = ||q_m - r_m||^2 <= ||q - r_i||^2 from a matrix m/D' the size
-        (cache-resident). Take i0 = argmin lb and its true distance U; a row with lb_i >= U cannot beat i0, so the
-        nearest row is among {lb_i < U}, searched exactly. PCA orders coordinates by variance, so with a decaying
-        spectrum that set is small; when it is not (> _MAX_CANDIDATES rows) return None for the full search.
-        """
-        m = self._prefix_dim
-        head = query[:m]
-        lower = head @ self._prefix_matrix[:m]
-        lower += self._prefix_matrix[m]
-        lower += head @ head
-        first = int(np.argmin(lower))
-        diff = self.reference_[first] - query
-        bound = float(diff @ diff)
-        # The slack covers float32 rounding of the GEMM-form lower bound, which scales with the squared norms.
-        head_sqnorm = float(head @ head)
-        inside = lower <= bound + 1e-5 * (head_sqnorm + self._prefix_max_sqnorm) + 1e-6
-        if np.count_nonzero(inside) > _MAX_CANDIDATES:
-            return None
-        candidates = np.flatnonzero(inside)
-        if candidates.size == 0:
-            return first
-        rest = self.reference_[candidates] - query
-        squared = np.einsum("ij,ij->i", rest, rest)
-        best = int(np.argmin(squared))
-        return int(candidates[best]) if squared[best] < bound else first
+    def _scan_cell(
+        self,
+        queries: npt.NDArray[np.float32],
+        rows: npt.NDArray[np.int64],
+        cell: int,
+        threshold: float | None,
+        best: npt.NDArray[np.float32],
+        arg: npt.NDArray[np.int64],
+    ) -> None:
+        start, stop = int(self._cell_starts[cell]), int(self._cell_starts[cell + 1])
+        if threshold is not None:  # radii descend within a cell: keep the rows farther out than the threshold
+            stop = start + int(np.count_nonzero(self._sorted_radius[start:stop] > threshold))
+        self._scan(queries, rows, start, stop, best, arg)
+
+    def _scan(
+        self,
+        queries: npt.NDArray[np.float32],
+        rows: npt.NDArray[np.int64],
+        start: int,
+        stop: int,
+        best: npt.NDArray[np.float32],
+        arg: npt.NDArray[np.int64],
+    ) -> None:
+        """Update best/arg of the query ``rows`` (of [q, 1] rows) with sorted reference rows start..stop."""
+        if stop <= start or rows.size == 0:
+            return
+        ranking = self._ranking_matrix[:, start:stop]
+        step = int(self.chunk_size)
+        for offset in range(0, rows.size, step):
+            chunk = rows[offset : offset + step]
+            ranked = queries[chunk] @ ranking
+            local = np.argmin(ranked, axis=1)
+            value = ranked[np.arange(chunk.size), local]
+            better = value < best[chunk]
+            best[chunk[better]] = value[better]
+            arg[chunk[better]] = local[better] + start
 
     def distances(self, X: Array) -> npt.NDArray[np.float64]:
         """S_kNN (Eq. 3) without input validation: the hot path."""
