@@ -36,8 +36,8 @@ from services.common.server import (
     ServerHandle,
     build_server,
     serve_forever,
-    service_full_name,
 )
+from services.common.services import GATEWAY_SERVICE, IDEMPOTENT, SERVICE_BY_ROLE
 from services.gateway.core import (
     DECISION_NAMES,
     DownstreamFailure,
@@ -52,24 +52,7 @@ from services.gateway.store import EpisodeStore
 
 logger = logging.getLogger(__name__)
 
-SERVICE_NAME = service_full_name(gateway_pb2, "Gateway")
-EMBEDDING_SERVICE = service_full_name(embedding_pb2, "Embedding")
-POLICY_SERVICE = service_full_name(policy_pb2, "Policy")
-ROUTER_SERVICE = service_full_name(router_pb2, "Router")
-SCORING_SERVICE = service_full_name(scoring_pb2, "Scoring")
-# Retried on UNAVAILABLE by the channel: calls with no side effects, or whose repetition changes nothing
-# (Reset of a fresh episode). Route (Think once, claims the episode) and PredictChunk (advances the policy's
-# per-episode state) are never retried.
-IDEMPOTENT = [
-    (EMBEDDING_SERVICE, "Embed"),
-    (EMBEDDING_SERVICE, "EmbedText"),
-    (EMBEDDING_SERVICE, "GetBackboneInfo"),
-    (POLICY_SERVICE, "Reset"),
-    (POLICY_SERVICE, "GetBackboneInfo"),
-    (ROUTER_SERVICE, "Classify"),
-    (ROUTER_SERVICE, "GetBundleInfo"),
-    (SCORING_SERVICE, "GetBundleInfo"),
-]
+SERVICE_NAME = GATEWAY_SERVICE
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
 ERRORS = {
     EpisodeNotFound: grpc.StatusCode.NOT_FOUND,
@@ -450,14 +433,8 @@ def build_gateway_server(
         ) if target
     }  # fmt: skip
     try:
-        services = {
-            "embedding": EMBEDDING_SERVICE,
-            "router": ROUTER_SERVICE,
-            "policy": POLICY_SERVICE,
-            "scoring": SCORING_SERVICE,
-        }
         for name, channel in channels.items():
-            wait_until_serving(channel, services[name], config.startup_timeout_s)
+            wait_until_serving(channel, SERVICE_BY_ROLE[name], config.startup_timeout_s)
         request = tensor_pb2.GetBackboneInfoRequest()
         embedding_info = embedding_pb2_grpc.EmbeddingStub(channels["embedding"]).GetBackboneInfo(
             request, timeout=30

@@ -29,8 +29,8 @@ from services.common.server import (
     ServerHandle,
     build_server,
     serve_forever,
-    service_full_name,
 )
+from services.common.services import IDEMPOTENT, ROUTER_SERVICE
 from services.router.core import (
     ABSTAIN,
     DECISION_NAMES,
@@ -46,15 +46,7 @@ from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatc
 
 logger = logging.getLogger(__name__)
 
-SERVICE_NAME = service_full_name(router_pb2, "Router")
-SCORING_SERVICE = service_full_name(scoring_pb2, "Scoring")
-EMBEDDING_SERVICE = service_full_name(embedding_pb2, "Embedding")
-# Idempotent calls the router makes; Think is not retried (it is the expensive one, and may sample).
-IDEMPOTENT = [
-    (SCORING_SERVICE, "Score"),
-    (SCORING_SERVICE, "GetBundleInfo"),
-    (EMBEDDING_SERVICE, "GetBackboneInfo"),
-]
+SERVICE_NAME = ROUTER_SERVICE
 
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
 

@@ -11,12 +11,13 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
 from clients.att_client.tensors import from_proto, to_proto
 from services.common.errors import handle_errors
-from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever, service_full_name
+from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
+from services.common.services import SCORING_SERVICE
 from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatch, BundleMissing, Scorer
 
 logger = logging.getLogger(__name__)
 
-SERVICE_NAME = service_full_name(scoring_pb2, "Scoring")
+SERVICE_NAME = SCORING_SERVICE
 
 # Detector scores are distances (Mahalanobis, Euclidean in PCA space): spread buckets over three decades.
 SCORE_BUCKETS = (0.25, 0.5, 1, 2, 3, 4, 5, 6, 8, 10, 12, 15, 20, 30, 50, 100, 200, 500, 1000)
