@@ -50,8 +50,7 @@ from services.common.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
-    start_synthetic_embedding,
-    start_synthetic_policy,
+    start_chain,
 )
 
 MOTORS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
@@ -748,38 +747,14 @@ def robot_bundle(
 
 @pytest.fixture
 def real_stack(robot_bundle: tuple[Path, dict], tmp_path: Path) -> Iterator[RealStack]:
-    from services.gateway.server import GatewayServiceConfig, build_gateway_server
-    from services.router.server import RouterServiceConfig, build_router_server
-    from services.scoring.server import ScoringServiceConfig, build_scoring_server
-
     bundle, found = robot_bundle
     backbone = dataclasses.replace(
         ROBOT_BACKBONE, embeddings={ACT_INSTRUCTION: found[0], ABSTAIN_INSTRUCTION: found[2]}
     )
-    stoppers: list[Callable[[], None]] = []
+    chain = start_chain(backbone, bundle, episode_store=tmp_path / "episodes")
+    stoppers: list[Callable[[], None]] = [chain.stop]
     try:
-        embedding = start_synthetic_embedding(backbone)
-        stoppers.append(embedding.stop)
-        policy = start_synthetic_policy(backbone)
-        stoppers.append(policy.stop)
-        scoring = build_scoring_server(ScoringServiceConfig(bundle=str(bundle)))
-        stoppers.append(lambda: scoring.stop(None))
-        router = build_router_server(
-            RouterServiceConfig(
-                bundle=str(bundle),
-                scoring_target=f"127.0.0.1:{scoring.port}",
-                embedding_target=embedding.target,
-            )
-        )
-        stoppers.append(lambda: router.stop(None))
-        gateway = build_gateway_server(
-            GatewayServiceConfig(
-                embedding_target=embedding.target, router_target=f"127.0.0.1:{router.port}",
-                policy_target=policy.target, episode_store=str(tmp_path / "episodes"), startup_timeout_s=60.0,
-            )
-        )  # fmt: skip
-        stoppers.append(lambda: gateway.stop(None))
-        yield RealStack(f"127.0.0.1:{gateway.port}", gateway, policy, stoppers)
+        yield RealStack(chain.target, chain.gateway, chain.policy, stoppers)
     finally:
         for stop in reversed(stoppers):
             stop()

@@ -36,8 +36,7 @@ from services.common.synthetic import (  # noqa: E402
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
-    start_synthetic_embedding,
-    start_synthetic_policy,
+    start_chain,
 )
 from services.detector.dataset import load_dataset  # noqa: E402
 
@@ -49,9 +48,6 @@ MAX_STEPS = 5
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     from services.detector import CalibrationBundle
-    from services.gateway.server import GatewayServiceConfig, build_gateway_server
-    from services.router.server import RouterServiceConfig, build_router_server
-    from services.scoring.server import ScoringServiceConfig, build_scoring_server
 
     bundle = cached_synthetic_bundle(CACHE, SIM_BACKBONE)
     found = embeddings_by_decision(CalibrationBundle.load(bundle), SIM_BACKBONE)
@@ -60,37 +56,16 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     backbone = dataclasses.replace(
         SIM_BACKBONE, embeddings={tasks[0].language: found[0], tasks[1].language: found[2]}
     )
-    stoppers: list[Callable[[], None]] = []
+    chain = start_chain(backbone, bundle, episode_store=tmp_path_factory.mktemp("store"))
     try:
-        embedding = start_synthetic_embedding(backbone)
-        stoppers.append(embedding.stop)
-        policy = start_synthetic_policy(backbone)
-        stoppers.append(policy.stop)
-        scoring = build_scoring_server(ScoringServiceConfig(bundle=str(bundle)))
-        stoppers.append(lambda: scoring.stop(None))
-        router = build_router_server(
-            RouterServiceConfig(
-                bundle=str(bundle), scoring_target=f"127.0.0.1:{scoring.port}", embedding_target=embedding.target
-            )
-        )  # fmt: skip
-        stoppers.append(lambda: router.stop(None))
-        gateway = build_gateway_server(
-            GatewayServiceConfig(
-                embedding_target=embedding.target, router_target=f"127.0.0.1:{router.port}",
-                policy_target=policy.target, episode_store=str(tmp_path_factory.mktemp("store")),
-                startup_timeout_s=60.0,
-            )
-        )  # fmt: skip
-        stoppers.append(lambda: gateway.stop(None))
         yield {
-            "gateway": f"127.0.0.1:{gateway.port}",
-            "policy": policy,
-            "embedding": embedding,
+            "gateway": chain.target,
+            "policy": chain.policy,
+            "embedding": chain.embedding,
             "found": found,
         }
     finally:
-        for stop in reversed(stoppers):
-            stop()
+        chain.stop()
 
 
 class SharedEnv:

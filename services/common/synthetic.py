@@ -9,6 +9,7 @@ chosen decisions in tests. They are not a backbone: real embeddings come from se
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import threading
@@ -350,6 +351,82 @@ def cached_synthetic_bundle(
 
         shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+@dataclass
+class SyntheticChain:
+    """Synthetic embedding and policy peers in front of the real scoring, router and gateway servers, all in
+    this process on loopback. ``stop`` stops them all, gateway first."""
+
+    embedding: SyntheticPeer
+    policy: SyntheticPeer
+    scoring: Any  # services.scoring.server.ScoringServer
+    router: Any  # services.router.server.RouterServer
+    gateway: Any  # services.gateway.server.GatewayServer
+
+    @property
+    def target(self) -> str:
+        """The gateway's host:port."""
+        return f"127.0.0.1:{self.gateway.port}"
+
+    def stop(self) -> None:
+        self.gateway.stop(None)
+        self.router.stop(None)
+        self.scoring.stop(None)
+        self.policy.stop()
+        self.embedding.stop()
+
+
+def start_chain(
+    backbone: SyntheticBackbone,
+    bundle: str | Path,
+    *,
+    episode_store: str | Path = "",
+    server: ServerConfig | None = None,
+    **gateway_options: Any,
+) -> SyntheticChain:
+    """The whole StartEpisode -> Step -> EndEpisode chain on port 0: synthetic embedding + policy (``backbone``),
+    real scoring and router on ``bundle``, real gateway (``gateway_options``: further GatewayServiceConfig
+    fields). Whatever started is stopped again if a later part fails to start."""
+    from services.gateway.server import GatewayServiceConfig, build_gateway_server
+    from services.router.server import RouterServiceConfig, build_router_server
+    from services.scoring.server import ScoringServiceConfig, build_scoring_server
+
+    def own[C](config: C) -> C:
+        # server unset: each keeps its own default (the gateway and router want more threads than the rest)
+        return config if server is None else dataclasses.replace(config, server=server)  # type: ignore[type-var]
+
+    started: list[Any] = []
+    try:
+        embedding = start_synthetic_embedding(backbone, server)
+        started.append(embedding.stop)
+        policy = start_synthetic_policy(backbone, server)
+        started.append(policy.stop)
+        scoring = build_scoring_server(own(ScoringServiceConfig(bundle=str(bundle))))
+        started.append(lambda: scoring.stop(None))
+        router = build_router_server(
+            own(
+                RouterServiceConfig(
+                    bundle=str(bundle), scoring_target=f"127.0.0.1:{scoring.port}", embedding_target=embedding.target
+                )
+            )
+        )  # fmt: skip
+        started.append(lambda: router.stop(None))
+        gateway_options.setdefault("startup_timeout_s", 60.0)
+        gateway = build_gateway_server(
+            own(
+                GatewayServiceConfig(
+                    embedding_target=embedding.target, router_target=f"127.0.0.1:{router.port}",
+                    policy_target=policy.target, scoring_target=f"127.0.0.1:{scoring.port}",
+                    episode_store=str(episode_store), **gateway_options,
+                )
+            )
+        )  # fmt: skip
+    except BaseException:
+        for stop in reversed(started):
+            stop()
+        raise
+    return SyntheticChain(embedding, policy, scoring, router, gateway)
 
 
 def main(argv: list[str] | None = None) -> int:
