@@ -196,6 +196,20 @@ def test_ivf_knn_is_exact_and_reads_few_rows_near_seen_scenes(monkeypatch: pytes
     assert scanned[0] < 0.2 * near.shape[0] * reference.shape[0]  # the bound skipped most cells
 
 
+def test_ivf_knn_bounds_stay_exact_far_from_the_origin() -> None:
+    # float32 rounding of ||q||^2 - 2 q.c + ||c||^2 grows with the norms; the bound's slack must cover it.
+    rng = np.random.default_rng(13)
+    centres = rng.standard_normal((20, 8)) + 300.0
+    reference = _scene_rows(rng, centres, 2000, 0.05).astype(np.float32)
+    queries = np.concatenate([_scene_rows(rng, centres, 300, 0.1), reference[:50] + 1e-3]).astype(np.float32)
+    knn = NearestNeighborDetector().fit(reference)
+    direct = np.sqrt(((queries[:, None, :] - reference[None].astype(np.float64)) ** 2).sum(-1)).min(axis=1)
+    np.testing.assert_allclose(knn.distances(queries), direct, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        [knn.distances(q[None])[0] for q in queries[::7]], direct[::7], rtol=1e-4, atol=1e-5
+    )
+
+
 def test_ivf_knn_stays_exact_without_structure_and_with_duplicate_rows() -> None:
     rng = np.random.default_rng(12)
     flat = rng.standard_normal((2000, 24)).astype(np.float32)

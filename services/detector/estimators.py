@@ -314,7 +314,10 @@ class NearestNeighborDetector(BaseEstimator):
         # Cells left empty (duplicate rows) are dropped, so every cell has a row to scan.
         labels = np.unique(labels, return_inverse=True)[1].reshape(-1)
         n_cells = int(labels.max(initial=0)) + 1
-        rows64 = self.reference_.astype(np.float64)
+        # The index works on rows centred at their mean: float32 ranking (||r||^2 - 2 r.q) loses precision in
+        # proportion to the norms, and a translation changes no distance.
+        self._origin = self.reference_.mean(axis=0, dtype=np.float64)
+        rows64 = self.reference_.astype(np.float64) - self._origin
         counts = np.bincount(labels, minlength=n_cells)
         centers = np.zeros((n_cells, self.n_features_in_))
         np.add.at(centers, labels, rows64)
@@ -327,15 +330,21 @@ class NearestNeighborDetector(BaseEstimator):
         np.maximum.at(self.cluster_radius_, labels, row_radius)
         self._order = order
         self._cell_starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        self._sorted_rows = np.ascontiguousarray(self.reference_[order])
+        self._sorted_rows = np.ascontiguousarray(rows64[order], dtype=np.float32)
         sqnorm = np.einsum("ij,ij->i", self._sorted_rows, self._sorted_rows)
         # [q, 1] @ [-2 R^T ; ||r||^2] = ||r||^2 - 2 r.q in one GEMM; ||q||^2 is constant per query, so this
         # ranks the rows and the argmin needs a single pass over the GEMM's output.
         self._ranking_matrix = np.ascontiguousarray(
             np.concatenate([-2.0 * self._sorted_rows.T, sqnorm[None, :]], axis=0), dtype=np.float32
         )
-        self._sorted_radius = row_radius[order]
-        self._centers_sqnorm = np.einsum("ij,ij->i", centers, centers)
+        # float32 bounds, rounded outward: radii up; the distance slack in _thresholds covers the rest.
+        self._sorted_radius = (row_radius[order] * (1.0 + 1e-6)).astype(np.float32)
+        self._cluster_radius = (self.cluster_radius_ * (1.0 + 1e-6)).astype(np.float32)
+        centers_sqnorm = np.einsum("ij,ij->i", centers, centers)
+        self._max_center_sqnorm = float(centers_sqnorm.max(initial=0.0))
+        self._center_matrix = np.ascontiguousarray(
+            np.concatenate([-2.0 * centers.T, centers_sqnorm[None, :]], axis=0), dtype=np.float32
+        )
 
     @classmethod
     def from_reference(cls, reference: npt.ArrayLike) -> NearestNeighborDetector:
@@ -345,10 +354,10 @@ class NearestNeighborDetector(BaseEstimator):
 
     def nearest(self, X: Array) -> npt.NDArray[np.int64]:
         """Index of the nearest reference row for each query row; no input validation."""
-        queries = np.ascontiguousarray(X, dtype=np.float32)
         if self.algorithm == "sklearn":
-            found = self.index_.kneighbors(queries, n_neighbors=1, return_distance=False)[:, 0]
+            found = self.index_.kneighbors(np.asarray(X), n_neighbors=1, return_distance=False)[:, 0]
             return np.asarray(found, dtype=np.int64)
+        queries = np.asarray(np.asarray(X, dtype=np.float64) - self._origin, dtype=np.float32)
         n_queries = queries.shape[0]
         best = np.full(n_queries, np.inf, dtype=np.float32)  # ||r||^2 - 2 r.q of the best row so far
         arg = np.zeros(n_queries, dtype=np.int64)  # its position in the sorted rows
@@ -360,20 +369,17 @@ class NearestNeighborDetector(BaseEstimator):
             return self._order[arg]
         if n_queries <= _FEW_QUERIES:
             return self._order[[self._nearest_one(row) for row in augmented]]
-        q64 = queries.astype(np.float64)
-        q_sqnorm = np.einsum("ij,ij->i", q64, q64)
-        to_center = q_sqnorm[:, None] - 2.0 * q64 @ self.cluster_centers_.T + self._centers_sqnorm
-        to_center = np.sqrt(np.maximum(to_center, 0.0))
+        q_sqnorm = np.einsum("ij,ij->i", queries, queries)
+        to_center = self._to_centers(augmented, q_sqnorm)
         own = np.argmin(to_center, axis=1)
         # Pass 1: each query's own cell gives the upper bound U.
         by_cell = np.argsort(own, kind="stable")
         bounds = np.searchsorted(own[by_cell], np.arange(len(self._cell_starts)))
         for cell in np.flatnonzero(bounds[1:] > bounds[:-1]):
             self._scan_cell(augmented, by_cell[bounds[cell] : bounds[cell + 1]], int(cell), None, best, arg)
-        upper = np.linalg.norm(q64 - self._sorted_rows[arg], axis=1)
-        # Rows of cell j that can beat U have ||x - c_j|| > ||q - c_j|| - U; the margin absorbs float rounding.
-        threshold = to_center - upper[:, None] - (1e-6 * (to_center + upper[:, None]) + 1e-9)
-        needed = self.cluster_radius_[None, :] > threshold
+        diff = queries - self._sorted_rows[arg]
+        threshold = self._thresholds(to_center, np.sqrt(np.einsum("ij,ij->i", diff, diff)), q_sqnorm)
+        needed = self._cluster_radius > threshold
         needed[np.arange(n_queries), own] = False
         full = needed.sum(axis=1) * 2 > needed.shape[1]
         if full.any():
@@ -385,11 +391,34 @@ class NearestNeighborDetector(BaseEstimator):
             self._scan_cell(augmented, rows, int(cell), float(threshold[rows, cell].min()), best, arg)
         return self._order[arg]
 
+    def _to_centers(
+        self, augmented: npt.NDArray[np.float32], q_sqnorm: Array | float
+    ) -> npt.NDArray[np.float32]:
+        """||q - c_j|| for every query and cell, float32 (B, C); _thresholds allows for its rounding."""
+        squared = augmented @ self._center_matrix
+        squared += np.asarray(q_sqnorm, dtype=np.float32)[..., None]
+        np.maximum(squared, 0.0, out=squared)
+        return np.sqrt(squared, out=squared)
+
+    def _thresholds(
+        self, to_center: Array, upper: Array | float, q_sqnorm: Array | float
+    ) -> npt.NDArray[np.float32]:
+        """||q - c_j|| - U - slack: rows of cell j farther than this from c_j may beat U (the rest cannot).
+
+        The slack makes the float32 bound conservative: ||q||^2 - 2 q.c + ||c||^2 loses up to ~1e-6 of
+        ||q||^2 + ||c||^2 to rounding, which moves ||q - c|| by at most the square root of that.
+        """
+        slack = (
+            1e-5 * np.asarray(upper) + np.sqrt(1e-5 * (np.asarray(q_sqnorm) + self._max_center_sqnorm)) + 1e-6
+        )
+        limit = np.asarray(upper + slack, dtype=np.float32)[..., None]
+        return np.asarray(to_center - limit, dtype=np.float32)
+
     def _nearest_one(self, augmented: npt.NDArray[np.float32]) -> int:
         """The search of ``nearest`` for one [q, 1] row, without the batch path's per-cell grouping."""
-        query = augmented[:-1].astype(np.float64)
-        to_center = query @ query - 2.0 * (self.cluster_centers_ @ query) + self._centers_sqnorm
-        to_center = np.sqrt(np.maximum(to_center, 0.0))
+        query = augmented[:-1]
+        q_sqnorm = float(query @ query)
+        to_center = self._to_centers(augmented, q_sqnorm)
         own = int(np.argmin(to_center))
         starts, ranking = self._cell_starts, self._ranking_matrix
         start = int(starts[own])
@@ -397,9 +426,8 @@ class NearestNeighborDetector(BaseEstimator):
         arg = start + int(np.argmin(ranked))
         best = ranked[arg - start]
         diff = query - self._sorted_rows[arg]
-        upper = np.sqrt(diff @ diff)
-        threshold = to_center - upper - (1e-6 * (to_center + upper) + 1e-9)
-        needed = self.cluster_radius_ > threshold
+        threshold = self._thresholds(to_center, float(np.sqrt(diff @ diff)), q_sqnorm)
+        needed = self._cluster_radius > threshold
         needed[own] = False
         cells = np.flatnonzero(needed)
         if cells.size * 2 > needed.size:
