@@ -21,11 +21,14 @@ Stages (each one skipped when its output exists for the same configuration, so a
 The stack always stops at the end (also on error and Ctrl-C). A failed stage is marked in the index, later
 stages that need it are marked as not run, and the command exits non-zero. No figure is ever filled in.
 
-    att demo [--suites libero_object] [--tasks-per-suite 2] [--unseen-tasks 2] [--unseen-suites '']
-             [--init-states 1] [--seeds 3] [--variants base,swap] [--max-steps 150] [--workers 2] [--out DIR]
+    att demo [--suites libero_object] [--tasks-per-suite 3] [--unseen-tasks 7] [--unseen-suites '']
+             [--init-states 2] [--seeds 3] [--variants base,swap,task] [--max-steps 0] [--workers 2] [--out DIR]
 
-The default size finishes within 30 minutes on 2 CPU cores; scale up with e.g. ``--tasks-per-suite 5
---unseen-tasks 5 --variants base,swap,task,lan,object --max-steps 0 --suites libero_object,libero_spatial``.
+The default size (18 demonstrations, D of 60 rollouts, 90 evaluation episodes) finishes within 30 minutes on
+2 CPU cores, also from nothing; the cameras render only for the frames a service gets, so an episode costs a few
+seconds and the demonstrations (rendered on every step, as a dataset must be) are the longest stage. Scale up
+with e.g. ``--variants base,lan,object,swap,task`` (all LIBERO-PRO variants, ~6 more minutes) or
+``--tasks-per-suite 5 --unseen-tasks 5 --suites libero_object,libero_spatial``.
 """
 
 from __future__ import annotations
@@ -54,9 +57,11 @@ STAGES = ("checkpoint", "demos", "collect", "calibrate", "sim", "evaluate", "abl
 STATE_FILE = "stages.json"
 # Bump when a stage's recipe changes in a way its configuration does not capture, so caches rebuild.
 RECIPE_VERSION = 1
+# The same for the evaluation episodes only (2: LIBERO-PRO lan/task episodes carry their BDDL instruction).
+SIM_RECIPE_VERSION = 2
 # Steps an episode may run past the longest demonstration (max_steps=-1): objects settle, then nothing moves.
 HOLD_MARGIN_STEPS = 30
-DEFAULT_MAX_STEPS = 150
+DEFAULT_MAX_STEPS = 0
 
 
 def _csv(value: str | Sequence[str]) -> tuple[str, ...]:
@@ -79,20 +84,20 @@ class DemoConfig:
         metadata={"help": "seen suites: demonstrations recorded, base + LIBERO-PRO variants evaluated"},
     )
     tasks_per_suite: int = field(
-        default=2, metadata={"help": "first N tasks of every seen suite: demonstrated and evaluated"}
+        default=3, metadata={"help": "first N tasks of every seen suite: demonstrated and evaluated"}
     )
     unseen_tasks: int = field(
-        default=2,
+        default=7,
         metadata={"help": "the next K tasks of every seen suite go into D without demonstrations (failures)"},
     )
     unseen_suites: tuple[str, ...] = field(
         default=(),
         metadata={"help": "whole suites without demonstrations whose first N+K base tasks also go into D"},
     )
-    init_states: int = field(default=1, metadata={"help": "episodes (initial states) per task and seed"})
+    init_states: int = field(default=2, metadata={"help": "episodes (initial states) per task and seed"})
     seeds: int = field(default=3, metadata={"help": "seeds S; seed s visits init states s*N .. s*N+N-1"})
     variants: tuple[str, ...] = field(
-        default=("base", "swap"),
+        default=("base", "swap", "task"),
         metadata={"help": "evaluated variants: base and LIBERO-PRO lan, object, swap, task"},
     )
     workers: int = field(default=2, metadata={"help": "parallel environment processes of att sim"})
@@ -100,8 +105,8 @@ class DemoConfig:
     max_steps: int = field(
         default=DEFAULT_MAX_STEPS,
         metadata={
-            "help": "cap on env steps per episode (the default keeps the demo within 30 min on 2 cores; the "
-            "expert solves most libero_object scenes in 110-125 steps); 0: the suite limit; -1: the longest "
+            "help": "cap on env steps per episode; 0: the suite limit (LIBERO's protocol; some expert "
+            "demonstrations of libero_object take 250 steps, so a lower cap fails seen scenes); -1: the longest "
             f"demonstration + {HOLD_MARGIN_STEPS} (past its demonstration the retrieval policy holds still)"
         },
     )
@@ -505,7 +510,7 @@ class Demo:
         report = self.path("sim")
         # The episode cache of att sim stays valid while policy, bundle and rendering are unchanged; the plan
         # (variants, seeds, ...) may grow, and att sim runs only what its cache lacks.
-        cache_key = self._key("sim", [self.image_size, self.max_steps])
+        cache_key = self._key("sim", [self.image_size, self.max_steps, SIM_RECIPE_VERSION])
         key = config_key([cache_key, c.suites, c.variants, c.task_ids, c.init_states, c.seeds])
         if self.cached(
             result, key, {"report": str(report / "report.json"), "markdown": str(report / "report.md")}

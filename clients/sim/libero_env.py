@@ -18,8 +18,9 @@ Rendering only where somebody looks: with cameras, ``step(action, render=False)`
 ``reset``) skip the two camera renders, which are ~90% of a rendered step's time on this CPU (llvmpipe), and
 return an observation with an empty ``images`` dict. A rendered step is byte-identical to the same step of a
 fully rendered run: robosuite samples every observable (state and cameras alike) once per control step, at a
-fixed sub-step, and rendering reads the physics without changing it, so the gate below only decides whether the
-camera sensor draws at that moment or answers with a blank that never leaves this module. The policy runners
+fixed sub-step, and rendering reads the physics without changing it, so the gate below only decides whether
+``sim.render`` draws at that moment or answers with a blank that never leaves this module (robosuite's own
+reset-time renders, whose frames nobody reads, are skipped the same way). The policy runners
 render at chunk boundaries only (the first frame and each frame a new chunk is asked for).
 """
 
@@ -49,6 +50,8 @@ SUITES: tuple[str, ...] = tuple(SUITE_MAX_STEPS)
 VARIANTS: tuple[str, ...] = ("base", "lan", "object", "swap", "task")
 # Camera names on the wire (lerobot's LIBERO naming) -> LIBERO's raw observation keys.
 CAMERAS: dict[str, str] = {"image": "agentview_image", "wrist_image": "robot0_eye_in_hand_image"}
+# MuJoCo camera names behind those observations (robosuite names a camera's observation "<camera>_image").
+CAMERA_NAMES: tuple[str, ...] = tuple(key.removesuffix("_image") for key in CAMERAS.values())
 STATE_DIM = 8
 ACTION_DIM = 7
 # No-op used for the settle steps: zero motion, gripper open (lerobot's get_libero_dummy_action).
@@ -210,59 +213,55 @@ def state_from_raw(raw_obs: dict[str, Any]) -> np.ndarray:
 
 
 class CameraGate:
-    """Decides whether robosuite's camera sensors render when robosuite samples them.
+    """Decides whether a robosuite env's camera renders happen (``sim.render``) or are answered with blanks.
 
-    Installed on the camera observables of one robosuite env (modality ``image``). While ``open`` a camera
-    sensor renders as usual and stamps ``tick`` into ``rendered_tick``; while closed it returns a black frame of
-    the same shape without rendering (robosuite's sampling clock runs on unchanged, so the next rendered sample
-    falls on the same sub-step as in a fully rendered run). Counters say how often each happened.
+    Installed on every MjSim the env builds (a hard reset builds a new one). While ``open`` a render draws as
+    usual and stamps ``tick`` into ``rendered_tick[camera_name]``; while closed it returns a black frame of the
+    requested shape without drawing. Rendering only reads the physics, and robosuite's sampling clock runs on
+    unchanged, so the next rendered sample falls on the same sub-step as in a fully rendered run. Closed also
+    covers robosuite's own reset-time renders (sensor checks, forced updates), whose frames nobody reads.
     """
 
     def __init__(self) -> None:
         self.open = True
         self.tick = 0  # which env step is running (LiberoEpisodeEnv advances it)
-        self.renders = 0  # camera sensor calls that rendered
-        self.skipped = 0  # camera sensor calls answered without rendering
+        self.renders = 0  # camera renders that drew
+        self.skipped = 0  # camera renders answered with a blank
         self.rendered_tick: dict[str, int] = {}
-        self.cameras: tuple[str, ...] = ()
 
     def install(self, robosuite_env: Any) -> None:
-        """Wraps the env's current camera sensors (robosuite replaces its sensors on every hard reset)."""
-        observables = getattr(robosuite_env, "_observables", None)
-        if not isinstance(observables, dict):
-            raise LiberoEnvError("render: this robosuite version has no _observables to gate")
-        names = []
-        for name, observable in observables.items():
-            if observable.modality != "image":
-                continue
-            inner = observable._sensor
-            if isinstance(inner, _GatedSensor):
-                inner = inner.inner
-            observable._sensor = _GatedSensor(self, name, inner, tuple(observable._data_shape))
-            names.append(name)
-        self.cameras = tuple(names)
-        self.rendered_tick = {}
+        """Gates the env's current sim and every sim its hard resets build from now on."""
+        build = robosuite_env._initialize_sim
 
-    def fresh(self, names: Any) -> bool:
-        """Whether each of ``names`` rendered during the current tick."""
-        return all(self.rendered_tick.get(n) == self.tick for n in names)
+        def initialize_sim(*args: Any, **kwargs: Any) -> Any:
+            out = build(*args, **kwargs)
+            self.wrap(robosuite_env.sim)
+            return out
 
+        robosuite_env._initialize_sim = initialize_sim
+        self.wrap(robosuite_env.sim)
 
-class _GatedSensor:
-    """A robosuite camera sensor behind a :class:`CameraGate` (keeps robosuite's ``__modality__`` marker)."""
+    def wrap(self, sim: Any) -> None:
+        render = sim.render
+        if getattr(render, "camera_gate", None) is self:
+            return
 
-    def __init__(self, gate: CameraGate, name: str, inner: Any, shape: tuple[int, ...]) -> None:
-        self.gate, self.name, self.inner = gate, name, inner
-        self.__modality__ = inner.__modality__
-        self._blank = np.zeros(shape, dtype=np.uint8)
+        def gated(width: int | None = None, height: int | None = None, *, camera_name: str | None = None,
+                  depth: bool = False, **kwargs: Any) -> Any:  # fmt: skip
+            if self.open:
+                self.renders += 1
+                self.rendered_tick[str(camera_name)] = self.tick
+                return render(width, height, camera_name=camera_name, depth=depth, **kwargs)
+            self.skipped += 1
+            blank = np.zeros((int(height or 1), int(width or 1), 3), dtype=np.uint8)
+            return (blank, np.zeros(blank.shape[:2], dtype=np.float32)) if depth else blank
 
-    def __call__(self, obs_cache: dict[str, Any]) -> Any:
-        if self.gate.open:
-            self.gate.renders += 1
-            self.gate.rendered_tick[self.name] = self.gate.tick
-            return self.inner(obs_cache)
-        self.gate.skipped += 1
-        return self._blank
+        gated.camera_gate = self  # type: ignore[attr-defined]
+        sim.render = gated
+
+    def fresh(self, camera_names: Any) -> bool:
+        """Whether each of ``camera_names`` rendered during the current tick."""
+        return all(self.rendered_tick.get(n) == self.tick for n in camera_names)
 
 
 def upright(image: np.ndarray) -> np.ndarray:
@@ -334,6 +333,8 @@ class LiberoEpisodeEnv:
                 use_camera_obs=False,
                 hard_reset=hard_reset,
             )
+        if self.render:
+            self.gate.install(env.env)
         env.seed(self.seed)
         return env
 
@@ -371,11 +372,11 @@ class LiberoEpisodeEnv:
     def _checked(self, raw: dict[str, Any], render: bool) -> dict[str, Any]:
         if not self.render:
             return raw
-        if render and not self.gate.fresh(CAMERAS.values()):
+        if render and not self.gate.fresh(CAMERA_NAMES):
             # robosuite sampled the cameras outside this step: its frames would be another step's.
             raise RuntimeError(f"render: camera frames of tick {self.gate.tick} were not rendered in it")
         if not render:
-            raw = {k: v for k, v in raw.items() if k not in self.gate.cameras and k != "image-state"}
+            raw = {k: v for k, v in raw.items() if k not in CAMERAS.values() and k != "image-state"}
         return raw
 
     def reset(self, init_state_index: int = 0, *, render: bool | None = None) -> dict[str, Any]:
@@ -385,14 +386,14 @@ class LiberoEpisodeEnv:
                 f"init_state_index: {init_state_index} out of range [0, {self.n_init_states}) for {self.task.name}"
             )
         want = self._wants(render)
-        self.raw_env.seed(self.seed)
-        self.raw_env.reset()
-        if self.render:
-            self.gate.install(self.raw_env.env)
-        # Only the frame after the last settle step is ever looked at (no settle steps: the loaded state's).
+        # Only the frame after the last settle step is ever looked at (no settle steps: the loaded state's);
+        # robosuite's reset renders (sensor checks, a forced update) are answered with blanks.
         self.gate.tick += 1
-        self.gate.open = want and self.settle_steps == 0
+        self.gate.open = False
         try:
+            self.raw_env.seed(self.seed)
+            self.raw_env.reset()
+            self.gate.open = want and self.settle_steps == 0
             raw = self._checked(
                 self.raw_env.set_init_state(self._init_states[int(init_state_index)]), self.gate.open
             )

@@ -201,7 +201,9 @@ def observation_for_wire(obs: dict[str, Any]) -> dict[str, Any]:
     """The env's observation as the client SDK's plain dict (HxWx3 uint8 images, float32 state, instruction)."""
     images = obs.get("images") or {}
     if not images:
-        raise RunnerError("observation.images: the env was built without cameras (render=False)")
+        raise RunnerError(
+            "observation.images: no camera frames (an env without cameras, or a step that was not rendered)"
+        )
     out_images: dict[str, np.ndarray] = {}
     for name, image in images.items():
         img = np.ascontiguousarray(image)
