@@ -23,6 +23,7 @@ _TO_NUMPY: dict[int, np.dtype] = {
     tensor_pb2.DTYPE_BOOL: np.dtype("?"),
 }
 _FROM_NUMPY: dict[str, int] = {dt.str.lstrip("<|"): code for code, dt in _TO_NUMPY.items()}
+_FROM_DTYPE: dict[np.dtype, int] = {dt: code for code, dt in _TO_NUMPY.items() if dt.byteorder != ">"}
 
 # A tensor larger than this is refused before any allocation (the gRPC message limit also applies).
 MAX_TENSOR_BYTES = 256 * 1024 * 1024
@@ -40,18 +41,37 @@ class TensorError(ValueError):
 def to_proto(array: np.ndarray, out: tensor_pb2.Tensor | None = None) -> tensor_pb2.Tensor:
     """Encodes a numpy array as a typed Tensor (copying into C order, little-endian)."""
     arr = np.asarray(array)
-    key = arr.dtype.str.lstrip("<>|=")
-    if arr.dtype.byteorder == ">":
-        arr = arr.astype(arr.dtype.newbyteorder("<"))
-    code = _FROM_NUMPY.get(key)
+    code = _FROM_DTYPE.get(arr.dtype)  # native little-endian dtypes: one lookup
     if code is None:
-        raise TypeError(f"dtype {arr.dtype} cannot travel as a Tensor")
+        key = arr.dtype.str.lstrip("<>|=")
+        if arr.dtype.byteorder == ">":
+            arr = arr.astype(arr.dtype.newbyteorder("<"))
+        code = _FROM_NUMPY.get(key)
+        if code is None:
+            raise TypeError(f"dtype {arr.dtype} cannot travel as a Tensor")
     msg = out if out is not None else tensor_pb2.Tensor()
     msg.dtype = code  # type: ignore[assignment]
-    del msg.shape[:]
-    msg.shape.extend(int(d) for d in arr.shape)
-    msg.data = np.ascontiguousarray(arr).tobytes()
+    if msg.shape:
+        del msg.shape[:]
+    msg.shape.extend(arr.shape)
+    msg.data = arr.tobytes()  # tobytes() is C order whatever the array's layout
     return msg
+
+
+_ALLOWED_CACHE: dict[object, tuple[np.dtype, ...]] = {}
+
+
+def _allowed_dtypes(dtype: np.dtype | str | Sequence[np.dtype | str]) -> tuple[np.dtype, ...]:
+    """The numpy dtypes a ``dtype=`` argument allows; resolved once per distinct argument (it is called per
+    tensor on every hop)."""
+    key = tuple(dtype) if isinstance(dtype, list) else dtype
+    allowed = _ALLOWED_CACHE.get(key)  # type: ignore[arg-type]
+    if allowed is None:
+        wanted: Sequence[np.dtype | str] = dtype if isinstance(dtype, (list, tuple)) else [dtype]  # type: ignore[list-item]
+        allowed = tuple(np.dtype(d) for d in wanted)
+        if len(_ALLOWED_CACHE) < 256:
+            _ALLOWED_CACHE[key] = allowed  # type: ignore[index]
+    return allowed
 
 
 def from_proto(
@@ -73,12 +93,11 @@ def from_proto(
         name = tensor_pb2.DType.Name(msg.dtype) if msg.dtype in tensor_pb2.DType.values() else str(msg.dtype)
         raise TensorError(field, f"unsupported dtype {name}")
     if dtype is not None:
-        wanted: Sequence[np.dtype | str] = dtype if isinstance(dtype, (list, tuple)) else [dtype]  # type: ignore[list-item]
-        allowed = [np.dtype(d) for d in wanted]
+        allowed = _allowed_dtypes(dtype)
         if np_dtype not in allowed:
             raise TensorError(field, f"dtype must be {' or '.join(str(a) for a in allowed)}, got {np_dtype}")
     dims = list(msg.shape)
-    if any(d < 0 for d in dims):
+    if dims and min(dims) < 0:
         raise TensorError(field, f"negative dimension in shape {dims}")
     if ndim is not None and len(dims) != ndim:
         raise TensorError(field, f"expected {ndim} dimensions, got shape {dims}")
@@ -91,9 +110,10 @@ def from_proto(
     expected = math.prod(dims) * np_dtype.itemsize
     if expected > MAX_TENSOR_BYTES:
         raise TensorError(field, f"tensor of {expected} bytes exceeds the {MAX_TENSOR_BYTES}-byte limit")
-    if len(msg.data) != expected:
-        raise TensorError(field, f"shape {dims} of {np_dtype} needs {expected} bytes, got {len(msg.data)}")
-    arr = np.frombuffer(msg.data, dtype=np_dtype).reshape(dims)
+    data = msg.data  # one read: each read of a bytes field makes a new bytes object
+    if len(data) != expected:
+        raise TensorError(field, f"shape {dims} of {np_dtype} needs {expected} bytes, got {len(data)}")
+    arr = np.frombuffer(data, dtype=np_dtype).reshape(dims)
     if finite and np_dtype.kind == "f" and not np.isfinite(arr).all():
         raise TensorError(field, "contains NaN or Inf")
     return arr

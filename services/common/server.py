@@ -74,7 +74,10 @@ def service_full_name(pb2_module: Any, service: str) -> str:
 
 class MetricsInterceptor(grpc.ServerInterceptor):
     """Counts and times every RPC: grpc_server_started_total, grpc_server_handled_total{grpc_code},
-    grpc_server_handling_seconds (the go-grpc-prometheus names, so standard dashboards work)."""
+    grpc_server_handling_seconds (the go-grpc-prometheus names, so standard dashboards work).
+
+    The wrapped handler of each method, with its label children resolved, is built once and kept: a request then
+    costs a dict lookup and three metric updates here, not a new handler and five label lookups."""
 
     def __init__(self, registry: CollectorRegistry):
         labels = ("grpc_type", "grpc_service", "grpc_method")
@@ -94,15 +97,25 @@ class MetricsInterceptor(grpc.ServerInterceptor):
             buckets=LATENCY_BUCKETS_S,
             registry=registry,
         )
+        # Only methods that have a handler are kept, so unknown method names sent by clients cannot grow this.
+        self._wrapped: dict[str, grpc.RpcMethodHandler] = {}
 
     def intercept_service(
         self, continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
         handler_call_details: grpc.HandlerCallDetails,
     ) -> grpc.RpcMethodHandler | None:  # fmt: skip
+        wrapped = self._wrapped.get(handler_call_details.method)
+        if wrapped is not None:
+            return wrapped
         handler = continuation(handler_call_details)
         if handler is None:
             return None
-        service, _, method = handler_call_details.method.lstrip("/").rpartition("/")
+        wrapped = self._wrap(handler_call_details.method, handler)
+        self._wrapped[handler_call_details.method] = wrapped  # a race only builds the same thing twice
+        return wrapped
+
+    def _wrap(self, full_method: str, handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
+        service, _, method = full_method.lstrip("/").rpartition("/")
         if handler.request_streaming and handler.response_streaming:
             kind, wrap, make = "bidi_stream", handler.stream_stream, grpc.stream_stream_rpc_method_handler
         elif handler.request_streaming:
@@ -112,18 +125,24 @@ class MetricsInterceptor(grpc.ServerInterceptor):
         else:
             kind, wrap, make = "unary", handler.unary_unary, grpc.unary_unary_rpc_method_handler
         labels = (kind, service, method)
+        started = self.started.labels(*labels)
+        handling = self.handling.labels(*labels)
+        handled: dict[grpc.StatusCode, Any] = {}
 
         def finish(context: grpc.ServicerContext, start: float, failed: bool) -> None:
             code = context.code()
             if code is None:
                 code = grpc.StatusCode.UNKNOWN if failed else grpc.StatusCode.OK
-            self.handled.labels(*labels, code.name).inc()
-            self.handling.labels(*labels).observe(time.perf_counter() - start)
+            counter = handled.get(code)
+            if counter is None:
+                counter = handled[code] = self.handled.labels(*labels, code.name)
+            counter.inc()
+            handling.observe(time.perf_counter() - start)
 
         if handler.response_streaming:
 
             def behaviour(request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
-                self.started.labels(*labels).inc()
+                started.inc()
                 start, failed = time.perf_counter(), True
                 try:
                     yield from wrap(request, context)
@@ -134,7 +153,7 @@ class MetricsInterceptor(grpc.ServerInterceptor):
         else:
 
             def behaviour(request: Any, context: grpc.ServicerContext) -> Any:  # type: ignore[misc]
-                self.started.labels(*labels).inc()
+                started.inc()
                 start, failed = time.perf_counter(), True
                 try:
                     response = wrap(request, context)

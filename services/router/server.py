@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 
@@ -209,6 +210,9 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             "att_router_stage_duration_seconds", "Time per routing stage.", ["stage"], buckets=LATENCY_BUCKETS_S,
             registry=registry,
         )  # fmt: skip
+        # labels() takes a lock and builds a key per call; every request asks for the same few children.
+        self.decision_of = functools.cache(self.decisions.labels)
+        self.stage_of = functools.cache(self.stage.labels)
 
     @handle_errors()
     def Classify(
@@ -222,9 +226,9 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
 
     def _observe(self, result: RouteResult, first_phase: bool) -> router_pb2.RouteResponse:
         if first_phase and result.initial_decision is not None:
-            self.decisions.labels("initial", DECISION_NAMES[result.initial_decision]).inc()
+            self.decision_of("initial", DECISION_NAMES[result.initial_decision]).inc()
         if not result.observation_needed:
-            self.decisions.labels("final", DECISION_NAMES[result.decision]).inc()
+            self.decision_of("final", DECISION_NAMES[result.decision]).inc()
         if result.think.ran:
             after = result.think.decision_after
             self.think_resolutions.labels(DECISION_NAMES[ABSTAIN if after is None else after]).inc()
@@ -232,7 +236,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             self.failures.labels(result.failure).inc()
         for stage in ("score", "route", "think", "total"):
             if result.timings.get(stage):
-                self.stage.labels(stage).observe(result.timings[stage])
+                self.stage_of(stage).observe(result.timings[stage])
         return route_result_to_proto(result)
 
     @handle_errors(extra={AlreadyRouted: grpc.StatusCode.FAILED_PRECONDITION})

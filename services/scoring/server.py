@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 
@@ -63,6 +64,8 @@ class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
             "att_bundle_reloads_total", "Bundle reload requests by result.", ["result"], registry=registry
         )
         self.scored = Counter("att_scored_embeddings_total", "Embeddings scored.", registry=registry)
+        # labels() takes a lock and builds a key per call; every request asks for the same few children.
+        self.detector_score_of = functools.cache(self.detector_score.labels)
 
     @handle_errors()
     def Score(
@@ -72,7 +75,7 @@ class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
         z_text = from_proto(request.z_text, "z_text", dtype="float32", ndim=2, finite=True)
         result = self.scorer.score(z_vis, z_text)
         for column, name in enumerate(result.detector_names):
-            hist = self.detector_score.labels(name)
+            hist = self.detector_score_of(name)
             for value in result.detector_scores[:, column]:
                 hist.observe(float(value))
         self.scored.inc(len(z_vis))
