@@ -32,16 +32,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from clients.att_client.client import GatewayClient, PolicyClient  # noqa: E402
 from services.common.server import ServerConfig  # noqa: E402
+from services.common.services import SERVICE_BY_ROLE  # noqa: E402
 from services.common.synthetic import (  # noqa: E402
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
-    start_synthetic_embedding,
-    start_synthetic_policy,
+    start_chain,
 )
-from services.gateway.server import GatewayServiceConfig, build_gateway_server, wait_until_serving  # noqa: E402
-from services.router.server import RouterServiceConfig, build_router_server  # noqa: E402
-from services.scoring.server import ScoringServiceConfig, build_scoring_server  # noqa: E402
+from services.gateway.server import wait_until_serving  # noqa: E402
 
 
 def percentiles(samples: list[float]) -> str:
@@ -61,7 +59,7 @@ def free_port() -> int:
 class ProcessStack:
     """The five services as processes (`python -m ...`), like `att stack up` runs them."""
 
-    def __init__(self, bundle_path: Path, workers: int, store: str, image_size: int):
+    def __init__(self, bundle_path: Path, workers: int, store: str, image_size: int, gateway_args: list[str]):
         self.ports = {name: free_port() for name in ("embedding", "policy", "scoring", "router", "gateway")}
         t = {name: f"127.0.0.1:{port}" for name, port in self.ports.items()}
         server = lambda name: ["--server-port", str(self.ports[name]), "--server-max-workers", str(workers)]  # noqa: E731
@@ -75,7 +73,7 @@ class ProcessStack:
                        "--embedding-target", t["embedding"], *server("router")],
             "gateway": ["services.gateway", "--embedding-target", t["embedding"], "--router-target", t["router"],
                         "--policy-target", t["policy"], "--scoring-target", t["scoring"], "--episode-store", store,
-                        *server("gateway")],
+                        *gateway_args, *server("gateway")],
         }  # fmt: skip
         env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
         self.logs = {name: open(Path(store) / f"{name}.log", "wb") for name in commands}  # noqa: SIM115
@@ -91,11 +89,9 @@ class ProcessStack:
         }
         import grpc
 
-        services = {"embedding": "att.v1.Embedding", "policy": "att.v1.Policy", "scoring": "att.v1.Scoring",
-                    "router": "att.v1.Router", "gateway": "att.v1.Gateway"}  # fmt: skip
-        for name, service in services.items():
+        for name in commands:
             with grpc.insecure_channel(t[name]) as channel:
-                wait_until_serving(channel, service, 300.0)
+                wait_until_serving(channel, SERVICE_BY_ROLE[name], 300.0)
         self.targets = t
 
     def stop(self) -> None:
@@ -114,33 +110,20 @@ class ProcessStack:
 class ThreadStack:
     """The five services as servers inside this process."""
 
-    def __init__(self, backbone: SyntheticBackbone, bundle_path: Path, workers: int, store: str):
-        server = ServerConfig(max_workers=workers)
-        self.embedding = start_synthetic_embedding(backbone, server)
-        self.policy = start_synthetic_policy(backbone, server)
-        self.scoring = build_scoring_server(ScoringServiceConfig(bundle=str(bundle_path), server=server))
-        self.router = build_router_server(
-            RouterServiceConfig(
-                bundle=str(bundle_path),
-                scoring_target=f"127.0.0.1:{self.scoring.port}",
-                embedding_target=self.embedding.target,
-                server=server,
-            )  # fmt: skip
+    def __init__(
+        self, backbone: SyntheticBackbone, bundle_path: Path, workers: int, store: str, gateway_options: dict
+    ):
+        self.chain = start_chain(
+            backbone,
+            bundle_path,
+            episode_store=store,
+            server=ServerConfig(max_workers=workers),
+            **gateway_options,
         )
-        self.gateway = build_gateway_server(
-            GatewayServiceConfig(
-                embedding_target=self.embedding.target,
-                router_target=f"127.0.0.1:{self.router.port}",
-                policy_target=self.policy.target,
-                episode_store=store,
-                server=server,
-            )  # fmt: skip
-        )
-        self.targets = {"gateway": f"127.0.0.1:{self.gateway.port}", "policy": self.policy.target}
+        self.targets = {"gateway": self.chain.target, "policy": self.chain.policy.target}
 
     def stop(self) -> None:
-        for s in (self.gateway, self.router, self.scoring, self.embedding, self.policy):
-            s.stop()
+        self.chain.stop()
 
 
 def main() -> int:
@@ -155,6 +138,10 @@ def main() -> int:
     parser.add_argument("--concurrent-steps", type=int, default=10, help="Steps per concurrent episode")
     parser.add_argument("--warmup", type=int, default=30, help="unmeasured calls first")
     parser.add_argument("--in-process", action="store_true", help="all services as threads of this process")
+    parser.add_argument(
+        "--speculative-first-chunk", choices=("true", "false"), default=None,
+        help="the gateway's setting of that name (default: the gateway's default)",
+    )  # fmt: skip
     parser.add_argument(
         "--image-size", type=int, default=32, help="camera frames (two cameras) are SIZE x SIZE"
     )
@@ -172,11 +159,16 @@ def main() -> int:
     backbone.embeddings["act task"] = cases[0]
 
     workers = max(8, args.concurrency)
+    gateway_options = {}
+    gateway_args = []
+    if args.speculative_first_chunk is not None:
+        gateway_options["speculative_first_chunk"] = args.speculative_first_chunk == "true"
+        gateway_args = ["--speculative-first-chunk", args.speculative_first_chunk]
     with tempfile.TemporaryDirectory() as store:
         t0 = time.perf_counter()
         stack = (
-            ThreadStack(backbone, bundle_path, workers, store) if args.in_process
-            else ProcessStack(bundle_path, workers, store, args.image_size)
+            ThreadStack(backbone, bundle_path, workers, store, gateway_options) if args.in_process
+            else ProcessStack(bundle_path, workers, store, args.image_size, gateway_args)
         )  # fmt: skip
         startup = time.perf_counter() - t0
         client = GatewayClient(stack.targets["gateway"], timeout_s=30)
@@ -188,7 +180,8 @@ def main() -> int:
             print(f"bench_gateway: loopback, {mode} (up in {startup:.1f} s), {os.cpu_count()} CPU cores, "
                   f"load average {load:.1f} at start; synthetic backbone "
                   f"(cameras {backbone.cameras} {backbone.image_shape[0]}x{backbone.image_shape[1]}, "
-                  f"Dv={backbone.vision_dim}, Dt={backbone.text_dim}), bundle {bundle_path.name} (gmm_fused)")  # fmt: skip
+                  f"Dv={backbone.vision_dim}, Dt={backbone.text_dim}), bundle {bundle_path.name} (gmm_fused); "
+                  f"speculative first chunk: {args.speculative_first_chunk or 'the gateway default'}")  # fmt: skip
 
             # 0. What one bare gRPC round trip costs here now (a health Check on the gateway's server): the
             # StartEpisode path has 5 sequential round trips (client->gateway->embedding, ->router->scoring,

@@ -345,6 +345,134 @@ def test_downstream_failures_abstain_within_the_deadline(stack, world):
     assert 'att_decisions_total{decision="abstain"} 5.0' in text
 
 
+@pytest.fixture
+def speculative(world, tmp_path):
+    stack, client = _start_stack(world, tmp_path, speculative_first_chunk=True)
+    assert stack["gateway"].gateway.settings.speculative_first_chunk  # separate policy server: on
+    yield stack, client
+    _stop_stack(stack, client)
+
+
+def test_speculative_first_chunk_is_the_act_answer(speculative, world):
+    stack, client = speculative
+    obs = world["backbone"].observation("act task")
+    start = client.start_episode(obs)
+    assert start.acts and start.first_chunk is not None and start.first_chunk.shape == (10, 7)
+    policy = stack["policy"]
+    assert policy.controls.calls["PredictChunk"] == 1 and policy.servicer.instructions == ["act task"]
+    assert policy.servicer.resets == [] and start.timings["policy"] > 0
+    assert client.step(start.episode_id, obs).shape == (10, 7)
+    assert client.end_episode(start.episode_id, success=True).recorded
+    assert 'att_speculative_first_chunks_total{result="used"} 1.0' in _metrics(stack)
+
+
+def test_speculative_first_chunk_never_leaves_on_abstain(speculative, world):
+    stack, client = speculative
+    policy = stack["policy"]
+    obs = world["backbone"].observation("abstain task")
+    start = client.start_episode(obs)
+    assert start.decision == "abstain" and start.first_chunk is None
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(start.episode_id, obs)
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "abstained" in err.value.details()
+    # What the policy kept of the episode is released once the speculative call has ended.
+    assert policy.controls.wait_finished("Reset", 1, timeout_s=10)
+    assert policy.servicer.resets == [start.episode_id]
+    assert policy.controls.calls["PredictChunk"] <= 1
+    assert 'att_speculative_first_chunks_total{result="discarded"} 1.0' in _metrics(stack)
+    # A failed embedding also abstains, with the chunk dropped and the policy's episode released.
+    stack["embedding"].controls.fail_code = grpc.StatusCode.UNAVAILABLE
+    failed = client.start_episode(world["backbone"].observation("act task"))
+    stack["embedding"].controls.fail_code = None
+    assert (
+        failed.decision == "abstain"
+        and "embedding unavailable" in failed.reason
+        and failed.first_chunk is None
+    )
+    assert policy.controls.wait_finished("Reset", 2, timeout_s=10)
+    assert policy.servicer.resets == [start.episode_id, failed.episode_id]
+
+
+def test_speculative_first_chunk_is_asked_again_after_think_changes_the_instruction(speculative, world):
+    stack, client = speculative
+    policy = stack["policy"]
+    start = client.start_episode(world["backbone"].observation("think and act"))
+    assert (start.initial_decision, start.decision) == ("think", "act") and start.first_chunk is not None
+    # The speculative chunk answered the robot's instruction; the episode is Reset and asked on the enriched one.
+    assert policy.servicer.instructions == ["think and act", ENRICHED_ACT]
+    assert policy.servicer.resets == [start.episode_id]
+    assert 'att_speculative_first_chunks_total{result="discarded"} 1.0' in _metrics(stack)
+
+
+def test_speculative_first_chunk_failing_abstains(speculative, world):
+    stack, client = speculative
+    stack["policy"].controls.fail_code = grpc.StatusCode.UNAVAILABLE
+    start = client.start_episode(world["backbone"].observation("act task"))
+    stack["policy"].controls.fail_code = None
+    assert start.decision == "abstain" and start.initial_decision == "act" and start.first_chunk is None
+    assert "policy failed on the first chunk" in start.reason and "policy unavailable" in start.reason
+    with pytest.raises(grpc.RpcError) as err:
+        client.step(start.episode_id, world["backbone"].observation("act task"))
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+
+
+def test_speculation_is_off_when_the_policy_shares_the_embedding_model(world, tmp_path):
+    from clients.att_client.pb import embedding_pb2_grpc, policy_pb2_grpc
+    from services.common.server import build_server
+    from services.common.services import EMBEDDING_SERVICE, POLICY_SERVICE
+    from services.common.synthetic import (
+        PeerControls,
+        SyntheticEmbeddingServicer,
+        SyntheticPolicyServicer,
+    )
+    from services.gateway.server import policy_shares_embedding
+
+    backbone = world["backbone"]
+    controls = PeerControls()
+
+    def register(server: grpc.Server) -> None:  # one server with both, like the embedding's serve_policy
+        embedding_pb2_grpc.add_EmbeddingServicer_to_server(
+            SyntheticEmbeddingServicer(backbone, controls), server
+        )
+        policy_pb2_grpc.add_PolicyServicer_to_server(SyntheticPolicyServicer(backbone, controls), server)
+
+    _server, port, handle = build_server(ServerConfig(), register, [EMBEDDING_SERVICE, POLICY_SERVICE])
+    handle.mark_serving()
+    separate = start_synthetic_policy(backbone)
+    try:
+        with (
+            grpc.insecure_channel(f"localhost:{port}") as both,
+            grpc.insecure_channel(separate.target) as alone,
+        ):
+            assert policy_shares_embedding(
+                f"localhost:{port}", f"127.0.0.1:{port}", both
+            )  # told by its health
+            assert policy_shares_embedding("a:1", "a:1", alone)  # the same target
+            assert not policy_shares_embedding(separate.target, f"127.0.0.1:{port}", alone)
+        router = build_router_server(
+            RouterServiceConfig(bundle=str(world["bundle_path"]), scoring_target="127.0.0.1:1",
+                                embedding_target=f"127.0.0.1:{port}")
+        )  # fmt: skip
+        gateway = build_gateway_server(
+            GatewayServiceConfig(
+                embedding_target=f"127.0.0.1:{port}", policy_target=f"localhost:{port}",
+                router_target=f"127.0.0.1:{router.port}", speculative_first_chunk=True, startup_timeout_s=30.0,
+            )
+        )  # fmt: skip
+        try:
+            assert not gateway.gateway.settings.speculative_first_chunk
+            start = GatewayClient(f"127.0.0.1:{gateway.port}", timeout_s=5.0).start_episode(
+                backbone.observation("act task")
+            )
+            assert controls.calls.get("PredictChunk", 0) == (1 if start.acts else 0)
+        finally:
+            gateway.stop()
+            router.stop()
+    finally:
+        separate.stop()
+        handle.stop(None)
+
+
 def test_error_mode_fails_the_call_instead(world, tmp_path):
     stack, client = _start_stack(world, tmp_path, on_downstream_failure="error")
     try:

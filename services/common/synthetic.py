@@ -96,7 +96,9 @@ class PeerControls:
         self.release = threading.Event()
         self.release.set()  # cleared = calls block until set (a hung peer)
         self.calls: dict[str, int] = {}
+        self.finished: dict[str, int] = {}
         self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
 
     def enter(self, method: str, context: grpc.ServicerContext) -> None:
         with self._lock:
@@ -107,6 +109,17 @@ class PeerControls:
                 return
         if self.fail_code is not None:
             context.abort(self.fail_code, f"synthetic {method} failure")
+
+    def finish(self, method: str) -> None:
+        """A call of ``method`` has done its work (what ``wait_finished`` waits for)."""
+        with self._changed:
+            self.finished[method] = self.finished.get(method, 0) + 1
+            self._changed.notify_all()
+
+    def wait_finished(self, method: str, count: int, timeout_s: float) -> bool:
+        """Blocks until ``count`` calls of ``method`` have finished (e.g. a Reset sent in the background)."""
+        with self._changed:
+            return self._changed.wait_for(lambda: self.finished.get(method, 0) >= count, timeout_s)
 
 
 class SyntheticEmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
@@ -183,6 +196,7 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
     ) -> policy_pb2.ResetResponse:
         self.controls.enter("Reset", context)
         self.resets.append(request.episode_id)
+        self.controls.finish("Reset")
         return policy_pb2.ResetResponse()
 
     def PredictChunk(
@@ -195,6 +209,7 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
             n = request.chunk_length or self.backbone.chunk_length
             actions = np.zeros((n, self.backbone.action_dim), np.float32)
             actions[:, -1] = -1.0  # gripper open
+            self.controls.finish("PredictChunk")
             return policy_pb2.PredictChunkResponse(actions=to_proto(actions))
 
     def GetBackboneInfo(

@@ -2,7 +2,11 @@
 
 StartEpisode: validate -> Embed -> Route without the observation (score, MLP) -> only on a
 Think verdict, ContinueRoute with the observation (Think once, re-score, resolve) -> on Act, first PredictChunk
-(reusing the Embed pass's vision features when the policy shares the backbone).
+(reusing the Embed pass's vision features when the policy shares the backbone). With
+``speculative_first_chunk`` that PredictChunk starts together with Embed instead (for a policy that does not
+share the embedding service's model): its chunk is returned only on Act for the same instruction; on Abstain it
+is dropped and the policy's episode Reset, and after a Think that changed the instruction the episode is Reset and
+asked again.
 Fail-safe: if embedding, scoring or router is unreachable or past its deadline, the episode Abstains with the
 reason (or, configured so, the call fails); the first chunk failing also Abstains. Act needs the router's Act.
 Step: only for acting episodes; a policy failure ends that episode, others go on.
@@ -101,6 +105,27 @@ class RouterPeer(Protocol):
     ) -> router_pb2.RouteResponse: ...
 
 
+class PendingChunk(Protocol):
+    """A PredictChunk in flight (speculative first chunk)."""
+
+    def result(self) -> np.ndarray:
+        """Waits for the chunk; raises PeerError if the call failed."""
+        ...
+
+    def seconds(self) -> float:
+        """How long the call took, from its start to its answer (0 while in flight)."""
+        ...
+
+    def cancel(self) -> None:
+        """Cancels the call if it is still in flight."""
+        ...
+
+    def discard(self, reset_timeout_s: float) -> None:
+        """Nobody will use the chunk: cancel the call, and once it has ended Reset the policy's state of the
+        episode (the call may have reached the policy), without waiting."""
+        ...
+
+
 class PolicyPeer(Protocol):
     def reset(self, episode_id: str, timeout_s: float) -> None: ...
 
@@ -111,6 +136,12 @@ class PolicyPeer(Protocol):
     def predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
     ) -> np.ndarray: ...
+
+    def start_predict_chunk(
+        self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
+    ) -> PendingChunk:
+        """PredictChunk without waiting for it."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -127,6 +158,9 @@ class GatewaySettings:
     act_with_enriched_instruction: bool = True
     # Time kept back from the caller's deadline so that a failing peer still leaves time to answer Abstain.
     answer_margin_s: float = 0.1
+    # Start the first PredictChunk together with Embed, so it overlaps Embed and Route; its chunk leaves the
+    # gateway only on the router's Act (see Gateway.start_episode).
+    speculative_first_chunk: bool = False
 
 
 @dataclass
@@ -163,6 +197,8 @@ class StartResult:
     first_chunk: np.ndarray | None
     timings: dict[str, float]
     failure: str = ""  # "embedding unavailable", "policy deadline", ... when a failure decided
+    # The speculative first chunk: "" (none started), "used" (it is first_chunk), "discarded".
+    speculation: str = ""
 
 
 @dataclass
@@ -232,6 +268,7 @@ class Gateway:
         self.wall_clock = wall_clock
         self.on_episode_closed = on_episode_closed or (lambda outcome: None)
         self._episodes: dict[str, Episode] = {}
+        self._open = 0  # episodes in the table that have not ended (kept, not counted, per StartEpisode)
         self._lock = threading.Lock()
         self._last_sweep = clock()
 
@@ -250,6 +287,7 @@ class Gateway:
                         del self._episodes[eid]
                 elif idle > self.settings.episode_ttl_s:
                     del self._episodes[eid]
+                    self._open -= 1
                     expired.append(ep)
         for ep in expired:
             logger.info(
@@ -263,7 +301,7 @@ class Gateway:
 
     def open_episodes(self) -> int:
         with self._lock:
-            return sum(1 for ep in self._episodes.values() if ep.state is not EpisodeState.ENDED)
+            return self._open
 
     def _lookup(self, episode_id: str) -> Episode:
         if not episode_id:
@@ -294,6 +332,35 @@ class Gateway:
             raise TooManyEpisodes(f"episodes: {self.settings.max_episodes} episodes are open; end some first")
         episode_id = uuid.uuid4().hex
         timings = dict.fromkeys(STAGES, 0.0)
+        speculative: PendingChunk | None = None
+        if self.settings.speculative_first_chunk:
+            # The first chunk overlaps Embed and Route instead of following them. It leaves the gateway only on
+            # the router's Act for this observation and instruction; otherwise it is discarded and the policy's
+            # state of the episode Reset.
+            speculative = self.policy.start_predict_chunk(
+                episode_id, observation, self.settings.chunk_length,
+                deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
+            )  # fmt: skip
+        try:
+            return self._decide_and_act(
+                observation, decoded, tags, deadline, start, episode_id, timings, speculative
+            )
+        except BaseException:
+            if speculative is not None:
+                speculative.discard(self.settings.reset_timeout_s)
+            raise
+
+    def _decide_and_act(
+        self,
+        observation: tensor_pb2.Observation,
+        decoded: DecodedObservation,
+        tags: dict[str, str],
+        deadline: Deadline,
+        start: float,
+        episode_id: str,
+        timings: dict[str, float],
+        speculative: PendingChunk | None,
+    ) -> StartResult:
         route: router_pb2.RouteResponse | None = None
         z_vis = z_text = None
         backbone_id = ""
@@ -365,21 +432,48 @@ class Gateway:
             if self.settings.act_with_enriched_instruction:
                 policy_instruction = route.think.enriched_instruction
         first_chunk = None
+        speculation = "" if speculative is None else "discarded"
         if decision == tensor_pb2.DECISION_ACT:
             t = time.perf_counter()
             try:
-                first_chunk = check_chunk(
-                    self.policy.predict_chunk(
+                if speculative is not None and policy_instruction == decoded.instruction:
+                    # What the call below would compute: the same episode, observation and instruction.
+                    pending, speculative = speculative, None
+                    speculation = "used"
+                    try:
+                        actions = pending.result()
+                    finally:
+                        # The call's own duration: it overlapped Embed and Route, so stages no longer add up.
+                        timings["policy"] = pending.seconds()
+                else:
+                    if speculative is not None:
+                        # Think changed the instruction: that chunk answers the old one, and the policy may keep
+                        # state from it, so it ends and the episode is Reset before asking again.
+                        pending, speculative = speculative, None
+                        pending.cancel()
+                        try:
+                            pending.result()
+                        except PeerError:
+                            pass
+                        self.policy.reset(
+                            episode_id,
+                            deadline.timeout(self.settings.reset_timeout_s, self.settings.answer_margin_s),
+                        )
+                    actions = self.policy.predict_chunk(
                         episode_id, self._policy_observation(observation, decoded, policy_instruction),
                         self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
-                    ),
-                    self.action_dim,
-                )  # fmt: skip
+                    )  # fmt: skip
+                    timings["policy"] = time.perf_counter() - t
+                first_chunk = check_chunk(actions, self.action_dim)
             except PeerError as exc:
                 failure = self._fail_or_abstain(exc)
                 decision = tensor_pb2.DECISION_ABSTAIN
                 reason = f"policy failed on the first chunk, abstaining: {exc}"
-            timings["policy"] = time.perf_counter() - t
+                if speculation == "used":  # not used after all: the policy's episode is released below
+                    speculation = "discarded"
+                    self.policy.reset_in_background(episode_id, self.settings.reset_timeout_s)
+        if speculative is not None:  # no Act: the chunk never leaves; release what the policy kept
+            speculative.discard(self.settings.reset_timeout_s)
 
         timings["total"] = time.perf_counter() - start
         episode = Episode(
@@ -410,8 +504,11 @@ class Gateway:
             )
         with self._lock:
             self._episodes[episode_id] = episode
+            self._open += 1
         logger.info("episode %s started: %s (%s)", episode_id, DECISION_NAMES[decision], reason)
-        return StartResult(episode_id, decision, initial, reason, route, first_chunk, timings, failure)
+        return StartResult(
+            episode_id, decision, initial, reason, route, first_chunk, timings, failure, speculation
+        )
 
     def _policy_observation(
         self, observation: tensor_pb2.Observation, decoded: DecodedObservation, instruction: str
@@ -511,7 +608,11 @@ class Gateway:
             else:
                 outcome = "policy_failed"
                 reason = f"the policy failed: {ep.failure}"
-            ep.state = EpisodeState.ENDED
+            with self._lock:
+                # Not swept meanwhile (an expired episode was counted out there).
+                if self._episodes.get(episode_id) is ep:
+                    self._open -= 1
+                ep.state = EpisodeState.ENDED
             ep.outcome = outcome
             ep.last_seen = self.clock()
         # Episode ids are fresh UUIDs, so a new episode has no policy state to clear and StartEpisode needs no

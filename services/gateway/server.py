@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Callable
@@ -28,7 +29,7 @@ from clients.att_client.pb import (
 from clients.att_client.tensors import from_proto, to_proto
 from services.common.channel import create_channel
 from services.common.errors import handle_errors
-from services.common.grpc_peers import call_peer
+from services.common.grpc_peers import call_peer, peer_error
 from services.common.peers import Deadline, PeerError
 from services.common.server import (
     LATENCY_BUCKETS_S,
@@ -37,7 +38,7 @@ from services.common.server import (
     build_server,
     serve_forever,
 )
-from services.common.services import GATEWAY_SERVICE, IDEMPOTENT, SERVICE_BY_ROLE
+from services.common.services import EMBEDDING_SERVICE, GATEWAY_SERVICE, IDEMPOTENT, SERVICE_BY_ROLE
 from services.gateway.core import (
     DECISION_NAMES,
     DownstreamFailure,
@@ -101,6 +102,14 @@ class GatewayServiceConfig:
     answer_margin_s: float = field(
         default=0.1,
         metadata={"help": "seconds kept from the caller's deadline to answer Abstain if a peer hangs"},
+    )
+    speculative_first_chunk: bool = field(
+        default=False,
+        metadata={
+            "help": "start the first PredictChunk together with Embed (its chunk is returned only on Act; on "
+            "Abstain it is dropped and the policy's episode Reset); off by itself when the policy is served by "
+            "the embedding service (its first chunk reuses Embed's vision pass, so it must come after Embed)"
+        },
     )
     episode_store: str = field(
         default="", metadata={"help": "directory of the append-only episode store; empty = do not record"}
@@ -184,6 +193,58 @@ class GrpcRouterPeer:
         return call_peer("router", timeout_s, lambda t: self.stub.ContinueRoute(request, timeout=t))
 
 
+def _actions(response: policy_pb2.PredictChunkResponse) -> np.ndarray:
+    try:
+        return from_proto(response.actions, "actions", ndim=2)
+    except ValueError as exc:
+        raise PeerError("policy", "failed", f"malformed response: {exc}") from None
+
+
+class GrpcPendingChunk:
+    """A PredictChunk future (services.gateway.core.PendingChunk)."""
+
+    def __init__(
+        self, peer: GrpcPolicyPeer, episode_id: str, future: grpc.Future | None, failure: PeerError | None
+    ):
+        self.peer = peer
+        self.episode_id = episode_id
+        self.future = future
+        self.failure = failure
+        self.started = time.perf_counter()
+        self.ended = 0.0
+        if future is not None:
+            future.add_done_callback(self._on_done)
+
+    def _on_done(self, _future: grpc.Future) -> None:
+        self.ended = time.perf_counter()
+
+    def result(self) -> np.ndarray:
+        if self.future is None:
+            raise self.failure or PeerError("policy", "failed", "no call was made")
+        try:
+            return _actions(self.future.result())
+        except grpc.FutureCancelledError:
+            raise PeerError("policy", "failed", "the call was cancelled") from None
+        except grpc.RpcError as exc:
+            raise peer_error("policy", exc) from None
+
+    def seconds(self) -> float:
+        return (self.ended or time.perf_counter()) - self.started
+
+    def cancel(self) -> None:
+        if self.future is not None:
+            self.future.cancel()
+
+    def discard(self, reset_timeout_s: float) -> None:
+        if self.future is None:
+            return
+        self.future.cancel()
+        # The call may have reached the policy before the cancel: Reset once it has ended, whatever its outcome.
+        self.future.add_done_callback(
+            lambda _f: self.peer.reset_in_background(self.episode_id, reset_timeout_s)
+        )
+
+
 class GrpcPolicyPeer:
     def __init__(self, channel: grpc.Channel):
         self.stub = policy_pb2_grpc.PolicyStub(channel)
@@ -207,11 +268,20 @@ class GrpcPolicyPeer:
         request = policy_pb2.PredictChunkRequest(
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
-        response = call_peer("policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t))
-        try:
-            return from_proto(response.actions, "actions", ndim=2)
-        except ValueError as exc:
-            raise PeerError("policy", "failed", f"malformed response: {exc}") from None
+        return _actions(call_peer("policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t)))
+
+    def start_predict_chunk(
+        self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
+    ) -> GrpcPendingChunk:
+        if timeout_s <= 0:
+            failure = PeerError("policy", "deadline", "no time left for the call", code="DEADLINE_EXCEEDED")
+            return GrpcPendingChunk(self, episode_id, None, failure)
+        request = policy_pb2.PredictChunkRequest(
+            episode_id=episode_id, observation=observation, chunk_length=chunk_length
+        )
+        return GrpcPendingChunk(
+            self, episode_id, self.stub.PredictChunk.future(request, timeout=timeout_s), None
+        )
 
 
 def wait_until_serving(channel: grpc.Channel, service: str, timeout_s: float) -> None:
@@ -236,6 +306,22 @@ def wait_until_serving(channel: grpc.Channel, service: str, timeout_s: float) ->
             if isinstance(exc, grpc.Call) and exc.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
                 break
     raise TimeoutError(f"{service} not SERVING after {timeout_s:.0f} s ({last})")
+
+
+def policy_shares_embedding(
+    policy_target: str, embedding_target: str, policy_channel: grpc.Channel, timeout_s: float = 30.0
+) -> bool:
+    """Whether the policy is served by the embedding service's server (``serve_policy``: one model, whose first
+    chunk reuses the vision features of the episode's Embed): the same target, or one whose health service knows
+    att.v1.Embedding."""
+    if policy_target == embedding_target:
+        return True
+    request = health_pb2.HealthCheckRequest(service=EMBEDDING_SERVICE)
+    try:
+        health_pb2_grpc.HealthStub(policy_channel).Check(request, timeout=timeout_s)
+    except grpc.RpcError:  # NOT_FOUND: that server does not serve Embedding (UNIMPLEMENTED: it cannot say)
+        return False
+    return True
 
 
 def observation_spec(
@@ -298,12 +384,23 @@ class GatewayMetrics:
             ["outcome"], registry=registry,
         )  # fmt: skip
         self.steps = Counter("att_steps_total", "Action chunks served by Step.", registry=registry)
+        self.speculative = Counter(
+            "att_speculative_first_chunks_total",
+            "First chunks started together with Embed: used (the episode acted on it) or discarded.",
+            ["result"], registry=registry,
+        )  # fmt: skip
         self.open = Gauge("att_open_episodes", "Episodes currently open.", registry=registry)
+
+        # labels() takes a lock and builds a key per call; every request asks for the same few children.
+        self.stage_of = functools.cache(self.stage.labels)
+        self.decision_of = functools.cache(self.decisions.labels)
+        self.initial_decision_of = functools.cache(self.initial_decisions.labels)
+        self.episodes_of = functools.cache(self.episodes.labels)
 
     def observe_stages(self, timings: dict[str, float], stages: tuple[str, ...]) -> None:
         for stage in stages:
             if timings.get(stage):
-                self.stage.labels(stage).observe(timings[stage])
+                self.stage_of(stage).observe(timings[stage])
 
 
 class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
@@ -327,9 +424,9 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             self.metrics.failsafe.labels(f"{exc.error.peer} {exc.error.kind}").inc()
             context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
         m = self.metrics
-        m.decisions.labels(DECISION_NAMES[result.decision]).inc()
+        m.decision_of(DECISION_NAMES[result.decision]).inc()
         if result.initial_decision != tensor_pb2.DECISION_UNSPECIFIED:
-            m.initial_decisions.labels(DECISION_NAMES[result.initial_decision]).inc()
+            m.initial_decision_of(DECISION_NAMES[result.initial_decision]).inc()
         if result.failure:
             m.failsafe.labels(result.failure).inc()
         route = result.route
@@ -340,6 +437,8 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
         m.observe_stages(result.timings, ("embed", "score", "route", "think", "policy", "total"))
         if result.decision == tensor_pb2.DECISION_ACT:
             m.ttfa.observe(result.timings["total"])
+        if result.speculation:
+            m.speculative.labels(result.speculation).inc()
         response = gateway_pb2.StartEpisodeResponse(
             episode_id=result.episode_id,
             decision=result.decision,
@@ -453,6 +552,12 @@ def build_gateway_server(
                 bundle_info.bundle_id, bundle_info.backbone_id, embedding_info.backbone_id,
             )  # fmt: skip
         spec = observation_spec(embedding_info, policy_info, config.max_instruction_chars)
+        speculate = config.speculative_first_chunk
+        if speculate and policy_shares_embedding(
+            config.policy_target, config.embedding_target, channels["policy"]
+        ):
+            speculate = False
+            logger.info("the policy shares the embedding service's model: first chunks follow Embed")
         info = tensor_pb2.BackboneInfo()
         info.CopyFrom(embedding_info)
         if not info.cameras:
@@ -465,7 +570,7 @@ def build_gateway_server(
             fail_with_error=config.on_downstream_failure == "error", episode_ttl_s=config.episode_ttl_s,
             ended_ttl_s=config.ended_ttl_s, max_episodes=config.max_episodes, chunk_length=config.chunk_length,
             act_with_enriched_instruction=config.act_with_enriched_instruction,
-            answer_margin_s=config.answer_margin_s,
+            answer_margin_s=config.answer_margin_s, speculative_first_chunk=speculate,
         )  # fmt: skip
         registry = CollectorRegistry()
         metrics = GatewayMetrics(registry)
@@ -473,7 +578,7 @@ def build_gateway_server(
             GrpcEmbeddingPeer(channels["embedding"]), GrpcRouterPeer(channels["router"]),
             GrpcPolicyPeer(channels["policy"]), spec, settings, action_dim=policy_info.action_dim or None,
             store=EpisodeStore(config.episode_store) if config.episode_store else None, clock=clock,
-            on_episode_closed=lambda outcome: metrics.episodes.labels(outcome).inc(),
+            on_episode_closed=lambda outcome: metrics.episodes_of(outcome).inc(),
         )  # fmt: skip
         servicer = GatewayServicer(gateway, metrics, info)
         server, port, handle = build_server(
