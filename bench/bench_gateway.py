@@ -4,12 +4,15 @@ Real gateway, router and scoring services (with a real bundle calibrated on synt
 synthetic embedding and policy services that answer in microseconds, on 127.0.0.1: by default each service is
 its own process, as deployed (``--in-process`` runs them all as threads of this one, sharing its GIL). So a
 StartEpisode's latency here is the non-model overhead: the hops client -> gateway -> embedding, router ->
-scoring, policy (Reset + PredictChunk), observation validation, GMM scoring and the MLP.
+scoring, policy (PredictChunk), observation validation, GMM scoring and the MLP. With
+``--speculative-first-chunk true`` the gateway starts that PredictChunk together with Embed (all hops still run;
+the policy's overlaps Embed and Route), so the policy stage no longer adds to the total.
 
 Prints: StartEpisode p50 / p99 (target p99 <= 5 ms), the gateway's own stage timings, Step over a direct
 policy call, and N concurrent episodes (errors must be 0).
 
     .venv/bin/python bench/bench_gateway.py [--episodes 300] [--steps 200] [--concurrency 64] [--in-process]
+        [--speculative-first-chunk true|false]
 """
 
 from __future__ import annotations
@@ -184,8 +187,9 @@ def main() -> int:
                   f"speculative first chunk: {args.speculative_first_chunk or 'the gateway default'}")  # fmt: skip
 
             # 0. What one bare gRPC round trip costs here now (a health Check on the gateway's server): the
-            # StartEpisode path has 5 sequential round trips (client->gateway->embedding, ->router->scoring,
-            # ->policy; Reset overlaps), so its overhead is about 5 of these plus the scoring and the MLP.
+            # StartEpisode path has 5 round trips (client->gateway->embedding, ->router->scoring, ->policy), all
+            # sequential unless the first chunk is speculative, so its overhead is about 5 of these plus the
+            # observation checks, the scoring and the MLP.
             import grpc
             from grpc_health.v1 import health_pb2, health_pb2_grpc
 

@@ -204,13 +204,14 @@ class GrpcPendingChunk:
     """A PredictChunk future (services.gateway.core.PendingChunk)."""
 
     def __init__(
-        self, peer: GrpcPolicyPeer, episode_id: str, future: grpc.Future | None, failure: PeerError | None
-    ):
+        self, peer: GrpcPolicyPeer, episode_id: str, started: float, future: grpc.Future | None,
+        failure: PeerError | None,
+    ):  # fmt: skip
         self.peer = peer
         self.episode_id = episode_id
         self.future = future
         self.failure = failure
-        self.started = time.perf_counter()
+        self.started = started  # taken before the call, which may well have ended by the time this is built
         self.ended = 0.0
         if future is not None:
             future.add_done_callback(self._on_done)
@@ -273,15 +274,15 @@ class GrpcPolicyPeer:
     def start_predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
     ) -> GrpcPendingChunk:
+        started = time.perf_counter()
         if timeout_s <= 0:
             failure = PeerError("policy", "deadline", "no time left for the call", code="DEADLINE_EXCEEDED")
-            return GrpcPendingChunk(self, episode_id, None, failure)
+            return GrpcPendingChunk(self, episode_id, started, None, failure)
         request = policy_pb2.PredictChunkRequest(
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
-        return GrpcPendingChunk(
-            self, episode_id, self.stub.PredictChunk.future(request, timeout=timeout_s), None
-        )
+        future = self.stub.PredictChunk.future(request, timeout=timeout_s)
+        return GrpcPendingChunk(self, episode_id, started, future, None)
 
 
 def wait_until_serving(channel: grpc.Channel, service: str, timeout_s: float) -> None:
