@@ -21,10 +21,10 @@ Stages (each one skipped when its output exists for the same configuration, so a
 The stack always stops at the end (also on error and Ctrl-C). A failed stage is marked in the index, later
 stages that need it are marked as not run, and the command exits non-zero. No figure is ever filled in.
 
-    att demo [--suites libero_object] [--tasks-per-suite 3] [--unseen-tasks 7] [--unseen-suites '']
+    att demo [--suites libero_object] [--tasks-per-suite 3] [--unseen-tasks 4] [--unseen-suites '']
              [--init-states 2] [--seeds 3] [--variants base,swap,task] [--max-steps 0] [--workers 2] [--out DIR]
 
-The default size (18 demonstrations, D of 60 rollouts, 90 evaluation episodes) finishes within 30 minutes on
+The default size (18 demonstrations, D of 42 rollouts, 90 evaluation episodes) finishes within 30 minutes on
 2 CPU cores, also from nothing; the cameras render only for the frames a service gets, so an episode costs a few
 seconds and the demonstrations (rendered on every step, as a dataset must be) are the longest stage. Scale up
 with e.g. ``--variants base,lan,object,swap,task`` (all LIBERO-PRO variants, ~6 more minutes) or
@@ -87,7 +87,7 @@ class DemoConfig:
         default=3, metadata={"help": "first N tasks of every seen suite: demonstrated and evaluated"}
     )
     unseen_tasks: int = field(
-        default=7,
+        default=4,
         metadata={"help": "the next K tasks of every seen suite go into D without demonstrations (failures)"},
     )
     unseen_suites: tuple[str, ...] = field(
