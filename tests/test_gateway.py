@@ -512,6 +512,30 @@ def test_policy_failure_ends_only_that_episode(stack, world):
     assert 'att_episodes_total{outcome="policy_failed"} 1.0' in text
 
 
+def test_open_episodes_are_capped(world, tmp_path):
+    stack, client = _start_stack(world, tmp_path, max_episodes=2)
+    try:
+        obs = world["backbone"].observation("act task")
+        first, second = (
+            client.start_episode(obs),
+            client.start_episode(world["backbone"].observation("abstain task")),
+        )
+        with pytest.raises(grpc.RpcError) as err:
+            client.start_episode(obs)
+        assert (
+            err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            and "2 episodes are open" in err.value.details()
+        )
+        client.end_episode(second.episode_id, False)  # an abstained episode counts until it ends, too
+        third = client.start_episode(obs)
+        assert third.acts and stack["gateway"].gateway.open_episodes() == 2
+        client.end_episode(first.episode_id, True)
+        client.end_episode(third.episode_id, True)
+        assert stack["gateway"].gateway.open_episodes() == 0
+    finally:
+        _stop_stack(stack, client)
+
+
 def test_abandoned_episodes_expire(world, tmp_path):
     clock = FakeClock()
     stack, client = _start_stack(world, tmp_path, clock=clock, episode_ttl_s=60.0, ended_ttl_s=60.0)
@@ -519,14 +543,18 @@ def test_abandoned_episodes_expire(world, tmp_path):
         obs = world["backbone"].observation("act task")
         abandoned = client.start_episode(obs)
         kept = client.start_episode(obs)
+        gateway = stack["gateway"].gateway
+        assert gateway.open_episodes() == 2
         clock.now += 45
         client.step(kept.episode_id, obs)  # touching an episode keeps it alive
         clock.now += 30
         with pytest.raises(grpc.RpcError) as err:
             client.step(abandoned.episode_id, obs)
         assert err.value.code() == grpc.StatusCode.NOT_FOUND and "expired" in err.value.details()
+        assert gateway.open_episodes() == 1  # the expired one is counted out, once
         assert client.step(kept.episode_id, obs).shape == (10, 7)
         client.end_episode(kept.episode_id, True)
+        assert gateway.open_episodes() == 0
         clock.now += 61
         stack["gateway"].gateway.expire_now()
         with pytest.raises(grpc.RpcError) as err:
