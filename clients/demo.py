@@ -22,12 +22,12 @@ The stack always stops at the end (also on error and Ctrl-C). A failed stage is 
 stages that need it are marked as not run, and the command exits non-zero. No figure is ever filled in.
 
     att demo [--suites libero_object] [--tasks-per-suite 3] [--unseen-tasks 4] [--unseen-suites '']
-             [--init-states 2] [--seeds 3] [--variants base,swap,task] [--max-steps 0] [--workers 2] [--out DIR]
+             [--init-states 2] [--seeds 3] [--variants base,swap] [--max-steps 0] [--workers 2] [--out DIR]
 
-The default size (18 demonstrations, D of 42 rollouts, 90 evaluation episodes) finishes within 30 minutes on
+The default size (18 demonstrations, D of 42 rollouts, 54 evaluation episodes) finishes within 30 minutes on
 2 CPU cores, also from nothing; the cameras render only for the frames a service gets, so an episode costs a few
 seconds and the demonstrations (rendered on every step, as a dataset must be) are the longest stage. Scale up
-with e.g. ``--variants base,lan,object,swap,task`` (all LIBERO-PRO variants, ~6 more minutes) or
+with e.g. ``--variants base,lan,object,swap,task`` (all LIBERO-PRO variants, ~10 more minutes) or
 ``--tasks-per-suite 5 --unseen-tasks 5 --suites libero_object,libero_spatial``.
 """
 
@@ -97,7 +97,7 @@ class DemoConfig:
     init_states: int = field(default=2, metadata={"help": "episodes (initial states) per task and seed"})
     seeds: int = field(default=3, metadata={"help": "seeds S; seed s visits init states s*N .. s*N+N-1"})
     variants: tuple[str, ...] = field(
-        default=("base", "swap", "task"),
+        default=("base", "swap"),
         metadata={"help": "evaluated variants: base and LIBERO-PRO lan, object, swap, task"},
     )
     workers: int = field(default=2, metadata={"help": "parallel environment processes of att sim"})
