@@ -89,8 +89,8 @@ class SharedEnv:
         self.init = index
         return self.env.reset(index)
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], bool, bool]:
-        out = self.env.step(action)
+    def step(self, action: np.ndarray, *, render: bool | None = None) -> tuple[dict[str, Any], bool, bool]:
+        out = self.env.step(action, render=render)
         if self.on_step is not None:
             self.on_step(self.init, self.env.steps)
         return out
