@@ -19,6 +19,7 @@ independently, no clusters) makes every query a full scan, the worst case for an
 from __future__ import annotations
 
 import argparse
+import importlib
 import itertools
 import json
 import os
@@ -145,6 +146,49 @@ def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 2) -> f
 MEDIAN_CPU: list[float] = []
 
 
+def time_against_baseline(
+    baseline: Path, bank: DetectorBank, z_vis: np.ndarray, z_text: np.ndarray, repeats: int
+) -> dict[str, float]:
+    """CPU medians of ``bank.scores`` and a baseline checkout's DetectorBank on the same arrays, alternating.
+
+    ``baseline`` is the root of another checkout (``git worktree add /tmp/base REV``). Its ``services``
+    package replaces this one in ``sys.modules`` once this run's objects exist, so both run in one process.
+    """
+    arrays = bank.arrays()
+    for name in [m for m in sys.modules if m == "services" or m.startswith("services.")]:
+        del sys.modules[name]
+    sys.path.insert(0, str(baseline.resolve()))
+    try:
+        old_bank = importlib.import_module("services.detector.bundle").DetectorBank.from_arrays(
+            arrays, bank.vision_dim, bank.text_dim
+        )
+    finally:
+        sys.path.remove(str(baseline.resolve()))
+    gap = np.abs(old_bank.scores(z_vis, z_text) - bank.scores(z_vis, z_text))
+    picks = np.linspace(0, len(z_vis) - 1, 64).astype(int)
+    samples = [(z_vis[i : i + 1], z_text[i : i + 1]) for i in picks]
+    times: dict[str, list[float]] = {"baseline": [], "this": [], "baseline_one": [], "this_one": []}
+    for _ in range(repeats):
+        for key, detectors in (("baseline", old_bank), ("this", bank)):
+            start = time.process_time()
+            detectors.scores(z_vis, z_text)
+            times[key].append(time.process_time() - start)
+            start = time.process_time()
+            for v, t in samples:
+                detectors.scores(v, t)
+            times[f"{key}_one"].append((time.process_time() - start) / len(samples))
+    med = {key: statistics.median(values) for key, values in times.items()}
+    return {
+        "baseline_batch_cpu_ms": med["baseline"] * 1e3,
+        "this_batch_cpu_ms": med["this"] * 1e3,
+        "batch_speedup": med["baseline"] / med["this"],
+        "baseline_one_cpu_us": med["baseline_one"] * 1e6,
+        "this_one_cpu_us": med["this_one"] * 1e6,
+        "one_speedup": med["baseline_one"] / med["this_one"],
+        "max_score_difference": float(gap.max()),
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=10_000, help="batch size of the batch figure")
@@ -171,6 +215,12 @@ def main() -> int:
     parser.add_argument("--shift", type=float, default=3.0, help="spread of shifted states, in jitters")
     parser.add_argument("--shifted-share", type=float, default=0.5, help="batch share of shifted seen states")
     parser.add_argument("--unseen-share", type=float, default=0.0, help="batch share of unseen-scene states")
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help="root of another checkout (git worktree add DIR REV): time its detectors side by side with these",
+    )
     parser.add_argument("--repeats", type=int, default=7, help="repeats of the batch figures (median)")
     parser.add_argument(
         "--single-repeats", type=int, default=2000, help="repeats of the one-sample figures (median)"
@@ -259,6 +309,9 @@ def main() -> int:
             for k, c in zip(single, MEDIAN_CPU[-len(single) :], strict=True)
         }
         single = {k: v * 1e6 for k, v in single.items()}
+        versus = (
+            time_against_baseline(args.baseline, bank, z_vis, z_text, args.repeats) if args.baseline else {}
+        )
 
     print(
         f"detector scoring, one core ({platform.processor() or platform.machine()}), Dv={args.vision_dim} "
@@ -275,6 +328,15 @@ def main() -> int:
     print(f"one sample (median of {args.single_repeats}):{'wall':>19}{'cpu':>12}")
     for key, value in single.items():
         print(f"  {key:<34} {value:9.1f} us {single_cpu[key.replace('_us', '_cpu_us')]:9.1f} us")
+    if versus:
+        print(
+            f"side by side with {args.baseline} (cpu medians, alternating; scores differ by at most "
+            f"{versus['max_score_difference']:.2g}):\n"
+            f"  batch      baseline {versus['baseline_batch_cpu_ms']:7.1f} ms  this {versus['this_batch_cpu_ms']:7.1f} ms"
+            f"  ({versus['batch_speedup']:.2f}x)\n"
+            f"  one sample baseline {versus['baseline_one_cpu_us']:7.1f} us  this {versus['this_one_cpu_us']:7.1f} us"
+            f"  ({versus['one_speedup']:.2f}x)"
+        )
     targets = {
         "batch_target_ms": 100.0,
         "single_target_us": 200.0,
@@ -301,6 +363,7 @@ def main() -> int:
         **{k: round(v, 2) for k, v in single.items()},
         **{k: round(v, 2) for k, v in single_cpu.items()},
         **targets,
+        **{k: round(v, 3) for k, v in versus.items()},
     }
     print(json.dumps(record))
     return 0
