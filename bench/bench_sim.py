@@ -1,12 +1,14 @@
-"""Sim client benchmark: LIBERO env step time with and without rendering, and episodes per minute of the
-parallel runner against a single process.
+"""Sim client benchmark: LIBERO env step time without cameras, with cameras rendered, with cameras skipped;
+then episodes per minute of the runner, rendering every step against rendering only the frames sent (chunk
+boundaries), in a single process and with parallel workers.
 
 The runner part uses a trivial policy: an in-process gRPC Policy server (loopback, port 0) answering every
-PredictChunk with a zero-motion chunk, so the figures measure the runner (env processes, stepping, rendering,
-observation transport), not a model. Episodes are capped with --max-steps. Env construction is included in
-the episode rate (each worker builds its own env), and reported apart.
+PredictChunk with a zero-motion chunk of --chunk actions, so the figures measure the runner (env processes,
+stepping, rendering, observation transport), not a model. Episodes are capped with --max-steps. Env
+construction is included in the episode rate (each worker builds its own env).
 
-    .venv/bin/python bench/bench_sim.py [--steps 20] [--image-size 128] [--episodes 4] [--max-steps 20] [--workers 2]
+    .venv/bin/python bench/bench_sim.py [--steps 20] [--image-size 64] [--episodes 4] [--max-steps 150] \
+        [--chunk 50] [--workers 2]
 """
 
 from __future__ import annotations
@@ -51,10 +53,14 @@ class ZeroPolicy(policy_pb2_grpc.PolicyServicer):
 
 def bench_env_steps(task, image_size: int, steps: int) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
-    for render in (False, True):
+    for name, cameras, render in (
+        ("camera-less env", False, False),
+        (f"cameras {image_size}px x2, rendered", True, True),
+        (f"cameras {image_size}px x2, skipped", True, False),
+    ):
         t0 = time.perf_counter()
         env = LiberoEpisodeEnv(
-            task, render=render, image_size=image_size, settle_steps=2, max_steps=steps + 5
+            task, render=cameras, image_size=image_size, settle_steps=2, max_steps=steps + 5
         )
         build = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -64,23 +70,22 @@ def bench_env_steps(task, image_size: int, steps: int) -> dict[str, dict[str, fl
         times = []
         for _ in range(steps):
             t0 = time.perf_counter()
-            env.step(ZERO)
+            env.step(ZERO, render=render)
             times.append(time.perf_counter() - t0)
         env.close()
-        name = f"render {image_size}px x2 cameras" if render else "no rendering"
         out[name] = {"build_s": build, "reset_s": reset, "step_median_ms": 1e3 * statistics.median(times),
                      "step_mean_ms": 1e3 * statistics.fmean(times)}  # fmt: skip
     return out
 
 
 def bench_runner(
-    args: argparse.Namespace, target: str, workers: int, specs: list[EpisodeSpec]
+    args: argparse.Namespace, target: str, workers: int, specs: list[EpisodeSpec], every_step: bool
 ) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         config = RunConfig(
             suites=specs[0].suite, variants="base", modes="baseline", workers=workers, image_size=args.image_size,
             max_steps=args.max_steps, settle_steps=2, policy=target, cache_path=str(Path(tmp) / "episodes.jsonl"),
-            progress=False, timeout_s=60.0,
+            progress=False, timeout_s=60.0, render_every_step=every_step,
         )  # fmt: skip
         summary = run_episodes(config, specs)
     if summary.errored:
@@ -98,10 +103,10 @@ def main() -> int:
     )
     parser.add_argument("--suite", default="libero_object")
     parser.add_argument("--steps", type=int, default=20, help="timed env steps per setting")
-    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--image-size", type=int, default=64, help="camera pixels (the demo's backbone: 64)")
     parser.add_argument("--episodes", type=int, default=4, help="episodes per runner setting")
-    parser.add_argument("--max-steps", type=int, default=20, help="env steps per episode")
-    parser.add_argument("--chunk", type=int, default=10, help="zero-policy chunk length")
+    parser.add_argument("--max-steps", type=int, default=150, help="env steps per episode")
+    parser.add_argument("--chunk", type=int, default=50, help="zero-policy chunk length (the demo's: 50)")
     parser.add_argument("--workers", type=int, default=2, help="env processes of the parallel setting")
     parser.add_argument("--skip-runner", action="store_true")
     args = parser.parse_args()
@@ -111,7 +116,7 @@ def main() -> int:
         f"== env step time ({args.suite} task 0, {args.steps} steps after one warm-up step, cpu count {os.cpu_count()})"
     )
     for name, r in bench_env_steps(tasks[0], args.image_size, args.steps).items():
-        print(f"  {name:28s} step median {r['step_median_ms']:7.1f} ms  mean {r['step_mean_ms']:7.1f} ms"
+        print(f"  {name:34s} step median {r['step_median_ms']:7.1f} ms  mean {r['step_mean_ms']:7.1f} ms"
               f"  (build {r['build_s']:.1f} s, reset {r['reset_s']:.1f} s)")  # fmt: skip
     if args.skip_runner:
         return 0
@@ -128,19 +133,25 @@ def main() -> int:
         for e in range(args.episodes // 2)
     ]
     print(f"== runner, baseline mode, zero-action gRPC policy, {len(specs)} episodes x {args.max_steps} steps, "
-          f"{args.image_size}px, env builds included")  # fmt: skip
+          f"chunks of {args.chunk}, {args.image_size}px, env builds included")  # fmt: skip
     try:
         results = {}
-        for label, workers in (
-            ("single process (in-process)", 0),
-            (f"parallel ({args.workers} spawn workers)", args.workers),
-        ):
-            r = bench_runner(args, target, workers, specs)
-            results[label] = r
-            print(f"  {label:30s} {r['episodes_per_min']:6.2f} episodes/min  (wall {r['wall_s']:.1f} s, "
-                  f"episode mean {r['episode_mean_s']:.2f} s, {r['steps']} steps)")  # fmt: skip
-        single, parallel = results.values()
-        print(f"  speed-up {parallel['episodes_per_min'] / single['episodes_per_min']:.2f}x")
+        for every_step in (True, False):
+            for label, workers in (("single process", 0), (f"{args.workers} spawn workers", args.workers)):
+                name = f"{'every step' if every_step else 'chunk boundaries'}, {label}"
+                r = bench_runner(args, target, workers, specs, every_step)
+                results[(every_step, workers)] = r
+                print(f"  render {name:38s} {r['episodes_per_min']:6.2f} episodes/min  (wall {r['wall_s']:.1f} s, "
+                      f"episode mean {r['episode_mean_s']:.2f} s, {r['steps']} steps)")  # fmt: skip
+        for workers in (0, args.workers):
+            print(
+                f"  chunk-boundary rendering speed-up, {'single' if workers == 0 else 'parallel'}: "
+                f"{results[(False, workers)]['episodes_per_min'] / results[(True, workers)]['episodes_per_min']:.1f}x"
+            )
+        print(
+            f"  parallel speed-up (chunk boundaries): "
+            f"{results[(False, args.workers)]['episodes_per_min'] / results[(False, 0)]['episodes_per_min']:.2f}x"
+        )
     finally:
         server.stop(None)
     return 0
