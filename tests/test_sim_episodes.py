@@ -19,6 +19,8 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from sim_env_wrapper import WrappedEnv
+
 from clients.att_client.observation import ObservationSpec, observation_from_proto  # noqa: E402
 from clients.att_client.pb import (  # noqa: E402
     embedding_pb2,
@@ -157,24 +159,15 @@ class MeanEmbedding(embedding_pb2_grpc.EmbeddingServicer):
         )
 
 
-class RecordingEnv:
+class RecordingEnv(WrappedEnv):
     """The real LIBERO env, recording what the runner asked of it; close() is left to the fixture."""
 
     def __init__(self, env: LiberoEpisodeEnv) -> None:
-        self.env = env
+        super().__init__(env)
         self.resets: list[dict[str, Any]] = []
         self.actions: list[list[np.ndarray]] = []
         self.after: list[list[dict[str, Any]]] = []
         self.rendered: list[list[bool]] = []
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.env, name)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name == "seed":
-            self.env.seed = value
-        else:
-            super().__setattr__(name, value)
 
     def reset(self, index: int) -> dict[str, Any]:
         obs = self.env.reset(index)

@@ -18,6 +18,8 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from sim_env_wrapper import WrappedEnv
+
 from clients.att_client.observation import ObservationSpec, observation_from_proto  # noqa: E402
 from clients.att_client.pb import policy_pb2, policy_pb2_grpc  # noqa: E402
 from clients.att_client.tensors import to_proto  # noqa: E402
@@ -56,21 +58,12 @@ class RecordingPolicy(policy_pb2_grpc.PolicyServicer):
         return policy_pb2.PredictChunkResponse(actions=to_proto(chunk_for(index)))
 
 
-class CountingEnv:
+class CountingEnv(WrappedEnv):
     """The real env; remembers the camera renders before and after every step the runner asked for."""
 
     def __init__(self, env: LiberoEpisodeEnv) -> None:
-        self.env = env
+        super().__init__(env)
         self.steps: list[tuple[bool, int]] = []  # (render asked, camera renders during the step)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.env, name)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name == "seed":
-            self.env.seed = value
-        else:
-            super().__setattr__(name, value)
 
     def reset(self, index: int) -> dict[str, Any]:
         self.steps = []

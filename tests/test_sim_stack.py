@@ -21,6 +21,8 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from sim_env_wrapper import WrappedEnv
+
 from clients import cli as att_cli  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
 from clients.sim.report import build_report  # noqa: E402
@@ -68,22 +70,13 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         chain.stop()
 
 
-class SharedEnv:
+class SharedEnv(WrappedEnv):
     """The real env of one task, kept across episodes (built once per module); ``on_step(init, step)`` hook."""
 
     def __init__(self, env: LiberoEpisodeEnv) -> None:
-        self.env = env
+        super().__init__(env)
         self.init = -1
         self.on_step: Callable[[int, int], None] | None = None
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.env, name)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name == "seed":
-            self.env.seed = value
-        else:
-            super().__setattr__(name, value)
 
     def reset(self, index: int) -> dict[str, Any]:
         self.init = index
