@@ -433,10 +433,7 @@ class NearestNeighborDetector(BaseEstimator):
         if cells.size * 2 > needed.size:
             return int(np.argmin(augmented @ ranking))
         for cell in cells:
-            start = int(starts[cell])
-            stop = start + int(
-                np.count_nonzero(self._sorted_radius[start : starts[cell + 1]] > threshold[cell])
-            )
+            start, stop = self._cell_rows(int(cell), float(threshold[cell]))
             ranked = augmented @ ranking[:, start:stop]
             local = int(np.argmin(ranked))
             if ranked[local] < best:
@@ -452,10 +449,14 @@ class NearestNeighborDetector(BaseEstimator):
         best: npt.NDArray[np.float32],
         arg: npt.NDArray[np.int64],
     ) -> None:
+        self._scan(queries, rows, *self._cell_rows(cell, threshold), best, arg)
+
+    def _cell_rows(self, cell: int, threshold: float | None) -> tuple[int, int]:
+        """Sorted-row range of a cell, cut to the rows farther than ``threshold`` from its centre (a prefix)."""
         start, stop = int(self._cell_starts[cell]), int(self._cell_starts[cell + 1])
-        if threshold is not None:  # radii descend within a cell: keep the rows farther out than the threshold
+        if threshold is not None:  # radii descend within a cell
             stop = start + int(np.count_nonzero(self._sorted_radius[start:stop] > threshold))
-        self._scan(queries, rows, start, stop, best, arg)
+        return start, stop
 
     def _scan(
         self,
