@@ -542,8 +542,11 @@ def test_detector_scores_match_the_estimators_in_float64(small_ds: Dataset, bund
         ],
         axis=1,
     )
-    np.testing.assert_allclose(
-        bundle.detector_scores(small_ds.z_vis, small_ds.z_text), expected, rtol=1e-4, atol=1e-3
+    checked = bundle.detector_scores(small_ds.z_vis, small_ds.z_text)
+    np.testing.assert_allclose(checked, expected, rtol=1e-4, atol=1e-3)
+    # The checked path hands its squared norms to the fused projection; the unchecked path computes its own.
+    np.testing.assert_array_equal(
+        bundle.detector_scores(small_ds.z_vis, small_ds.z_text, check_finite=False), checked
     )
 
 

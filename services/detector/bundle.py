@@ -52,8 +52,8 @@ class BundleError(ValueError):
     """A calibration bundle is missing, corrupt, or does not fit the caller's backbone / feature dims."""
 
 
-def check_embeddings(name: str, array: npt.ArrayLike, dim: int, *, check_finite: bool = True) -> F32:
-    """(B, dim) float32 view of an embedding batch, or ValueError naming the argument."""
+def embedding_rows(name: str, array: npt.ArrayLike, dim: int) -> F32:
+    """(B, dim) float32 view of an embedding batch, or ValueError naming the argument (no finite check)."""
     values = np.asarray(array)
     if values.dtype.kind not in "fiu":
         raise ValueError(f"{name}: must be numeric, got dtype {values.dtype}")
@@ -62,11 +62,27 @@ def check_embeddings(name: str, array: npt.ArrayLike, dim: int, *, check_finite:
         values = values[None, :]
     if values.ndim != 2 or values.shape[1] != dim:
         raise ValueError(f"{name}: expected shape (B, {dim}), got {np.shape(array)}")
-    # A row's squared norm is finite exactly when its entries are, unless squaring overflows (|x| > 1e19):
-    # one pass over the rows instead of an elementwise mask, with the exact check only where it is not finite.
-    if check_finite and not np.isfinite(np.einsum("ij,ij->i", values, values)).all():
-        if not np.isfinite(values).all():
-            raise ValueError(f"{name}: contains NaN or Inf")
+    return values
+
+
+def finite_squared_norms(name: str, values: F32) -> F32:
+    """Squared row norms of a float32 batch, or ValueError naming it when an entry is NaN or Inf.
+
+    A row's squared norm is finite exactly when its entries are, unless squaring overflows (|x| > 1e19):
+    one pass over the rows instead of an elementwise mask, with the exact check only where it is not
+    finite. The fused projection needs these norms too, so the check costs no extra pass over the batch.
+    """
+    squared = np.vecdot(values, values)
+    if not np.isfinite(squared).all() and not np.isfinite(values).all():
+        raise ValueError(f"{name}: contains NaN or Inf")
+    return squared
+
+
+def check_embeddings(name: str, array: npt.ArrayLike, dim: int, *, check_finite: bool = True) -> F32:
+    """(B, dim) float32 view of an embedding batch, or ValueError naming the argument."""
+    values = embedding_rows(name, array, dim)
+    if check_finite:
+        finite_squared_norms(name, values)
     return values
 
 
@@ -101,21 +117,25 @@ class DetectorBank:
             self.__dict__["_stacked"] = cached
         return cached
 
-    def projections(self, z_vis: F32, z_text: F32) -> dict[str, F32]:
+    def projections(
+        self, z_vis: F32, z_text: F32, squared_norms: tuple[F32, F32] | None = None
+    ) -> dict[str, F32]:
         """PCA-space inputs of the three GMMs (the kNN uses the vision one) for pre-validated float32 batches.
 
         Two GEMMs give all three without materialising z_fused: with the fused map's rows split by modality,
         W_f = [W_fv ; W_ft], fuse(v, t) @ W_f = (v @ W_fv) / |v| + (t @ W_ft) / |t|, so v @ [W_v | W_fv] and
         t @ [W_t | W_ft] hold every projection. All three are always computed the same way, so a detector's
-        score does not depend on which other detectors were requested.
+        score does not depend on which other detectors were requested. ``squared_norms`` are the rows'
+        ||v||^2 and ||t||^2 when the caller has them already (from the finite check).
         """
         vis_weight, text_weight = self._stacked_weights()
         vis_dim = self.projectors["gmm_vision"].n_components_
         text_dim = self.projectors["gmm_text"].n_components_
         by_vis, by_text = z_vis @ vis_weight, z_text @ text_weight
+        vis_sq, text_sq = squared_norms or (np.vecdot(z_vis, z_vis), np.vecdot(z_text, z_text))
         # Same zero-norm guard as fuse().
-        inv_vis = 1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", z_vis, z_vis)), np.float32(1e-12))
-        inv_text = 1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", z_text, z_text)), np.float32(1e-12))
+        inv_vis = 1.0 / np.maximum(np.sqrt(vis_sq), np.float32(1e-12))
+        inv_text = 1.0 / np.maximum(np.sqrt(text_sq), np.float32(1e-12))
         fused = by_vis[:, vis_dim:] * inv_vis[:, None]
         fused += by_text[:, text_dim:] * inv_text[:, None]
         fused += self.projectors["gmm_fused"]._bias32
@@ -125,12 +145,18 @@ class DetectorBank:
             "gmm_fused": fused,
         }
 
-    def scores(self, z_vis: F32, z_text: F32, names: tuple[str, ...] = DETECTOR_NAMES) -> F32:
+    def scores(
+        self,
+        z_vis: F32,
+        z_text: F32,
+        names: tuple[str, ...] = DETECTOR_NAMES,
+        squared_norms: tuple[F32, F32] | None = None,
+    ) -> F32:
         """Requested columns of u for pre-validated float32 (B, Dv) / (B, Dt) batches."""
         unknown = [name for name in names if name not in DETECTOR_NAMES]
         if unknown:
             raise ValueError(f"unknown detector {unknown[0]!r}; choose from {DETECTOR_NAMES}")
-        projected = self.projections(z_vis, z_text)
+        projected = self.projections(z_vis, z_text, squared_norms)
         out = np.empty((z_vis.shape[0], len(names)), dtype=np.float32)
         for column, name in enumerate(names):
             if name == "knn_vision":
@@ -267,29 +293,31 @@ class CalibrationBundle:
 
     def _inputs(
         self, z_vis: npt.ArrayLike, z_text: npt.ArrayLike, text_field: str, check_finite: bool
-    ) -> tuple[F32, F32]:
-        vis = check_embeddings("z_vis", z_vis, self.vision_dim, check_finite=check_finite)
-        text = check_embeddings(text_field, z_text, self.text_dim, check_finite=check_finite)
+    ) -> tuple[F32, F32, tuple[F32, F32] | None]:
+        """Validated float32 batches, with their squared row norms when the finite check computed them."""
+        vis = embedding_rows("z_vis", z_vis, self.vision_dim)
+        text = embedding_rows(text_field, z_text, self.text_dim)
         if vis.shape[0] != text.shape[0]:
             raise ValueError(f"{text_field}: has {text.shape[0]} rows but z_vis has {vis.shape[0]}")
-        return vis, text
+        if not check_finite:
+            return vis, text, None
+        return vis, text, (finite_squared_norms("z_vis", vis), finite_squared_norms(text_field, text))
 
     def detector_scores(
         self, z_vis: npt.ArrayLike, z_text: npt.ArrayLike, *, check_finite: bool = True
     ) -> F32:
         """u (Eq. 4) for every row: float32 (B, 4) in DETECTOR_NAMES order."""
-        vis, text = self._inputs(z_vis, z_text, "z_text", check_finite)
-        return self.detectors.scores(vis, text)
+        vis, text, norms = self._inputs(z_vis, z_text, "z_text", check_finite)
+        return self.detectors.scores(vis, text, squared_norms=norms)
 
-    def _vector(self, spec: RouterSpec, vis: F32, text: F32) -> F32:
+    def _vector(self, spec: RouterSpec, vis: F32, text: F32, norms: tuple[F32, F32] | None) -> F32:
         if self.config in BASELINE_FEATURES and spec is self.router:
             return self.detectors.features(BASELINE_FEATURES[self.config], vis, text)
-        return self.detectors.scores(vis, text, spec.input_names)
+        return self.detectors.scores(vis, text, spec.input_names, norms)
 
     def score_vector(self, z_vis: npt.ArrayLike, z_text: npt.ArrayLike, *, check_finite: bool = True) -> F32:
         """The router MLP's input for this configuration: float32 (B, k)."""
-        vis, text = self._inputs(z_vis, z_text, "z_text", check_finite)
-        return self._vector(self.router, vis, text)
+        return self._vector(self.router, *self._inputs(z_vis, z_text, "z_text", check_finite))
 
     def _classify(self, spec: RouterSpec, u: npt.ArrayLike, name: str) -> F32:
         values = np.asarray(u, dtype=np.float32)
@@ -309,8 +337,8 @@ class CalibrationBundle:
         self, z_vis: npt.ArrayLike, z_text_think: npt.ArrayLike, *, check_finite: bool = True
     ) -> F32:
         """Post-Think input: the fused GMM score for vision-only configs, else the config's own vector."""
-        vis, text = self._inputs(z_vis, z_text_think, "z_text_think", check_finite)
-        return self._vector(self.think_router or self.router, vis, text)
+        inputs = self._inputs(z_vis, z_text_think, "z_text_think", check_finite)
+        return self._vector(self.think_router or self.router, *inputs)
 
     def classify_think(self, u: npt.ArrayLike) -> F32:
         return self._classify(self.think_router or self.router, u, "u_think")

@@ -228,7 +228,7 @@ class ShrunkGaussianMixture(BaseEstimator):
             projected = np.asarray(X, dtype=np.float64) @ self._stacked_factors
             projected -= self._stacked_offsets
         blocks = projected.reshape(projected.shape[0], self.n_components_, -1)
-        return np.einsum("bkd,bkd->bk", blocks, blocks)
+        return np.vecdot(blocks, blocks)
 
     def component_distances(self, X: Array) -> Array:
         """D_M (Eq. 1) of every row to every component, (B, K); no input validation."""
@@ -369,7 +369,7 @@ class NearestNeighborDetector(BaseEstimator):
             return self._order[arg]
         if n_queries <= _FEW_QUERIES:
             return self._order[[self._nearest_one(row) for row in augmented]]
-        q_sqnorm = np.einsum("ij,ij->i", queries, queries)
+        q_sqnorm = np.vecdot(queries, queries)
         to_center = self._to_centers(augmented, q_sqnorm)
         own = np.argmin(to_center, axis=1)
         # Pass 1: each query's own cell gives the upper bound U.
@@ -378,7 +378,7 @@ class NearestNeighborDetector(BaseEstimator):
         for cell in np.flatnonzero(bounds[1:] > bounds[:-1]):
             self._scan_cell(augmented, by_cell[bounds[cell] : bounds[cell + 1]], int(cell), None, best, arg)
         diff = queries - self._sorted_rows[arg]
-        threshold = self._thresholds(to_center, np.sqrt(np.einsum("ij,ij->i", diff, diff)), q_sqnorm)
+        threshold = self._thresholds(to_center, np.sqrt(np.vecdot(diff, diff)), q_sqnorm)
         needed = self._cluster_radius > threshold
         needed[np.arange(n_queries), own] = False
         full = needed.sum(axis=1) * 2 > needed.shape[1]
@@ -484,7 +484,7 @@ class NearestNeighborDetector(BaseEstimator):
     def distances(self, X: Array) -> npt.NDArray[np.float64]:
         """S_kNN (Eq. 3) without input validation: the hot path."""
         diff = np.asarray(X, dtype=np.float64) - self.reference_[self.nearest(X)]
-        return np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        return np.sqrt(np.vecdot(diff, diff))
 
     def knn_score(self, X: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """S_kNN (Eq. 3): Euclidean distance to the nearest reference row (higher = more novel)."""
