@@ -120,6 +120,8 @@ services:
       - --server-port=50054
       - --server-metrics-port=9104
       - --scoring-target=scoring:50053
+      # true: the router scores with its own copy of the bundle, one hop fewer per StartEpisode (README)
+      - --score-in-process=${ATT_ROUTER_SCORE_IN_PROCESS:-false}
       - --embedding-target=embedding:50052
     ports: ["50054:50054", "9104:9104"]
     depends_on:

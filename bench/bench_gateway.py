@@ -6,13 +6,14 @@ its own process, as deployed (``--in-process`` runs them all as threads of this 
 StartEpisode's latency here is the non-model overhead: the hops client -> gateway -> embedding, router ->
 scoring, policy (PredictChunk), observation validation, GMM scoring and the MLP. With
 ``--speculative-first-chunk true`` the gateway starts that PredictChunk together with Embed (all hops still run;
-the policy's overlaps Embed and Route), so the policy stage no longer adds to the total.
+the policy's overlaps Embed and Route), so the policy stage no longer adds to the total. With
+``--score-in-process true`` the router scores with its own copy of the bundle: the router -> scoring hop goes.
 
 Prints: StartEpisode p50 / p99 (target p99 <= 5 ms), the gateway's own stage timings, Step over a direct
 policy call, and N concurrent episodes (errors must be 0).
 
     .venv/bin/python bench/bench_gateway.py [--episodes 300] [--steps 200] [--concurrency 64] [--in-process]
-        [--speculative-first-chunk true|false]
+        [--speculative-first-chunk true|false] [--score-in-process true|false]
 """
 
 from __future__ import annotations
@@ -62,7 +63,10 @@ def free_port() -> int:
 class ProcessStack:
     """The five services as processes (`python -m ...`), like `att stack up` runs them."""
 
-    def __init__(self, bundle_path: Path, workers: int, store: str, image_size: int, gateway_args: list[str]):
+    def __init__(
+        self, bundle_path: Path, workers: int, store: str, image_size: int, gateway_args: list[str],
+        router_args: list[str],
+    ):  # fmt: skip
         self.ports = {name: free_port() for name in ("embedding", "policy", "scoring", "router", "gateway")}
         t = {name: f"127.0.0.1:{port}" for name, port in self.ports.items()}
         server = lambda name: ["--server-port", str(self.ports[name]), "--server-max-workers", str(workers)]  # noqa: E731
@@ -73,7 +77,7 @@ class ProcessStack:
                        "--max-workers", str(workers), "--image-size", str(image_size)],
             "scoring": ["services.scoring", "--bundle", str(bundle_path), *server("scoring")],
             "router": ["services.router", "--bundle", str(bundle_path), "--scoring-target", t["scoring"],
-                       "--embedding-target", t["embedding"], *server("router")],
+                       "--embedding-target", t["embedding"], *router_args, *server("router")],
             "gateway": ["services.gateway", "--embedding-target", t["embedding"], "--router-target", t["router"],
                         "--policy-target", t["policy"], "--scoring-target", t["scoring"], "--episode-store", store,
                         *gateway_args, *server("gateway")],
@@ -114,13 +118,15 @@ class ThreadStack:
     """The five services as servers inside this process."""
 
     def __init__(
-        self, backbone: SyntheticBackbone, bundle_path: Path, workers: int, store: str, gateway_options: dict
-    ):
+        self, backbone: SyntheticBackbone, bundle_path: Path, workers: int, store: str, gateway_options: dict,
+        score_in_process: bool,
+    ):  # fmt: skip
         self.chain = start_chain(
             backbone,
             bundle_path,
             episode_store=store,
             server=ServerConfig(max_workers=workers),
+            score_in_process=score_in_process,
             **gateway_options,
         )
         self.targets = {"gateway": self.chain.target, "policy": self.chain.policy.target}
@@ -146,6 +152,10 @@ def main() -> int:
         help="the gateway's setting of that name (default: the gateway's default)",
     )  # fmt: skip
     parser.add_argument(
+        "--score-in-process", choices=("true", "false"), default="false",
+        help="the router's setting of that name: score with its own bundle, no router -> scoring hop",
+    )  # fmt: skip
+    parser.add_argument(
         "--image-size", type=int, default=32, help="camera frames (two cameras) are SIZE x SIZE"
     )
     args = parser.parse_args()
@@ -167,11 +177,15 @@ def main() -> int:
     if args.speculative_first_chunk is not None:
         gateway_options["speculative_first_chunk"] = args.speculative_first_chunk == "true"
         gateway_args = ["--speculative-first-chunk", args.speculative_first_chunk]
+    score_in_process = args.score_in_process == "true"
     with tempfile.TemporaryDirectory() as store:
         t0 = time.perf_counter()
         stack = (
-            ThreadStack(backbone, bundle_path, workers, store, gateway_options) if args.in_process
-            else ProcessStack(bundle_path, workers, store, args.image_size, gateway_args)
+            ThreadStack(backbone, bundle_path, workers, store, gateway_options, score_in_process) if args.in_process
+            else ProcessStack(
+                bundle_path, workers, store, args.image_size, gateway_args,
+                ["--score-in-process", args.score_in_process],
+            )
         )  # fmt: skip
         startup = time.perf_counter() - t0
         client = GatewayClient(stack.targets["gateway"], timeout_s=30)
@@ -184,7 +198,8 @@ def main() -> int:
                   f"load average {load:.1f} at start; synthetic backbone "
                   f"(cameras {backbone.cameras} {backbone.image_shape[0]}x{backbone.image_shape[1]}, "
                   f"Dv={backbone.vision_dim}, Dt={backbone.text_dim}), bundle {bundle_path.name} (gmm_fused); "
-                  f"speculative first chunk: {args.speculative_first_chunk or 'the gateway default'}")  # fmt: skip
+                  f"speculative first chunk: {args.speculative_first_chunk or 'the gateway default'}; "
+                  f"router scores in process: {args.score_in_process}")  # fmt: skip
 
             # 0. What one bare gRPC round trip costs here now (a health Check on the gateway's server): the
             # StartEpisode path has 5 round trips (client->gateway->embedding, ->router->scoring, ->policy), all

@@ -72,7 +72,7 @@ def world():
     return {"backbone": backbone, "bundle_path": path, "cases": cases, "texts": texts}
 
 
-def _start_stack(world, tmp_path, clock=None, **gateway_options):
+def _start_stack(world, tmp_path, clock=None, score_in_process=False, **gateway_options):
     backbone = world["backbone"]
     embedding = start_synthetic_embedding(backbone)
     policy = start_synthetic_policy(backbone)
@@ -83,6 +83,7 @@ def _start_stack(world, tmp_path, clock=None, **gateway_options):
             scoring_target=f"127.0.0.1:{scoring.port}",
             embedding_target=embedding.target,
             think_timeout_s=2.0,
+            score_in_process=score_in_process,
         )  # fmt: skip
     )
     options = {
@@ -351,6 +352,22 @@ def speculative(world, tmp_path):
     assert stack["gateway"].gateway.settings.speculative_first_chunk  # separate policy server: on
     yield stack, client
     _stop_stack(stack, client)
+
+
+def test_router_scoring_in_process_needs_no_scoring_service(world, tmp_path):
+    stack, client = _start_stack(world, tmp_path, score_in_process=True)
+    try:
+        stack["scoring"].stop()  # only waited for at startup; no StartEpisode calls it now
+        backbone = world["backbone"]
+        act = client.start_episode(backbone.observation("act task"))
+        assert act.acts and act.first_chunk is not None and act.timings["score"] > 0
+        assert client.step(act.episode_id, backbone.observation("act task")).shape == (10, 7)
+        assert client.end_episode(act.episode_id, success=True).recorded
+        assert client.start_episode(backbone.observation("abstain task")).decision == "abstain"
+        thought = client.start_episode(backbone.observation("think and act"))
+        assert (thought.initial_decision, thought.decision) == ("think", "act") and thought.think["parsed"]
+    finally:
+        _stop_stack(stack, client)
 
 
 def test_speculative_first_chunk_is_the_act_answer(speculative, world):

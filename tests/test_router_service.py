@@ -261,3 +261,61 @@ def test_two_phase_route_asks_for_the_observation_only_when_it_thinks(services, 
         "observation"
     )
     assert controls.calls["Think"] == 1
+
+
+def test_in_process_scoring_decides_alike_without_the_scoring_service(services, world):
+    """score_in_process: the same decisions and scores as through the scoring service, with no scoring service
+    at all; the router exports the score metrics; a reload changes what it scores with; a scoring failure
+    abstains."""
+    import urllib.request
+
+    router = build_router_server(
+        RouterServiceConfig(
+            bundle=str(world["path_a"]),
+            score_in_process=True,
+            scoring_target="",
+            embedding_target=services["embedding"].target,
+            think_timeout_s=1.0,
+            server=ServerConfig(metrics_port=0),
+        )  # fmt: skip
+    )
+    channel = grpc.insecure_channel(f"127.0.0.1:{router.port}")
+    try:
+        local = router_pb2_grpc.RouterStub(channel)
+        for case, instruction in ((0, "pick the bowl"), (2, "pick the bowl"), (1, "think and act")):
+            remote, mine = (
+                _route(services["stub"], world, case, instruction),
+                _route(local, world, case, instruction),
+            )
+            assert (mine.initial_decision, mine.decision) == (remote.initial_decision, remote.decision)
+            assert list(mine.score_vector) == list(remote.score_vector)
+            assert (
+                list(mine.detector_scores) == list(remote.detector_scores)
+                and mine.bundle_id == remote.bundle_id
+            )
+        text = (
+            urllib.request.urlopen(f"http://127.0.0.1:{router.handle.metrics_port}/metrics", timeout=5)
+            .read()
+            .decode()
+        )
+        assert 'att_detector_score_count{detector="gmm_fused"} 3.0' in text
+        assert "att_scored_embeddings_total 3.0" in text
+
+        reloaded = local.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(world["path_b"])), timeout=30)
+        after = _route(local, world, 0)
+        assert after.bundle_id == reloaded.bundle_id == CalibrationBundle.load(world["path_b"]).bundle_id
+        assert after.failure == ""  # the scores and the MLP come from one bundle: no mismatch is possible
+
+        def broken(z_vis, z_text):
+            raise RuntimeError("bundle arrays gone")
+
+        router.servicer.router.scoring.scorer.score = broken
+        failed = _route(local, world, 0)
+        assert failed.decision == ABSTAIN and failed.failure == "scoring failed"
+        assert (
+            "in-process scoring" in failed.reason
+            and failed.initial_decision == tensor_pb2.DECISION_UNSPECIFIED
+        )
+    finally:
+        channel.close()
+        router.stop()

@@ -398,11 +398,12 @@ def start_chain(
     *,
     episode_store: str | Path = "",
     server: ServerConfig | None = None,
+    score_in_process: bool = False,
     **gateway_options: Any,
 ) -> SyntheticChain:
     """The whole StartEpisode -> Step -> EndEpisode chain on port 0: synthetic embedding + policy (``backbone``),
-    real scoring and router on ``bundle``, real gateway (``gateway_options``: further GatewayServiceConfig
-    fields). Whatever started is stopped again if a later part fails to start."""
+    real scoring and router on ``bundle`` (the router's ``score_in_process`` as given), real gateway
+    (``gateway_options``: further GatewayServiceConfig fields). Whatever started is stopped again if a later part fails to start."""
     from services.gateway.server import GatewayServiceConfig, build_gateway_server
     from services.router.server import RouterServiceConfig, build_router_server
     from services.scoring.server import ScoringServiceConfig, build_scoring_server
@@ -422,7 +423,8 @@ def start_chain(
         router = build_router_server(
             own(
                 RouterServiceConfig(
-                    bundle=str(bundle), scoring_target=f"127.0.0.1:{scoring.port}", embedding_target=embedding.target
+                    bundle=str(bundle), scoring_target=f"127.0.0.1:{scoring.port}", embedding_target=embedding.target,
+                    score_in_process=score_in_process,
                 )
             )
         )  # fmt: skip

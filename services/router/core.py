@@ -12,13 +12,14 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
 from services.common.peers import Deadline, PeerError
-from services.scoring.core import BundleHolder, ScoreResult
+from services.scoring.core import BundleHolder, Scorer, ScoreResult
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +33,26 @@ class AlreadyRouted(RuntimeError):
 
 class ScoringPeer(Protocol):
     def score(self, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> ScoreResult: ...
+
+
+class InProcessScoring:
+    """A ScoringPeer that scores with the router's own bundle: the StartEpisode path loses the router->scoring
+    hop. The router holds that bundle anyway (it re-scores locally after Think) and reloads it with
+    ReloadBundle. ``observe`` sees every result (the servicer exports the score metrics through it)."""
+
+    def __init__(self, holder: BundleHolder, observe: Callable[[ScoreResult], None] | None = None):
+        self.scorer = Scorer(holder)
+        self.observe = observe
+
+    def score(self, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> ScoreResult:
+        try:
+            result = self.scorer.score(z_vis, z_text)
+        except Exception as exc:  # noqa: BLE001 - like a remote scoring failure: no evidence, so Abstain
+            logger.exception("in-process scoring failed")
+            raise PeerError("scoring", "failed", f"in-process scoring: {type(exc).__name__}: {exc}") from None
+        if self.observe is not None:
+            self.observe(result)
+        return result
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ from services.router.core import (
     ABSTAIN,
     DECISION_NAMES,
     AlreadyRouted,
+    InProcessScoring,
     NoThinkPending,
     Router,
     RouteResult,
@@ -44,6 +45,7 @@ from services.router.core import (
     classify,
 )
 from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatch, BundleMissing, ScoreResult
+from services.scoring.server import ScoreMetrics
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +67,13 @@ class RouterServiceConfig:
         default="", metadata={"help": "calibration bundle path (required; the scoring service's)"}
     )
     scoring_target: str = field(default="127.0.0.1:50053", metadata={"help": "scoring service host:port"})
+    score_in_process: bool = field(
+        default=False,
+        metadata={
+            "help": "score first embeddings with the router's own copy of the bundle instead of calling the "
+            "scoring service: one hop fewer per StartEpisode; the router then exports the score metrics"
+        },
+    )
     embedding_target: str = field(
         default="127.0.0.1:50052", metadata={"help": "embedding service (Think) host:port"}
     )
@@ -97,7 +106,8 @@ class RouterServiceConfig:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.think_max_new_tokens < 0:
             raise ValueError(f"think_max_new_tokens: must be >= 0, got {self.think_max_new_tokens}")
-        for name in ("scoring_target", "embedding_target"):
+        required = ("embedding_target",) + (() if self.score_in_process else ("scoring_target",))
+        for name in required:
             if not getattr(self, name):
                 raise ValueError(f"{name}: must not be empty")
 
@@ -302,9 +312,16 @@ def build_router_server(config: RouterServiceConfig) -> RouterServer:
         config.bundle, BundleExpectation(config.backbone_id, config.vision_dim, config.text_dim)
     )
     max_bytes = config.server.max_message_bytes
-    scoring_channel = create_channel(
-        config.scoring_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes
-    )
+    registry = CollectorRegistry()
+    channels: list[grpc.Channel] = []
+    scoring: InProcessScoring | GrpcScoringPeer
+    if config.score_in_process:
+        scoring = InProcessScoring(holder, ScoreMetrics(registry).observe)
+    else:
+        channels.append(
+            create_channel(config.scoring_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes)
+        )
+        scoring = GrpcScoringPeer(channels[-1])
     embedding_channel = create_channel(
         config.embedding_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes
     )
@@ -314,18 +331,17 @@ def build_router_server(config: RouterServiceConfig) -> RouterServer:
         think_max_new_tokens=config.think_max_new_tokens,
         fail_with_error=config.on_scoring_failure == "error",
     )
+    channels.append(embedding_channel)
     router = Router(
-        holder, GrpcScoringPeer(scoring_channel), GrpcThinkingPeer(embedding_channel, config.think_max_new_tokens),
-        settings,
-    )  # fmt: skip
-    registry = CollectorRegistry()
+        holder, scoring, GrpcThinkingPeer(embedding_channel, config.think_max_new_tokens), settings
+    )
     servicer = RouterServicer(router, registry)
     server, port, handle = build_server(
         config.server, lambda s: router_pb2_grpc.add_RouterServicer_to_server(servicer, s), [SERVICE_NAME],
         registry=registry,
     )  # fmt: skip
     handle.mark_serving()
-    return RouterServer(server, port, handle, servicer, (scoring_channel, embedding_channel))
+    return RouterServer(server, port, handle, servicer, tuple(channels))
 
 
 def create_server(config: RouterServiceConfig) -> tuple[grpc.Server, int]:

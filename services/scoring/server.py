@@ -14,7 +14,14 @@ from clients.att_client.tensors import from_proto, to_proto
 from services.common.errors import handle_errors
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.common.services import SCORING_SERVICE
-from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatch, BundleMissing, Scorer
+from services.scoring.core import (
+    BundleExpectation,
+    BundleHolder,
+    BundleMismatch,
+    BundleMissing,
+    Scorer,
+    ScoreResult,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -53,19 +60,34 @@ class ScoringServiceConfig:
                 raise ValueError(f"{name}: must be positive, got {value}")
 
 
-class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
-    def __init__(self, scorer: Scorer, registry: CollectorRegistry):
-        self.scorer = scorer
+class ScoreMetrics:
+    """Score distributions of scored embeddings, exported by whichever service scored them: the scoring
+    service, or the router when it scores in process (``RouterServiceConfig.score_in_process``)."""
+
+    def __init__(self, registry: CollectorRegistry):
         self.detector_score = Histogram(
             "att_detector_score", "Detector scores of scored embeddings (paper Eq. 4 entries).", ["detector"],
             buckets=SCORE_BUCKETS, registry=registry,
         )  # fmt: skip
-        self.reloads = Counter(
-            "att_bundle_reloads_total", "Bundle reload requests by result.", ["result"], registry=registry
-        )
         self.scored = Counter("att_scored_embeddings_total", "Embeddings scored.", registry=registry)
         # labels() takes a lock and builds a key per call; every request asks for the same few children.
         self.detector_score_of = functools.cache(self.detector_score.labels)
+
+    def observe(self, result: ScoreResult) -> None:
+        for column, name in enumerate(result.detector_names):
+            hist = self.detector_score_of(name)
+            for value in result.detector_scores[:, column]:
+                hist.observe(float(value))
+        self.scored.inc(len(result.detector_scores))
+
+
+class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
+    def __init__(self, scorer: Scorer, registry: CollectorRegistry):
+        self.scorer = scorer
+        self.metrics = ScoreMetrics(registry)
+        self.reloads = Counter(
+            "att_bundle_reloads_total", "Bundle reload requests by result.", ["result"], registry=registry
+        )
 
     @handle_errors()
     def Score(
@@ -74,11 +96,7 @@ class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
         z_vis = from_proto(request.z_vis, "z_vis", dtype="float32", ndim=2, finite=True)
         z_text = from_proto(request.z_text, "z_text", dtype="float32", ndim=2, finite=True)
         result = self.scorer.score(z_vis, z_text)
-        for column, name in enumerate(result.detector_names):
-            hist = self.detector_score_of(name)
-            for value in result.detector_scores[:, column]:
-                hist.observe(float(value))
-        self.scored.inc(len(z_vis))
+        self.metrics.observe(result)
         return scoring_pb2.ScoreResponse(
             detector_scores=to_proto(result.detector_scores),
             detector_names=result.detector_names,
