@@ -72,7 +72,8 @@ def finite_squared_norms(name: str, values: F32) -> F32:
     one pass over the rows instead of an elementwise mask, with the exact check only where it is not
     finite. The fused projection needs these norms too, so the check costs no extra pass over the batch.
     """
-    squared = np.vecdot(values, values)
+    with np.errstate(over="ignore"):  # an overflow is re-checked exactly below
+        squared = np.vecdot(values, values)
     if not np.isfinite(squared).all() and not np.isfinite(values).all():
         raise ValueError(f"{name}: contains NaN or Inf")
     return squared
