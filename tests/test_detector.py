@@ -196,6 +196,27 @@ def test_ivf_knn_is_exact_and_reads_few_rows_near_seen_scenes(monkeypatch: pytes
     assert scanned[0] < 0.2 * near.shape[0] * reference.shape[0]  # the bound skipped most cells
 
 
+def test_ivf_knn_chooses_more_cells_for_more_scenes_and_stays_exact() -> None:
+    rng = np.random.default_rng(14)
+    few, many = rng.standard_normal((8, 16)) * 4.0, rng.standard_normal((160, 16)) * 4.0
+    chosen = {}
+    for name, centres in (("few", few), ("many", many)):
+        reference = _scene_rows(rng, centres, 4096, 0.2).astype(np.float32)
+        knn = NearestNeighborDetector(random_state=3).fit(reference)
+        assert sorted(knn.cell_costs_) == [16, 32, 64, 128]  # sqrt(4096) x (1/4, 1/2, 1, 2)
+        chosen[name] = min(knn.cell_costs_, key=knn.cell_costs_.__getitem__)
+        assert len(knn.cluster_radius_) == chosen[name]
+        again = NearestNeighborDetector(random_state=3).fit(reference)
+        assert again.cell_costs_ == knn.cell_costs_  # seeded: the same choice on every load of a bundle
+        queries = _scene_rows(rng, centres, 300, 0.5).astype(np.float32)
+        direct = np.sqrt(((queries[:, None, :] - reference[None].astype(np.float64)) ** 2).sum(-1)).min(
+            axis=1
+        )
+        np.testing.assert_allclose(knn.distances(queries), direct, rtol=1e-5, atol=1e-6)
+    # 160 scenes in 16 or 32 cells would put several scenes in each cell, and the bounds would admit most cells.
+    assert chosen["many"] >= 64 and chosen["many"] > chosen["few"]
+
+
 def test_ivf_knn_bounds_stay_exact_far_from_the_origin() -> None:
     # float32 rounding of ||q||^2 - 2 q.c + ||c||^2 grows with the norms; the bound's slack must cover it.
     rng = np.random.default_rng(13)

@@ -34,6 +34,11 @@ _MAX_CELLS = 256
 _KMEANS_ITERATIONS = 20
 # Batches up to this size are searched one query at a time (less bookkeeping than the grouped batch path).
 _FEW_QUERIES = 8
+# n_clusters=None: below this many reference rows the cell count is sqrt(n)/2; from it on, the candidates
+# sqrt(n) x _CELL_FACTORS are tried on _CELL_TRIAL_QUERIES held-out rows and the cheapest is kept.
+_CELL_SEARCH_MIN_ROWS = 4096
+_CELL_FACTORS = (0.25, 0.5, 1.0, 2.0)
+_CELL_TRIAL_QUERIES = 512
 
 
 def _need_two_samples(name: str, n_samples: int) -> None:
@@ -256,7 +261,7 @@ class NearestNeighborDetector(BaseEstimator):
     recomputed from the chosen row's coordinates:
 
     - ``"ivf"`` (default): a k-means partition of the reference rows (scikit-learn ``KMeans``, ``n_clusters``
-      cells). A query scans its nearest cell first, which gives an upper bound U on its 1-NN distance. By the
+      cells; None chooses the count, see ``_choose_cells``). A query scans its nearest cell first, which gives an upper bound U on its 1-NN distance. By the
       triangle inequality a row x of cell j is at least ||q - c_j|| - ||x - c_j|| away, so only the rows with
       ||x - c_j|| > ||q - c_j|| - U can beat U; each cell keeps its rows sorted by ||x - c_j||, descending, so
       those rows are a prefix of the cell, scanned with one GEMM per cell for all the queries that need it.
@@ -300,8 +305,14 @@ class NearestNeighborDetector(BaseEstimator):
         self.n_samples_fit_ = n_rows
         if self.algorithm == "sklearn":
             self.index_ = NearestNeighbors(n_neighbors=1, algorithm="brute").fit(self.reference_)
-        wanted = self.n_clusters if self.n_clusters is not None else round(np.sqrt(n_rows) / 2)
-        n_cells = int(min(max(1, wanted), _MAX_CELLS, n_rows)) if self.algorithm == "ivf" else 1
+        self.cell_costs_: dict[int, float] = {}
+        if self.algorithm != "ivf":
+            wanted = 1
+        elif self.n_clusters is not None:
+            wanted = int(self.n_clusters)
+        else:
+            wanted = self._choose_cells(self.reference_)
+        n_cells = int(min(max(1, wanted), _MAX_CELLS, n_rows))
         if n_cells > 1:
             with warnings.catch_warnings():  # duplicate rows may leave fewer distinct cells: harmless here
                 warnings.simplefilter("ignore", ConvergenceWarning)
@@ -345,6 +356,42 @@ class NearestNeighborDetector(BaseEstimator):
         self._center_matrix = np.ascontiguousarray(
             np.concatenate([-2.0 * centers.T, centers_sqnorm[None, :]], axis=0), dtype=np.float32
         )
+
+    def _choose_cells(self, rows: npt.NDArray[np.float32]) -> int:
+        """The cell count of ``n_clusters=None``: the candidate whose index compares the fewest rows.
+
+        Too few cells and each spans several scenes, so the triangle-inequality bound admits many of them; too
+        many and the query-to-centre distances dominate. Rows held out of a trial index built with each
+        candidate count stand for queries like the reference rows (new initial states of seen scenes, what a
+        serving detector mostly sees); a candidate's cost is its centre distances plus the rows it scanned, per
+        query, and lands in ``cell_costs_``. The choice is deterministic for a given ``random_state``.
+        """
+        n_rows = rows.shape[0]
+        if n_rows < _CELL_SEARCH_MIN_ROWS:
+            return round(np.sqrt(n_rows) / 2)
+        candidates = sorted({min(_MAX_CELLS, max(2, round(np.sqrt(n_rows) * f))) for f in _CELL_FACTORS})
+        held = np.random.default_rng(self.random_state).choice(
+            n_rows, size=min(_CELL_TRIAL_QUERIES, n_rows // 8), replace=False
+        )
+        kept = np.ones(n_rows, dtype=bool)
+        kept[held] = False
+        for cells in candidates:
+            trial = NearestNeighborDetector(
+                n_clusters=cells, chunk_size=self.chunk_size, random_state=self.random_state
+            )
+            trial.set_reference(rows[kept])
+            scanned = 0
+            scan = trial._scan
+
+            def counted(queries, rows_, start, stop, best, arg, scan=scan):  # type: ignore[no-untyped-def]
+                nonlocal scanned
+                scanned += rows_.size * max(stop - start, 0)
+                scan(queries, rows_, start, stop, best, arg)
+
+            trial._scan = counted  # type: ignore[method-assign]
+            trial.nearest(rows[held])
+            self.cell_costs_[cells] = scanned / held.size + len(trial.cluster_radius_)
+        return min(self.cell_costs_, key=self.cell_costs_.__getitem__)  # ties: the fewer cells
 
     @classmethod
     def from_reference(cls, reference: npt.ArrayLike) -> NearestNeighborDetector:
