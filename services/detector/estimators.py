@@ -261,9 +261,9 @@ class NearestNeighborDetector(BaseEstimator):
     recomputed from the chosen row's coordinates:
 
     - ``"ivf"`` (default): a k-means partition of the reference rows (scikit-learn ``KMeans``, ``n_clusters``
-      cells; None chooses the count, see ``_choose_cells``). A query scans its nearest cell first, which gives an upper bound U on its 1-NN distance. By the
-      triangle inequality a row x of cell j is at least ||q - c_j|| - ||x - c_j|| away, so only the rows with
-      ||x - c_j|| > ||q - c_j|| - U can beat U; each cell keeps its rows sorted by ||x - c_j||, descending, so
+      cells; None chooses the count, see ``_choose_cells``). A query scans its nearest cell first, which gives
+      an upper bound U on its 1-NN distance. By the triangle inequality a row x of cell j is at least
+      ||q - c_j|| - ||x - c_j|| away, so only the rows with ||x - c_j|| > ||q - c_j|| - U can beat U; each cell keeps its rows sorted by ||x - c_j||, descending, so
       those rows are a prefix of the cell, scanned with one GEMM per cell for all the queries that need it.
       Queries whose bound admits more than half of the cells are scanned in full instead. Reference sets of
       first frames cluster by scene, and then few cells are read; on unstructured data it costs a full scan.
@@ -376,21 +376,12 @@ class NearestNeighborDetector(BaseEstimator):
         kept = np.ones(n_rows, dtype=bool)
         kept[held] = False
         for cells in candidates:
-            trial = NearestNeighborDetector(
+            trial = _CountingIndex(
                 n_clusters=cells, chunk_size=self.chunk_size, random_state=self.random_state
             )
             trial.set_reference(rows[kept])
-            scanned = 0
-            scan = trial._scan
-
-            def counted(queries, rows_, start, stop, best, arg, scan=scan):  # type: ignore[no-untyped-def]
-                nonlocal scanned
-                scanned += rows_.size * max(stop - start, 0)
-                scan(queries, rows_, start, stop, best, arg)
-
-            trial._scan = counted  # type: ignore[method-assign]
             trial.nearest(rows[held])
-            self.cell_costs_[cells] = scanned / held.size + len(trial.cluster_radius_)
+            self.cell_costs_[cells] = trial.compared / held.size + len(trial.cluster_radius_)
         return min(self.cell_costs_, key=self.cell_costs_.__getitem__)  # ties: the fewer cells
 
     @classmethod
@@ -542,3 +533,21 @@ class NearestNeighborDetector(BaseEstimator):
     def score_samples(self, X: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """scikit-learn convention (higher = more typical): -S_kNN."""
         return -self.knn_score(X)
+
+
+class _CountingIndex(NearestNeighborDetector):
+    """A trial index of ``NearestNeighborDetector._choose_cells``: counts the (query, row) pairs it compares."""
+
+    compared = 0
+
+    def _scan(
+        self,
+        queries: npt.NDArray[np.float32],
+        rows: npt.NDArray[np.int64],
+        start: int,
+        stop: int,
+        best: npt.NDArray[np.float32],
+        arg: npt.NDArray[np.int64],
+    ) -> None:
+        self.compared += rows.size * max(stop - start, 0)
+        super()._scan(queries, rows, start, stop, best, arg)
