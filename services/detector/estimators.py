@@ -263,10 +263,11 @@ class NearestNeighborDetector(BaseEstimator):
     - ``"ivf"`` (default): a k-means partition of the reference rows (scikit-learn ``KMeans``, ``n_clusters``
       cells; None chooses the count, see ``_choose_cells``). A query scans its nearest cell first, which gives
       an upper bound U on its 1-NN distance. By the triangle inequality a row x of cell j is at least
-      ||q - c_j|| - ||x - c_j|| away, so only the rows with ||x - c_j|| > ||q - c_j|| - U can beat U; each cell keeps its rows sorted by ||x - c_j||, descending, so
-      those rows are a prefix of the cell, scanned with one GEMM per cell for all the queries that need it.
-      Queries whose bound admits more than half of the cells are scanned in full instead. Reference sets of
-      first frames cluster by scene, and then few cells are read; on unstructured data it costs a full scan.
+      ||q - c_j|| - ||x - c_j|| away, so only the rows with ||x - c_j|| > ||q - c_j|| - U can beat U; each
+      cell keeps its rows sorted by ||x - c_j||, descending, so those rows are a prefix of the cell, scanned
+      with one GEMM per cell for all the queries that need it. Queries whose bound admits more than half of
+      the cells are scanned in full instead. Reference sets of first frames cluster by scene, and then few
+      cells are read; on unstructured data it costs a full scan.
     - ``"brute"``: every row, ranked by chunked float32 GEMMs against cached squared norms (||r||^2 - 2 r.x).
     - ``"sklearn"``: scikit-learn's ``NearestNeighbors(algorithm="brute")``, the reference implementation.
     """
