@@ -23,6 +23,7 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 from sklearn.neighbors import NearestNeighbors
 from sklearn.preprocessing import StandardScaler
+from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 Array = npt.NDArray[np.floating]
@@ -371,7 +372,8 @@ class NearestNeighborDetector(BaseEstimator):
         if n_rows < _CELL_SEARCH_MIN_ROWS:
             return round(np.sqrt(n_rows) / 2)
         candidates = sorted({min(_MAX_CELLS, max(2, round(np.sqrt(n_rows) * f))) for f in _CELL_FACTORS})
-        held = np.random.default_rng(self.random_state).choice(
+        # An int (or None) as scikit-learn takes it; a RandomState instance is advanced, as KMeans would.
+        held = check_random_state(self.random_state).choice(
             n_rows, size=min(_CELL_TRIAL_QUERIES, n_rows // 8), replace=False
         )
         kept = np.ones(n_rows, dtype=bool)
