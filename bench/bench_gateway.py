@@ -14,6 +14,8 @@ policy call, and N concurrent episodes (errors must be 0).
 
     .venv/bin/python bench/bench_gateway.py [--episodes 300] [--steps 200] [--concurrency 64] [--in-process]
         [--speculative-first-chunk true|false] [--score-in-process true|false]
+    .venv/bin/python bench/bench_gateway.py --compare plain,score-in-process,score-in-process+speculative
+        [--rounds 3]   # StartEpisode only, the variants interleaved round by round
 """
 
 from __future__ import annotations
@@ -135,6 +137,88 @@ class ThreadStack:
         self.chain.stop()
 
 
+STAGES = ("embed", "score", "route", "policy", "total")
+
+
+def start_episode_latencies(
+    client: GatewayClient, obs: dict, episodes: int, warmup: int
+) -> tuple[list[float], dict[str, list[float]]]:
+    """Client round trips of ``episodes`` sequential StartEpisode calls that Act, and the gateway's stage timings."""
+    for _ in range(warmup):
+        s = client.start_episode(obs)
+        client.end_episode(s.episode_id, True)
+    latencies: list[float] = []
+    stages: dict[str, list[float]] = {k: [] for k in STAGES}
+    for _ in range(episodes):
+        t = time.perf_counter()
+        s = client.start_episode(obs)
+        latencies.append(time.perf_counter() - t)
+        assert s.acts, s.reason
+        for k in stages:
+            stages[k].append(s.timings[k])
+        client.end_episode(s.episode_id, True)
+    return latencies, stages
+
+
+# --compare: a variant names the settings it turns on, joined by "+"; "plain" turns none on.
+VARIANT_SETTINGS = ("score-in-process", "speculative")
+
+
+def parse_variants(text: str) -> list[str]:
+    variants = [v.strip() for v in text.split(",") if v.strip()]
+    if len(variants) < 2:
+        raise argparse.ArgumentTypeError("give at least two variants, e.g. plain,score-in-process")
+    for variant in variants:
+        unknown = (
+            set(variant.split("+")) - set(VARIANT_SETTINGS) - ({"plain"} if variant == "plain" else set())
+        )
+        if unknown:
+            raise argparse.ArgumentTypeError(
+                f"unknown setting {sorted(unknown)[0]!r} in {variant!r}; "
+                f"use plain or {' / '.join(VARIANT_SETTINGS)} joined by +"
+            )
+    return variants
+
+
+def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: Path, workers: int) -> int:
+    """StartEpisode p50 / p99 of each variant, one fresh stack per variant and round, the variants interleaved
+    round by round: on a shared machine the host's speed drifts, so only figures measured this close together
+    compare. The ratio column is the median over rounds of each round's p50 against the first variant's."""
+    obs = backbone.observation("act task")
+    runs: dict[str, list[tuple[float, float]]] = {v: [] for v in args.compare}
+    print(f"bench_gateway --compare: {args.rounds} rounds x {len(args.compare)} variants, {args.episodes} "
+          f"StartEpisodes each, one process per service, {os.cpu_count()} CPU cores")  # fmt: skip
+    for round_index in range(args.rounds):
+        for variant in args.compare:
+            on = set(variant.split("+"))
+            spec = "true" if "speculative" in on else "false"
+            scored = "true" if "score-in-process" in on else "false"
+            with tempfile.TemporaryDirectory() as store:
+                stack = ProcessStack(
+                    bundle_path, workers, store, args.image_size, ["--speculative-first-chunk", spec],
+                    ["--score-in-process", scored],
+                )  # fmt: skip
+                client = GatewayClient(stack.targets["gateway"], timeout_s=30)
+                try:
+                    latencies, _ = start_episode_latencies(client, obs, args.episodes, args.warmup)
+                finally:
+                    client.close()
+                    stack.stop()
+            ms = np.asarray(latencies) * 1e3
+            runs[variant].append((float(np.percentile(ms, 50)), float(np.percentile(ms, 99))))
+            print(f"  round {round_index + 1}  {variant:32s} p50 {runs[variant][-1][0]:6.2f} ms  "
+                  f"p99 {runs[variant][-1][1]:6.2f} ms  (load {os.getloadavg()[0]:.1f})", flush=True)  # fmt: skip
+    first = args.compare[0]
+    print(f"| StartEpisode | p50 by round | p99 by round | p50 vs {first} |")
+    print("| --- | --- | --- | --- |")
+    for variant, figures in runs.items():
+        ratio = float(np.median([f[0] / b[0] for f, b in zip(figures, runs[first], strict=True)]))
+        p50s = " / ".join(f"{f[0]:.2f}" for f in figures)
+        p99s = " / ".join(f"{f[1]:.2f}" for f in figures)
+        print(f"| {variant} | {p50s} ms | {p99s} ms | {ratio:.2f}x |")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -158,7 +242,17 @@ def main() -> int:
     parser.add_argument(
         "--image-size", type=int, default=32, help="camera frames (two cameras) are SIZE x SIZE"
     )
+    parser.add_argument(
+        "--compare", type=parse_variants, default=None, metavar="V1,V2,...",
+        help="only StartEpisode, for each variant (plain, score-in-process, speculative, "
+        "score-in-process+speculative), interleaved over --rounds",
+    )  # fmt: skip
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of --compare")
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error("--rounds must be >= 1")
+    if args.compare and args.in_process:
+        parser.error("--compare runs one process per service; drop --in-process")
 
     import torch
 
@@ -172,6 +266,8 @@ def main() -> int:
     backbone.embeddings["act task"] = cases[0]
 
     workers = max(8, args.concurrency)
+    if args.compare:
+        return compare(args, backbone, bundle_path, workers)
     gateway_options = {}
     gateway_args = []
     if args.speculative_first_chunk is not None:
@@ -221,18 +317,7 @@ def main() -> int:
             print(f"bare gRPC round trip (health Check): {percentiles(hops)}")
 
             # 1. StartEpisode overhead.
-            for _ in range(args.warmup):
-                s = client.start_episode(obs)
-                client.end_episode(s.episode_id, True)
-            latencies, stages = [], {k: [] for k in ("embed", "score", "route", "policy", "total")}
-            for _ in range(args.episodes):
-                t = time.perf_counter()
-                s = client.start_episode(obs)
-                latencies.append(time.perf_counter() - t)
-                assert s.acts, s.reason
-                for k in stages:
-                    stages[k].append(s.timings[k])
-                client.end_episode(s.episode_id, True)
+            latencies, stages = start_episode_latencies(client, obs, args.episodes, args.warmup)
             p99 = float(np.percentile(latencies, 99)) * 1e3
             print(f"StartEpisode (client round trip, Act with first chunk): {percentiles(latencies)}"
                   f"  -> target p99 <= 5 ms: {'met' if p99 <= 5.0 else 'NOT met'}")  # fmt: skip
