@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 import threading
-import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from metrics_page import metrics_text
 
 from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
 from clients.att_client.tensors import from_proto, to_proto
@@ -124,9 +124,7 @@ def test_error_mapping_and_metrics(echo_server):
         stub.Score(scoring_pb2.ScoreRequest(z_vis=to_proto(np.ones((1, 4), np.float32))), timeout=5)
 
     assert handle.metrics_port is not None and handle.metrics_port > 0
-    text = (
-        urllib.request.urlopen(f"http://127.0.0.1:{handle.metrics_port}/metrics", timeout=5).read().decode()
-    )
+    text = metrics_text(handle.metrics_port)
     prefix = f'grpc_server_handled_total{{grpc_code="%s",grpc_method="Score",grpc_service="{SCORING}",grpc_type="unary"}}'
     assert prefix % "OK" + " 2.0" in text
     assert prefix % "INVALID_ARGUMENT" + " 2.0" in text

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import threading
-import urllib.request
 from pathlib import Path
 
 import grpc
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
+from metrics_page import metrics_text
 
 from clients.att_client.client import EpisodeNotActing, GatewayClient, RoutedPolicy
 from clients.att_client.observation import observation_dict_to_proto
@@ -119,8 +119,7 @@ def stack(world, tmp_path):
 
 
 def _metrics(stack) -> str:
-    port = stack["gateway"].handle.metrics_port
-    return urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    return metrics_text(stack["gateway"].handle.metrics_port)
 
 
 def test_full_chain_act_step_end_records_the_episode(stack, world, tmp_path):

@@ -10,6 +10,7 @@ import grpc
 import numpy as np
 import pytest
 import torch
+from metrics_page import metrics_text
 
 from clients.att_client.observation import observation_dict_to_proto
 from clients.att_client.pb import router_pb2, router_pb2_grpc, scoring_pb2, tensor_pb2
@@ -267,8 +268,6 @@ def test_in_process_scoring_decides_alike_without_the_scoring_service(services, 
     """score_in_process: the same decisions and scores as through the scoring service, with no scoring service
     at all; the router exports the score metrics; a reload changes what it scores with; a scoring failure
     abstains."""
-    import urllib.request
-
     router = build_router_server(
         RouterServiceConfig(
             bundle=str(world["path_a"]),
@@ -293,11 +292,7 @@ def test_in_process_scoring_decides_alike_without_the_scoring_service(services, 
                 list(mine.detector_scores) == list(remote.detector_scores)
                 and mine.bundle_id == remote.bundle_id
             )
-        text = (
-            urllib.request.urlopen(f"http://127.0.0.1:{router.handle.metrics_port}/metrics", timeout=5)
-            .read()
-            .decode()
-        )
+        text = metrics_text(router.handle.metrics_port)
         assert 'att_detector_score_count{detector="gmm_fused"} 3.0' in text
         assert "att_scored_embeddings_total 3.0" in text
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import threading
-import urllib.request
 from pathlib import Path
 
 import grpc
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from metrics_page import metrics_text
 
 from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
 from clients.att_client.tensors import from_proto, to_proto
@@ -135,11 +135,7 @@ def test_reload_swaps_and_refuses_mismatched_bundles(scoring, bundles):
     assert stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5).bundle_id == b.bundle_id
     assert _score(stub, z_vis, z_text).bundle_id == b.bundle_id
 
-    text = (
-        urllib.request.urlopen(f"http://127.0.0.1:{built.handle.metrics_port}/metrics", timeout=5)
-        .read()
-        .decode()
-    )
+    text = metrics_text(built.handle.metrics_port)
     assert 'att_bundle_reloads_total{result="loaded"} 1.0' in text
     assert 'att_bundle_reloads_total{result="refused"} 3.0' in text
     assert 'att_detector_score_count{detector="gmm_fused"} 6.0' in text
