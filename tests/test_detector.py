@@ -40,6 +40,7 @@ from services.detector import (
     split_dataset,
 )
 from services.detector.ablate import component_analysis
+from services.detector.estimators import _CountingIndex
 from services.detector.evaluation import binary_metrics, three_class_metrics
 from services.detector.router import build_network, forward_numpy, network_arrays
 
@@ -162,28 +163,15 @@ def _scene_rows(rng: np.random.Generator, centres: np.ndarray, n: int, spread: f
     return centres[rng.integers(0, len(centres), n)] + spread * rng.standard_normal((n, centres.shape[1]))
 
 
-def _counting_scans(knn: NearestNeighborDetector, monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Pairs (query, reference row) the index compares, appended per nearest() call."""
-    scanned = [0]
-    scan = knn._scan
-
-    def counted(queries, rows, start, stop, best, arg):  # type: ignore[no-untyped-def]
-        scanned[0] += rows.size * max(stop - start, 0)
-        return scan(queries, rows, start, stop, best, arg)
-
-    monkeypatch.setattr(knn, "_scan", counted)
-    return scanned
-
-
-def test_ivf_knn_is_exact_and_reads_few_rows_near_seen_scenes(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_ivf_knn_is_exact_and_reads_few_rows_near_seen_scenes() -> None:
     rng = np.random.default_rng(11)
     seen, unseen = rng.standard_normal((30, 16)) * 3.0, rng.standard_normal((30, 16)) * 3.0
     reference = _scene_rows(rng, seen, 3000, 0.3).astype(np.float32)
     near = _scene_rows(rng, seen, 200, 0.9)  # new and shifted states of seen scenes
     far = _scene_rows(rng, unseen, 100, 0.3)  # scenes the reference never saw
-    knn = NearestNeighborDetector().fit(reference)
+    # The index of NearestNeighborDetector, counting the (query, row) pairs it compares.
+    knn = _CountingIndex().fit(reference)
     assert len(knn.cluster_radius_) == round(np.sqrt(3000) / 2)
-    scanned = _counting_scans(knn, monkeypatch)
     for queries in (near, far, np.concatenate([near, far, reference[:7]])):
         direct = np.sqrt(((queries[:, None, :] - reference[None].astype(np.float64)) ** 2).sum(-1)).min(
             axis=1
@@ -191,9 +179,9 @@ def test_ivf_knn_is_exact_and_reads_few_rows_near_seen_scenes(monkeypatch: pytes
         np.testing.assert_allclose(knn.distances(queries.astype(np.float32)), direct, rtol=1e-5, atol=1e-6)
         one_by_one = [knn.distances(q[None].astype(np.float32))[0] for q in queries[:20]]
         np.testing.assert_allclose(one_by_one, direct[:20], rtol=1e-5, atol=1e-6)
-    scanned[0] = 0
+    knn.compared = 0
     knn.nearest(near.astype(np.float32))
-    assert scanned[0] < 0.2 * near.shape[0] * reference.shape[0]  # the bound skipped most cells
+    assert knn.compared < 0.2 * near.shape[0] * reference.shape[0]  # the bound skipped most cells
 
 
 def test_ivf_knn_chooses_more_cells_for_more_scenes_and_stays_exact() -> None:
@@ -897,14 +885,15 @@ def test_cli_ablate_writes_tables_and_figures(tmp_path: Path, capsys: pytest.Cap
 
 
 def test_embedding_check_finds_every_non_finite_entry_and_passes_huge_finite_ones() -> None:
-    from services.detector.bundle import check_embeddings
+    from services.detector.bundle import embedding_rows, finite_squared_norms
 
     rows = np.ones((4, 6), dtype=np.float32)
     for bad in (np.nan, np.inf, -np.inf):
         broken = rows.copy()
         broken[2, 5] = bad
         with pytest.raises(ValueError, match="z_vis: contains NaN or Inf"):
-            check_embeddings("z_vis", broken, 6)
-        assert check_embeddings("z_vis", broken, 6, check_finite=False).shape == (4, 6)
+            finite_squared_norms("z_vis", embedding_rows("z_vis", broken, 6))
+        assert embedding_rows("z_vis", broken, 6).shape == (4, 6)  # the shape check alone lets it through
     huge = rows * np.float32(1e30)  # squared norms overflow, the entries are finite
-    np.testing.assert_array_equal(check_embeddings("z_vis", huge, 6), huge)
+    np.testing.assert_array_equal(embedding_rows("z_vis", huge, 6), huge)
+    finite_squared_norms("z_vis", huge)  # no error

@@ -79,14 +79,6 @@ def finite_squared_norms(name: str, values: F32) -> F32:
     return squared
 
 
-def check_embeddings(name: str, array: npt.ArrayLike, dim: int, *, check_finite: bool = True) -> F32:
-    """(B, dim) float32 view of an embedding batch, or ValueError naming the argument."""
-    values = embedding_rows(name, array, dim)
-    if check_finite:
-        finite_squared_norms(name, values)
-    return values
-
-
 @dataclass
 class DetectorBank:
     """The four detectors of u (Eq. 4): PCA + shrunk GMM per modality, and 1-NN in the vision PCA space."""
