@@ -159,9 +159,11 @@ def time_against_baseline(
         del sys.modules[name]
     sys.path.insert(0, str(baseline.resolve()))
     try:
+        start = time.process_time()  # what a bundle load does, index build included
         old_bank = importlib.import_module("services.detector.bundle").DetectorBank.from_arrays(
             arrays, bank.vision_dim, bank.text_dim
         )
+        baseline_load_s = time.process_time() - start
     finally:
         sys.path.remove(str(baseline.resolve()))
     gap = np.abs(old_bank.scores(z_vis, z_text) - bank.scores(z_vis, z_text))
@@ -186,6 +188,7 @@ def time_against_baseline(
         "this_one_cpu_us": med["this_one"] * 1e6,
         "one_speedup": med["baseline_one"] / med["this_one"],
         "max_score_difference": float(gap.max()),
+        "baseline_bank_load_cpu_s": baseline_load_s,
     }
 
 
@@ -247,6 +250,11 @@ def main() -> int:
             pass
         generator = Generator(structure, args.vision_dim, args.text_dim, seed=0)
         bank = build_bank(generator, args.reference_rows, args.fit_rows, seed=0)
+        # What loading a bundle does with the stored reference rows: rebuild the index, choosing its cell count.
+        index_build_s = median_seconds(
+            lambda: NearestNeighborDetector.from_reference(bank.knn.reference_), 3, 0
+        )
+        index_build_cpu_s = MEDIAN_CPU.pop()
         shapes = expected_shapes("router", 1)
         rng = np.random.default_rng(1)
         router = RouterSpec(
@@ -322,6 +330,9 @@ def main() -> int:
     print(
         f"({os.cpu_count()} CPUs, 1-min load average {load:.1f}; wall = elapsed, cpu = this process's CPU time)"
     )
+    print(
+        f"kNN index build, as at bundle load (median of 3): {index_build_s:.2f} s wall, {index_build_cpu_s:.2f} s cpu"
+    )
     print(f"batch of {args.batch} (median of {args.repeats}):{'wall':>22}{'cpu':>12}")
     for key, value in batch.items():
         print(f"  {key:<34} {value:9.1f} ms {batch_cpu[key.replace('_ms', '_cpu_ms')]:9.1f} ms")
@@ -335,7 +346,8 @@ def main() -> int:
             f"  batch      baseline {versus['baseline_batch_cpu_ms']:7.1f} ms  this {versus['this_batch_cpu_ms']:7.1f} ms"
             f"  ({versus['batch_speedup']:.2f}x)\n"
             f"  one sample baseline {versus['baseline_one_cpu_us']:7.1f} us  this {versus['this_one_cpu_us']:7.1f} us"
-            f"  ({versus['one_speedup']:.2f}x)"
+            f"  ({versus['one_speedup']:.2f}x)\n"
+            f"  bank load (index build included) baseline {versus['baseline_bank_load_cpu_s']:.2f} s cpu"
         )
     targets = {
         "batch_target_ms": 100.0,
@@ -357,6 +369,7 @@ def main() -> int:
             else {}
         ),
         "knn_cells": len(bank.knn.cluster_radius_),
+        "knn_index_build_cpu_s": round(index_build_cpu_s, 3),
         "load_average_1min": round(load, 2),
         **{k: round(v, 3) for k, v in batch.items()},
         **{k: round(v, 3) for k, v in batch_cpu.items()},
