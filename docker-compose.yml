@@ -151,6 +151,11 @@ services:
       - --router-target=router:50054
       - --policy-target=policy:50055
       - --episode-store=/var/cache/att/episodes
+      # true: the gateway routes with its own copy of the bundle (ATT_BUNDLE or the bootstrap), without the
+      # router and scoring hops; ReloadBundle then goes to the gateway's port (README)
+      - --route-in-process=${ATT_GATEWAY_ROUTE_IN_PROCESS:-false}
+      # true: the first PredictChunk runs alongside Embed and Route (README)
+      - --speculative-first-chunk=${ATT_GATEWAY_SPECULATIVE_FIRST_CHUNK:-false}
     ports: ["50051:50051", "9101:9101"]
     depends_on:
       embedding:

@@ -161,7 +161,7 @@ def start_episode_latencies(
 
 
 # --compare: a variant names the settings it turns on, joined by "+"; "plain" turns none on.
-VARIANT_SETTINGS = ("score-in-process", "speculative")
+VARIANT_SETTINGS = ("score-in-process", "route-in-process", "speculative")
 
 
 def parse_variants(text: str) -> list[str]:
@@ -190,13 +190,13 @@ def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: 
           f"StartEpisodes each, one process per service, {os.cpu_count()} CPU cores")  # fmt: skip
     for round_index in range(args.rounds):
         for variant in args.compare:
-            on = set(variant.split("+"))
-            spec = "true" if "speculative" in on else "false"
-            scored = "true" if "score-in-process" in on else "false"
+            flag = {s: "true" if s in variant.split("+") else "false" for s in VARIANT_SETTINGS}
+            gateway_args = ["--speculative-first-chunk", flag["speculative"],
+                            "--route-in-process", flag["route-in-process"], "--bundle", str(bundle_path)]  # fmt: skip
             with tempfile.TemporaryDirectory() as store:
                 stack = ProcessStack(
-                    bundle_path, workers, store, args.image_size, ["--speculative-first-chunk", spec],
-                    ["--score-in-process", scored],
+                    bundle_path, workers, store, args.image_size, gateway_args,
+                    ["--score-in-process", flag["score-in-process"]],
                 )  # fmt: skip
                 client = GatewayClient(stack.targets["gateway"], timeout_s=30)
                 try:
@@ -240,12 +240,16 @@ def main() -> int:
         help="the router's setting of that name: score with its own bundle, no router -> scoring hop",
     )  # fmt: skip
     parser.add_argument(
+        "--route-in-process", choices=("true", "false"), default="false",
+        help="the gateway's setting of that name: route with its own bundle, no gateway -> router hop",
+    )  # fmt: skip
+    parser.add_argument(
         "--image-size", type=int, default=32, help="camera frames (two cameras) are SIZE x SIZE"
     )
     parser.add_argument(
         "--compare", type=parse_variants, default=None, metavar="V1,V2,...",
-        help="only StartEpisode, for each variant (plain, score-in-process, speculative, "
-        "score-in-process+speculative), interleaved over --rounds",
+        help="only StartEpisode, for each variant: plain, or settings joined by + (score-in-process, "
+        "route-in-process, speculative), interleaved over --rounds",
     )  # fmt: skip
     parser.add_argument("--rounds", type=int, default=3, help="rounds of --compare")
     args = parser.parse_args()
@@ -268,11 +272,11 @@ def main() -> int:
     workers = max(8, args.concurrency)
     if args.compare:
         return compare(args, backbone, bundle_path, workers)
-    gateway_options = {}
-    gateway_args = []
+    gateway_options: dict = {"route_in_process": args.route_in_process == "true"}
+    gateway_args = ["--route-in-process", args.route_in_process, "--bundle", str(bundle_path)]
     if args.speculative_first_chunk is not None:
         gateway_options["speculative_first_chunk"] = args.speculative_first_chunk == "true"
-        gateway_args = ["--speculative-first-chunk", args.speculative_first_chunk]
+        gateway_args += ["--speculative-first-chunk", args.speculative_first_chunk]
     score_in_process = args.score_in_process == "true"
     with tempfile.TemporaryDirectory() as store:
         t0 = time.perf_counter()
@@ -295,7 +299,8 @@ def main() -> int:
                   f"(cameras {backbone.cameras} {backbone.image_shape[0]}x{backbone.image_shape[1]}, "
                   f"Dv={backbone.vision_dim}, Dt={backbone.text_dim}), bundle {bundle_path.name} (gmm_fused); "
                   f"speculative first chunk: {args.speculative_first_chunk or 'the gateway default'}; "
-                  f"router scores in process: {args.score_in_process}")  # fmt: skip
+                  f"router scores in process: {args.score_in_process}; "
+                  f"gateway routes in process: {args.route_in_process}")  # fmt: skip
 
             # 0. What one bare gRPC round trip costs here now (a health Check on the gateway's server): the
             # StartEpisode path has 5 round trips (client->gateway->embedding, ->router->scoring, ->policy), all

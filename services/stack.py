@@ -329,11 +329,23 @@ def _router_flags(config: StackConfig, target: Mapping[str, str], artifacts: Art
 
 
 def _gateway_flags(config: StackConfig, target: Mapping[str, str], artifacts: Artifacts) -> list[str]:
+    # The bundle is loaded only with --route-in-process true (the router's, so both route alike).
     return [
         "--embedding-target", target["embedding"], "--scoring-target", target["scoring"],
         "--router-target", target["router"], "--policy-target", target["policy"],
-        "--episode-store", str(config.run_path / "episodes"),
+        "--episode-store", str(config.run_path / "episodes"), "--bundle", artifacts.bundle,
     ]  # fmt: skip
+
+
+def gateway_routes_in_process(argv: Sequence[str]) -> bool:
+    """Whether the gateway's flags turn on ``route_in_process`` (``--route-in-process[=]true``; the last wins)."""
+    value = ""
+    for i, arg in enumerate(argv):
+        if arg == "--route-in-process" and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith("--route-in-process="):
+            value = arg.split("=", 1)[1]
+    return value.strip().lower() in ("1", "true", "yes", "on")
 
 
 _SERVICE_FLAGS: dict[str, Callable[[StackConfig, Mapping[str, str], Artifacts], list[str]]] = {
@@ -768,7 +780,8 @@ def serve_argv(name: str, argv: Sequence[str]) -> list[str]:
     checkpoint = bundle = ""
     if name in ("embedding", "policy") and "--backbone-checkpoint" not in given:
         checkpoint = resolve_checkpoint(config)
-    if name in ("scoring", "router") and "--bundle" not in given:
+    loads_bundle = name in ("scoring", "router") or (name == "gateway" and gateway_routes_in_process(argv))
+    if loads_bundle and "--bundle" not in given:
         bundle, kind = resolve_bundle(config, resolve_checkpoint(config) if not config.bundle else "")
         logger.info("%s bundle: %s (%s)", name, bundle, kind)
     defaults = service_argv(name, config, ports, metrics, Artifacts(checkpoint, bundle, ""))[3:]

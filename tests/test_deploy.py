@@ -180,6 +180,8 @@ def test_compose_gateway_reaches_its_peers_by_service_name(compose: dict[str, An
     for peer in ("embedding", "scoring", "router", "policy"):
         assert f"--{peer}-target={peer}:{DEFAULT_PORTS[peer]}" in command
     assert set(compose["services"]["gateway"]["depends_on"]) == {"embedding", "scoring", "router", "policy"}
+    # The hop-saving settings are off unless the deployment turns them on (ATT_GATEWAY_* in the environment).
+    assert {"--route-in-process=false", "--speculative-first-chunk=false"} <= set(command)
     mounts = " ".join(str(v) for v in compose["services"]["prometheus"]["volumes"])
     assert "deploy/prometheus" in mounts
 

@@ -32,6 +32,7 @@ from services.detector import CalibrationBundle, load_dataset
 from services.gateway.server import GatewayServiceConfig, build_gateway_server
 from services.gateway.store import EpisodeStore
 from services.router.server import RouterServiceConfig, build_router_server
+from services.scoring.core import BundleMismatch
 from services.scoring.server import ScoringServiceConfig, build_scoring_server
 
 torch.set_num_threads(1)
@@ -118,12 +119,26 @@ def stack(world, tmp_path):
     _stop_stack(stack, client)
 
 
+@pytest.fixture(params=["router service", "route in process"])
+def routed(request, world, tmp_path):
+    """The gateway routing through the router service, or in its own process (route_in_process): the same
+    decisions, Think trace, timings and errors either way."""
+    if request.param == "router service":
+        stack, client = _start_stack(world, tmp_path)
+    else:
+        stack, client = _start_stack(world, tmp_path, route_in_process=True, bundle=str(world["bundle_path"]))
+        stack["router"].stop()  # only the gateway's own router answers now
+        stack["scoring"].stop()
+    yield stack, client
+    _stop_stack(stack, client)
+
+
 def _metrics(stack) -> str:
     return metrics_text(stack["gateway"].handle.metrics_port)
 
 
-def test_full_chain_act_step_end_records_the_episode(stack, world, tmp_path):
-    stack, client = stack
+def test_full_chain_act_step_end_records_the_episode(routed, world, tmp_path):
+    stack, client = routed
     obs = world["backbone"].observation("act task")
     start = client.start_episode(obs, tags={"suite": "libero_spatial", "variant": "base", "task": "3"})
     assert start.decision == "act" and start.initial_decision == "act" and start.acts
@@ -173,8 +188,8 @@ def test_full_chain_act_step_end_records_the_episode(stack, world, tmp_path):
     )
 
 
-def test_abstain_has_no_actions(stack, world):
-    stack, client = stack
+def test_abstain_has_no_actions(routed, world):
+    stack, client = routed
     start = client.start_episode(world["backbone"].observation("abstain task"))
     assert (start.decision, start.initial_decision) == ("abstain", "abstain")
     assert start.first_chunk is None and "Abstain" in start.reason
@@ -187,8 +202,8 @@ def test_abstain_has_no_actions(stack, world):
     assert 'att_episodes_total{outcome="abstained"} 1.0' in _metrics(stack)
 
 
-def test_think_resolving_to_act_runs_the_policy_on_the_enriched_instruction(stack, world, tmp_path):
-    stack, client = stack
+def test_think_resolving_to_act_runs_the_policy_on_the_enriched_instruction(routed, world, tmp_path):
+    stack, client = routed
     obs = world["backbone"].observation("think and act")
     start = client.start_episode(obs)
     assert (start.initial_decision, start.decision) == ("think", "act")
@@ -206,8 +221,8 @@ def test_think_resolving_to_act_runs_the_policy_on_the_enriched_instruction(stac
     assert 'att_think_resolutions_total{resolution="act"} 1.0' in _metrics(stack)
 
 
-def test_think_resolving_to_abstain(stack, world):
-    stack, client = stack
+def test_think_resolving_to_abstain(routed, world):
+    stack, client = routed
     start = client.start_episode(world["backbone"].observation("think and abstain"))
     assert (start.initial_decision, start.decision) == ("think", "abstain")
     assert start.think["ran"] and start.think["decision_after"] == "abstain"
@@ -220,8 +235,8 @@ def _raw_start(stub, observation: tensor_pb2.Observation, **kwargs):
     return stub.StartEpisode(gateway_pb2.StartEpisodeRequest(observation=observation, **kwargs), timeout=5)
 
 
-def test_bad_inputs_each_get_their_status(stack, world):
-    stack, client = stack
+def test_bad_inputs_each_get_their_status(routed, world):
+    stack, client = routed
     backbone = world["backbone"]
     stub = gateway_pb2_grpc.GatewayStub(client.channel)
     good = backbone.observation("act task")
@@ -367,6 +382,81 @@ def test_router_scoring_in_process_needs_no_scoring_service(world, tmp_path):
         assert (thought.initial_decision, thought.decision) == ("think", "act") and thought.think["parsed"]
     finally:
         _stop_stack(stack, client)
+
+
+def test_routing_in_process_serves_the_router_api_metrics_and_reloads(world, tmp_path):
+    """route_in_process (with the speculative first chunk: the bench's fastest setting): the gateway answers
+    att.v1.Router on its own port (health, GetBundleInfo, ReloadBundle that refuses another backbone's bundle),
+    exports the router's and the score metrics, and an in-process failure abstains."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from clients.att_client.pb import router_pb2_grpc, scoring_pb2
+    from services.common.services import ROUTER_SERVICE
+
+    stack, client = _start_stack(
+        world, tmp_path, route_in_process=True, bundle=str(world["bundle_path"]), speculative_first_chunk=True
+    )
+    stack["router"].stop()
+    stack["scoring"].stop()
+    backbone = world["backbone"]
+    try:
+        health = health_pb2_grpc.HealthStub(client.channel)
+        status = health.Check(health_pb2.HealthCheckRequest(service=ROUTER_SERVICE), timeout=5).status
+        assert status == health_pb2.HealthCheckResponse.SERVING
+        router = router_pb2_grpc.RouterStub(client.channel)
+        info = router.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5)
+        assert info.bundle_id == CalibrationBundle.load(world["bundle_path"]).bundle_id
+
+        act = client.start_episode(backbone.observation("act task"))
+        assert act.acts and act.bundle_id == info.bundle_id and act.first_chunk is not None
+        assert stack["policy"].controls.calls["PredictChunk"] == 1  # the speculative chunk was the answer
+        thought = client.start_episode(backbone.observation("think and abstain"))
+        assert (thought.initial_decision, thought.decision) == ("think", "abstain")
+        text = _metrics(stack)
+        assert 'att_router_decisions_total{decision="act",stage="final"} 1.0' in text
+        assert 'att_router_think_resolutions_total{resolution="abstain"} 1.0' in text
+        assert 'att_detector_score_count{detector="gmm_fused"} 2.0' in text
+        assert 'att_decisions_total{decision="act"} 1.0' in text
+
+        other = cached_synthetic_bundle(CACHE, SyntheticBackbone(backbone_id="synthetic:other"), seed=0)
+        with pytest.raises(grpc.RpcError) as err:
+            router.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(other)), timeout=30)
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "backbone" in err.value.details()
+        newer = cached_synthetic_bundle(CACHE, backbone, seed=1)
+        reloaded = router.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(newer)), timeout=30)
+        assert reloaded.bundle_id != info.bundle_id
+        after = client.start_episode(backbone.observation("act task"))
+        assert after.bundle_id == reloaded.bundle_id
+
+        def broken(z_vis, z_text):
+            raise RuntimeError("bundle arrays gone")
+
+        stack["gateway"].gateway.router.router.scoring.scorer.score = broken
+        failed = client.start_episode(backbone.observation("act task"))
+        assert failed.decision == "abstain" and failed.first_chunk is None
+        assert "in-process scoring" in failed.reason and failed.initial_decision == "unspecified"
+        assert 'att_router_failsafe_abstains_total{reason="scoring failed"} 1.0' in _metrics(stack)
+    finally:
+        _stop_stack(stack, client)
+
+
+def test_routing_in_process_refuses_a_bundle_of_another_backbone(world, tmp_path):
+    other = cached_synthetic_bundle(CACHE, SyntheticBackbone(backbone_id="synthetic:other"), seed=0)
+    embedding = start_synthetic_embedding(world["backbone"])
+    policy = start_synthetic_policy(world["backbone"])
+    try:
+        with pytest.raises(BundleMismatch, match="backbone_id"):
+            build_gateway_server(
+                GatewayServiceConfig(
+                    embedding_target=embedding.target, policy_target=policy.target, router_target="",
+                    route_in_process=True, bundle=str(other), startup_timeout_s=30.0,
+                )
+            )  # fmt: skip
+    finally:
+        embedding.stop()
+        policy.stop()
+    with pytest.raises(ValueError, match="^bundle: "):
+        GatewayServiceConfig(route_in_process=True, router_target="")
 
 
 def test_speculative_first_chunk_is_the_act_answer(speculative, world):

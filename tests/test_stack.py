@@ -102,6 +102,8 @@ def test_every_service_accepts_the_flags_the_stack_passes(tmp_path: Path) -> Non
     assert gateway.episode_store == str(tmp_path / "episodes")  # type: ignore[attr-defined]
     assert parsed["router"].scoring_target == f"127.0.0.1:{ports['scoring']}"  # type: ignore[attr-defined]
     assert parsed["scoring"].bundle == parsed["router"].bundle == artifacts.bundle  # type: ignore[attr-defined]
+    # The gateway gets the bundle too, used only with --route-in-process true.
+    assert gateway.bundle == artifacts.bundle and not gateway.route_in_process  # type: ignore[attr-defined]
     for name in ("embedding", "policy"):
         assert parsed[name].backbone.checkpoint == artifacts.checkpoint  # type: ignore[attr-defined]
         assert parsed[name].backbone.num_threads == 1  # type: ignore[attr-defined]
@@ -118,11 +120,21 @@ def test_serve_fills_in_stack_defaults_but_keeps_given_flags(
     assert cfg.server.port == 6061 and cfg.server.metrics_port == DEFAULT_METRICS_PORTS["gateway"]  # type: ignore[attr-defined]
     assert cfg.server.host == "0.0.0.0" and cfg.router_target == "router:1"  # type: ignore[attr-defined]
     assert cfg.policy_target == f"127.0.0.1:{DEFAULT_PORTS['policy']}"  # type: ignore[attr-defined]
+    assert cfg.bundle == ""  # type: ignore[attr-defined]  # routing through the router: no bundle to build
     # A given bundle is used as is: nothing is built.
     bundle = tmp_path / "given-bundle"
     argv = stack.serve_argv("scoring", ["--bundle", str(bundle)])
     assert parse_service_flags("scoring", argv).bundle == str(bundle)  # type: ignore[attr-defined]
+    argv = stack.serve_argv("gateway", ["--route-in-process", "yes", "--bundle", str(bundle)])
+    cfg = parse_service_flags("gateway", argv)
+    assert cfg.route_in_process and cfg.bundle == str(bundle)  # type: ignore[attr-defined]
+    # A gateway that routes in process is given the stack's bundle (here ATT_BUNDLE's), as the router is.
+    bundle.mkdir()
+    monkeypatch.setenv("ATT_BUNDLE", str(bundle))
+    cfg = parse_service_flags("gateway", stack.serve_argv("gateway", ["--route-in-process=true"]))
+    assert cfg.route_in_process and cfg.bundle == str(bundle)  # type: ignore[attr-defined]
     assert not (tmp_path / "bootstrap").exists()
+    assert not stack.gateway_routes_in_process(["--route-in-process=true", "--route-in-process", "false"])
 
 
 def test_a_checkpoint_without_a_bundle_is_refused(tmp_path: Path) -> None:

@@ -7,7 +7,7 @@ from typing import TypeVar
 
 import grpc
 
-from services.common.peers import PeerError
+from services.common.peers import PeerError, no_time_left
 
 T = TypeVar("T")
 
@@ -27,7 +27,7 @@ def peer_error(peer: str, exc: grpc.RpcError) -> PeerError:
 def call_peer[T](peer: str, timeout_s: float, call: Callable[[float], T]) -> T:
     """Runs ``call(timeout)``; a non-positive timeout fails as 'deadline' without calling at all."""
     if timeout_s <= 0:
-        raise PeerError(peer, "deadline", "no time left for the call", code="DEADLINE_EXCEEDED")
+        raise no_time_left(peer)
     try:
         return call(timeout_s)
     except grpc.RpcError as exc:

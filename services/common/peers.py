@@ -26,6 +26,11 @@ class PeerError(RuntimeError):
         self.code = code
 
 
+def no_time_left(peer: str) -> PeerError:
+    """The failure of a call that is not made because the caller's deadline has passed."""
+    return PeerError(peer, "deadline", "no time left for the call", code="DEADLINE_EXCEEDED")
+
+
 class Deadline:
     """The time left for a request, so every outbound call gets min(its own timeout, what is left)."""
 

@@ -403,7 +403,7 @@ def start_chain(
 ) -> SyntheticChain:
     """The whole StartEpisode -> Step -> EndEpisode chain on port 0: synthetic embedding + policy (``backbone``),
     real scoring and router on ``bundle`` (the router's ``score_in_process`` as given), real gateway
-    (``gateway_options``: further GatewayServiceConfig fields). Whatever started is stopped again if a later
+    (``gateway_options``: further GatewayServiceConfig fields; ``route_in_process`` routes on ``bundle`` too). Whatever started is stopped again if a later
     part fails to start."""
     from services.gateway.server import GatewayServiceConfig, build_gateway_server
     from services.router.server import RouterServiceConfig, build_router_server
@@ -431,6 +431,8 @@ def start_chain(
         )  # fmt: skip
         started.append(lambda: router.stop(None))
         gateway_options.setdefault("startup_timeout_s", 60.0)
+        if gateway_options.get("route_in_process"):
+            gateway_options.setdefault("bundle", str(bundle))
         gateway = build_gateway_server(
             own(
                 GatewayServiceConfig(

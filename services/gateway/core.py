@@ -3,8 +3,8 @@
 StartEpisode: validate -> Embed -> Route without the observation (score, MLP) -> only on a
 Think verdict, ContinueRoute with the observation (Think once, re-score, resolve) -> on Act, first PredictChunk
 (reusing the Embed pass's vision features when the policy shares the backbone). With
-``speculative_first_chunk`` that PredictChunk starts together with Embed instead (for a policy that does not
-share the embedding service's model): its chunk is returned only on Act for the same instruction; on Abstain it
+``speculative_first_chunk`` that PredictChunk starts right after Embed instead, both in flight at once (for a
+policy that does not share the embedding service's model): its chunk is returned only on Act for the same instruction; on Abstain it
 is dropped and the policy's episode Reset, and after a Think that changed the instruction the episode is Reset and
 asked again.
 Fail-safe: if embedding, scoring or router is unreachable or past its deadline, the episode Abstains with the
@@ -82,12 +82,26 @@ class EpisodeState(enum.Enum):
     ENDED = "ended"
 
 
+class PendingEmbed(Protocol):
+    """An Embed in flight (with the speculative first chunk: Embed leaves before that PredictChunk)."""
+
+    started: float  # time.perf_counter() before the call left
+
+    def result(self) -> tuple[np.ndarray, np.ndarray, str]:
+        """What ``EmbeddingPeer.embed`` returns, or raises its PeerError."""
+        ...
+
+
 class EmbeddingPeer(Protocol):
     def embed(
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
     ) -> tuple[np.ndarray, np.ndarray, str]:
         """(z_vis (1, Dv), z_text (1, Dt), backbone_id)."""
         ...
+
+    def start_embed(
+        self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
+    ) -> PendingEmbed: ...
 
 
 class RouterPeer(Protocol):
@@ -333,7 +347,13 @@ class Gateway:
         episode_id = uuid.uuid4().hex
         timings = dict.fromkeys(STAGES, 0.0)
         speculative: PendingChunk | None = None
+        embedding: PendingEmbed | None = None
         if self.settings.speculative_first_chunk:
+            # Embed leaves first: it is on the critical path, and the chunk has Embed and Route to catch up.
+            embedding = self.embedding.start_embed(
+                observation, episode_id,
+                deadline.timeout(self.settings.embed_timeout_s, self.settings.answer_margin_s),
+            )  # fmt: skip
             # The first chunk overlaps Embed and Route instead of following them. It leaves the gateway only on
             # the router's Act for this observation and instruction; otherwise it is discarded and the policy's
             # state of the episode Reset.
@@ -343,7 +363,7 @@ class Gateway:
             )  # fmt: skip
         try:
             return self._decide_and_act(
-                observation, decoded, tags, deadline, start, episode_id, timings, speculative
+                observation, decoded, tags, deadline, start, episode_id, timings, speculative, embedding
             )
         except BaseException:
             if speculative is not None:
@@ -360,6 +380,7 @@ class Gateway:
         episode_id: str,
         timings: dict[str, float],
         speculative: PendingChunk | None,
+        embedding: PendingEmbed | None,
     ) -> StartResult:
         route: router_pb2.RouteResponse | None = None
         z_vis = z_text = None
@@ -368,13 +389,15 @@ class Gateway:
         decision = initial = tensor_pb2.DECISION_ABSTAIN
         reason = ""
 
-        t = time.perf_counter()
+        t = embedding.started if embedding is not None else time.perf_counter()
         try:
-            z_vis, z_text, backbone_id = self.embedding.embed(
-                observation,
-                episode_id,
-                deadline.timeout(self.settings.embed_timeout_s, self.settings.answer_margin_s),
-            )
+            z_vis, z_text, backbone_id = (
+                embedding.result() if embedding is not None
+                else self.embedding.embed(
+                    observation, episode_id,
+                    deadline.timeout(self.settings.embed_timeout_s, self.settings.answer_margin_s),
+                )
+            )  # fmt: skip
         except PeerError as exc:
             if exc.kind == "invalid":  # the embedding service refused this observation: the client's problem
                 raise ValueError(exc.detail.split(": ", 1)[-1]) from None

@@ -30,7 +30,7 @@ from clients.att_client.tensors import from_proto, to_proto
 from services.common.channel import create_channel
 from services.common.errors import handle_errors
 from services.common.grpc_peers import call_peer, peer_error
-from services.common.peers import Deadline, PeerError
+from services.common.peers import Deadline, PeerError, no_time_left
 from services.common.server import (
     LATENCY_BUCKETS_S,
     ServerConfig,
@@ -38,7 +38,13 @@ from services.common.server import (
     build_server,
     serve_forever,
 )
-from services.common.services import EMBEDDING_SERVICE, GATEWAY_SERVICE, IDEMPOTENT, SERVICE_BY_ROLE
+from services.common.services import (
+    EMBEDDING_SERVICE,
+    GATEWAY_SERVICE,
+    IDEMPOTENT,
+    ROUTER_SERVICE,
+    SERVICE_BY_ROLE,
+)
 from services.gateway.core import (
     DECISION_NAMES,
     DownstreamFailure,
@@ -50,6 +56,17 @@ from services.gateway.core import (
     TooManyEpisodes,
 )
 from services.gateway.store import EpisodeStore
+from services.router.core import (
+    AlreadyRouted,
+    InProcessScoring,
+    NoThinkPending,
+    Router,
+    RouteResult,
+    RouterSettings,
+)
+from services.router.server import GrpcThinkingPeer, RouterServicer
+from services.scoring.core import BundleExpectation, BundleHolder
+from services.scoring.server import ScoreMetrics
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +85,28 @@ class GatewayServiceConfig:
     """The gateway: its four peers, their deadlines, the episode table, the episode store, where to listen."""
 
     embedding_target: str = field(default="127.0.0.1:50052", metadata={"help": "embedding service host:port"})
-    router_target: str = field(default="127.0.0.1:50054", metadata={"help": "router service host:port"})
+    router_target: str = field(
+        default="127.0.0.1:50054",
+        metadata={"help": "router service host:port (unused with route_in_process)"},
+    )
+    route_in_process: bool = field(
+        default=False,
+        metadata={
+            "help": "route with a router core in this process, on --bundle (scoring, MLP; Think still calls the "
+            "embedding service), instead of calling the router service: the gateway->router and router->scoring "
+            "hops go. The gateway then also serves att.v1.Router (ReloadBundle, GetBundleInfo) and exports the "
+            "router's and the score metrics"
+        },
+    )
+    bundle: str = field(
+        default="", metadata={"help": "calibration bundle path, for route_in_process (required then)"}
+    )
+    think_timeout_s: float = field(
+        default=120.0, metadata={"help": "deadline of a Think call with route_in_process, seconds"}
+    )
+    think_max_new_tokens: int = field(
+        default=0, metadata={"help": "Think generation cap with route_in_process; 0 = the server's default"}
+    )
     policy_target: str = field(default="127.0.0.1:50055", metadata={"help": "policy service host:port"})
     scoring_target: str = field(
         default="", metadata={"help": "scoring service host:port; only to wait for it at startup (optional)"}
@@ -126,12 +164,19 @@ class GatewayServiceConfig:
     )
 
     def __post_init__(self) -> None:
-        for name in ("embedding_target", "router_target", "policy_target"):
+        required = ("embedding_target", "policy_target") + (
+            () if self.route_in_process else ("router_target",)
+        )
+        for name in required:
             if not getattr(self, name):
                 raise ValueError(f"{name}: must not be empty")
+        if self.route_in_process and not self.bundle:
+            raise ValueError("bundle: a calibration bundle path is required with route_in_process")
+        if self.think_max_new_tokens < 0:
+            raise ValueError(f"think_max_new_tokens: must be >= 0, got {self.think_max_new_tokens}")
         for name in (
             "embed_timeout_s", "route_timeout_s", "policy_timeout_s", "reset_timeout_s", "episode_ttl_s",
-            "ended_ttl_s", "startup_timeout_s",
+            "ended_ttl_s", "startup_timeout_s", "think_timeout_s",
         ):  # fmt: skip
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
@@ -158,13 +203,42 @@ class GrpcEmbeddingPeer:
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
     ) -> tuple[np.ndarray, np.ndarray, str]:
         request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
-        response = call_peer("embedding", timeout_s, lambda t: self.stub.Embed(request, timeout=t))
+        return _embedded(call_peer("embedding", timeout_s, lambda t: self.stub.Embed(request, timeout=t)))
+
+    def start_embed(
+        self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
+    ) -> GrpcPendingEmbed:
+        started = time.perf_counter()
+        if timeout_s <= 0:
+            return GrpcPendingEmbed(started, None, no_time_left("embedding"))
+        request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
+        return GrpcPendingEmbed(started, self.stub.Embed.future(request, timeout=timeout_s), None)
+
+
+class GrpcPendingEmbed:
+    """An Embed future (services.gateway.core.PendingEmbed)."""
+
+    def __init__(self, started: float, future: grpc.Future | None, failure: PeerError | None):
+        self.started = started
+        self.future = future
+        self.failure = failure
+
+    def result(self) -> tuple[np.ndarray, np.ndarray, str]:
+        if self.future is None:
+            raise self.failure or PeerError("embedding", "failed", "no call was made")
         try:
-            z_vis = from_proto(response.z_vis, "z_vis", dtype="float32", shape=(1, None), finite=True)
-            z_text = from_proto(response.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
-        except ValueError as exc:
-            raise PeerError("embedding", "failed", f"malformed response: {exc}") from None
-        return z_vis, z_text, response.backbone_id
+            return _embedded(self.future.result())
+        except grpc.RpcError as exc:
+            raise peer_error("embedding", exc) from None
+
+
+def _embedded(response: embedding_pb2.EmbedResponse) -> tuple[np.ndarray, np.ndarray, str]:
+    try:
+        z_vis = from_proto(response.z_vis, "z_vis", dtype="float32", shape=(1, None), finite=True)
+        z_text = from_proto(response.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
+    except ValueError as exc:
+        raise PeerError("embedding", "failed", f"malformed response: {exc}") from None
+    return z_vis, z_text, response.backbone_id
 
 
 class GrpcRouterPeer:
@@ -191,6 +265,55 @@ class GrpcRouterPeer:
     ) -> router_pb2.RouteResponse:
         request = router_pb2.ContinueRouteRequest(episode_id=episode_id, observation=observation)
         return call_peer("router", timeout_s, lambda t: self.stub.ContinueRoute(request, timeout=t))
+
+
+class InProcessRouterPeer:
+    """The RouterPeer of ``route_in_process``: the router service's own servicer and core, in this process (so
+    its decisions, Think orchestration and metrics are the router service's). Its failures become the PeerErrors
+    the router service's statuses would, so the gateway abstains on them the same way."""
+
+    def __init__(self, servicer: RouterServicer):
+        self.servicer = servicer
+        self.router = servicer.router
+
+    def _answer(
+        self, first_phase: bool, timeout_s: float, decide: Callable[[], RouteResult]
+    ) -> router_pb2.RouteResponse:
+        if timeout_s <= 0:  # as call_peer: the caller's time is up, so nothing is decided for it
+            raise no_time_left("router")
+        try:
+            result = decide()
+        except PeerError:  # on_downstream_failure="error": scoring failed, and the gateway fails the call
+            raise
+        except (AlreadyRouted, NoThinkPending) as exc:
+            raise PeerError("router", "failed", str(exc), code="FAILED_PRECONDITION") from None
+        except ValueError as exc:
+            raise PeerError("router", "invalid", str(exc), code="INVALID_ARGUMENT") from None
+        except Exception as exc:  # noqa: BLE001 - like a router that failed: no evidence, so the gateway abstains
+            logger.exception("in-process routing failed")
+            raise PeerError("router", "failed", f"{type(exc).__name__}: {exc}", code="INTERNAL") from None
+        return self.servicer.observe_route(result, first_phase)
+
+    def route(
+        self,
+        episode_id: str,
+        observation: tensor_pb2.Observation | None,
+        z_vis: np.ndarray,
+        z_text: np.ndarray,
+        timeout_s: float,
+    ) -> router_pb2.RouteResponse:
+        return self._answer(
+            True,
+            timeout_s,
+            lambda: self.router.route(episode_id, observation, z_vis, z_text, Deadline(timeout_s)),
+        )
+
+    def continue_route(
+        self, episode_id: str, observation: tensor_pb2.Observation, timeout_s: float
+    ) -> router_pb2.RouteResponse:
+        return self._answer(
+            False, timeout_s, lambda: self.router.continue_think(episode_id, observation, Deadline(timeout_s))
+        )
 
 
 def _actions(response: policy_pb2.PredictChunkResponse) -> np.ndarray:
@@ -276,8 +399,7 @@ class GrpcPolicyPeer:
     ) -> GrpcPendingChunk:
         started = time.perf_counter()
         if timeout_s <= 0:
-            failure = PeerError("policy", "deadline", "no time left for the call", code="DEADLINE_EXCEEDED")
-            return GrpcPendingChunk(self, episode_id, started, None, failure)
+            return GrpcPendingChunk(self, episode_id, started, None, no_time_left("policy"))
         request = policy_pb2.PredictChunkRequest(
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
@@ -525,10 +647,11 @@ def build_gateway_server(
 ) -> GatewayServer:
     """Waits for the peers to be SERVING, learns the observation format from them, starts, marks SERVING."""
     max_bytes = config.server.max_message_bytes
+    router_target = "" if config.route_in_process else config.router_target
     channels = {
         name: create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes)
         for name, target in (
-            ("embedding", config.embedding_target), ("router", config.router_target),
+            ("embedding", config.embedding_target), ("router", router_target),
             ("policy", config.policy_target), ("scoring", config.scoring_target),
         ) if target
     }  # fmt: skip
@@ -540,18 +663,23 @@ def build_gateway_server(
             request, timeout=30
         )
         policy_info = policy_pb2_grpc.PolicyStub(channels["policy"]).GetBackboneInfo(request, timeout=30)
-        bundle_info = router_pb2_grpc.RouterStub(channels["router"]).GetBundleInfo(
-            scoring_pb2.GetBundleInfoRequest(), timeout=30
-        )
-        if (
-            bundle_info.backbone_id
-            and embedding_info.backbone_id
-            and bundle_info.backbone_id != embedding_info.backbone_id
-        ):
-            logger.warning(
-                "the router's bundle %s was calibrated on %r but the embedding service runs %r",
-                bundle_info.bundle_id, bundle_info.backbone_id, embedding_info.backbone_id,
-            )  # fmt: skip
+        registry = CollectorRegistry()
+        local_router = None
+        if config.route_in_process:
+            local_router = _in_process_router(config, embedding_info, channels["embedding"], registry)
+        else:
+            bundle_info = router_pb2_grpc.RouterStub(channels["router"]).GetBundleInfo(
+                scoring_pb2.GetBundleInfoRequest(), timeout=30
+            )
+            if (
+                bundle_info.backbone_id
+                and embedding_info.backbone_id
+                and bundle_info.backbone_id != embedding_info.backbone_id
+            ):
+                logger.warning(
+                    "the router's bundle %s was calibrated on %r but the embedding service runs %r",
+                    bundle_info.bundle_id, bundle_info.backbone_id, embedding_info.backbone_id,
+                )  # fmt: skip
         spec = observation_spec(embedding_info, policy_info, config.max_instruction_chars)
         speculate = config.speculative_first_chunk
         if speculate and policy_shares_embedding(
@@ -573,17 +701,25 @@ def build_gateway_server(
             act_with_enriched_instruction=config.act_with_enriched_instruction,
             answer_margin_s=config.answer_margin_s, speculative_first_chunk=speculate,
         )  # fmt: skip
-        registry = CollectorRegistry()
         metrics = GatewayMetrics(registry)
+        router: InProcessRouterPeer | GrpcRouterPeer = (
+            GrpcRouterPeer(channels["router"]) if local_router is None else InProcessRouterPeer(local_router)
+        )
         gateway = Gateway(
-            GrpcEmbeddingPeer(channels["embedding"]), GrpcRouterPeer(channels["router"]),
-            GrpcPolicyPeer(channels["policy"]), spec, settings, action_dim=policy_info.action_dim or None,
+            GrpcEmbeddingPeer(channels["embedding"]), router, GrpcPolicyPeer(channels["policy"]), spec, settings,
+            action_dim=policy_info.action_dim or None,
             store=EpisodeStore(config.episode_store) if config.episode_store else None, clock=clock,
             on_episode_closed=lambda outcome: metrics.episodes_of(outcome).inc(),
         )  # fmt: skip
         servicer = GatewayServicer(gateway, metrics, info)
+
+        def add_servicers(s: grpc.Server) -> None:
+            gateway_pb2_grpc.add_GatewayServicer_to_server(servicer, s)
+            if local_router is not None:  # its bundle is reloaded here, as the router service's would be
+                router_pb2_grpc.add_RouterServicer_to_server(local_router, s)
+
         server, port, handle = build_server(
-            config.server, lambda s: gateway_pb2_grpc.add_GatewayServicer_to_server(servicer, s), [SERVICE_NAME],
+            config.server, add_servicers, [SERVICE_NAME] + ([ROUTER_SERVICE] if local_router else []),
             registry=registry,
         )  # fmt: skip
     except BaseException:
@@ -595,6 +731,29 @@ def build_gateway_server(
         "gateway accepts cameras %s, image %s, state %s", spec.cameras, spec.image_shape, spec.state_dim
     )
     return GatewayServer(server, port, handle, servicer, tuple(channels.values()))
+
+
+def _in_process_router(
+    config: GatewayServiceConfig, embedding_info: tensor_pb2.BackboneInfo, embedding_channel: grpc.Channel,
+    registry: CollectorRegistry,
+) -> RouterServicer:  # fmt: skip
+    """The router of ``route_in_process``: its bundle must match the embedding service's backbone (refused at
+    startup and at every reload otherwise); it scores in process and thinks through the embedding channel."""
+    expectation = BundleExpectation(
+        embedding_info.backbone_id or None, embedding_info.vision_dim or None, embedding_info.text_dim or None
+    )
+    holder = BundleHolder(config.bundle, expectation)
+    settings = RouterSettings(
+        think_timeout_s=config.think_timeout_s,
+        think_max_new_tokens=config.think_max_new_tokens,
+        fail_with_error=config.on_downstream_failure == "error",
+    )
+    router = Router(
+        holder, InProcessScoring(holder, ScoreMetrics(registry).observe),
+        GrpcThinkingPeer(embedding_channel, config.think_max_new_tokens), settings,
+    )  # fmt: skip
+    logger.info("routing in process on bundle %s", holder.current.info["bundle_id"])
+    return RouterServicer(router, registry)
 
 
 def create_server(config: GatewayServiceConfig) -> tuple[grpc.Server, int]:

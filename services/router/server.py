@@ -234,7 +234,9 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             probabilities=to_proto(probabilities), decisions=[decision_to_proto(int(d)) for d in decisions]
         )
 
-    def _observe(self, result: RouteResult, first_phase: bool) -> router_pb2.RouteResponse:
+    def observe_route(self, result: RouteResult, first_phase: bool) -> router_pb2.RouteResponse:
+        """Counts and times a routing result and turns it into its answer (also for a gateway that routes with
+        this servicer's router in its own process)."""
         if first_phase and result.initial_decision is not None:
             self.decision_of("initial", DECISION_NAMES[result.initial_decision]).inc()
         if not result.observation_needed:
@@ -262,7 +264,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             )
         except PeerError as exc:  # only in on_scoring_failure="error" mode
             context.abort(PEER_STATUS.get(exc.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
-        return self._observe(result, first_phase=True)
+        return self.observe_route(result, first_phase=True)
 
     @handle_errors(extra={NoThinkPending: grpc.StatusCode.FAILED_PRECONDITION})
     def ContinueRoute(
@@ -273,7 +275,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         result = self.router.continue_think(
             request.episode_id, request.observation, Deadline(context.time_remaining())
         )
-        return self._observe(result, first_phase=False)
+        return self.observe_route(result, first_phase=False)
 
     @handle_errors(
         extra={BundleMissing: grpc.StatusCode.NOT_FOUND, BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION}
