@@ -5,17 +5,19 @@ synthetic embedding and policy services that answer in microseconds, on 127.0.0.
 its own process, as deployed (``--in-process`` runs them all as threads of this one, sharing its GIL). So a
 StartEpisode's latency here is the non-model overhead: the hops client -> gateway -> embedding, router ->
 scoring, policy (PredictChunk), observation validation, GMM scoring and the MLP. With
-``--speculative-first-chunk true`` the gateway starts that PredictChunk together with Embed (all hops still run;
+``--speculative-first-chunk true`` the gateway sends that PredictChunk right after Embed (all hops still run;
 the policy's overlaps Embed and Route), so the policy stage no longer adds to the total. With
 ``--score-in-process true`` the router scores with its own copy of the bundle: the router -> scoring hop goes.
+With ``--route-in-process true`` the gateway routes with its own copy: the gateway -> router hop goes as well.
 
 Prints: StartEpisode p50 / p99 (target p99 <= 5 ms), the gateway's own stage timings, Step over a direct
 policy call, and N concurrent episodes (errors must be 0).
 
     .venv/bin/python bench/bench_gateway.py [--episodes 300] [--steps 200] [--concurrency 64] [--in-process]
-        [--speculative-first-chunk true|false] [--score-in-process true|false]
-    .venv/bin/python bench/bench_gateway.py --compare plain,score-in-process,score-in-process+speculative
-        [--rounds 3]   # StartEpisode only, the variants interleaved round by round
+        [--speculative-first-chunk true|false] [--score-in-process true|false] [--route-in-process true|false]
+        [--idle-ms 0]
+    .venv/bin/python bench/bench_gateway.py --compare plain,route-in-process+speculative,...
+        [--rounds 3] [--idle-ms 0]   # StartEpisode only, the variants interleaved round by round
 """
 
 from __future__ import annotations
@@ -141,9 +143,10 @@ STAGES = ("embed", "score", "route", "policy", "total")
 
 
 def start_episode_latencies(
-    client: GatewayClient, obs: dict, episodes: int, warmup: int
+    client: GatewayClient, obs: dict, episodes: int, warmup: int, idle_s: float = 0.0
 ) -> tuple[list[float], dict[str, list[float]]]:
-    """Client round trips of ``episodes`` sequential StartEpisode calls that Act, and the gateway's stage timings."""
+    """Client round trips of ``episodes`` sequential StartEpisode calls that Act, and the gateway's stage timings.
+    ``idle_s``: a pause after each EndEpisode, as a robot resets its scene (every service is idle meanwhile)."""
     for _ in range(warmup):
         s = client.start_episode(obs)
         client.end_episode(s.episode_id, True)
@@ -157,6 +160,8 @@ def start_episode_latencies(
         for k in stages:
             stages[k].append(s.timings[k])
         client.end_episode(s.episode_id, True)
+        if idle_s:
+            time.sleep(idle_s)
     return latencies, stages
 
 
@@ -187,7 +192,8 @@ def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: 
     obs = backbone.observation("act task")
     runs: dict[str, list[tuple[float, float]]] = {v: [] for v in args.compare}
     print(f"bench_gateway --compare: {args.rounds} rounds x {len(args.compare)} variants, {args.episodes} "
-          f"StartEpisodes each, one process per service, {os.cpu_count()} CPU cores")  # fmt: skip
+          f"StartEpisodes each ({args.idle_ms:g} ms idle after each), one process per service, "
+          f"{os.cpu_count()} CPU cores")  # fmt: skip
     for round_index in range(args.rounds):
         for variant in args.compare:
             flag = {s: "true" if s in variant.split("+") else "false" for s in VARIANT_SETTINGS}
@@ -200,7 +206,9 @@ def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: 
                 )  # fmt: skip
                 client = GatewayClient(stack.targets["gateway"], timeout_s=30)
                 try:
-                    latencies, _ = start_episode_latencies(client, obs, args.episodes, args.warmup)
+                    latencies, _ = start_episode_latencies(
+                        client, obs, args.episodes, args.warmup, args.idle_ms / 1e3
+                    )
                 finally:
                     client.close()
                     stack.stop()
@@ -252,9 +260,15 @@ def main() -> int:
         "route-in-process, speculative), interleaved over --rounds",
     )  # fmt: skip
     parser.add_argument("--rounds", type=int, default=3, help="rounds of --compare")
+    parser.add_argument(
+        "--idle-ms", type=float, default=0.0,
+        help="pause after each measured episode (0: back to back); idle processes wake up slower, on VMs most",
+    )  # fmt: skip
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error("--rounds must be >= 1")
+    if args.idle_ms < 0:
+        parser.error("--idle-ms must be >= 0")
     if args.compare and args.in_process:
         parser.error("--compare runs one process per service; drop --in-process")
 
@@ -322,9 +336,12 @@ def main() -> int:
             print(f"bare gRPC round trip (health Check): {percentiles(hops)}")
 
             # 1. StartEpisode overhead.
-            latencies, stages = start_episode_latencies(client, obs, args.episodes, args.warmup)
+            latencies, stages = start_episode_latencies(
+                client, obs, args.episodes, args.warmup, args.idle_ms / 1e3
+            )
             p99 = float(np.percentile(latencies, 99)) * 1e3
-            print(f"StartEpisode (client round trip, Act with first chunk): {percentiles(latencies)}"
+            print(f"StartEpisode (client round trip, Act with first chunk, {args.idle_ms:g} ms idle before each): "
+                  f"{percentiles(latencies)}"
                   f"  -> target p99 <= 5 ms: {'met' if p99 <= 5.0 else 'NOT met'}")  # fmt: skip
             for k, v in stages.items():
                 print(f"  gateway stage {k:7s}: {percentiles(v)}")

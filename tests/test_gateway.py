@@ -422,6 +422,7 @@ def test_routing_in_process_serves_the_router_api_metrics_and_reloads(world, tmp
         with pytest.raises(grpc.RpcError) as err:
             router.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(other)), timeout=30)
         assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "backbone" in err.value.details()
+        assert err.value.details().count(str(other)) == 1, err.value.details()
         newer = cached_synthetic_bundle(CACHE, backbone, seed=1)
         reloaded = router.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(newer)), timeout=30)
         assert reloaded.bundle_id != info.bundle_id
@@ -436,6 +437,30 @@ def test_routing_in_process_serves_the_router_api_metrics_and_reloads(world, tmp
         assert failed.decision == "abstain" and failed.first_chunk is None
         assert "in-process scoring" in failed.reason and failed.initial_decision == "unspecified"
         assert 'att_router_failsafe_abstains_total{reason="scoring failed"} 1.0' in _metrics(stack)
+    finally:
+        _stop_stack(stack, client)
+
+
+def test_routing_in_process_in_error_mode_fails_the_call(world, tmp_path):
+    stack, client = _start_stack(
+        world,
+        tmp_path,
+        route_in_process=True,
+        bundle=str(world["bundle_path"]),
+        on_downstream_failure="error",
+    )
+    try:
+        obs = world["backbone"].observation("act task")
+        assert client.start_episode(obs).acts
+
+        def broken(z_vis, z_text):
+            raise RuntimeError("bundle arrays gone")
+
+        stack["gateway"].gateway.router.router.scoring.scorer.score = broken
+        with pytest.raises(grpc.RpcError) as err:
+            client.start_episode(obs)
+        assert err.value.code() == grpc.StatusCode.UNAVAILABLE and "scoring failed" in err.value.details()
+        assert 'att_failsafe_abstains_total{reason="scoring failed"} 1.0' in _metrics(stack)
     finally:
         _stop_stack(stack, client)
 

@@ -182,8 +182,26 @@ def test_a_recycled_pid_is_not_ours(tmp_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def artifacts() -> Artifacts:
-    """The offline tiny checkpoint and the cached bootstrap bundle (built on first use: a few minutes)."""
-    return stack.resolve_artifacts(StackConfig(), progress=False)
+    """The offline tiny checkpoint and the cached bootstrap bundle (built on first use: a few minutes), even in a
+    checkout where `make demo` has left its bundle (which the stack would prefer)."""
+    from services.stack_bootstrap import bootstrap_bundle
+
+    checkpoint = stack.resolve_checkpoint(StackConfig())
+    bundle = bootstrap_bundle(Path(checkpoint), stack.cache_dir(), device="cpu", progress=False)
+    return Artifacts(checkpoint, str(bundle), "bootstrap")
+
+
+def test_the_demo_bundle_is_preferred_over_the_bootstrap(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("ATT_CACHE_DIR", str(tmp_path))
+    demo = tmp_path / "demo" / "bundle"
+    demo.mkdir(parents=True)
+    (demo / "manifest.json").write_text("{}")
+    assert stack.resolve_bundle(StackConfig(), "unused-checkpoint") == (str(demo), "demo")
+    given = tmp_path / "given"
+    given.mkdir()
+    assert stack.resolve_bundle(StackConfig(bundle=str(given)), "") == (str(given), "configured")
 
 
 def pids_alive(pids: list[int]) -> list[int]:

@@ -72,7 +72,8 @@ def load_bundle(path: str | Path, expectation: BundleExpectation) -> Any:
             text_dim=expectation.text_dim,
         )
     except BundleError as exc:
-        raise BundleMismatch(f"bundle {p}: {exc}") from exc
+        message = str(exc)  # most already name the bundle; name it once
+        raise BundleMismatch(message if message.startswith("bundle ") else f"bundle {p}: {message}") from exc
     expectation.check(bundle, str(p))
     return bundle
 
