@@ -333,7 +333,11 @@ def main() -> int:
                     t = time.perf_counter()
                     health.Check(request, timeout=5)
                     hops.append(time.perf_counter() - t)
-            print(f"bare gRPC round trip (health Check): {percentiles(hops)}")
+                    if args.idle_ms:
+                        time.sleep(args.idle_ms / 1e3)
+            print(
+                f"bare gRPC round trip (health Check, {args.idle_ms:g} ms idle before each): {percentiles(hops)}"
+            )
 
             # 1. StartEpisode overhead.
             latencies, stages = start_episode_latencies(
