@@ -4,9 +4,9 @@ StartEpisode: validate -> Embed -> Route without the observation (score, MLP) ->
 Think verdict, ContinueRoute with the observation (Think once, re-score, resolve) -> on Act, first PredictChunk
 (reusing the Embed pass's vision features when the policy shares the backbone). With
 ``speculative_first_chunk`` that PredictChunk starts right after Embed instead, both in flight at once (for a
-policy that does not share the embedding service's model): its chunk is returned only on Act for the same instruction; on Abstain it
-is dropped and the policy's episode Reset, and after a Think that changed the instruction the episode is Reset and
-asked again.
+policy that does not share the embedding service's model): its chunk is returned only on Act for the same
+instruction; on Abstain it is dropped and the policy's episode Reset, and after a Think that changed the
+instruction the episode is Reset and asked again.
 Fail-safe: if embedding, scoring or router is unreachable or past its deadline, the episode Abstains with the
 reason (or, configured so, the call fails); the first chunk failing also Abstains. Act needs the router's Act.
 Step: only for acting episodes; a policy failure ends that episode, others go on.
