@@ -72,8 +72,7 @@ def load_bundle(path: str | Path, expectation: BundleExpectation) -> Any:
             text_dim=expectation.text_dim,
         )
     except BundleError as exc:
-        message = str(exc)  # most already name the bundle; name it once
-        raise BundleMismatch(message if message.startswith("bundle ") else f"bundle {p}: {message}") from exc
+        raise BundleMismatch(str(exc)) from exc  # CalibrationBundle.load's errors name the bundle already
     expectation.check(bundle, str(p))
     return bundle
 
