@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.common.config import TRUE_WORDS
+
 logger = logging.getLogger(__name__)
 
 # Start order matters only for readability of logs: all start at once and come up in parallel.
@@ -345,7 +347,7 @@ def gateway_routes_in_process(argv: Sequence[str]) -> bool:
             value = argv[i + 1]
         elif arg.startswith("--route-in-process="):
             value = arg.split("=", 1)[1]
-    return value.strip().lower() in ("1", "true", "yes", "on")
+    return value.strip().lower() in TRUE_WORDS
 
 
 _SERVICE_FLAGS: dict[str, Callable[[StackConfig, Mapping[str, str], Artifacts], list[str]]] = {

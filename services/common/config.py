@@ -13,6 +13,8 @@ import typing
 from typing import Any
 
 _NONE_WORDS = {"", "none", "null"}
+TRUE_WORDS = ("1", "true", "yes", "on")
+FALSE_WORDS = ("0", "false", "no", "off")
 
 
 def _scalar_type(tp: Any) -> tuple[Any, bool]:
@@ -31,9 +33,9 @@ def _parser_for(scalar: Any, optional: bool, name: str) -> Any:
             return None
         if scalar is bool:
             low = text.strip().lower()
-            if low in ("1", "true", "yes", "on"):
+            if low in TRUE_WORDS:
                 return True
-            if low in ("0", "false", "no", "off"):
+            if low in FALSE_WORDS:
                 return False
             raise argparse.ArgumentTypeError(f"--{name}: expected true/false, got {text!r}")
         try:
