@@ -137,6 +137,11 @@ def _metrics(stack) -> str:
     return metrics_text(stack["gateway"].handle.metrics_port)
 
 
+def _broken_score(z_vis, z_text):
+    """Stands in for Scorer.score when the bundle's arrays are gone: in-process scoring then fails."""
+    raise RuntimeError("bundle arrays gone")
+
+
 def test_full_chain_act_step_end_records_the_episode(routed, world, tmp_path):
     stack, client = routed
     obs = world["backbone"].observation("act task")
@@ -429,10 +434,7 @@ def test_routing_in_process_serves_the_router_api_metrics_and_reloads(world, tmp
         after = client.start_episode(backbone.observation("act task"))
         assert after.bundle_id == reloaded.bundle_id
 
-        def broken(z_vis, z_text):
-            raise RuntimeError("bundle arrays gone")
-
-        stack["gateway"].gateway.router.router.scoring.scorer.score = broken
+        stack["gateway"].gateway.router.router.scoring.scorer.score = _broken_score
         failed = client.start_episode(backbone.observation("act task"))
         assert failed.decision == "abstain" and failed.first_chunk is None
         assert "in-process scoring" in failed.reason and failed.initial_decision == "unspecified"
@@ -453,10 +455,7 @@ def test_routing_in_process_in_error_mode_fails_the_call(world, tmp_path):
         obs = world["backbone"].observation("act task")
         assert client.start_episode(obs).acts
 
-        def broken(z_vis, z_text):
-            raise RuntimeError("bundle arrays gone")
-
-        stack["gateway"].gateway.router.router.scoring.scorer.score = broken
+        stack["gateway"].gateway.router.router.scoring.scorer.score = _broken_score
         with pytest.raises(grpc.RpcError) as err:
             client.start_episode(obs)
         assert err.value.code() == grpc.StatusCode.UNAVAILABLE and "scoring failed" in err.value.details()
