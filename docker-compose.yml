@@ -5,7 +5,7 @@
 #
 # Embedding and policy reserve one NVIDIA GPU each (NVIDIA Container Toolkit). With no ATT_CHECKPOINT /
 # ATT_BUNDLE set, the one-shot `bootstrap` service builds the offline tiny SmolVLA and the bootstrap bundle
-# (labelled by source, not by outcome: see services/stack_bootstrap.py) into the shared att-cache volume;
+# (labelled by source, not by outcome: see tools/bootstrap.py) into the shared att-cache volume;
 # set both to paths inside that volume (or a mounted one) to serve a real checkpoint and calibration.
 # Validated without an engine by `docker-compose -f docker-compose.yml config` (tests/test_deploy.py).
 
@@ -36,7 +36,7 @@ services:
       context: .
       dockerfile: deploy/docker/embedding.Dockerfile
     restart: "no"
-    entrypoint: ["python", "-m", "services.stack_bootstrap", "--unless-configured"]
+    entrypoint: ["python", "-m", "tools.bootstrap", "--unless-configured"]
     command: []
     healthcheck:
       disable: true

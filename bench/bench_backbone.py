@@ -30,14 +30,15 @@ import numpy as np  # noqa: E402
 
 
 def _observation(seed: int = 0, size: int = 256):
-    from clients.att_client.observation import DecodedObservation
+    from att_wire.observation import DecodedObservation
 
     rng = np.random.default_rng(seed)
     images = {c: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for c in ("image", "wrist_image")}
     return DecodedObservation(
-        images=images, state=rng.normal(size=8).astype(np.float32),
+        images=images,
+        state=rng.normal(size=8).astype(np.float32),
         instruction="pick up the black bowl between the plate and the ramekin and place it on the plate",
-    )  # fmt: skip
+    )
 
 
 def _median_s(fn, repeats: int) -> float:
@@ -52,7 +53,7 @@ def _median_s(fn, repeats: int) -> float:
 def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int) -> dict:
     import torch
 
-    from services.backbone.model import BackboneConfig, load_backbone
+    from backbone.model import BackboneConfig, load_backbone
 
     t0 = time.perf_counter()
     bb = load_backbone(BackboneConfig(checkpoint=checkpoint, vlm_dtype=dtype, noise_seed=0))
@@ -77,19 +78,29 @@ def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int) -> dic
         # Interleaved, so that a change in the machine's load hits the three variants alike.
         runs: dict[str, list[float]] = {"own": [], "shared": [], "separate": []}
         for _ in range(repeats):
-            for name, fn in (("own", lambda: bb.predict_chunk("own", obs)), ("shared", routed_shared),
-                             ("separate", routed_separate)):  # fmt: skip
+            for name, fn in (
+                ("own", lambda: bb.predict_chunk("own", obs)),
+                ("shared", routed_shared),
+                ("separate", routed_separate),
+            ):
                 runs[name].append(_median_s(fn, 1))
         chunk, ttfa_shared, ttfa_separate = (
             statistics.median(runs[k]) for k in ("own", "shared", "separate")
         )
         think = _median_s(lambda: bb.think(obs, think_tokens), 1) if think_tokens else float("nan")
     return {
-        "dtype": dtype, "load_s": load_s, "vision_s": vision, "text_s": text, "chunk_s": chunk, "think_s": think,
-        "ttfa_no_routing_s": chunk, "ttfa_routed_shared_s": ttfa_shared, "ttfa_routed_separate_s": ttfa_separate,
+        "dtype": dtype,
+        "load_s": load_s,
+        "vision_s": vision,
+        "text_s": text,
+        "chunk_s": chunk,
+        "think_s": think,
+        "ttfa_no_routing_s": chunk,
+        "ttfa_routed_shared_s": ttfa_shared,
+        "ttfa_routed_separate_s": ttfa_separate,
         "overhead_shared_pct": 100.0 * (ttfa_shared - chunk) / chunk,
         "overhead_separate_pct": 100.0 * (ttfa_separate - chunk) / chunk,
-    }  # fmt: skip
+    }
 
 
 def _rss_child(checkpoint: str, role: str, dtype: str) -> None:
@@ -98,9 +109,9 @@ def _rss_child(checkpoint: str, role: str, dtype: str) -> None:
 
     import grpc
 
-    from clients.att_client.observation import observation_to_proto
-    from clients.att_client.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc
-    from services.backbone.model import BackboneConfig
+    from att_wire.observation import observation_to_proto
+    from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc
+    from backbone.model import BackboneConfig
     from services.common.server import ServerConfig
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
     from services.policy.server import PolicyServiceConfig, build_policy_server
@@ -136,12 +147,27 @@ def _rss_child(checkpoint: str, role: str, dtype: str) -> None:
 def peak_rss(checkpoint: str, dtype: str, threads: int) -> dict:
     out = {}
     for role in ("both", "embedding", "policy"):
-        cmd = [sys.executable, __file__, "--rss-child", role, "--checkpoint", checkpoint, "--dtypes", dtype,
-               "--threads", str(threads)]  # fmt: skip
+        cmd = [
+            sys.executable,
+            __file__,
+            "--rss-child",
+            role,
+            "--checkpoint",
+            checkpoint,
+            "--dtypes",
+            dtype,
+            "--threads",
+            str(threads),
+        ]
         result = subprocess.run(cmd, capture_output=True, text=True, check=True)
         out[role] = json.loads(result.stdout.strip().splitlines()[-1])["peak_rss_mib"]
-    return {"dtype": dtype, "one_process_mib": out["both"], "two_processes_mib": out["embedding"] + out["policy"],
-            "embedding_process_mib": out["embedding"], "policy_process_mib": out["policy"]}  # fmt: skip
+    return {
+        "dtype": dtype,
+        "one_process_mib": out["both"],
+        "two_processes_mib": out["embedding"] + out["policy"],
+        "embedding_process_mib": out["embedding"],
+        "policy_process_mib": out["policy"],
+    }
 
 
 def main() -> int:
@@ -166,7 +192,7 @@ def main() -> int:
     if args.rss_child:
         _rss_child(args.checkpoint, args.rss_child, args.dtypes[0])
         return 0
-    from services.backbone.fixtures import cached_checkpoint, default_cache_dir
+    from testing.checkpoints import cached_checkpoint, default_cache_dir
 
     t0 = time.perf_counter()
     checkpoint = args.checkpoint or str(cached_checkpoint("full_smolvla", default_cache_dir()))
@@ -178,22 +204,42 @@ def main() -> int:
     print(
         f"\nLatency, full-size SmolVLA (random weights), CPU, median of {args.repeats}, 2 cameras 256x256 -> 512:"
     )
-    header = ("vlm dtype", "vision", "text", "chunk", f"think({args.think_tokens})", "TTFA no-route",
-              "TTFA shared", "overhead", "TTFA separate", "overhead")  # fmt: skip
+    header = (
+        "vlm dtype",
+        "vision",
+        "text",
+        "chunk",
+        f"think({args.think_tokens})",
+        "TTFA no-route",
+        "TTFA shared",
+        "overhead",
+        "TTFA separate",
+        "overhead",
+    )
     print(" | ".join(f"{h:>13}" for h in header))
     for r in rows:
-        cells = [r["dtype"], f"{r['vision_s'] * 1e3:.0f} ms", f"{r['text_s'] * 1e3:.0f} ms",
-                 f"{r['chunk_s'] * 1e3:.0f} ms", f"{r['think_s'] * 1e3:.0f} ms", f"{r['ttfa_no_routing_s'] * 1e3:.0f} ms",
-                 f"{r['ttfa_routed_shared_s'] * 1e3:.0f} ms", f"{r['overhead_shared_pct']:+.1f}%",
-                 f"{r['ttfa_routed_separate_s'] * 1e3:.0f} ms", f"{r['overhead_separate_pct']:+.1f}%"]  # fmt: skip
+        cells = [
+            r["dtype"],
+            f"{r['vision_s'] * 1e3:.0f} ms",
+            f"{r['text_s'] * 1e3:.0f} ms",
+            f"{r['chunk_s'] * 1e3:.0f} ms",
+            f"{r['think_s'] * 1e3:.0f} ms",
+            f"{r['ttfa_no_routing_s'] * 1e3:.0f} ms",
+            f"{r['ttfa_routed_shared_s'] * 1e3:.0f} ms",
+            f"{r['overhead_shared_pct']:+.1f}%",
+            f"{r['ttfa_routed_separate_s'] * 1e3:.0f} ms",
+            f"{r['overhead_separate_pct']:+.1f}%",
+        ]
         print(" | ".join(f"{c:>13}" for c in cells))
     if args.skip_rss:
         print(json.dumps({"latency": rows}))
         return 0
     mem = peak_rss(checkpoint, args.rss_dtype, args.threads)
-    print(f"\nPeak RSS (VLM {mem['dtype']}): one process Embedding+Policy {mem['one_process_mib']:.0f} MiB; "
-          f"two processes {mem['two_processes_mib']:.0f} MiB (embedding {mem['embedding_process_mib']:.0f} + "
-          f"policy {mem['policy_process_mib']:.0f})")  # fmt: skip
+    print(
+        f"\nPeak RSS (VLM {mem['dtype']}): one process Embedding+Policy {mem['one_process_mib']:.0f} MiB; "
+        f"two processes {mem['two_processes_mib']:.0f} MiB (embedding {mem['embedding_process_mib']:.0f} + "
+        f"policy {mem['policy_process_mib']:.0f})"
+    )
     print(json.dumps({"latency": rows, "memory": mem}, indent=None))
     return 0
 

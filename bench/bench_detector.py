@@ -37,10 +37,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
-from services.detector.bundle import CalibrationBundle, DetectorBank, RouterSpec  # noqa: E402
-from services.detector.dataset import fuse  # noqa: E402
-from services.detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture  # noqa: E402
-from services.detector.router import expected_shapes  # noqa: E402
+from detector.bundle import CalibrationBundle, DetectorBank, RouterSpec  # noqa: E402
+from detector.dataset import fuse  # noqa: E402
+from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture  # noqa: E402
+from detector.router import expected_shapes  # noqa: E402
 
 LATENT_DIM = 96
 LATENT_SCALE = np.ones(LATENT_DIM, dtype=np.float32)
@@ -160,7 +160,7 @@ def time_against_baseline(
     sys.path.insert(0, str(baseline.resolve()))
     try:
         start = time.process_time()  # what a bundle load does, index build included
-        old_bank = importlib.import_module("services.detector.bundle").DetectorBank.from_arrays(
+        old_bank = importlib.import_module("detector.bundle").DetectorBank.from_arrays(
             arrays, bank.vision_dim, bank.text_dim
         )
         baseline_load_s = time.process_time() - start

@@ -42,9 +42,15 @@ def run_task(job: tuple[str, str, int, list[int], bool]) -> dict[str, Any]:
             t0 = time.perf_counter()
             r = run_expert(env, i)
             episodes.append(
-                {"init": i, "success": r.success, "steps": r.steps, "retries": r.retries,
-                 "failure": r.failure, "seconds": time.perf_counter() - t0}
-            )  # fmt: skip
+                {
+                    "init": i,
+                    "success": r.success,
+                    "steps": r.steps,
+                    "retries": r.retries,
+                    "failure": r.failure,
+                    "seconds": time.perf_counter() - t0,
+                }
+            )
         out["episodes"] = episodes
         return out
     finally:

@@ -38,16 +38,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from clients.att_client.client import GatewayClient, PolicyClient  # noqa: E402
+from att_wire.client import GatewayClient, PolicyClient  # noqa: E402
+from att_wire.services import SERVICE_BY_ROLE  # noqa: E402
 from services.common.server import ServerConfig  # noqa: E402
-from services.common.services import SERVICE_BY_ROLE  # noqa: E402
-from services.common.synthetic import (  # noqa: E402
+from services.gateway.server import wait_until_serving  # noqa: E402
+from testing.synthetic import (  # noqa: E402
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
     start_chain,
 )
-from services.gateway.server import wait_until_serving  # noqa: E402
 
 
 def percentiles(samples: list[float]) -> str:
@@ -68,24 +68,68 @@ class ProcessStack:
     """The five services as processes (`python -m ...`), like `att stack up` runs them."""
 
     def __init__(
-        self, bundle_path: Path, workers: int, store: str, image_size: int, gateway_args: list[str],
+        self,
+        bundle_path: Path,
+        workers: int,
+        store: str,
+        image_size: int,
+        gateway_args: list[str],
         router_args: list[str],
-    ):  # fmt: skip
+    ):
         self.ports = {name: free_port() for name in ("embedding", "policy", "scoring", "router", "gateway")}
         t = {name: f"127.0.0.1:{port}" for name, port in self.ports.items()}
         server = lambda name: ["--server-port", str(self.ports[name]), "--server-max-workers", str(workers)]  # noqa: E731
         commands = {
-            "embedding": ["services.common.synthetic", "embedding", "--port", str(self.ports["embedding"]),
-                          "--bundle", str(bundle_path), "--max-workers", str(workers), "--image-size", str(image_size)],
-            "policy": ["services.common.synthetic", "policy", "--port", str(self.ports["policy"]),
-                       "--max-workers", str(workers), "--image-size", str(image_size)],
+            "embedding": [
+                "testing.synthetic",
+                "embedding",
+                "--port",
+                str(self.ports["embedding"]),
+                "--bundle",
+                str(bundle_path),
+                "--max-workers",
+                str(workers),
+                "--image-size",
+                str(image_size),
+            ],
+            "policy": [
+                "testing.synthetic",
+                "policy",
+                "--port",
+                str(self.ports["policy"]),
+                "--max-workers",
+                str(workers),
+                "--image-size",
+                str(image_size),
+            ],
             "scoring": ["services.scoring", "--bundle", str(bundle_path), *server("scoring")],
-            "router": ["services.router", "--bundle", str(bundle_path), "--scoring-target", t["scoring"],
-                       "--embedding-target", t["embedding"], *router_args, *server("router")],
-            "gateway": ["services.gateway", "--embedding-target", t["embedding"], "--router-target", t["router"],
-                        "--policy-target", t["policy"], "--scoring-target", t["scoring"], "--episode-store", store,
-                        *gateway_args, *server("gateway")],
-        }  # fmt: skip
+            "router": [
+                "services.router",
+                "--bundle",
+                str(bundle_path),
+                "--scoring-target",
+                t["scoring"],
+                "--embedding-target",
+                t["embedding"],
+                *router_args,
+                *server("router"),
+            ],
+            "gateway": [
+                "services.gateway",
+                "--embedding-target",
+                t["embedding"],
+                "--router-target",
+                t["router"],
+                "--policy-target",
+                t["policy"],
+                "--scoring-target",
+                t["scoring"],
+                "--episode-store",
+                store,
+                *gateway_args,
+                *server("gateway"),
+            ],
+        }
         env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
         self.logs = {name: open(Path(store) / f"{name}.log", "wb") for name in commands}  # noqa: SIM115
         self.procs = {
@@ -122,9 +166,14 @@ class ThreadStack:
     """The five services as servers inside this process."""
 
     def __init__(
-        self, backbone: SyntheticBackbone, bundle_path: Path, workers: int, store: str, gateway_options: dict,
+        self,
+        backbone: SyntheticBackbone,
+        bundle_path: Path,
+        workers: int,
+        store: str,
+        gateway_options: dict,
         score_in_process: bool,
-    ):  # fmt: skip
+    ):
         self.chain = start_chain(
             backbone,
             bundle_path,
@@ -191,19 +240,31 @@ def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: 
     compare. The ratio column is the median over rounds of each round's p50 against the first variant's."""
     obs = backbone.observation("act task")
     runs: dict[str, list[tuple[float, float]]] = {v: [] for v in args.compare}
-    print(f"bench_gateway --compare: {args.rounds} rounds x {len(args.compare)} variants, {args.episodes} "
-          f"StartEpisodes each ({args.idle_ms:g} ms idle after each), one process per service, "
-          f"{os.cpu_count()} CPU cores")  # fmt: skip
+    print(
+        f"bench_gateway --compare: {args.rounds} rounds x {len(args.compare)} variants, {args.episodes} "
+        f"StartEpisodes each ({args.idle_ms:g} ms idle after each), one process per service, "
+        f"{os.cpu_count()} CPU cores"
+    )
     for round_index in range(args.rounds):
         for variant in args.compare:
             flag = {s: "true" if s in variant.split("+") else "false" for s in VARIANT_SETTINGS}
-            gateway_args = ["--speculative-first-chunk", flag["speculative"],
-                            "--route-in-process", flag["route-in-process"], "--bundle", str(bundle_path)]  # fmt: skip
+            gateway_args = [
+                "--speculative-first-chunk",
+                flag["speculative"],
+                "--route-in-process",
+                flag["route-in-process"],
+                "--bundle",
+                str(bundle_path),
+            ]
             with tempfile.TemporaryDirectory() as store:
                 stack = ProcessStack(
-                    bundle_path, workers, store, args.image_size, gateway_args,
+                    bundle_path,
+                    workers,
+                    store,
+                    args.image_size,
+                    gateway_args,
                     ["--score-in-process", flag["score-in-process"]],
-                )  # fmt: skip
+                )
                 client = GatewayClient(stack.targets["gateway"], timeout_s=30)
                 try:
                     latencies, _ = start_episode_latencies(
@@ -214,8 +275,11 @@ def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: 
                     stack.stop()
             ms = np.asarray(latencies) * 1e3
             runs[variant].append((float(np.percentile(ms, 50)), float(np.percentile(ms, 99))))
-            print(f"  round {round_index + 1}  {variant:32s} p50 {runs[variant][-1][0]:6.2f} ms  "
-                  f"p99 {runs[variant][-1][1]:6.2f} ms  (load {os.getloadavg()[0]:.1f})", flush=True)  # fmt: skip
+            print(
+                f"  round {round_index + 1}  {variant:32s} p50 {runs[variant][-1][0]:6.2f} ms  "
+                f"p99 {runs[variant][-1][1]:6.2f} ms  (load {os.getloadavg()[0]:.1f})",
+                flush=True,
+            )
     first = args.compare[0]
     print(f"| StartEpisode | p50 by round | p99 by round | p50 vs {first} |")
     print("| --- | --- | --- | --- |")
@@ -240,30 +304,41 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=30, help="unmeasured calls first")
     parser.add_argument("--in-process", action="store_true", help="all services as threads of this process")
     parser.add_argument(
-        "--speculative-first-chunk", choices=("true", "false"), default=None,
+        "--speculative-first-chunk",
+        choices=("true", "false"),
+        default=None,
         help="the gateway's setting of that name (default: the gateway's default)",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--score-in-process", choices=("true", "false"), default="false",
+        "--score-in-process",
+        choices=("true", "false"),
+        default="false",
         help="the router's setting of that name: score with its own bundle, no router -> scoring hop",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--route-in-process", choices=("true", "false"), default="false",
+        "--route-in-process",
+        choices=("true", "false"),
+        default="false",
         help="the gateway's setting of that name: route with its own bundle, no gateway -> router hop",
-    )  # fmt: skip
+    )
     parser.add_argument(
         "--image-size", type=int, default=32, help="camera frames (two cameras) are SIZE x SIZE"
     )
     parser.add_argument(
-        "--compare", type=parse_variants, default=None, metavar="V1,V2,...",
+        "--compare",
+        type=parse_variants,
+        default=None,
+        metavar="V1,V2,...",
         help="only StartEpisode, for each variant: plain, or settings joined by + (score-in-process, "
         "route-in-process, speculative), interleaved over --rounds",
-    )  # fmt: skip
+    )
     parser.add_argument("--rounds", type=int, default=3, help="rounds of --compare")
     parser.add_argument(
-        "--idle-ms", type=float, default=0.0,
+        "--idle-ms",
+        type=float,
+        default=0.0,
         help="pause after each measured episode (0: back to back); idle processes wake up slower, on VMs most",
-    )  # fmt: skip
+    )
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error("--rounds must be >= 1")
@@ -278,7 +353,7 @@ def main() -> int:
     cache = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
     backbone = SyntheticBackbone(image_shape=(args.image_size, args.image_size))
     bundle_path = cached_synthetic_bundle(cache, backbone, seed=0)
-    from services.detector import CalibrationBundle
+    from detector import CalibrationBundle
 
     cases = embeddings_by_decision(CalibrationBundle.load(bundle_path), backbone)
     backbone.embeddings["act task"] = cases[0]
@@ -295,12 +370,17 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as store:
         t0 = time.perf_counter()
         stack = (
-            ThreadStack(backbone, bundle_path, workers, store, gateway_options, score_in_process) if args.in_process
+            ThreadStack(backbone, bundle_path, workers, store, gateway_options, score_in_process)
+            if args.in_process
             else ProcessStack(
-                bundle_path, workers, store, args.image_size, gateway_args,
+                bundle_path,
+                workers,
+                store,
+                args.image_size,
+                gateway_args,
                 ["--score-in-process", args.score_in_process],
             )
-        )  # fmt: skip
+        )
         startup = time.perf_counter() - t0
         client = GatewayClient(stack.targets["gateway"], timeout_s=30)
         direct = PolicyClient(stack.targets["policy"], timeout_s=30)
@@ -308,13 +388,15 @@ def main() -> int:
         try:
             mode = "threads of one process" if args.in_process else "one process per service"
             load = os.getloadavg()[0]
-            print(f"bench_gateway: loopback, {mode} (up in {startup:.1f} s), {os.cpu_count()} CPU cores, "
-                  f"load average {load:.1f} at start; synthetic backbone "
-                  f"(cameras {backbone.cameras} {backbone.image_shape[0]}x{backbone.image_shape[1]}, "
-                  f"Dv={backbone.vision_dim}, Dt={backbone.text_dim}), bundle {bundle_path.name} (gmm_fused); "
-                  f"speculative first chunk: {args.speculative_first_chunk or 'the gateway default'}; "
-                  f"router scores in process: {args.score_in_process}; "
-                  f"gateway routes in process: {args.route_in_process}")  # fmt: skip
+            print(
+                f"bench_gateway: loopback, {mode} (up in {startup:.1f} s), {os.cpu_count()} CPU cores, "
+                f"load average {load:.1f} at start; synthetic backbone "
+                f"(cameras {backbone.cameras} {backbone.image_shape[0]}x{backbone.image_shape[1]}, "
+                f"Dv={backbone.vision_dim}, Dt={backbone.text_dim}), bundle {bundle_path.name} (gmm_fused); "
+                f"speculative first chunk: {args.speculative_first_chunk or 'the gateway default'}; "
+                f"router scores in process: {args.score_in_process}; "
+                f"gateway routes in process: {args.route_in_process}"
+            )
 
             # 0. What one bare gRPC round trip costs here now (a health Check on the gateway's server): the
             # StartEpisode path has 5 round trips (client->gateway->embedding, ->router->scoring, ->policy), all
@@ -344,9 +426,11 @@ def main() -> int:
                 client, obs, args.episodes, args.warmup, args.idle_ms / 1e3
             )
             p99 = float(np.percentile(latencies, 99)) * 1e3
-            print(f"StartEpisode (client round trip, Act with first chunk, {args.idle_ms:g} ms idle before each): "
-                  f"{percentiles(latencies)}"
-                  f"  -> target p99 <= 5 ms: {'met' if p99 <= 5.0 else 'NOT met'}")  # fmt: skip
+            print(
+                f"StartEpisode (client round trip, Act with first chunk, {args.idle_ms:g} ms idle before each): "
+                f"{percentiles(latencies)}"
+                f"  -> target p99 <= 5 ms: {'met' if p99 <= 5.0 else 'NOT met'}"
+            )
             for k, v in stages.items():
                 print(f"  gateway stage {k:7s}: {percentiles(v)}")
 
@@ -405,9 +489,11 @@ def main() -> int:
                 t.join()
             wall = time.perf_counter() - t0
             calls = args.concurrency * (2 + args.concurrent_steps)
-            print(f"{args.concurrency} concurrent episodes x (Start + {args.concurrent_steps} Steps + End): "
-                  f"{len(errors)} errors, {wall:.2f} s wall, {calls / wall:.0f} calls/s; "
-                  f"Start/Step latency {percentiles(per_call)}")  # fmt: skip
+            print(
+                f"{args.concurrency} concurrent episodes x (Start + {args.concurrent_steps} Steps + End): "
+                f"{len(errors)} errors, {wall:.2f} s wall, {calls / wall:.0f} calls/s; "
+                f"Start/Step latency {percentiles(per_call)}"
+            )
             for e in errors[:5]:
                 print("  error:", e)
             return 1 if errors else 0

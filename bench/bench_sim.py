@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import grpc  # noqa: E402
 import numpy as np  # noqa: E402
 
-from clients.att_client.pb import policy_pb2, policy_pb2_grpc  # noqa: E402
-from clients.att_client.tensors import to_proto  # noqa: E402
+from att_wire.pb import policy_pb2, policy_pb2_grpc  # noqa: E402
+from att_wire.tensors import to_proto  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
 from clients.sim.runner import EpisodeSpec, RunConfig, run_episodes  # noqa: E402
 
@@ -73,8 +73,12 @@ def bench_env_steps(task, image_size: int, steps: int) -> dict[str, dict[str, fl
             env.step(ZERO, render=render)
             times.append(time.perf_counter() - t0)
         env.close()
-        out[name] = {"build_s": build, "reset_s": reset, "step_median_ms": 1e3 * statistics.median(times),
-                     "step_mean_ms": 1e3 * statistics.fmean(times)}  # fmt: skip
+        out[name] = {
+            "build_s": build,
+            "reset_s": reset,
+            "step_median_ms": 1e3 * statistics.median(times),
+            "step_mean_ms": 1e3 * statistics.fmean(times),
+        }
     return out
 
 
@@ -83,18 +87,32 @@ def bench_runner(
 ) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         config = RunConfig(
-            suites=specs[0].suite, variants="base", modes="baseline", workers=workers, image_size=args.image_size,
-            max_steps=args.max_steps, settle_steps=2, policy=target, cache_path=str(Path(tmp) / "episodes.jsonl"),
-            progress=False, timeout_s=60.0, render_every_step=every_step,
-        )  # fmt: skip
+            suites=specs[0].suite,
+            variants="base",
+            modes="baseline",
+            workers=workers,
+            image_size=args.image_size,
+            max_steps=args.max_steps,
+            settle_steps=2,
+            policy=target,
+            cache_path=str(Path(tmp) / "episodes.jsonl"),
+            progress=False,
+            timeout_s=60.0,
+            render_every_step=every_step,
+        )
         summary = run_episodes(config, specs)
     if summary.errored:
         raise RuntimeError(
             f"{summary.errored} episodes errored: {[r.error for r in summary.records if r.errored]}"
         )
     per_ep = [r.inference_s for r in summary.records if r.inference_s is not None]
-    return {"episodes": len(specs), "wall_s": summary.wall_s, "episodes_per_min": 60 * len(specs) / summary.wall_s,
-            "episode_mean_s": statistics.fmean(per_ep), "steps": sum(r.steps for r in summary.records)}  # fmt: skip
+    return {
+        "episodes": len(specs),
+        "wall_s": summary.wall_s,
+        "episodes_per_min": 60 * len(specs) / summary.wall_s,
+        "episode_mean_s": statistics.fmean(per_ep),
+        "steps": sum(r.steps for r in summary.records),
+    }
 
 
 def main() -> int:
@@ -116,8 +134,10 @@ def main() -> int:
         f"== env step time ({args.suite} task 0, {args.steps} steps after one warm-up step, cpu count {os.cpu_count()})"
     )
     for name, r in bench_env_steps(tasks[0], args.image_size, args.steps).items():
-        print(f"  {name:34s} step median {r['step_median_ms']:7.1f} ms  mean {r['step_mean_ms']:7.1f} ms"
-              f"  (build {r['build_s']:.1f} s, reset {r['reset_s']:.1f} s)")  # fmt: skip
+        print(
+            f"  {name:34s} step median {r['step_median_ms']:7.1f} ms  mean {r['step_mean_ms']:7.1f} ms"
+            f"  (build {r['build_s']:.1f} s, reset {r['reset_s']:.1f} s)"
+        )
     if args.skip_runner:
         return 0
 
@@ -132,8 +152,10 @@ def main() -> int:
         for t in (0, 1)
         for e in range(args.episodes // 2)
     ]
-    print(f"== runner, baseline mode, zero-action gRPC policy, {len(specs)} episodes x {args.max_steps} steps, "
-          f"chunks of {args.chunk}, {args.image_size}px, env builds included")  # fmt: skip
+    print(
+        f"== runner, baseline mode, zero-action gRPC policy, {len(specs)} episodes x {args.max_steps} steps, "
+        f"chunks of {args.chunk}, {args.image_size}px, env builds included"
+    )
     try:
         results = {}
         for every_step in (True, False):
@@ -141,8 +163,10 @@ def main() -> int:
                 name = f"{'every step' if every_step else 'chunk boundaries'}, {label}"
                 r = bench_runner(args, target, workers, specs, every_step)
                 results[(every_step, workers)] = r
-                print(f"  render {name:38s} {r['episodes_per_min']:6.2f} episodes/min  (wall {r['wall_s']:.1f} s, "
-                      f"episode mean {r['episode_mean_s']:.2f} s, {r['steps']} steps)")  # fmt: skip
+                print(
+                    f"  render {name:38s} {r['episodes_per_min']:6.2f} episodes/min  (wall {r['wall_s']:.1f} s, "
+                    f"episode mean {r['episode_mean_s']:.2f} s, {r['steps']} steps)"
+                )
         for workers in (0, args.workers):
             print(
                 f"  chunk-boundary rendering speed-up, {'single' if workers == 0 else 'parallel'}: "

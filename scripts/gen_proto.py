@@ -1,7 +1,7 @@
-"""Generate Python code and type stubs for proto/att/v1 into clients/att_client/pb.
+"""Generate Python code and type stubs for proto/att/v1 into wire/att_wire/pb.
 
 protoc names generated modules after the .proto path (``att.v1.tensor_pb2``); we keep the files flat inside
-the client package and rewrite those imports so the package works wherever it is installed.
+the wire package and rewrite those imports so the package works wherever it is installed.
 Only rewrites files when their content changes, so `make proto` is idempotent and cheap.
 """
 
@@ -17,8 +17,8 @@ from grpc_tools import protoc
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTO_ROOT = ROOT / "proto"
-OUT = ROOT / "clients" / "att_client" / "pb"
-PACKAGE = "clients.att_client.pb"
+OUT = ROOT / "wire" / "att_wire" / "pb"
+PACKAGE = "att_wire.pb"
 
 _IMPORT = re.compile(r"^from att\.v1 import ", re.MULTILINE)
 _IMPORT_BARE = re.compile(r"^import att\.v1\.(\w+)", re.MULTILINE)

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from clients.att_client.observation import DecodedObservation
-from services.backbone.fixtures import tiny_smolvla_checkpoint
-from services.backbone.model import Backbone, BackboneConfig, load_backbone
+from att_wire.observation import DecodedObservation
+from backbone.model import Backbone, BackboneConfig, load_backbone
+from testing.checkpoints import tiny_smolvla_checkpoint
 
 torch.set_num_threads(1)
 
@@ -27,8 +27,12 @@ def checkpoint_cache_dir() -> Path:
     )
 
 
-def make_observation(seed: int, instruction: str = "pick up the black bowl and place it on the plate",
-                     size: int = 64, cameras: tuple[str, ...] = ("image", "wrist_image")) -> DecodedObservation:  # fmt: skip
+def make_observation(
+    seed: int,
+    instruction: str = "pick up the black bowl and place it on the plate",
+    size: int = 64,
+    cameras: tuple[str, ...] = ("image", "wrist_image"),
+) -> DecodedObservation:
     rng = np.random.default_rng(seed)
     images = {c: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for c in cameras}
     state = rng.normal(size=8).astype(np.float32)

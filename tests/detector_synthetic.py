@@ -15,7 +15,7 @@ import json
 
 import numpy as np
 
-from services.detector.dataset import Dataset
+from detector.dataset import Dataset
 
 
 def make_three_regime_dataset(

@@ -8,10 +8,10 @@ import pytest
 import torch
 from backbone_fixtures import checkpoint_cache_dir, make_observation
 
-from services.backbone.fixtures import tiny_pi0_checkpoint
-from services.backbone.model import BackboneConfig, load_backbone
-from services.backbone.pi0 import Pi0Backbone
+from backbone.model import BackboneConfig, load_backbone
+from backbone.pi0 import Pi0Backbone
 from services.policy.backend import LerobotPolicyBackend
+from testing.checkpoints import tiny_pi0_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.backbone.think import ENRICHED_TEMPLATE, THINK_PROMPT, parse_think_output, think_prompt
+from backbone.think import ENRICHED_TEMPLATE, THINK_PROMPT, parse_think_output, think_prompt
 
 
 def test_prompt_is_the_fig2_template():
@@ -12,8 +12,12 @@ def test_prompt_is_the_fig2_template():
     assert prompt.startswith(
         'You are the reasoning module of a robot.\nThe task is: "put the bowl on the plate"'
     )
-    for line in ("Objects: <[color, type] of relevant objects>", "Target: <the object the task refers to>",
-                 "Steps: <list of task subgoals>", "Be concrete and brief. Do not add anything else."):  # fmt: skip
+    for line in (
+        "Objects: <[color, type] of relevant objects>",
+        "Target: <the object the task refers to>",
+        "Steps: <list of task subgoals>",
+        "Be concrete and brief. Do not add anything else.",
+    ):
         assert line in prompt
     assert "{instruction}" in THINK_PROMPT and "Plan: {subgoals}." in ENRICHED_TEMPLATE
 

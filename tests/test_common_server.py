@@ -17,12 +17,13 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from metrics_page import metrics_text
 
-from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
-from clients.att_client.tensors import from_proto, to_proto
-from services.common.channel import create_channel, retry_service_config
+from att_wire.channel import create_channel, retry_service_config
+from att_wire.pb import scoring_pb2, scoring_pb2_grpc
+from att_wire.services import service_full_name
+from att_wire.tensors import from_proto, to_proto
 from services.common.config import parse_config
 from services.common.errors import handle_errors, not_found
-from services.common.server import ServerConfig, build_server, service_full_name
+from services.common.server import ServerConfig, build_server
 
 ROOT = Path(__file__).resolve().parents[1]
 SCORING = service_full_name(scoring_pb2, "Scoring")
@@ -200,8 +201,9 @@ def test_parse_config_nested():
 
 _SIGTERM_SCRIPT = """
 import sys
-from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
-from services.common.server import ServerConfig, build_server, serve_forever, service_full_name
+from att_wire.pb import scoring_pb2, scoring_pb2_grpc
+from att_wire.services import service_full_name
+from services.common.server import ServerConfig, build_server, serve_forever
 name = service_full_name(scoring_pb2, "Scoring")
 server, port, handle = build_server(ServerConfig(), lambda s: scoring_pb2_grpc.add_ScoringServicer_to_server(
     scoring_pb2_grpc.ScoringServicer(), s), [name])
@@ -214,9 +216,12 @@ print("stopped", flush=True)
 
 def test_sigterm_stops_gracefully():
     proc = subprocess.Popen(
-        [sys.executable, "-c", _SIGTERM_SCRIPT], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+        [sys.executable, "-c", _SIGTERM_SCRIPT],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )  # fmt: skip
+    )
     try:
         port = int(proc.stdout.readline())
         with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:

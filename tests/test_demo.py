@@ -19,12 +19,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.demo import DemoConfig, expert_summary, routing_rows, to_html, to_markdown
-from services.detector.dataset import load_dataset
+from detector.dataset import load_dataset
+from tools.demo import DemoConfig, expert_summary, routing_rows, to_html, to_markdown
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = ["--tasks-per-suite", "1", "--unseen-tasks", "1", "--init-states", "3", "--seeds", "2", "--variants", "base,swap",
-        "--workers", "2", "--ablate-seeds", "1", "--ablate-fractions", "0.5,0.75"]  # fmt: skip
+TINY = [
+    "--tasks-per-suite",
+    "1",
+    "--unseen-tasks",
+    "1",
+    "--init-states",
+    "3",
+    "--seeds",
+    "2",
+    "--variants",
+    "base,swap",
+    "--workers",
+    "2",
+    "--ablate-seeds",
+    "1",
+    "--ablate-fractions",
+    "0.5,0.75",
+]
 
 
 def _env() -> dict[str, str]:
@@ -39,10 +55,17 @@ def _demo(args: list[str]) -> subprocess.CompletedProcess[str]:
     if shutil.which("make") and (REPO / ".venv" / "bin" / "att").exists():
         argv = ["make", "-s", "-o", "install", "demo", f"DEMO_ARGS={' '.join(args)}"]
     else:
-        argv = [sys.executable, "-m", "clients.cli", "demo", *args]
+        argv = [sys.executable, "-m", "tools.cli", "demo", *args]
     # A session of its own, so that a failing or timed-out test takes the demo (and its stack) down with it.
-    proc = subprocess.Popen(argv, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)  # fmt: skip
+    proc = subprocess.Popen(
+        argv,
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         stdout, stderr = proc.communicate()
     except BaseException:
@@ -68,16 +91,25 @@ def test_config_errors_name_the_field() -> None:
 
 
 def test_bad_flag_exits_with_message(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "clients.cli", "demo", "--variants", "base,mirror",
-                           "--out", str(tmp_path)], cwd=REPO, env=_env(), capture_output=True, text=True)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "demo", "--variants", "base,mirror", "--out", str(tmp_path)],
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     assert "variants" in proc.stderr
     assert not (tmp_path / "index.md").exists()
 
 
 def test_index_renders_tables_links_and_escapes() -> None:
-    blocks = [("h1", "T"), ("p", "see [a](x/a.md) and `c` <b>"), ("table", (["k", "v"], [["1", "2"]])),
-              ("img", ("plot", "ablate/p.png"))]  # fmt: skip
+    blocks = [
+        ("h1", "T"),
+        ("p", "see [a](x/a.md) and `c` <b>"),
+        ("table", (["k", "v"], [["1", "2"]])),
+        ("img", ("plot", "ablate/p.png")),
+    ]
     md, page = to_markdown(blocks), to_html(blocks)
     assert "| k | v |" in md and "![plot](ablate/p.png)" in md
     assert '<a href="x/a.md">a</a>' in page and "<code>c</code>" in page and "&lt;b&gt;" in page
@@ -135,8 +167,14 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
 
     index = (out / "index.md").read_text()
     assert "**Status: complete**" in index
-    for link in ("sim/report.md", "bundle/manifest.json", "ablate/component_analysis.md", "ablate/data_scaling.png",
-                 "D.npz", "logs/sim.log"):  # fmt: skip
+    for link in (
+        "sim/report.md",
+        "bundle/manifest.json",
+        "ablate/component_analysis.md",
+        "ablate/data_scaling.png",
+        "D.npz",
+        "logs/sim.log",
+    ):
         assert f"]({link})" in index, link
         assert (out / link).exists(), link
     html_page = (out / "index.html").read_text()

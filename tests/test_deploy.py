@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import yaml
 
-from services.stack import DEFAULT_METRICS_PORTS, DEFAULT_PORTS, SERVICE_NAMES
+from tools.stack import DEFAULT_METRICS_PORTS, DEFAULT_PORTS, SERVICE_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 PROM_DIR = ROOT / "deploy" / "prometheus"
@@ -105,31 +105,51 @@ def test_recording_rules_compute_rates_ratios_and_ttfa_percentiles(tmp_path: Pat
                             {"labels": 'att:decisions:rate5m{decision="abstain"}', "value": 2 / 60},
                         ],
                     },
-                    {"expr": "att:abstain:ratio_rate5m", "eval_time": "10m",
-                     "exp_samples": [{"labels": "att:abstain:ratio_rate5m", "value": 0.25}]},
-                    {"expr": "att:think:ratio_rate5m", "eval_time": "10m",
-                     "exp_samples": [{"labels": "att:think:ratio_rate5m", "value": 0.25}]},
-                    {"expr": "att:think:rate5m", "eval_time": "10m",
-                     "exp_samples": [{"labels": "att:think:rate5m", "value": 2 / 60}]},
+                    {
+                        "expr": "att:abstain:ratio_rate5m",
+                        "eval_time": "10m",
+                        "exp_samples": [{"labels": "att:abstain:ratio_rate5m", "value": 0.25}],
+                    },
+                    {
+                        "expr": "att:think:ratio_rate5m",
+                        "eval_time": "10m",
+                        "exp_samples": [{"labels": "att:think:ratio_rate5m", "value": 0.25}],
+                    },
+                    {
+                        "expr": "att:think:rate5m",
+                        "eval_time": "10m",
+                        "exp_samples": [{"labels": "att:think:rate5m", "value": 2 / 60}],
+                    },
                     # Median: rank 4 of 8 per minute falls at the top of the (0, 0.1] bucket.
-                    {"expr": "att:time_to_first_action_seconds:p50_5m", "eval_time": "10m",
-                     "exp_samples": [{"labels": "att:time_to_first_action_seconds:p50_5m", "value": 0.1}]},
+                    {
+                        "expr": "att:time_to_first_action_seconds:p50_5m",
+                        "eval_time": "10m",
+                        "exp_samples": [{"labels": "att:time_to_first_action_seconds:p50_5m", "value": 0.1}],
+                    },
                     # p95: rank 7.6 of 8 -> 0.5 + (7.6 - 6) / 2 * 0.5 = 0.9 s in the (0.5, 1] bucket; p99 0.98 s.
                     # In milliseconds and rounded, since promtool 2.42 compares floats exactly.
-                    {"expr": "round(att:time_to_first_action_seconds:p95_5m * 1000)", "eval_time": "10m",
-                     "exp_samples": [{"labels": "{}", "value": 900}]},
-                    {"expr": "round(att:time_to_first_action_seconds:p99_5m * 1000)", "eval_time": "10m",
-                     "exp_samples": [{"labels": "{}", "value": 980}]},
+                    {
+                        "expr": "round(att:time_to_first_action_seconds:p95_5m * 1000)",
+                        "eval_time": "10m",
+                        "exp_samples": [{"labels": "{}", "value": 900}],
+                    },
+                    {
+                        "expr": "round(att:time_to_first_action_seconds:p99_5m * 1000)",
+                        "eval_time": "10m",
+                        "exp_samples": [{"labels": "{}", "value": 980}],
+                    },
                 ],
             },
             {
                 # No traffic at all: the ratio records nothing (no NaN sample on the dashboard).
                 "interval": "1m",
                 "input_series": [{"series": 'att_decisions_total{decision="act"}', "values": "0x10"}],
-                "promql_expr_test": [{"expr": "att:abstain:ratio_rate5m", "eval_time": "10m", "exp_samples": []}],
+                "promql_expr_test": [
+                    {"expr": "att:abstain:ratio_rate5m", "eval_time": "10m", "exp_samples": []}
+                ],
             },
         ],
-    }  # fmt: skip
+    }
     path = tmp_path / "rules_test.yml"
     path.write_text(yaml.safe_dump(tests))
     result = run(PROMTOOL, "test", "rules", str(path))
@@ -226,9 +246,30 @@ def exported_metric_names() -> set[str]:
 
 
 PROMQL_WORDS = {
-    "sum", "rate", "by", "without", "histogram_quantile", "le", "on", "and", "or", "unless", "up", "job", "irate",
-    "increase", "avg", "max", "min", "count", "ignoring", "group_left", "group_right", "offset", "bool",
-}  # fmt: skip
+    "sum",
+    "rate",
+    "by",
+    "without",
+    "histogram_quantile",
+    "le",
+    "on",
+    "and",
+    "or",
+    "unless",
+    "up",
+    "job",
+    "irate",
+    "increase",
+    "avg",
+    "max",
+    "min",
+    "count",
+    "ignoring",
+    "group_left",
+    "group_right",
+    "offset",
+    "bool",
+}
 
 
 def referenced_names(expr: str) -> set[str]:
@@ -314,11 +355,14 @@ def prometheus(tmp_path: Path, targets: dict[str, str]) -> Iterator[str]:
     log = (tmp_path / "prometheus.log").open("w")
     proc = subprocess.Popen(
         [
-            PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}", f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+            PROMETHEUS,
+            f"--config.file={tmp_path / 'prometheus.yml'}",
+            f"--storage.tsdb.path={tmp_path / 'tsdb'}",
             f"--web.listen-address=127.0.0.1:{port}",
         ],
-        stdout=log, stderr=subprocess.STDOUT,
-    )  # fmt: skip
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         poll(
@@ -350,14 +394,14 @@ def chain(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     from backbone_fixtures import checkpoint_cache_dir
     from detector_synthetic import make_three_regime_dataset
 
-    from services.backbone.fixtures import tiny_smolvla_checkpoint
-    from services.backbone.model import BackboneConfig
+    from backbone.model import BackboneConfig
+    from detector import calibrate
     from services.common.server import ServerConfig
-    from services.detector import calibrate
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
     from services.gateway.server import GatewayServiceConfig, build_gateway_server
     from services.router.server import RouterServiceConfig, build_router_server
     from services.scoring.server import ScoringServiceConfig, build_scoring_server
+    from testing.checkpoints import tiny_smolvla_checkpoint
 
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("chain")
@@ -371,9 +415,10 @@ def chain(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         embedding = build_embedding_server(
             EmbeddingServiceConfig(
                 backbone=BackboneConfig(checkpoint=str(checkpoint), noise_seed=0, think_max_new_tokens=8),
-                serve_policy=True, server=server(),
+                serve_policy=True,
+                server=server(),
             )
-        )  # fmt: skip
+        )
         servers.append(embedding)
         info = embedding.backbone.info
         dataset = make_three_regime_dataset(
@@ -385,27 +430,34 @@ def chain(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         emb_target = f"127.0.0.1:{embedding.port}"
         router = build_router_server(
             RouterServiceConfig(
-                bundle=str(bundle), scoring_target=f"127.0.0.1:{scoring.port}", embedding_target=emb_target,
+                bundle=str(bundle),
+                scoring_target=f"127.0.0.1:{scoring.port}",
+                embedding_target=emb_target,
                 server=server(),
             )
-        )  # fmt: skip
+        )
         servers.append(router)
         gateway = build_gateway_server(
             GatewayServiceConfig(
-                embedding_target=emb_target, router_target=f"127.0.0.1:{router.port}", policy_target=emb_target,
-                startup_timeout_s=60, server=server(),
+                embedding_target=emb_target,
+                router_target=f"127.0.0.1:{router.port}",
+                policy_target=emb_target,
+                startup_timeout_s=60,
+                server=server(),
             )
-        )  # fmt: skip
+        )
         servers.append(gateway)
         yield {
-            "gateway": gateway, "scoring": scoring, "info": info,
+            "gateway": gateway,
+            "scoring": scoring,
+            "info": info,
             "metrics": {
                 "att-gateway": f"127.0.0.1:{gateway.handle.metrics_port}",
                 "att-scoring": f"127.0.0.1:{scoring.handle.metrics_port}",
                 "att-router": f"127.0.0.1:{router.handle.metrics_port}",
                 "att-embedding": f"127.0.0.1:{embedding.handle.metrics_port}",
             },
-        }  # fmt: skip
+        }
     finally:
         for built in reversed(servers):
             built.stop(0)
@@ -414,8 +466,8 @@ def chain(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
 def start_episodes(gateway_port: int, info: Any, n: int, seed: int) -> list[int]:
     import grpc
 
-    from clients.att_client.observation import observation_to_proto
-    from clients.att_client.pb import gateway_pb2, gateway_pb2_grpc
+    from att_wire.observation import observation_to_proto
+    from att_wire.pb import gateway_pb2, gateway_pb2_grpc
 
     rng = np.random.default_rng(seed)
     decisions = []
@@ -437,7 +489,7 @@ def start_episodes(gateway_port: int, info: Any, n: int, seed: int) -> list[int]
 def test_real_prometheus_scrapes_the_services_and_evaluates_recording_rules(
     chain: dict[str, Any], tmp_path: Path
 ) -> None:
-    from clients.att_client.pb import tensor_pb2
+    from att_wire.pb import tensor_pb2
 
     with prometheus(tmp_path, chain["metrics"]) as url:
         poll(
@@ -470,11 +522,14 @@ def test_real_prometheus_scrapes_the_services_and_evaluates_recording_rules(
         handled = poll(
             "att:grpc_server_handled:rate5m for StartEpisode",
             lambda: [
-                r for r in query(url, 'att:grpc_server_handled:rate5m{job="att-gateway", grpc_method="StartEpisode"}')
+                r
+                for r in query(
+                    url, 'att:grpc_server_handled:rate5m{job="att-gateway", grpc_method="StartEpisode"}'
+                )
                 if float(r["value"][1]) > 0
             ],
             60,
-        )  # fmt: skip
+        )
         assert handled[0]["metric"]["grpc_code"] == "OK"
         # Stage latencies recorded by the gateway come through the percentile rules.
         stages = poll(

@@ -1,4 +1,4 @@
-"""Tests of the complexity detector library (services/detector) and its `att` commands."""
+"""Tests of the complexity detector library (detector) and its `att` commands."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from sklearn.neighbors import NearestNeighbors
 from sklearn.preprocessing import StandardScaler
 from sklearn.utils.estimator_checks import estimator_checks_generator
 
-from services.detector import (
+from detector import (
     CONFIGS,
     DETECTOR_NAMES,
     BundleError,
@@ -39,10 +39,10 @@ from services.detector import (
     shrink_covariance,
     split_dataset,
 )
-from services.detector.ablate import component_analysis
-from services.detector.estimators import _CountingIndex
-from services.detector.evaluation import binary_metrics, three_class_metrics
-from services.detector.router import build_network, forward_numpy, network_arrays
+from detector.ablate import component_analysis
+from detector.estimators import _CountingIndex
+from detector.evaluation import binary_metrics, three_class_metrics
+from detector.router import build_network, forward_numpy, network_arrays
 
 sys.path.insert(0, str(Path(__file__).parent))
 from detector_synthetic import make_three_regime_dataset  # noqa: E402
@@ -229,8 +229,11 @@ def test_ivf_knn_stays_exact_without_structure_and_with_duplicate_rows() -> None
             axis=1
         )
         np.testing.assert_allclose(knn.distances(queries), direct, rtol=1e-5)
-    np.testing.assert_allclose(NearestNeighborDetector().fit(flat[:1]).distances(queries[:3]),
-                               np.linalg.norm(queries[:3] - flat[0], axis=1), rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        NearestNeighborDetector().fit(flat[:1]).distances(queries[:3]),
+        np.linalg.norm(queries[:3] - flat[0], axis=1),
+        rtol=1e-6,
+    )
 
 
 @pytest.mark.parametrize(
@@ -769,7 +772,7 @@ def test_bundle_for_another_backbone_is_refused(
 
 
 def _att(*argv: str) -> int:
-    from clients.cli import main
+    from tools.cli import main
 
     return main(list(argv))
 
@@ -885,7 +888,7 @@ def test_cli_ablate_writes_tables_and_figures(tmp_path: Path, capsys: pytest.Cap
 
 
 def test_embedding_check_finds_every_non_finite_entry_and_passes_huge_finite_ones() -> None:
-    from services.detector.bundle import embedding_rows, finite_squared_norms
+    from detector.bundle import embedding_rows, finite_squared_norms
 
     rows = np.ones((4, 6), dtype=np.float32)
     for bad in (np.nan, np.inf, -np.inf):

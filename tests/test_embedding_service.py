@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 
-from clients.att_client.observation import observation_to_proto
-from clients.att_client.pb import embedding_pb2, embedding_pb2_grpc, tensor_pb2
-from clients.att_client.tensors import from_proto, to_proto
-from services.backbone.model import BackboneConfig
-from services.backbone.pooling import fuse
+from att_wire.observation import observation_to_proto
+from att_wire.pb import embedding_pb2, embedding_pb2_grpc, tensor_pb2
+from att_wire.tensors import from_proto, to_proto
+from backbone.model import BackboneConfig
+from detector import fuse
 from services.common.server import ServerConfig
 from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
 
@@ -23,9 +23,11 @@ MAX_MESSAGE = 256 * 1024
 def server(tiny_backbone, tiny_checkpoint):
     config = EmbeddingServiceConfig(
         backbone=BackboneConfig(checkpoint=str(tiny_checkpoint), think_max_new_tokens=8),
-        max_batch=4, max_instruction_chars=200, max_new_tokens=32,
+        max_batch=4,
+        max_instruction_chars=200,
+        max_new_tokens=32,
         server=ServerConfig(port=0, max_message_bytes=MAX_MESSAGE, max_workers=2),
-    )  # fmt: skip
+    )
     built = build_embedding_server(config, backbone=tiny_backbone)
     yield built
     built.stop()
@@ -165,19 +167,51 @@ def test_other_bad_requests(stub):
     good = _proto(make_observation(7))
     cases = [
         (stub.Embed, embedding_pb2.EmbedRequest(), grpc.StatusCode.INVALID_ARGUMENT, "observations"),
-        (stub.Embed, embedding_pb2.EmbedRequest(observations=[good] * 5), grpc.StatusCode.RESOURCE_EXHAUSTED, "observations"),
-        (stub.Embed, embedding_pb2.EmbedRequest(observations=[good, good], episode_ids=["a"]),
-         grpc.StatusCode.INVALID_ARGUMENT, "episode_ids"),
+        (
+            stub.Embed,
+            embedding_pb2.EmbedRequest(observations=[good] * 5),
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            "observations",
+        ),
+        (
+            stub.Embed,
+            embedding_pb2.EmbedRequest(observations=[good, good], episode_ids=["a"]),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "episode_ids",
+        ),
         (stub.EmbedText, embedding_pb2.EmbedTextRequest(), grpc.StatusCode.INVALID_ARGUMENT, "texts"),
-        (stub.EmbedText, embedding_pb2.EmbedTextRequest(texts=["ok", " "]), grpc.StatusCode.INVALID_ARGUMENT, "texts[1]"),
-        (stub.EmbedText, embedding_pb2.EmbedTextRequest(texts=["y" * 5000]), grpc.StatusCode.INVALID_ARGUMENT, "texts[0]"),
-        (stub.EmbedText, embedding_pb2.EmbedTextRequest(texts=["a"] * 5), grpc.StatusCode.RESOURCE_EXHAUSTED, "texts"),
+        (
+            stub.EmbedText,
+            embedding_pb2.EmbedTextRequest(texts=["ok", " "]),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "texts[1]",
+        ),
+        (
+            stub.EmbedText,
+            embedding_pb2.EmbedTextRequest(texts=["y" * 5000]),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "texts[0]",
+        ),
+        (
+            stub.EmbedText,
+            embedding_pb2.EmbedTextRequest(texts=["a"] * 5),
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            "texts",
+        ),
         (stub.Think, embedding_pb2.ThinkRequest(), grpc.StatusCode.INVALID_ARGUMENT, "observation"),
-        (stub.Think, embedding_pb2.ThinkRequest(observation=good, max_new_tokens=33),
-         grpc.StatusCode.INVALID_ARGUMENT, "max_new_tokens"),
-        (stub.Think, embedding_pb2.ThinkRequest(observation=good, max_new_tokens=-1),
-         grpc.StatusCode.INVALID_ARGUMENT, "max_new_tokens"),
-    ]  # fmt: skip
+        (
+            stub.Think,
+            embedding_pb2.ThinkRequest(observation=good, max_new_tokens=33),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "max_new_tokens",
+        ),
+        (
+            stub.Think,
+            embedding_pb2.ThinkRequest(observation=good, max_new_tokens=-1),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "max_new_tokens",
+        ),
+    ]
     for method, request, code, field in cases:
         with pytest.raises(grpc.RpcError) as err:
             method(request, timeout=30)

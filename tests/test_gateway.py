@@ -15,12 +15,18 @@ import torch
 from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 from metrics_page import metrics_text
 
-from clients.att_client.client import EpisodeNotActing, GatewayClient, RoutedPolicy
-from clients.att_client.observation import observation_dict_to_proto
-from clients.att_client.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
-from clients.att_client.tensors import to_proto
+from att_wire.client import EpisodeNotActing, GatewayClient, RoutedPolicy
+from att_wire.observation import observation_dict_to_proto
+from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
+from att_wire.tensors import to_proto
+from detector import CalibrationBundle, load_dataset
 from services.common.server import ServerConfig
-from services.common.synthetic import (
+from services.gateway.server import GatewayServiceConfig, build_gateway_server
+from services.gateway.store import EpisodeStore
+from services.router.server import RouterServiceConfig, build_router_server
+from services.scoring.core import BundleMismatch
+from services.scoring.server import ScoringServiceConfig, build_scoring_server
+from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
@@ -28,12 +34,6 @@ from services.common.synthetic import (
     start_synthetic_policy,
     think_texts_by_resolution,
 )
-from services.detector import CalibrationBundle, load_dataset
-from services.gateway.server import GatewayServiceConfig, build_gateway_server
-from services.gateway.store import EpisodeStore
-from services.router.server import RouterServiceConfig, build_router_server
-from services.scoring.core import BundleMismatch
-from services.scoring.server import ScoringServiceConfig, build_scoring_server
 
 torch.set_num_threads(1)
 CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
@@ -85,16 +85,21 @@ def _start_stack(world, tmp_path, clock=None, score_in_process=False, **gateway_
             embedding_target=embedding.target,
             think_timeout_s=2.0,
             score_in_process=score_in_process,
-        )  # fmt: skip
+        )
     )
     options = {
-        "embedding_target": embedding.target, "router_target": f"127.0.0.1:{router.port}",
-        "policy_target": policy.target, "scoring_target": f"127.0.0.1:{scoring.port}",
-        "embed_timeout_s": 1.0, "route_timeout_s": 3.0, "policy_timeout_s": 1.0,
-        "episode_store": str(tmp_path / "episodes"), "startup_timeout_s": 30.0,
+        "embedding_target": embedding.target,
+        "router_target": f"127.0.0.1:{router.port}",
+        "policy_target": policy.target,
+        "scoring_target": f"127.0.0.1:{scoring.port}",
+        "embed_timeout_s": 1.0,
+        "route_timeout_s": 3.0,
+        "policy_timeout_s": 1.0,
+        "episode_store": str(tmp_path / "episodes"),
+        "startup_timeout_s": 30.0,
         "server": ServerConfig(metrics_port=0, max_message_bytes=1024 * 1024),
         **gateway_options,
-    }  # fmt: skip
+    }
     gateway = build_gateway_server(GatewayServiceConfig(**options), **({"clock": clock} if clock else {}))
     stack = {
         "embedding": embedding,
@@ -395,8 +400,8 @@ def test_routing_in_process_serves_the_router_api_metrics_and_reloads(world, tmp
     exports the router's and the score metrics, and an in-process failure abstains."""
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    from clients.att_client.pb import router_pb2_grpc, scoring_pb2
-    from services.common.services import ROUTER_SERVICE
+    from att_wire.pb import router_pb2_grpc, scoring_pb2
+    from att_wire.services import ROUTER_SERVICE
 
     stack, client = _start_stack(
         world, tmp_path, route_in_process=True, bundle=str(world["bundle_path"]), speculative_first_chunk=True
@@ -472,10 +477,14 @@ def test_routing_in_process_refuses_a_bundle_of_another_backbone(world, tmp_path
         with pytest.raises(BundleMismatch, match="backbone_id"):
             build_gateway_server(
                 GatewayServiceConfig(
-                    embedding_target=embedding.target, policy_target=policy.target, router_target="",
-                    route_in_process=True, bundle=str(other), startup_timeout_s=30.0,
+                    embedding_target=embedding.target,
+                    policy_target=policy.target,
+                    router_target="",
+                    route_in_process=True,
+                    bundle=str(other),
+                    startup_timeout_s=30.0,
                 )
-            )  # fmt: skip
+            )
     finally:
         embedding.stop()
         policy.stop()
@@ -547,15 +556,15 @@ def test_speculative_first_chunk_failing_abstains(speculative, world):
 
 
 def test_speculation_is_off_when_the_policy_shares_the_embedding_model(world, tmp_path):
-    from clients.att_client.pb import embedding_pb2_grpc, policy_pb2_grpc
+    from att_wire.pb import embedding_pb2_grpc, policy_pb2_grpc
+    from att_wire.services import EMBEDDING_SERVICE, POLICY_SERVICE
     from services.common.server import build_server
-    from services.common.services import EMBEDDING_SERVICE, POLICY_SERVICE
-    from services.common.synthetic import (
+    from services.gateway.server import policy_shares_embedding
+    from testing.synthetic import (
         PeerControls,
         SyntheticEmbeddingServicer,
         SyntheticPolicyServicer,
     )
-    from services.gateway.server import policy_shares_embedding
 
     backbone = world["backbone"]
     controls = PeerControls()
@@ -580,15 +589,21 @@ def test_speculation_is_off_when_the_policy_shares_the_embedding_model(world, tm
             assert policy_shares_embedding("a:1", "a:1", alone)  # the same target
             assert not policy_shares_embedding(separate.target, f"127.0.0.1:{port}", alone)
         router = build_router_server(
-            RouterServiceConfig(bundle=str(world["bundle_path"]), scoring_target="127.0.0.1:1",
-                                embedding_target=f"127.0.0.1:{port}")
-        )  # fmt: skip
+            RouterServiceConfig(
+                bundle=str(world["bundle_path"]),
+                scoring_target="127.0.0.1:1",
+                embedding_target=f"127.0.0.1:{port}",
+            )
+        )
         gateway = build_gateway_server(
             GatewayServiceConfig(
-                embedding_target=f"127.0.0.1:{port}", policy_target=f"localhost:{port}",
-                router_target=f"127.0.0.1:{router.port}", speculative_first_chunk=True, startup_timeout_s=30.0,
+                embedding_target=f"127.0.0.1:{port}",
+                policy_target=f"localhost:{port}",
+                router_target=f"127.0.0.1:{router.port}",
+                speculative_first_chunk=True,
+                startup_timeout_s=30.0,
             )
-        )  # fmt: skip
+        )
         try:
             assert not gateway.gateway.settings.speculative_first_chunk
             start = GatewayClient(f"127.0.0.1:{gateway.port}", timeout_s=5.0).start_episode(
@@ -749,8 +764,8 @@ OOD_INSTRUCTIONS = (
 
 @pytest.mark.slow
 def test_full_chain_with_the_real_tiny_backbone(tiny_backbone, tiny_checkpoint, tmp_path):
-    from services.backbone.model import BackboneConfig
-    from services.detector import DetectorSettings, TrainSettings, calibrate, save_dataset
+    from backbone.model import BackboneConfig
+    from detector import DetectorSettings, TrainSettings, calibrate, save_dataset
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
 
     backbone = tiny_backbone
@@ -764,14 +779,23 @@ def test_full_chain_with_the_real_tiny_backbone(tiny_backbone, tiny_checkpoint, 
     z_vis = np.concatenate([r[0] for r in rows])
     z_text = np.concatenate([r[1] for r in rows])
     data = save_dataset(
-        tmp_path / "tiny.npz", z_vis=z_vis, z_text=z_text, outcome=np.r_[np.ones(40), np.zeros(40)].astype(np.int8),
-        episode_id=np.array([f"e{i}" for i in range(80)]), suite=np.array(["libero_spatial"] * 80),
-        variant=np.array(["base"] * 40 + ["task"] * 40), meta={"backbone_id": info.backbone_id},
-    )  # fmt: skip
+        tmp_path / "tiny.npz",
+        z_vis=z_vis,
+        z_text=z_text,
+        outcome=np.r_[np.ones(40), np.zeros(40)].astype(np.int8),
+        episode_id=np.array([f"e{i}" for i in range(80)]),
+        suite=np.array(["libero_spatial"] * 80),
+        variant=np.array(["base"] * 40 + ["task"] * 40),
+        meta={"backbone_id": info.backbone_id},
+    )
     bundle = calibrate(
-        load_dataset(data), "gmm_fused", seed=0, detector_settings=DetectorSettings(pca_dim=4, n_init=1),
-        train_settings=TrainSettings(max_epochs=60), evaluate=False,
-    )  # fmt: skip
+        load_dataset(data),
+        "gmm_fused",
+        seed=0,
+        detector_settings=DetectorSettings(pca_dim=4, n_init=1),
+        train_settings=TrainSettings(max_epochs=60),
+        evaluate=False,
+    )
     bundle.save(tmp_path / "bundle")
     bundle = CalibrationBundle.load(tmp_path / "bundle", backbone_id=info.backbone_id)
 
@@ -786,22 +810,31 @@ def test_full_chain_with_the_real_tiny_backbone(tiny_backbone, tiny_checkpoint, 
     )
 
     embedding = build_embedding_server(
-        EmbeddingServiceConfig(backbone=BackboneConfig(checkpoint=str(tiny_checkpoint), think_max_new_tokens=8),
-                               serve_policy=True),
+        EmbeddingServiceConfig(
+            backbone=BackboneConfig(checkpoint=str(tiny_checkpoint), think_max_new_tokens=8),
+            serve_policy=True,
+        ),
         backbone=backbone,
-    )  # fmt: skip
+    )
     scoring = build_scoring_server(
         ScoringServiceConfig(bundle=str(tmp_path / "bundle"), backbone_id=info.backbone_id)
     )
     router = build_router_server(
-        RouterServiceConfig(bundle=str(tmp_path / "bundle"), scoring_target=f"127.0.0.1:{scoring.port}",
-                            embedding_target=f"127.0.0.1:{embedding.port}")
-    )  # fmt: skip
+        RouterServiceConfig(
+            bundle=str(tmp_path / "bundle"),
+            scoring_target=f"127.0.0.1:{scoring.port}",
+            embedding_target=f"127.0.0.1:{embedding.port}",
+        )
+    )
     target = f"127.0.0.1:{embedding.port}"
     gateway = build_gateway_server(
-        GatewayServiceConfig(embedding_target=target, policy_target=target, router_target=f"127.0.0.1:{router.port}",
-                             episode_store=str(tmp_path / "episodes"))
-    )  # fmt: skip
+        GatewayServiceConfig(
+            embedding_target=target,
+            policy_target=target,
+            router_target=f"127.0.0.1:{router.port}",
+            episode_store=str(tmp_path / "episodes"),
+        )
+    )
     client = GatewayClient(f"127.0.0.1:{gateway.port}", timeout_s=120)
     try:
         assert client.backbone_info()["image_height"] == info.image_height
@@ -856,11 +889,15 @@ def test_episode_store_exports_the_detector_dataset(tmp_path, capsys):
     for i in range(3):
         store.append(
             EpisodeRecord(
-                episode_id=f"ep/{i}", z_vis=rng.normal(size=6).astype(np.float32), z_text=rng.normal(size=4).astype(np.float32),
-                success=i != 1, z_text_think=rng.normal(size=4).astype(np.float32) if i == 2 else None,
-                backbone_id="bb:one", tags={"suite": "libero_object", "variant": "swap"},
+                episode_id=f"ep/{i}",
+                z_vis=rng.normal(size=6).astype(np.float32),
+                z_text=rng.normal(size=4).astype(np.float32),
+                success=i != 1,
+                z_text_think=rng.normal(size=4).astype(np.float32) if i == 2 else None,
+                backbone_id="bb:one",
+                tags={"suite": "libero_object", "variant": "swap"},
             )
-        )  # fmt: skip
+        )
     assert len(store) == 3 and not list((tmp_path / "episodes").glob(".tmp-*"))
     with pytest.raises(ValueError, match="z_text_think"):
         store.append(EpisodeRecord("bad", np.zeros(6), np.zeros(4), True, z_text_think=np.zeros(3)))
@@ -920,9 +957,11 @@ def test_gateway_waits_for_its_peers_to_be_serving(world, tmp_path):
         )
     )
     config = GatewayServiceConfig(
-        embedding_target=embedding.target, router_target=f"127.0.0.1:{router.port}", policy_target=policy.target,
+        embedding_target=embedding.target,
+        router_target=f"127.0.0.1:{router.port}",
+        policy_target=policy.target,
         startup_timeout_s=1.0,
-    )  # fmt: skip
+    )
     try:
         embedding.handle.mark_not_serving()  # e.g. still loading its model
         with pytest.raises(TimeoutError, match="att.v1.Embedding not SERVING"):

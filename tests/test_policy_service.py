@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 
-from clients.att_client.observation import observation_to_proto
-from clients.att_client.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
-from clients.att_client.tensors import from_proto, to_proto
-from services.backbone.model import BackboneConfig
+from att_wire.observation import observation_to_proto
+from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
+from att_wire.tensors import from_proto, to_proto
+from backbone.model import BackboneConfig
 from services.common.server import ServerConfig
 from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
 from services.policy.backend import LerobotPolicyBackend
@@ -39,8 +39,9 @@ def combined(tiny_backbone, tiny_checkpoint):
 
 @pytest.fixture(scope="module")
 def policy_only(tiny_backbone, tiny_checkpoint):
-    config = PolicyServiceConfig(backbone=BackboneConfig(checkpoint=str(tiny_checkpoint)), chunk_length=6,
-                                 server=ServerConfig(port=0))  # fmt: skip
+    config = PolicyServiceConfig(
+        backbone=BackboneConfig(checkpoint=str(tiny_checkpoint)), chunk_length=6, server=ServerConfig(port=0)
+    )
     built = build_policy_server(config, backend=LerobotPolicyBackend(tiny_backbone, chunk_length=6))
     channel = grpc.insecure_channel(f"127.0.0.1:{built.port}")
     yield built, policy_pb2_grpc.PolicyStub(channel)

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clients.att_client.observation import DecodedObservation
+from att_wire.observation import DecodedObservation
 from services.policy.backend import PolicyBackend
 from services.policy.retrieval import RetrievalPolicyBackend
 

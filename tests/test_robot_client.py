@@ -28,10 +28,10 @@ from lerobot.robots.robot import Robot
 from lerobot.robots.so_follower import SO101Follower
 from lerobot.utils.errors import DeviceNotConnectedError
 
-from clients.att_client.client import GatewayClient
-from clients.att_client.observation import observation_from_proto
-from clients.att_client.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
-from clients.att_client.tensors import to_proto
+from att_wire.client import GatewayClient
+from att_wire.observation import observation_from_proto
+from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
+from att_wire.tensors import to_proto
 from clients.robot import cli as robot_cli
 from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
 from clients.robot.mapping import MappingError, RobotLayout, clamp_joint_step, to_observation, to_robot_action
@@ -46,7 +46,7 @@ from clients.robot.runner import (
     RobotRunner,
     stop_on_sigint,
 )
-from services.common.synthetic import (
+from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
@@ -328,9 +328,15 @@ class FakeClock:
 def make_runner(arm: Robot, gateway: Any, operator: Operator, lines: list[str], **loop: Any) -> RobotRunner:
     clock = FakeClock()
     runner = RobotRunner(
-        arm, gateway, ControlLoopConfig(**loop), tags={"robot": "fake"}, ask=operator, say=lines.append,
-        sleep=clock.sleep, clock=clock.clock,
-    )  # fmt: skip
+        arm,
+        gateway,
+        ControlLoopConfig(**loop),
+        tags={"robot": "fake"},
+        ask=operator,
+        say=lines.append,
+        sleep=clock.sleep,
+        clock=clock.clock,
+    )
     runner.fake_clock = clock  # type: ignore[attr-defined]
     return runner
 
@@ -684,10 +690,29 @@ def parse_robot_args(argv: list[str]) -> argparse.Namespace:
 
 def test_cli_parses_into_configs(tmp_path: Path) -> None:
     args = parse_robot_args(
-        ["--port", "/dev/ttyACM0", "--robot-id", "arm", "--cameras", "front=0", "wrist=2:320x240",
-         "--instruction", "pick up the cube", "--episodes", "3", "--gateway", "10.0.0.2:50051",
-         "--fps", "15", "--max-steps", "100", "--max-joint-step-deg", "3", "--dry-run"]
-    )  # fmt: skip
+        [
+            "--port",
+            "/dev/ttyACM0",
+            "--robot-id",
+            "arm",
+            "--cameras",
+            "front=0",
+            "wrist=2:320x240",
+            "--instruction",
+            "pick up the cube",
+            "--episodes",
+            "3",
+            "--gateway",
+            "10.0.0.2:50051",
+            "--fps",
+            "15",
+            "--max-steps",
+            "100",
+            "--max-joint-step-deg",
+            "3",
+            "--dry-run",
+        ]
+    )
     config = robot_cli.config_from_args(args)
     assert config.hardware.port == "/dev/ttyACM0" and [c.name for c in config.hardware.cameras] == [
         "front",
@@ -704,9 +729,25 @@ def test_cli_runs_a_dry_run_episode_end_to_end(
 ) -> None:
     arm = make_arm(tmp_path, connect=False)
     args = parse_robot_args(
-        ["--port", "/dev/ttyACM0", "--robot-id", "arm", "--cameras", "front=0", "--instruction", "pick",
-         "--gateway", stack.target, "--max-steps", "3", "--fps", "1000", "--dry-run", "--no-confirm"]
-    )  # fmt: skip
+        [
+            "--port",
+            "/dev/ttyACM0",
+            "--robot-id",
+            "arm",
+            "--cameras",
+            "front=0",
+            "--instruction",
+            "pick",
+            "--gateway",
+            stack.target,
+            "--max-steps",
+            "3",
+            "--fps",
+            "1000",
+            "--dry-run",
+            "--no-confirm",
+        ]
+    )
     code = robot_cli.run(robot_cli.config_from_args(args), robot_factory=lambda hw: arm, ask=Operator())
     out = capsys.readouterr().out
     assert code == 0 and arm.sent == [] and out.count("[dry run] step") == 3
@@ -718,7 +759,7 @@ def test_cli_runs_a_dry_run_episode_end_to_end(
 # ---------------------------------------------------------------------------------------------------------
 ROBOT_BACKBONE = SyntheticBackbone(
     cameras=("front", "wrist"), image_shape=(24, 32), state_dim=6, action_dim=6, chunk_length=4
-)  # fmt: skip
+)
 # The synthetic bundle depends only on the embedding sizes: shared with the other service tests' cache.
 CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
 ACT_INSTRUCTION = "put the red cube in the bowl"
@@ -737,7 +778,7 @@ class RealStack:
 def robot_bundle(
     tmp_path_factory: pytest.TempPathFactory,
 ) -> tuple[Path, dict[int, tuple[np.ndarray, np.ndarray]]]:
-    from services.detector import CalibrationBundle
+    from detector import CalibrationBundle
 
     path = cached_synthetic_bundle(CACHE, ROBOT_BACKBONE)
     found = embeddings_by_decision(CalibrationBundle.load(path), ROBOT_BACKBONE)
@@ -768,9 +809,14 @@ def real_runner(
     clock = FakeClock()
     # no image_size: the runner adopts the gateway's (24x32) and resizes the 12x16 wrist frames
     return RobotRunner(
-        arm, gateway, ControlLoopConfig(**loop), ask=operator, say=lines.append, sleep=clock.sleep,
+        arm,
+        gateway,
+        ControlLoopConfig(**loop),
+        ask=operator,
+        say=lines.append,
+        sleep=clock.sleep,
         clock=clock.clock,
-    )  # fmt: skip
+    )
 
 
 def test_real_stack_act_stops_at_step_limit_with_clamped_moves(tmp_path: Path, real_stack: RealStack) -> None:
@@ -835,9 +881,20 @@ def test_cli_without_the_arm_plugged_in_says_so(
     calib = tmp_path / "my_follower.json"
     write_calibration(calib)
     args = parse_robot_args(
-        ["--port", str(tmp_path / "ttyACM-missing"), "--calibration", str(calib), "--cameras", "front=0",
-         "--instruction", "pick", "--gateway", stack.target, "--no-confirm"]
-    )  # fmt: skip
+        [
+            "--port",
+            str(tmp_path / "ttyACM-missing"),
+            "--calibration",
+            str(calib),
+            "--cameras",
+            "front=0",
+            "--instruction",
+            "pick",
+            "--gateway",
+            stack.target,
+            "--no-confirm",
+        ]
+    )
     code = robot_cli.run(robot_cli.config_from_args(args), ask=Operator())  # the real SO101Follower
     assert code == 2 and "Could not connect the robot" in capsys.readouterr().out
     assert stack.servicer.starts == []

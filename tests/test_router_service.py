@@ -12,20 +12,20 @@ import pytest
 import torch
 from metrics_page import metrics_text
 
-from clients.att_client.observation import observation_dict_to_proto
-from clients.att_client.pb import router_pb2, router_pb2_grpc, scoring_pb2, tensor_pb2
-from clients.att_client.tensors import from_proto, to_proto
+from att_wire.observation import observation_dict_to_proto
+from att_wire.pb import router_pb2, router_pb2_grpc, scoring_pb2, tensor_pb2
+from att_wire.tensors import from_proto, to_proto
+from detector import CalibrationBundle, resolve_think
 from services.common.server import ServerConfig
-from services.common.synthetic import (
+from services.router.server import RouterServiceConfig, build_router_server
+from services.scoring.server import ScoringServiceConfig, build_scoring_server
+from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
     start_synthetic_embedding,
     think_texts_by_resolution,
 )
-from services.detector import CalibrationBundle, resolve_think
-from services.router.server import RouterServiceConfig, build_router_server
-from services.scoring.server import ScoringServiceConfig, build_scoring_server
 
 torch.set_num_threads(1)
 CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
@@ -70,7 +70,7 @@ def services(world):
             score_timeout_s=2.0,
             think_timeout_s=1.0,
             server=ServerConfig(),
-        )  # fmt: skip
+        )
     )
     channel = grpc.insecure_channel(f"127.0.0.1:{router.port}")
     yield {
@@ -89,9 +89,11 @@ def _route(stub, world, case: int, instruction: str = "pick the bowl", episode_i
     z_vis, z_text = world["cases"][case]
     obs = observation_dict_to_proto(world["backbone"].observation(instruction))
     request = router_pb2.RouteRequest(
-        episode_id=episode_id or uuid.uuid4().hex, observation=obs,
-        z_vis=to_proto(z_vis.reshape(1, -1)), z_text=to_proto(z_text.reshape(1, -1)),
-    )  # fmt: skip
+        episode_id=episode_id or uuid.uuid4().hex,
+        observation=obs,
+        z_vis=to_proto(z_vis.reshape(1, -1)),
+        z_text=to_proto(z_text.reshape(1, -1)),
+    )
     return stub.Route(request, timeout=10)
 
 
@@ -276,7 +278,7 @@ def test_in_process_scoring_decides_alike_without_the_scoring_service(services, 
             embedding_target=services["embedding"].target,
             think_timeout_s=1.0,
             server=ServerConfig(metrics_port=0),
-        )  # fmt: skip
+        )
     )
     channel = grpc.insecure_channel(f"127.0.0.1:{router.port}")
     try:

@@ -13,13 +13,13 @@ import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from metrics_page import metrics_text
 
-from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
-from clients.att_client.tensors import from_proto, to_proto
+from att_wire.pb import scoring_pb2, scoring_pb2_grpc
+from att_wire.tensors import from_proto, to_proto
+from detector import DETECTOR_NAMES, CalibrationBundle
 from services.common.server import ServerConfig
-from services.common.synthetic import SyntheticBackbone, cached_synthetic_bundle
-from services.detector import DETECTOR_NAMES, CalibrationBundle
 from services.scoring.core import BundleMismatch
 from services.scoring.server import ScoringServiceConfig, build_scoring_server
+from testing.synthetic import SyntheticBackbone, cached_synthetic_bundle
 
 torch.set_num_threads(1)
 CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))

@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from clients.sim.runner import EpisodeSpec, RunConfig, preflight, run_episodes, write_collection  # noqa: E402
-from services.detector.dataset import load_dataset  # noqa: E402
+from detector.dataset import load_dataset  # noqa: E402
 
 CHUNK = 3
 
@@ -22,26 +22,38 @@ CHUNK = 3
 def test_baseline_episode_with_the_real_smolvla_services(tmp_path: Path) -> None:
     import torch
 
-    from services.backbone.fixtures import tiny_smolvla_checkpoint
-    from services.backbone.model import BackboneConfig
+    from backbone.model import BackboneConfig
     from services.common.server import ServerConfig
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
+    from testing.checkpoints import tiny_smolvla_checkpoint
 
     torch.set_num_threads(1)
     root = os.environ.get("ATT_CACHE_DIR")
     cache = Path(root) / "checkpoints" if root else Path("/tmp") / "att-test-cache" / "checkpoints"
     config = EmbeddingServiceConfig(
-        backbone=BackboneConfig(checkpoint=str(tiny_smolvla_checkpoint(cache))), serve_policy=True,
-        policy_chunk_length=CHUNK, server=ServerConfig(port=0),
-    )  # fmt: skip
+        backbone=BackboneConfig(checkpoint=str(tiny_smolvla_checkpoint(cache))),
+        serve_policy=True,
+        policy_chunk_length=CHUNK,
+        server=ServerConfig(port=0),
+    )
     server = build_embedding_server(config)
     try:
         target = f"127.0.0.1:{server.port}"
         run = RunConfig(
-            suites="libero_object", variants="base", modes="baseline", workers=0, image_size=64,
-            max_steps=2 * CHUNK, settle_steps=2, policy=target, embedding=target, timeout_s=60.0,
-            cache_path=str(tmp_path / "episodes.jsonl"), collect=True, progress=False,
-        )  # fmt: skip
+            suites="libero_object",
+            variants="base",
+            modes="baseline",
+            workers=0,
+            image_size=64,
+            max_steps=2 * CHUNK,
+            settle_steps=2,
+            policy=target,
+            embedding=target,
+            timeout_s=60.0,
+            cache_path=str(tmp_path / "episodes.jsonl"),
+            collect=True,
+            progress=False,
+        )
         info = preflight(run)["baseline"]
         spec = EpisodeSpec("libero_object", "base", 0, 0, 0, "baseline")
         (rec,) = run_episodes(run, [spec]).records

@@ -21,8 +21,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from sim_env_wrapper import WrappedEnv
 
-from clients.att_client.observation import ObservationSpec, observation_from_proto  # noqa: E402
-from clients.att_client.pb import (  # noqa: E402
+from att_wire.observation import ObservationSpec, observation_from_proto  # noqa: E402
+from att_wire.pb import (  # noqa: E402
     embedding_pb2,
     embedding_pb2_grpc,
     gateway_pb2,
@@ -32,11 +32,11 @@ from clients.att_client.pb import (  # noqa: E402
     router_pb2,
     tensor_pb2,
 )
-from clients.att_client.tensors import to_proto  # noqa: E402
+from att_wire.tensors import to_proto  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
 from clients.sim.report import build_report  # noqa: E402
 from clients.sim.runner import EpisodeSpec, RunConfig, read_cache, run_episodes, write_collection  # noqa: E402
-from services.detector.dataset import load_dataset  # noqa: E402
+from detector.dataset import load_dataset  # noqa: E402
 
 CHUNK = 4
 MAX_STEPS = 6
@@ -116,10 +116,13 @@ class ScriptedGateway(gateway_pb2_grpc.GatewayServicer):
         if init == 1:
             resp.think.CopyFrom(
                 router_pb2.ThinkTrace(
-                    ran=True, parsed=True, enriched_instruction=obs.instruction + ". Objects: soup.",
-                    decision_after=tensor_pb2.DECISION_ACT, z_text_think=to_proto(np.full((1, DT), 0.5, np.float32)),
+                    ran=True,
+                    parsed=True,
+                    enriched_instruction=obs.instruction + ". Objects: soup.",
+                    decision_after=tensor_pb2.DECISION_ACT,
+                    z_text_think=to_proto(np.full((1, DT), 0.5, np.float32)),
                 )
-            )  # fmt: skip
+            )
         resp.first_chunk.CopyFrom(to_proto(chunk_for(0)))
         return resp
 
@@ -208,11 +211,23 @@ def run(stack, tmp_path_factory):
     recorder = RecordingEnv(real)
     out = tmp_path_factory.mktemp("sim")
     config = RunConfig(
-        suites="libero_object", variants="base", tasks=(0,), modes="baseline,routed", workers=0, image_size=64,
-        max_steps=MAX_STEPS, settle_steps=2, gateway=stack["target"], policy=stack["target"],
-        embedding=stack["target"], timeout_s=20.0, cache_path=str(out / "episodes.jsonl"), collect=True, progress=False,
+        suites="libero_object",
+        variants="base",
+        tasks=(0,),
+        modes="baseline,routed",
+        workers=0,
+        image_size=64,
+        max_steps=MAX_STEPS,
+        settle_steps=2,
+        gateway=stack["target"],
+        policy=stack["target"],
+        embedding=stack["target"],
+        timeout_s=20.0,
+        cache_path=str(out / "episodes.jsonl"),
+        collect=True,
+        progress=False,
         video_dir=str(out / "videos"),
-    )  # fmt: skip
+    )
     specs = [EpisodeSpec("libero_object", "base", 0, i, 0, "baseline") for i in (0, 2, 3)]
     specs += [EpisodeSpec("libero_object", "base", 0, i, 0, "routed") for i in (0, 1, 2, 3)]
     summary = run_episodes(config, specs, env_factory=lambda *a: recorder)
@@ -321,9 +336,11 @@ def test_collection_is_a_detector_dataset(run, stack) -> None:
     assert (summary.rows, summary.skipped_errored, summary.skipped_abstained) == (4, 2, 1)
     ds = load_dataset(run["out"] / "D.npz")
     assert list(ds.episode_id) == [
-        "libero_object/base/0/0/0/baseline", "libero_object/base/0/2/0/baseline",
-        "libero_object/base/0/0/0/routed", "libero_object/base/0/1/0/routed",
-    ]  # fmt: skip
+        "libero_object/base/0/0/0/baseline",
+        "libero_object/base/0/2/0/baseline",
+        "libero_object/base/0/0/0/routed",
+        "libero_object/base/0/1/0/routed",
+    ]
     assert ds.vision_dim == DV and ds.text_dim == DT and ds.outcome.tolist() == [0, 0, 0, 0]
     assert ds.backbone_id == "test-backbone"  # from Embedding.GetBackboneInfo
     assert ds.has_think.tolist() == [False, False, False, True]
@@ -340,10 +357,19 @@ def test_collection_is_a_detector_dataset(run, stack) -> None:
 @pytest.mark.slow
 def test_parallel_spawn_workers_own_their_env_and_channels(stack, tmp_path) -> None:
     config = RunConfig(
-        suites="libero_object", variants="base", tasks=(0, 1), modes="baseline", workers=2, image_size=64,
-        max_steps=3, settle_steps=2, policy=stack["target"], timeout_s=20.0,
-        cache_path=str(tmp_path / "episodes.jsonl"), progress=False,
-    )  # fmt: skip
+        suites="libero_object",
+        variants="base",
+        tasks=(0, 1),
+        modes="baseline",
+        workers=2,
+        image_size=64,
+        max_steps=3,
+        settle_steps=2,
+        policy=stack["target"],
+        timeout_s=20.0,
+        cache_path=str(tmp_path / "episodes.jsonl"),
+        progress=False,
+    )
     specs = [EpisodeSpec("libero_object", "base", t, 0, 1, "baseline") for t in (0, 1)]
     summary = run_episodes(config, specs)
     assert [r.key for r in summary.records] == [s.key for s in specs]

@@ -20,9 +20,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from sim_env_wrapper import WrappedEnv
 
-from clients.att_client.observation import ObservationSpec, observation_from_proto  # noqa: E402
-from clients.att_client.pb import policy_pb2, policy_pb2_grpc  # noqa: E402
-from clients.att_client.tensors import to_proto  # noqa: E402
+from att_wire.observation import ObservationSpec, observation_from_proto  # noqa: E402
+from att_wire.pb import policy_pb2, policy_pb2_grpc  # noqa: E402
+from att_wire.tensors import to_proto  # noqa: E402
 from clients.sim.libero_env import CAMERAS, LiberoEnvError, LiberoEpisodeEnv, list_tasks  # noqa: E402
 from clients.sim.runner import EpisodeSpec, RunConfig, run_episodes  # noqa: E402
 
@@ -81,8 +81,9 @@ class CountingEnv(WrappedEnv):
 
 @pytest.fixture(scope="module")
 def env():
-    e = LiberoEpisodeEnv(list_tasks("libero_object")[0], render=True, image_size=SIZE, settle_steps=SETTLE,
-                         max_steps=MAX_STEPS)  # fmt: skip
+    e = LiberoEpisodeEnv(
+        list_tasks("libero_object")[0], render=True, image_size=SIZE, settle_steps=SETTLE, max_steps=MAX_STEPS
+    )
     yield e
     e.close()
 
@@ -150,10 +151,19 @@ def test_runner_sends_the_fully_rendered_frames_and_renders_nothing_else(
     counting = CountingEnv(env)
     try:
         config = RunConfig(
-            suites="libero_object", variants="base", tasks=(0,), modes="baseline", workers=0, image_size=SIZE,
-            max_steps=MAX_STEPS, settle_steps=SETTLE, policy=f"127.0.0.1:{port}", timeout_s=30.0,
-            cache_path=str(tmp_path / "episodes.jsonl"), progress=False,
-        )  # fmt: skip
+            suites="libero_object",
+            variants="base",
+            tasks=(0,),
+            modes="baseline",
+            workers=0,
+            image_size=SIZE,
+            max_steps=MAX_STEPS,
+            settle_steps=SETTLE,
+            policy=f"127.0.0.1:{port}",
+            timeout_s=30.0,
+            cache_path=str(tmp_path / "episodes.jsonl"),
+            progress=False,
+        )
         spec = EpisodeSpec("libero_object", "base", 0, 2, 0, "baseline")
         summary = run_episodes(config, [spec], env_factory=lambda *a: counting)
     finally:
@@ -170,6 +180,7 @@ def test_runner_sends_the_fully_rendered_frames_and_renders_nothing_else(
     reference = fully_rendered(env, 2, actions)
     for i, step in enumerate((0, CHUNK, 2 * CHUNK)):
         for cam in CAMERAS:
-            np.testing.assert_array_equal(sent[i].images[cam], reference[step]["images"][cam],
-                                          err_msg=f"request {i} {cam}")  # fmt: skip
+            np.testing.assert_array_equal(
+                sent[i].images[cam], reference[step]["images"][cam], err_msg=f"request {i} {cam}"
+            )
         np.testing.assert_array_equal(sent[i].state, reference[step]["state"])

@@ -24,15 +24,34 @@ from clients.sim.runner import (
     record_for,
     write_collection,
 )
-from services.detector.dataset import load_dataset
+from detector.dataset import load_dataset
 
 
-def _rec(mode: str, seed: int, init: int, *, success: bool = False, decision: str | None = None,
-         initial: str | None = None, errored: bool = False, t: float = 10.0, ttfa: float | None = 0.5,
-         suite: str = "libero_goal", variant: str = "base") -> EpisodeRecord:  # fmt: skip
+def _rec(
+    mode: str,
+    seed: int,
+    init: int,
+    *,
+    success: bool = False,
+    decision: str | None = None,
+    initial: str | None = None,
+    errored: bool = False,
+    t: float = 10.0,
+    ttfa: float | None = 0.5,
+    suite: str = "libero_goal",
+    variant: str = "base",
+) -> EpisodeRecord:
     spec = EpisodeSpec(suite, variant, 0, init, seed, mode)
-    rec = record_for(spec, success=success and not errored, decision=decision, initial_decision=initial or decision,
-                     inference_s=t, ttfa_s=ttfa, steps=5, max_steps=300)  # fmt: skip
+    rec = record_for(
+        spec,
+        success=success and not errored,
+        decision=decision,
+        initial_decision=initial or decision,
+        inference_s=t,
+        ttfa_s=ttfa,
+        steps=5,
+        max_steps=300,
+    )
     if decision == "abstain":
         rec.saved_steps, rec.ttfa_s, rec.steps = 300, None, 0
     if errored:
@@ -44,10 +63,12 @@ def _synthetic() -> list[EpisodeRecord]:
     """Two seeds x three episodes of libero_goal/base in both modes, plus one libero_goal/swap routed-only row."""
     recs = [
         # seed 0: baseline 2/3 successes
-        _rec("baseline", 0, 0, success=True, t=40.0), _rec("baseline", 0, 1, success=True, t=50.0),
+        _rec("baseline", 0, 0, success=True, t=40.0),
+        _rec("baseline", 0, 1, success=True, t=50.0),
         _rec("baseline", 0, 2, success=False, t=150.0),
         # seed 1: baseline 1/3, one errored (never a success)
-        _rec("baseline", 1, 3, success=True, t=45.0), _rec("baseline", 1, 4, success=False, t=160.0),
+        _rec("baseline", 1, 3, success=True, t=45.0),
+        _rec("baseline", 1, 4, success=False, t=160.0),
         _rec("baseline", 1, 5, errored=True, t=3.0),
         # routed seed 0: act ok, think->act ok, abstain on a baseline failure (prevented failure)
         _rec("routed", 0, 0, success=True, decision="act", t=42.0, ttfa=0.9),
@@ -59,7 +80,7 @@ def _synthetic() -> list[EpisodeRecord]:
         _rec("routed", 1, 5, decision="act", errored=True, t=4.0),
         # routed only, another variant: no baseline -> PF unknown
         _rec("routed", 0, 0, decision="abstain", t=0.5, variant="swap"),
-    ]  # fmt: skip
+    ]
     return recs
 
 
@@ -155,8 +176,15 @@ def test_cache_round_trip_and_torn_line(tmp_path: Path) -> None:
 
 
 def test_plan_episodes_counts_and_init_states() -> None:
-    config = RunConfig(suites="libero_goal,libero_object", variants="base,swap", episodes=2, seeds=3, tasks=(1, 4),
-                       modes="baseline,routed", progress=False)  # fmt: skip
+    config = RunConfig(
+        suites="libero_goal,libero_object",
+        variants="base,swap",
+        episodes=2,
+        seeds=3,
+        tasks=(1, 4),
+        modes="baseline,routed",
+        progress=False,
+    )
     specs = plan_episodes(config, n_tasks=lambda s, v: 10, n_init_states=lambda s, v, t: 5)
     assert len(specs) == 2 * 2 * 2 * 3 * 2 * 2
     assert len({s.key for s in specs}) == len(specs)
@@ -176,17 +204,26 @@ def test_chunk_mapping() -> None:
     assert out.dtype == np.float64 and out.shape == (2, 7)
     np.testing.assert_allclose(out, chunk, rtol=0, atol=1e-7)
     assert check_chunk(np.zeros(7, np.float32), "x").shape == (1, 7)
-    for bad, problem in [(np.zeros((3, 6), np.float32), "expected shape"), (np.zeros((0, 7), np.float32), "expected shape"),
-                         (np.full((1, 7), np.nan, np.float32), "NaN"), (np.zeros((1, 7), np.int32), "dtype"),
-                         (None, "no action chunk")]:  # fmt: skip
+    for bad, problem in [
+        (np.zeros((3, 6), np.float32), "expected shape"),
+        (np.zeros((0, 7), np.float32), "expected shape"),
+        (np.full((1, 7), np.nan, np.float32), "NaN"),
+        (np.zeros((1, 7), np.int32), "dtype"),
+        (None, "no action chunk"),
+    ]:
         with pytest.raises(ChunkError, match=f"Step.actions: .*{problem}"):
             check_chunk(bad, "Step.actions")
 
 
 def test_observation_for_wire() -> None:
     img = np.zeros((8, 8, 3), np.uint8)
-    obs = observation_for_wire({"images": {"image": img, "wrist_image": img}, "state": np.arange(8, dtype=np.float64),
-                                "instruction": "put the bowl on the plate"})  # fmt: skip
+    obs = observation_for_wire(
+        {
+            "images": {"image": img, "wrist_image": img},
+            "state": np.arange(8, dtype=np.float64),
+            "instruction": "put the bowl on the plate",
+        }
+    )
     assert obs["state"].dtype == np.float32 and obs["state"].shape == (8,)
     with pytest.raises(RunnerError, match="without cameras"):
         observation_for_wire({"images": {}, "state": np.zeros(8), "instruction": "x"})
@@ -202,8 +239,12 @@ def test_collection_from_records_loads_in_detector(tmp_path: Path) -> None:
     for i, (decision, success, think) in enumerate(
         [("act", True, False), ("act", False, True), ("abstain", False, False)]
     ):
-        rec = record_for(EpisodeSpec("libero_goal", "base", 0, i, 0, "routed"), decision=decision, success=success,
-                         initial_decision="think" if think else decision)  # fmt: skip
+        rec = record_for(
+            EpisodeSpec("libero_goal", "base", 0, i, 0, "routed"),
+            decision=decision,
+            success=success,
+            initial_decision="think" if think else decision,
+        )
         arrays = {
             "z_vis": rng.normal(size=(1, 6)).astype(np.float32),
             "z_text": rng.normal(size=(1, 4)).astype(np.float32),

@@ -1,6 +1,6 @@
 """LIBERO episodes through the real gateway, router and scoring services (loopback, port 0).
 
-The embedding and policy peers are the project's synthetic ones (services.common.synthetic: embeddings from a
+The embedding and policy peers are the project's synthetic ones (testing.synthetic: embeddings from a
 table per instruction, zero-motion chunks), so that the real router, fed a real calibration bundle, makes a
 chosen decision per task: Act on libero_object task 0, Abstain on task 1.
 """
@@ -23,7 +23,6 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from sim_env_wrapper import WrappedEnv
 
-from clients import cli as att_cli  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
 from clients.sim.report import build_report  # noqa: E402
 from clients.sim.runner import (  # noqa: E402
@@ -34,13 +33,14 @@ from clients.sim.runner import (  # noqa: E402
     run_episodes,
     write_collection,
 )
-from services.common.synthetic import (  # noqa: E402
+from detector.dataset import load_dataset  # noqa: E402
+from testing.synthetic import (  # noqa: E402
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
     start_chain,
 )
-from services.detector.dataset import load_dataset  # noqa: E402
+from tools import cli as att_cli  # noqa: E402
 
 SIM_BACKBONE = SyntheticBackbone(image_shape=(64, 64), state_dim=8, action_dim=7, chunk_length=4)
 CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
@@ -49,7 +49,7 @@ MAX_STEPS = 5
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    from services.detector import CalibrationBundle
+    from detector import CalibrationBundle
 
     bundle = cached_synthetic_bundle(CACHE, SIM_BACKBONE)
     found = embeddings_by_decision(CalibrationBundle.load(bundle), SIM_BACKBONE)
@@ -106,11 +106,22 @@ def envs() -> Iterator[dict[int, SharedEnv]]:
 
 def test_routed_and_baseline_through_the_real_gateway(stack, envs, tmp_path: Path) -> None:
     config = RunConfig(
-        suites="libero_object", variants="base", tasks=(0, 1), modes="baseline,routed", workers=0, image_size=64,
-        max_steps=MAX_STEPS, settle_steps=2, gateway=stack["gateway"], policy=stack["policy"].target,
-        embedding=stack["embedding"].target, timeout_s=20.0, cache_path=str(tmp_path / "episodes.jsonl"),
-        collect=True, progress=False,
-    )  # fmt: skip
+        suites="libero_object",
+        variants="base",
+        tasks=(0, 1),
+        modes="baseline,routed",
+        workers=0,
+        image_size=64,
+        max_steps=MAX_STEPS,
+        settle_steps=2,
+        gateway=stack["gateway"],
+        policy=stack["policy"].target,
+        embedding=stack["embedding"].target,
+        timeout_s=20.0,
+        cache_path=str(tmp_path / "episodes.jsonl"),
+        collect=True,
+        progress=False,
+    )
     infos = preflight(config)
     assert infos["routed"]["image_height"] == 64 and infos["baseline"]["backbone_id"] == "synthetic:loopback"
     specs = [EpisodeSpec("libero_object", "base", t, 0, 0, m) for m in ("baseline", "routed") for t in (0, 1)]
@@ -178,9 +189,32 @@ def test_preflight_refuses_a_wrong_image_size(stack) -> None:
 
 def test_att_sim_command_baseline_then_routed_into_one_report(stack, tmp_path: Path, capsys) -> None:
     out = tmp_path / "report"
-    common = ["sim", "--suite", "libero_object", "--variants", "base", "--tasks", "1", "--episodes", "1",
-              "--seeds", "1", "--report", str(out), "--gateway", stack["gateway"], "--policy", stack["policy"].target,
-              "--workers", "0", "--max-steps", "3", "--settle-steps", "1", "--no-progress"]  # fmt: skip
+    common = [
+        "sim",
+        "--suite",
+        "libero_object",
+        "--variants",
+        "base",
+        "--tasks",
+        "1",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--report",
+        str(out),
+        "--gateway",
+        stack["gateway"],
+        "--policy",
+        stack["policy"].target,
+        "--workers",
+        "0",
+        "--max-steps",
+        "3",
+        "--settle-steps",
+        "1",
+        "--no-progress",
+    ]
     assert att_cli.main([*common, "--mode", "baseline"]) == 0
     assert att_cli.main([*common, "--mode", "routed"]) == 0
     data = json.loads((out / "report.json").read_text())

@@ -14,9 +14,9 @@ import grpc
 import numpy as np
 import pytest
 
-from services import stack
 from services.common.config import add_dataclass_arguments, dataclass_from_args
-from services.stack import (
+from tools import stack
+from tools.stack import (
     DEFAULT_METRICS_PORTS,
     DEFAULT_PORTS,
     SERVICE_NAMES,
@@ -184,7 +184,7 @@ def test_a_recycled_pid_is_not_ours(tmp_path: Path) -> None:
 def artifacts() -> Artifacts:
     """The offline tiny checkpoint and the cached bootstrap bundle (built on first use: a few minutes), even in a
     checkout where `make demo` has left its bundle (which the stack would prefer)."""
-    from services.stack_bootstrap import bootstrap_bundle
+    from tools.bootstrap import bootstrap_bundle
 
     checkpoint = stack.resolve_checkpoint(StackConfig())
     bundle = bootstrap_bundle(Path(checkpoint), stack.cache_dir(), device="cpu", progress=False)
@@ -235,8 +235,8 @@ def up(tmp_path: Path, artifacts: Artifacts) -> Iterator[stack.Stack]:
 
 @pytest.mark.slow
 def test_bootstrap_bundle_says_it_is_a_bootstrap(artifacts: Artifacts) -> None:
-    from services.detector import CalibrationBundle
-    from services.stack_bootstrap import BOOTSTRAP_NOTE
+    from detector import CalibrationBundle
+    from tools.bootstrap import BOOTSTRAP_NOTE
 
     bundle = CalibrationBundle.load(artifacts.bundle)
     assert bundle.manifest["calibration"] == BOOTSTRAP_NOTE == "bootstrap: labelled by source, not by outcome"
@@ -254,7 +254,7 @@ def test_bootstrap_bundle_says_it_is_a_bootstrap(artifacts: Artifacts) -> None:
 
 @pytest.mark.slow
 def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: stack.Stack) -> None:
-    from clients.att_client.client import GatewayClient
+    from att_wire.client import GatewayClient
 
     run_dir = up.run_dir
     state = json.loads((run_dir / "stack.json").read_text())

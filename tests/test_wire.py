@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from clients.att_client.observation import (
+from att_wire.observation import (
     ObservationSpec,
     observation_dict_to_proto,
     observation_from_proto,
     observation_to_proto,
 )
-from clients.att_client.pb import tensor_pb2
-from clients.att_client.tensors import TensorError, from_proto, to_proto
+from att_wire.pb import tensor_pb2
+from att_wire.tensors import TensorError, from_proto, to_proto
 
 
 @pytest.mark.parametrize(

@@ -27,13 +27,12 @@ from typing import Any
 import numpy as np
 
 from clients.expert.expert import ExpertConfig, UnsupportedTask, parse_goals, run_expert
-from clients.sim.libero_env import CAMERAS, LiberoEpisodeEnv, TaskSpec, list_tasks
+from clients.sim.libero_env import LiberoEpisodeEnv, TaskSpec, list_tasks
+from services.policy.demonstrations import META_FILE, REPO_ID
 
 logger = logging.getLogger(__name__)
 
 FPS = 20  # LIBERO control frequency
-META_FILE = "att_demonstrations.json"
-REPO_ID = "att/libero_expert"
 
 
 @dataclass
@@ -217,53 +216,6 @@ def record_demonstrations(config: RecordConfig, *, progress: bool = True) -> Rec
     meta = root / "meta" / META_FILE
     meta.write_text(json.dumps(summary.to_json(), indent=1))
     return summary
-
-
-@dataclass
-class Demonstration:
-    episode_index: int
-    instruction: str
-    first_images: dict[str, np.ndarray]  # camera -> HxWx3 uint8, upright
-    first_state: np.ndarray  # (8,) float32
-    actions: np.ndarray  # (T, 7) float32
-    meta: dict[str, Any]
-
-
-def load_demonstrations(root: str | os.PathLike[str]) -> list[Demonstration]:
-    """The recorded demonstrations: first frame, instruction and the whole action sequence per episode."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = Path(root)
-    meta_path = root / "meta" / META_FILE
-    if not meta_path.is_file():
-        raise FileNotFoundError(
-            f"root: {meta_path} missing; not a demonstration dataset from clients.expert.record"
-        )
-    meta = {int(e["episode_index"]): e for e in json.loads(meta_path.read_text())["episodes"]}
-    info = json.loads((root / "meta" / "info.json").read_text())
-    ds = LeRobotDataset(info.get("repo_id", REPO_ID) if "repo_id" in info else REPO_ID, root=root)
-    hf = ds.hf_dataset.with_format(None)
-    ep_col = np.asarray(hf["episode_index"])
-    actions_all = np.asarray(hf["action"], dtype=np.float32)
-    demos: list[Demonstration] = []
-    for ep in sorted(set(ep_col.tolist())):
-        idx = np.flatnonzero(ep_col == ep)
-        first = ds[int(idx[0])]
-        images = {}
-        for cam in CAMERAS:
-            t = first[f"observation.images.{cam}"]  # (3, H, W) float in [0, 1]
-            images[cam] = (np.asarray(t).transpose(1, 2, 0) * 255.0 + 0.5).clip(0, 255).astype(np.uint8)
-        demos.append(
-            Demonstration(
-                episode_index=int(ep),
-                instruction=str(first["task"]),
-                first_images=images,
-                first_state=np.asarray(first["observation.state"], dtype=np.float32),
-                actions=actions_all[idx],
-                meta=meta.get(int(ep), {}),
-            )
-        )
-    return demos
 
 
 def int_ranges(text: str) -> tuple[int, ...]:

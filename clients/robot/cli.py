@@ -79,7 +79,7 @@ class DeadlineGateway:
     def __init__(
         self, target: str, start_timeout_s: float, step_timeout_s: float, jpeg_quality: int | None = None
     ) -> None:
-        from clients.att_client.client import GatewayClient
+        from att_wire.client import GatewayClient
 
         self._start = GatewayClient(target, timeout_s=start_timeout_s, jpeg_quality=jpeg_quality)
         self._step = GatewayClient(target, timeout_s=step_timeout_s, jpeg_quality=jpeg_quality)
@@ -134,9 +134,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--robot-id", default=None, help=_help(hw, "robot_id"))
     p.add_argument("--calibration", type=Path, default=None, help=_help(hw, "calibration"))
     p.add_argument(
-        "--cameras", nargs="+", default=[], metavar="NAME=INDEX[:WxH][@FPS]",
+        "--cameras",
+        nargs="+",
+        default=[],
+        metavar="NAME=INDEX[:WxH][@FPS]",
         help="OpenCV cameras, e.g. front=0 wrist=/dev/video2:640x480@30; names must match the policy's",
-    )  # fmt: skip
+    )
     p.add_argument("--instruction", required=True, help=_help(top, "instruction"))
     p.add_argument("--episodes", type=int, default=1, help=_help(top, "episodes"))
     p.add_argument("--gateway", default="127.0.0.1:50051", metavar="HOST:PORT", help=_help(top, "gateway"))
@@ -145,18 +148,21 @@ def register(subparsers: Any) -> None:
         "--max-steps", type=int, default=ControlLoopConfig.max_steps, help=_help(loop, "max_steps")
     )
     p.add_argument(
-        "--max-joint-step-deg", type=float, default=ControlLoopConfig.max_joint_step_deg,
+        "--max-joint-step-deg",
+        type=float,
+        default=ControlLoopConfig.max_joint_step_deg,
         help=_help(loop, "max_joint_step_deg"),
-    )  # fmt: skip
+    )
     p.add_argument("--chunk-steps", type=int, default=None, help=_help(loop, "chunk_steps"))
     p.add_argument("--dry-run", action="store_true", help=_help(loop, "dry_run"))
     p.add_argument(
         "--disable-torque-on-stop", action="store_true", help=_help(loop, "disable_torque_on_stop")
     )
     p.add_argument(
-        "--keep-torque-on-exit", action="store_true",
+        "--keep-torque-on-exit",
+        action="store_true",
         help="leave the motors holding with torque on when the program ends (default: torque off, as lerobot)",
-    )  # fmt: skip
+    )
     p.add_argument("--calibrate", action="store_true", help=_help(hw, "run_lerobot_calibration"))
     p.add_argument("--no-confirm", action="store_true", help="start each episode without waiting for ENTER")
     p.add_argument(

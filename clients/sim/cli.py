@@ -28,8 +28,12 @@ def _positive_int(text: str) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("sim", help="run LIBERO / LIBERO-PRO episodes (baseline or routed), collect, report",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p = subparsers.add_parser(
+        "sim",
+        help="run LIBERO / LIBERO-PRO episodes (baseline or routed), collect, report",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--suite", required=True, help="suite(s), comma-separated, e.g. libero_object,libero_goal")
     p.add_argument(
         "--variants", default="base", help="LIBERO-PRO variants, comma-separated: base,lan,object,swap,task"
@@ -53,8 +57,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", default="127.0.0.1:50055", help="policy service HOST:PORT (baseline)")
     p.add_argument("--embedding", default="127.0.0.1:50052", help="embedding service HOST:PORT (--collect)")
     p.add_argument("--workers", type=int, default=1, help="parallel env processes (0: in this process)")
-    p.add_argument("--image-size", type=int, default=None,
-                   help="camera height = width in pixels (default: what the services expect, else 256)")  # fmt: skip
+    p.add_argument(
+        "--image-size",
+        type=int,
+        default=None,
+        help="camera height = width in pixels (default: what the services expect, else 256)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="cap on env steps (below the suite limit)")
     p.add_argument("--settle-steps", type=int, default=10, help="no-op steps after the init state")
     p.add_argument(
@@ -62,10 +70,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--timeout", type=float, default=60.0, help="deadline of each policy / gateway call (s)")
     p.add_argument("--retry-errored", action="store_true", help="rerun episodes cached as errored")
-    p.add_argument("--video-dir", type=Path, default=None,
-                   help="mp4 clips of the first episode (seed 0, first init state) of each task and mode")  # fmt: skip
-    p.add_argument("--render-every-step", action="store_true",
-                   help="render the cameras on every step (default: only the frames sent to a service)")  # fmt: skip
+    p.add_argument(
+        "--video-dir",
+        type=Path,
+        default=None,
+        help="mp4 clips of the first episode (seed 0, first init state) of each task and mode",
+    )
+    p.add_argument(
+        "--render-every-step",
+        action="store_true",
+        help="render the cameras on every step (default: only the frames sent to a service)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
 
@@ -89,15 +104,28 @@ def main(args: argparse.Namespace) -> int:
     try:
         tasks = None if args.tasks is None else tuple(int(t) for t in args.tasks.split(",") if t.strip())
         config = RunConfig(
-            suites=args.suite, variants=args.variants, episodes=args.episodes, seeds=args.seeds, tasks=tasks,
-            modes=args.mode, gateway=args.gateway, policy=args.policy, embedding=args.embedding,
-            workers=args.workers, image_size=args.image_size or 256, max_steps=args.max_steps,
-            settle_steps=args.settle_steps, actions_per_chunk=args.actions_per_chunk, timeout_s=args.timeout,
-            cache_path=str(report_dir / "episodes.jsonl"), collect=args.collect is not None,
-            retry_errored=args.retry_errored, progress=not args.no_progress,
+            suites=args.suite,
+            variants=args.variants,
+            episodes=args.episodes,
+            seeds=args.seeds,
+            tasks=tasks,
+            modes=args.mode,
+            gateway=args.gateway,
+            policy=args.policy,
+            embedding=args.embedding,
+            workers=args.workers,
+            image_size=args.image_size or 256,
+            max_steps=args.max_steps,
+            settle_steps=args.settle_steps,
+            actions_per_chunk=args.actions_per_chunk,
+            timeout_s=args.timeout,
+            cache_path=str(report_dir / "episodes.jsonl"),
+            collect=args.collect is not None,
+            retry_errored=args.retry_errored,
+            progress=not args.no_progress,
             video_dir=None if args.video_dir is None else str(args.video_dir),
             render_every_step=args.render_every_step,
-        )  # fmt: skip
+        )
         infos = preflight(config, check_image_size=args.image_size is not None)
         if args.image_size is None:
             sizes = {
@@ -114,8 +142,13 @@ def main(args: argparse.Namespace) -> int:
         logger.error("%s", exc)
         return 2
     summary = run_episodes(config, specs)
-    logger.info("ran %d episodes (%d errored), %d from the cache, in %.1f s",
-                summary.ran, summary.errored, summary.cached, summary.wall_s)  # fmt: skip
+    logger.info(
+        "ran %d episodes (%d errored), %d from the cache, in %.1f s",
+        summary.ran,
+        summary.errored,
+        summary.cached,
+        summary.wall_s,
+    )
     # The report (and D) cover every cached episode of this plan under either mode: a baseline run and a
     # routed run into the same REPORT end up side by side.
     cache = read_cache(config.cache_path)
@@ -128,12 +161,16 @@ def main(args: argparse.Namespace) -> int:
         "wall_s": summary.wall_s,
     }
     if args.collect is not None:
-        collected = write_collection(records, config.cache_path, args.collect,
-                                     include_abstained=args.collect_abstained)  # fmt: skip
-        run_info["collection"] = {"path": str(collected.path) if collected.path else None, "rows": collected.rows,
-                                  "skipped_errored": collected.skipped_errored,
-                                  "skipped_abstained": collected.skipped_abstained,
-                                  "skipped_missing_embeddings": collected.skipped_missing}  # fmt: skip
+        collected = write_collection(
+            records, config.cache_path, args.collect, include_abstained=args.collect_abstained
+        )
+        run_info["collection"] = {
+            "path": str(collected.path) if collected.path else None,
+            "rows": collected.rows,
+            "skipped_errored": collected.skipped_errored,
+            "skipped_abstained": collected.skipped_abstained,
+            "skipped_missing_embeddings": collected.skipped_missing,
+        }
         logger.info("collection: %s", json.dumps(run_info["collection"]))
     paths = write_report(records, report_dir, extra={"run": run_info})
     print(paths["markdown"].read_text(encoding="utf-8"))

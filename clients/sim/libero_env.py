@@ -246,8 +246,14 @@ class CameraGate:
         if getattr(render, "camera_gate", None) is self:
             return
 
-        def gated(width: int | None = None, height: int | None = None, *, camera_name: str | None = None,
-                  depth: bool = False, **kwargs: Any) -> Any:  # fmt: skip
+        def gated(
+            width: int | None = None,
+            height: int | None = None,
+            *,
+            camera_name: str | None = None,
+            depth: bool = False,
+            **kwargs: Any,
+        ) -> Any:
             if self.open:
                 self.renders += 1
                 self.rendered_tick[str(camera_name)] = self.tick

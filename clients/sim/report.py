@@ -27,8 +27,13 @@ import numpy as np
 
 from clients.sim.runner import EpisodeRecord
 
-SUITE_NAMES = {"libero_goal": "Goal", "libero_object": "Object", "libero_spatial": "Spatial", "libero_10": "Long",
-               "libero_90": "LIBERO-90"}  # fmt: skip
+SUITE_NAMES = {
+    "libero_goal": "Goal",
+    "libero_object": "Object",
+    "libero_spatial": "Spatial",
+    "libero_10": "Long",
+    "libero_90": "LIBERO-90",
+}
 # LIBERO-PRO suffix -> the paper's name of the shift.
 VARIANT_NAMES = {"base": "base", "object": "object", "swap": "position", "lan": "semantic", "task": "task"}
 SUITE_ORDER = ("libero_goal", "libero_object", "libero_spatial", "libero_10", "libero_90")
@@ -144,14 +149,20 @@ def build_report(records: Iterable[EpisodeRecord]) -> list[ReportRow]:
             rs.ttfa_act_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and not r.through_think])
             rs.ttfa_think_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and r.through_think])
             # PF and time saved need the baseline of the same episode, and a baseline that did not error.
-            paired = [(r, baseline_by_pair[r.pair_key]) for r in ok
-                      if r.pair_key in baseline_by_pair and not baseline_by_pair[r.pair_key].errored]  # fmt: skip
+            paired = [
+                (r, baseline_by_pair[r.pair_key])
+                for r in ok
+                if r.pair_key in baseline_by_pair and not baseline_by_pair[r.pair_key].errored
+            ]
             rs.paired_with_baseline = len(paired)
             if paired:
                 rs.prevented_failures = sum(r.decision == "abstain" and not b.success for r, b in paired)
                 rs.abstain_on_baseline_success = sum(r.decision == "abstain" and b.success for r, b in paired)
-                saved = [b.inference_s - r.inference_s for r, b in paired
-                         if r.inference_s is not None and b.inference_s is not None]  # fmt: skip
+                saved = [
+                    b.inference_s - r.inference_s
+                    for r, b in paired
+                    if r.inference_s is not None and b.inference_s is not None
+                ]
                 rs.time_saved_s = float(np.sum(saved)) if saved else None
             row.routed = rs
         if row.baseline is not None and row.routed is not None:
@@ -200,8 +211,10 @@ def _decisions(rs: RoutedStats | None) -> str:
 
 
 def to_markdown(rows: Sequence[ReportRow], title: str = "Simulation evaluation") -> str:
-    header = ("| Suite | Variant | Baseline SR (%) ↑ | Baseline T_inf (s) ↓ | Ours SR (%) ↑ | PF | A (T) / Ab (T) "
-              "| Ours T_inf (s) ↓ | TTFA base / ours (s) | Episodes (errored) base / ours |")  # fmt: skip
+    header = (
+        "| Suite | Variant | Baseline SR (%) ↑ | Baseline T_inf (s) ↓ | Ours SR (%) ↑ | PF | A (T) / Ab (T) "
+        "| Ours T_inf (s) ↓ | TTFA base / ours (s) | Episodes (errored) base / ours |"
+    )
     lines = [f"## {title}", "", header, "|" + "---|" * 10]
     last_suite = None
     for r in rows:
@@ -213,50 +226,89 @@ def to_markdown(rows: Sequence[ReportRow], title: str = "Simulation evaluation")
         b, o = r.baseline, r.routed
         pf = "–" if o is None or o.prevented_failures is None else str(o.prevented_failures)
         ttfa = f"{_fmt(b.ttfa_mean_s if b else None, 3)} / {_fmt(o.ttfa_mean_s if o else None, 3)}"
-        eps = (f"{b.episodes if b else 0} ({b.errored if b else 0}) / {o.episodes if o else 0} "
-               f"({o.errored if o else 0})")  # fmt: skip
+        eps = (
+            f"{b.episodes if b else 0} ({b.errored if b else 0}) / {o.episodes if o else 0} "
+            f"({o.errored if o else 0})"
+        )
         lines.append(
             f"| {suite} | {variant} | {_sr(b)} | {_fmt(b.t_inf_mean_s if b else None)} | {_sr(o)} | {pf} | "
             f"{_decisions(o)} | {_fmt(o.t_inf_mean_s if o else None)} | {ttfa} | {eps} |"
         )
     t = totals(rows)
-    lines += ["", f"Totals: {json.dumps(t, sort_keys=True)}", "",
-              "SR over all planned episodes (errored and abstained count as not successful), mean ± std over seeds; "
-              "PF = final abstentions on episodes whose baseline run failed; A (T) / Ab (T) = final Act / Abstain, "
-              "in parentheses through Think; T_inf = mean episode time (first request to end, env steps included); "
-              "TTFA = time to first action."]  # fmt: skip
+    lines += [
+        "",
+        f"Totals: {json.dumps(t, sort_keys=True)}",
+        "",
+        "SR over all planned episodes (errored and abstained count as not successful), mean ± std over seeds; "
+        "PF = final abstentions on episodes whose baseline run failed; A (T) / Ab (T) = final Act / Abstain, "
+        "in parentheses through Think; T_inf = mean episode time (first request to end, env steps included); "
+        "TTFA = time to first action.",
+    ]
     return "\n".join(lines) + "\n"
 
 
 CSV_COLUMNS = (
-    "suite", "variant",
-    "baseline_episodes", "baseline_errored", "baseline_sr_mean", "baseline_sr_std", "baseline_t_inf_s", "baseline_ttfa_s",
-    "routed_episodes", "routed_errored", "routed_sr_mean", "routed_sr_std", "prevented_failures",
-    "act", "act_through_think", "abstain", "abstain_through_think", "routed_t_inf_s", "routed_ttfa_s",
-    "ttfa_act_s", "ttfa_think_s", "ttfa_overhead_s", "steps_saved", "time_saved_s", "time_saved_est_s",
-)  # fmt: skip
+    "suite",
+    "variant",
+    "baseline_episodes",
+    "baseline_errored",
+    "baseline_sr_mean",
+    "baseline_sr_std",
+    "baseline_t_inf_s",
+    "baseline_ttfa_s",
+    "routed_episodes",
+    "routed_errored",
+    "routed_sr_mean",
+    "routed_sr_std",
+    "prevented_failures",
+    "act",
+    "act_through_think",
+    "abstain",
+    "abstain_through_think",
+    "routed_t_inf_s",
+    "routed_ttfa_s",
+    "ttfa_act_s",
+    "ttfa_think_s",
+    "ttfa_overhead_s",
+    "steps_saved",
+    "time_saved_s",
+    "time_saved_est_s",
+)
 
 
 def to_csv_rows(rows: Sequence[ReportRow]) -> list[dict[str, Any]]:
     out = []
     for r in rows:
         b, o = r.baseline, r.routed
-        out.append({
-            "suite": r.suite, "variant": r.variant,
-            "baseline_episodes": b.episodes if b else "", "baseline_errored": b.errored if b else "",
-            "baseline_sr_mean": b.sr_mean if b else "", "baseline_sr_std": b.sr_std if b else "",
-            "baseline_t_inf_s": b.t_inf_mean_s if b else "", "baseline_ttfa_s": b.ttfa_mean_s if b else "",
-            "routed_episodes": o.episodes if o else "", "routed_errored": o.errored if o else "",
-            "routed_sr_mean": o.sr_mean if o else "", "routed_sr_std": o.sr_std if o else "",
-            "prevented_failures": o.prevented_failures if o and o.prevented_failures is not None else "",
-            "act": o.act if o else "", "act_through_think": o.act_through_think if o else "",
-            "abstain": o.abstain if o else "", "abstain_through_think": o.abstain_through_think if o else "",
-            "routed_t_inf_s": o.t_inf_mean_s if o else "", "routed_ttfa_s": o.ttfa_mean_s if o else "",
-            "ttfa_act_s": o.ttfa_act_mean_s if o else "", "ttfa_think_s": o.ttfa_think_mean_s if o else "",
-            "ttfa_overhead_s": r.ttfa_overhead_s if r.ttfa_overhead_s is not None else "",
-            "steps_saved": o.steps_saved if o else "",
-            "time_saved_est_s": o.time_saved_est_s if o and o.time_saved_est_s is not None else "", "time_saved_s": o.time_saved_s if o and o.time_saved_s is not None else "",
-        })  # fmt: skip
+        out.append(
+            {
+                "suite": r.suite,
+                "variant": r.variant,
+                "baseline_episodes": b.episodes if b else "",
+                "baseline_errored": b.errored if b else "",
+                "baseline_sr_mean": b.sr_mean if b else "",
+                "baseline_sr_std": b.sr_std if b else "",
+                "baseline_t_inf_s": b.t_inf_mean_s if b else "",
+                "baseline_ttfa_s": b.ttfa_mean_s if b else "",
+                "routed_episodes": o.episodes if o else "",
+                "routed_errored": o.errored if o else "",
+                "routed_sr_mean": o.sr_mean if o else "",
+                "routed_sr_std": o.sr_std if o else "",
+                "prevented_failures": o.prevented_failures if o and o.prevented_failures is not None else "",
+                "act": o.act if o else "",
+                "act_through_think": o.act_through_think if o else "",
+                "abstain": o.abstain if o else "",
+                "abstain_through_think": o.abstain_through_think if o else "",
+                "routed_t_inf_s": o.t_inf_mean_s if o else "",
+                "routed_ttfa_s": o.ttfa_mean_s if o else "",
+                "ttfa_act_s": o.ttfa_act_mean_s if o else "",
+                "ttfa_think_s": o.ttfa_think_mean_s if o else "",
+                "ttfa_overhead_s": r.ttfa_overhead_s if r.ttfa_overhead_s is not None else "",
+                "steps_saved": o.steps_saved if o else "",
+                "time_saved_est_s": o.time_saved_est_s if o and o.time_saved_est_s is not None else "",
+                "time_saved_s": o.time_saved_s if o and o.time_saved_s is not None else "",
+            }
+        )
         for k, v in out[-1].items():
             if v is None:
                 out[-1][k] = ""
@@ -267,8 +319,13 @@ def to_json_dict(rows: Sequence[ReportRow], extra: dict[str, Any] | None = None)
     return {"rows": [asdict(r) for r in rows], "totals": totals(rows), **(extra or {})}
 
 
-def write_report(records: Iterable[EpisodeRecord], out_dir: str | Path, *, extra: dict[str, Any] | None = None,
-                 title: str = "Simulation evaluation") -> dict[str, Path]:  # fmt: skip
+def write_report(
+    records: Iterable[EpisodeRecord],
+    out_dir: str | Path,
+    *,
+    extra: dict[str, Any] | None = None,
+    title: str = "Simulation evaluation",
+) -> dict[str, Path]:
     """Writes report.md, report.json and report.csv into ``out_dir``; returns their paths."""
     rows = build_report(records)
     out = Path(out_dir)

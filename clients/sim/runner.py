@@ -25,7 +25,7 @@ fully rendered run would send (``clients.sim.libero_env``, tests/test_sim_render
 Rollout collection: with ``collect_dir`` set, every finished episode also stores its first-timestep
 embeddings (z_vis, z_text from the Embedding service on the first observation, and z_text_think from the
 gateway's Think trace where Think ran) in a small ``.npz`` next to the cache; :func:`write_collection` turns
-them into the detector's dataset file (``services.detector.save_dataset``).
+them into the detector's dataset file (``detector.save_dataset``).
 """
 
 from __future__ import annotations
@@ -172,9 +172,14 @@ class EpisodeRecord:
 
 def record_for(spec: EpisodeSpec, **values: Any) -> EpisodeRecord:
     return EpisodeRecord(
-        suite=spec.suite, variant=spec.variant, task_id=spec.task_id, init_index=spec.init_index,
-        seed=spec.seed, mode=spec.mode, **values,
-    )  # fmt: skip
+        suite=spec.suite,
+        variant=spec.variant,
+        task_id=spec.task_id,
+        init_index=spec.init_index,
+        seed=spec.seed,
+        mode=spec.mode,
+        **values,
+    )
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -302,8 +307,11 @@ class RunConfig:
         return asdict(self)
 
 
-def plan_episodes(config: RunConfig, n_tasks: Callable[[str, str], int] | None = None,
-                  n_init_states: Callable[[str, str, int], int] | None = None) -> list[EpisodeSpec]:  # fmt: skip
+def plan_episodes(
+    config: RunConfig,
+    n_tasks: Callable[[str, str], int] | None = None,
+    n_init_states: Callable[[str, str, int], int] | None = None,
+) -> list[EpisodeSpec]:
     """Every episode of the run, grouped by task so that a worker reuses its env.
 
     Seed s runs init states (s * episodes + e) mod n_init for e < episodes: seeds differ in their scenes.
@@ -398,7 +406,7 @@ class EpisodeWorker:
     @property
     def policy(self) -> Any:
         if self._policy is None:
-            from clients.att_client.client import PolicyClient
+            from att_wire.client import PolicyClient
 
             self._policy = PolicyClient(self.config.policy, timeout_s=self.config.timeout_s)
         return self._policy
@@ -406,7 +414,7 @@ class EpisodeWorker:
     @property
     def gateway(self) -> Any:
         if self._gateway is None:
-            from clients.att_client.client import GatewayClient
+            from att_wire.client import GatewayClient
 
             self._gateway = GatewayClient(self.config.gateway, timeout_s=self.config.timeout_s)
         return self._gateway
@@ -414,7 +422,7 @@ class EpisodeWorker:
     @property
     def embedding(self) -> Any:
         if self._embedding is None:
-            from clients.att_client.client import EmbeddingClient
+            from att_wire.client import EmbeddingClient
 
             self._embedding = EmbeddingClient(self.config.embedding, timeout_s=self.config.timeout_s)
         return self._embedding
@@ -472,8 +480,9 @@ class EpisodeWorker:
         except Exception as exc:  # a broken env must not stop the run; it is reported like any failure
             logger.warning("%s: env failed: %s", spec.key, exc)
             self.close_env()
-            return record_for(spec, status=STATUS_ERRORED, error=_describe(exc), error_stage="env",
-                              finished_at=time.time())  # fmt: skip
+            return record_for(
+                spec, status=STATUS_ERRORED, error=_describe(exc), error_stage="env", finished_at=time.time()
+            )
         embeddings: dict[str, np.ndarray] = {}
         if self.config.collect:
             try:
@@ -483,8 +492,15 @@ class EpisodeWorker:
                     "z_text": np.asarray(z_text, np.float32),
                 }
             except Exception as exc:  # the rollout is worthless for D without its embeddings
-                return record_for(spec, status=STATUS_ERRORED, error=_describe(exc), error_stage="embedding",
-                                  max_steps=env.max_steps, instruction=env.instruction, finished_at=time.time())  # fmt: skip
+                return record_for(
+                    spec,
+                    status=STATUS_ERRORED,
+                    error=_describe(exc),
+                    error_stage="embedding",
+                    max_steps=env.max_steps,
+                    instruction=env.instruction,
+                    finished_at=time.time(),
+                )
         self._video = self._video_for(spec)
         if self._video is not None:
             self._video.label = spec.mode
@@ -580,11 +596,18 @@ class EpisodeWorker:
         record.inference_s = time.perf_counter() - t0
         return record
 
-    def _run_routed(self, spec: EpisodeSpec, env: Any, obs: dict[str, Any],
-                    embeddings: dict[str, np.ndarray]) -> EpisodeRecord:  # fmt: skip
+    def _run_routed(
+        self, spec: EpisodeSpec, env: Any, obs: dict[str, Any], embeddings: dict[str, np.ndarray]
+    ) -> EpisodeRecord:
         record = record_for(spec, max_steps=env.max_steps, instruction=env.instruction)
-        tags = {"suite": spec.suite, "variant": spec.variant, "task_id": str(spec.task_id),
-                "init_index": str(spec.init_index), "seed": str(spec.seed), "sim_key": spec.key}  # fmt: skip
+        tags = {
+            "suite": spec.suite,
+            "variant": spec.variant,
+            "task_id": str(spec.task_id),
+            "init_index": str(spec.init_index),
+            "seed": str(spec.seed),
+            "sim_key": spec.key,
+        }
         t0 = time.perf_counter()
         stage = "gateway"
         try:
@@ -675,8 +698,9 @@ class EpisodeWorker:
 def _default_env_factory(task: Any, image_size: int, seed: int, settle_steps: int, max_steps: int) -> Any:
     from clients.sim.libero_env import LiberoEpisodeEnv
 
-    return LiberoEpisodeEnv(task, render=True, image_size=image_size, seed=seed, settle_steps=settle_steps,
-                            max_steps=max_steps)  # fmt: skip
+    return LiberoEpisodeEnv(
+        task, render=True, image_size=image_size, seed=seed, settle_steps=settle_steps, max_steps=max_steps
+    )
 
 
 def _describe(exc: BaseException) -> str:
@@ -714,16 +738,18 @@ def _worker_run(spec_json: str) -> str:
         return _WORKER.run(spec).to_json()
     except Exception as exc:  # a bug in the runner itself: still one errored record, the run goes on
         logger.error("%s: runner failure\n%s", spec.key, traceback.format_exc())
-        return record_for(spec, status=STATUS_ERRORED, error=_describe(exc), error_stage="runner",
-                          finished_at=time.time()).to_json()  # fmt: skip
+        return record_for(
+            spec, status=STATUS_ERRORED, error=_describe(exc), error_stage="runner", finished_at=time.time()
+        ).to_json()
 
 
 def _spec_json(spec: EpisodeSpec) -> str:
     return json.dumps(asdict(spec))
 
 
-def _results(config: RunConfig, todo: list[EpisodeSpec],
-             env_factory: Callable[..., Any] | None) -> Iterator[EpisodeRecord]:  # fmt: skip
+def _results(
+    config: RunConfig, todo: list[EpisodeSpec], env_factory: Callable[..., Any] | None
+) -> Iterator[EpisodeRecord]:
     if config.workers == 0:
         worker = EpisodeWorker(config, env_factory=env_factory)
         try:
@@ -770,7 +796,7 @@ def preflight(
     A service that cannot answer (down, or without GetBackboneInfo) is only logged: its episodes will be
     marked errored and the run goes on.
     """
-    from clients.att_client.client import GatewayClient, PolicyClient
+    from att_wire.client import GatewayClient, PolicyClient
 
     infos: dict[str, Any] = {}
     for mode, target, cls in (
@@ -806,8 +832,11 @@ def preflight(
     return infos
 
 
-def run_episodes(config: RunConfig, specs: Iterable[EpisodeSpec] | None = None,
-                 env_factory: Callable[..., Any] | None = None) -> RunSummary:  # fmt: skip
+def run_episodes(
+    config: RunConfig,
+    specs: Iterable[EpisodeSpec] | None = None,
+    env_factory: Callable[..., Any] | None = None,
+) -> RunSummary:
     """Runs every planned episode that the cache does not hold yet; returns all records of the plan."""
     plan = list(specs) if specs is not None else plan_episodes(config)
     cache = read_cache(config.cache_path)
@@ -833,8 +862,13 @@ def run_episodes(config: RunConfig, specs: Iterable[EpisodeSpec] | None = None,
     finally:
         if bar is not None:
             bar.close()
-    return RunSummary(records=[cache[s.key] for s in plan if s.key in cache], ran=ran, cached=cached,
-                      errored=errored, wall_s=time.perf_counter() - t0)  # fmt: skip
+    return RunSummary(
+        records=[cache[s.key] for s in plan if s.key in cache],
+        ran=ran,
+        cached=cached,
+        errored=errored,
+        wall_s=time.perf_counter() - t0,
+    )
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -850,18 +884,25 @@ class CollectionSummary:
     skipped_missing: int
 
 
-def write_collection(records: Iterable[EpisodeRecord], cache_path: str | Path, out_path: str | Path, *,
-                     include_abstained: bool = False, meta: dict[str, Any] | None = None) -> CollectionSummary:  # fmt: skip
-    """The detector's dataset D from the episodes' stored embeddings (``services.detector.save_dataset``).
+def write_collection(
+    records: Iterable[EpisodeRecord],
+    cache_path: str | Path,
+    out_path: str | Path,
+    *,
+    include_abstained: bool = False,
+    meta: dict[str, Any] | None = None,
+) -> CollectionSummary:
+    """The detector's dataset D from the episodes' stored embeddings (``detector.save_dataset``).
 
     One row per executed rollout with its real outcome. Abstained routed episodes never ran, so their outcome
     is unknown: they are left out unless ``include_abstained`` (then as failures). Errored episodes are left out.
     """
-    from services.detector.dataset import save_dataset
+    from detector.dataset import save_dataset
 
     base = Path(cache_path).parent
-    rows: dict[str, list[Any]] = {k: [] for k in ("z_vis", "z_text", "z_text_think", "outcome", "episode_id",
-                                                  "suite", "variant")}  # fmt: skip
+    rows: dict[str, list[Any]] = {
+        k: [] for k in ("z_vis", "z_text", "z_text_think", "outcome", "episode_id", "suite", "variant")
+    }
     skipped = {"errored": 0, "abstained": 0, "missing": 0}
     any_think = False
     backbones: set[str] = set()
@@ -907,8 +948,13 @@ def write_collection(records: Iterable[EpisodeRecord], cache_path: str | Path, o
             f"backbone_id: the episodes were embedded by different backbones {sorted(backbones)}"
         )
     backbone = next(iter(backbones - {""}), "")
-    full_meta = {"created_by": "clients.sim", "backbone_id": backbone, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                 "embedding_source": "Embedding.Embed on the first observation", **(meta or {})}  # fmt: skip
+    full_meta = {
+        "created_by": "clients.sim",
+        "backbone_id": backbone,
+        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "embedding_source": "Embedding.Embed on the first observation",
+        **(meta or {}),
+    }
     summary.path = save_dataset(
         out_path,
         z_vis=np.stack(rows["z_vis"]).astype(np.float32),

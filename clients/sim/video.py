@@ -35,8 +35,16 @@ class EpisodeVideo:
             self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter.fourcc(*"mp4v"), self.fps, (w, h))
         if self.label:
             scale = max(frame.shape[1] / 256, 0.3)
-            cv2.putText(frame, self.label, (4, int(14 * scale) + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale,
-                        (255, 255, 255), 1, cv2.LINE_AA)  # fmt: skip
+            cv2.putText(
+                frame,
+                self.label,
+                (4, int(14 * scale) + 2),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45 * scale,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
         for _ in range(repeat):
             self._writer.write(frame)
             self.frames += 1

@@ -26,19 +26,24 @@ COPY --from=health-probe /out/grpc_health_probe /usr/local/bin/grpc_health_probe
 WORKDIR /app
 # Dependencies first (pyproject's list, pinned by constraints.txt), so code changes do not reinstall torch.
 COPY pyproject.toml constraints.txt README.md ./
-RUN python -c "import tomllib; print('\\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
+RUN python -c "import tomllib; print('\\n'.join(d for d in tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'] if d != 'att-wire'))" \
       > /tmp/requirements.txt \
  && pip install -c constraints.txt -r /tmp/requirements.txt grpcio-tools mypy-protobuf \
  && pip install -c constraints.txt --force-reinstall --no-deps opencv-python-headless
 COPY proto/ proto/
 COPY scripts/ scripts/
-COPY clients/ clients/
+COPY wire/ wire/
+COPY detector/ detector/
+COPY backbone/ backbone/
 COPY services/ services/
+COPY clients/ clients/
+COPY testing/ testing/
+COPY tools/ tools/
 COPY deploy/ deploy/
-# `make proto`: generated code and stubs into clients/att_client/pb, then the project itself (the `att` command).
+# `make proto`: generated code and stubs into wire/att_wire/pb, then the wire package and the project (the `att` command).
 RUN python scripts/gen_proto.py \
- && pip install --no-deps -c constraints.txt . \
- && python -c "import clients.att_client.pb.gateway_pb2, services.router"
+ && pip install --no-deps -c constraints.txt ./wire . \
+ && python -c "import att_wire.pb.gateway_pb2, services.router"
 RUN mkdir -p /var/cache/att
 VOLUME /var/cache/att
 EXPOSE 50054 9104

@@ -22,14 +22,30 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from prometheus_client import CollectorRegistry, Counter, Histogram, start_http_server
 
+from att_wire.channel import MiB
+
 logger = logging.getLogger(__name__)
 
-MiB = 1024 * 1024
 
 # Latency buckets in seconds, from sub-millisecond hops up to model calls of tens of seconds.
 LATENCY_BUCKETS_S = (
-    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
-)  # fmt: skip
+    0.0005,
+    0.001,
+    0.0025,
+    0.005,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+    5.0,
+    10.0,
+    30.0,
+    60.0,
+)
 
 HEALTH_SERVICE_NAME = health_pb2.DESCRIPTOR.services_by_name["Health"].full_name
 
@@ -67,11 +83,6 @@ class ServerConfig:
             raise ValueError(f"server.shutdown_grace_s: must be >= 0, got {self.shutdown_grace_s}")
 
 
-def service_full_name(pb2_module: Any, service: str) -> str:
-    """'att.v1.Scoring' from a generated module and a service name, for health and reflection."""
-    return pb2_module.DESCRIPTOR.services_by_name[service].full_name
-
-
 class MetricsInterceptor(grpc.ServerInterceptor):
     """Counts and times every RPC: grpc_server_started_total, grpc_server_handled_total{grpc_code},
     grpc_server_handling_seconds (the go-grpc-prometheus names, so standard dashboards work).
@@ -101,9 +112,10 @@ class MetricsInterceptor(grpc.ServerInterceptor):
         self._wrapped: dict[str, grpc.RpcMethodHandler] = {}
 
     def intercept_service(
-        self, continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
         handler_call_details: grpc.HandlerCallDetails,
-    ) -> grpc.RpcMethodHandler | None:  # fmt: skip
+    ) -> grpc.RpcMethodHandler | None:
         wrapped = self._wrapped.get(handler_call_details.method)
         if wrapped is not None:
             return wrapped
@@ -266,9 +278,12 @@ def build_server(
         handle._metrics_http = http_server
         handle.metrics_port = int(http_server.server_port)
     logger.info(
-        "gRPC %s on %s:%d (metrics %s)", ", ".join(service_names), config.host, port,
+        "gRPC %s on %s:%d (metrics %s)",
+        ", ".join(service_names),
+        config.host,
+        port,
         f"{config.host}:{handle.metrics_port}" if handle.metrics_port is not None else "off",
-    )  # fmt: skip
+    )
     return server, port, handle
 
 

@@ -1,7 +1,7 @@
 """Embedding service logic (no grpc): request limits around a shared Backbone.
 
 z_vis, z_text and z_fused (Section III-A), text-only embeddings and Think (Fig. 2). The backbone may be shared
-with a policy service in the same process (one vision pass, see services/backbone/model.py).
+with a policy service in the same process (one vision pass, see backbone/model.py).
 """
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from services.backbone.pooling import fuse
-from services.backbone.think import ThinkResult
+from backbone.think import ThinkResult
+from detector import fuse
 
 if TYPE_CHECKING:
-    from clients.att_client.observation import DecodedObservation
-    from services.backbone.model import Backbone
+    from att_wire.observation import DecodedObservation
+    from backbone.model import Backbone
 
 
 class LimitExceeded(ValueError):

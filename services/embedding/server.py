@@ -12,12 +12,13 @@ from dataclasses import dataclass, field
 import grpc
 from prometheus_client import CollectorRegistry, Counter
 
-from clients.att_client.observation import ObservationSpec, observation_from_proto
-from clients.att_client.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
-from clients.att_client.tensors import to_proto
-from services.backbone.model import Backbone, BackboneConfig, BackboneInfo, load_backbone
+from att_wire.observation import ObservationSpec, observation_from_proto
+from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
+from att_wire.services import service_full_name
+from att_wire.tensors import to_proto
+from backbone.model import Backbone, BackboneConfig, BackboneInfo, load_backbone
 from services.common.errors import handle_errors
-from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever, service_full_name
+from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.embedding.core import EmbeddingCore, EmbeddingLimits, LimitExceeded
 
 logger = logging.getLogger(__name__)
@@ -56,18 +57,25 @@ class EmbeddingServiceConfig:
 
 def backbone_info_proto(info: BackboneInfo) -> tensor_pb2.BackboneInfo:
     return tensor_pb2.BackboneInfo(
-        backbone_id=info.backbone_id, vision_dim=info.vision_dim, text_dim=info.text_dim, cameras=list(info.cameras),
-        state_dim=info.state_dim, action_dim=info.action_dim, image_height=info.image_height,
+        backbone_id=info.backbone_id,
+        vision_dim=info.vision_dim,
+        text_dim=info.text_dim,
+        cameras=list(info.cameras),
+        state_dim=info.state_dim,
+        action_dim=info.action_dim,
+        image_height=info.image_height,
         image_width=info.image_width,
-    )  # fmt: skip
+    )
 
 
 def observation_spec(info: BackboneInfo, max_instruction_chars: int, require_state: bool) -> ObservationSpec:
     return ObservationSpec(
-        cameras=info.cameras, image_shape=(info.image_height, info.image_width) if info.image_height else None,
-        state_dim=info.state_dim or None, require_state=require_state and info.state_dim > 0,
+        cameras=info.cameras,
+        image_shape=(info.image_height, info.image_width) if info.image_height else None,
+        state_dim=info.state_dim or None,
+        require_state=require_state and info.state_dim > 0,
         max_instruction_chars=max_instruction_chars,
-    )  # fmt: skip
+    )
 
 
 class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
@@ -94,9 +102,11 @@ class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
         result = self.core.embed(observations, list(request.episode_ids))
         self.embedded.inc(len(observations))
         return embedding_pb2.EmbedResponse(
-            z_vis=to_proto(result.z_vis), z_text=to_proto(result.z_text), z_fused=to_proto(result.z_fused),
+            z_vis=to_proto(result.z_vis),
+            z_text=to_proto(result.z_text),
+            z_fused=to_proto(result.z_fused),
             backbone_id=self.info.backbone_id,
-        )  # fmt: skip
+        )
 
     @handle_errors(extra=ERRORS)
     def EmbedText(
@@ -115,10 +125,15 @@ class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
         result = self.core.think(observation, int(request.max_new_tokens))
         self.thinks.labels("parsed" if result.parsed else "unparsed").inc()
         response = embedding_pb2.ThinkResponse(
-            parsed=result.parsed, raw_text=result.raw_text, objects=result.objects, target=result.target,
-            steps=result.steps, enriched_instruction=result.enriched_instruction, backbone_id=self.info.backbone_id,
+            parsed=result.parsed,
+            raw_text=result.raw_text,
+            objects=result.objects,
+            target=result.target,
+            steps=result.steps,
+            enriched_instruction=result.enriched_instruction,
+            backbone_id=self.info.backbone_id,
             parse_error=result.parse_error,
-        )  # fmt: skip
+        )
         if result.z_text is not None:
             to_proto(result.z_text, out=response.z_text)
         return response
@@ -147,32 +162,35 @@ def build_embedding_server(
     config: EmbeddingServiceConfig, backbone: Backbone | None = None
 ) -> EmbeddingServer:
     """Loads the backbone (unless one is given to share), starts the server and marks it SERVING."""
-    from services.policy.backend import LerobotPolicyBackend
-    from services.policy.core import PolicyCore
-    from services.policy.server import PolicyServicer
+    from services.policy.embedded import embedded_policy
 
     backbone = backbone if backbone is not None else load_backbone(config.backbone)
     limits = EmbeddingLimits(
-        max_batch=config.max_batch, max_text_chars=config.max_text_chars, max_new_tokens=config.max_new_tokens,
+        max_batch=config.max_batch,
+        max_text_chars=config.max_text_chars,
+        max_new_tokens=config.max_new_tokens,
         default_new_tokens=min(config.backbone.think_max_new_tokens, config.max_new_tokens),
-    )  # fmt: skip
+    )
     registry = CollectorRegistry()
     servicer = EmbeddingServicer(EmbeddingCore(backbone, limits), config.max_instruction_chars, registry)
-    policy_servicer = None
+    policy = None
     names = [SERVICE_NAME]
     if config.serve_policy:
-        backend = LerobotPolicyBackend(backbone, config.policy_chunk_length or None)
-        policy_servicer = PolicyServicer(PolicyCore(backend), config.max_instruction_chars, registry)
+        policy = embedded_policy(
+            backbone, config.policy_chunk_length or None, config.max_instruction_chars, registry
+        )
         names.append(POLICY_SERVICE_NAME)
 
     def register(server: grpc.Server) -> None:
         embedding_pb2_grpc.add_EmbeddingServicer_to_server(servicer, server)
-        if policy_servicer is not None:
-            policy_pb2_grpc.add_PolicyServicer_to_server(policy_servicer, server)
+        if policy is not None:
+            policy.register(server)
 
     server, port, handle = build_server(config.server, register, names, registry=registry)
     handle.mark_serving()
-    return EmbeddingServer(server, port, handle, servicer, backbone, policy_servicer)
+    return EmbeddingServer(
+        server, port, handle, servicer, backbone, None if policy is None else policy.servicer
+    )
 
 
 def create_server(config: EmbeddingServiceConfig) -> tuple[grpc.Server, int]:

@@ -28,8 +28,8 @@ from typing import Protocol
 
 import numpy as np
 
-from clients.att_client.observation import DecodedObservation, ObservationSpec, observation_from_proto
-from clients.att_client.pb import router_pb2, tensor_pb2
+from att_wire.observation import DecodedObservation, ObservationSpec, observation_from_proto
+from att_wire.pb import router_pb2, tensor_pb2
 from services.common.peers import Deadline, PeerError
 from services.gateway.store import EpisodeRecord, EpisodeStore
 
@@ -351,16 +351,19 @@ class Gateway:
         if self.settings.speculative_first_chunk:
             # Embed leaves first: it is on the critical path, and the chunk has Embed and Route to catch up.
             embedding = self.embedding.start_embed(
-                observation, episode_id,
+                observation,
+                episode_id,
                 deadline.timeout(self.settings.embed_timeout_s, self.settings.answer_margin_s),
-            )  # fmt: skip
+            )
             # The first chunk overlaps Embed and Route instead of following them. It leaves the gateway only on
             # the router's Act for this observation and instruction; otherwise it is discarded and the policy's
             # state of the episode Reset.
             speculative = self.policy.start_predict_chunk(
-                episode_id, observation, self.settings.chunk_length,
+                episode_id,
+                observation,
+                self.settings.chunk_length,
                 deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
-            )  # fmt: skip
+            )
         try:
             return self._decide_and_act(
                 observation, decoded, tags, deadline, start, episode_id, timings, speculative, embedding
@@ -392,12 +395,14 @@ class Gateway:
         t = embedding.started if embedding is not None else time.perf_counter()
         try:
             z_vis, z_text, backbone_id = (
-                embedding.result() if embedding is not None
+                embedding.result()
+                if embedding is not None
                 else self.embedding.embed(
-                    observation, episode_id,
+                    observation,
+                    episode_id,
                     deadline.timeout(self.settings.embed_timeout_s, self.settings.answer_margin_s),
                 )
-            )  # fmt: skip
+            )
         except PeerError as exc:
             if exc.kind == "invalid":  # the embedding service refused this observation: the client's problem
                 raise ValueError(exc.detail.split(": ", 1)[-1]) from None
@@ -483,9 +488,11 @@ class Gateway:
                             deadline.timeout(self.settings.reset_timeout_s, self.settings.answer_margin_s),
                         )
                     actions = self.policy.predict_chunk(
-                        episode_id, self._policy_observation(observation, decoded, policy_instruction),
-                        self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
-                    )  # fmt: skip
+                        episode_id,
+                        self._policy_observation(observation, decoded, policy_instruction),
+                        self.settings.chunk_length,
+                        deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
+                    )
                     timings["policy"] = time.perf_counter() - t
                 first_chunk = check_chunk(actions, self.action_dim)
             except PeerError as exc:
@@ -518,7 +525,7 @@ class Gateway:
             failure=failure,
         )
         if route is not None and route.think.HasField("z_text_think") and route.think.z_text_think.data:
-            from clients.att_client.tensors import from_proto
+            from att_wire.tensors import from_proto
 
             episode.z_text_think = np.array(
                 from_proto(route.think.z_text_think, "think.z_text_think", dtype="float32", shape=(1, None))[
@@ -559,11 +566,13 @@ class Gateway:
             try:
                 actions = check_chunk(
                     self.policy.predict_chunk(
-                        episode_id, self._policy_observation(observation, decoded, ep.policy_instruction),
-                        self.settings.chunk_length, deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
+                        episode_id,
+                        self._policy_observation(observation, decoded, ep.policy_instruction),
+                        self.settings.chunk_length,
+                        deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
                     ),
                     self.action_dim,
-                )  # fmt: skip
+                )
             except PeerError as exc:
                 if exc.kind == "invalid":
                     raise ValueError(exc.detail.split(": ", 1)[-1]) from None
@@ -616,14 +625,23 @@ class Gateway:
                 else:
                     self.store.append(
                         EpisodeRecord(
-                            episode_id=ep.episode_id, z_vis=ep.z_vis, z_text=ep.z_text, success=bool(success),
-                            z_text_think=ep.z_text_think, decision=DECISION_NAMES[ep.decision],
+                            episode_id=ep.episode_id,
+                            z_vis=ep.z_vis,
+                            z_text=ep.z_text,
+                            success=bool(success),
+                            z_text_think=ep.z_text_think,
+                            decision=DECISION_NAMES[ep.decision],
                             initial_decision=DECISION_NAMES.get(ep.initial_decision, "unspecified"),
-                            bundle_id=ep.bundle_id, backbone_id=ep.backbone_id, instruction=ep.instruction,
-                            enriched_instruction=ep.enriched_instruction, steps=ep.steps, tags=ep.tags,
-                            started_at=ep.started_at, ended_at=self.wall_clock(),
+                            bundle_id=ep.bundle_id,
+                            backbone_id=ep.backbone_id,
+                            instruction=ep.instruction,
+                            enriched_instruction=ep.enriched_instruction,
+                            steps=ep.steps,
+                            tags=ep.tags,
+                            started_at=ep.started_at,
+                            ended_at=self.wall_clock(),
                         )
-                    )  # fmt: skip
+                    )
                     recorded = True
             elif ep.state is EpisodeState.ABSTAINED:
                 outcome = "abstained"

@@ -13,8 +13,9 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from clients.att_client.observation import DEFAULT_MAX_INSTRUCTION_CHARS, ObservationSpec
-from clients.att_client.pb import (
+from att_wire.channel import create_channel
+from att_wire.observation import DEFAULT_MAX_INSTRUCTION_CHARS, ObservationSpec
+from att_wire.pb import (
     embedding_pb2,
     embedding_pb2_grpc,
     gateway_pb2,
@@ -26,8 +27,14 @@ from clients.att_client.pb import (
     scoring_pb2,
     tensor_pb2,
 )
-from clients.att_client.tensors import from_proto, to_proto
-from services.common.channel import create_channel
+from att_wire.services import (
+    EMBEDDING_SERVICE,
+    GATEWAY_SERVICE,
+    IDEMPOTENT,
+    ROUTER_SERVICE,
+    SERVICE_BY_ROLE,
+)
+from att_wire.tensors import from_proto, to_proto
 from services.common.errors import handle_errors
 from services.common.grpc_peers import call_peer, peer_error
 from services.common.peers import Deadline, PeerError, no_time_left
@@ -37,13 +44,6 @@ from services.common.server import (
     ServerHandle,
     build_server,
     serve_forever,
-)
-from services.common.services import (
-    EMBEDDING_SERVICE,
-    GATEWAY_SERVICE,
-    IDEMPOTENT,
-    ROUTER_SERVICE,
-    SERVICE_BY_ROLE,
 )
 from services.gateway.core import (
     DECISION_NAMES,
@@ -58,15 +58,12 @@ from services.gateway.core import (
 from services.gateway.store import EpisodeStore
 from services.router.core import (
     AlreadyRouted,
-    InProcessScoring,
     NoThinkPending,
-    Router,
     RouteResult,
     RouterSettings,
 )
-from services.router.server import GrpcThinkingPeer, RouterServicer
-from services.scoring.core import BundleExpectation, BundleHolder
-from services.scoring.server import ScoreMetrics
+from services.router.embedded import EmbeddedRouter, embedded_router
+from services.scoring.core import BundleExpectation
 
 logger = logging.getLogger(__name__)
 
@@ -175,9 +172,15 @@ class GatewayServiceConfig:
         if self.think_max_new_tokens < 0:
             raise ValueError(f"think_max_new_tokens: must be >= 0, got {self.think_max_new_tokens}")
         for name in (
-            "embed_timeout_s", "route_timeout_s", "policy_timeout_s", "reset_timeout_s", "episode_ttl_s",
-            "ended_ttl_s", "startup_timeout_s", "think_timeout_s",
-        ):  # fmt: skip
+            "embed_timeout_s",
+            "route_timeout_s",
+            "policy_timeout_s",
+            "reset_timeout_s",
+            "episode_ttl_s",
+            "ended_ttl_s",
+            "startup_timeout_s",
+            "think_timeout_s",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.on_downstream_failure not in ("abstain", "error"):
@@ -272,9 +275,9 @@ class InProcessRouterPeer:
     its decisions, Think orchestration and metrics are the router service's). Its failures become the PeerErrors
     the router service's statuses would, so the gateway abstains on them the same way."""
 
-    def __init__(self, servicer: RouterServicer):
-        self.servicer = servicer
-        self.router = servicer.router
+    def __init__(self, embedded: EmbeddedRouter):
+        self.servicer = embedded.servicer
+        self.router = embedded.router
 
     def _answer(
         self, first_phase: bool, timeout_s: float, decide: Callable[[], RouteResult]
@@ -327,9 +330,13 @@ class GrpcPendingChunk:
     """A PredictChunk future (services.gateway.core.PendingChunk)."""
 
     def __init__(
-        self, peer: GrpcPolicyPeer, episode_id: str, started: float, future: grpc.Future | None,
+        self,
+        peer: GrpcPolicyPeer,
+        episode_id: str,
+        started: float,
+        future: grpc.Future | None,
         failure: PeerError | None,
-    ):  # fmt: skip
+    ):
         self.peer = peer
         self.episode_id = episode_id
         self.future = future
@@ -473,9 +480,13 @@ def observation_spec(
 # ---- servicer ----------------------------------------------------------------------------------------------
 def _timings(t: dict[str, float]) -> tensor_pb2.StageTimings:
     return tensor_pb2.StageTimings(
-        embed_seconds=t.get("embed", 0.0), score_seconds=t.get("score", 0.0), route_seconds=t.get("route", 0.0),
-        think_seconds=t.get("think", 0.0), policy_seconds=t.get("policy", 0.0), total_seconds=t.get("total", 0.0),
-    )  # fmt: skip
+        embed_seconds=t.get("embed", 0.0),
+        score_seconds=t.get("score", 0.0),
+        route_seconds=t.get("route", 0.0),
+        think_seconds=t.get("think", 0.0),
+        policy_seconds=t.get("policy", 0.0),
+        total_seconds=t.get("total", 0.0),
+    )
 
 
 class GatewayMetrics:
@@ -484,34 +495,46 @@ class GatewayMetrics:
             "att_decisions_total", "Final episode decisions.", ["decision"], registry=registry
         )
         self.initial_decisions = Counter(
-            "att_initial_decisions_total", "The router MLP's first decisions (before Think).", ["decision"],
+            "att_initial_decisions_total",
+            "The router MLP's first decisions (before Think).",
+            ["decision"],
             registry=registry,
-        )  # fmt: skip
+        )
         self.think = Counter(
             "att_think_resolutions_total", "How Think resolved.", ["resolution"], registry=registry
         )
         self.failsafe = Counter(
-            "att_failsafe_abstains_total", "Abstains caused by an unavailable or late downstream service.",
-            ["reason"], registry=registry,
-        )  # fmt: skip
+            "att_failsafe_abstains_total",
+            "Abstains caused by an unavailable or late downstream service.",
+            ["reason"],
+            registry=registry,
+        )
         self.stage = Histogram(
-            "att_stage_duration_seconds", "Time per stage of gateway requests.", ["stage"],
-            buckets=LATENCY_BUCKETS_S, registry=registry,
-        )  # fmt: skip
+            "att_stage_duration_seconds",
+            "Time per stage of gateway requests.",
+            ["stage"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=registry,
+        )
         self.ttfa = Histogram(
-            "att_time_to_first_action_seconds", "StartEpisode latency of acting episodes, up to the first chunk.",
-            buckets=LATENCY_BUCKETS_S, registry=registry,
-        )  # fmt: skip
+            "att_time_to_first_action_seconds",
+            "StartEpisode latency of acting episodes, up to the first chunk.",
+            buckets=LATENCY_BUCKETS_S,
+            registry=registry,
+        )
         self.episodes = Counter(
-            "att_episodes_total", "Closed episodes by outcome (success, failure, abstained, policy_failed, expired).",
-            ["outcome"], registry=registry,
-        )  # fmt: skip
+            "att_episodes_total",
+            "Closed episodes by outcome (success, failure, abstained, policy_failed, expired).",
+            ["outcome"],
+            registry=registry,
+        )
         self.steps = Counter("att_steps_total", "Action chunks served by Step.", registry=registry)
         self.speculative = Counter(
             "att_speculative_first_chunks_total",
             "First chunks started together with Embed: used (the episode acted on it) or discarded.",
-            ["result"], registry=registry,
-        )  # fmt: skip
+            ["result"],
+            registry=registry,
+        )
         self.open = Gauge("att_open_episodes", "Episodes currently open.", registry=registry)
 
         # labels() takes a lock and builds a key per call; every request asks for the same few children.
@@ -613,9 +636,12 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             request.episode_id, OUTCOMES.get(request.outcome), Deadline(context.time_remaining())
         )
         return gateway_pb2.EndEpisodeResponse(
-            recorded=result.recorded, decision=result.decision, timings=_timings(result.timings), reason=result.reason,
+            recorded=result.recorded,
+            decision=result.decision,
+            timings=_timings(result.timings),
+            reason=result.reason,
             steps=result.steps,
-        )  # fmt: skip
+        )
 
     @handle_errors()
     def GetBackboneInfo(
@@ -651,10 +677,13 @@ def build_gateway_server(
     channels = {
         name: create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes)
         for name, target in (
-            ("embedding", config.embedding_target), ("router", router_target),
-            ("policy", config.policy_target), ("scoring", config.scoring_target),
-        ) if target
-    }  # fmt: skip
+            ("embedding", config.embedding_target),
+            ("router", router_target),
+            ("policy", config.policy_target),
+            ("scoring", config.scoring_target),
+        )
+        if target
+    }
     try:
         for name, channel in channels.items():
             wait_until_serving(channel, SERVICE_BY_ROLE[name], config.startup_timeout_s)
@@ -666,7 +695,17 @@ def build_gateway_server(
         registry = CollectorRegistry()
         local_router = None
         if config.route_in_process:
-            local_router = _in_process_router(config, embedding_info, channels["embedding"], registry)
+            local_router = embedded_router(
+                config.bundle,
+                _bundle_expectation(embedding_info),
+                channels["embedding"],
+                registry,
+                RouterSettings(
+                    think_timeout_s=config.think_timeout_s,
+                    think_max_new_tokens=config.think_max_new_tokens,
+                    fail_with_error=config.on_downstream_failure == "error",
+                ),
+            )
         else:
             bundle_info = router_pb2_grpc.RouterStub(channels["router"]).GetBundleInfo(
                 scoring_pb2.GetBundleInfoRequest(), timeout=30
@@ -678,8 +717,10 @@ def build_gateway_server(
             ):
                 logger.warning(
                     "the router's bundle %s was calibrated on %r but the embedding service runs %r",
-                    bundle_info.bundle_id, bundle_info.backbone_id, embedding_info.backbone_id,
-                )  # fmt: skip
+                    bundle_info.bundle_id,
+                    bundle_info.backbone_id,
+                    embedding_info.backbone_id,
+                )
         spec = observation_spec(embedding_info, policy_info, config.max_instruction_chars)
         speculate = config.speculative_first_chunk
         if speculate and policy_shares_embedding(
@@ -694,34 +735,47 @@ def build_gateway_server(
         info.state_dim = spec.state_dim or 0
         info.action_dim = policy_info.action_dim
         settings = GatewaySettings(
-            embed_timeout_s=config.embed_timeout_s, route_timeout_s=config.route_timeout_s,
-            policy_timeout_s=config.policy_timeout_s, reset_timeout_s=config.reset_timeout_s,
-            fail_with_error=config.on_downstream_failure == "error", episode_ttl_s=config.episode_ttl_s,
-            ended_ttl_s=config.ended_ttl_s, max_episodes=config.max_episodes, chunk_length=config.chunk_length,
+            embed_timeout_s=config.embed_timeout_s,
+            route_timeout_s=config.route_timeout_s,
+            policy_timeout_s=config.policy_timeout_s,
+            reset_timeout_s=config.reset_timeout_s,
+            fail_with_error=config.on_downstream_failure == "error",
+            episode_ttl_s=config.episode_ttl_s,
+            ended_ttl_s=config.ended_ttl_s,
+            max_episodes=config.max_episodes,
+            chunk_length=config.chunk_length,
             act_with_enriched_instruction=config.act_with_enriched_instruction,
-            answer_margin_s=config.answer_margin_s, speculative_first_chunk=speculate,
-        )  # fmt: skip
+            answer_margin_s=config.answer_margin_s,
+            speculative_first_chunk=speculate,
+        )
         metrics = GatewayMetrics(registry)
         router: InProcessRouterPeer | GrpcRouterPeer = (
             GrpcRouterPeer(channels["router"]) if local_router is None else InProcessRouterPeer(local_router)
         )
         gateway = Gateway(
-            GrpcEmbeddingPeer(channels["embedding"]), router, GrpcPolicyPeer(channels["policy"]), spec, settings,
+            GrpcEmbeddingPeer(channels["embedding"]),
+            router,
+            GrpcPolicyPeer(channels["policy"]),
+            spec,
+            settings,
             action_dim=policy_info.action_dim or None,
-            store=EpisodeStore(config.episode_store) if config.episode_store else None, clock=clock,
+            store=EpisodeStore(config.episode_store) if config.episode_store else None,
+            clock=clock,
             on_episode_closed=lambda outcome: metrics.episodes_of(outcome).inc(),
-        )  # fmt: skip
+        )
         servicer = GatewayServicer(gateway, metrics, info)
 
         def add_servicers(s: grpc.Server) -> None:
             gateway_pb2_grpc.add_GatewayServicer_to_server(servicer, s)
             if local_router is not None:  # its bundle is reloaded here, as the router service's would be
-                router_pb2_grpc.add_RouterServicer_to_server(local_router, s)
+                local_router.register(s)
 
         server, port, handle = build_server(
-            config.server, add_servicers, [SERVICE_NAME] + ([ROUTER_SERVICE] if local_router else []),
+            config.server,
+            add_servicers,
+            [SERVICE_NAME] + ([ROUTER_SERVICE] if local_router else []),
             registry=registry,
-        )  # fmt: skip
+        )
     except BaseException:
         for channel in channels.values():
             channel.close()
@@ -733,27 +787,11 @@ def build_gateway_server(
     return GatewayServer(server, port, handle, servicer, tuple(channels.values()))
 
 
-def _in_process_router(
-    config: GatewayServiceConfig, embedding_info: tensor_pb2.BackboneInfo, embedding_channel: grpc.Channel,
-    registry: CollectorRegistry,
-) -> RouterServicer:  # fmt: skip
-    """The router of ``route_in_process``: its bundle must match the embedding service's backbone (refused at
-    startup and at every reload otherwise); it scores in process and thinks through the embedding channel."""
-    expectation = BundleExpectation(
+def _bundle_expectation(embedding_info: tensor_pb2.BackboneInfo) -> BundleExpectation:
+    """What the in-process router's bundle must match: the embedding service's backbone and dimensions."""
+    return BundleExpectation(
         embedding_info.backbone_id or None, embedding_info.vision_dim or None, embedding_info.text_dim or None
     )
-    holder = BundleHolder(config.bundle, expectation)
-    settings = RouterSettings(
-        think_timeout_s=config.think_timeout_s,
-        think_max_new_tokens=config.think_max_new_tokens,
-        fail_with_error=config.on_downstream_failure == "error",
-    )
-    router = Router(
-        holder, InProcessScoring(holder, ScoreMetrics(registry).observe),
-        GrpcThinkingPeer(embedding_channel, config.think_max_new_tokens), settings,
-    )  # fmt: skip
-    logger.info("routing in process on bundle %s", holder.current.info["bundle_id"])
-    return RouterServicer(router, registry)
 
 
 def create_server(config: GatewayServiceConfig) -> tuple[grpc.Server, int]:

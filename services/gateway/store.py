@@ -2,7 +2,7 @@
 
 Each EndEpisode of an acted episode writes one shard (temporary file, then an atomic rename), never modified
 afterwards, so a crash can lose at most the episode being written and readers never see half a file.
-``export`` gathers the shards into the rollout dataset format of ``services.detector.dataset`` (via
+``export`` gathers the shards into the rollout dataset format of ``detector.dataset`` (via
 ``save_dataset``), ready for the next calibration. No pickle: string arrays and a JSON string only.
 """
 
@@ -119,11 +119,11 @@ class EpisodeStore:
         return len(self.shards())
 
     def export(self, path: str | Path, *, backbone_id: str | None = None) -> Path:
-        """Writes the detector dataset (``services.detector.dataset`` format) of all shards of one backbone.
+        """Writes the detector dataset (``detector.dataset`` format) of all shards of one backbone.
 
         Shards of several backbones cannot share a dataset: pass ``backbone_id`` to pick one.
         """
-        from services.detector.dataset import save_dataset
+        from detector.dataset import save_dataset
 
         rows = list(self.records())
         if backbone_id is not None:
@@ -159,7 +159,7 @@ class EpisodeStore:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """`att episodes export --store DIR --out FILE [--backbone-id ID]` (clients/cli.py convention)."""
+    """`att episodes export --store DIR --out FILE [--backbone-id ID]` (tools/cli.py convention)."""
     parser = subparsers.add_parser("episodes", help="the gateway's recorded episodes")
     sub = parser.add_subparsers(dest="episodes_command", required=True)
     export = sub.add_parser("export", help="write the recorded episodes as a detector dataset (.npz)")

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 
 if TYPE_CHECKING:
-    from clients.att_client.observation import DecodedObservation
-    from services.backbone.model import Backbone
+    from att_wire.observation import DecodedObservation
+    from backbone.model import Backbone
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ def resolve_chunk_length(requested: int | None, configured: int) -> int:
 
 
 class LerobotPolicyBackend:
-    """Action chunks from a lerobot VLA through ``predict_action_chunk`` (see services/backbone/model.py).
+    """Action chunks from a lerobot VLA through ``predict_action_chunk`` (see backbone/model.py).
 
     ``last_reused_vision`` tells whether the last chunk took its vision features from an Embed pass.
     """
@@ -71,10 +71,16 @@ class LerobotPolicyBackend:
         self.chunk_length = resolve_chunk_length(chunk_length, full)
         bi = backbone.info
         self.info = BackendInfo(
-            backbone_id=bi.backbone_id, cameras=bi.cameras, state_dim=bi.state_dim, action_dim=bi.action_dim,
-            chunk_length=self.chunk_length, image_height=bi.image_height, image_width=bi.image_width,
-            vision_dim=bi.vision_dim, text_dim=bi.text_dim,
-        )  # fmt: skip
+            backbone_id=bi.backbone_id,
+            cameras=bi.cameras,
+            state_dim=bi.state_dim,
+            action_dim=bi.action_dim,
+            chunk_length=self.chunk_length,
+            image_height=bi.image_height,
+            image_width=bi.image_width,
+            vision_dim=bi.vision_dim,
+            text_dim=bi.text_dim,
+        )
         self.last_reused_vision = False
 
     def reset(self, episode_id: str) -> None:

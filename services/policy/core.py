@@ -9,7 +9,7 @@ import numpy as np
 from services.policy.backend import PolicyBackend, resolve_chunk_length
 
 if TYPE_CHECKING:
-    from clients.att_client.observation import DecodedObservation
+    from att_wire.observation import DecodedObservation
 
 MAX_EPISODE_ID_CHARS = 256
 

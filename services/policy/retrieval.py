@@ -35,7 +35,7 @@ import numpy as np
 from services.policy.backend import BackendInfo, resolve_chunk_length
 
 if TYPE_CHECKING:
-    from clients.att_client.observation import DecodedObservation
+    from att_wire.observation import DecodedObservation
 
 logger = logging.getLogger(__name__)
 
@@ -85,7 +85,7 @@ class RetrievalPolicyBackend:
 
     Args:
         demonstrations: objects with ``first_images`` (camera -> HxWx3 uint8), ``first_state`` (8,),
-            ``instruction`` and ``actions`` (T, 7) - e.g. ``clients.expert.record.load_demonstrations(root)``.
+            ``instruction`` and ``actions`` (T, 7) - e.g. ``services.policy.demonstrations.load_demonstrations(root)``.
         embed_fn: maps DecodedObservations to (B, D) keys (the service passes fuse(*backbone.embed(obs))).
         chunk_length: actions per chunk.
         backbone_id: identity of the embedding model the keys come from.
@@ -103,7 +103,7 @@ class RetrievalPolicyBackend:
         max_episodes: int = 1024,
         batch_size: int = 8,
     ) -> None:
-        from clients.att_client.observation import DecodedObservation
+        from att_wire.observation import DecodedObservation
 
         if not demonstrations:
             raise ValueError("demonstrations: the library is empty")
@@ -161,7 +161,7 @@ class RetrievalPolicyBackend:
     # ------------------------------------------------------------------------------------------ lookup
     def nearest(self, observation: DecodedObservation) -> RetrievalMatch:
         """The demonstration whose first-observation key is most similar to this observation's."""
-        from clients.att_client.observation import DecodedObservation
+        from att_wire.observation import DecodedObservation
 
         missing = set(CAMERAS) - set(observation.images)
         if missing:
@@ -228,8 +228,8 @@ class RetrievalPolicyBackend:
 
 
 def fused_embed_fn(backbone: Any) -> EmbedFn:
-    """embed_fn over a services.backbone Backbone: z_fused of (first observation, instruction)."""
-    from services.detector import fuse
+    """embed_fn over a backbone Backbone: z_fused of (first observation, instruction)."""
+    from detector import fuse
 
     def embed(observations: Sequence[DecodedObservation]) -> np.ndarray:
         z_vis, z_text = backbone.embed(list(observations))
@@ -240,8 +240,8 @@ def fused_embed_fn(backbone: Any) -> EmbedFn:
 
 def create_backend(config: Any) -> RetrievalPolicyBackend:
     """Builds the backend from services.policy.server.PolicyServiceConfig (backend="retrieval")."""
-    from clients.expert.record import load_demonstrations
-    from services.backbone.model import load_backbone
+    from backbone.model import load_backbone
+    from services.policy.demonstrations import load_demonstrations
 
     if not getattr(config, "retrieval_library", ""):
         raise ValueError(

@@ -8,12 +8,13 @@ from dataclasses import dataclass, field
 import grpc
 from prometheus_client import CollectorRegistry, Counter
 
-from clients.att_client.observation import ObservationSpec, observation_from_proto
-from clients.att_client.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
-from clients.att_client.tensors import to_proto
-from services.backbone.model import BackboneConfig
+from att_wire.observation import ObservationSpec, observation_from_proto
+from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
+from att_wire.services import service_full_name
+from att_wire.tensors import to_proto
+from backbone.model import BackboneConfig
 from services.common.errors import handle_errors
-from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever, service_full_name
+from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.policy.backend import PolicyBackend
 from services.policy.core import PolicyCore
 
@@ -51,10 +52,15 @@ class PolicyServiceConfig:
 def backend_info_proto(backend: PolicyBackend) -> tensor_pb2.BackboneInfo:
     info = backend.info
     return tensor_pb2.BackboneInfo(
-        backbone_id=info.backbone_id, vision_dim=info.vision_dim, text_dim=info.text_dim, cameras=list(info.cameras),
-        state_dim=info.state_dim, action_dim=info.action_dim, image_height=info.image_height,
+        backbone_id=info.backbone_id,
+        vision_dim=info.vision_dim,
+        text_dim=info.text_dim,
+        cameras=list(info.cameras),
+        state_dim=info.state_dim,
+        action_dim=info.action_dim,
+        image_height=info.image_height,
         image_width=info.image_width,
-    )  # fmt: skip
+    )
 
 
 class PolicyServicer(policy_pb2_grpc.PolicyServicer):
@@ -62,14 +68,18 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         self.core = core
         info = core.backend.info
         self.spec = ObservationSpec(
-            cameras=tuple(info.cameras), image_shape=(info.image_height, info.image_width) if info.image_height else None,
-            state_dim=info.state_dim or None, require_state=info.state_dim > 0,
+            cameras=tuple(info.cameras),
+            image_shape=(info.image_height, info.image_width) if info.image_height else None,
+            state_dim=info.state_dim or None,
+            require_state=info.state_dim > 0,
             max_instruction_chars=max_instruction_chars,
-        )  # fmt: skip
+        )
         self.chunks = Counter(
-            "att_policy_chunks_total", "Action chunks served, by whether the vision pass was shared.", ["vision"],
+            "att_policy_chunks_total",
+            "Action chunks served, by whether the vision pass was shared.",
+            ["vision"],
             registry=registry,
-        )  # fmt: skip
+        )
 
     @handle_errors()
     def Reset(
@@ -100,7 +110,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
 
 def make_backend(config: PolicyServiceConfig) -> PolicyBackend:
     if config.backend == "lerobot":
-        from services.backbone.model import load_backbone
+        from backbone.model import load_backbone
         from services.policy.backend import LerobotPolicyBackend
 
         return LerobotPolicyBackend(load_backbone(config.backbone), config.chunk_length or None)
@@ -127,9 +137,11 @@ def build_policy_server(config: PolicyServiceConfig, backend: PolicyBackend | No
     registry = CollectorRegistry()
     servicer = PolicyServicer(PolicyCore(backend), config.max_instruction_chars, registry)
     server, port, handle = build_server(
-        config.server, lambda s: policy_pb2_grpc.add_PolicyServicer_to_server(servicer, s), [SERVICE_NAME],
+        config.server,
+        lambda s: policy_pb2_grpc.add_PolicyServicer_to_server(servicer, s),
+        [SERVICE_NAME],
         registry=registry,
-    )  # fmt: skip
+    )
     handle.mark_serving()
     return PolicyServer(server, port, handle, servicer)
 

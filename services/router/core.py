@@ -1,7 +1,7 @@
 """The first-timestep decision of an episode (paper Sec. III-C), with no gRPC here.
 
 ``route``: score (scoring peer) -> MLP probabilities and argmax (Eq. 5-6) -> on Think, run Think once (thinking
-peer: the Fig. 2 prompt, the enriched instruction and its text embedding) -> ``services.detector.resolve_think``
+peer: the Fig. 2 prompt, the enriched instruction and its text embedding) -> ``detector.resolve_think``
 re-scores and re-classifies: Act only if that says Act, anything else Abstain. Every failure on the way, and
 anything that is not clear evidence for Act, resolves to Abstain with the reason.
 """
@@ -23,7 +23,7 @@ from services.scoring.core import BundleHolder, Scorer, ScoreResult
 
 logger = logging.getLogger(__name__)
 
-ACT, THINK, ABSTAIN = 0, 1, 2  # services.detector.Decision values (paper Eq. 6 order)
+ACT, THINK, ABSTAIN = 0, 1, 2  # detector.Decision values (paper Eq. 6 order)
 DECISION_NAMES = ("act", "think", "abstain")
 
 
@@ -286,9 +286,16 @@ class Router:
         start = time.perf_counter()
         timings = {"score": 0.0, "route": 0.0, "think": 0.0}
         result = self._think(
-            episode_id, observation, pending.bundle, pending.z_vis, pending.z_text, dict(pending.base),
-            pending.probabilities, deadline, timings,
-        )  # fmt: skip
+            episode_id,
+            observation,
+            pending.bundle,
+            pending.z_vis,
+            pending.z_text,
+            dict(pending.base),
+            pending.probabilities,
+            deadline,
+            timings,
+        )
         timings["total"] = time.perf_counter() - start
         result.timings = timings
         return self._log(episode_id, result)
@@ -314,8 +321,14 @@ class Router:
             )
         except PeerError as exc:
             timings["think"] = time.perf_counter() - t
-            return RouteResult(ABSTAIN, THINK, f"Think failed, abstaining: {exc}", think=trace,
-                               failure=f"think {exc.kind}", **base)  # fmt: skip
+            return RouteResult(
+                ABSTAIN,
+                THINK,
+                f"Think failed, abstaining: {exc}",
+                think=trace,
+                failure=f"think {exc.kind}",
+                **base,
+            )
         timings["think"] = time.perf_counter() - t
         trace.parsed = thought.parsed
         trace.raw_text = thought.raw_text
@@ -334,7 +347,7 @@ class Router:
             )
         trace.z_text_think = z_think
 
-        from services.detector import resolve_think
+        from detector import resolve_think
 
         t = time.perf_counter()
         resolution = resolve_think(bundle, z_vis, z_think)

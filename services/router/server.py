@@ -10,19 +10,16 @@ import grpc
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
-from clients.att_client.pb import (
-    embedding_pb2,
-    embedding_pb2_grpc,
+from att_wire.channel import create_channel
+from att_wire.pb import (
     router_pb2,
     router_pb2_grpc,
     scoring_pb2,
-    scoring_pb2_grpc,
     tensor_pb2,
 )
-from clients.att_client.tensors import from_proto, to_proto
-from services.common.channel import create_channel
+from att_wire.services import IDEMPOTENT, ROUTER_SERVICE
+from att_wire.tensors import from_proto, to_proto
 from services.common.errors import handle_errors
-from services.common.grpc_peers import call_peer
 from services.common.peers import Deadline, PeerError
 from services.common.server import (
     LATENCY_BUCKETS_S,
@@ -31,7 +28,6 @@ from services.common.server import (
     build_server,
     serve_forever,
 )
-from services.common.services import IDEMPOTENT, ROUTER_SERVICE
 from services.router.core import (
     ABSTAIN,
     DECISION_NAMES,
@@ -41,11 +37,11 @@ from services.router.core import (
     Router,
     RouteResult,
     RouterSettings,
-    ThinkOutput,
     classify,
 )
-from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatch, BundleMissing, ScoreResult
-from services.scoring.server import ScoreMetrics
+from services.router.peers import GrpcScoringPeer, GrpcThinkingPeer
+from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatch, BundleMissing
+from services.scoring.metrics import ScoreMetrics
 
 logger = logging.getLogger(__name__)
 
@@ -55,7 +51,7 @@ PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.Stat
 
 
 def decision_to_proto(decision: int | None) -> int:
-    """services.detector.Decision (ACT=0, THINK=1, ABSTAIN=2) -> att.v1.Decision (ACT=1, THINK=2, ABSTAIN=3)."""
+    """detector.Decision (ACT=0, THINK=1, ABSTAIN=2) -> att.v1.Decision (ACT=1, THINK=2, ABSTAIN=3)."""
     return tensor_pb2.DECISION_UNSPECIFIED if decision is None else int(decision) + 1
 
 
@@ -112,51 +108,6 @@ class RouterServiceConfig:
                 raise ValueError(f"{name}: must not be empty")
 
 
-class GrpcScoringPeer:
-    def __init__(self, channel: grpc.Channel):
-        self.stub = scoring_pb2_grpc.ScoringStub(channel)
-
-    def score(self, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> ScoreResult:
-        request = scoring_pb2.ScoreRequest(z_vis=to_proto(z_vis), z_text=to_proto(z_text))
-        response = call_peer("scoring", timeout_s, lambda t: self.stub.Score(request, timeout=t))
-        n = z_vis.shape[0]
-        try:
-            det = from_proto(
-                response.detector_scores, "detector_scores", dtype="float32", shape=(n, None), finite=True
-            )
-            u = from_proto(
-                response.score_vector, "score_vector", dtype="float32", shape=(n, None), finite=True
-            )
-        except ValueError as exc:
-            raise PeerError("scoring", "failed", f"malformed response: {exc}") from None
-        return ScoreResult(
-            det, tuple(response.detector_names), u, tuple(response.score_vector_names), response.bundle_id
-        )
-
-
-class GrpcThinkingPeer:
-    def __init__(self, channel: grpc.Channel, max_new_tokens: int = 0):
-        self.stub = embedding_pb2_grpc.EmbeddingStub(channel)
-        self.max_new_tokens = max_new_tokens
-
-    def think(self, observation: tensor_pb2.Observation, timeout_s: float) -> ThinkOutput:
-        request = embedding_pb2.ThinkRequest(observation=observation, max_new_tokens=self.max_new_tokens)
-        response = call_peer("think", timeout_s, lambda t: self.stub.Think(request, timeout=t))
-        z_text = None
-        if response.parsed and response.HasField("z_text"):
-            try:
-                z_text = from_proto(response.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
-            except ValueError as exc:
-                raise PeerError("think", "failed", f"malformed response: {exc}") from None
-        return ThinkOutput(
-            parsed=response.parsed,
-            raw_text=response.raw_text,
-            enriched_instruction=response.enriched_instruction,
-            z_text=z_text,
-            parse_error=response.parse_error,
-        )
-
-
 def _floats(array: np.ndarray | None) -> list[float]:
     return [] if array is None else [float(x) for x in np.asarray(array).reshape(-1)]
 
@@ -205,21 +156,30 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
     def __init__(self, router: Router, registry: CollectorRegistry):
         self.router = router
         self.decisions = Counter(
-            "att_router_decisions_total", "Router decisions: the MLP's initial one and the final one.",
-            ["stage", "decision"], registry=registry,
-        )  # fmt: skip
+            "att_router_decisions_total",
+            "Router decisions: the MLP's initial one and the final one.",
+            ["stage", "decision"],
+            registry=registry,
+        )
         self.think_resolutions = Counter(
-            "att_router_think_resolutions_total", "How Think resolved (act or abstain).", ["resolution"],
+            "att_router_think_resolutions_total",
+            "How Think resolved (act or abstain).",
+            ["resolution"],
             registry=registry,
-        )  # fmt: skip
+        )
         self.failures = Counter(
-            "att_router_failsafe_abstains_total", "Abstains caused by a failure, not by the detectors.", ["reason"],
+            "att_router_failsafe_abstains_total",
+            "Abstains caused by a failure, not by the detectors.",
+            ["reason"],
             registry=registry,
-        )  # fmt: skip
+        )
         self.stage = Histogram(
-            "att_router_stage_duration_seconds", "Time per routing stage.", ["stage"], buckets=LATENCY_BUCKETS_S,
+            "att_router_stage_duration_seconds",
+            "Time per routing stage.",
+            ["stage"],
+            buckets=LATENCY_BUCKETS_S,
             registry=registry,
-        )  # fmt: skip
+        )
         # labels() takes a lock and builds a key per call; every request asks for the same few children.
         self.decision_of = functools.cache(self.decisions.labels)
         self.stage_of = functools.cache(self.stage.labels)
@@ -339,9 +299,11 @@ def build_router_server(config: RouterServiceConfig) -> RouterServer:
     )
     servicer = RouterServicer(router, registry)
     server, port, handle = build_server(
-        config.server, lambda s: router_pb2_grpc.add_RouterServicer_to_server(servicer, s), [SERVICE_NAME],
+        config.server,
+        lambda s: router_pb2_grpc.add_RouterServicer_to_server(servicer, s),
+        [SERVICE_NAME],
         registry=registry,
-    )  # fmt: skip
+    )
     handle.mark_serving()
     return RouterServer(server, port, handle, servicer, tuple(channels))
 

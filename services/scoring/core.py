@@ -55,11 +55,11 @@ class BundleExpectation:
 
 
 def load_bundle(path: str | Path, expectation: BundleExpectation) -> Any:
-    """``services.detector.CalibrationBundle.load`` plus our own expectation check.
+    """``detector.CalibrationBundle.load`` plus our own expectation check.
 
     Raises BundleMissing when there is no file, BundleMismatch for any bundle that cannot serve here.
     """
-    from services.detector import BundleError, CalibrationBundle
+    from detector import BundleError, CalibrationBundle
 
     p = Path(path)
     if not str(path) or not p.exists():
@@ -162,7 +162,7 @@ class Scorer:
             raise ValueError(f"z_text: expected {exp.text_dim} columns, got {z_text.shape[1]}")
 
     def score(self, z_vis: np.ndarray, z_text: np.ndarray) -> ScoreResult:
-        from services.detector import DETECTOR_NAMES
+        from detector import DETECTOR_NAMES
 
         self.check_batch(z_vis, z_text)
         loaded = self.holder.current

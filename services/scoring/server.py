@@ -2,33 +2,29 @@
 
 from __future__ import annotations
 
-import functools
 import logging
 from dataclasses import dataclass, field
 
 import grpc
-from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client import CollectorRegistry, Counter
 
-from clients.att_client.pb import scoring_pb2, scoring_pb2_grpc
-from clients.att_client.tensors import from_proto, to_proto
+from att_wire.pb import scoring_pb2, scoring_pb2_grpc
+from att_wire.services import SCORING_SERVICE
+from att_wire.tensors import from_proto, to_proto
 from services.common.errors import handle_errors
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
-from services.common.services import SCORING_SERVICE
 from services.scoring.core import (
     BundleExpectation,
     BundleHolder,
     BundleMismatch,
     BundleMissing,
     Scorer,
-    ScoreResult,
 )
+from services.scoring.metrics import ScoreMetrics
 
 logger = logging.getLogger(__name__)
 
 SERVICE_NAME = SCORING_SERVICE
-
-# Detector scores are distances (Mahalanobis, Euclidean in PCA space): spread buckets over three decades.
-SCORE_BUCKETS = (0.25, 0.5, 1, 2, 3, 4, 5, 6, 8, 10, 12, 15, 20, 30, 50, 100, 200, 500, 1000)
 
 BUNDLE_ERRORS = {
     BundleMissing: grpc.StatusCode.NOT_FOUND,
@@ -58,27 +54,6 @@ class ScoringServiceConfig:
             value = getattr(self, name)
             if value is not None and value <= 0:
                 raise ValueError(f"{name}: must be positive, got {value}")
-
-
-class ScoreMetrics:
-    """Score distributions of scored embeddings, exported by whichever service scored them: the scoring
-    service, or the router when it scores in process (``RouterServiceConfig.score_in_process``)."""
-
-    def __init__(self, registry: CollectorRegistry):
-        self.detector_score = Histogram(
-            "att_detector_score", "Detector scores of scored embeddings (paper Eq. 4 entries).", ["detector"],
-            buckets=SCORE_BUCKETS, registry=registry,
-        )  # fmt: skip
-        self.scored = Counter("att_scored_embeddings_total", "Embeddings scored.", registry=registry)
-        # labels() takes a lock and builds a key per call; every request asks for the same few children.
-        self.detector_score_of = functools.cache(self.detector_score.labels)
-
-    def observe(self, result: ScoreResult) -> None:
-        for column, name in enumerate(result.detector_names):
-            hist = self.detector_score_of(name)
-            for value in result.detector_scores[:, column]:
-                hist.observe(float(value))
-        self.scored.inc(len(result.detector_scores))
 
 
 class ScoringServicer(scoring_pb2_grpc.ScoringServicer):

@@ -1,0 +1,298 @@
+"""Paper Sec. IV experiments on one dataset: Table I (component analysis over seeds), the data-scaling sweep
+(Fig. 2) and the fused-score KDE per regime with the router's decision boundaries (Fig. 3)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from tqdm.auto import tqdm
+
+from detector.bundle import CalibrationBundle
+from detector.calibrate import DetectorSettings, calibrate, fit_detectors
+from detector.constants import CONFIGS, Decision
+from detector.dataset import Dataset, split_dataset
+from detector.evaluation import VALIDATION_SEED_OFFSET, evaluate_rows
+from detector.router import TrainSettings, labelled_samples
+from detector.think import resolve_decisions
+
+logger = logging.getLogger(__name__)
+
+METRICS = ("precision", "recall", "macro_f1", "balanced_accuracy", "tpr", "tnr", "roc_auc")
+TABLE_NAMES = {
+    "mlp_raw": "MLP (Raw features)",
+    "mlp_pca": "MLP (PCA-reduced features)",
+    "gmm_all": "MLP + GMM (text + vision + fused)",
+    "gmm_all_knn": "MLP + GMM (all) + kNN",
+    "gmm_text": "MLP + GMM (text)",
+    "knn_vision": "MLP + kNN (vision)",
+    "gmm_vision": "MLP + GMM (vision)",
+    "gmm_fused": "MLP + GMM (fused)",
+}
+# The smallest training pool the scaling sweep accepts: below this the 50/25 split cannot hold both classes.
+MIN_TRAIN_ROWS = 16
+
+
+def _flat_metrics(result: dict[str, Any]) -> dict[str, float | None]:
+    return {**result["three_class"], **result["binary"]}
+
+
+def _summary(values: list[float | None]) -> dict[str, float | None]:
+    finite = [v for v in values if v is not None and np.isfinite(v)]
+    if not finite:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(np.mean(finite)), "std": float(np.std(finite)), "n": len(finite)}
+
+
+def component_analysis(
+    dataset: Dataset,
+    seeds: int,
+    configs: tuple[str, ...] = CONFIGS,
+    detector_settings: DetectorSettings | None = None,
+    train_settings: TrainSettings | None = None,
+) -> tuple[dict[str, Any], dict[int, dict[str, CalibrationBundle]]]:
+    """Table I: every configuration on the same per-seed split and detector fit; mean and std over seeds."""
+    per_config: dict[str, list[dict[str, float | None]]] = {c: [] for c in configs}
+    bundles: dict[int, dict[str, CalibrationBundle]] = {}
+    bar = tqdm(total=seeds * len(configs), desc="component analysis")
+    for seed in range(seeds):
+        splits = split_dataset(dataset.outcome, seed)
+        bank = fit_detectors(dataset, splits.detector, seed, detector_settings or DetectorSettings())
+        bundles[seed] = {}
+        for config in configs:
+            bundle = calibrate(
+                dataset,
+                config,
+                seed,
+                splits=splits,
+                detectors=bank,
+                evaluate=False,
+                train_settings=train_settings,
+            )
+            per_config[config].append(_flat_metrics(evaluate_rows(bundle, dataset, splits.validation, seed)))
+            bundles[seed][config] = bundle
+            bar.update()
+    bar.close()
+    report = {
+        "seeds": seeds,
+        "rows": len(dataset),
+        "configs": {c: {m: _summary([r[m] for r in per_config[c]]) for m in METRICS} for c in configs},
+    }
+    return report, bundles
+
+
+def data_scaling(
+    dataset: Dataset,
+    seeds: int,
+    fractions: tuple[float, ...],
+    configs: tuple[str, ...] = CONFIGS,
+    detector_settings: DetectorSettings | None = None,
+    train_settings: TrainSettings | None = None,
+) -> dict[str, Any]:
+    """Macro-F1 against the fraction of D used for training.
+
+    Per seed the validation split stays fixed (25% of D); the detector and MLP splits are subsampled, stratified,
+    to ``fraction * N`` rows in all (at least MIN_TRAIN_ROWS), keeping their 2:1 ratio.
+    """
+    results: dict[str, dict[str, list[float]]] = {c: {str(f): [] for f in fractions} for c in configs}
+    train_rows: dict[str, int] = {}
+    bar = tqdm(total=seeds * len(fractions) * len(configs), desc="data scaling")
+    for seed in range(seeds):
+        splits = split_dataset(dataset.outcome, seed)
+        rng = np.random.default_rng(seed + 7)
+        for fraction in fractions:
+            n_train = max(MIN_TRAIN_ROWS, int(round(fraction * len(dataset))))
+            detector_rows = _stratified_take(
+                dataset.outcome, splits.detector, int(round(n_train * 2 / 3)), rng
+            )
+            mlp_rows = _stratified_take(dataset.outcome, splits.mlp, n_train - detector_rows.size, rng)
+            train_rows[str(fraction)] = int(detector_rows.size + mlp_rows.size)
+            sub_splits = type(splits)(detector=detector_rows, mlp=mlp_rows, validation=splits.validation)
+            try:
+                bank = fit_detectors(dataset, detector_rows, seed, detector_settings or DetectorSettings())
+            except ValueError as exc:
+                logger.warning("fraction %s seed %d: detectors cannot be fitted (%s)", fraction, seed, exc)
+                bar.update(len(configs))
+                continue
+            for config in configs:
+                try:
+                    bundle = calibrate(
+                        dataset,
+                        config,
+                        seed,
+                        splits=sub_splits,
+                        detectors=bank,
+                        evaluate=False,
+                        train_settings=train_settings,
+                    )
+                    f1 = evaluate_rows(bundle, dataset, splits.validation, seed)["three_class"]["macro_f1"]
+                    results[config][str(fraction)].append(float(f1))
+                except ValueError as exc:
+                    logger.warning("fraction %s seed %d %s: skipped (%s)", fraction, seed, config, exc)
+                bar.update()
+    bar.close()
+    return {
+        "seeds": seeds,
+        "fractions": list(fractions),
+        "train_rows": train_rows,
+        "configs": {c: {f: _summary(list(v)) for f, v in per.items()} for c, per in results.items()},
+    }
+
+
+def _stratified_take(
+    outcome: npt.NDArray[np.int8], rows: npt.NDArray[np.int64], n: int, rng: np.random.Generator
+) -> npt.NDArray[np.int64]:
+    """``n`` of ``rows`` keeping the success/failure ratio, with at least two of each class when available."""
+    if n >= rows.size:
+        return rows
+    chosen = []
+    for value in (0, 1):
+        pool = rows[outcome[rows] == value]
+        share = int(round(n * pool.size / rows.size))
+        chosen.append(rng.permutation(pool)[: min(pool.size, max(share, 2))])
+    return np.sort(np.concatenate(chosen)).astype(np.int64)
+
+
+def component_markdown(report: dict[str, Any]) -> str:
+    lines = [
+        f"# Component analysis ({report['seeds']} seeds, {report['rows']} rollouts)",
+        "",
+        "| Method | P | R | F1 | Bal-Acc | ROC-AUC |",
+        "|---|---|---|---|---|---|",
+    ]
+
+    def cell(stats: dict[str, float | None]) -> str:
+        if stats["mean"] is None:
+            return "n/a"
+        return f"{100 * stats['mean']:.2f} ± {100 * (stats['std'] or 0.0):.2f}"
+
+    for config, metrics in report["configs"].items():
+        row = [TABLE_NAMES.get(config, config)]
+        row += [cell(metrics[m]) for m in ("precision", "recall", "macro_f1", "balanced_accuracy", "roc_auc")]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_data_scaling(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    fractions = report["fractions"]
+    for config, per in report["configs"].items():
+        means = [per[str(f)]["mean"] for f in fractions]
+        stds = [per[str(f)]["std"] for f in fractions]
+        xs = [f for f, m in zip(fractions, means, strict=True) if m is not None]
+        ys = [m for m in means if m is not None]
+        es = [s for s, m in zip(stds, means, strict=True) if m is not None]
+        if xs:
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=TABLE_NAMES.get(config, config))
+    ax.set_xscale("log")
+    ax.set_xlabel("training data fraction of D")
+    ax.set_ylabel("macro F1")
+    ax.set_title("Data scaling")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_fused_kde(
+    bundle: CalibrationBundle, dataset: Dataset, rows: npt.NDArray[np.int64], seed: int, path: Path
+) -> None:
+    """Fig. 3: unit-area KDEs of S_GMM(fused) for ID (Act), partially OOD (Think) and OOD (Abstain) validation
+    samples, the router's decision boundaries (dashed), and post-Think transitions (hollow -> filled markers)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import gaussian_kde
+
+    samples = labelled_samples(dataset, rows, np.random.default_rng(seed + VALIDATION_SEED_OFFSET))
+    scores = bundle.detectors.scores(samples.z_vis, samples.z_text, ("gmm_fused",))[:, 0]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    upper = float(np.quantile(scores, 0.99)) * 1.1 + 1e-6
+    grid = np.linspace(0.0, upper, 400)
+    colours = {Decision.ACT: "tab:green", Decision.THINK: "tab:orange", Decision.ABSTAIN: "tab:red"}
+    labels = {
+        Decision.ACT: "ID (Act)",
+        Decision.THINK: "partially OOD (Think)",
+        Decision.ABSTAIN: "OOD (Abstain)",
+    }
+    for decision in Decision:
+        values = scores[samples.labels == int(decision)]
+        if values.size >= 2 and np.ptp(values) > 0:
+            ax.fill_between(
+                grid, gaussian_kde(values)(grid), alpha=0.3, color=colours[decision], label=labels[decision]
+            )
+    if bundle.score_vector_names == ("gmm_fused",):
+        top = np.argmax(bundle.classify(grid[:, None].astype(np.float32)), axis=1)
+        for x in grid[1:][np.diff(top) != 0]:
+            ax.axvline(float(x), linestyle="--", color="black", linewidth=1)
+        think = np.flatnonzero(
+            np.argmax(bundle.classify(scores[: rows.size, None]), axis=1) == int(Decision.THINK)
+        )
+        think = think[dataset.has_think[rows[think]]]
+        if think.size and dataset.z_text_think is not None:
+            before = scores[think]
+            u_after = bundle.think_score_vector(dataset.z_vis[rows[think]], dataset.z_text_think[rows[think]])
+            after = u_after[:, 0]
+            final = resolve_decisions(bundle.classify_think(u_after))
+            ymax = ax.get_ylim()[1]
+            for b, a, d in zip(before, after, final, strict=True):
+                colour = colours[Decision(int(d))]
+                ax.annotate(
+                    "",
+                    xy=(a, 0.05 * ymax),
+                    xytext=(b, 0.12 * ymax),
+                    arrowprops={"arrowstyle": "->", "color": colour},
+                )
+                ax.plot(b, 0.12 * ymax, "o", mfc="none", color=colour)
+                ax.plot(a, 0.05 * ymax, "o", color=colour)
+    ax.set_xlabel("S_GMM (fused)")
+    ax.set_ylabel("density")
+    ax.set_title("Fused GMM scores and routing decisions")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run_ablation(
+    dataset: Dataset,
+    report_dir: str | Path,
+    seeds: int = 3,
+    fractions: tuple[float, ...] = (0.001, 0.01, 0.05, 0.1, 0.25),
+    configs: tuple[str, ...] = CONFIGS,
+    train_settings: TrainSettings | None = None,
+) -> dict[str, Path]:
+    """Write component_analysis.{json,md}, data_scaling.{json,png} and fused_scores_kde.png into ``report_dir``."""
+    out = Path(report_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    table, bundles = component_analysis(dataset, seeds, configs, train_settings=train_settings)
+    paths = {
+        "component_analysis.json": out / "component_analysis.json",
+        "component_analysis.md": out / "component_analysis.md",
+        "data_scaling.json": out / "data_scaling.json",
+        "data_scaling.png": out / "data_scaling.png",
+        "fused_scores_kde.png": out / "fused_scores_kde.png",
+    }
+    paths["component_analysis.json"].write_text(json.dumps(table, indent=2) + "\n")
+    paths["component_analysis.md"].write_text(component_markdown(table))
+    scaling = data_scaling(dataset, seeds, fractions, configs, train_settings=train_settings)
+    paths["data_scaling.json"].write_text(json.dumps(scaling, indent=2) + "\n")
+    plot_data_scaling(scaling, paths["data_scaling.png"])
+    fused = bundles[0].get("gmm_fused")
+    if fused is None:
+        fused = calibrate(dataset, "gmm_fused", 0, evaluate=False, train_settings=train_settings)
+    plot_fused_kde(
+        fused, dataset, split_dataset(dataset.outcome, 0).validation, 0, paths["fused_scores_kde.png"]
+    )
+    return paths

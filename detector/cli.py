@@ -1,0 +1,171 @@
+"""`att calibrate`, `att evaluate`, `att ablate`: registered into the `att` console script by tools/cli.py."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+
+def _fractions(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"--fractions: not a comma-separated list of numbers: {text!r}"
+        ) from exc
+    if not values or any(not 0.0 < v <= 1.0 for v in values):
+        raise argparse.ArgumentTypeError(f"--fractions: each value must be in (0, 1], got {text!r}")
+    return values
+
+
+def _config(text: str) -> str:
+    from detector.constants import canonical_config
+
+    try:
+        return canonical_config(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+COMMAND_NAMES = ("calibrate", "evaluate", "ablate")
+
+
+def register(subparsers: argparse._SubParsersAction, names: tuple[str, ...] | None = None) -> None:  # type: ignore[type-arg]
+    """Add the detector sub-commands ``names`` (default: all three, skipping any already registered)."""
+    from detector.constants import CONFIGS
+
+    if names is None:
+        names = tuple(n for n in COMMAND_NAMES if n not in subparsers.choices)
+    if "calibrate" in names:
+        _add_calibrate(subparsers, CONFIGS)
+    if "evaluate" in names:
+        _add_evaluate(subparsers)
+    if "ablate" in names:
+        _add_ablate(subparsers)
+
+
+def _add_calibrate(subparsers: argparse._SubParsersAction, configs: tuple[str, ...]) -> None:  # type: ignore[type-arg]
+    cal = subparsers.add_parser(
+        "calibrate", help="fit a calibration bundle (PCA + GMM/kNN + router MLP) on a dataset D"
+    )
+    cal.add_argument(
+        "--dataset", required=True, type=Path, help="rollout dataset .npz (README: dataset format)"
+    )
+    cal.add_argument("--out", required=True, type=Path, help="bundle directory to write")
+    cal.add_argument(
+        "--config",
+        default="gmm_fused",
+        type=_config,
+        help=f"score configuration: one of {', '.join(configs)} (Table I), or any subset of u as 'u:gmm_vision+knn_vision'",
+    )
+    cal.add_argument("--seed", default=0, type=int, help="seed of the split, EM starts, mixup and MLP")
+    cal.set_defaults(func=calibrate_main)
+
+
+def _add_evaluate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+
+    ev = subparsers.add_parser("evaluate", help="three-class and binary metrics of a bundle on a dataset")
+    ev.add_argument("--bundle", required=True, type=Path, help="bundle directory from `att calibrate`")
+    ev.add_argument("--dataset", required=True, type=Path, help="rollout dataset .npz")
+    ev.add_argument("--report", required=True, type=Path, help="directory for report.json")
+    ev.set_defaults(func=evaluate_main)
+
+
+def _add_ablate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+
+    ab = subparsers.add_parser(
+        "ablate", help="Table I component analysis, data-scaling sweep and score KDE plot"
+    )
+    ab.add_argument("--dataset", required=True, type=Path, help="rollout dataset .npz")
+    ab.add_argument("--report", required=True, type=Path, help="directory for the tables and figures")
+    ab.add_argument("--seeds", default=3, type=_positive, help="number of seeds (0..seeds-1)")
+    ab.add_argument(
+        "--fractions",
+        default=(0.001, 0.01, 0.05, 0.1, 0.25),
+        type=_fractions,
+        help="training-data fractions, comma-separated",
+    )
+    ab.set_defaults(func=ablate_main)
+
+
+def _limit_threads() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def calibrate_main(args: argparse.Namespace) -> int:
+    from detector.calibrate import calibrate
+    from detector.dataset import DatasetError, load_dataset
+
+    _limit_threads()
+    try:
+        dataset = load_dataset(args.dataset)
+        bundle = calibrate(dataset, args.config, args.seed, dataset_path=str(args.dataset), progress=True)
+    except (DatasetError, ValueError) as exc:
+        logger.error("calibrate: %s", exc)
+        return 2
+    bundle.save(args.out)
+    metrics = bundle.manifest.get("metrics", {})
+    print(json.dumps({"bundle": str(args.out), "bundle_id": bundle.bundle_id, **metrics}, indent=2))
+    return 0
+
+
+def evaluate_main(args: argparse.Namespace) -> int:
+    from detector.bundle import BundleError, CalibrationBundle
+    from detector.dataset import DatasetError, load_dataset
+    from detector.evaluation import evaluate_rows, evaluation_rows
+
+    try:
+        dataset = load_dataset(args.dataset)
+        bundle = CalibrationBundle.load(
+            args.bundle,
+            backbone_id=dataset.backbone_id or None,
+            vision_dim=dataset.vision_dim,
+            text_dim=dataset.text_dim,
+        )
+        rows, scope = evaluation_rows(bundle, dataset)
+        if rows.size == 0:
+            raise DatasetError("episode_id", "none of the bundle's validation episodes are in this dataset")
+        result = evaluate_rows(bundle, dataset, rows, int(bundle.manifest.get("seed", 0)))
+    except (BundleError, DatasetError, ValueError) as exc:
+        logger.error("evaluate: %s", exc)
+        return 2
+    report = {
+        "bundle_id": bundle.bundle_id,
+        "config": bundle.config,
+        "dataset": str(args.dataset),
+        "scope": scope,
+        **result,
+    }
+    args.report.mkdir(parents=True, exist_ok=True)
+    (args.report / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def ablate_main(args: argparse.Namespace) -> int:
+    from detector.ablate import run_ablation
+    from detector.dataset import DatasetError, load_dataset
+
+    _limit_threads()
+    try:
+        dataset = load_dataset(args.dataset)
+        paths = run_ablation(dataset, args.report, seeds=args.seeds, fractions=args.fractions)
+    except (DatasetError, ValueError) as exc:
+        logger.error("ablate: %s", exc)
+        return 2
+    for name, path in paths.items():
+        print(f"{name}: {path}")
+    return 0

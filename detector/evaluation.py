@@ -1,0 +1,99 @@
+"""Metrics of paper Sec. IV: three-class P/R/macro-F1 (Table I) and binary execute/abstain (Table II)."""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from sklearn.metrics import precision_recall_fscore_support, roc_auc_score
+
+from detector.bundle import CalibrationBundle
+from detector.constants import Decision
+from detector.dataset import Dataset
+from detector.router import labelled_samples
+from detector.think import resolve_decisions
+
+logger = logging.getLogger(__name__)
+
+# Validation Think samples use their own stream so they never coincide with the MLP split's.
+VALIDATION_SEED_OFFSET = 1000
+
+
+def three_class_metrics(labels: npt.ArrayLike, predictions: npt.ArrayLike) -> dict[str, float]:
+    """Macro precision / recall / F1 over the classes present in labels or predictions."""
+    precision, recall, f1, _ = precision_recall_fscore_support(
+        labels, predictions, average="macro", zero_division=0
+    )
+    return {"precision": float(precision), "recall": float(recall), "macro_f1": float(f1)}
+
+
+def binary_metrics(
+    failed: npt.ArrayLike, abstained: npt.ArrayLike, abstain_probability: npt.ArrayLike
+) -> dict[str, float | None]:
+    """Abstain is the positive class. TPR = abstentions among failures, TNR = executions among successes."""
+    y = np.asarray(failed, dtype=bool)
+    pred = np.asarray(abstained, dtype=bool)
+    positives, negatives = int(y.sum()), int((~y).sum())
+    tpr = float((pred & y).sum() / positives) if positives else math.nan
+    tnr = float((~pred & ~y).sum() / negatives) if negatives else math.nan
+    auc = float(roc_auc_score(y, abstain_probability)) if positives and negatives else math.nan
+    values = {"balanced_accuracy": (tpr + tnr) / 2, "tpr": tpr, "tnr": tnr, "roc_auc": auc}
+    # JSON has no NaN: an undefined metric (one class absent) is reported as null.
+    return {key: (None if math.isnan(value) else value) for key, value in values.items()}
+
+
+def evaluate_rows(
+    bundle: CalibrationBundle, dataset: Dataset, rows: npt.ArrayLike, seed: int, think_ratio: float = 0.5
+) -> dict[str, Any]:
+    """Evaluate ``bundle`` on ``rows`` of ``dataset``.
+
+    three_class: the real rows (success -> Act, failure -> Abstain) plus Think samples synthesised by mixup,
+    seeded with ``seed + 1000``. binary: the real rows only; a Think decision counts as its resolution, which
+    uses ``z_text_think`` where the row has it and is Abstain where it does not (no evidence, no Act).
+    """
+
+    idx = np.asarray(rows, dtype=np.int64)
+    if idx.size == 0:
+        raise ValueError("rows: nothing to evaluate")
+    samples = labelled_samples(
+        dataset, idx, np.random.default_rng(seed + VALIDATION_SEED_OFFSET), think_ratio
+    )
+    probabilities = bundle.classify(bundle.score_vector(samples.z_vis, samples.z_text))
+    predictions = np.argmax(probabilities, axis=1)
+    three = three_class_metrics(samples.labels, predictions)
+
+    real = slice(0, idx.size)
+    real_prob = probabilities[real]
+    decisions = predictions[real].copy()
+    think_rows = np.flatnonzero(decisions == int(Decision.THINK))
+    has_think = dataset.has_think[idx]
+    resolvable = think_rows[has_think[think_rows]]
+    if resolvable.size and dataset.z_text_think is not None:
+        u_think = bundle.think_score_vector(
+            dataset.z_vis[idx[resolvable]], dataset.z_text_think[idx[resolvable]]
+        )
+        decisions[resolvable] = resolve_decisions(bundle.classify_think(u_think))
+    decisions[np.setdiff1d(think_rows, resolvable)] = int(Decision.ABSTAIN)
+    failed = dataset.outcome[idx] == 0
+    binary = binary_metrics(failed, decisions == int(Decision.ABSTAIN), real_prob[:, int(Decision.ABSTAIN)])
+    counts = {
+        "rows": int(idx.size),
+        "think_samples": int((samples.labels == int(Decision.THINK)).sum()),
+        "initial": {d.name.lower(): int((predictions[real] == int(d)).sum()) for d in Decision},
+        "final": {d.name.lower(): int((decisions == int(d)).sum()) for d in (Decision.ACT, Decision.ABSTAIN)},
+        "think_resolved_with_embedding": int(resolvable.size),
+    }
+    return {"three_class": three, "binary": binary, "counts": counts}
+
+
+def evaluation_rows(bundle: CalibrationBundle, dataset: Dataset) -> tuple[npt.NDArray[np.int64], str]:
+    """Validation episodes on the bundle's own dataset, every row on any other; with a description."""
+    own_hash = bundle.manifest.get("dataset", {}).get("sha256")
+    if own_hash and own_hash == dataset.content_hash():
+        wanted = set(bundle.manifest.get("validation_episode_ids", []))
+        rows = np.flatnonzero(np.isin(dataset.episode_id, list(wanted))).astype(np.int64)
+        return rows, f"the bundle's own dataset: {rows.size} validation episodes"
+    return np.arange(len(dataset), dtype=np.int64), f"a new dataset: all {len(dataset)} rows"
