@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from att_wire.client import GatewayClient, PolicyClient  # noqa: E402
 from att_wire.services import SERVICE_BY_ROLE  # noqa: E402
+from services.common.config import cache_dir  # noqa: E402
 from services.common.server import ServerConfig  # noqa: E402
 from services.gateway.server import wait_until_serving  # noqa: E402
 from testing.synthetic import (  # noqa: E402
@@ -350,7 +351,7 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    cache = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+    cache = cache_dir()
     backbone = SyntheticBackbone(image_shape=(args.image_size, args.image_size))
     bundle_path = cached_synthetic_bundle(cache, backbone, seed=0)
     from detector import CalibrationBundle

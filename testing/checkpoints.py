@@ -20,6 +20,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.common.config import cache_dir
+
 logger = logging.getLogger(__name__)
 
 # Bump when the fixture layout or architecture changes so cached copies are rebuilt.
@@ -352,7 +354,7 @@ def tiny_pi0_checkpoint(cache_dir: Path | str) -> Path:
 
 
 def default_cache_dir() -> Path:
-    return Path(os.environ.get("ATT_CACHE_DIR", ".cache")) / "checkpoints"
+    return cache_dir() / "checkpoints"
 
 
 def main(args: argparse.Namespace) -> int:

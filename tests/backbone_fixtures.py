@@ -1,12 +1,10 @@
 """Shared fixtures for the backbone, embedding and policy tests: one tiny random SmolVLA per session.
 
-The checkpoint is built offline once into $ATT_CACHE_DIR/checkpoints (or a temp dir) and reused.
+The checkpoint is built offline once into $ATT_CACHE_DIR/checkpoints and reused.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -15,16 +13,14 @@ import torch
 
 from att_wire.observation import DecodedObservation
 from backbone.model import Backbone, BackboneConfig, load_backbone
+from services.common.config import cache_dir
 from testing.checkpoints import tiny_smolvla_checkpoint
 
 torch.set_num_threads(1)
 
 
 def checkpoint_cache_dir() -> Path:
-    root = os.environ.get("ATT_CACHE_DIR")
-    return (
-        Path(root) / "checkpoints" if root else Path(tempfile.gettempdir()) / "att-test-cache" / "checkpoints"
-    )
+    return cache_dir() / "checkpoints"
 
 
 def make_observation(

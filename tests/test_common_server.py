@@ -22,7 +22,7 @@ from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.services import service_full_name
 from att_wire.tensors import from_proto, to_proto
 from services.common.config import parse_config
-from services.common.errors import handle_errors, not_found
+from services.common.errors import handle_errors
 from services.common.server import ServerConfig, build_server
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,7 +45,7 @@ class EchoScoring(scoring_pb2_grpc.ScoringServicer):
         if z.shape[1] == 3:
             raise RuntimeError("boom\nsecond line of a traceback")
         if z.shape[1] == 5:
-            not_found(context, "z_vis", "five columns are never found")
+            context.abort(grpc.StatusCode.NOT_FOUND, "z_vis: five columns are never found")
         return scoring_pb2.ScoreResponse(detector_scores=to_proto(z), bundle_id="echo")
 
     def GetBundleInfo(self, request, context):

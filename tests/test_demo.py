@@ -45,7 +45,6 @@ TINY = [
 
 def _env() -> dict[str, str]:
     env = dict(os.environ)
-    env.setdefault("ATT_CACHE_DIR", str(REPO / ".cache"))  # shared tiny checkpoint / bootstrap bundle
     env.update(HF_HUB_OFFLINE="1", MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl")
     return env
 

@@ -4,9 +4,7 @@
 
 from __future__ import annotations
 
-import os
 import threading
-from pathlib import Path
 
 import grpc
 import numpy as np
@@ -20,6 +18,7 @@ from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import to_proto
 from detector import CalibrationBundle, load_dataset
+from services.common.config import cache_dir
 from services.common.server import ServerConfig
 from services.gateway.server import GatewayServiceConfig, build_gateway_server
 from services.gateway.store import EpisodeStore
@@ -36,7 +35,7 @@ from testing.synthetic import (
 )
 
 torch.set_num_threads(1)
-CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+CACHE = cache_dir()
 ENRICHED_ACT = "think and act. Objects: red bowl. Target: red bowl. Plan: 1. grasp 2. place."
 
 

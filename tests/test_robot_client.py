@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
@@ -46,6 +45,7 @@ from clients.robot.runner import (
     RobotRunner,
     stop_on_sigint,
 )
+from services.common.config import cache_dir
 from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,
@@ -761,7 +761,7 @@ ROBOT_BACKBONE = SyntheticBackbone(
     cameras=("front", "wrist"), image_shape=(24, 32), state_dim=6, action_dim=6, chunk_length=4
 )
 # The synthetic bundle depends only on the embedding sizes: shared with the other service tests' cache.
-CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+CACHE = cache_dir()
 ACT_INSTRUCTION = "put the red cube in the bowl"
 ABSTAIN_INSTRUCTION = "hand me the dragon"
 

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import os
 import uuid
-from pathlib import Path
 
 import grpc
 import numpy as np
@@ -16,6 +14,7 @@ from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import router_pb2, router_pb2_grpc, scoring_pb2, tensor_pb2
 from att_wire.tensors import from_proto, to_proto
 from detector import CalibrationBundle, resolve_think
+from services.common.config import cache_dir
 from services.common.server import ServerConfig
 from services.router.server import RouterServiceConfig, build_router_server
 from services.scoring.server import ScoringServiceConfig, build_scoring_server
@@ -28,7 +27,7 @@ from testing.synthetic import (
 )
 
 torch.set_num_threads(1)
-CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+CACHE = cache_dir()
 ACT, THINK, ABSTAIN = tensor_pb2.DECISION_ACT, tensor_pb2.DECISION_THINK, tensor_pb2.DECISION_ABSTAIN
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import threading
 from pathlib import Path
 
@@ -16,13 +15,14 @@ from metrics_page import metrics_text
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.tensors import from_proto, to_proto
 from detector import DETECTOR_NAMES, CalibrationBundle
+from services.common.config import cache_dir
 from services.common.server import ServerConfig
 from services.scoring.core import BundleMismatch
 from services.scoring.server import ScoringServiceConfig, build_scoring_server
 from testing.synthetic import SyntheticBackbone, cached_synthetic_bundle
 
 torch.set_num_threads(1)
-CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+CACHE = cache_dir()
 BACKBONE = SyntheticBackbone()
 OTHER_BACKBONE = SyntheticBackbone(backbone_id="synthetic:other", vision_dim=10)
 

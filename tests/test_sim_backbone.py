@@ -23,13 +23,13 @@ def test_baseline_episode_with_the_real_smolvla_services(tmp_path: Path) -> None
     import torch
 
     from backbone.model import BackboneConfig
+    from services.common.config import cache_dir
     from services.common.server import ServerConfig
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
     from testing.checkpoints import tiny_smolvla_checkpoint
 
     torch.set_num_threads(1)
-    root = os.environ.get("ATT_CACHE_DIR")
-    cache = Path(root) / "checkpoints" if root else Path("/tmp") / "att-test-cache" / "checkpoints"
+    cache = cache_dir() / "checkpoints"
     config = EmbeddingServiceConfig(
         backbone=BackboneConfig(checkpoint=str(tiny_smolvla_checkpoint(cache))),
         serve_policy=True,

@@ -34,6 +34,7 @@ from clients.sim.runner import (  # noqa: E402
     write_collection,
 )
 from detector.dataset import load_dataset  # noqa: E402
+from services.common.config import cache_dir
 from testing.synthetic import (  # noqa: E402
     SyntheticBackbone,
     cached_synthetic_bundle,
@@ -43,7 +44,7 @@ from testing.synthetic import (  # noqa: E402
 from tools import cli as att_cli  # noqa: E402
 
 SIM_BACKBONE = SyntheticBackbone(image_shape=(64, 64), state_dim=8, action_dim=7, chunk_length=4)
-CACHE = Path(os.environ.get("ATT_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+CACHE = cache_dir()
 MAX_STEPS = 5
 
 

@@ -14,7 +14,7 @@ import grpc
 import numpy as np
 import pytest
 
-from services.common.config import add_dataclass_arguments, dataclass_from_args
+from services.common.config import add_dataclass_arguments, cache_dir, dataclass_from_args
 from tools import stack
 from tools.stack import (
     DEFAULT_METRICS_PORTS,
@@ -187,7 +187,7 @@ def artifacts() -> Artifacts:
     from tools.bootstrap import bootstrap_bundle
 
     checkpoint = stack.resolve_checkpoint(StackConfig())
-    bundle = bootstrap_bundle(Path(checkpoint), stack.cache_dir(), device="cpu", progress=False)
+    bundle = bootstrap_bundle(Path(checkpoint), cache_dir(), device="cpu", progress=False)
     return Artifacts(checkpoint, str(bundle), "bootstrap")
 
 

@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from services.common.config import cache_dir
+
 logger = logging.getLogger(__name__)
 
 # Bump when the recipe changes in a way the spec does not capture, so caches rebuild.
@@ -378,7 +380,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.unless_configured and os.environ.get("ATT_BUNDLE"):
         print(f"ATT_BUNDLE={os.environ['ATT_BUNDLE']}: no bootstrap needed")
         return 0
-    cache = Path(args.cache_dir or os.environ.get("ATT_CACHE_DIR") or ".cache")
+    cache = Path(args.cache_dir) if args.cache_dir else cache_dir()
     if args.checkpoint:
         checkpoint = Path(args.checkpoint)
     else:

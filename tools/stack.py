@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.common.config import TRUE_WORDS
+from services.common.config import TRUE_WORDS, cache_dir
 
 logger = logging.getLogger(__name__)
 
@@ -60,11 +60,6 @@ ENV_PREFIX = "ATT_"
 
 class StackError(RuntimeError):
     """The stack could not start, stop or be inspected; the message names the service and its log."""
-
-
-def cache_dir() -> Path:
-    """``$ATT_CACHE_DIR`` (the Makefile exports it), else ``./.cache``."""
-    return Path(os.environ.get("ATT_CACHE_DIR") or ".cache")
 
 
 def default_run_dir() -> Path:

@@ -11,47 +11,13 @@ import contextlib
 import functools
 import logging
 from collections.abc import Callable, Iterator, Mapping
-from typing import Any, NoReturn, TypeVar
+from typing import Any, TypeVar
 
 import grpc
 
 logger = logging.getLogger(__name__)
 
 F = TypeVar("F", bound=Callable[..., Any])
-
-
-def abort(context: grpc.ServicerContext, code: grpc.StatusCode, field: str, problem: str) -> NoReturn:
-    """Ends the call with ``code`` and the message "field: problem"."""
-    context.abort(code, f"{field}: {problem}" if field else problem)
-    raise AssertionError("unreachable: context.abort raises")  # pragma: no cover
-
-
-def invalid_argument(context: grpc.ServicerContext, field: str, problem: str) -> NoReturn:
-    abort(context, grpc.StatusCode.INVALID_ARGUMENT, field, problem)
-
-
-def not_found(context: grpc.ServicerContext, field: str, problem: str) -> NoReturn:
-    abort(context, grpc.StatusCode.NOT_FOUND, field, problem)
-
-
-def failed_precondition(context: grpc.ServicerContext, field: str, problem: str) -> NoReturn:
-    abort(context, grpc.StatusCode.FAILED_PRECONDITION, field, problem)
-
-
-def unavailable(context: grpc.ServicerContext, field: str, problem: str) -> NoReturn:
-    abort(context, grpc.StatusCode.UNAVAILABLE, field, problem)
-
-
-def resource_exhausted(context: grpc.ServicerContext, field: str, problem: str) -> NoReturn:
-    abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, field, problem)
-
-
-def deadline_exceeded(context: grpc.ServicerContext, field: str, problem: str) -> NoReturn:
-    abort(context, grpc.StatusCode.DEADLINE_EXCEEDED, field, problem)
-
-
-def internal(context: grpc.ServicerContext, field: str, problem: str) -> NoReturn:
-    abort(context, grpc.StatusCode.INTERNAL, field, problem)
 
 
 def _already_aborted(context: grpc.ServicerContext) -> bool:

@@ -193,11 +193,6 @@ def build_embedding_server(
     )
 
 
-def create_server(config: EmbeddingServiceConfig) -> tuple[grpc.Server, int]:
-    built = build_embedding_server(config)
-    return built.server, built.port
-
-
 def serve(config: EmbeddingServiceConfig) -> None:
     built = build_embedding_server(config)
     serve_forever(built.server, built.handle, config.server.shutdown_grace_s)

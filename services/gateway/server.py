@@ -794,11 +794,6 @@ def _bundle_expectation(embedding_info: tensor_pb2.BackboneInfo) -> BundleExpect
     )
 
 
-def create_server(config: GatewayServiceConfig) -> tuple[grpc.Server, int]:
-    built = build_gateway_server(config)
-    return built.server, built.port
-
-
 def serve(config: GatewayServiceConfig) -> None:
     built = build_gateway_server(config)
     serve_forever(built.server, built.handle, config.server.shutdown_grace_s)

@@ -146,11 +146,6 @@ def build_policy_server(config: PolicyServiceConfig, backend: PolicyBackend | No
     return PolicyServer(server, port, handle, servicer)
 
 
-def create_server(config: PolicyServiceConfig) -> tuple[grpc.Server, int]:
-    built = build_policy_server(config)
-    return built.server, built.port
-
-
 def serve(config: PolicyServiceConfig) -> None:
     built = build_policy_server(config)
     serve_forever(built.server, built.handle, config.server.shutdown_grace_s)

@@ -308,11 +308,6 @@ def build_router_server(config: RouterServiceConfig) -> RouterServer:
     return RouterServer(server, port, handle, servicer, tuple(channels))
 
 
-def create_server(config: RouterServiceConfig) -> tuple[grpc.Server, int]:
-    built = build_router_server(config)
-    return built.server, built.port
-
-
 def serve(config: RouterServiceConfig) -> None:
     built = build_router_server(config)
     serve_forever(built.server, built.handle, config.server.shutdown_grace_s)

@@ -129,11 +129,6 @@ def build_scoring_server(config: ScoringServiceConfig) -> ScoringServer:
     return ScoringServer(server, port, handle, servicer)
 
 
-def create_server(config: ScoringServiceConfig) -> tuple[grpc.Server, int]:
-    built = build_scoring_server(config)
-    return built.server, built.port
-
-
 def serve(config: ScoringServiceConfig) -> None:
     built = build_scoring_server(config)
     serve_forever(built.server, built.handle, config.server.shutdown_grace_s)
