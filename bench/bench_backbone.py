@@ -53,7 +53,7 @@ def _median_s(fn, repeats: int) -> float:
 def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int) -> dict:
     import torch
 
-    from backbone.model import BackboneConfig, load_backbone
+    from backbone import BackboneConfig, load_backbone
 
     t0 = time.perf_counter()
     bb = load_backbone(BackboneConfig(checkpoint=checkpoint, vlm_dtype=dtype, noise_seed=0))
@@ -111,7 +111,7 @@ def _rss_child(checkpoint: str, role: str, dtype: str) -> None:
 
     from att_wire.observation import observation_to_proto
     from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc
-    from backbone.model import BackboneConfig
+    from backbone import BackboneConfig
     from services.common.server import ServerConfig
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
     from services.policy.server import PolicyServiceConfig, build_policy_server

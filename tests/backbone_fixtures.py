@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from att_wire.observation import DecodedObservation
-from backbone.model import Backbone, BackboneConfig, load_backbone
+from backbone import Backbone, BackboneConfig, load_backbone
 from services.common.config import cache_dir
 from testing.checkpoints import tiny_smolvla_checkpoint
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 
-from backbone.model import BackboneConfig, load_backbone, observation_digest
+from backbone import BackboneConfig, load_backbone, observation_digest
 from backbone.pooling import masked_mean, vision_embedding
 from detector import fuse
 from services.policy.backend import BackendInfo, LerobotPolicyBackend, PolicyBackend

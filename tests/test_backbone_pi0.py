@@ -8,7 +8,7 @@ import pytest
 import torch
 from backbone_fixtures import checkpoint_cache_dir, make_observation
 
-from backbone.model import BackboneConfig, load_backbone
+from backbone import BackboneConfig, load_backbone
 from backbone.pi0 import Pi0Backbone
 from services.policy.backend import LerobotPolicyBackend
 from testing.checkpoints import tiny_pi0_checkpoint

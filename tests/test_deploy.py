@@ -394,7 +394,7 @@ def chain(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     from backbone_fixtures import checkpoint_cache_dir
     from detector_synthetic import make_three_regime_dataset
 
-    from backbone.model import BackboneConfig
+    from backbone import BackboneConfig
     from detector import calibrate
     from services.common.server import ServerConfig
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server

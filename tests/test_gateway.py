@@ -763,7 +763,7 @@ OOD_INSTRUCTIONS = (
 
 @pytest.mark.slow
 def test_full_chain_with_the_real_tiny_backbone(tiny_backbone, tiny_checkpoint, tmp_path):
-    from backbone.model import BackboneConfig
+    from backbone import BackboneConfig
     from detector import DetectorSettings, TrainSettings, calibrate, save_dataset
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
 

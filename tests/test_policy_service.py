@@ -11,7 +11,7 @@ from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  
 from att_wire.observation import observation_to_proto
 from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.tensors import from_proto, to_proto
-from backbone.model import BackboneConfig
+from backbone import BackboneConfig
 from services.common.server import ServerConfig
 from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
 from services.policy.backend import LerobotPolicyBackend

@@ -22,7 +22,7 @@ CHUNK = 3
 def test_baseline_episode_with_the_real_smolvla_services(tmp_path: Path) -> None:
     import torch
 
-    from backbone.model import BackboneConfig
+    from backbone import BackboneConfig
     from services.common.config import cache_dir
     from services.common.server import ServerConfig
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server

@@ -259,7 +259,7 @@ def build_bootstrap(
     progress: bool = True,
 ) -> Path:
     """Renders, embeds, calibrates and saves the bundle into ``out_dir/bundle`` (dataset in ``out_dir``)."""
-    from backbone.model import BackboneConfig, load_backbone
+    from backbone import BackboneConfig, load_backbone
     from detector import calibrate, save_dataset
 
     started = time.monotonic()

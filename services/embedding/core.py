@@ -17,7 +17,7 @@ from detector import fuse
 
 if TYPE_CHECKING:
     from att_wire.observation import DecodedObservation
-    from backbone.model import Backbone
+    from backbone import Backbone
 
 
 class LimitExceeded(ValueError):

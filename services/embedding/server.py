@@ -16,7 +16,7 @@ from att_wire.observation import ObservationSpec, observation_from_proto
 from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
-from backbone.model import Backbone, BackboneConfig, BackboneInfo, load_backbone
+from backbone import Backbone, BackboneConfig, BackboneInfo, load_backbone
 from services.common.errors import handle_errors
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.embedding.core import EmbeddingCore, EmbeddingLimits, LimitExceeded

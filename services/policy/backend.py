@@ -15,7 +15,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from att_wire.observation import DecodedObservation
-    from backbone.model import Backbone
+    from backbone import Backbone
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ import grpc
 from prometheus_client import CollectorRegistry
 
 from att_wire.pb import policy_pb2_grpc
-from backbone.model import Backbone
+from backbone import Backbone
 from services.policy.backend import LerobotPolicyBackend
 from services.policy.core import PolicyCore
 from services.policy.server import PolicyServicer

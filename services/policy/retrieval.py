@@ -240,7 +240,7 @@ def fused_embed_fn(backbone: Any) -> EmbedFn:
 
 def create_backend(config: Any) -> RetrievalPolicyBackend:
     """Builds the backend from services.policy.server.PolicyServiceConfig (backend="retrieval")."""
-    from backbone.model import load_backbone
+    from backbone import load_backbone
     from services.policy.demonstrations import load_demonstrations
 
     if not getattr(config, "retrieval_library", ""):

@@ -12,7 +12,7 @@ from att_wire.observation import ObservationSpec, observation_from_proto
 from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
-from backbone.model import BackboneConfig
+from backbone import BackboneConfig
 from services.common.errors import handle_errors
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.policy.backend import PolicyBackend
@@ -110,7 +110,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
 
 def make_backend(config: PolicyServiceConfig) -> PolicyBackend:
     if config.backend == "lerobot":
-        from backbone.model import load_backbone
+        from backbone import load_backbone
         from services.policy.backend import LerobotPolicyBackend
 
         return LerobotPolicyBackend(load_backbone(config.backbone), config.chunk_length or None)
