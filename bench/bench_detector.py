@@ -2,7 +2,7 @@
 
 Scores a batch of 10,000 samples (Dv=768, Dt=960, the paper's SmolVLA dims) through the three GMMs (vision,
 text, fused; D'=64, K=3) and the 1-NN detector against a 16k-row reference set, then one sample at a time.
-Targets (issue 3): batch < 100 ms, one sample < 200 us. Prints median figures and a final JSON line.
+Targets: batch < 100 ms, one sample < 200 us. Prints median figures and a final JSON line.
 
 The embeddings are low-rank Gaussian features plus noise. With ``--structure scenes`` (default) they are drawn
 the way first frames of rollouts look: a finite set of scenes (40: four LIBERO suites x ten tasks), each a

@@ -216,8 +216,13 @@ def test_dockerfile_builds_the_project_with_constraints_and_a_health_probe(name:
     assert re.search(rf"^EXPOSE {port} {metrics}$", text, flags=re.MULTILINE)
     assert re.search(rf'HEALTHCHECK .*\n\s+CMD \["grpc_health_probe", "-addr=127\.0\.0\.1:{port}"', text)
     assert f'ENTRYPOINT ["att", "serve", "{name}"]' in text
-    # Every file the image copies exists in the build context.
-    for source in re.findall(r"^COPY (?!--from)(.+) \S+$", text, flags=re.MULTILINE):
+    # Every file the image copies exists in the build context (and it copies the code: wire, libraries, services).
+    copies = re.findall(r"^COPY (?!--from)(.+) \S+$", text, flags=re.MULTILINE)
+    copied = {item.rstrip("/") for source in copies for item in source.split()}
+    assert {"wire", "detector", "backbone", "services", "tools"} <= copied, (
+        f"{name}.Dockerfile copies {copied}"
+    )
+    for source in copies:
         for item in source.split():
             assert (ROOT / item).exists(), f"{name}.Dockerfile copies missing {item}"
 
@@ -226,7 +231,7 @@ def test_dockerfile_builds_the_project_with_constraints_and_a_health_probe(name:
 
 
 def exported_metric_names() -> set[str]:
-    """Every metric family the services register (gateway, scoring, router, embedding, policy, gRPC)."""
+    """The metric families of the gateway and of every server's gRPC interceptor (what the rules and dashboard read)."""
     from prometheus_client import CollectorRegistry
 
     from services.common.server import MetricsInterceptor
