@@ -120,7 +120,7 @@ services:
       - --server-port=50054
       - --server-metrics-port=9104
       - --scoring-target=scoring:50053
-      # true: the router scores with its own copy of the bundle, one hop fewer per StartEpisode (README)
+      # true: the router scores with its own copy of the bundle, one hop fewer per StartEpisode (docs/deployment.md)
       - --score-in-process=${ATT_ROUTER_SCORE_IN_PROCESS:-false}
       - --embedding-target=embedding:50052
     ports: ["50054:50054", "9104:9104"]
@@ -152,9 +152,9 @@ services:
       - --policy-target=policy:50055
       - --episode-store=/var/cache/att/episodes
       # true: the gateway routes with its own copy of the bundle (ATT_BUNDLE or the bootstrap), without the
-      # router and scoring hops; ReloadBundle then goes to the gateway's port (README)
+      # router and scoring hops; ReloadBundle then goes to the gateway's port (docs/deployment.md)
       - --route-in-process=${ATT_GATEWAY_ROUTE_IN_PROCESS:-false}
-      # true: the first PredictChunk runs alongside Embed and Route (README)
+      # true: the first PredictChunk runs alongside Embed and Route (docs/deployment.md)
       - --speculative-first-chunk=${ATT_GATEWAY_SPECULATIVE_FIRST_CHUNK:-false}
     ports: ["50051:50051", "9101:9101"]
     depends_on:

@@ -60,7 +60,7 @@ def _add_calibrate(subparsers: argparse._SubParsersAction, configs: tuple[str, .
         "calibrate", help="fit a calibration bundle (PCA + GMM/kNN + router MLP) on a dataset D"
     )
     cal.add_argument(
-        "--dataset", required=True, type=Path, help="rollout dataset .npz (README: dataset format)"
+        "--dataset", required=True, type=Path, help="rollout dataset .npz (format: docs/formats.md)"
     )
     cal.add_argument("--out", required=True, type=Path, help="bundle directory to write")
     cal.add_argument(
