@@ -3,6 +3,7 @@
 The package's public API; importers use these names, not the modules that hold them.
 """
 
-from backbone.model import Backbone, BackboneConfig, BackboneInfo, load_backbone, observation_digest
+from backbone.base import Backbone, BackboneConfig, BackboneInfo, observation_digest
+from backbone.loader import load_backbone
 
 __all__ = ["Backbone", "BackboneConfig", "BackboneInfo", "load_backbone", "observation_digest"]

@@ -1,7 +1,7 @@
 """Embedding service logic (no grpc): request limits around a shared Backbone.
 
 z_vis, z_text and z_fused (Section III-A), text-only embeddings and Think (Fig. 2). The backbone may be shared
-with a policy service in the same process (one vision pass, see backbone/model.py).
+with a policy service in the same process (one vision pass, see backbone/base.py).
 """
 
 from __future__ import annotations

@@ -60,7 +60,7 @@ def resolve_chunk_length(requested: int | None, configured: int) -> int:
 
 
 class LerobotPolicyBackend:
-    """Action chunks from a lerobot VLA through ``predict_action_chunk`` (see backbone/model.py).
+    """Action chunks from a lerobot VLA through ``predict_action_chunk`` (see backbone/base.py).
 
     ``last_reused_vision`` tells whether the last chunk took its vision features from an Embed pass.
     """

@@ -1,4 +1,4 @@
-"""Offline random-weight SmolVLA (and pi0) checkpoints: no hub, no downloaded weights.
+"""Offline random-weight SmolVLA checkpoints: no hub, no downloaded weights.
 
 lerobot builds SmolVLA's VLM from ``AutoConfig.from_pretrained(vlm_model_name)`` when ``load_vlm_weights=False``
 and always loads the processor and tokenizer from the same name. So a checkpoint here is two directories:
@@ -6,30 +6,22 @@ and always loads the processor and tokenizer from the same name. So a checkpoint
 ``policy/`` (lerobot ``save_pretrained`` of the policy plus its pre/post processors, pointing at ``vlm/``).
 
 The tiny architecture keeps the tests fast; ``build_full_smolvla`` uses the public SmolVLM2-500M values
-for benchmarks. ``att fixtures`` and scripts/make_tiny_checkpoints.py call :func:`main`.
+for benchmarks.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import logging
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.common.config import cache_dir
-
-logger = logging.getLogger(__name__)
-
-# Bump when the fixture layout or architecture changes so cached copies are rebuilt.
-FIXTURE_VERSION = 1
-LIBERO_CAMERAS = ("image", "wrist_image")
-LIBERO_STATE_DIM = 8
-LIBERO_ACTION_DIM = 7
-_MARKER = "fixture.json"
+from testing.checkpoints.common import (
+    CORPUS,
+    LIBERO_ACTION_DIM,
+    LIBERO_CAMERAS,
+    LIBERO_STATE_DIM,
+    dataset_stats,
+    policy_features,
+)
 
 # SmolVLM chat special tokens; lerobot reads fake_image_token_id / global_image_token_id off the tokenizer.
 _SPECIAL = {
@@ -39,22 +31,6 @@ _SPECIAL = {
     "end_of_utterance_token": "<end_of_utterance>",
 }
 _BOS, _EOS = "<|im_start|>", "<|endoftext|>"
-
-# A small corpus so the BPE tokenizer knows the words of LIBERO instructions and of the Think prompt.
-_CORPUS = [
-    "pick up the black bowl between the plate and the ramekin and place it on the plate",
-    "pick up the alphabet soup and place it in the basket",
-    "put the wine bottle on top of the cabinet",
-    "open the middle drawer of the cabinet",
-    "turn on the stove and put the moka pot on it",
-    "put both the cream cheese box and the butter in the basket",
-    "push the plate to the front of the stove",
-    "You are the reasoning module of a robot. The task is: Look at the image and answer in this format:",
-    "Objects: [color, type] of relevant objects Target: the object the task refers to Steps: list of task subgoals",
-    "Be concrete and brief. Do not add anything else. Plan: User: Assistant:",
-    "red green blue white yellow orange brown ketchup tomato sauce milk salad dressing bbq orange juice",
-    "0 1 2 3 4 5 6 7 8 9 . , : ; [ ] ( ) - ' \"",
-]
 
 
 @dataclass(frozen=True)
@@ -96,7 +72,7 @@ TINY_ARCH = SmolVLMArch(
     vocab_size=None,
     num_vlm_layers=4,
 )
-# Public SmolVLM2-500M-Video-Instruct values (see shared/notes/environment.md).
+# Public SmolVLM2-500M-Video-Instruct values.
 FULL_ARCH = SmolVLMArch(
     vision_hidden=768,
     vision_intermediate=3072,
@@ -127,7 +103,7 @@ def _build_tokenizer(vocab_size: int | None):
     trainer = trainers.BpeTrainer(
         vocab_size=400, special_tokens=specials, initial_alphabet=pre_tokenizers.ByteLevel.alphabet()
     )
-    tok.train_from_iterator(_CORPUS, trainer=trainer)
+    tok.train_from_iterator(CORPUS, trainer=trainer)
     fast = PreTrainedTokenizerFast(
         tokenizer_object=tok,
         bos_token=_BOS,
@@ -203,37 +179,6 @@ def build_vlm_dir(out_dir: Path, arch: SmolVLMArch) -> Path:
     return out_dir
 
 
-def _dataset_stats(state_dim: int, action_dim: int) -> dict:
-    import torch
-
-    return {
-        "observation.state": {
-            "mean": torch.zeros(state_dim),
-            "std": torch.ones(state_dim),
-            "min": -torch.ones(state_dim),
-            "max": torch.ones(state_dim),
-        },
-        "action": {
-            "mean": torch.zeros(action_dim),
-            "std": torch.full((action_dim,), 0.5),
-            "min": -torch.ones(action_dim),
-            "max": torch.ones(action_dim),
-        },
-    }
-
-
-def _features(cameras: tuple[str, ...], image_hw: tuple[int, int], state_dim: int, action_dim: int):
-    from lerobot.configs import FeatureType, PolicyFeature
-
-    inputs = {
-        f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw))
-        for c in cameras
-    }
-    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
-    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))}
-    return inputs, outputs
-
-
 def build_smolvla(
     out_dir: Path | str,
     arch: SmolVLMArch,
@@ -255,7 +200,7 @@ def build_smolvla(
     out = Path(out_dir)
     vlm_dir = build_vlm_dir(out / "vlm", arch)
     hw = image_hw or (arch.image_size, arch.image_size)
-    inputs, outputs = _features(tuple(cameras), hw, state_dim, action_dim)
+    inputs, outputs = policy_features(tuple(cameras), hw, state_dim, action_dim)
     torch.manual_seed(seed)
     cfg = SmolVLAConfig(
         vlm_model_name=str(vlm_dir.resolve()),
@@ -271,7 +216,7 @@ def build_smolvla(
         push_to_hub=False,
     )
     policy = SmolVLAPolicy(cfg)
-    pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=_dataset_stats(state_dim, action_dim))
+    pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=dataset_stats(state_dim, action_dim))
     policy_dir = out / "policy"
     policy.save_pretrained(policy_dir)
     pre.save_pretrained(policy_dir)
@@ -290,94 +235,3 @@ def build_full_smolvla(out_dir: Path | str, **kwargs) -> Path:
     """Full-size SmolVLA architecture (SmolVLM2-500M, 16 of 32 text layers) with random weights."""
     kwargs.setdefault("image_hw", (256, 256))
     return build_smolvla(out_dir, FULL_ARCH, **kwargs)
-
-
-def build_tiny_pi0(out_dir: Path | str, *, seed: int = 0) -> Path:
-    """Random-weight pi0 checkpoint (PaliGemma backbone) for the pi0 code path; see backbone/pi0.py."""
-    from backbone.pi0 import build_pi0_checkpoint
-
-    return build_pi0_checkpoint(Path(out_dir), seed=seed)
-
-
-_BUILDERS = {
-    "tiny_smolvla": build_tiny_smolvla,
-    "full_smolvla": build_full_smolvla,
-    "tiny_pi0": build_tiny_pi0,
-}
-
-
-def cached_checkpoint(kind: str, cache_dir: Path | str) -> Path:
-    """Builds checkpoint ``kind`` once into ``cache_dir`` and returns its policy directory.
-
-    Safe against concurrent builders: each builds into a private temporary directory, then renames it in.
-    """
-    if kind not in _BUILDERS:
-        raise ValueError(f"kind must be one of {sorted(_BUILDERS)}, got {kind!r}")
-    root = Path(cache_dir) / f"{kind}-v{FIXTURE_VERSION}"
-    if (root / _MARKER).is_file():
-        return root / "policy"
-    Path(cache_dir).mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{kind}-", dir=cache_dir))
-    try:
-        os.environ.setdefault("HF_HUB_OFFLINE", "1")
-        _BUILDERS[kind](tmp)
-        (tmp / _MARKER).write_text(json.dumps({"kind": kind, "version": FIXTURE_VERSION}))
-        # The policy config stores the absolute vlm path; rewrite it for the final location.
-        _relocate(tmp, root)
-        try:
-            os.rename(tmp, root)
-        except OSError:
-            if not (root / _MARKER).is_file():
-                raise
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return root / "policy"
-
-
-def _relocate(tmp: Path, root: Path) -> None:
-    """Rewrites absolute paths to ``tmp`` inside the JSON configs so they point at ``root``."""
-    old, new = str(tmp.resolve()), str(root.resolve())
-    for path in (tmp / "policy").glob("*.json"):
-        text = path.read_text()
-        if old in text:
-            path.write_text(text.replace(old, new))
-
-
-def tiny_smolvla_checkpoint(cache_dir: Path | str) -> Path:
-    """The cached tiny SmolVLA policy directory (built on first use). Used by tests and the local stack."""
-    return cached_checkpoint("tiny_smolvla", cache_dir)
-
-
-def tiny_pi0_checkpoint(cache_dir: Path | str) -> Path:
-    return cached_checkpoint("tiny_pi0", cache_dir)
-
-
-def default_cache_dir() -> Path:
-    return cache_dir() / "checkpoints"
-
-
-def main(args: argparse.Namespace) -> int:
-    out = Path(args.out) if args.out else default_cache_dir()
-    for kind in args.kinds or ["tiny_smolvla"]:
-        policy_dir = cached_checkpoint(kind, out)
-        print(f"{kind}: {policy_dir}")
-    return 0
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "kinds",
-        nargs="*",
-        default=None,
-        choices=sorted(_BUILDERS),
-        help="which checkpoints to build (default: tiny_smolvla)",
-    )
-    parser.add_argument("--out", default=None, help="cache directory (default: $ATT_CACHE_DIR/checkpoints)")
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Adds `att fixtures`."""
-    parser = subparsers.add_parser("fixtures", help="build offline random-weight SmolVLA / pi0 checkpoints")
-    add_arguments(parser)
-    parser.set_defaults(func=main)

@@ -1,6 +1,7 @@
-"""A lerobot VLA checkpoint as a backbone: routing embeddings (Section III-A), Think (Fig. 2) and action chunks.
+"""The architecture-independent backbone: routing embeddings (Section III-A), Think (Fig. 2) and action chunks.
 
-One ``Backbone`` instance holds one lerobot policy (SmolVLA or pi0) with lerobot's own pre/post processors.
+One ``Backbone`` instance holds one lerobot policy with lerobot's own pre/post processors; a subclass per
+architecture (backbone/smolvla.py, backbone/pi0.py) says where the vision encoder and the text decoder live.
 The embedding and the policy services of one process share it, which gives the "one vision pass": ``embed`` keeps
 the ViT hidden states it computed for an observation (keyed by episode id and a digest of the images) and the
 policy's next chunk for that episode and observation takes them instead of running the vision encoder again.
@@ -34,7 +35,9 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 IMAGE_PREFIX = "observation.images."
-_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+VLM_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+# Written next to a fixture checkpoint's policy directory (testing.checkpoints): a cache-independent identity.
+FIXTURE_MARKER = "fixture.json"
 
 
 @dataclass
@@ -71,8 +74,8 @@ class BackboneConfig:
     num_threads: int = field(default=0, metadata={"help": "torch CPU threads; 0 leaves torch's default"})
 
     def __post_init__(self) -> None:
-        if self.vlm_dtype not in _DTYPES:
-            raise ValueError(f"vlm_dtype: must be one of {sorted(_DTYPES)}, got {self.vlm_dtype!r}")
+        if self.vlm_dtype not in VLM_DTYPES:
+            raise ValueError(f"vlm_dtype: must be one of {sorted(VLM_DTYPES)}, got {self.vlm_dtype!r}")
         if self.text_max_tokens < 1 or self.think_max_new_tokens < 1:
             raise ValueError("text_max_tokens and think_max_new_tokens must be >= 1")
         if self.feature_cache_size < 0:
@@ -113,7 +116,7 @@ def _is_local(checkpoint: str) -> bool:
 
 def _backbone_id(kind: str, checkpoint: str) -> str:
     if _is_local(checkpoint):
-        marker = Path(checkpoint).resolve().parent / "fixture.json"
+        marker = Path(checkpoint).resolve().parent / FIXTURE_MARKER
         if marker.is_file():  # a fixture: stable id across cache locations
             meta = json.loads(marker.read_text())
             return f"{kind}:fixture/{meta['kind']}-v{meta['version']}"
@@ -351,134 +354,3 @@ class Backbone:
             for key in [k for k in self._features if k[0] == episode_id]:
                 del self._features[key]
             self.policy.reset()
-
-
-class SmolVLABackbone(Backbone):
-    """SmolVLA: SmolVLM2 (SigLIP-style ViT + Llama decoder, first num_vlm_layers layers) and an action expert."""
-
-    kind = "smolvla"
-
-    @property
-    def _vlm(self) -> Any:
-        return self.policy.model.vlm_with_expert
-
-    def _vision_dim(self) -> int:
-        return int(self._vlm.config.vision_config.hidden_size)
-
-    def _text_dim(self) -> int:
-        return int(self._vlm.config.text_config.hidden_size)
-
-    def _vision_hidden(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        vision = self._vlm.get_vlm_model().vision_model
-        return vision(pixel_values=pixel_values.to(dtype=vision.dtype)).last_hidden_state
-
-    def _install_vision_hook(self) -> None:
-        vlm = self._vlm
-
-        def embed_image(image: torch.Tensor) -> torch.Tensor:  # same as lerobot's, vision pass shared
-            return vlm.get_vlm_model().connector(self._policy_vision(image))
-
-        vlm.embed_image = embed_image
-
-    def _text_hidden(self, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-        text_model = self._vlm.get_vlm_model().text_model
-        return text_model(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
-
-    def _prepare_images(self, batch: dict) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        return self.policy.prepare_images(batch)
-
-    @property
-    def tokenizer(self) -> Any:
-        return self._vlm.processor.tokenizer
-
-    def _generate_think(self, observation: DecodedObservation, prompt: str, max_new_tokens: int) -> str:
-        from PIL import Image
-
-        processor = self._vlm.processor
-        camera = self.config.think_camera or self.cameras[0]
-        if camera not in observation.images:
-            raise ValueError(f"observation.images: Think needs camera {camera!r}")
-        image = Image.fromarray(np.ascontiguousarray(observation.images[camera]))
-        messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": prompt}]}]
-        if getattr(processor, "chat_template", None):
-            text = processor.apply_chat_template(messages, add_generation_prompt=True)
-        else:  # SmolVLM's chat format, for tokenizers saved without a template (the offline fixtures)
-            text = f"<|im_start|>User:<image>{prompt}<end_of_utterance>\nAssistant:"
-        inputs = processor(text=[text], images=[[image]], return_tensors="pt").to(self.device)
-        vlm = self._vlm.vlm
-        inputs["pixel_values"] = inputs["pixel_values"].to(dtype=vlm.dtype)
-        tokenizer = processor.tokenizer
-        out = vlm.generate(
-            **inputs,
-            max_new_tokens=max_new_tokens,
-            do_sample=False,
-            pad_token_id=tokenizer.pad_token_id,
-            eos_token_id=tokenizer.eos_token_id,
-        )
-        new_tokens = out[0, inputs["input_ids"].shape[1] :]
-        return tokenizer.decode(new_tokens, skip_special_tokens=True)
-
-
-def _policy_class(kind: str) -> Any:
-    if kind == "smolvla":
-        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
-
-        return SmolVLAPolicy
-    if kind == "pi0":
-        from lerobot.policies.pi0.modeling_pi0 import PI0Policy
-
-        return PI0Policy
-    raise ValueError(f"checkpoint: policy type {kind!r} is not supported (smolvla, pi0)")
-
-
-def load_backbone(config: BackboneConfig) -> Backbone:
-    """Loads a SmolVLA or pi0 checkpoint (local directory or hub id) with lerobot's pre/post processors."""
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import make_pre_post_processors
-
-    if not config.checkpoint:
-        raise ValueError("checkpoint: a local directory or hub id is required")
-    if config.num_threads:
-        torch.set_num_threads(config.num_threads)
-    policy_cfg = PreTrainedConfig.from_pretrained(config.checkpoint)
-    kind = policy_cfg.type
-    policy_cls = _policy_class(kind)
-    policy_cfg.device = config.device
-    pre_overrides: dict[str, dict] = {"device_processor": {"device": config.device}}
-    if kind == "smolvla":
-        # The checkpoint's safetensors hold every weight; building the VLM from its config is enough.
-        policy_cfg.load_vlm_weights = False
-        if config.vlm_model_name:
-            policy_cfg.vlm_model_name = config.vlm_model_name
-            pre_overrides["tokenizer_processor"] = {"tokenizer_name": config.vlm_model_name}
-    elif kind == "pi0":
-        from backbone.pi0 import prepare_pi0_config
-
-        pre_overrides.update(prepare_pi0_config(policy_cfg, config))
-    if kind == "pi0":
-        from backbone.pi0 import pi0_build_context
-
-        with pi0_build_context(config.checkpoint):
-            policy = policy_cls.from_pretrained(config.checkpoint, config=policy_cfg)
-    else:
-        policy = policy_cls.from_pretrained(config.checkpoint, config=policy_cfg)
-    pre, post = make_pre_post_processors(
-        policy_cfg,
-        pretrained_path=config.checkpoint,
-        preprocessor_overrides=pre_overrides,
-        postprocessor_overrides={"device_processor": {"device": "cpu"}},
-    )
-    dtype = _DTYPES[config.vlm_dtype]
-    if kind == "smolvla":
-        if dtype != torch.float32:
-            # Only the VLM: casting the whole policy breaks lerobot's action head (dtype mismatch).
-            policy.model.vlm_with_expert.vlm.to(dtype=dtype)
-        backbone: Backbone = SmolVLABackbone(policy, pre, post, config)
-    else:
-        from backbone.pi0 import Pi0Backbone
-
-        backbone = Pi0Backbone(policy, pre, post, config)
-    logger.info(
-        "loaded %s (%s, vlm %s) on %s", backbone.info.backbone_id, kind, config.vlm_dtype, config.device
-    )
-    return backbone

@@ -1,0 +1,102 @@
+"""SmolVLA through lerobot: the SmolVLM2 backbone (SigLIP-style ViT + Llama decoder) as a routing backbone."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from backbone.base import Backbone, BackboneConfig
+
+if TYPE_CHECKING:
+    from att_wire.observation import DecodedObservation
+
+
+def smolvla_policy_class() -> Any:
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    return SmolVLAPolicy
+
+
+def prepare_smolvla_config(policy_cfg: Any, config: BackboneConfig) -> dict[str, dict]:
+    """SmolVLA config adjustments before loading; returns preprocessor overrides."""
+    # The checkpoint's safetensors hold every weight; building the VLM from its config is enough.
+    policy_cfg.load_vlm_weights = False
+    overrides: dict[str, dict] = {}
+    if config.vlm_model_name:
+        policy_cfg.vlm_model_name = config.vlm_model_name
+        overrides["tokenizer_processor"] = {"tokenizer_name": config.vlm_model_name}
+    return overrides
+
+
+def cast_smolvla(policy: Any, dtype: torch.dtype) -> None:
+    """Only the VLM: casting the whole policy breaks lerobot's action head (dtype mismatch)."""
+    if dtype != torch.float32:
+        policy.model.vlm_with_expert.vlm.to(dtype=dtype)
+
+
+class SmolVLABackbone(Backbone):
+    """SmolVLA: SmolVLM2 (SigLIP-style ViT + Llama decoder, first num_vlm_layers layers) and an action expert."""
+
+    kind = "smolvla"
+
+    @property
+    def _vlm(self) -> Any:
+        return self.policy.model.vlm_with_expert
+
+    def _vision_dim(self) -> int:
+        return int(self._vlm.config.vision_config.hidden_size)
+
+    def _text_dim(self) -> int:
+        return int(self._vlm.config.text_config.hidden_size)
+
+    def _vision_hidden(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        vision = self._vlm.get_vlm_model().vision_model
+        return vision(pixel_values=pixel_values.to(dtype=vision.dtype)).last_hidden_state
+
+    def _install_vision_hook(self) -> None:
+        vlm = self._vlm
+
+        def embed_image(image: torch.Tensor) -> torch.Tensor:  # same as lerobot's, vision pass shared
+            return vlm.get_vlm_model().connector(self._policy_vision(image))
+
+        vlm.embed_image = embed_image
+
+    def _text_hidden(self, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+        text_model = self._vlm.get_vlm_model().text_model
+        return text_model(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
+
+    def _prepare_images(self, batch: dict) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        return self.policy.prepare_images(batch)
+
+    @property
+    def tokenizer(self) -> Any:
+        return self._vlm.processor.tokenizer
+
+    def _generate_think(self, observation: DecodedObservation, prompt: str, max_new_tokens: int) -> str:
+        from PIL import Image
+
+        processor = self._vlm.processor
+        camera = self.config.think_camera or self.cameras[0]
+        if camera not in observation.images:
+            raise ValueError(f"observation.images: Think needs camera {camera!r}")
+        image = Image.fromarray(np.ascontiguousarray(observation.images[camera]))
+        messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": prompt}]}]
+        if getattr(processor, "chat_template", None):
+            text = processor.apply_chat_template(messages, add_generation_prompt=True)
+        else:  # SmolVLM's chat format, for tokenizers saved without a template (the offline fixtures)
+            text = f"<|im_start|>User:<image>{prompt}<end_of_utterance>\nAssistant:"
+        inputs = processor(text=[text], images=[[image]], return_tensors="pt").to(self.device)
+        vlm = self._vlm.vlm
+        inputs["pixel_values"] = inputs["pixel_values"].to(dtype=vlm.dtype)
+        tokenizer = processor.tokenizer
+        out = vlm.generate(
+            **inputs,
+            max_new_tokens=max_new_tokens,
+            do_sample=False,
+            pad_token_id=tokenizer.pad_token_id,
+            eos_token_id=tokenizer.eos_token_id,
+        )
+        new_tokens = out[0, inputs["input_ids"].shape[1] :]
+        return tokenizer.decode(new_tokens, skip_special_tokens=True)
