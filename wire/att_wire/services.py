@@ -1,9 +1,10 @@
 """The five att.v1 services' full names, and the one table of their idempotent methods.
 
-Channels between services retry UNAVAILABLE only for the methods listed in ``IDEMPOTENT`` (see
-att_wire/channel.py): calls with no side effects, or whose repetition changes nothing (Reset of an
-episode). Route / ContinueRoute (Think once, claims the episode), Think (expensive, may sample) and PredictChunk
-(advances the policy's per-episode state) are never retried.
+Channels between services, and those of att_wire.client, retry UNAVAILABLE only for the methods listed in
+``IDEMPOTENT`` (see att_wire/channel.py): calls with no side effects, or whose repetition changes nothing (Reset
+of an episode). StartEpisode / Step / EndEpisode (open, advance, record an episode), Route / ContinueRoute (Think
+once, claims the episode), Think (expensive, may sample), PredictChunk (advances the policy's per-episode state)
+and ReloadBundle are never retried.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ SERVICE_BY_ROLE = {
 }
 
 IDEMPOTENT: tuple[tuple[str, str], ...] = (
+    (GATEWAY_SERVICE, "GetBackboneInfo"),
     (EMBEDDING_SERVICE, "Embed"),
     (EMBEDDING_SERVICE, "EmbedText"),
     (EMBEDDING_SERVICE, "GetBackboneInfo"),

@@ -1,0 +1,100 @@
+"""What every service's client shares: the channel and its deadline, and the messages several services send."""
+
+from __future__ import annotations
+
+from typing import Any, TypeVar
+
+import grpc
+import numpy as np
+
+from att_wire.channel import MiB, create_channel
+from att_wire.pb import router_pb2, tensor_pb2
+from att_wire.services import IDEMPOTENT
+from att_wire.tensors import from_proto
+
+DECISIONS: dict[int, str] = {
+    tensor_pb2.DECISION_ACT: "act",
+    tensor_pb2.DECISION_THINK: "think",
+    tensor_pb2.DECISION_ABSTAIN: "abstain",
+    tensor_pb2.DECISION_UNSPECIFIED: "unspecified",
+}
+
+
+def decision_name(decision: int) -> str:
+    return DECISIONS.get(decision, "unspecified")
+
+
+def timings_dict(t: tensor_pb2.StageTimings) -> dict[str, float]:
+    return {
+        "embed": t.embed_seconds,
+        "score": t.score_seconds,
+        "route": t.route_seconds,
+        "think": t.think_seconds,
+        "policy": t.policy_seconds,
+        "total": t.total_seconds,
+    }
+
+
+def backbone_info_dict(info: tensor_pb2.BackboneInfo) -> dict[str, Any]:
+    return {
+        "backbone_id": info.backbone_id,
+        "vision_dim": info.vision_dim,
+        "text_dim": info.text_dim,
+        "cameras": tuple(info.cameras),
+        "state_dim": info.state_dim,
+        "action_dim": info.action_dim,
+        "image_height": info.image_height,
+        "image_width": info.image_width,
+    }
+
+
+def think_trace_dict(t: router_pb2.ThinkTrace) -> dict[str, Any] | None:
+    """A ThinkTrace as a dict, None when Think did not run."""
+    if not t.ran:
+        return None
+    return {
+        "ran": True,
+        "parsed": t.parsed,
+        "raw_text": t.raw_text,
+        "parse_error": t.parse_error,
+        "enriched_instruction": t.enriched_instruction,
+        "decision_after": decision_name(t.decision_after),
+        "score_vector_before": np.array(t.score_vector_before, np.float32),
+        "score_vector_after": np.array(t.score_vector_after, np.float32),
+        "score_vector_after_names": tuple(t.score_vector_after_names),
+        "probabilities_before": np.array(t.probabilities_before, np.float32),
+        "probabilities_after": np.array(t.probabilities_after, np.float32),
+        "z_text_think": (
+            np.array(from_proto(t.z_text_think, "think.z_text_think", dtype="float32", ndim=2))
+            if t.HasField("z_text_think") and t.z_text_think.data
+            else None
+        ),
+    }
+
+
+_Client = TypeVar("_Client", bound="ServiceClient")
+
+
+class ServiceClient:
+    """A channel to one service with a deadline of ``timeout_s`` on every call. The channel retries UNAVAILABLE
+    for the idempotent methods of att_wire.services.IDEMPOTENT only."""
+
+    def __init__(self, target: str, *, timeout_s: float = 30.0, max_message_bytes: int = 16 * MiB):
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s: must be > 0, got {timeout_s}")
+        self.target = target
+        self.timeout_s = timeout_s
+        self.channel = create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_message_bytes)
+
+    def wait_until_ready(self, timeout_s: float = 30.0) -> None:
+        """Blocks until the channel connects (raises grpc.FutureTimeoutError otherwise)."""
+        grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self: _Client) -> _Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,171 @@
+"""The episode API: GatewayClient, and RoutedPolicy, a policy-like wrapper around it."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from att_wire.channel import MiB
+from att_wire.client._base import (
+    ServiceClient,
+    backbone_info_dict,
+    decision_name,
+    think_trace_dict,
+    timings_dict,
+)
+from att_wire.observation import observation_dict_to_proto
+from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
+from att_wire.tensors import from_proto
+
+
+@dataclass
+class EpisodeStart:
+    """StartEpisode's answer. ``decision`` is "act" or "abstain"; ``first_chunk`` is set when it acts."""
+
+    episode_id: str
+    decision: str
+    initial_decision: str
+    reason: str
+    first_chunk: np.ndarray | None
+    score_vector: np.ndarray
+    score_vector_names: tuple[str, ...]
+    probabilities: np.ndarray
+    detector_scores: np.ndarray
+    detector_names: tuple[str, ...]
+    think: dict[str, Any] | None
+    timings: dict[str, float]
+    bundle_id: str
+
+    @property
+    def acts(self) -> bool:
+        return self.decision == "act"
+
+
+@dataclass
+class EpisodeEnd:
+    recorded: bool
+    decision: str
+    reason: str
+    steps: int
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def episode_start_from_proto(r: gateway_pb2.StartEpisodeResponse) -> EpisodeStart:
+    first_chunk = None
+    if r.decision == tensor_pb2.DECISION_ACT and r.HasField("first_chunk"):
+        first_chunk = np.array(from_proto(r.first_chunk, "first_chunk", dtype="float32", ndim=2, finite=True))
+    return EpisodeStart(
+        episode_id=r.episode_id,
+        decision=decision_name(r.decision),
+        initial_decision=decision_name(r.initial_decision),
+        reason=r.reason,
+        first_chunk=first_chunk,
+        score_vector=np.array(r.score_vector, np.float32),
+        score_vector_names=tuple(r.score_vector_names),
+        probabilities=np.array(r.probabilities, np.float32),
+        detector_scores=np.array(r.detector_scores, np.float32),
+        detector_names=tuple(r.detector_names),
+        think=think_trace_dict(r.think),
+        timings=timings_dict(r.timings),
+        bundle_id=r.bundle_id,
+    )
+
+
+class GatewayClient(ServiceClient):
+    """The episode API. ``jpeg_quality`` sends camera frames as JPEG (needs Pillow) instead of raw bytes."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout_s: float = 30.0,
+        jpeg_quality: int | None = None,
+        max_message_bytes: int = 16 * MiB,
+    ):
+        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes)
+        self.jpeg_quality = jpeg_quality
+        self.stub = gateway_pb2_grpc.GatewayStub(self.channel)
+
+    def start_episode(
+        self, observation: Mapping[str, Any], tags: Mapping[str, str] | None = None
+    ) -> EpisodeStart:
+        request = gateway_pb2.StartEpisodeRequest(
+            observation=observation_dict_to_proto(observation, jpeg_quality=self.jpeg_quality),
+            tags=dict(tags or {}),
+        )
+        return episode_start_from_proto(self.stub.StartEpisode(request, timeout=self.timeout_s))
+
+    def step(self, episode_id: str, observation: Mapping[str, Any]) -> np.ndarray:
+        """The next action chunk, float32 (T, action_dim)."""
+        request = gateway_pb2.StepRequest(
+            episode_id=episode_id,
+            observation=observation_dict_to_proto(observation, jpeg_quality=self.jpeg_quality),
+        )
+        response = self.stub.Step(request, timeout=self.timeout_s)
+        return np.array(from_proto(response.actions, "actions", dtype="float32", ndim=2, finite=True))
+
+    def end_episode(self, episode_id: str, success: bool) -> EpisodeEnd:
+        outcome = gateway_pb2.EPISODE_OUTCOME_SUCCESS if success else gateway_pb2.EPISODE_OUTCOME_FAILURE
+        r = self.stub.EndEpisode(
+            gateway_pb2.EndEpisodeRequest(episode_id=episode_id, outcome=outcome), timeout=self.timeout_s
+        )
+        return EpisodeEnd(r.recorded, decision_name(r.decision), r.reason, r.steps, timings_dict(r.timings))
+
+    def backbone_info(self) -> dict[str, Any]:
+        """Cameras, image size, state and action sizes the services expect."""
+        return backbone_info_dict(
+            self.stub.GetBackboneInfo(tensor_pb2.GetBackboneInfoRequest(), timeout=self.timeout_s)
+        )
+
+
+class EpisodeNotActing(RuntimeError):
+    """RoutedPolicy.infer without an acting episode (none started, it abstained, or it ended)."""
+
+
+class RoutedPolicy:
+    """A policy-like wrapper (openpi style) around GatewayClient, for controllers written against infer(obs).
+
+    ``start(obs)`` routes the episode and returns its EpisodeStart (the first chunk, when it acts);
+    ``infer(obs)`` returns the next chunk of the acting episode; ``end(success)`` records the outcome.
+    """
+
+    def __init__(
+        self, client: GatewayClient | str, *, timeout_s: float = 30.0, tags: Mapping[str, str] | None = None
+    ):
+        self._owns_client = isinstance(client, str)
+        self.client = GatewayClient(client, timeout_s=timeout_s) if isinstance(client, str) else client
+        self.tags = dict(tags or {})
+        self.episode: EpisodeStart | None = None
+        self._ended = True
+
+    @property
+    def acting(self) -> bool:
+        return self.episode is not None and self.episode.acts and not self._ended
+
+    def start(self, observation: Mapping[str, Any], tags: Mapping[str, str] | None = None) -> EpisodeStart:
+        if self.episode is not None and not self._ended:
+            raise RuntimeError(f"episode {self.episode.episode_id} is still open: end() it first")
+        self.episode = self.client.start_episode(observation, {**self.tags, **dict(tags or {})})
+        self._ended = False
+        return self.episode
+
+    def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
+        if self.episode is None or self._ended:
+            raise EpisodeNotActing("no open episode: call start() first")
+        if not self.episode.acts:
+            raise EpisodeNotActing(f"episode {self.episode.episode_id} abstained: {self.episode.reason}")
+        return self.client.step(self.episode.episode_id, observation)
+
+    def end(self, success: bool) -> EpisodeEnd | None:
+        """Ends the open episode (no-op without one)."""
+        if self.episode is None or self._ended:
+            return None
+        self._ended = True
+        return self.client.end_episode(self.episode.episode_id, success)
+
+    def close(self) -> None:
+        if self._owns_client:
+            self.client.close()
