@@ -42,7 +42,7 @@ $(STAMPS)/proto: $(PROTOS) scripts/gen_proto.py $(STAMPS)/install
 	$(PY) scripts/gen_proto.py
 	@touch $@
 
-test: install  ## run the whole test suite (slow tests in their small CI setting)
+test: lint  ## lint, then run the whole test suite (slow tests in their small CI setting)
 	$(VENV)/bin/pytest
 
 test-fast: install  ## tests without the `slow` marker
@@ -57,9 +57,10 @@ up: install  ## start the local stack (five services) and wait until all are SER
 down:  ## stop the local stack
 	$(VENV)/bin/att stack down
 
-lint: install  ## ruff, and mypy on the typed packages
+lint: install  ## ruff, the import-linter contracts of the layers (pyproject.toml), mypy on the typed packages
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 	$(VENV)/bin/mypy wire/att_wire detector
 
 bench: install  ## run the benchmarks under bench/ and print their figures

@@ -19,6 +19,7 @@ import grpc
 import numpy as np
 from lerobot.robots.robot import Robot
 
+from att_wire.client import GatewayClient
 from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
 from clients.robot.runner import (
     FAILED_STATUSES,
@@ -79,8 +80,6 @@ class DeadlineGateway:
     def __init__(
         self, target: str, start_timeout_s: float, step_timeout_s: float, jpeg_quality: int | None = None
     ) -> None:
-        from att_wire.client import GatewayClient
-
         self._start = GatewayClient(target, timeout_s=start_timeout_s, jpeg_quality=jpeg_quality)
         self._step = GatewayClient(target, timeout_s=step_timeout_s, jpeg_quality=jpeg_quality)
 

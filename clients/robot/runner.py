@@ -39,7 +39,7 @@ logger = logging.getLogger(__name__)
 
 
 class GatewaySession(Protocol):
-    """The part of the SDK's GatewayClient the loop uses."""
+    """The part of att_wire.client.GatewayClient the loop uses."""
 
     def start_episode(self, observation: dict, tags: dict[str, str] | None = None) -> Any: ...
 

@@ -1,1 +1,2 @@
-"""Robot-side client for the Act / Think / Abstain gateway. Light dependencies: grpcio, protobuf, numpy."""
+"""The Act / Think / Abstain wire: the att.v1 messages (pb), typed tensors, observations and a client per
+service (att_wire.client). Needs only grpcio, protobuf and numpy."""
