@@ -42,7 +42,8 @@ from att_wire.client import GatewayClient, PolicyClient  # noqa: E402
 from att_wire.services import SERVICE_BY_ROLE  # noqa: E402
 from services.common.config import cache_dir  # noqa: E402
 from services.common.server import ServerConfig  # noqa: E402
-from services.gateway.server import wait_until_serving  # noqa: E402
+from services.gateway.core import GatewaySettings  # noqa: E402
+from services.gateway.peers import wait_until_serving  # noqa: E402
 from testing.synthetic import (  # noqa: E402
     SyntheticBackbone,
     cached_synthetic_bundle,
@@ -365,7 +366,9 @@ def main() -> int:
     gateway_options: dict = {"route_in_process": args.route_in_process == "true"}
     gateway_args = ["--route-in-process", args.route_in_process, "--bundle", str(bundle_path)]
     if args.speculative_first_chunk is not None:
-        gateway_options["speculative_first_chunk"] = args.speculative_first_chunk == "true"
+        gateway_options["settings"] = GatewaySettings(
+            speculative_first_chunk=args.speculative_first_chunk == "true"
+        )
         gateway_args += ["--speculative-first-chunk", args.speculative_first_chunk]
     score_in_process = args.score_in_process == "true"
     with tempfile.TemporaryDirectory() as store:

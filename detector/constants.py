@@ -31,11 +31,16 @@ BASELINE_FEATURES: dict[str, str] = {"mlp_raw": "z_fused", "mlp_pca": "pca_fused
 
 
 class Decision(enum.IntEnum):
-    """Router classes (paper Eq. 6)."""
+    """Router classes (paper Eq. 6), in the order of the router MLP's softmax columns."""
 
     ACT = 0
     THINK = 1
     ABSTAIN = 2
+
+    @property
+    def label(self) -> str:
+        """ "act", "think" or "abstain": the word in metric labels, logs and the episode store."""
+        return self.name.lower()
 
 
 CUSTOM_PREFIX = "u:"

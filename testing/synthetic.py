@@ -431,7 +431,8 @@ def start_chain(
     real scoring and router on ``bundle`` (the router's ``score_in_process`` as given), real gateway
     (``gateway_options``: further GatewayServiceConfig fields; ``route_in_process`` routes on ``bundle`` too).
     Whatever started is stopped again if a later part fails to start."""
-    from services.gateway.server import GatewayServiceConfig, build_gateway_server
+    from services.gateway.config import GatewayServiceConfig
+    from services.gateway.server import build_gateway_server
     from services.router.server import RouterServiceConfig, build_router_server
     from services.scoring.server import ScoringServiceConfig, build_scoring_server
 

@@ -230,7 +230,7 @@ def exported_metric_names() -> set[str]:
     from prometheus_client import CollectorRegistry
 
     from services.common.server import MetricsInterceptor
-    from services.gateway.server import GatewayMetrics
+    from services.gateway.servicer import GatewayMetrics
 
     registry = CollectorRegistry()
     GatewayMetrics(registry)
@@ -398,7 +398,8 @@ def chain(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     from detector import calibrate
     from services.common.server import ServerConfig
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
-    from services.gateway.server import GatewayServiceConfig, build_gateway_server
+    from services.gateway.config import GatewayServiceConfig
+    from services.gateway.server import build_gateway_server
     from services.router.server import RouterServiceConfig, build_router_server
     from services.scoring.server import ScoringServiceConfig, build_scoring_server
     from testing.checkpoints import tiny_smolvla_checkpoint

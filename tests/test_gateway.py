@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import grpc
@@ -20,8 +21,11 @@ from att_wire.tensors import to_proto
 from detector import CalibrationBundle, load_dataset
 from services.common.config import cache_dir
 from services.common.server import ServerConfig
-from services.gateway.server import GatewayServiceConfig, build_gateway_server
+from services.gateway.config import GatewayServiceConfig
+from services.gateway.core import GatewaySettings
+from services.gateway.server import build_gateway_server
 from services.gateway.store import EpisodeStore
+from services.router.core import RouterSettings
 from services.router.server import RouterServiceConfig, build_router_server
 from services.scoring.core import BundleMismatch
 from services.scoring.server import ScoringServiceConfig, build_scoring_server
@@ -37,6 +41,7 @@ from testing.synthetic import (
 torch.set_num_threads(1)
 CACHE = cache_dir()
 ENRICHED_ACT = "think and act. Objects: red bowl. Target: red bowl. Plan: 1. grasp 2. place."
+SETTINGS_FIELDS = {f.name for f in dataclasses.fields(GatewaySettings)}
 
 
 class FakeClock:
@@ -82,18 +87,18 @@ def _start_stack(world, tmp_path, clock=None, score_in_process=False, **gateway_
             bundle=str(world["bundle_path"]),
             scoring_target=f"127.0.0.1:{scoring.port}",
             embedding_target=embedding.target,
-            think_timeout_s=2.0,
+            settings=RouterSettings(think_timeout_s=2.0),
             score_in_process=score_in_process,
         )
     )
+    settings = {"embed_timeout_s": 1.0, "route_timeout_s": 3.0, "policy_timeout_s": 1.0}
+    settings.update((k, gateway_options.pop(k)) for k in list(gateway_options) if k in SETTINGS_FIELDS)
     options = {
         "embedding_target": embedding.target,
         "router_target": f"127.0.0.1:{router.port}",
         "policy_target": policy.target,
         "scoring_target": f"127.0.0.1:{scoring.port}",
-        "embed_timeout_s": 1.0,
-        "route_timeout_s": 3.0,
-        "policy_timeout_s": 1.0,
+        "settings": GatewaySettings(**settings),
         "episode_store": str(tmp_path / "episodes"),
         "startup_timeout_s": 30.0,
         "server": ServerConfig(metrics_port=0, max_message_bytes=1024 * 1024),
@@ -558,7 +563,7 @@ def test_speculation_is_off_when_the_policy_shares_the_embedding_model(world, tm
     from att_wire.pb import embedding_pb2_grpc, policy_pb2_grpc
     from att_wire.services import EMBEDDING_SERVICE, POLICY_SERVICE
     from services.common.server import build_server
-    from services.gateway.server import policy_shares_embedding
+    from services.gateway.peers import policy_shares_embedding
     from testing.synthetic import (
         PeerControls,
         SyntheticEmbeddingServicer,
@@ -599,7 +604,7 @@ def test_speculation_is_off_when_the_policy_shares_the_embedding_model(world, tm
                 embedding_target=f"127.0.0.1:{port}",
                 policy_target=f"localhost:{port}",
                 router_target=f"127.0.0.1:{router.port}",
-                speculative_first_chunk=True,
+                settings=GatewaySettings(speculative_first_chunk=True),
                 startup_timeout_s=30.0,
             )
         )

@@ -16,6 +16,7 @@ from att_wire.tensors import from_proto, to_proto
 from detector import CalibrationBundle, resolve_think
 from services.common.config import cache_dir
 from services.common.server import ServerConfig
+from services.router.core import RouterSettings
 from services.router.server import RouterServiceConfig, build_router_server
 from services.scoring.server import ScoringServiceConfig, build_scoring_server
 from testing.synthetic import (
@@ -66,8 +67,7 @@ def services(world):
             bundle=str(world["path_a"]),
             scoring_target=f"127.0.0.1:{scoring.port}",
             embedding_target=embedding.target,
-            score_timeout_s=2.0,
-            think_timeout_s=1.0,
+            settings=RouterSettings(score_timeout_s=2.0, think_timeout_s=1.0),
             server=ServerConfig(),
         )
     )
@@ -275,7 +275,7 @@ def test_in_process_scoring_decides_alike_without_the_scoring_service(services, 
             score_in_process=True,
             scoring_target="",
             embedding_target=services["embedding"].target,
-            think_timeout_s=1.0,
+            settings=RouterSettings(think_timeout_s=1.0),
             server=ServerConfig(metrics_port=0),
         )
     )

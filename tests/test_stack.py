@@ -98,7 +98,7 @@ def test_every_service_accepts_the_flags_the_stack_passes(tmp_path: Path) -> Non
     assert gateway.embedding_target == f"127.0.0.1:{ports['embedding']}"  # type: ignore[attr-defined]
     assert gateway.router_target == f"127.0.0.1:{ports['router']}"  # type: ignore[attr-defined]
     assert gateway.policy_target == f"127.0.0.1:{ports['policy']}"  # type: ignore[attr-defined]
-    assert gateway.episode_ttl_s == 30  # type: ignore[attr-defined]
+    assert gateway.settings.episode_ttl_s == 30  # type: ignore[attr-defined]
     assert gateway.episode_store == str(tmp_path / "episodes")  # type: ignore[attr-defined]
     assert parsed["router"].scoring_target == f"127.0.0.1:{ports['scoring']}"  # type: ignore[attr-defined]
     assert parsed["scoring"].bundle == parsed["router"].bundle == artifacts.bundle  # type: ignore[attr-defined]

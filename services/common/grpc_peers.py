@@ -21,7 +21,9 @@ _KINDS = {
 def peer_error(peer: str, exc: grpc.RpcError) -> PeerError:
     code = exc.code() if isinstance(exc, grpc.Call) else grpc.StatusCode.UNKNOWN
     details = (exc.details() if isinstance(exc, grpc.Call) else str(exc)) or ""
-    return PeerError(peer, _KINDS.get(code, "failed"), f"{code.name}: {details}", code=code.name)
+    return PeerError(
+        peer, _KINDS.get(code, "failed"), f"{code.name}: {details}", code=code.name, remote_detail=details
+    )
 
 
 def call_peer[T](peer: str, timeout_s: float, call: Callable[[float], T]) -> T:

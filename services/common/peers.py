@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TypeVar
 
 T = TypeVar("T")
@@ -13,10 +14,26 @@ T = TypeVar("T")
 PEER_FAILURE_KINDS = ("unavailable", "deadline", "invalid", "failed")
 
 
-class PeerError(RuntimeError):
-    """A call to ``peer`` failed; ``kind`` is one of PEER_FAILURE_KINDS, ``code`` the remote status name."""
+@dataclass(frozen=True)
+class PeerFailure:
+    """Which peer failed and how, when that (not the evidence) decided: e.g. scoring unavailable."""
 
-    def __init__(self, peer: str, kind: str, detail: str, code: str = ""):
+    peer: str
+    kind: str
+
+    @property
+    def label(self) -> str:
+        """ "<peer> <kind>": the fail-safe metrics' label and the wire's ``failure`` text."""
+        return f"{self.peer} {self.kind}"
+
+
+class PeerError(RuntimeError):
+    """A call to ``peer`` failed; ``kind`` is one of PEER_FAILURE_KINDS, ``code`` the remote status name.
+
+    ``remote_detail`` is what the peer itself answered (``detail`` may put the status name first), for an error
+    the caller passes on as its own, such as an observation the peer refused."""
+
+    def __init__(self, peer: str, kind: str, detail: str, code: str = "", remote_detail: str | None = None):
         if kind not in PEER_FAILURE_KINDS:
             raise ValueError(f"kind: must be one of {PEER_FAILURE_KINDS}, got {kind!r}")
         super().__init__(f"{peer} {kind}: {detail}")
@@ -24,6 +41,11 @@ class PeerError(RuntimeError):
         self.kind = kind
         self.detail = detail
         self.code = code
+        self.remote_detail = detail if remote_detail is None else remote_detail
+
+    @property
+    def failure(self) -> PeerFailure:
+        return PeerFailure(self.peer, self.kind)
 
 
 def no_time_left(peer: str) -> PeerError:

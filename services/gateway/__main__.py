@@ -3,7 +3,8 @@
 import logging
 
 from services.common.config import parse_config
-from services.gateway.server import GatewayServiceConfig, serve
+from services.gateway.config import GatewayServiceConfig
+from services.gateway.server import serve
 
 if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

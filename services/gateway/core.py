@@ -23,27 +23,22 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
-from typing import Protocol
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
 
 from att_wire.observation import DecodedObservation, ObservationSpec, observation_from_proto
-from att_wire.pb import router_pb2, tensor_pb2
-from services.common.peers import Deadline, PeerError
+from detector.constants import Decision
+from services.common.peers import Deadline, PeerError, PeerFailure
 from services.gateway.store import EpisodeRecord, EpisodeStore
 
 logger = logging.getLogger(__name__)
 
-DECISION_NAMES = {
-    tensor_pb2.DECISION_ACT: "act",
-    tensor_pb2.DECISION_THINK: "think",
-    tensor_pb2.DECISION_ABSTAIN: "abstain",
-    tensor_pb2.DECISION_UNSPECIFIED: "unspecified",
-}
-STAGES = ("embed", "score", "route", "think", "policy", "total")
 MAX_TAGS = 64
 MAX_TAG_CHARS = 256
+# The robot's observation (att.v1.Observation) as it came: the core reads it decoded, the peers get it as is.
+WireObservation = Any
 
 
 class EpisodeNotFound(LookupError):
@@ -82,6 +77,59 @@ class EpisodeState(enum.Enum):
     ENDED = "ended"
 
 
+@dataclass
+class StageTimings:
+    """Seconds per stage of one request (0 for a stage it did not run)."""
+
+    embed: float = 0.0
+    score: float = 0.0
+    route: float = 0.0
+    think: float = 0.0
+    policy: float = 0.0
+    total: float = 0.0
+
+
+@dataclass(frozen=True)
+class ThinkTrace:
+    """How the one Think of an episode went (``ran`` False when it did not Think)."""
+
+    ran: bool = False
+    parsed: bool = False
+    raw_text: str = ""
+    enriched_instruction: str = ""
+    parse_error: str = ""
+    score_vector_before: np.ndarray | None = None
+    score_vector_after: np.ndarray | None = None
+    score_vector_after_names: tuple[str, ...] = ()
+    probabilities_before: np.ndarray | None = None
+    probabilities_after: np.ndarray | None = None
+    decision_after: Decision | None = None
+    z_text_think: np.ndarray | None = None  # float32 (1, Dt): the enriched instruction's text embedding
+
+
+@dataclass(frozen=True)
+class RouteVerdict:
+    """The router's answer for an episode's first timestep."""
+
+    decision: (
+        Decision | None
+    )  # ACT or ABSTAIN; THINK with observation_needed; None if the router said neither
+    initial_decision: Decision | None  # the MLP's, before Think; None when nothing was classified
+    reason: str
+    bundle_id: str = ""
+    score_vector: np.ndarray | None = None
+    score_vector_names: tuple[str, ...] = ()
+    probabilities: np.ndarray | None = None
+    detector_scores: np.ndarray | None = None
+    detector_names: tuple[str, ...] = ()
+    think: ThinkTrace = field(default_factory=ThinkTrace)
+    timings: StageTimings = field(default_factory=StageTimings)  # score, route, think, total
+    # Set when a failure of one of the router's peers decided (e.g. scoring unavailable), not the detectors.
+    failure: PeerFailure | None = None
+    # Phase 1 said Think: the router needs the observation (continue_route) to decide.
+    observation_needed: bool = False
+
+
 class PendingEmbed(Protocol):
     """An Embed in flight (with the speculative first chunk: Embed leaves before that PredictChunk)."""
 
@@ -94,29 +142,24 @@ class PendingEmbed(Protocol):
 
 class EmbeddingPeer(Protocol):
     def embed(
-        self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
+        self, observation: WireObservation, episode_id: str, timeout_s: float
     ) -> tuple[np.ndarray, np.ndarray, str]:
         """(z_vis (1, Dv), z_text (1, Dt), backbone_id)."""
         ...
 
     def start_embed(
-        self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
+        self, observation: WireObservation, episode_id: str, timeout_s: float
     ) -> PendingEmbed: ...
 
 
 class RouterPeer(Protocol):
-    def route(
-        self,
-        episode_id: str,
-        observation: tensor_pb2.Observation | None,
-        z_vis: np.ndarray,
-        z_text: np.ndarray,
-        timeout_s: float,
-    ) -> router_pb2.RouteResponse: ...
+    def route(self, episode_id: str, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> RouteVerdict:
+        """Routes without the observation (it is large, and most episodes never Think)."""
+        ...
 
-    def continue_route(
-        self, episode_id: str, observation: tensor_pb2.Observation, timeout_s: float
-    ) -> router_pb2.RouteResponse: ...
+    def continue_route(self, episode_id: str, observation: WireObservation, timeout_s: float) -> RouteVerdict:
+        """After a verdict with ``observation_needed``: Think once on the observation, and resolve."""
+        ...
 
 
 class PendingChunk(Protocol):
@@ -148,11 +191,18 @@ class PolicyPeer(Protocol):
         ...
 
     def predict_chunk(
-        self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
-    ) -> np.ndarray: ...
+        self,
+        episode_id: str,
+        observation: WireObservation,
+        instruction: str,
+        chunk_length: int,
+        timeout_s: float,
+    ) -> np.ndarray:
+        """A chunk for ``observation`` with ``instruction`` in place of its own (the same, or Think's)."""
+        ...
 
     def start_predict_chunk(
-        self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
+        self, episode_id: str, observation: WireObservation, chunk_length: int, timeout_s: float
     ) -> PendingChunk:
         """PredictChunk without waiting for it."""
         ...
@@ -160,29 +210,79 @@ class PolicyPeer(Protocol):
 
 @dataclass(frozen=True)
 class GatewaySettings:
-    embed_timeout_s: float = 30.0
-    route_timeout_s: float = 180.0
-    policy_timeout_s: float = 60.0
-    reset_timeout_s: float = 5.0
-    fail_with_error: bool = False
-    episode_ttl_s: float = 600.0
-    ended_ttl_s: float = 600.0
-    max_episodes: int = 10_000
-    chunk_length: int = 0
-    act_with_enriched_instruction: bool = True
-    # Time kept back from the caller's deadline so that a failing peer still leaves time to answer Abstain.
-    answer_margin_s: float = 0.1
-    # Start the first PredictChunk together with Embed, so it overlaps Embed and Route; its chunk leaves the
-    # gateway only on the router's Act (see Gateway.start_episode).
-    speculative_first_chunk: bool = False
+    embed_timeout_s: float = field(default=30.0, metadata={"help": "deadline of an Embed call, seconds"})
+    route_timeout_s: float = field(
+        default=180.0, metadata={"help": "deadline of a Route call (scoring, MLP and any Think), seconds"}
+    )
+    policy_timeout_s: float = field(
+        default=60.0, metadata={"help": "deadline of a PredictChunk call, seconds"}
+    )
+    reset_timeout_s: float = field(default=5.0, metadata={"help": "deadline of a policy Reset call, seconds"})
+    on_downstream_failure: str = field(
+        default="abstain",
+        metadata={
+            "help": "at StartEpisode: 'abstain' (answer Abstain with the reason) or 'error' (fail the RPC)"
+        },
+    )
+    episode_ttl_s: float = field(default=600.0, metadata={"help": "an episode idle this long expires"})
+    ended_ttl_s: float = field(
+        default=600.0, metadata={"help": "ended episodes are remembered this long (then NOT_FOUND)"}
+    )
+    max_episodes: int = field(default=10_000, metadata={"help": "open episodes at most"})
+    chunk_length: int = field(
+        default=0, metadata={"help": "actions per chunk asked of the policy; 0 = its own"}
+    )
+    act_with_enriched_instruction: bool = field(
+        default=True,
+        metadata={"help": "after Think resolves to Act, run the policy on the enriched instruction"},
+    )
+    answer_margin_s: float = field(
+        default=0.1,
+        metadata={"help": "seconds kept from the caller's deadline to answer Abstain if a peer hangs"},
+    )
+    speculative_first_chunk: bool = field(
+        default=False,
+        metadata={
+            "help": "start the first PredictChunk together with Embed (its chunk is returned only on Act; on "
+            "Abstain it is dropped and the policy's episode Reset); off by itself when the policy is served by "
+            "the embedding service (its first chunk reuses Embed's vision pass, so it must come after Embed)"
+        },
+    )
+
+    def __post_init__(self) -> None:
+        for name in (
+            "embed_timeout_s",
+            "route_timeout_s",
+            "policy_timeout_s",
+            "reset_timeout_s",
+            "episode_ttl_s",
+            "ended_ttl_s",
+        ):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.on_downstream_failure not in ("abstain", "error"):
+            raise ValueError(
+                f"on_downstream_failure: must be 'abstain' or 'error', got {self.on_downstream_failure!r}"
+            )
+        if self.max_episodes < 1:
+            raise ValueError(f"max_episodes: must be >= 1, got {self.max_episodes}")
+        if self.chunk_length < 0:
+            raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
+        if not 0 <= self.answer_margin_s < self.embed_timeout_s:
+            raise ValueError(f"answer_margin_s: must be in [0, embed_timeout_s), got {self.answer_margin_s}")
+
+    @property
+    def fail_with_error(self) -> bool:
+        """A failing peer fails StartEpisode instead of making it Abstain."""
+        return self.on_downstream_failure == "error"
 
 
 @dataclass
 class Episode:
     episode_id: str
     state: EpisodeState
-    decision: int
-    initial_decision: int
+    decision: Decision
+    initial_decision: Decision | None
     reason: str
     instruction: str
     policy_instruction: str
@@ -196,7 +296,7 @@ class Episode:
     z_text_think: np.ndarray | None = None
     enriched_instruction: str = ""
     steps: int = 0
-    failure: str = ""
+    policy_failure: str = ""  # what the policy's failure said, once it ended the episode at a Step
     outcome: str = ""
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -204,13 +304,13 @@ class Episode:
 @dataclass
 class StartResult:
     episode_id: str
-    decision: int  # att.v1.Decision
-    initial_decision: int
+    decision: Decision  # ACT or ABSTAIN
+    initial_decision: Decision | None
     reason: str
-    route: router_pb2.RouteResponse | None
+    verdict: RouteVerdict | None  # None when no verdict came (embedding or router failed)
     first_chunk: np.ndarray | None
-    timings: dict[str, float]
-    failure: str = ""  # "embedding unavailable", "policy deadline", ... when a failure decided
+    timings: StageTimings
+    failure: PeerFailure | None = None  # embedding unavailable, policy deadline, ... when a failure decided
     # The speculative first chunk: "" (none started), "used" (it is first_chunk), "discarded".
     speculation: str = ""
 
@@ -219,17 +319,43 @@ class StartResult:
 class StepResult:
     actions: np.ndarray
     step_index: int
-    timings: dict[str, float]
+    timings: StageTimings
 
 
 @dataclass
 class EndResult:
     recorded: bool
-    decision: int
+    decision: Decision
     reason: str
     steps: int
     outcome: str  # success | failure | abstained | policy_failed
-    timings: dict[str, float]
+    timings: StageTimings
+
+
+@dataclass
+class _Starting:
+    """One StartEpisode on its way through the steps of ``Gateway.start_episode``: what each finds out."""
+
+    episode_id: str
+    observation: WireObservation
+    decoded: DecodedObservation
+    tags: dict[str, str]
+    deadline: Deadline
+    started: float  # time.perf_counter() at the request's start
+    timings: StageTimings = field(default_factory=StageTimings)
+    embedding: PendingEmbed | None = None  # the Embed that left before the speculative chunk
+    speculative: PendingChunk | None = None  # the speculative chunk, until used or dropped
+    z_vis: np.ndarray | None = None
+    z_text: np.ndarray | None = None
+    backbone_id: str = ""
+    verdict: RouteVerdict | None = None
+    decision: Decision = Decision.ABSTAIN
+    initial_decision: Decision | None = None
+    reason: str = ""
+    failure: PeerFailure | None = None
+    policy_instruction: str = ""
+    first_chunk: np.ndarray | None = None
+    speculation: str = ""
 
 
 def check_tags(tags: Mapping[str, str]) -> dict[str, str]:
@@ -329,230 +455,225 @@ class Gateway:
         return ep
 
     # ---- StartEpisode --------------------------------------------------------------------------------------
-    def _fail_or_abstain(self, error: PeerError) -> str:
+    def _timeout(self, deadline: Deadline, configured_s: float) -> float:
+        return deadline.timeout(configured_s, self.settings.answer_margin_s)
+
+    def _fail_or_abstain(self, error: PeerError) -> PeerFailure:
         if self.settings.fail_with_error:
             raise DownstreamFailure(error)
-        return f"{error.peer} {error.kind}"
+        return error.failure
 
     def start_episode(
-        self, observation: tensor_pb2.Observation, tags: Mapping[str, str], deadline: Deadline
+        self, observation: WireObservation, tags: Mapping[str, str], deadline: Deadline
     ) -> StartResult:
-        start = time.perf_counter()
+        started = time.perf_counter()
         decoded = observation_from_proto(observation, self.spec, field="observation")
         tags = check_tags(tags)
-        now = self.clock()
-        self._sweep(now)
+        self._sweep(self.clock())
         if self.open_episodes() >= self.settings.max_episodes:
             raise TooManyEpisodes(f"episodes: {self.settings.max_episodes} episodes are open; end some first")
-        episode_id = uuid.uuid4().hex
-        timings = dict.fromkeys(STAGES, 0.0)
-        speculative: PendingChunk | None = None
-        embedding: PendingEmbed | None = None
+        start = _Starting(
+            uuid.uuid4().hex,
+            observation,
+            decoded,
+            tags,
+            deadline,
+            started,
+            policy_instruction=decoded.instruction,
+        )
         if self.settings.speculative_first_chunk:
-            # Embed leaves first: it is on the critical path, and the chunk has Embed and Route to catch up.
-            embedding = self.embedding.start_embed(
-                observation,
-                episode_id,
-                deadline.timeout(self.settings.embed_timeout_s, self.settings.answer_margin_s),
-            )
-            # The first chunk overlaps Embed and Route instead of following them. It leaves the gateway only on
-            # the router's Act for this observation and instruction; otherwise it is discarded and the policy's
-            # state of the episode Reset.
-            speculative = self.policy.start_predict_chunk(
-                episode_id,
-                observation,
-                self.settings.chunk_length,
-                deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
-            )
+            self._send_embed_and_first_chunk(start)
+        speculative = start.speculative
         try:
-            return self._decide_and_act(
-                observation, decoded, tags, deadline, start, episode_id, timings, speculative, embedding
-            )
+            self._embed(start)
+            if start.z_vis is not None and start.z_text is not None:
+                self._route(start, start.z_vis, start.z_text)
+            if start.verdict is not None:
+                self._take_verdict(start, start.verdict)
+            if start.decision is Decision.ACT:
+                self._first_chunk(start)
+            if start.speculative is not None:  # no Act: the chunk never leaves; release what the policy kept
+                start.speculative.discard(self.settings.reset_timeout_s)
+            return self._open_episode(start)
         except BaseException:
             if speculative is not None:
                 speculative.discard(self.settings.reset_timeout_s)
             raise
 
-    def _decide_and_act(
-        self,
-        observation: tensor_pb2.Observation,
-        decoded: DecodedObservation,
-        tags: dict[str, str],
-        deadline: Deadline,
-        start: float,
-        episode_id: str,
-        timings: dict[str, float],
-        speculative: PendingChunk | None,
-        embedding: PendingEmbed | None,
-    ) -> StartResult:
-        route: router_pb2.RouteResponse | None = None
-        z_vis = z_text = None
-        backbone_id = ""
-        failure = ""
-        decision = initial = tensor_pb2.DECISION_ABSTAIN
-        reason = ""
+    def _send_embed_and_first_chunk(self, start: _Starting) -> None:
+        # Embed leaves first: it is on the critical path, and the chunk has Embed and Route to catch up.
+        start.embedding = self.embedding.start_embed(
+            start.observation, start.episode_id, self._timeout(start.deadline, self.settings.embed_timeout_s)
+        )
+        # The first chunk overlaps Embed and Route instead of following them. It leaves the gateway only on the
+        # router's Act for this observation and instruction; otherwise it is discarded and the policy's state of
+        # the episode Reset.
+        start.speculative = self.policy.start_predict_chunk(
+            start.episode_id,
+            start.observation,
+            self.settings.chunk_length,
+            self._timeout(start.deadline, self.settings.policy_timeout_s),
+        )
+        start.speculation = "discarded"
 
-        t = embedding.started if embedding is not None else time.perf_counter()
+    def _embed(self, start: _Starting) -> None:
+        t = start.embedding.started if start.embedding is not None else time.perf_counter()
         try:
-            z_vis, z_text, backbone_id = (
-                embedding.result()
-                if embedding is not None
-                else self.embedding.embed(
-                    observation,
-                    episode_id,
-                    deadline.timeout(self.settings.embed_timeout_s, self.settings.answer_margin_s),
+            if start.embedding is not None:
+                start.z_vis, start.z_text, start.backbone_id = start.embedding.result()
+            else:
+                start.z_vis, start.z_text, start.backbone_id = self.embedding.embed(
+                    start.observation,
+                    start.episode_id,
+                    self._timeout(start.deadline, self.settings.embed_timeout_s),
                 )
-            )
         except PeerError as exc:
             if exc.kind == "invalid":  # the embedding service refused this observation: the client's problem
-                raise ValueError(exc.detail.split(": ", 1)[-1]) from None
-            failure = self._fail_or_abstain(exc)
-            initial = tensor_pb2.DECISION_UNSPECIFIED
-            reason = f"no evidence, abstaining: {exc}"
-        timings["embed"] = time.perf_counter() - t
+                raise ValueError(exc.remote_detail) from None
+            start.failure = self._fail_or_abstain(exc)
+            start.reason = f"no evidence, abstaining: {exc}"
+        start.timings.embed = time.perf_counter() - t
 
-        if z_vis is not None and z_text is not None:
-            route_deadline = Deadline(
-                deadline.timeout(self.settings.route_timeout_s, self.settings.answer_margin_s)
-            )
-            try:
-                # Without the observation (it is large, and most episodes never Think); only a Think verdict
-                # asks for it, in a second call that runs Think once and resolves.
-                route = self.router.route(
-                    episode_id, None, z_vis, z_text, route_deadline.timeout(float("inf"))
+    def _route(self, start: _Starting, z_vis: np.ndarray, z_text: np.ndarray) -> None:
+        """Route, and only on a Think verdict ContinueRoute with the observation (Think once, resolve)."""
+        deadline = Deadline(self._timeout(start.deadline, self.settings.route_timeout_s))
+        verdict = None
+        try:
+            verdict = self.router.route(start.episode_id, z_vis, z_text, deadline.timeout(float("inf")))
+            if verdict.observation_needed:
+                first = verdict
+                verdict = self.router.continue_route(
+                    start.episode_id, start.observation, deadline.timeout(float("inf"))
                 )
-                if route.observation_needed:
-                    first = route
-                    route = self.router.continue_route(
-                        episode_id, observation, route_deadline.timeout(float("inf"))
-                    )
-                    route.timings.score_seconds = first.timings.score_seconds
-                    route.timings.route_seconds += first.timings.route_seconds
-                    route.timings.total_seconds += first.timings.total_seconds
-            except PeerError as exc:
-                failure = self._fail_or_abstain(exc)
-                initial = tensor_pb2.DECISION_UNSPECIFIED if route is None else route.initial_decision
-                route = None
-                reason = f"no evidence, abstaining: {exc}"
-            if route is not None and route.failure:
-                # The router abstained because one of its peers failed (scoring, Think): a downstream failure too.
-                peer, _, kind = route.failure.rpartition(" ")
-                failure = route.failure
-                if self.settings.fail_with_error:
-                    kind = kind if kind in ("unavailable", "deadline") else "failed"
-                    raise DownstreamFailure(PeerError(peer or "router", kind, route.reason))
-            if route is not None:
-                timings["score"] = route.timings.score_seconds
-                timings["route"] = route.timings.route_seconds
-                timings["think"] = route.timings.think_seconds
-                initial = route.initial_decision
-                reason = route.reason
-                # Act only on the router's explicit Act; THINK or UNSPECIFIED here would be a router bug.
-                if route.decision == tensor_pb2.DECISION_ACT:
-                    decision = tensor_pb2.DECISION_ACT
-                elif route.decision != tensor_pb2.DECISION_ABSTAIN:
-                    reason = (
-                        f"router answered {DECISION_NAMES.get(route.decision, route.decision)}, abstaining"
-                    )
+                verdict = replace(
+                    verdict,
+                    timings=replace(
+                        verdict.timings,
+                        score=first.timings.score,
+                        route=first.timings.route + verdict.timings.route,
+                        total=first.timings.total + verdict.timings.total,
+                    ),
+                )
+        except PeerError as exc:
+            start.failure = self._fail_or_abstain(exc)
+            start.initial_decision = None if verdict is None else verdict.initial_decision
+            start.reason = f"no evidence, abstaining: {exc}"
+            return
+        start.verdict = verdict
 
-        policy_instruction = decoded.instruction
-        if route is not None and route.think.ran and route.think.enriched_instruction:
-            if self.settings.act_with_enriched_instruction:
-                policy_instruction = route.think.enriched_instruction
-        first_chunk = None
-        speculation = "" if speculative is None else "discarded"
-        if decision == tensor_pb2.DECISION_ACT:
-            t = time.perf_counter()
-            try:
-                if speculative is not None and policy_instruction == decoded.instruction:
-                    # What the call below would compute: the same episode, observation and instruction.
-                    pending, speculative = speculative, None
-                    speculation = "used"
-                    try:
-                        actions = pending.result()
-                    finally:
-                        # The call's own duration: it overlapped Embed and Route, so stages no longer add up.
-                        timings["policy"] = pending.seconds()
-                else:
-                    if speculative is not None:
-                        # Think changed the instruction: that chunk answers the old one, and the policy may keep
-                        # state from it, so it ends and the episode is Reset before asking again.
-                        pending, speculative = speculative, None
-                        pending.cancel()
-                        try:
-                            pending.result()
-                        except PeerError:
-                            pass
-                        self.policy.reset(
-                            episode_id,
-                            deadline.timeout(self.settings.reset_timeout_s, self.settings.answer_margin_s),
-                        )
-                    actions = self.policy.predict_chunk(
-                        episode_id,
-                        self._policy_observation(observation, decoded, policy_instruction),
-                        self.settings.chunk_length,
-                        deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
-                    )
-                    timings["policy"] = time.perf_counter() - t
-                first_chunk = check_chunk(actions, self.action_dim)
-            except PeerError as exc:
-                failure = self._fail_or_abstain(exc)
-                decision = tensor_pb2.DECISION_ABSTAIN
-                reason = f"policy failed on the first chunk, abstaining: {exc}"
-                if speculation == "used":  # not used after all: the policy's episode is released below
-                    speculation = "discarded"
-                    self.policy.reset_in_background(episode_id, self.settings.reset_timeout_s)
-        if speculative is not None:  # no Act: the chunk never leaves; release what the policy kept
-            speculative.discard(self.settings.reset_timeout_s)
+    def _take_verdict(self, start: _Starting, verdict: RouteVerdict) -> None:
+        """The decision is the router's: Act only on its explicit Act."""
+        if verdict.failure is not None:
+            # The router abstained because one of its peers failed (scoring, Think): a downstream failure too.
+            start.failure = verdict.failure
+            if self.settings.fail_with_error:
+                kind = (
+                    verdict.failure.kind if verdict.failure.kind in ("unavailable", "deadline") else "failed"
+                )
+                raise DownstreamFailure(PeerError(verdict.failure.peer, kind, verdict.reason))
+        start.timings.score = verdict.timings.score
+        start.timings.route = verdict.timings.route
+        start.timings.think = verdict.timings.think
+        start.initial_decision = verdict.initial_decision
+        start.reason = verdict.reason
+        if verdict.decision is Decision.ACT:
+            start.decision = Decision.ACT
+        elif verdict.decision is not Decision.ABSTAIN:  # THINK or nothing here would be a router bug
+            said = "unspecified" if verdict.decision is None else verdict.decision.label
+            start.reason = f"router answered {said}, abstaining"
+        think = verdict.think
+        if think.ran and think.enriched_instruction and self.settings.act_with_enriched_instruction:
+            # Think resolved to Act: the policy runs on the enriched prompt that the re-check accepted (Fig. 2).
+            start.policy_instruction = think.enriched_instruction
 
-        timings["total"] = time.perf_counter() - start
+    def _first_chunk(self, start: _Starting) -> None:
+        """The Act answer's chunk: the speculative one if it answers the same instruction, else asked now. If
+        it fails, the episode Abstains."""
+        t = time.perf_counter()
+        try:
+            if start.speculative is not None and start.policy_instruction == start.decoded.instruction:
+                actions = self._use_speculative_chunk(start, start.speculative)
+            else:
+                if start.speculative is not None:
+                    self._drop_speculative_chunk(start, start.speculative)
+                actions = self.policy.predict_chunk(
+                    start.episode_id,
+                    start.observation,
+                    start.policy_instruction,
+                    self.settings.chunk_length,
+                    self._timeout(start.deadline, self.settings.policy_timeout_s),
+                )
+                start.timings.policy = time.perf_counter() - t
+            start.first_chunk = check_chunk(actions, self.action_dim)
+        except PeerError as exc:
+            start.failure = self._fail_or_abstain(exc)
+            start.decision = Decision.ABSTAIN
+            start.reason = f"policy failed on the first chunk, abstaining: {exc}"
+            if start.speculation == "used":  # not used after all: release the policy's episode
+                start.speculation = "discarded"
+                self.policy.reset_in_background(start.episode_id, self.settings.reset_timeout_s)
+
+    def _use_speculative_chunk(self, start: _Starting, pending: PendingChunk) -> np.ndarray:
+        # What asking now would compute: the same episode, observation and instruction.
+        start.speculative = None
+        start.speculation = "used"
+        try:
+            return pending.result()
+        finally:
+            # The call's own duration: it overlapped Embed and Route, so stages no longer add up.
+            start.timings.policy = pending.seconds()
+
+    def _drop_speculative_chunk(self, start: _Starting, pending: PendingChunk) -> None:
+        # Think changed the instruction: that chunk answers the old one, and the policy may keep state from it,
+        # so it ends and the episode is Reset before asking again.
+        start.speculative = None
+        pending.cancel()
+        try:
+            pending.result()
+        except PeerError:
+            pass
+        self.policy.reset(start.episode_id, self._timeout(start.deadline, self.settings.reset_timeout_s))
+
+    def _open_episode(self, start: _Starting) -> StartResult:
+        start.timings.total = time.perf_counter() - start.started
+        verdict = start.verdict
+        z_text_think = verdict.think.z_text_think if verdict is not None else None
         episode = Episode(
-            episode_id=episode_id,
-            state=EpisodeState.ACTING if decision == tensor_pb2.DECISION_ACT else EpisodeState.ABSTAINED,
-            decision=decision,
-            initial_decision=initial,
-            reason=reason,
-            instruction=decoded.instruction,
-            policy_instruction=policy_instruction,
-            tags=tags,
+            episode_id=start.episode_id,
+            state=EpisodeState.ACTING if start.decision is Decision.ACT else EpisodeState.ABSTAINED,
+            decision=start.decision,
+            initial_decision=start.initial_decision,
+            reason=start.reason,
+            instruction=start.decoded.instruction,
+            policy_instruction=start.policy_instruction,
+            tags=start.tags,
             started_at=self.wall_clock(),
             last_seen=self.clock(),
-            bundle_id=route.bundle_id if route is not None else "",
-            backbone_id=backbone_id,
-            z_vis=None if z_vis is None else np.array(z_vis[0], dtype=np.float32),
-            z_text=None if z_text is None else np.array(z_text[0], dtype=np.float32),
-            enriched_instruction=route.think.enriched_instruction if route is not None else "",
-            failure=failure,
+            bundle_id=verdict.bundle_id if verdict is not None else "",
+            backbone_id=start.backbone_id,
+            z_vis=None if start.z_vis is None else np.array(start.z_vis[0], dtype=np.float32),
+            z_text=None if start.z_text is None else np.array(start.z_text[0], dtype=np.float32),
+            z_text_think=None if z_text_think is None else np.array(z_text_think[0], dtype=np.float32),
+            enriched_instruction=verdict.think.enriched_instruction if verdict is not None else "",
         )
-        if route is not None and route.think.HasField("z_text_think") and route.think.z_text_think.data:
-            from att_wire.tensors import from_proto
-
-            episode.z_text_think = np.array(
-                from_proto(route.think.z_text_think, "think.z_text_think", dtype="float32", shape=(1, None))[
-                    0
-                ]
-            )
         with self._lock:
-            self._episodes[episode_id] = episode
+            self._episodes[start.episode_id] = episode
             self._open += 1
-        logger.info("episode %s started: %s (%s)", episode_id, DECISION_NAMES[decision], reason)
+        logger.info("episode %s started: %s (%s)", start.episode_id, start.decision.label, start.reason)
         return StartResult(
-            episode_id, decision, initial, reason, route, first_chunk, timings, failure, speculation
+            start.episode_id,
+            start.decision,
+            start.initial_decision,
+            start.reason,
+            verdict,
+            start.first_chunk,
+            start.timings,
+            start.failure,
+            start.speculation,
         )
-
-    def _policy_observation(
-        self, observation: tensor_pb2.Observation, decoded: DecodedObservation, instruction: str
-    ) -> tensor_pb2.Observation:
-        if instruction == decoded.instruction:
-            return observation
-        # Think resolved to Act: the policy runs on the enriched prompt that the re-check accepted (Fig. 2).
-        swapped = tensor_pb2.Observation()
-        swapped.CopyFrom(observation)
-        swapped.instruction = instruction
-        return swapped
 
     # ---- Step ----------------------------------------------------------------------------------------------
-    def step(self, episode_id: str, observation: tensor_pb2.Observation, deadline: Deadline) -> StepResult:
+    def step(self, episode_id: str, observation: WireObservation, deadline: Deadline) -> StepResult:
         start = time.perf_counter()
         ep = self._lookup(episode_id)
         decoded = observation_from_proto(observation, self.spec, field="observation")
@@ -567,17 +688,18 @@ class Gateway:
                 actions = check_chunk(
                     self.policy.predict_chunk(
                         episode_id,
-                        self._policy_observation(observation, decoded, ep.policy_instruction),
+                        observation,
+                        ep.policy_instruction,
                         self.settings.chunk_length,
-                        deadline.timeout(self.settings.policy_timeout_s, self.settings.answer_margin_s),
+                        self._timeout(deadline, self.settings.policy_timeout_s),
                     ),
                     self.action_dim,
                 )
             except PeerError as exc:
                 if exc.kind == "invalid":
-                    raise ValueError(exc.detail.split(": ", 1)[-1]) from None
+                    raise ValueError(exc.remote_detail) from None
                 ep.state = EpisodeState.POLICY_FAILED
-                ep.failure = str(exc)
+                ep.policy_failure = str(exc)
                 ep.last_seen = self.clock()
                 logger.warning("episode %s: policy failed at step %d: %s", episode_id, ep.steps + 1, exc)
                 raise PolicyFailure(episode_id, exc) from None
@@ -585,10 +707,9 @@ class Gateway:
             ep.steps += 1
             ep.last_seen = self.clock()
             step_index = ep.steps
-        timings = dict.fromkeys(STAGES, 0.0)
-        timings["policy"] = policy_s
-        timings["total"] = time.perf_counter() - start
-        return StepResult(actions, step_index, timings)
+        return StepResult(
+            actions, step_index, StageTimings(policy=policy_s, total=time.perf_counter() - start)
+        )
 
     @staticmethod
     def _check_can_step(ep: Episode) -> None:
@@ -600,7 +721,7 @@ class Gateway:
             )
         if ep.state is EpisodeState.POLICY_FAILED:
             raise EpisodeStateError(
-                f"episode_id: episode {ep.episode_id} ended after a policy failure: {ep.failure}"
+                f"episode_id: episode {ep.episode_id} ended after a policy failure: {ep.policy_failure}"
             )
         raise EpisodeStateError(f"episode_id: episode {ep.episode_id} has ended ({ep.outcome})")
 
@@ -630,8 +751,10 @@ class Gateway:
                             z_text=ep.z_text,
                             success=bool(success),
                             z_text_think=ep.z_text_think,
-                            decision=DECISION_NAMES[ep.decision],
-                            initial_decision=DECISION_NAMES.get(ep.initial_decision, "unspecified"),
+                            decision=ep.decision.label,
+                            initial_decision=(
+                                "unspecified" if ep.initial_decision is None else ep.initial_decision.label
+                            ),
                             bundle_id=ep.bundle_id,
                             backbone_id=ep.backbone_id,
                             instruction=ep.instruction,
@@ -648,7 +771,7 @@ class Gateway:
                 reason = "the episode abstained: the policy never ran, so its outcome says nothing about the policy"
             else:
                 outcome = "policy_failed"
-                reason = f"the policy failed: {ep.failure}"
+                reason = f"the policy failed: {ep.policy_failure}"
             with self._lock:
                 # Not swept meanwhile (an expired episode was counted out there).
                 if self._episodes.get(episode_id) is ep:
@@ -663,13 +786,10 @@ class Gateway:
         try:
             self.policy.reset(
                 episode_id,
-                (deadline or Deadline(None)).timeout(
-                    self.settings.reset_timeout_s, self.settings.answer_margin_s
-                ),
+                self._timeout(deadline or Deadline(None), self.settings.reset_timeout_s),
             )
         except PeerError as exc:
             logger.warning("episode %s: policy Reset after the end failed: %s", episode_id, exc)
         self.on_episode_closed(outcome)
-        timings = dict.fromkeys(STAGES, 0.0)
-        timings["total"] = time.perf_counter() - start
+        timings = StageTimings(total=time.perf_counter() - start)
         return EndResult(recorded, ep.decision, reason, ep.steps, outcome, timings)

@@ -18,13 +18,19 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from services.common.peers import Deadline, PeerError
+from detector.constants import Decision
+from services.common.peers import Deadline, PeerError, PeerFailure
 from services.scoring.core import BundleHolder, Scorer, ScoreResult
 
 logger = logging.getLogger(__name__)
 
-ACT, THINK, ABSTAIN = 0, 1, 2  # detector.Decision values (paper Eq. 6 order)
-DECISION_NAMES = ("act", "think", "abstain")
+# Episodes remembered as routed (Think runs at most once per episode), and Think continuations kept waiting for
+# their observation: at most this many, for at most this long.
+REMEMBERED_EPISODES = 100_000
+MAX_PENDING_THINKS = 10_000
+PENDING_THINK_TTL_S = 600.0
+# Time kept back from the caller's deadline so that a failing peer still leaves time to answer Abstain.
+ANSWER_MARGIN_S = 0.05
 
 
 class AlreadyRouted(RuntimeError):
@@ -82,14 +88,14 @@ class ThinkTraceData:
     score_vector_after_names: tuple[str, ...] = ()
     probabilities_before: np.ndarray | None = None
     probabilities_after: np.ndarray | None = None
-    decision_after: int | None = None
+    decision_after: Decision | None = None
     z_text_think: np.ndarray | None = None
 
 
 @dataclass
 class RouteResult:
-    decision: int  # ACT or ABSTAIN (THINK only with observation_needed)
-    initial_decision: int | None  # None when no classification happened (e.g. scoring unavailable)
+    decision: Decision  # ACT or ABSTAIN (THINK only with observation_needed)
+    initial_decision: Decision | None  # None when no classification happened (e.g. scoring unavailable)
     reason: str
     bundle_id: str
     score_vector: np.ndarray | None = None
@@ -99,22 +105,39 @@ class RouteResult:
     detector_names: tuple[str, ...] = ()
     think: ThinkTraceData = field(default_factory=ThinkTraceData)
     timings: dict[str, float] = field(default_factory=dict)
-    # Set when the decision came from a failure rather than from the detectors, e.g. "scoring unavailable".
-    failure: str = ""
+    # Set when the decision came from a failure rather than from the detectors, e.g. scoring unavailable.
+    failure: PeerFailure | None = None
     # Phase 1 of a two-phase Route said Think: decision is THINK (not final) until continue_think.
     observation_needed: bool = False
 
 
 @dataclass(frozen=True)
 class RouterSettings:
-    score_timeout_s: float = 2.0
-    think_timeout_s: float = 120.0
-    think_max_new_tokens: int = 0
-    fail_with_error: bool = False  # raise PeerError instead of abstaining when scoring is unreachable
-    remembered_episodes: int = 100_000
-    pending_think_ttl_s: float = 600.0
-    # Time kept back from the caller's deadline so that a failing peer still leaves time to answer Abstain.
-    answer_margin_s: float = 0.05
+    score_timeout_s: float = field(default=2.0, metadata={"help": "deadline of a Score call, seconds"})
+    think_timeout_s: float = field(default=120.0, metadata={"help": "deadline of a Think call, seconds"})
+    think_max_new_tokens: int = field(
+        default=0, metadata={"help": "Think generation cap; 0 = the server's default"}
+    )
+    on_scoring_failure: str = field(
+        default="abstain",
+        metadata={"help": "'abstain' (answer Abstain with the reason) or 'error' (fail the RPC)"},
+    )
+
+    def __post_init__(self) -> None:
+        if self.on_scoring_failure not in ("abstain", "error"):
+            raise ValueError(
+                f"on_scoring_failure: must be 'abstain' or 'error', got {self.on_scoring_failure!r}"
+            )
+        for name in ("score_timeout_s", "think_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.think_max_new_tokens < 0:
+            raise ValueError(f"think_max_new_tokens: must be >= 0, got {self.think_max_new_tokens}")
+
+    @property
+    def fail_with_error(self) -> bool:
+        """Raise the PeerError instead of abstaining when scoring is unreachable."""
+        return self.on_scoring_failure == "error"
 
 
 def classify(bundle: Any, score_vector: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +152,7 @@ def classify(bundle: Any, score_vector: np.ndarray) -> tuple[np.ndarray, np.ndar
     probabilities = np.asarray(bundle.classify(score_vector), dtype=np.float32)
     decisions = np.argmax(probabilities, axis=1)
     # Evidence only: a row whose probabilities are not finite can never Act.
-    decisions[~np.isfinite(probabilities).all(axis=1)] = ABSTAIN
+    decisions[~np.isfinite(probabilities).all(axis=1)] = int(Decision.ABSTAIN)
     return probabilities, decisions
 
 
@@ -178,7 +201,7 @@ class Router:
                     f"episode_id: {episode_id!r} was already routed (Think runs at most once per episode)"
                 )
             self._routed[episode_id] = None
-            while len(self._routed) > self.settings.remembered_episodes:
+            while len(self._routed) > REMEMBERED_EPISODES:
                 self._routed.popitem(last=False)
 
     def _park(self, episode_id: str, pending: PendingThink) -> None:
@@ -186,7 +209,7 @@ class Router:
             now = self.clock()
             while self._pending:  # drop continuations nobody came back for
                 oldest = next(iter(self._pending.values()))
-                if now - oldest.created <= self.settings.pending_think_ttl_s and len(self._pending) < 10_000:
+                if now - oldest.created <= PENDING_THINK_TTL_S and len(self._pending) < MAX_PENDING_THINKS:
                     break
                 self._pending.popitem(last=False)
             self._pending[episode_id] = pending
@@ -196,7 +219,7 @@ class Router:
             return len(self._pending)
 
     def _log(self, episode_id: str, result: RouteResult) -> RouteResult:
-        what = "think (observation needed)" if result.observation_needed else DECISION_NAMES[result.decision]
+        what = "think (observation needed)" if result.observation_needed else result.decision.label
         logger.info("episode %s: %s (%s)", episode_id, what, result.reason)
         return result
 
@@ -234,14 +257,14 @@ class Router:
         t = time.perf_counter()
         try:
             scored = self.scoring.score(
-                z_vis, z_text, deadline.timeout(self.settings.score_timeout_s, self.settings.answer_margin_s)
+                z_vis, z_text, deadline.timeout(self.settings.score_timeout_s, ANSWER_MARGIN_S)
             )
         except PeerError as exc:
             if self.settings.fail_with_error:
                 raise
             timings["score"] = time.perf_counter() - t
             return done(
-                RouteResult(ABSTAIN, None, f"no evidence: {exc}", bundle_id, failure=f"scoring {exc.kind}")
+                RouteResult(Decision.ABSTAIN, None, f"no evidence: {exc}", bundle_id, failure=exc.failure)
             )
         timings["score"] = time.perf_counter() - t
         base = {
@@ -253,26 +276,35 @@ class Router:
         }
         if scored.bundle_id != bundle_id:
             reason = f"no evidence: scoring uses bundle {scored.bundle_id!r} but the router has {bundle_id!r}"
-            return done(RouteResult(ABSTAIN, None, reason, failure="bundle mismatch", **base))
+            return done(
+                RouteResult(Decision.ABSTAIN, None, reason, failure=PeerFailure("bundle", "mismatch"), **base)
+            )
 
         t = time.perf_counter()
         probabilities, decisions = classify(bundle, scored.score_vector)
         timings["route"] += time.perf_counter() - t
-        initial = int(decisions[0])
+        initial = Decision(int(decisions[0]))
         p = probabilities[0]
         base["probabilities"] = p
-        if initial == ACT:
-            return done(RouteResult(ACT, ACT, f"in distribution: Act (p_act={p[ACT]:.3f})", **base))
-        if initial == ABSTAIN:
+        if initial == Decision.ACT:
             return done(
                 RouteResult(
-                    ABSTAIN, ABSTAIN, f"out of distribution: Abstain (p_abstain={p[ABSTAIN]:.3f})", **base
+                    Decision.ACT, Decision.ACT, f"in distribution: Act (p_act={p[Decision.ACT]:.3f})", **base
+                )
+            )
+        if initial == Decision.ABSTAIN:
+            return done(
+                RouteResult(
+                    Decision.ABSTAIN,
+                    Decision.ABSTAIN,
+                    f"out of distribution: Abstain (p_abstain={p[Decision.ABSTAIN]:.3f})",
+                    **base,
                 )
             )
         if observation is None:
             self._park(episode_id, PendingThink(bundle, z_vis, z_text, base, p, self.clock()))
-            reason = f"partially out of distribution: Think (p_think={p[THINK]:.3f}); send the observation"
-            return done(RouteResult(THINK, THINK, reason, observation_needed=True, **base))
+            reason = f"partially out of distribution: Think (p_think={p[Decision.THINK]:.3f}); send the observation"
+            return done(RouteResult(Decision.THINK, Decision.THINK, reason, observation_needed=True, **base))
         return done(self._think(episode_id, observation, bundle, z_vis, z_text, base, p, deadline, timings))
 
     def continue_think(self, episode_id: str, observation: Any, deadline: Deadline) -> RouteResult:
@@ -317,16 +349,16 @@ class Router:
         t = time.perf_counter()
         try:
             thought = self.thinking.think(
-                observation, deadline.timeout(self.settings.think_timeout_s, self.settings.answer_margin_s)
+                observation, deadline.timeout(self.settings.think_timeout_s, ANSWER_MARGIN_S)
             )
         except PeerError as exc:
             timings["think"] = time.perf_counter() - t
             return RouteResult(
-                ABSTAIN,
-                THINK,
+                Decision.ABSTAIN,
+                Decision.THINK,
                 f"Think failed, abstaining: {exc}",
                 think=trace,
-                failure=f"think {exc.kind}",
+                failure=exc.failure,
                 **base,
             )
         timings["think"] = time.perf_counter() - t
@@ -337,13 +369,21 @@ class Router:
         if not thought.parsed or thought.z_text is None:
             why = thought.parse_error or "the output did not follow the Objects/Target/Steps format"
             return RouteResult(
-                ABSTAIN, THINK, f"Think output not usable, abstaining: {why}", think=trace, **base
+                Decision.ABSTAIN,
+                Decision.THINK,
+                f"Think output not usable, abstaining: {why}",
+                think=trace,
+                **base,
             )
         z_think = np.asarray(thought.z_text, dtype=np.float32)
         if z_think.shape != z_text.shape or not np.isfinite(z_think).all():
             why = f"Think embedding has shape {list(z_think.shape)} (want {list(z_text.shape)}) or non-finite values"
             return RouteResult(
-                ABSTAIN, THINK, f"Think output not usable, abstaining: {why}", think=trace, **base
+                Decision.ABSTAIN,
+                Decision.THINK,
+                f"Think output not usable, abstaining: {why}",
+                think=trace,
+                **base,
             )
         trace.z_text_think = z_think
 
@@ -356,13 +396,13 @@ class Router:
         trace.probabilities_after = after
         trace.score_vector_after = np.asarray(resolution.score_vector, dtype=np.float32).reshape(-1)
         trace.score_vector_after_names = tuple(getattr(bundle, "think_score_vector_names", ()) or ())
-        post = int(np.argmax(after)) if np.isfinite(after).all() else ABSTAIN
-        resolved = int(resolution.decision)
+        post = Decision(int(np.argmax(after))) if np.isfinite(after).all() else Decision.ABSTAIN
+        resolved = Decision(int(resolution.decision))
         # resolve_think already says Act only on a post-Think Act; re-check, so nothing else can ever Act here.
-        final = ACT if (resolved == ACT and post == ACT) else ABSTAIN
+        final = Decision.ACT if (resolved == Decision.ACT and post == Decision.ACT) else Decision.ABSTAIN
         trace.decision_after = final
-        if final == ACT:
-            reason = f"Think resolved to Act (post-Think p_act={after[ACT]:.3f})"
+        if final == Decision.ACT:
+            reason = f"Think resolved to Act (post-Think p_act={after[Decision.ACT]:.3f})"
         else:
-            reason = f"Think resolved to Abstain (post-Think classification {DECISION_NAMES[post]})"
-        return RouteResult(final, THINK, reason, think=trace, **base)
+            reason = f"Think resolved to Abstain (post-Think classification {post.label})"
+        return RouteResult(final, Decision.THINK, reason, think=trace, **base)

@@ -19,6 +19,8 @@ from att_wire.pb import (
 )
 from att_wire.services import IDEMPOTENT, ROUTER_SERVICE
 from att_wire.tensors import from_proto, to_proto
+from detector.constants import Decision
+from services.common.decisions import decision_to_proto
 from services.common.errors import handle_errors
 from services.common.peers import Deadline, PeerError
 from services.common.server import (
@@ -29,8 +31,6 @@ from services.common.server import (
     serve_forever,
 )
 from services.router.core import (
-    ABSTAIN,
-    DECISION_NAMES,
     AlreadyRouted,
     InProcessScoring,
     NoThinkPending,
@@ -48,11 +48,6 @@ logger = logging.getLogger(__name__)
 SERVICE_NAME = ROUTER_SERVICE
 
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
-
-
-def decision_to_proto(decision: int | None) -> int:
-    """detector.Decision (ACT=0, THINK=1, ABSTAIN=2) -> att.v1.Decision (ACT=1, THINK=2, ABSTAIN=3)."""
-    return tensor_pb2.DECISION_UNSPECIFIED if decision is None else int(decision) + 1
 
 
 @dataclass
@@ -73,14 +68,9 @@ class RouterServiceConfig:
     embedding_target: str = field(
         default="127.0.0.1:50052", metadata={"help": "embedding service (Think) host:port"}
     )
-    score_timeout_s: float = field(default=2.0, metadata={"help": "deadline of a Score call, seconds"})
-    think_timeout_s: float = field(default=120.0, metadata={"help": "deadline of a Think call, seconds"})
-    think_max_new_tokens: int = field(
-        default=0, metadata={"help": "Think generation cap; 0 = the server's default"}
-    )
-    on_scoring_failure: str = field(
-        default="abstain",
-        metadata={"help": "'abstain' (answer Abstain with the reason) or 'error' (fail the RPC)"},
+    settings: RouterSettings = field(
+        default_factory=RouterSettings,
+        metadata={"flatten": True, "help": "the router core's deadlines and fail-safe"},
     )
     backbone_id: str | None = field(default=None, metadata={"help": "refuse bundles of another backbone"})
     vision_dim: int | None = field(default=None, metadata={"help": "expected Dv; unset = the first bundle's"})
@@ -93,15 +83,6 @@ class RouterServiceConfig:
     def __post_init__(self) -> None:
         if not self.bundle:
             raise ValueError("bundle: a calibration bundle path is required")
-        if self.on_scoring_failure not in ("abstain", "error"):
-            raise ValueError(
-                f"on_scoring_failure: must be 'abstain' or 'error', got {self.on_scoring_failure!r}"
-            )
-        for name in ("score_timeout_s", "think_timeout_s"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
-        if self.think_max_new_tokens < 0:
-            raise ValueError(f"think_max_new_tokens: must be >= 0, got {self.think_max_new_tokens}")
         required = ("embedding_target",) + (() if self.score_in_process else ("scoring_target",))
         for name in required:
             if not getattr(self, name):
@@ -147,7 +128,7 @@ def route_result_to_proto(result: RouteResult) -> router_pb2.RouteResponse:
             total_seconds=t.get("total", 0.0),
         ),
         bundle_id=result.bundle_id,
-        failure=result.failure,
+        failure=result.failure.label if result.failure is not None else "",
         observation_needed=result.observation_needed,
     )
 
@@ -191,25 +172,25 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         u = from_proto(request.score_vector, "score_vector", dtype="float32", ndim=2, finite=True)
         probabilities, decisions = classify(self.router.holder.current.bundle, u)
         return router_pb2.ClassifyResponse(
-            probabilities=to_proto(probabilities), decisions=[decision_to_proto(int(d)) for d in decisions]
+            probabilities=to_proto(probabilities),
+            decisions=[decision_to_proto(Decision(int(d))) for d in decisions],
         )
 
-    def observe_route(self, result: RouteResult, first_phase: bool) -> router_pb2.RouteResponse:
-        """Counts and times a routing result and turns it into its answer (also for a gateway that routes with
-        this servicer's router in its own process)."""
+    def observe_route(self, result: RouteResult, first_phase: bool) -> None:
+        """Counts and times a routing result (also for a gateway that routes with this servicer's router in its
+        own process)."""
         if first_phase and result.initial_decision is not None:
-            self.decision_of("initial", DECISION_NAMES[result.initial_decision]).inc()
+            self.decision_of("initial", result.initial_decision.label).inc()
         if not result.observation_needed:
-            self.decision_of("final", DECISION_NAMES[result.decision]).inc()
+            self.decision_of("final", result.decision.label).inc()
         if result.think.ran:
             after = result.think.decision_after
-            self.think_resolutions.labels(DECISION_NAMES[ABSTAIN if after is None else after]).inc()
-        if result.failure:
-            self.failures.labels(result.failure).inc()
+            self.think_resolutions.labels((Decision.ABSTAIN if after is None else after).label).inc()
+        if result.failure is not None:
+            self.failures.labels(result.failure.label).inc()
         for stage in ("score", "route", "think", "total"):
             if result.timings.get(stage):
                 self.stage_of(stage).observe(result.timings[stage])
-        return route_result_to_proto(result)
 
     @handle_errors(extra={AlreadyRouted: grpc.StatusCode.FAILED_PRECONDITION})
     def Route(
@@ -224,7 +205,8 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             )
         except PeerError as exc:  # only in on_scoring_failure="error" mode
             context.abort(PEER_STATUS.get(exc.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
-        return self.observe_route(result, first_phase=True)
+        self.observe_route(result, first_phase=True)
+        return route_result_to_proto(result)
 
     @handle_errors(extra={NoThinkPending: grpc.StatusCode.FAILED_PRECONDITION})
     def ContinueRoute(
@@ -235,7 +217,8 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         result = self.router.continue_think(
             request.episode_id, request.observation, Deadline(context.time_remaining())
         )
-        return self.observe_route(result, first_phase=False)
+        self.observe_route(result, first_phase=False)
+        return route_result_to_proto(result)
 
     @handle_errors(
         extra={BundleMissing: grpc.StatusCode.NOT_FOUND, BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION}
@@ -287,15 +270,12 @@ def build_router_server(config: RouterServiceConfig) -> RouterServer:
     embedding_channel = create_channel(
         config.embedding_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes
     )
-    settings = RouterSettings(
-        score_timeout_s=config.score_timeout_s,
-        think_timeout_s=config.think_timeout_s,
-        think_max_new_tokens=config.think_max_new_tokens,
-        fail_with_error=config.on_scoring_failure == "error",
-    )
     channels.append(embedding_channel)
     router = Router(
-        holder, scoring, GrpcThinkingPeer(embedding_channel, config.think_max_new_tokens), settings
+        holder,
+        scoring,
+        GrpcThinkingPeer(embedding_channel, config.settings.think_max_new_tokens),
+        config.settings,
     )
     servicer = RouterServicer(router, registry)
     server, port, handle = build_server(

@@ -1,0 +1,399 @@
+"""The gateway's peers: the adapters of the core's ports over gRPC (embedding, router, policy) and in process
+(the router core of ``route_in_process``), and what the wiring asks of the peers at startup.
+
+Wire messages in, the core's own types out (a RouteResponse or the router core's RouteResult becomes a
+RouteVerdict), RpcErrors as PeerErrors.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from att_wire.observation import ObservationSpec
+from att_wire.pb import (
+    embedding_pb2,
+    embedding_pb2_grpc,
+    policy_pb2,
+    policy_pb2_grpc,
+    router_pb2,
+    router_pb2_grpc,
+    tensor_pb2,
+)
+from att_wire.services import EMBEDDING_SERVICE
+from att_wire.tensors import from_proto, to_proto
+from services.common.decisions import decision_from_proto
+from services.common.grpc_peers import call_peer, peer_error
+from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
+from services.gateway.core import RouteVerdict, StageTimings, ThinkTrace
+from services.router.core import AlreadyRouted, NoThinkPending, RouteResult
+from services.router.embedded import EmbeddedRouter
+
+logger = logging.getLogger(__name__)
+
+
+class GrpcEmbeddingPeer:
+    def __init__(self, channel: grpc.Channel):
+        self.stub = embedding_pb2_grpc.EmbeddingStub(channel)
+
+    def embed(
+        self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
+    ) -> tuple[np.ndarray, np.ndarray, str]:
+        request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
+        return _embedded(call_peer("embedding", timeout_s, lambda t: self.stub.Embed(request, timeout=t)))
+
+    def start_embed(
+        self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
+    ) -> GrpcPendingEmbed:
+        started = time.perf_counter()
+        if timeout_s <= 0:
+            return GrpcPendingEmbed(started, None, no_time_left("embedding"))
+        request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
+        return GrpcPendingEmbed(started, self.stub.Embed.future(request, timeout=timeout_s), None)
+
+
+class GrpcPendingEmbed:
+    """An Embed future (services.gateway.core.PendingEmbed)."""
+
+    def __init__(self, started: float, future: grpc.Future | None, failure: PeerError | None):
+        self.started = started
+        self.future = future
+        self.failure = failure
+
+    def result(self) -> tuple[np.ndarray, np.ndarray, str]:
+        if self.future is None:
+            raise self.failure or PeerError("embedding", "failed", "no call was made")
+        try:
+            return _embedded(self.future.result())
+        except grpc.RpcError as exc:
+            raise peer_error("embedding", exc) from None
+
+
+def _embedded(response: embedding_pb2.EmbedResponse) -> tuple[np.ndarray, np.ndarray, str]:
+    try:
+        z_vis = from_proto(response.z_vis, "z_vis", dtype="float32", shape=(1, None), finite=True)
+        z_text = from_proto(response.z_text, "z_text", dtype="float32", shape=(1, None), finite=True)
+    except ValueError as exc:
+        raise PeerError("embedding", "failed", f"malformed response: {exc}") from None
+    return z_vis, z_text, response.backbone_id
+
+
+class GrpcRouterPeer:
+    def __init__(self, channel: grpc.Channel):
+        self.stub = router_pb2_grpc.RouterStub(channel)
+
+    def route(self, episode_id: str, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> RouteVerdict:
+        request = router_pb2.RouteRequest(
+            episode_id=episode_id, z_vis=to_proto(z_vis), z_text=to_proto(z_text)
+        )
+        return verdict_from_proto(
+            call_peer("router", timeout_s, lambda t: self.stub.Route(request, timeout=t))
+        )
+
+    def continue_route(
+        self, episode_id: str, observation: tensor_pb2.Observation, timeout_s: float
+    ) -> RouteVerdict:
+        request = router_pb2.ContinueRouteRequest(episode_id=episode_id, observation=observation)
+        return verdict_from_proto(
+            call_peer("router", timeout_s, lambda t: self.stub.ContinueRoute(request, timeout=t))
+        )
+
+
+def _array(values: Sequence[float]) -> np.ndarray | None:
+    return np.array(values, dtype=np.float32) if len(values) else None
+
+
+def _failure_from_proto(text: str) -> PeerFailure | None:
+    """The router's ``failure`` text, "<peer> <kind>" (e.g. "scoring unavailable"), as the failure it names."""
+    if not text:
+        return None
+    peer, _, kind = text.rpartition(" ")
+    return PeerFailure(peer or "router", kind)
+
+
+def verdict_from_proto(response: router_pb2.RouteResponse) -> RouteVerdict:
+    think = response.think
+    z_text_think = None
+    if think.HasField("z_text_think") and think.z_text_think.data:
+        z_text_think = from_proto(think.z_text_think, "think.z_text_think", dtype="float32", shape=(1, None))
+    t = response.timings
+    return RouteVerdict(
+        decision=decision_from_proto(response.decision),
+        initial_decision=decision_from_proto(response.initial_decision),
+        reason=response.reason,
+        bundle_id=response.bundle_id,
+        score_vector=_array(response.score_vector),
+        score_vector_names=tuple(response.score_vector_names),
+        probabilities=_array(response.probabilities),
+        detector_scores=_array(response.detector_scores),
+        detector_names=tuple(response.detector_names),
+        think=ThinkTrace(
+            ran=think.ran,
+            parsed=think.parsed,
+            raw_text=think.raw_text,
+            enriched_instruction=think.enriched_instruction,
+            parse_error=think.parse_error,
+            score_vector_before=_array(think.score_vector_before),
+            score_vector_after=_array(think.score_vector_after),
+            score_vector_after_names=tuple(think.score_vector_after_names),
+            probabilities_before=_array(think.probabilities_before),
+            probabilities_after=_array(think.probabilities_after),
+            decision_after=decision_from_proto(think.decision_after),
+            z_text_think=z_text_think,
+        ),
+        timings=StageTimings(
+            score=t.score_seconds, route=t.route_seconds, think=t.think_seconds, total=t.total_seconds
+        ),
+        failure=_failure_from_proto(response.failure),
+        observation_needed=response.observation_needed,
+    )
+
+
+class InProcessRouterPeer:
+    """The RouterPeer of ``route_in_process``: the router service's own core and servicer, in this process (so
+    its decisions, Think orchestration and metrics are the router service's). Its failures become the PeerErrors
+    the router service's statuses would, so the gateway abstains on them the same way."""
+
+    def __init__(self, embedded: EmbeddedRouter):
+        self.servicer = embedded.servicer
+        self.router = embedded.router
+
+    def _answer(self, first_phase: bool, timeout_s: float, decide: Callable[[], RouteResult]) -> RouteVerdict:
+        if timeout_s <= 0:  # as call_peer: the caller's time is up, so nothing is decided for it
+            raise no_time_left("router")
+        try:
+            result = decide()
+        except PeerError:  # on_downstream_failure="error": scoring failed, and the gateway fails the call
+            raise
+        except (AlreadyRouted, NoThinkPending) as exc:
+            raise PeerError("router", "failed", str(exc), code="FAILED_PRECONDITION") from None
+        except ValueError as exc:
+            raise PeerError("router", "invalid", str(exc), code="INVALID_ARGUMENT") from None
+        except Exception as exc:  # noqa: BLE001 - like a router that failed: no evidence, so the gateway abstains
+            logger.exception("in-process routing failed")
+            raise PeerError("router", "failed", f"{type(exc).__name__}: {exc}", code="INTERNAL") from None
+        self.servicer.observe_route(result, first_phase)
+        return verdict_from_route_result(result)
+
+    def route(self, episode_id: str, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> RouteVerdict:
+        return self._answer(
+            True, timeout_s, lambda: self.router.route(episode_id, None, z_vis, z_text, Deadline(timeout_s))
+        )
+
+    def continue_route(
+        self, episode_id: str, observation: tensor_pb2.Observation, timeout_s: float
+    ) -> RouteVerdict:
+        return self._answer(
+            False, timeout_s, lambda: self.router.continue_think(episode_id, observation, Deadline(timeout_s))
+        )
+
+
+def _vector(array: np.ndarray | None) -> np.ndarray | None:
+    return None if array is None else np.asarray(array, dtype=np.float32).reshape(-1)
+
+
+def verdict_from_route_result(result: RouteResult) -> RouteVerdict:
+    trace = result.think
+    t = result.timings
+    return RouteVerdict(
+        decision=result.decision,
+        initial_decision=result.initial_decision,
+        reason=result.reason,
+        bundle_id=result.bundle_id,
+        score_vector=_vector(result.score_vector),
+        score_vector_names=tuple(result.score_vector_names),
+        probabilities=_vector(result.probabilities),
+        detector_scores=_vector(result.detector_scores),
+        detector_names=tuple(result.detector_names),
+        think=ThinkTrace(
+            ran=trace.ran,
+            parsed=trace.parsed,
+            raw_text=trace.raw_text,
+            enriched_instruction=trace.enriched_instruction,
+            parse_error=trace.parse_error,
+            score_vector_before=_vector(trace.score_vector_before),
+            score_vector_after=_vector(trace.score_vector_after),
+            score_vector_after_names=tuple(trace.score_vector_after_names),
+            probabilities_before=_vector(trace.probabilities_before),
+            probabilities_after=_vector(trace.probabilities_after),
+            decision_after=trace.decision_after,
+            z_text_think=trace.z_text_think,
+        ),
+        timings=StageTimings(
+            score=t.get("score", 0.0),
+            route=t.get("route", 0.0),
+            think=t.get("think", 0.0),
+            total=t.get("total", 0.0),
+        ),
+        failure=result.failure,
+        observation_needed=result.observation_needed,
+    )
+
+
+def _actions(response: policy_pb2.PredictChunkResponse) -> np.ndarray:
+    try:
+        return from_proto(response.actions, "actions", ndim=2)
+    except ValueError as exc:
+        raise PeerError("policy", "failed", f"malformed response: {exc}") from None
+
+
+class GrpcPendingChunk:
+    """A PredictChunk future (services.gateway.core.PendingChunk)."""
+
+    def __init__(
+        self,
+        peer: GrpcPolicyPeer,
+        episode_id: str,
+        started: float,
+        future: grpc.Future | None,
+        failure: PeerError | None,
+    ):
+        self.peer = peer
+        self.episode_id = episode_id
+        self.future = future
+        self.failure = failure
+        self.started = started  # taken before the call, which may well have ended by the time this is built
+        self.ended = 0.0
+        if future is not None:
+            future.add_done_callback(self._on_done)
+
+    def _on_done(self, _future: grpc.Future) -> None:
+        self.ended = time.perf_counter()
+
+    def result(self) -> np.ndarray:
+        if self.future is None:
+            raise self.failure or PeerError("policy", "failed", "no call was made")
+        try:
+            return _actions(self.future.result())
+        except grpc.FutureCancelledError:
+            raise PeerError("policy", "failed", "the call was cancelled") from None
+        except grpc.RpcError as exc:
+            raise peer_error("policy", exc) from None
+
+    def seconds(self) -> float:
+        return (self.ended or time.perf_counter()) - self.started
+
+    def cancel(self) -> None:
+        if self.future is not None:
+            self.future.cancel()
+
+    def discard(self, reset_timeout_s: float) -> None:
+        if self.future is None:
+            return
+        self.future.cancel()
+        # The call may have reached the policy before the cancel: Reset once it has ended, whatever its outcome.
+        self.future.add_done_callback(
+            lambda _f: self.peer.reset_in_background(self.episode_id, reset_timeout_s)
+        )
+
+
+class GrpcPolicyPeer:
+    def __init__(self, channel: grpc.Channel):
+        self.stub = policy_pb2_grpc.PolicyStub(channel)
+
+    def reset(self, episode_id: str, timeout_s: float) -> None:
+        request = policy_pb2.ResetRequest(episode_id=episode_id)
+        call_peer("policy", timeout_s, lambda t: self.stub.Reset(request, timeout=t))
+
+    def reset_in_background(self, episode_id: str, timeout_s: float) -> None:
+        future = self.stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
+
+        def done(f: grpc.Future) -> None:
+            if f.exception() is not None:
+                logger.warning("episode %s: policy Reset failed: %s", episode_id, f.exception())
+
+        future.add_done_callback(done)
+
+    def predict_chunk(
+        self,
+        episode_id: str,
+        observation: tensor_pb2.Observation,
+        instruction: str,
+        chunk_length: int,
+        timeout_s: float,
+    ) -> np.ndarray:
+        request = policy_pb2.PredictChunkRequest(
+            episode_id=episode_id, observation=observation, chunk_length=chunk_length
+        )
+        request.observation.instruction = instruction  # the robot's own, or the enriched one after Think
+        return _actions(call_peer("policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t)))
+
+    def start_predict_chunk(
+        self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
+    ) -> GrpcPendingChunk:
+        started = time.perf_counter()
+        if timeout_s <= 0:
+            return GrpcPendingChunk(self, episode_id, started, None, no_time_left("policy"))
+        request = policy_pb2.PredictChunkRequest(
+            episode_id=episode_id, observation=observation, chunk_length=chunk_length
+        )
+        future = self.stub.PredictChunk.future(request, timeout=timeout_s)
+        return GrpcPendingChunk(self, episode_id, started, future, None)
+
+
+def wait_until_serving(channel: grpc.Channel, service: str, timeout_s: float) -> None:
+    """Blocks until ``service`` answers SERVING on grpc.health.v1 (Watch), or raises TimeoutError."""
+    stub = health_pb2_grpc.HealthStub(channel)
+    end = time.monotonic() + timeout_s
+    last = "no answer"
+    while time.monotonic() < end:
+        try:
+            for response in stub.Watch(
+                health_pb2.HealthCheckRequest(service=service),
+                timeout=end - time.monotonic(),
+                wait_for_ready=True,
+            ):
+                if response.status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+                last = health_pb2.HealthCheckResponse.ServingStatus.Name(response.status)
+        except grpc.RpcError as exc:
+            last = f"{exc.code().name}: {exc.details()}" if isinstance(exc, grpc.Call) else str(exc)
+            if isinstance(exc, grpc.Call) and exc.code() == grpc.StatusCode.UNIMPLEMENTED:
+                return  # a peer without health checking: GetBackboneInfo below tells whether it works
+            if isinstance(exc, grpc.Call) and exc.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
+                break
+    raise TimeoutError(f"{service} not SERVING after {timeout_s:.0f} s ({last})")
+
+
+def policy_shares_embedding(
+    policy_target: str, embedding_target: str, policy_channel: grpc.Channel, timeout_s: float = 30.0
+) -> bool:
+    """Whether the policy is served by the embedding service's server (``serve_policy``: one model, whose first
+    chunk reuses the vision features of the episode's Embed): the same target, or one whose health service knows
+    att.v1.Embedding."""
+    if policy_target == embedding_target:
+        return True
+    request = health_pb2.HealthCheckRequest(service=EMBEDDING_SERVICE)
+    try:
+        health_pb2_grpc.HealthStub(policy_channel).Check(request, timeout=timeout_s)
+    except grpc.RpcError:  # NOT_FOUND: that server does not serve Embedding (UNIMPLEMENTED: it cannot say)
+        return False
+    return True
+
+
+def observation_spec(
+    embedding: tensor_pb2.BackboneInfo, policy: tensor_pb2.BackboneInfo, max_chars: int
+) -> ObservationSpec:
+    """What the gateway accepts: the cameras, image size and state the backbone services need."""
+    cams_e, cams_p = tuple(sorted(embedding.cameras)), tuple(sorted(policy.cameras))
+    if cams_e and cams_p and cams_e != cams_p:
+        raise RuntimeError(
+            f"cameras: embedding service wants {list(cams_e)} but policy service wants {list(cams_p)}"
+        )
+    cameras = cams_e or cams_p
+    sizes = {(i.image_height, i.image_width) for i in (embedding, policy) if i.image_height and i.image_width}
+    if len(sizes) > 1:
+        raise RuntimeError(f"image size: the embedding and policy services disagree: {sorted(sizes)}")
+    state_dim = policy.state_dim or embedding.state_dim or None
+    return ObservationSpec(
+        cameras=cameras,
+        image_shape=next(iter(sizes)) if sizes else None,
+        state_dim=state_dim,
+        require_state=bool(policy.state_dim),
+        max_instruction_chars=max_chars,
+    )

@@ -1,0 +1,240 @@
+"""Gateway servicer: StartEpisode / Step / EndEpisode / GetBackboneInfo, the robot controller's one API, with
+its metrics and the conversions of the core's results to their answers."""
+
+from __future__ import annotations
+
+import functools
+
+import grpc
+import numpy as np
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from att_wire.pb import gateway_pb2, gateway_pb2_grpc, router_pb2, tensor_pb2
+from att_wire.tensors import to_proto
+from detector.constants import Decision
+from services.common.decisions import decision_to_proto
+from services.common.errors import handle_errors
+from services.common.peers import Deadline
+from services.common.server import LATENCY_BUCKETS_S
+from services.gateway.core import (
+    DownstreamFailure,
+    EpisodeNotFound,
+    EpisodeStateError,
+    Gateway,
+    PolicyFailure,
+    StageTimings,
+    StartResult,
+    ThinkTrace,
+    TooManyEpisodes,
+)
+
+STAGES = ("embed", "score", "route", "think", "policy", "total")
+PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
+ERRORS = {
+    EpisodeNotFound: grpc.StatusCode.NOT_FOUND,
+    EpisodeStateError: grpc.StatusCode.FAILED_PRECONDITION,
+    TooManyEpisodes: grpc.StatusCode.RESOURCE_EXHAUSTED,
+}
+OUTCOMES = {gateway_pb2.EPISODE_OUTCOME_SUCCESS: True, gateway_pb2.EPISODE_OUTCOME_FAILURE: False}
+
+
+def timings_to_proto(t: StageTimings) -> tensor_pb2.StageTimings:
+    return tensor_pb2.StageTimings(
+        embed_seconds=t.embed,
+        score_seconds=t.score,
+        route_seconds=t.route,
+        think_seconds=t.think,
+        policy_seconds=t.policy,
+        total_seconds=t.total,
+    )
+
+
+def _floats(array: np.ndarray | None) -> list[float]:
+    return [] if array is None else [float(x) for x in array]
+
+
+def think_trace_to_proto(trace: ThinkTrace) -> router_pb2.ThinkTrace:
+    think = router_pb2.ThinkTrace(
+        ran=trace.ran,
+        parsed=trace.parsed,
+        raw_text=trace.raw_text,
+        enriched_instruction=trace.enriched_instruction,
+        score_vector_before=_floats(trace.score_vector_before),
+        score_vector_after=_floats(trace.score_vector_after),
+        probabilities_before=_floats(trace.probabilities_before),
+        probabilities_after=_floats(trace.probabilities_after),
+        decision_after=decision_to_proto(trace.decision_after),
+        score_vector_after_names=list(trace.score_vector_after_names),
+        parse_error=trace.parse_error,
+    )
+    if trace.z_text_think is not None:
+        to_proto(trace.z_text_think, out=think.z_text_think)
+    return think
+
+
+def start_result_to_proto(result: StartResult) -> gateway_pb2.StartEpisodeResponse:
+    response = gateway_pb2.StartEpisodeResponse(
+        episode_id=result.episode_id,
+        decision=decision_to_proto(result.decision),
+        initial_decision=decision_to_proto(result.initial_decision),
+        reason=result.reason,
+        timings=timings_to_proto(result.timings),
+    )
+    verdict = result.verdict
+    if verdict is not None:
+        response.score_vector.extend(_floats(verdict.score_vector))
+        response.score_vector_names.extend(verdict.score_vector_names)
+        response.probabilities.extend(_floats(verdict.probabilities))
+        response.detector_scores.extend(_floats(verdict.detector_scores))
+        response.detector_names.extend(verdict.detector_names)
+        response.think.CopyFrom(think_trace_to_proto(verdict.think))
+        response.bundle_id = verdict.bundle_id
+    if result.first_chunk is not None:
+        to_proto(result.first_chunk, out=response.first_chunk)
+    return response
+
+
+class GatewayMetrics:
+    def __init__(self, registry: CollectorRegistry):
+        self.decisions = Counter(
+            "att_decisions_total", "Final episode decisions.", ["decision"], registry=registry
+        )
+        self.initial_decisions = Counter(
+            "att_initial_decisions_total",
+            "The router MLP's first decisions (before Think).",
+            ["decision"],
+            registry=registry,
+        )
+        self.think = Counter(
+            "att_think_resolutions_total", "How Think resolved.", ["resolution"], registry=registry
+        )
+        self.failsafe = Counter(
+            "att_failsafe_abstains_total",
+            "Abstains caused by an unavailable or late downstream service.",
+            ["reason"],
+            registry=registry,
+        )
+        self.stage = Histogram(
+            "att_stage_duration_seconds",
+            "Time per stage of gateway requests.",
+            ["stage"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=registry,
+        )
+        self.ttfa = Histogram(
+            "att_time_to_first_action_seconds",
+            "StartEpisode latency of acting episodes, up to the first chunk.",
+            buckets=LATENCY_BUCKETS_S,
+            registry=registry,
+        )
+        self.episodes = Counter(
+            "att_episodes_total",
+            "Closed episodes by outcome (success, failure, abstained, policy_failed, expired).",
+            ["outcome"],
+            registry=registry,
+        )
+        self.steps = Counter("att_steps_total", "Action chunks served by Step.", registry=registry)
+        self.speculative = Counter(
+            "att_speculative_first_chunks_total",
+            "First chunks started together with Embed: used (the episode acted on it) or discarded.",
+            ["result"],
+            registry=registry,
+        )
+        self.open = Gauge("att_open_episodes", "Episodes currently open.", registry=registry)
+
+        # labels() takes a lock and builds a key per call; every request asks for the same few children.
+        self.stage_of = functools.cache(self.stage.labels)
+        self.decision_of = functools.cache(self.decisions.labels)
+        self.initial_decision_of = functools.cache(self.initial_decisions.labels)
+        self.episodes_of = functools.cache(self.episodes.labels)
+
+    def observe_stages(self, timings: StageTimings, stages: tuple[str, ...]) -> None:
+        for stage in stages:
+            seconds = getattr(timings, stage)
+            if seconds:
+                self.stage_of(stage).observe(seconds)
+
+
+class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
+    def __init__(self, gateway: Gateway, metrics: GatewayMetrics, backbone_info: tensor_pb2.BackboneInfo):
+        self.gateway = gateway
+        self.metrics = metrics
+        self.backbone_info = backbone_info
+        metrics.open.set_function(gateway.open_episodes)
+
+    @handle_errors(extra=ERRORS)
+    def StartEpisode(
+        self, request: gateway_pb2.StartEpisodeRequest, context: grpc.ServicerContext
+    ) -> gateway_pb2.StartEpisodeResponse:
+        if not request.HasField("observation"):
+            raise ValueError("observation: required")
+        try:
+            result = self.gateway.start_episode(
+                request.observation, request.tags, Deadline(context.time_remaining())
+            )
+        except DownstreamFailure as exc:
+            self.metrics.failsafe.labels(exc.error.failure.label).inc()
+            context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
+        self._observe_start(result)
+        return start_result_to_proto(result)
+
+    def _observe_start(self, result: StartResult) -> None:
+        m = self.metrics
+        m.decision_of(result.decision.label).inc()
+        if result.initial_decision is not None:
+            m.initial_decision_of(result.initial_decision.label).inc()
+        if result.failure is not None:
+            m.failsafe.labels(result.failure.label).inc()
+        if result.verdict is not None and result.verdict.think.ran:
+            resolution = (
+                Decision.ACT if result.verdict.think.decision_after is Decision.ACT else Decision.ABSTAIN
+            )
+            m.think.labels(resolution.label).inc()
+        m.observe_stages(result.timings, STAGES)
+        if result.decision is Decision.ACT:
+            m.ttfa.observe(result.timings.total)
+        if result.speculation:
+            m.speculative.labels(result.speculation).inc()
+
+    @handle_errors(extra=ERRORS)
+    def Step(
+        self, request: gateway_pb2.StepRequest, context: grpc.ServicerContext
+    ) -> gateway_pb2.StepResponse:
+        if not request.HasField("observation"):
+            raise ValueError("observation: required")
+        try:
+            result = self.gateway.step(
+                request.episode_id, request.observation, Deadline(context.time_remaining())
+            )
+        except PolicyFailure as exc:
+            context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.INTERNAL), f"policy failed: {exc}")
+        self.metrics.steps.inc()
+        self.metrics.observe_stages(result.timings, ("policy",))
+        return gateway_pb2.StepResponse(
+            actions=to_proto(result.actions),
+            timings=timings_to_proto(result.timings),
+            step_index=result.step_index,
+        )
+
+    @handle_errors(extra=ERRORS)
+    def EndEpisode(
+        self, request: gateway_pb2.EndEpisodeRequest, context: grpc.ServicerContext
+    ) -> gateway_pb2.EndEpisodeResponse:
+        if request.outcome not in OUTCOMES and request.outcome != gateway_pb2.EPISODE_OUTCOME_UNSPECIFIED:
+            raise ValueError(f"outcome: unknown value {request.outcome}")
+        result = self.gateway.end_episode(
+            request.episode_id, OUTCOMES.get(request.outcome), Deadline(context.time_remaining())
+        )
+        return gateway_pb2.EndEpisodeResponse(
+            recorded=result.recorded,
+            decision=decision_to_proto(result.decision),
+            timings=timings_to_proto(result.timings),
+            reason=result.reason,
+            steps=result.steps,
+        )
+
+    @handle_errors()
+    def GetBackboneInfo(
+        self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
+    ) -> tensor_pb2.BackboneInfo:
+        return self.backbone_info
