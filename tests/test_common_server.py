@@ -21,7 +21,7 @@ from att_wire.channel import create_channel, retry_service_config
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.services import service_full_name
 from att_wire.tensors import from_proto, to_proto
-from services.common.config import parse_config
+from services.common.config import ConfigError, parse_config, to_argv
 from services.common.errors import handle_errors
 from services.common.server import ServerConfig, build_server
 
@@ -247,3 +247,82 @@ def test_parse_config_keeps_a_nested_default_factory():
     cfg = parse_config(_BusyServiceConfig, ["--server-port", "5"])
     assert (cfg.server.max_workers, cfg.server.port) == (32, 5)
     assert parse_config(_BusyServiceConfig, ["--server-max-workers", "4"]).server.max_workers == 4
+
+
+@dataclass(frozen=True)
+class _Limits:
+    max_batch: int = field(default=32, metadata={"help": "most items in one request"})
+    strict: bool = field(default=False, metadata={"help": "refuse what is unknown"})
+
+
+@dataclass
+class _RichServiceConfig:
+    """Every kind of field to_argv writes: required, optional, bool, tuple, flattened and nested."""
+
+    bundle: str = field(metadata={"help": "required: no default"})
+    label: str | None = field(default=None, metadata={"help": "an optional str"})
+    threshold: float | None = field(default=0.5, metadata={"help": "an optional float"})
+    verbose: bool = field(default=False, metadata={"help": "a bool"})
+    cameras: tuple[str, ...] = field(default=("top",), metadata={"help": "a tuple"})
+    sizes: tuple[int, ...] = field(default=(), metadata={"help": "a tuple of ints"})
+    limits: _Limits = field(default_factory=_Limits, metadata={"flatten": True})
+    server: ServerConfig = field(default_factory=lambda: ServerConfig(max_workers=32))
+
+    def __post_init__(self) -> None:
+        if not self.bundle:
+            raise ValueError("bundle: is required")
+
+
+def test_to_argv_writes_only_what_differs_and_round_trips():
+    default = _RichServiceConfig(bundle="b")
+    assert to_argv(default) == ["--bundle=b"]
+    assert parse_config(_RichServiceConfig, to_argv(default)) == default
+    changed = _RichServiceConfig(
+        bundle="b",
+        label="left arm",
+        threshold=None,
+        verbose=True,
+        cameras=("wrist", "top"),
+        sizes=(-1, 2),
+        limits=_Limits(max_batch=4, strict=True),
+        server=ServerConfig(port=5, metrics_port=0, max_workers=8, shutdown_grace_s=2),
+    )
+    argv = to_argv(changed)
+    # Flattened settings keep their own names; nested ones get the field's prefix.
+    assert "--max-batch=4" in argv and "--strict=true" in argv and "--server-port=5" in argv
+    assert "--threshold=none" in argv and "--verbose=true" in argv
+    assert argv[argv.index("--cameras") : argv.index("--cameras") + 3] == ["--cameras", "wrist", "top"]
+    # 8 workers differ from this service's default factory (32), though they are ServerConfig's own default.
+    assert "--server-max-workers=8" in argv
+    assert parse_config(_RichServiceConfig, argv) == changed
+    emptied = _RichServiceConfig(bundle="b", cameras=())
+    assert to_argv(emptied) == ["--bundle=b", "--cameras"]
+    assert parse_config(_RichServiceConfig, to_argv(emptied)) == emptied
+
+
+def test_to_argv_refuses_values_that_read_back_as_something_else():
+    # An optional str reads "" (and "none") as None: such a value cannot be written, so it is refused.
+    for label in ("", "None"):
+        with pytest.raises(ValueError, match="--label: .* would be read back as None"):
+            to_argv(_RichServiceConfig(bundle="b", label=label))
+    with pytest.raises(ValueError, match="--cameras: an item .* would be read as an option"):
+        to_argv(_RichServiceConfig(bundle="b", cameras=("-x",)))
+
+
+def test_parse_config_starts_from_values_and_the_options_given_win():
+    values = {"bundle": "wired", "server": ServerConfig(host="0.0.0.0", port=7)}
+    cfg = parse_config(_RichServiceConfig, ["--server-port", "9", "--max-batch", "2"], values=values)
+    assert cfg.bundle == "wired" and cfg.limits.max_batch == 2
+    assert (cfg.server.host, cfg.server.port, cfg.server.max_workers) == ("0.0.0.0", 9, 8)
+    assert parse_config(_RichServiceConfig, ["--bundle", "given"], values=values).bundle == "given"
+
+
+def test_parse_config_can_raise_the_parsers_message_instead_of_exiting():
+    with pytest.raises(ConfigError, match="unrecognized arguments: --no-such-flag"):
+        parse_config(_RichServiceConfig, ["--bundle=b", "--no-such-flag"], exit_on_error=False)
+    with pytest.raises(ConfigError, match="--max-batch: invalid literal"):
+        parse_config(_RichServiceConfig, ["--bundle=b", "--max-batch=many"], exit_on_error=False)
+    with pytest.raises(ConfigError, match="--verbose: expected true/false"):
+        parse_config(_RichServiceConfig, ["--bundle=b", "--verbose=maybe"], exit_on_error=False)
+    with pytest.raises(ConfigError, match="bundle: is required"):
+        parse_config(_RichServiceConfig, ["--bundle="], exit_on_error=False)
