@@ -14,6 +14,7 @@ from att_wire.tensors import from_proto, to_proto
 from backbone import BackboneConfig
 from detector import fuse
 from services.common.server import ServerConfig
+from services.embedding.core import EmbeddingLimits
 from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
 
 MAX_MESSAGE = 256 * 1024
@@ -23,9 +24,7 @@ MAX_MESSAGE = 256 * 1024
 def server(tiny_backbone, tiny_checkpoint):
     config = EmbeddingServiceConfig(
         backbone=BackboneConfig(checkpoint=str(tiny_checkpoint), think_max_new_tokens=8),
-        max_batch=4,
-        max_instruction_chars=200,
-        max_new_tokens=32,
+        limits=EmbeddingLimits(max_batch=4, max_instruction_chars=200, max_new_tokens=32),
         server=ServerConfig(port=0, max_message_bytes=MAX_MESSAGE, max_workers=2),
     )
     built = build_embedding_server(config, backbone=tiny_backbone)

@@ -23,7 +23,7 @@ from services.common.server import ServerConfig
 from services.gateway.server import GatewayServiceConfig, build_gateway_server
 from services.gateway.store import EpisodeStore
 from services.router.server import RouterServiceConfig, build_router_server
-from services.scoring.core import BundleMismatch
+from services.scoring.core import BundleExpectation, BundleMismatch
 from services.scoring.server import ScoringServiceConfig, build_scoring_server
 from testing.synthetic import (
     SyntheticBackbone,
@@ -816,7 +816,7 @@ def test_full_chain_with_the_real_tiny_backbone(tiny_backbone, tiny_checkpoint, 
         backbone=backbone,
     )
     scoring = build_scoring_server(
-        ScoringServiceConfig(bundle=str(tmp_path / "bundle"), backbone_id=info.backbone_id)
+        ScoringServiceConfig(bundle=str(tmp_path / "bundle"), expectation=BundleExpectation(info.backbone_id))
     )
     router = build_router_server(
         RouterServiceConfig(

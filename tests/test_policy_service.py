@@ -13,6 +13,7 @@ from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb
 from att_wire.tensors import from_proto, to_proto
 from backbone import BackboneConfig
 from services.common.server import ServerConfig
+from services.embedding.core import EmbeddingLimits
 from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
 from services.policy.backend import LerobotPolicyBackend
 from services.policy.server import PolicyServiceConfig, build_policy_server
@@ -164,4 +165,4 @@ def test_config_validation():
     with pytest.raises(ValueError, match="chunk_length"):
         PolicyServiceConfig(chunk_length=-1)
     with pytest.raises(ValueError, match="max_batch"):
-        EmbeddingServiceConfig(max_batch=0)
+        EmbeddingServiceConfig(limits=EmbeddingLimits(max_batch=0))

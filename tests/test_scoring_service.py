@@ -17,7 +17,7 @@ from att_wire.tensors import from_proto, to_proto
 from detector import DETECTOR_NAMES, CalibrationBundle
 from services.common.config import cache_dir
 from services.common.server import ServerConfig
-from services.scoring.core import BundleMismatch
+from services.scoring.core import BundleExpectation, BundleMismatch
 from services.scoring.server import ScoringServiceConfig, build_scoring_server
 from testing.synthetic import SyntheticBackbone, cached_synthetic_bundle
 
@@ -178,8 +178,14 @@ def test_reload_under_load_never_mixes_bundles(scoring, bundles):
 
 def test_refuses_to_start_on_a_mismatched_bundle(bundles):
     with pytest.raises(BundleMismatch, match="vision_dim"):
-        build_scoring_server(ScoringServiceConfig(bundle=str(bundles["a"]), vision_dim=99))
+        build_scoring_server(
+            ScoringServiceConfig(bundle=str(bundles["a"]), expectation=BundleExpectation(vision_dim=99))
+        )
     with pytest.raises(BundleMismatch, match="backbone"):
-        build_scoring_server(ScoringServiceConfig(bundle=str(bundles["a"]), backbone_id="smolvla:elsewhere"))
+        build_scoring_server(
+            ScoringServiceConfig(
+                bundle=str(bundles["a"]), expectation=BundleExpectation(backbone_id="smolvla:elsewhere")
+            )
+        )
     with pytest.raises(ValueError, match="bundle"):
         ScoringServiceConfig(bundle="")

@@ -7,7 +7,7 @@ with a policy service in the same process (one vision pass, see backbone/model.p
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -26,10 +26,19 @@ class LimitExceeded(ValueError):
 
 @dataclass(frozen=True)
 class EmbeddingLimits:
-    max_batch: int = 32
-    max_text_chars: int = 4096
-    max_new_tokens: int = 512
-    default_new_tokens: int = 128
+    """What one request may carry (flags of the embedding service)."""
+
+    max_batch: int = field(default=32, metadata={"help": "most observations / texts in one request"})
+    max_text_chars: int = field(default=4096, metadata={"help": "longest text accepted by EmbedText"})
+    max_instruction_chars: int = field(default=1024, metadata={"help": "longest observation instruction"})
+    max_new_tokens: int = field(
+        default=512, metadata={"help": "largest Think token cap a request may ask for"}
+    )
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if getattr(self, f.name) < 1:
+                raise ValueError(f"{f.name}: must be >= 1, got {getattr(self, f.name)}")
 
 
 @dataclass
@@ -40,9 +49,12 @@ class EmbedResult:
 
 
 class EmbeddingCore:
-    def __init__(self, backbone: Backbone, limits: EmbeddingLimits):
+    """``default_new_tokens``: the Think cap of a request that asks for none."""
+
+    def __init__(self, backbone: Backbone, limits: EmbeddingLimits, default_new_tokens: int):
         self.backbone = backbone
         self.limits = limits
+        self.default_new_tokens = default_new_tokens
 
     def check_batch(self, field: str, n: int) -> None:
         if n == 0:
@@ -77,4 +89,4 @@ class EmbeddingCore:
             raise ValueError(f"max_new_tokens: must be >= 0, got {max_new_tokens}")
         if max_new_tokens > self.limits.max_new_tokens:
             raise ValueError(f"max_new_tokens: at most {self.limits.max_new_tokens}, got {max_new_tokens}")
-        return self.backbone.think(observation, max_new_tokens or self.limits.default_new_tokens)
+        return self.backbone.think(observation, max_new_tokens or self.default_new_tokens)

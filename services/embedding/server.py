@@ -33,12 +33,7 @@ class EmbeddingServiceConfig:
     """The embedding service: which checkpoint, on what device, request limits, where to listen."""
 
     backbone: BackboneConfig = field(default_factory=BackboneConfig, metadata={"help": "model"})
-    max_batch: int = field(default=32, metadata={"help": "most observations / texts in one request"})
-    max_text_chars: int = field(default=4096, metadata={"help": "longest text accepted by EmbedText"})
-    max_instruction_chars: int = field(default=1024, metadata={"help": "longest observation instruction"})
-    max_new_tokens: int = field(
-        default=512, metadata={"help": "largest Think token cap a request may ask for"}
-    )
+    limits: EmbeddingLimits = field(default_factory=EmbeddingLimits, metadata={"flatten": True})
     serve_policy: bool = field(
         default=False, metadata={"help": "also serve att.v1.Policy from the same model (one vision pass)"}
     )
@@ -48,9 +43,6 @@ class EmbeddingServiceConfig:
     server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "max_text_chars", "max_instruction_chars", "max_new_tokens"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.policy_chunk_length < 0:
             raise ValueError(f"policy_chunk_length: must be >= 0, got {self.policy_chunk_length}")
 
@@ -165,19 +157,16 @@ def build_embedding_server(
     from services.policy.embedded import embedded_policy
 
     backbone = backbone if backbone is not None else load_backbone(config.backbone)
-    limits = EmbeddingLimits(
-        max_batch=config.max_batch,
-        max_text_chars=config.max_text_chars,
-        max_new_tokens=config.max_new_tokens,
-        default_new_tokens=min(config.backbone.think_max_new_tokens, config.max_new_tokens),
-    )
+    limits = config.limits
+    default_new_tokens = min(config.backbone.think_max_new_tokens, limits.max_new_tokens)
     registry = CollectorRegistry()
-    servicer = EmbeddingServicer(EmbeddingCore(backbone, limits), config.max_instruction_chars, registry)
+    core = EmbeddingCore(backbone, limits, default_new_tokens)
+    servicer = EmbeddingServicer(core, limits.max_instruction_chars, registry)
     policy = None
     names = [SERVICE_NAME]
     if config.serve_policy:
         policy = embedded_policy(
-            backbone, config.policy_chunk_length or None, config.max_instruction_chars, registry
+            backbone, config.policy_chunk_length or None, limits.max_instruction_chars, registry
         )
         names.append(POLICY_SERVICE_NAME)
 

@@ -114,8 +114,8 @@ def make_backend(config: PolicyServiceConfig) -> PolicyBackend:
         from services.policy.backend import LerobotPolicyBackend
 
         return LerobotPolicyBackend(load_backbone(config.backbone), config.chunk_length or None)
-    # Developer E's backend; it builds itself from this configuration.
-    from services.policy.retrieval import create_backend  # type: ignore[attr-defined]
+    # The retrieval backend builds itself from this configuration.
+    from services.policy.retrieval import create_backend
 
     return create_backend(config)
 

@@ -31,9 +31,11 @@ class BundleMissing(LookupError):
 class BundleExpectation:
     """What a bundle must match; None = whatever the first bundle loaded says (then pinned for reloads)."""
 
-    backbone_id: str | None = None
-    vision_dim: int | None = None
-    text_dim: int | None = None
+    backbone_id: str | None = field(
+        default=None, metadata={"help": "refuse bundles of another backbone; unset = pin the first bundle's"}
+    )
+    vision_dim: int | None = field(default=None, metadata={"help": "expected Dv; unset = the first bundle's"})
+    text_dim: int | None = field(default=None, metadata={"help": "expected Dt; unset = the first bundle's"})
 
     def check(self, bundle: Any, path: str) -> None:
         problems = []

@@ -37,11 +37,7 @@ class ScoringServiceConfig:
     """The scoring service: which bundle, what it must match, where to listen."""
 
     bundle: str = field(default="", metadata={"help": "calibration bundle path (required)"})
-    backbone_id: str | None = field(
-        default=None, metadata={"help": "refuse bundles of another backbone; unset = pin the first bundle's"}
-    )
-    vision_dim: int | None = field(default=None, metadata={"help": "expected Dv; unset = the first bundle's"})
-    text_dim: int | None = field(default=None, metadata={"help": "expected Dt; unset = the first bundle's"})
+    expectation: BundleExpectation = field(default_factory=BundleExpectation, metadata={"flatten": True})
     max_batch: int = field(default=1024, metadata={"help": "largest batch one Score call may carry"})
     server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
 
@@ -51,7 +47,7 @@ class ScoringServiceConfig:
         if self.max_batch < 1:
             raise ValueError(f"max_batch: must be >= 1, got {self.max_batch}")
         for name in ("vision_dim", "text_dim"):
-            value = getattr(self, name)
+            value = getattr(self.expectation, name)
             if value is not None and value <= 0:
                 raise ValueError(f"{name}: must be positive, got {value}")
 
@@ -115,8 +111,7 @@ class ScoringServer:
 
 def build_scoring_server(config: ScoringServiceConfig) -> ScoringServer:
     """Loads the bundle (raising if it cannot serve), then starts the server and marks it SERVING."""
-    expectation = BundleExpectation(config.backbone_id, config.vision_dim, config.text_dim)
-    holder = BundleHolder(config.bundle, expectation)
+    holder = BundleHolder(config.bundle, config.expectation)
     registry = CollectorRegistry()
     servicer = ScoringServicer(Scorer(holder, max_batch=config.max_batch), registry)
     server, port, handle = build_server(
