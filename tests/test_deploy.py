@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tools.stack import DEFAULT_METRICS_PORTS, DEFAULT_PORTS, SERVICE_NAMES
+from tools.stack.config import DEFAULT_METRICS_PORTS, DEFAULT_PORTS, SERVICE_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 PROM_DIR = ROOT / "deploy" / "prometheus"

@@ -14,18 +14,22 @@ import grpc
 import numpy as np
 import pytest
 
-from services.common.config import add_dataclass_arguments, cache_dir, dataclass_from_args
-from tools import stack
-from tools.stack import (
+from services.common.config import add_dataclass_arguments, cache_dir, dataclass_from_args, to_argv
+from tools.stack import supervisor
+from tools.stack.artifacts import resolve_bundle, resolve_checkpoint
+from tools.stack.cli import config_from_args, register, serve_config
+from tools.stack.config import (
     DEFAULT_METRICS_PORTS,
     DEFAULT_PORTS,
     SERVICE_NAMES,
     Artifacts,
     StackConfig,
     StackError,
+    parse_service_options,
     resolve_ports,
-    service_argv,
+    service_config,
 )
+from tools.stack.supervisor import service_argv
 
 FREE = {name: 0 for name in SERVICE_NAMES}
 
@@ -89,9 +93,12 @@ def test_every_service_accepts_the_flags_the_stack_passes(tmp_path: Path) -> Non
     )
     parsed = {}
     for name in SERVICE_NAMES:
-        argv = service_argv(name, config, ports, metrics, artifacts)
+        options = parse_service_options(name, config.extra_args.get(name, ()))
+        built = service_config(name, config, ports, metrics, artifacts, options)
+        argv = service_argv(config.python, name, built)
         assert argv[1:3] == ["-m", f"services.{name}"]
         parsed[name] = cfg = parse_service_flags(name, argv[3:])
+        assert cfg == built  # the child rebuilds the very configuration the stack built
         assert cfg.server.port == ports[name] and cfg.server.metrics_port == metrics[name]  # type: ignore[attr-defined]
         assert cfg.server.host == "127.0.0.1"  # type: ignore[attr-defined]
     gateway = parsed["gateway"]
@@ -110,36 +117,78 @@ def test_every_service_accepts_the_flags_the_stack_passes(tmp_path: Path) -> Non
     assert parsed["policy"].backend == "lerobot"  # type: ignore[attr-defined]
 
 
+def test_service_options_override_the_wiring_and_a_bad_one_is_refused(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    flags = [
+        "--service-arg",
+        "gateway=--route-in-process=true",
+        "--service-arg",
+        "gateway=--server-host=0.0.0.0",
+    ]
+    config = config_from_args(parser.parse_args(["stack", "up", "--run-dir", str(tmp_path), *flags]))
+    assert config.extra_args == {"gateway": ["--route-in-process=true", "--server-host=0.0.0.0"]}
+    ports = {n: 7000 + i for i, n in enumerate(SERVICE_NAMES)}
+    artifacts = Artifacts(checkpoint="ckpt", bundle=str(tmp_path / "bundle"), bundle_kind="configured")
+    options = parse_service_options("gateway", config.extra_args["gateway"])
+    gateway = service_config("gateway", config, ports, ports, artifacts, options)
+    assert gateway.route_in_process and gateway.bundle == artifacts.bundle
+    assert gateway.server.host == "0.0.0.0" and gateway.server.port == ports["gateway"]
+    # The gateway's own default of server threads survives the stack's wiring of its server.
+    assert gateway.server.max_workers == parse_service_flags("gateway", []).server.max_workers  # type: ignore[attr-defined]
+    with pytest.raises(
+        StackError, match="gateway: argument --episode-ttl-s: --episode-ttl-s: could not convert"
+    ):
+        parse_service_options("gateway", ["--episode-ttl-s", "soon"])
+    with pytest.raises(StackError, match="router: unrecognized arguments: --no-such-flag"):
+        parse_service_options("router", ["--no-such-flag"])
+    # A check of the service's configuration names the service and the field.
+    with pytest.raises(StackError, match="policy: backend: must be one of"):
+        service_config(
+            "policy", config, ports, ports, artifacts, parse_service_options("policy", ["--backend=x"])
+        )
+    # stack_up refuses a bad option before anything starts.
+    with pytest.raises(StackError, match="scoring: argument --max-batch"):
+        supervisor.stack_up(
+            all_free(tmp_path, extra_args={"scoring": ["--max-batch", "many"]}), progress=False
+        )
+    assert not (tmp_path / "stack.json").exists() and not (tmp_path / "logs").exists()
+
+
 def test_serve_fills_in_stack_defaults_but_keeps_given_flags(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("ATT_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("ATT_GATEWAY_PORT", "6061")
-    argv = stack.serve_argv("gateway", ["--router-target=router:1", "--server-host", "0.0.0.0"])
-    cfg = parse_service_flags("gateway", argv)
-    assert cfg.server.port == 6061 and cfg.server.metrics_port == DEFAULT_METRICS_PORTS["gateway"]  # type: ignore[attr-defined]
-    assert cfg.server.host == "0.0.0.0" and cfg.router_target == "router:1"  # type: ignore[attr-defined]
-    assert cfg.policy_target == f"127.0.0.1:{DEFAULT_PORTS['policy']}"  # type: ignore[attr-defined]
-    assert cfg.bundle == ""  # type: ignore[attr-defined]  # routing through the router: no bundle to build
+    cfg = serve_config("gateway", ["--router-target=router:1", "--server-host", "0.0.0.0"])
+    assert parse_service_flags("gateway", to_argv(cfg)) == cfg  # what `att serve` runs the service with
+    assert cfg.server.port == 6061 and cfg.server.metrics_port == DEFAULT_METRICS_PORTS["gateway"]
+    assert cfg.server.host == "0.0.0.0" and cfg.router_target == "router:1"
+    assert cfg.policy_target == f"127.0.0.1:{DEFAULT_PORTS['policy']}"
+    assert cfg.bundle == ""  # routing through the router: no bundle to build
     # A given bundle is used as is: nothing is built.
     bundle = tmp_path / "given-bundle"
-    argv = stack.serve_argv("scoring", ["--bundle", str(bundle)])
-    assert parse_service_flags("scoring", argv).bundle == str(bundle)  # type: ignore[attr-defined]
-    argv = stack.serve_argv("gateway", ["--route-in-process", "yes", "--bundle", str(bundle)])
-    cfg = parse_service_flags("gateway", argv)
-    assert cfg.route_in_process and cfg.bundle == str(bundle)  # type: ignore[attr-defined]
+    assert serve_config("scoring", ["--bundle", str(bundle)]).bundle == str(bundle)
+    cfg = serve_config("gateway", ["--route-in-process", "yes", "--bundle", str(bundle)])
+    assert cfg.route_in_process and cfg.bundle == str(bundle)
     # A gateway that routes in process is given the stack's bundle (here ATT_BUNDLE's), as the router is.
     bundle.mkdir()
     monkeypatch.setenv("ATT_BUNDLE", str(bundle))
-    cfg = parse_service_flags("gateway", stack.serve_argv("gateway", ["--route-in-process=true"]))
-    assert cfg.route_in_process and cfg.bundle == str(bundle)  # type: ignore[attr-defined]
+    cfg = serve_config("gateway", ["--route-in-process=true"])
+    assert cfg.route_in_process and cfg.bundle == str(bundle)
+    # The last --route-in-process wins, as in the service's own parser: then no bundle is given.
+    cfg = serve_config("gateway", ["--route-in-process=true", "--route-in-process", "false"])
+    assert not cfg.route_in_process and cfg.bundle == ""
     assert not (tmp_path / "bootstrap").exists()
-    assert not stack.gateway_routes_in_process(["--route-in-process=true", "--route-in-process", "false"])
+    with pytest.raises(
+        StackError, match="gateway: argument --route-in-process: --route-in-process: expected"
+    ):
+        serve_config("gateway", ["--route-in-process=perhaps"])
 
 
 def test_a_checkpoint_without_a_bundle_is_refused(tmp_path: Path) -> None:
     with pytest.raises(StackError, match="bundle: a checkpoint was given without a bundle"):
-        stack.resolve_bundle(StackConfig(checkpoint=str(tmp_path)), str(tmp_path))
+        resolve_bundle(StackConfig(checkpoint=str(tmp_path)), str(tmp_path))
     with pytest.raises(ValueError, match="checkpoint: .* does not exist"):
         StackConfig(checkpoint=str(tmp_path / "missing"))
 
@@ -154,15 +203,15 @@ def test_a_busy_port_is_reported_before_anything_starts(tmp_path: Path) -> None:
         with pytest.raises(
             StackError, match=rf"router port 127\.0\.0\.1:{port} is already in use.*ATT_ROUTER_PORT"
         ):
-            stack.stack_up(config)
+            supervisor.stack_up(config)
     assert not (tmp_path / "stack.json").exists() and not (tmp_path / "logs").exists()
 
 
 def test_status_and_down_without_a_stack(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert stack.stack_status(tmp_path) == []
-    assert stack.stack_down(tmp_path) == []
+    assert supervisor.stack_status(tmp_path) == []
+    assert supervisor.stack_down(tmp_path) == []
     parser = argparse.ArgumentParser()
-    stack.register(parser.add_subparsers(dest="command"))
+    register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["stack", "status", "--run-dir", str(tmp_path)])
     assert args.func(args) == 1
     assert "no stack recorded" in capsys.readouterr().out
@@ -170,10 +219,10 @@ def test_status_and_down_without_a_stack(tmp_path: Path, capsys: pytest.CaptureF
 
 def test_a_recycled_pid_is_not_ours(tmp_path: Path) -> None:
     # stack.json naming this very test process (not a services.* module) must never be signalled.
-    record = stack.ServiceProcess("gateway", os.getpid(), 1, 2, str(tmp_path / "log"), ["python"])
+    record = supervisor.ServiceProcess("gateway", os.getpid(), 1, 2, str(tmp_path / "log"), ["python"])
     (tmp_path / "stack.json").write_text(json.dumps({"services": [record.__dict__], "host": "127.0.0.1"}))
-    assert stack.running_services(tmp_path) == []
-    assert stack.stack_down(tmp_path, grace_s=0.1) == []
+    assert supervisor.running_services(tmp_path) == []
+    assert supervisor.stack_down(tmp_path, grace_s=0.1) == []
     assert not (tmp_path / "stack.json").exists()
 
 
@@ -186,7 +235,7 @@ def artifacts() -> Artifacts:
     checkout where `make demo` has left its bundle (which the stack would prefer)."""
     from tools.bootstrap import bootstrap_bundle
 
-    checkpoint = stack.resolve_checkpoint(StackConfig())
+    checkpoint = resolve_checkpoint(StackConfig())
     bundle = bootstrap_bundle(Path(checkpoint), cache_dir(), device="cpu", progress=False)
     return Artifacts(checkpoint, str(bundle), "bootstrap")
 
@@ -198,39 +247,39 @@ def test_the_demo_bundle_is_preferred_over_the_bootstrap(
     demo = tmp_path / "demo" / "bundle"
     demo.mkdir(parents=True)
     (demo / "manifest.json").write_text("{}")
-    assert stack.resolve_bundle(StackConfig(), "unused-checkpoint") == (str(demo), "demo")
+    assert resolve_bundle(StackConfig(), "unused-checkpoint") == (str(demo), "demo")
     given = tmp_path / "given"
     given.mkdir()
-    assert stack.resolve_bundle(StackConfig(bundle=str(given)), "") == (str(given), "configured")
+    assert resolve_bundle(StackConfig(bundle=str(given)), "") == (str(given), "configured")
 
 
 def pids_alive(pids: list[int]) -> list[int]:
-    return [pid for pid in pids if stack._pid_alive(pid)]
+    return [pid for pid in pids if supervisor._pid_alive(pid)]
 
 
 @pytest.fixture
 def started_pids(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """Pids of every process the stack starts during the test (its own records are gone after a failure)."""
     pids: list[int] = []
-    original = stack._start_process
+    original = supervisor._start_process
 
-    def recording(*args: object, **kwargs: object) -> stack.ServiceProcess:
+    def recording(*args: object, **kwargs: object) -> supervisor.ServiceProcess:
         proc = original(*args, **kwargs)  # type: ignore[arg-type]
         pids.append(proc.pid)
         return proc
 
-    monkeypatch.setattr(stack, "_start_process", recording)
+    monkeypatch.setattr(supervisor, "_start_process", recording)
     return pids
 
 
 @pytest.fixture
-def up(tmp_path: Path, artifacts: Artifacts) -> Iterator[stack.Stack]:
+def up(tmp_path: Path, artifacts: Artifacts) -> Iterator[supervisor.Stack]:
     config = all_free(tmp_path / "run", bundle=artifacts.bundle, startup_timeout_s=600, stop_grace_s=20)
-    running = stack.stack_up(config, progress=False)
+    running = supervisor.stack_up(config, progress=False)
     try:
         yield running
     finally:
-        stack.stop_processes(running.services, 5)
+        supervisor.stop_processes(running.services, 5)
 
 
 @pytest.mark.slow
@@ -253,7 +302,7 @@ def test_bootstrap_bundle_says_it_is_a_bootstrap(artifacts: Artifacts) -> None:
 
 
 @pytest.mark.slow
-def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: stack.Stack) -> None:
+def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: supervisor.Stack) -> None:
     from att_wire.client import GatewayClient
 
     run_dir = up.run_dir
@@ -262,8 +311,8 @@ def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: stack.Stack) 
     for proc in up.services:
         assert (run_dir / f"{proc.name}.pid").read_text().strip() == str(proc.pid)
         assert Path(proc.log).is_file() and proc.port != DEFAULT_PORTS[proc.name]
-        assert stack.health_status(f"127.0.0.1:{proc.port}") == "SERVING"
-    rows = stack.stack_status(run_dir)
+        assert supervisor.health_status(f"127.0.0.1:{proc.port}") == "SERVING"
+    rows = supervisor.stack_status(run_dir)
     assert [r["health"] for r in rows] == ["SERVING"] * 5
     # The run dir's scrape config for this stack passes promtool and points at the chosen metrics ports.
     import subprocess
@@ -274,7 +323,7 @@ def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: stack.Stack) 
     assert check.returncode == 0, check.stdout + check.stderr
     scrape = (run_dir / "prometheus.yml").read_text()
     assert all(f"127.0.0.1:{p.metrics_port}" in scrape for p in up.services)
-    text = stack.describe(up)
+    text = supervisor.describe(up)
     assert "bootstrap bundle" in text and up.target("gateway") in text
 
     # Metrics endpoints answer on the chosen ports.
@@ -310,13 +359,13 @@ def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: stack.Stack) 
         client.end_episode(start.episode_id, success=False)
 
     pids = [p.pid for p in up.services]
-    stopped = stack.stack_down(run_dir, grace_s=20)
+    stopped = supervisor.stack_down(run_dir, grace_s=20)
     assert sorted(p.name for p in stopped) == sorted(SERVICE_NAMES)
     assert pids_alive(pids) == []
     assert not (run_dir / "stack.json").exists()
     assert not any(run_dir.glob("*.pid"))
     for proc in up.services:
-        assert stack.health_status(f"127.0.0.1:{proc.port}", timeout_s=0.5) == "UNREACHABLE"
+        assert supervisor.health_status(f"127.0.0.1:{proc.port}", timeout_s=0.5) == "UNREACHABLE"
 
 
 @pytest.mark.slow
@@ -331,7 +380,7 @@ def test_a_service_that_dies_is_named_with_its_log_and_nothing_is_left(
     )
     started = time.monotonic()
     with pytest.raises(StackError) as err:
-        stack.stack_up(config, progress=False)
+        supervisor.stack_up(config, progress=False)
     message = str(err.value)
     assert message.startswith("scoring exited with code")
     assert str(tmp_path / "logs" / "scoring.log") in message and "no-such-bundle" in message
@@ -346,7 +395,7 @@ def test_a_service_past_the_deadline_is_named_and_everything_is_stopped(
 ) -> None:
     config = all_free(tmp_path, bundle=artifacts.bundle, startup_timeout_s=0.5, stop_grace_s=5)
     with pytest.raises(StackError, match=r"did not report SERVING within 0\.5 s .*log: .*\.log") as err:
-        stack.stack_up(config, progress=False)
+        supervisor.stack_up(config, progress=False)
     named = str(err.value).split(" ", 1)[0]
     assert named in SERVICE_NAMES and str(tmp_path / "logs" / f"{named}.log") in str(err.value)
     logged = {p.name for p in (tmp_path / "logs").iterdir()}

@@ -20,8 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("detector.cli", "three-class and binary metrics of a bundle on a dataset"),
     "ablate": ("detector.cli", "Table I component analysis, data-scaling sweep and score KDE plot"),
     "episodes": ("services.gateway.store", "export the gateway's recorded episodes as a detector dataset D"),
-    "stack": ("tools.stack", "start / stop the local five-service stack (`att stack up|down|status`)"),
-    "serve": ("tools.stack", "run one service in the foreground (`att serve gateway ...`)"),
+    "stack": ("tools.stack.cli", "start / stop the local five-service stack (`att stack up|down|status`)"),
+    "serve": ("tools.stack.cli", "run one service in the foreground (`att serve gateway ...`)"),
     "fixtures": ("testing.checkpoints", "build offline random-weight SmolVLA / pi0 checkpoints"),
     "demos": ("clients.expert.record", "record scripted-expert LIBERO demonstrations (a LeRobotDataset)"),
     "sim": (

@@ -70,7 +70,7 @@ def _csv(value: str | Sequence[str]) -> tuple[str, ...]:
 
 
 def default_out() -> Path:
-    from tools.stack import cache_dir
+    from services.common.config import cache_dir
 
     return cache_dir() / "demo"
 
@@ -375,7 +375,8 @@ class Demo:
     @contextlib.contextmanager
     def stack(self, result: StageResult, bundle: str) -> Iterator[Any]:
         """The five services with the retrieval policy on free ports; always stopped on exit."""
-        from tools.stack import StackConfig, StackError, describe, stack_up
+        from tools.stack.config import StackConfig, StackError
+        from tools.stack.supervisor import describe, stack_up
 
         ports = {n: 0 for n in ("gateway", "embedding", "scoring", "router", "policy")}
         config = StackConfig(
@@ -402,10 +403,10 @@ class Demo:
     def _stop_stack(self) -> None:
         stack, self._stack = self._stack, None
         if stack is not None:
-            from tools.stack import _clear_state, stop_processes
+            from tools.stack.supervisor import clear_state, stop_processes
 
             stop_processes(stack.services, 10.0)
-            _clear_state(stack.run_dir, stack.services)
+            clear_state(stack.run_dir, stack.services)
             _say("   stack stopped")
 
     def _sim_args(
@@ -447,8 +448,8 @@ class Demo:
 
     # stages ------------------------------------------------------------------------------------------------
     def stage_checkpoint(self, result: StageResult) -> None:
+        from services.common.config import cache_dir
         from testing.checkpoints import tiny_smolvla_checkpoint
-        from tools.stack import cache_dir
 
         try:
             self.checkpoint = str(tiny_smolvla_checkpoint(cache_dir() / "checkpoints"))
@@ -525,7 +526,7 @@ class Demo:
             )
 
     def stage_collect(self, result: StageResult) -> None:
-        from tools.stack import demo_bundle_path
+        from tools.stack.artifacts import demo_bundle_path
 
         c = self.config
         report = self.path("collect")
@@ -590,7 +591,7 @@ class Demo:
 
     def _publish(self, bundle: Path) -> None:
         """For the default output folder the bundle already is $ATT_CACHE_DIR/demo/bundle (`att stack up`)."""
-        from tools.stack import demo_bundle_path
+        from tools.stack.artifacts import demo_bundle_path
 
         if bundle.resolve() == demo_bundle_path().resolve():
             _say(f"   `att stack up` now serves this bundle ({bundle})")

@@ -25,7 +25,7 @@ logger = logging.getLogger(__name__)
 
 SERVICE_NAME = service_full_name(embedding_pb2, "Embedding")
 POLICY_SERVICE_NAME = service_full_name(policy_pb2, "Policy")
-ERRORS = {LimitExceeded: grpc.StatusCode.RESOURCE_EXHAUSTED}
+ERRORS: dict[type[Exception], grpc.StatusCode] = {LimitExceeded: grpc.StatusCode.RESOURCE_EXHAUSTED}
 
 
 @dataclass

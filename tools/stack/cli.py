@@ -1,0 +1,246 @@
+"""The local stack: the five services as local processes (`att stack up|down|status`, `att serve NAME`).
+
+``att stack up`` starts ``python -m services.<name>`` for gateway, embedding, scoring, router and policy, each
+with its gRPC and metrics ports, waits until every one answers SERVING on grpc.health.v1 and prints where they
+are. Pid files, logs and a ``stack.json`` describing the running stack live in the run dir
+(``$ATT_CACHE_DIR/stack``, default ``./.cache/stack``); ``att stack down`` stops what that file names
+(SIGTERM, then SIGKILL after a grace).
+
+With no checkpoint configured, embedding and policy run the offline tiny SmolVLA (built once and cached by
+``testing.checkpoints``); with no bundle configured, scoring and router use the outcome-labelled bundle
+of ``make demo`` when it exists and otherwise the bootstrap bundle of :mod:`tools.bootstrap`
+(labelled by source, and saying so in its manifest).
+
+Ports: flag > environment variable (deploy wiring, e.g. ``ATT_GATEWAY_PORT``, ``ATT_SCORING_METRICS_PORT``) >
+default (gateway 50051, embedding 50052, scoring 50053, router 50054, policy 50055; metrics 9101..9105).
+Port 0 means "a free port", chosen here before the processes start so the gateway knows where its peers are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from services.common.config import to_argv
+from tools.stack.artifacts import resolve_bundle, resolve_checkpoint
+from tools.stack.config import (
+    DEFAULT_METRICS_PORTS,
+    DEFAULT_PORTS,
+    ENV_PREFIX,
+    SERVICE_NAMES,
+    Artifacts,
+    StackConfig,
+    StackError,
+    default_run_dir,
+    parse_service_options,
+    service_config,
+)
+from tools.stack.supervisor import describe, stack_down, stack_status, stack_up
+
+logger = logging.getLogger(__name__)
+
+_BACKBONE_SERVICES = ("embedding", "policy")
+
+
+def _add_port_flags(parser: argparse.ArgumentParser) -> None:
+    for name in SERVICE_NAMES:
+        parser.add_argument(
+            f"--{name}-port",
+            type=int,
+            default=None,
+            help=f"{name} gRPC port (env {ENV_PREFIX}{name.upper()}_PORT, default {DEFAULT_PORTS[name]}; 0 = free)",
+        )
+        parser.add_argument(
+            f"--{name}-metrics-port",
+            type=int,
+            default=None,
+            help=f"{name} metrics port (env {ENV_PREFIX}{name.upper()}_METRICS_PORT, "
+            f"default {DEFAULT_METRICS_PORTS[name]}; 0 = free)",
+        )
+
+
+def _extra_arg(text: str) -> tuple[str, str]:
+    name, sep, rest = text.partition("=")
+    if not sep or name not in SERVICE_NAMES:
+        raise argparse.ArgumentTypeError(
+            f"--service-arg: expected NAME=FLAG with NAME in {', '.join(SERVICE_NAMES)}"
+        )
+    return name, rest
+
+
+def config_from_args(args: argparse.Namespace) -> StackConfig:
+    ports = {n: getattr(args, f"{n}_port") for n in SERVICE_NAMES if getattr(args, f"{n}_port") is not None}
+    metrics = {
+        n: getattr(args, f"{n}_metrics_port")
+        for n in SERVICE_NAMES
+        if getattr(args, f"{n}_metrics_port") is not None
+    }
+    extra: dict[str, list[str]] = {}
+    for name, flag in args.service_arg or ():
+        extra.setdefault(name, []).append(flag)
+    return StackConfig(
+        run_dir=args.run_dir or "",
+        host=args.host,
+        ports=ports,
+        metrics_ports=metrics,
+        checkpoint=args.checkpoint or os.environ.get(f"{ENV_PREFIX}CHECKPOINT", ""),
+        bundle=args.bundle or os.environ.get(f"{ENV_PREFIX}BUNDLE", ""),
+        device=args.device,
+        cpu_threads=args.cpu_threads,
+        startup_timeout_s=args.timeout,
+        stop_grace_s=args.grace,
+        extra_args=extra,
+    )
+
+
+def _cmd_stack(args: argparse.Namespace) -> int:
+    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir()
+    try:
+        if args.action == "up":
+            stack = stack_up(config_from_args(args))
+            print(describe(stack))
+        elif args.action == "down":
+            stopped = stack_down(run_dir, grace_s=args.grace)
+            print(
+                f"stopped {', '.join(p.name for p in stopped)}"
+                if stopped
+                else f"no stack runs from {run_dir}"
+            )
+        else:
+            rows = stack_status(run_dir)
+            if not rows:
+                print(f"no stack recorded in {run_dir}")
+                return 1
+            for row in rows:
+                print(
+                    f"{row['name']:<10} {row['health']:<12} {row['target']:<22} pid {row['pid']:<8} "
+                    f"{row['metrics']}  log {row['log']}"
+                )
+            return 0 if all(r["health"] == "SERVING" for r in rows) else 1
+    except (StackError, ValueError) as exc:
+        print(f"att stack {args.action}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def serve_config(name: str, argv: Sequence[str]) -> Any:
+    """The service's configuration from its own flags, with the stack's defaults for those not given (ports,
+    checkpoint, bundle, peers).
+
+    ATT_CHECKPOINT / ATT_BUNDLE / ATT_<NAME>_PORT are honoured; only what ``name`` loads is resolved (the
+    embedding service never waits for a bootstrap bundle it does not use).
+    """
+    options = parse_service_options(name, argv)
+    given = vars(options)  # the service's parser keeps only the options given
+    config = StackConfig(
+        checkpoint=os.environ.get(f"{ENV_PREFIX}CHECKPOINT", ""),
+        bundle=os.environ.get(f"{ENV_PREFIX}BUNDLE", ""),
+    )
+    ports = {n: config.port(n) for n in SERVICE_NAMES}
+    metrics = {n: config.metrics_port(n) for n in SERVICE_NAMES}
+    checkpoint = bundle = ""
+    if name in _BACKBONE_SERVICES and "backbone_checkpoint" not in given:
+        checkpoint = resolve_checkpoint(config)
+    loads_bundle = name in ("scoring", "router") or (
+        name == "gateway" and given.get("route_in_process", False)
+    )
+    if loads_bundle and "bundle" not in given:
+        bundle, kind = resolve_bundle(config, resolve_checkpoint(config) if not config.bundle else "")
+        logger.info("%s bundle: %s (%s)", name, bundle, kind)
+    return service_config(
+        name,
+        config,
+        ports,
+        metrics,
+        Artifacts(checkpoint, bundle, ""),
+        options,
+        # The thread default is for the CPU stack only.
+        stack_threads="backbone_device" not in given,
+    )
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    argv = list(args.args)
+    if argv[:1] == ["--"]:
+        argv = argv[1:]
+    if not args.no_defaults and not {"-h", "--help"} & set(argv):
+        try:
+            argv = to_argv(serve_config(args.name, argv))
+        except (StackError, ValueError) as exc:
+            print(f"att serve {args.name}: {exc}", file=sys.stderr)
+            return 2
+    logger.info("serving %s with %s", args.name, " ".join(argv))
+    import runpy
+
+    saved = sys.argv
+    sys.argv = [f"services.{args.name}", *argv]
+    try:
+        runpy.run_module(f"services.{args.name}", run_name="__main__", alter_sys=True)
+    except SystemExit as exc:
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 1
+    finally:
+        sys.argv = saved
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Adds `att stack` and `att serve` (whichever the dispatcher has not already added)."""
+    existing = getattr(subparsers, "choices", {}) or {}
+    if "stack" not in existing:
+        stack = subparsers.add_parser(
+            "stack",
+            help="start / stop the local five-service stack",
+            description=__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        stack.add_argument("action", choices=("up", "down", "status"))
+        stack.add_argument(
+            "--run-dir", default=None, help="pid files, logs, stack.json (default $ATT_CACHE_DIR/stack)"
+        )
+        stack.add_argument(
+            "--host",
+            default=os.environ.get(f"{ENV_PREFIX}STACK_HOST", "127.0.0.1"),
+            help="address the services bind (env ATT_STACK_HOST)",
+        )
+        _add_port_flags(stack)
+        stack.add_argument(
+            "--checkpoint", default=None, help="backbone checkpoint (env ATT_CHECKPOINT; default tiny)"
+        )
+        stack.add_argument(
+            "--bundle",
+            default=None,
+            help="calibration bundle (env ATT_BUNDLE; default: demo's, else the bootstrap)",
+        )
+        stack.add_argument("--device", default="cpu", help="torch device for embedding and policy")
+        stack.add_argument(
+            "--cpu-threads", type=int, default=1, help="torch threads of embedding / policy on CPU"
+        )
+        stack.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for SERVING")
+        # Services take their own shutdown grace (5 s) plus interpreter teardown (torch): seconds on a busy CPU.
+        stack.add_argument("--grace", type=float, default=20.0, help="seconds between SIGTERM and SIGKILL")
+        stack.add_argument(
+            "--service-arg",
+            action="append",
+            type=_extra_arg,
+            metavar="NAME=FLAG",
+            help="extra flag for one service, repeatable (e.g. gateway=--episode-ttl-s=60)",
+        )
+        stack.set_defaults(func=_cmd_stack)
+    if "serve" not in existing:
+        serve = subparsers.add_parser(
+            "serve",
+            help="run one service in the foreground",
+            description="Runs `python -m services.NAME` in this process; flags not given "
+            "get the stack's defaults (ports, tiny checkpoint, bundle, peers).",
+        )
+        serve.add_argument("name", choices=SERVICE_NAMES)
+        serve.add_argument("--no-defaults", action="store_true", help="pass only the flags given")
+        serve.add_argument(
+            "args", nargs=argparse.REMAINDER, help="the service's own flags (see `--help` after NAME)"
+        )
+        serve.set_defaults(func=_cmd_serve)

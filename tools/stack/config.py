@@ -1,0 +1,288 @@
+"""What the local stack runs: its ports (flag > ``ATT_<NAME>_PORT`` > default) and each service's configuration.
+
+Each service's configuration object (e.g. ``GatewayServiceConfig``) is built from the stack's wiring (its peers'
+targets, its ports, the checkpoint and bundle, as keyword values) and the user's options for that service
+(``--service-arg NAME=FLAG``), parsed by the service's own config parser; the child process gets the options that
+rebuild that object (``services.common.config.to_argv``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import os
+import socket
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.common.config import ConfigError, cache_dir, config_parser, dataclass_from_args, field_default
+
+SERVICE_NAMES: tuple[str, ...] = ("gateway", "embedding", "scoring", "router", "policy")
+DEFAULT_PORTS: dict[str, int] = {
+    "gateway": 50051,
+    "embedding": 50052,
+    "scoring": 50053,
+    "router": 50054,
+    "policy": 50055,
+}
+DEFAULT_METRICS_PORTS: dict[str, int] = {
+    "gateway": 9101,
+    "embedding": 9102,
+    "scoring": 9103,
+    "router": 9104,
+    "policy": 9105,
+}
+ENV_PREFIX = "ATT_"
+# Where each service's configuration class lives; imported only when a stack is built (the models pull in torch).
+CONFIG_CLASSES: dict[str, tuple[str, str]] = {
+    "gateway": ("services.gateway.server", "GatewayServiceConfig"),
+    "embedding": ("services.embedding.server", "EmbeddingServiceConfig"),
+    "scoring": ("services.scoring.server", "ScoringServiceConfig"),
+    "router": ("services.router.server", "RouterServiceConfig"),
+    "policy": ("services.policy.server", "PolicyServiceConfig"),
+}
+
+
+class StackError(RuntimeError):
+    """The stack could not start, stop or be inspected; the message names the service and its log."""
+
+
+def default_run_dir() -> Path:
+    return cache_dir() / "stack"
+
+
+def _env_int(name: str) -> int | None:
+    text = os.environ.get(name)
+    if text is None or not text.strip():
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"{name}: expected an integer port, got {text!r}") from None
+
+
+def env_port(service: str, metrics: bool = False) -> int | None:
+    """The port set for ``service`` in the environment (``ATT_<NAME>_PORT`` / ``ATT_<NAME>_METRICS_PORT``)."""
+    return _env_int(f"{ENV_PREFIX}{service.upper()}_{'METRICS_' if metrics else ''}PORT")
+
+
+def _check_port(name: str, port: int) -> None:
+    if not 0 <= port <= 65535:
+        raise ValueError(f"{name}: must be in [0, 65535], got {port}")
+
+
+@dataclass
+class StackConfig:
+    """Where the local stack runs and what it serves. Unset ports come from ATT_<NAME>_PORT or the defaults."""
+
+    run_dir: str = field(
+        default="", metadata={"help": "pid files, logs and stack.json (default: $ATT_CACHE_DIR/stack)"}
+    )
+    host: str = field(default="127.0.0.1", metadata={"help": "address every service binds and is reached at"})
+    ports: dict[str, int] = field(
+        default_factory=dict,
+        metadata={"help": "gRPC port per service; 0 = a free port; missing = env/default"},
+    )
+    metrics_ports: dict[str, int] = field(
+        default_factory=dict,
+        metadata={"help": "Prometheus port per service; 0 = a free port; missing = env/default"},
+    )
+    checkpoint: str = field(
+        default="",
+        metadata={"help": "backbone checkpoint for embedding and policy (default: the offline tiny SmolVLA)"},
+    )
+    bundle: str = field(
+        default="",
+        metadata={"help": "calibration bundle for scoring and router (default: demo's, else bootstrap)"},
+    )
+    device: str = field(default="cpu", metadata={"help": "torch device for embedding and policy"})
+    cpu_threads: int = field(default=1, metadata={"help": "torch threads of embedding and policy on the CPU"})
+    startup_timeout_s: float = field(
+        default=600.0, metadata={"help": "seconds to wait for every service to report SERVING"}
+    )
+    stop_grace_s: float = field(
+        default=20.0, metadata={"help": "seconds between SIGTERM and SIGKILL on stop"}
+    )
+    extra_args: dict[str, list[str]] = field(
+        default_factory=dict,
+        metadata={
+            "help": "options of each service's own command line, over the stack's wiring (the last one wins)"
+        },
+    )
+    python: str = field(default=sys.executable, metadata={"help": "interpreter that runs the services"})
+
+    def __post_init__(self) -> None:
+        if not self.host:
+            raise ValueError("host: must not be empty")
+        for label, table in (("ports", self.ports), ("metrics_ports", self.metrics_ports)):
+            for name, port in table.items():
+                if name not in SERVICE_NAMES:
+                    raise ValueError(
+                        f"{label}: unknown service {name!r}; expected one of {', '.join(SERVICE_NAMES)}"
+                    )
+                _check_port(f"{label}[{name!r}]", int(port))
+        for name in self.extra_args:
+            if name not in SERVICE_NAMES:
+                raise ValueError(
+                    f"extra_args: unknown service {name!r}; expected one of {', '.join(SERVICE_NAMES)}"
+                )
+        if self.startup_timeout_s <= 0:
+            raise ValueError(f"startup_timeout_s: must be > 0, got {self.startup_timeout_s}")
+        if self.cpu_threads < 1:
+            raise ValueError(f"cpu_threads: must be >= 1, got {self.cpu_threads}")
+        if self.stop_grace_s < 0:
+            raise ValueError(f"stop_grace_s: must be >= 0, got {self.stop_grace_s}")
+        if self.checkpoint and not Path(self.checkpoint).exists():
+            raise ValueError(f"checkpoint: {self.checkpoint} does not exist")
+        if self.bundle and not Path(self.bundle).exists():
+            raise ValueError(f"bundle: {self.bundle} does not exist")
+
+    @property
+    def run_path(self) -> Path:
+        return Path(self.run_dir) if self.run_dir else default_run_dir()
+
+    def port(self, service: str) -> int:
+        """Flag, then ATT_<NAME>_PORT, then the default."""
+        if service in self.ports:
+            return int(self.ports[service])
+        from_env = env_port(service)
+        if from_env is not None:
+            _check_port(f"{ENV_PREFIX}{service.upper()}_PORT", from_env)
+            return from_env
+        return DEFAULT_PORTS[service]
+
+    def metrics_port(self, service: str) -> int:
+        if service in self.metrics_ports:
+            return int(self.metrics_ports[service])
+        from_env = env_port(service, metrics=True)
+        if from_env is not None:
+            _check_port(f"{ENV_PREFIX}{service.upper()}_METRICS_PORT", from_env)
+            return from_env
+        return DEFAULT_METRICS_PORTS[service]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Ports
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A port nothing listens on right now (the OS's choice for port 0)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def resolve_ports(config: StackConfig) -> tuple[dict[str, int], dict[str, int]]:
+    """Concrete (gRPC, metrics) ports per service; 0 becomes a free port, duplicates are refused."""
+    ports = {name: config.port(name) for name in SERVICE_NAMES}
+    metrics = {name: config.metrics_port(name) for name in SERVICE_NAMES}
+    taken: dict[int, str] = {}
+    for label, table in (("port", ports), ("metrics port", metrics)):
+        for name in SERVICE_NAMES:
+            if table[name] == 0:
+                continue
+            other = taken.get(table[name])
+            if other is not None:
+                raise StackError(f"{name} {label} {table[name]} is also used by {other}")
+            taken[table[name]] = f"{name} {label}"
+    for table in (ports, metrics):
+        for name in SERVICE_NAMES:
+            while table[name] == 0:
+                candidate = free_port(config.host)
+                if candidate not in taken:
+                    table[name] = candidate
+                    taken[candidate] = name
+    return ports, metrics
+
+
+def port_in_use(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.settimeout(0.2)
+        return sock.connect_ex((host, port)) == 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# What each service is started with
+
+
+@dataclass(frozen=True)
+class Artifacts:
+    """Model and bundle paths the services load (resolved by :mod:`tools.stack.artifacts`)."""
+
+    checkpoint: str
+    bundle: str
+    bundle_kind: str  # "configured" | "demo" | "bootstrap"
+
+
+def config_class(name: str) -> type:
+    module, cls = CONFIG_CLASSES[name]
+    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
+
+
+def parse_service_options(name: str, argv: Sequence[str]) -> argparse.Namespace:
+    """The options of ``name``'s own command line in ``argv``, parsed by its config parser (only those given).
+
+    A bad one is refused with the parser's message, naming the option.
+    """
+    try:
+        return config_parser(config_class(name), exit_on_error=False).parse_args(list(argv))
+    except ConfigError as exc:
+        raise StackError(f"{name}: {exc}") from None
+
+
+def service_config(
+    name: str,
+    config: StackConfig,
+    ports: Mapping[str, int],
+    metrics: Mapping[str, int],
+    artifacts: Artifacts,
+    options: argparse.Namespace,
+    *,
+    stack_threads: bool = True,
+) -> Any:
+    """``name``'s configuration: the stack's wiring, then ``options`` (the user's, which win).
+
+    ``stack_threads``: on the CPU, embedding and policy get ``config.cpu_threads`` torch threads.
+    """
+    cls = config_class(name)
+    target = {peer: f"{config.host}:{ports[peer]}" for peer in SERVICE_NAMES}
+    server = dataclasses.replace(
+        field_default(cls, "server"), host=config.host, port=ports[name], metrics_port=metrics[name]
+    )
+    values: dict[str, Any] = {"server": server}
+    if name == "gateway":
+        # The bundle is loaded only with route_in_process (the router's, so both route alike).
+        values |= {
+            "embedding_target": target["embedding"],
+            "scoring_target": target["scoring"],
+            "router_target": target["router"],
+            "policy_target": target["policy"],
+            "episode_store": str(config.run_path / "episodes"),
+            "bundle": artifacts.bundle,
+        }
+    elif name == "router":
+        values |= {
+            "bundle": artifacts.bundle,
+            "embedding_target": target["embedding"],
+            "scoring_target": target["scoring"],
+        }
+    elif name == "scoring":
+        values["bundle"] = artifacts.bundle
+    else:
+        backbone = dataclasses.replace(
+            field_default(cls, "backbone"), checkpoint=artifacts.checkpoint, device=config.device
+        )
+        if stack_threads and config.device == "cpu":
+            # Embedding and policy share the machine's cores with each other and the robot client.
+            backbone = dataclasses.replace(backbone, num_threads=config.cpu_threads)
+        values["backbone"] = backbone
+        if name == "policy":
+            values["backend"] = "lerobot"
+    try:
+        return dataclass_from_args(cls, options, values=values)
+    except ValueError as exc:
+        raise StackError(f"{name}: {exc}") from None

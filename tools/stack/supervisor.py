@@ -1,0 +1,400 @@
+"""Starting and stopping the stack's processes: start, wait for SERVING, stop; pid files, logs and stack.json.
+
+``stack_up`` starts ``python -m services.<name>`` for the five services at once, each with its gRPC and metrics
+ports, and waits until every one answers SERVING on grpc.health.v1. Pid files, logs and a ``stack.json``
+describing the running stack live in the run dir; ``stack_down`` stops what that file names (SIGTERM, then
+SIGKILL after a grace).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from services.common.config import to_argv
+from tools.stack.artifacts import bundle_is_bootstrap, resolve_artifacts
+from tools.stack.config import (
+    ENV_PREFIX,
+    SERVICE_NAMES,
+    Artifacts,
+    StackConfig,
+    StackError,
+    default_run_dir,
+    parse_service_options,
+    port_in_use,
+    resolve_ports,
+    service_config,
+)
+
+logger = logging.getLogger(__name__)
+
+STATE_FILE = "stack.json"
+
+
+@dataclass
+class ServiceProcess:
+    """One started service, as recorded in stack.json."""
+
+    name: str
+    pid: int
+    port: int
+    metrics_port: int
+    log: str
+    argv: list[str]
+
+    @property
+    def module(self) -> str:
+        return f"services.{self.name}"
+
+
+@dataclass
+class Stack:
+    """A running stack: its processes and where to reach them."""
+
+    run_dir: Path
+    host: str
+    services: list[ServiceProcess]
+    artifacts: Artifacts
+
+    def target(self, name: str) -> str:
+        return f"{self.host}:{self.by_name(name).port}"
+
+    def by_name(self, name: str) -> ServiceProcess:
+        for proc in self.services:
+            if proc.name == name:
+                return proc
+        raise KeyError(name)
+
+
+def service_argv(python: str, name: str, config: Any) -> list[str]:
+    """``python -m services.<name>`` with the options that rebuild its configuration object."""
+    return [python, "-m", f"services.{name}", *to_argv(config)]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Health
+
+
+def health_status(target: str, timeout_s: float = 1.0) -> str:
+    """grpc.health.v1 status of the server as a whole ("SERVING", "NOT_SERVING", ...) or "UNREACHABLE"."""
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    with grpc.insecure_channel(target) as channel:
+        try:
+            reply = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(service=""), timeout=timeout_s
+            )
+        except grpc.RpcError as exc:
+            return (
+                "UNREACHABLE"
+                if exc.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+                else exc.code().name
+            )
+    return health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
+
+
+def _log_tail(path: str | Path, lines: int = 15) -> str:
+    try:
+        text = Path(path).read_text(errors="replace").splitlines()
+    except OSError:
+        return "(no log)"
+    return "\n".join("    " + line for line in text[-lines:])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Processes
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    # A zombie (exited, not yet reaped by its parent) counts as gone.
+    with contextlib.suppress(OSError):
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        if stat.rpartition(")")[2].split()[0] == "Z":
+            return False
+    return True
+
+
+def _is_our_process(proc: ServiceProcess) -> bool:
+    """The pid still runs ``-m services.<name>`` (a recycled pid belonging to something else is left alone)."""
+    if not _pid_alive(proc.pid):
+        return False
+    try:
+        cmdline = Path(f"/proc/{proc.pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return True  # no /proc: trust the pid file
+    return proc.module.encode() in cmdline
+
+
+def read_state(run_dir: Path) -> list[ServiceProcess]:
+    path = run_dir / STATE_FILE
+    if not path.exists():
+        return []
+    try:
+        data = json.loads(path.read_text())
+        return [ServiceProcess(**entry) for entry in data["services"]]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise StackError(
+            f"{path}: unreadable stack state ({exc}); remove it after checking no service runs"
+        ) from exc
+
+
+def _write_state(run_dir: Path, procs: Sequence[ServiceProcess], extra: Mapping[str, Any]) -> None:
+    payload = {"services": [dataclasses.asdict(p) for p in procs], **extra}
+    tmp = run_dir / f".{STATE_FILE}.tmp"
+    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    tmp.replace(run_dir / STATE_FILE)
+
+
+def clear_state(run_dir: Path, procs: Sequence[ServiceProcess]) -> None:
+    """Removes the pid files of ``procs`` and stack.json."""
+    for proc in procs:
+        with contextlib.suppress(FileNotFoundError):
+            (run_dir / f"{proc.name}.pid").unlink()
+    with contextlib.suppress(FileNotFoundError):
+        (run_dir / STATE_FILE).unlink()
+
+
+def _start_process(name: str, argv: list[str], run_dir: Path, port: int, metrics_port: int) -> ServiceProcess:
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    log_path = logs / f"{name}.log"
+    env = dict(os.environ)
+    env.setdefault("HF_HUB_OFFLINE", "1")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    with open(log_path, "ab") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n".encode())
+        log.flush()
+        # A session of its own: the service outlives `att stack up` and ignores the terminal's Ctrl-C.
+        popen = subprocess.Popen(
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=os.getcwd(),
+            start_new_session=True,
+        )
+    (run_dir / f"{name}.pid").write_text(f"{popen.pid}\n")
+    _CHILDREN[popen.pid] = popen
+    return ServiceProcess(name, popen.pid, port, metrics_port, str(log_path), argv)
+
+
+# Popen objects of processes this interpreter started, so that they are reaped (no zombies while we wait).
+_CHILDREN: dict[int, subprocess.Popen[bytes]] = {}
+
+
+def _exited(proc: ServiceProcess) -> int | None:
+    """Exit code if the process has ended, else None."""
+    popen = _CHILDREN.get(proc.pid)
+    if popen is not None:
+        return popen.poll()
+    return None if _pid_alive(proc.pid) else -1
+
+
+def _signal(proc: ServiceProcess, sig: signal.Signals) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(proc.pid, sig)
+
+
+def stop_processes(procs: Sequence[ServiceProcess], grace_s: float) -> list[str]:
+    """SIGTERM every live one, wait up to ``grace_s``, SIGKILL what remains. Returns what was killed."""
+    live = [p for p in procs if _is_our_process(p)]
+    for proc in live:
+        _signal(proc, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    while live and time.monotonic() < deadline:
+        live = [p for p in live if _exited(p) is None and _pid_alive(p.pid)]
+        if live:
+            time.sleep(0.1)
+    killed = []
+    for proc in live:
+        logger.warning("%s (pid %d) did not stop within %.1f s: SIGKILL", proc.name, proc.pid, grace_s)
+        _signal(proc, signal.SIGKILL)
+        killed.append(proc.name)
+    # SIGKILL is not instant either: return only once they are gone (or clearly unkillable).
+    deadline = time.monotonic() + 5.0
+    while live and time.monotonic() < deadline:
+        live = [p for p in live if _exited(p) is None and _pid_alive(p.pid)]
+        if live:
+            time.sleep(0.05)
+    for proc in procs:
+        popen = _CHILDREN.pop(proc.pid, None)
+        if popen is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                popen.wait(timeout=5.0)
+    return killed
+
+
+def wait_serving(
+    procs: Sequence[ServiceProcess], host: str, timeout_s: float, *, poll_s: float = 0.25
+) -> None:
+    """Blocks until every service answers SERVING; raises StackError naming the first that died or stayed down."""
+    deadline = time.monotonic() + timeout_s
+    pending = {p.name: p for p in procs}
+    status: dict[str, str] = {}
+    while pending:
+        for name, proc in list(pending.items()):
+            code = _exited(proc)
+            if code is not None:
+                raise StackError(
+                    f"{name} exited with code {code} before reporting SERVING; log: {proc.log}\n{_log_tail(proc.log)}"
+                )
+            status[name] = health_status(f"{host}:{proc.port}", timeout_s=min(1.0, max(0.05, poll_s)))
+            if status[name] == "SERVING":
+                logger.info("%s is SERVING on %s:%d", name, host, proc.port)
+                del pending[name]
+        if not pending:
+            return
+        if time.monotonic() >= deadline:
+            name, proc = next(iter(pending.items()))
+            others = ", ".join(f"{n} ({status.get(n, '?')})" for n in pending if n != name)
+            raise StackError(
+                f"{name} did not report SERVING within {timeout_s:g} s (last status {status.get(name, '?')}); "
+                f"log: {proc.log}"
+                + (f"; also not up: {others}" if others else "")
+                + f"\n{_log_tail(proc.log)}"
+            )
+        time.sleep(poll_s)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# up / down / status
+
+
+def write_prometheus_config(run_dir: Path, host: str, metrics: Mapping[str, int]) -> Path:
+    """A scrape config for this stack's metrics ports, with deploy/prometheus/rules.yml when it is found."""
+    rules = Path(__file__).resolve().parents[2] / "deploy" / "prometheus" / "rules.yml"
+    lines = [
+        "# Written by `att stack up`: scrapes this local stack.",
+        "global:",
+        "  scrape_interval: 5s",
+        "  evaluation_interval: 5s",
+    ]
+    if rules.exists():
+        lines += ["rule_files:", f"  - {json.dumps(str(rules))}"]
+    lines.append("scrape_configs:")
+    for name in SERVICE_NAMES:
+        lines += [
+            f"  - job_name: att-{name}",
+            "    static_configs:",
+            f"      - targets: [{json.dumps(f'{host}:{metrics[name]}')}]",
+            f"        labels: {{service: {name}}}",
+        ]
+    path = run_dir / "prometheus.yml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def running_services(run_dir: Path) -> list[ServiceProcess]:
+    return [p for p in read_state(run_dir) if _is_our_process(p)]
+
+
+def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
+    """Starts the five services, waits until all are SERVING; on any failure stops what it started."""
+    run_dir = config.run_path
+    run_dir.mkdir(parents=True, exist_ok=True)
+    already = running_services(run_dir)
+    if already:
+        names = ", ".join(f"{p.name} (pid {p.pid})" for p in already)
+        raise StackError(f"a stack already runs from {run_dir}: {names}; run `att stack down` first")
+    ports, metrics = resolve_ports(config)
+    for name in SERVICE_NAMES:
+        for label, port in (("port", ports[name]), ("metrics port", metrics[name])):
+            if port_in_use(config.host, port):
+                raise StackError(
+                    f"{name} {label} {config.host}:{port} is already in use; free it or choose another "
+                    f"(--{name}-{'metrics-' if label != 'port' else ''}port or "
+                    f"{ENV_PREFIX}{name.upper()}_{'METRICS_' if label != 'port' else ''}PORT)"
+                )
+    # The user's options are checked before the artifacts, which may take minutes to build.
+    options = {name: parse_service_options(name, config.extra_args.get(name, ())) for name in SERVICE_NAMES}
+    artifacts = resolve_artifacts(config, progress=progress)
+    argvs = {
+        name: service_argv(
+            config.python, name, service_config(name, config, ports, metrics, artifacts, options[name])
+        )
+        for name in SERVICE_NAMES
+    }
+    procs: list[ServiceProcess] = []
+    try:
+        for name in SERVICE_NAMES:
+            procs.append(_start_process(name, argvs[name], run_dir, ports[name], metrics[name]))
+            logger.info("started %s (pid %d), log %s", name, procs[-1].pid, procs[-1].log)
+        _write_state(run_dir, procs, {"host": config.host, "artifacts": dataclasses.asdict(artifacts)})
+        wait_serving(procs, config.host, config.startup_timeout_s)
+    except BaseException:
+        stop_processes(procs, config.stop_grace_s)
+        clear_state(run_dir, procs)
+        raise
+    write_prometheus_config(run_dir, config.host, metrics)
+    return Stack(run_dir, config.host, procs, artifacts)
+
+
+def stack_down(run_dir: Path | None = None, grace_s: float = 20.0) -> list[ServiceProcess]:
+    """Stops the stack recorded in ``run_dir``; returns the processes that were still running."""
+    run_dir = run_dir or default_run_dir()
+    procs = read_state(run_dir)
+    live = [p for p in procs if _is_our_process(p)]
+    stop_processes(live, grace_s)
+    clear_state(run_dir, procs)
+    return live
+
+
+def stack_status(run_dir: Path | None = None) -> list[dict[str, Any]]:
+    """One row per recorded service: name, pid, alive, health, target, metrics, log."""
+    run_dir = run_dir or default_run_dir()
+    rows = []
+    state_path = run_dir / STATE_FILE
+    host = json.loads(state_path.read_text()).get("host", "127.0.0.1") if state_path.exists() else "127.0.0.1"
+    for proc in read_state(run_dir):
+        alive = _is_our_process(proc)
+        target = f"{host}:{proc.port}"
+        rows.append(
+            {
+                "name": proc.name,
+                "pid": proc.pid,
+                "alive": alive,
+                "target": target,
+                "health": health_status(target) if alive else "STOPPED",
+                "metrics": f"http://{host}:{proc.metrics_port}/metrics",
+                "log": proc.log,
+            }
+        )
+    return rows
+
+
+def describe(stack: Stack) -> str:
+    lines = [f"att stack is up (run dir {stack.run_dir}):"]
+    for proc in stack.services:
+        lines.append(
+            f"  {proc.name:<10} {stack.host}:{proc.port:<6} metrics http://{stack.host}:{proc.metrics_port}/metrics"
+            f"  pid {proc.pid}  log {proc.log}"
+        )
+    lines.append(f"  checkpoint {stack.artifacts.checkpoint}")
+    lines.append(f"  bundle     {stack.artifacts.bundle} ({stack.artifacts.bundle_kind})")
+    if stack.artifacts.bundle_kind == "bootstrap" or bundle_is_bootstrap(stack.artifacts.bundle):
+        lines.append(
+            "  NOTE: bootstrap bundle, labelled by source (LIBERO base = Act, PRO swap/task = Abstain),"
+        )
+        lines.append("        not by rollout outcome; run `make demo` for an outcome-calibrated bundle.")
+    lines.append(
+        f"  robot controllers connect to the gateway at {stack.target('gateway')}; stop with `make down`"
+    )
+    return "\n".join(lines)
