@@ -172,7 +172,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         try:
             argv = to_argv(serve_config(args.name, argv))
         except (StackError, ValueError) as exc:
-            print(f"att serve {args.name}: {exc}", file=sys.stderr)
+            print(f"att serve: {exc}", file=sys.stderr)
             return 2
     logger.info("serving %s with %s", args.name, " ".join(argv))
     import runpy
