@@ -32,7 +32,9 @@ import numpy as np  # noqa: E402
 from att_wire.pb import policy_pb2, policy_pb2_grpc  # noqa: E402
 from att_wire.tensors import to_proto  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
-from clients.sim.runner import EpisodeSpec, RunConfig, run_episodes  # noqa: E402
+from clients.sim.planning import RunConfig  # noqa: E402
+from clients.sim.records import EpisodeSpec  # noqa: E402
+from clients.sim.runner import run_episodes  # noqa: E402
 
 ZERO = np.zeros(7, np.float64)
 ZERO[6] = -1.0

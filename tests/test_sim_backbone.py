@@ -12,7 +12,10 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from clients.sim.runner import EpisodeSpec, RunConfig, preflight, run_episodes, write_collection  # noqa: E402
+from clients.sim.collection import write_collection  # noqa: E402
+from clients.sim.planning import RunConfig, preflight  # noqa: E402
+from clients.sim.records import EpisodeSpec  # noqa: E402
+from clients.sim.runner import run_episodes  # noqa: E402
 from detector.dataset import load_dataset  # noqa: E402
 
 CHUNK = 3

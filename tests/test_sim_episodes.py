@@ -33,9 +33,12 @@ from att_wire.pb import (  # noqa: E402
     tensor_pb2,
 )
 from att_wire.tensors import to_proto  # noqa: E402
+from clients.sim.collection import write_collection  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
+from clients.sim.planning import RunConfig  # noqa: E402
+from clients.sim.records import EpisodeSpec, read_cache  # noqa: E402
 from clients.sim.report import build_report  # noqa: E402
-from clients.sim.runner import EpisodeSpec, RunConfig, read_cache, run_episodes, write_collection  # noqa: E402
+from clients.sim.runner import run_episodes  # noqa: E402
 from detector.dataset import load_dataset  # noqa: E402
 
 CHUNK = 4

@@ -9,21 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from clients.sim.collection import write_collection
+from clients.sim.planning import RunConfig, plan_episodes
+from clients.sim.records import EpisodeRecord, EpisodeSpec, RunnerError, append_cache, read_cache, record_for
 from clients.sim.report import build_report, to_markdown, totals, write_report
-from clients.sim.runner import (
-    ChunkError,
-    EpisodeRecord,
-    EpisodeSpec,
-    RunConfig,
-    RunnerError,
-    append_cache,
-    check_chunk,
-    observation_for_wire,
-    plan_episodes,
-    read_cache,
-    record_for,
-    write_collection,
-)
+from clients.sim.worker import ChunkError, check_chunk, observation_for_wire
 from detector.dataset import load_dataset
 
 

@@ -23,16 +23,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from sim_env_wrapper import WrappedEnv
 
+from clients.sim.collection import write_collection  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
+from clients.sim.planning import RunConfig, preflight  # noqa: E402
+from clients.sim.records import EpisodeSpec, RunnerError  # noqa: E402
 from clients.sim.report import build_report  # noqa: E402
-from clients.sim.runner import (  # noqa: E402
-    EpisodeSpec,
-    RunConfig,
-    RunnerError,
-    preflight,
-    run_episodes,
-    write_collection,
-)
+from clients.sim.runner import run_episodes  # noqa: E402
 from detector.dataset import load_dataset  # noqa: E402
 from services.common.config import cache_dir
 from testing.synthetic import (  # noqa: E402

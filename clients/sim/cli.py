@@ -88,17 +88,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from clients.sim.collection import write_collection
+    from clients.sim.planning import RunConfig, plan_episodes, preflight
+    from clients.sim.records import MODES, RunnerError, read_cache
     from clients.sim.report import write_report
-    from clients.sim.runner import (
-        MODES,
-        RunConfig,
-        RunnerError,
-        plan_episodes,
-        preflight,
-        read_cache,
-        run_episodes,
-        write_collection,
-    )
+    from clients.sim.runner import run_episodes
 
     report_dir: Path = args.report
     try:

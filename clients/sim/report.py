@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.sim.runner import EpisodeRecord
+from clients.sim.records import EpisodeRecord
 
 SUITE_NAMES = {
     "libero_goal": "Goal",

@@ -1,0 +1,111 @@
+"""Rollout collection: the episodes' stored first-timestep embeddings as the detector's dataset file
+(``detector.save_dataset``)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.sim.records import EpisodeRecord, RunnerError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class CollectionSummary:
+    path: Path | None
+    rows: int
+    skipped_errored: int
+    skipped_abstained: int
+    skipped_missing: int
+
+
+def write_collection(
+    records: Iterable[EpisodeRecord],
+    cache_path: str | Path,
+    out_path: str | Path,
+    *,
+    include_abstained: bool = False,
+    meta: dict[str, Any] | None = None,
+) -> CollectionSummary:
+    """The detector's dataset D from the episodes' stored embeddings (``detector.save_dataset``).
+
+    One row per executed rollout with its real outcome. Abstained routed episodes never ran, so their outcome
+    is unknown: they are left out unless ``include_abstained`` (then as failures). Errored episodes are left out.
+    """
+    from detector.dataset import save_dataset
+
+    base = Path(cache_path).parent
+    rows: dict[str, list[Any]] = {
+        k: [] for k in ("z_vis", "z_text", "z_text_think", "outcome", "episode_id", "suite", "variant")
+    }
+    skipped = {"errored": 0, "abstained": 0, "missing": 0}
+    any_think = False
+    backbones: set[str] = set()
+    for rec in records:
+        if rec.errored:
+            skipped["errored"] += 1
+            continue
+        if rec.decision == "abstain" and not include_abstained:
+            skipped["abstained"] += 1
+            continue
+        if not rec.embedding_file or not (base / rec.embedding_file).is_file():
+            skipped["missing"] += 1
+            continue
+        with np.load(base / rec.embedding_file, allow_pickle=False) as npz:
+            z_vis = np.asarray(npz["z_vis"], np.float32).reshape(-1)
+            z_text = np.asarray(npz["z_text"], np.float32).reshape(-1)
+            z_think = (
+                np.asarray(npz["z_text_think"], np.float32).reshape(-1) if "z_text_think" in npz else None
+            )
+        any_think |= z_think is not None
+        backbones.add(rec.backbone_id)
+        rows["z_vis"].append(z_vis)
+        rows["z_text"].append(z_text)
+        rows["z_text_think"].append(z_think)
+        rows["outcome"].append(1 if rec.success else 0)
+        rows["episode_id"].append(rec.key)
+        rows["suite"].append(rec.suite)
+        rows["variant"].append(rec.variant)
+    n = len(rows["outcome"])
+    summary = CollectionSummary(None, n, skipped["errored"], skipped["abstained"], skipped["missing"])
+    if n == 0:
+        logger.warning("no rollout with embeddings to collect; %s not written", out_path)
+        return summary
+    dt = rows["z_text"][0].shape[0]
+    think = None
+    if any_think:
+        think = np.full((n, dt), np.nan, dtype=np.float32)
+        for i, z in enumerate(rows["z_text_think"]):
+            if z is not None:
+                think[i] = z
+    if len(backbones - {""}) > 1:
+        raise RunnerError(
+            f"backbone_id: the episodes were embedded by different backbones {sorted(backbones)}"
+        )
+    backbone = next(iter(backbones - {""}), "")
+    full_meta = {
+        "created_by": "clients.sim",
+        "backbone_id": backbone,
+        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "embedding_source": "Embedding.Embed on the first observation",
+        **(meta or {}),
+    }
+    summary.path = save_dataset(
+        out_path,
+        z_vis=np.stack(rows["z_vis"]).astype(np.float32),
+        z_text=np.stack(rows["z_text"]).astype(np.float32),
+        z_text_think=think,
+        outcome=np.asarray(rows["outcome"], dtype=np.int8),
+        episode_id=np.asarray(rows["episode_id"], dtype=np.str_),
+        suite=np.asarray(rows["suite"], dtype=np.str_),
+        variant=np.asarray(rows["variant"], dtype=np.str_),
+        meta=full_meta,
+    )
+    return summary

@@ -1,0 +1,177 @@
+"""What a run is: its configuration (:class:`RunConfig`), the episodes it plans (:func:`plan_episodes`), and
+the check of what the services expect against it (:func:`preflight`)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from clients.sim.libero_env import ACTION_DIM, CAMERAS, STATE_DIM, list_tasks
+from clients.sim.records import MODES, EpisodeSpec, RunnerError, describe_error
+
+logger = logging.getLogger(__name__)
+
+
+def _csv(value: str | Sequence[str]) -> tuple[str, ...]:
+    items = value.split(",") if isinstance(value, str) else list(value)
+    return tuple(s.strip() for s in items if s.strip())
+
+
+@dataclass
+class RunConfig:
+    suites: tuple[str, ...] = field(default=("libero_object",), metadata={"help": "LIBERO suites"})
+    variants: tuple[str, ...] = field(default=("base",), metadata={"help": "base, lan, object, swap, task"})
+    episodes: int = field(default=1, metadata={"help": "episodes (init states) per task and seed"})
+    seeds: int = field(default=1, metadata={"help": "number of seeds (0..S-1); init states shift by seed"})
+    tasks: tuple[int, ...] | None = field(default=None, metadata={"help": "task ids to run; None: all"})
+    modes: tuple[str, ...] = field(default=("routed",), metadata={"help": "baseline and/or routed"})
+    gateway: str = field(default="127.0.0.1:50051", metadata={"help": "gateway host:port (routed)"})
+    policy: str = field(default="127.0.0.1:50055", metadata={"help": "policy service host:port (baseline)"})
+    embedding: str = field(default="127.0.0.1:50052", metadata={"help": "embedding service (collection)"})
+    workers: int = field(default=1, metadata={"help": "env processes; 0 runs in this process"})
+    image_size: int = field(default=256, metadata={"help": "camera height = width in pixels"})
+    max_steps: int | None = field(default=None, metadata={"help": "cap on env steps below the suite limit"})
+    settle_steps: int = field(default=10, metadata={"help": "no-op steps after loading the init state"})
+    actions_per_chunk: int | None = field(
+        default=None,
+        metadata={"help": "actions executed per chunk before asking again; None: the whole chunk"},
+    )
+    timeout_s: float = field(default=60.0, metadata={"help": "deadline of each policy / gateway call"})
+    cache_path: str = field(default="sim_cache/episodes.jsonl", metadata={"help": "resumable JSONL cache"})
+    collect: bool = field(default=False, metadata={"help": "store first-timestep embeddings per episode"})
+    retry_errored: bool = field(default=False, metadata={"help": "rerun episodes the cache holds as errored"})
+    progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
+    render_every_step: bool = field(
+        default=False,
+        metadata={"help": "render the cameras on every env step, not only for the frames sent (benchmarks)"},
+    )
+    video_dir: str | None = field(
+        default=None,
+        metadata={
+            "help": "write mp4 clips of the first episode (seed 0, first init state) of each task and mode"
+        },
+    )
+
+    def __post_init__(self) -> None:
+        self.suites = _csv(self.suites)
+        self.variants = _csv(self.variants)
+        self.modes = _csv(self.modes)
+        if not self.suites:
+            raise RunnerError("suites: at least one suite is required")
+        if not self.variants:
+            raise RunnerError("variants: at least one variant is required")
+        bad = [m for m in self.modes if m not in MODES]
+        if bad or not self.modes:
+            raise RunnerError(f"modes: {bad or 'none'} not in {', '.join(MODES)}")
+        for name in ("episodes", "seeds"):
+            if int(getattr(self, name)) < 1:
+                raise RunnerError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.workers < 0:
+            raise RunnerError(f"workers: must be >= 0, got {self.workers}")
+        if not 16 <= self.image_size <= 1024:
+            raise RunnerError(f"image_size: {self.image_size} outside [16, 1024]")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise RunnerError(f"max_steps: must be >= 1, got {self.max_steps}")
+        if self.actions_per_chunk is not None and self.actions_per_chunk < 1:
+            raise RunnerError(f"actions_per_chunk: must be >= 1, got {self.actions_per_chunk}")
+        if self.settle_steps < 0:
+            raise RunnerError(f"settle_steps: must be >= 0, got {self.settle_steps}")
+        if self.timeout_s <= 0:
+            raise RunnerError(f"timeout_s: must be > 0, got {self.timeout_s}")
+        if self.tasks is not None:
+            self.tasks = tuple(int(t) for t in self.tasks)
+            if any(t < 0 for t in self.tasks):
+                raise RunnerError(f"tasks: ids must be >= 0, got {self.tasks}")
+
+    @property
+    def embedding_dir(self) -> Path:
+        return Path(self.cache_path).parent / "embeddings"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def plan_episodes(
+    config: RunConfig,
+    n_tasks: Callable[[str, str], int] | None = None,
+    n_init_states: Callable[[str, str, int], int] | None = None,
+) -> list[EpisodeSpec]:
+    """Every episode of the run, grouped by task so that a worker reuses its env.
+
+    Seed s runs init states (s * episodes + e) mod n_init for e < episodes: seeds differ in their scenes.
+    """
+    if n_tasks is None or n_init_states is None:
+        cache: dict[tuple[str, str], list[Any]] = {}
+
+        def _tasks(suite: str, variant: str) -> list[Any]:
+            if (suite, variant) not in cache:
+                cache[(suite, variant)] = list_tasks(suite, variant)
+            return cache[(suite, variant)]
+
+        n_tasks = n_tasks or (lambda s, v: len(_tasks(s, v)))
+        n_init_states = n_init_states or (lambda s, v, t: _tasks(s, v)[t].n_init_states)
+    specs: list[EpisodeSpec] = []
+    for suite in config.suites:
+        for variant in config.variants:
+            total = n_tasks(suite, variant)
+            task_ids = config.tasks if config.tasks is not None else tuple(range(total))
+            for t in task_ids:
+                if t >= total:
+                    raise RunnerError(f"tasks: task {t} out of range [0, {total}) for {suite}/{variant}")
+                n_init = n_init_states(suite, variant, t)
+                for seed in range(config.seeds):
+                    for e in range(config.episodes):
+                        init = (seed * config.episodes + e) % n_init
+                        for mode in config.modes:
+                            specs.append(EpisodeSpec(suite, variant, t, init, seed, mode))
+    return specs
+
+
+def preflight(
+    config: RunConfig, cameras: Sequence[str] = tuple(CAMERAS), check_image_size: bool = True
+) -> dict[str, Any]:
+    """What the services expect (BackboneInfo of the gateway for routed runs, of the policy for baseline ones),
+    checked against the run: image size, cameras, state and action sizes. RunnerError names the mismatch.
+
+    A service that cannot answer (down, or without GetBackboneInfo) is only logged: its episodes will be
+    marked errored and the run goes on.
+    """
+    from att_wire.client import GatewayClient, PolicyClient
+
+    infos: dict[str, Any] = {}
+    for mode, target, cls in (
+        ("routed", config.gateway, GatewayClient),
+        ("baseline", config.policy, PolicyClient),
+    ):
+        if mode not in config.modes:
+            continue
+        client = cls(target, timeout_s=min(config.timeout_s, 10.0))
+        try:
+            info = client.backbone_info()
+        except Exception as exc:
+            logger.warning(
+                "%s at %s: GetBackboneInfo failed (%s); not checked", mode, target, describe_error(exc)
+            )
+            continue
+        finally:
+            client.close()
+        infos[mode] = info
+        h, w = int(info.get("image_height", 0)), int(info.get("image_width", 0))
+        if check_image_size and (h or w) and (h, w) != (config.image_size, config.image_size):
+            raise RunnerError(
+                f"image_size: the {mode} service at {target} expects {h}x{w} camera frames, the run renders "
+                f"{config.image_size}x{config.image_size}"
+            )
+        want = tuple(info.get("cameras", ()) or ())
+        if want and set(want) != set(cameras):
+            raise RunnerError(
+                f"cameras: the {mode} service expects {sorted(want)}, LIBERO gives {sorted(cameras)}"
+            )
+        for key, ours in (("state_dim", STATE_DIM), ("action_dim", ACTION_DIM)):
+            theirs = int(info.get(key, 0) or 0)
+            if theirs and theirs != ours:
+                raise RunnerError(f"{key}: the {mode} service expects {theirs}, LIBERO has {ours}")
+    return infos
