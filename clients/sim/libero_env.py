@@ -20,8 +20,9 @@ return an observation with an empty ``images`` dict. A rendered step is byte-ide
 fully rendered run: robosuite samples every observable (state and cameras alike) once per control step, at a
 fixed sub-step, and rendering reads the physics without changing it, so the gate below only decides whether
 ``sim.render`` draws at that moment or answers with a blank that never leaves this module (robosuite's own
-reset-time renders, whose frames nobody reads, are skipped the same way). The policy runners
-render at chunk boundaries only (the first frame and each frame a new chunk is asked for).
+reset-time renders, whose frames nobody reads, are skipped the same way). The episode worker
+(``clients.sim.worker``) renders at chunk boundaries only (the first frame and each frame a new chunk is
+asked for).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-# Per-suite episode step limits (the issue's numbers; lerobot uses 280 for spatial).
+# Per-suite episode step limits (lerobot uses 280 for spatial).
 SUITE_MAX_STEPS: dict[str, int] = {
     "libero_spatial": 220,
     "libero_object": 280,
