@@ -180,6 +180,7 @@ def test_runner_sends_the_fully_rendered_frames_and_renders_nothing_else(
     assert [n for _, n in counting.steps] == [len(CAMERAS) if r else 0 for r in asked]
     actions = np.concatenate([chunk_for(i) for i in range(3)]).astype(np.float64)
     reference = fully_rendered(env, 2, actions)
+    assert set(CAMERAS) == {"image", "wrist_image"}  # the frames compared below, camera by camera
     for i, step in enumerate((0, CHUNK, 2 * CHUNK)):
         for cam in CAMERAS:
             np.testing.assert_array_equal(

@@ -13,6 +13,7 @@ def test_language_and_task_variants_carry_their_bddl_instruction() -> None:
     base = list_tasks("libero_object", "base")
     lan = list_tasks("libero_object", "lan")
     task = list_tasks("libero_object", "task")
+    assert len(base) == len(lan) == len(task) == 10  # the loops below check every task of the suite
     for b, v in zip(base, lan, strict=True):
         assert v.language == bddl_language(v.bddl_file) != b.language  # the paraphrase reaches the policy
     for v in task:
@@ -28,5 +29,6 @@ def test_language_and_task_variants_carry_their_bddl_instruction() -> None:
 
 def test_swap_and_object_variants_keep_the_base_instruction() -> None:
     base = [t.language for t in list_tasks("libero_spatial", "base")]
+    assert len(base) == 10 and all(base)  # two empty task lists would compare equal
     for variant in ("swap", "object"):
         assert [t.language for t in list_tasks("libero_spatial", variant)] == base
