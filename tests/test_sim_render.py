@@ -24,7 +24,9 @@ from att_wire.observation import ObservationSpec, observation_from_proto  # noqa
 from att_wire.pb import policy_pb2, policy_pb2_grpc  # noqa: E402
 from att_wire.tensors import to_proto  # noqa: E402
 from clients.sim.libero_env import CAMERAS, LiberoEnvError, LiberoEpisodeEnv, list_tasks  # noqa: E402
-from clients.sim.runner import EpisodeSpec, RunConfig, run_episodes  # noqa: E402
+from clients.sim.planning import RunConfig  # noqa: E402
+from clients.sim.records import EpisodeSpec  # noqa: E402
+from clients.sim.runner import run_episodes  # noqa: E402
 
 SIZE = 64
 CHUNK = 5
@@ -178,6 +180,7 @@ def test_runner_sends_the_fully_rendered_frames_and_renders_nothing_else(
     assert [n for _, n in counting.steps] == [len(CAMERAS) if r else 0 for r in asked]
     actions = np.concatenate([chunk_for(i) for i in range(3)]).astype(np.float64)
     reference = fully_rendered(env, 2, actions)
+    assert set(CAMERAS) == {"image", "wrist_image"}  # the frames compared below, camera by camera
     for i, step in enumerate((0, CHUNK, 2 * CHUNK)):
         for cam in CAMERAS:
             np.testing.assert_array_equal(
