@@ -39,7 +39,7 @@ DEFAULT_METRICS_PORTS: dict[str, int] = {
 ENV_PREFIX = "ATT_"
 # Where each service's configuration class lives; imported only when a stack is built (the models pull in torch).
 CONFIG_CLASSES: dict[str, tuple[str, str]] = {
-    "gateway": ("services.gateway.server", "GatewayServiceConfig"),
+    "gateway": ("services.gateway.config", "GatewayServiceConfig"),
     "embedding": ("services.embedding.server", "EmbeddingServiceConfig"),
     "scoring": ("services.scoring.server", "ScoringServiceConfig"),
     "router": ("services.router.server", "RouterServiceConfig"),
