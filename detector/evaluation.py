@@ -82,8 +82,8 @@ def evaluate_rows(
     counts = {
         "rows": int(idx.size),
         "think_samples": int((samples.labels == int(Decision.THINK)).sum()),
-        "initial": {d.name.lower(): int((predictions[real] == int(d)).sum()) for d in Decision},
-        "final": {d.name.lower(): int((decisions == int(d)).sum()) for d in (Decision.ACT, Decision.ABSTAIN)},
+        "initial": {d.label: int((predictions[real] == int(d)).sum()) for d in Decision},
+        "final": {d.label: int((decisions == int(d)).sum()) for d in (Decision.ACT, Decision.ABSTAIN)},
         "think_resolved_with_embedding": int(resolvable.size),
     }
     return {"three_class": three, "binary": binary, "counts": counts}

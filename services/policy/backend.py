@@ -3,7 +3,7 @@
 The policy service only talks to a ``PolicyBackend``. ``LerobotPolicyBackend`` runs lerobot's
 ``predict_action_chunk`` on a loaded backbone; when that backbone is shared with an embedding service in the same
 process, the vision features the embedding pass computed for the same observation are reused (one vision pass).
-Developer E's ``RetrievalPolicyBackend`` (services/policy/retrieval.py) implements the same protocol.
+``RetrievalPolicyBackend`` (services/policy/retrieval.py) implements the same protocol.
 """
 
 from __future__ import annotations

@@ -12,16 +12,13 @@ from att_wire.pb import router_pb2, tensor_pb2
 from att_wire.services import IDEMPOTENT
 from att_wire.tensors import from_proto
 
-DECISIONS: dict[int, str] = {
-    tensor_pb2.DECISION_ACT: "act",
-    tensor_pb2.DECISION_THINK: "think",
-    tensor_pb2.DECISION_ABSTAIN: "abstain",
-    tensor_pb2.DECISION_UNSPECIFIED: "unspecified",
-}
-
 
 def decision_name(decision: int) -> str:
-    return DECISIONS.get(decision, "unspecified")
+    """ "act", "think", "abstain" or "unspecified": the proto enum's own name, without its prefix."""
+    try:
+        return tensor_pb2.Decision.Name(decision).removeprefix("DECISION_").lower()
+    except ValueError:  # a value this version of the wire does not know
+        return "unspecified"
 
 
 def timings_dict(t: tensor_pb2.StageTimings) -> dict[str, float]:
