@@ -31,6 +31,7 @@ import numpy as np
 from att_wire.observation import DecodedObservation, ObservationSpec, observation_from_proto
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError, PeerFailure
+from services.common.think import ThinkTrace
 from services.gateway.store import EpisodeRecord, EpisodeStore
 
 logger = logging.getLogger(__name__)
@@ -87,24 +88,6 @@ class StageTimings:
     think: float = 0.0
     policy: float = 0.0
     total: float = 0.0
-
-
-@dataclass(frozen=True)
-class ThinkTrace:
-    """How the one Think of an episode went (``ran`` False when it did not Think)."""
-
-    ran: bool = False
-    parsed: bool = False
-    raw_text: str = ""
-    enriched_instruction: str = ""
-    parse_error: str = ""
-    score_vector_before: np.ndarray | None = None
-    score_vector_after: np.ndarray | None = None
-    score_vector_after_names: tuple[str, ...] = ()
-    probabilities_before: np.ndarray | None = None
-    probabilities_after: np.ndarray | None = None
-    decision_after: Decision | None = None
-    z_text_think: np.ndarray | None = None  # float32 (1, Dt): the enriched instruction's text embedding
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import grpc
 import numpy as np
@@ -27,10 +27,10 @@ from att_wire.pb import (
 )
 from att_wire.services import EMBEDDING_SERVICE
 from att_wire.tensors import from_proto, to_proto
-from services.common.decisions import decision_from_proto
 from services.common.grpc_peers import call_peer, peer_error
+from services.common.messages import decision_from_proto, float_vector, think_trace_from_proto
 from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
-from services.gateway.core import RouteVerdict, StageTimings, ThinkTrace
+from services.gateway.core import RouteVerdict, StageTimings
 from services.router.core import AlreadyRouted, NoThinkPending, RouteResult
 from services.router.embedded import EmbeddedRouter
 
@@ -104,10 +104,6 @@ class GrpcRouterPeer:
         )
 
 
-def _array(values: Sequence[float]) -> np.ndarray | None:
-    return np.array(values, dtype=np.float32) if len(values) else None
-
-
 def _failure_from_proto(text: str) -> PeerFailure | None:
     """The router's ``failure`` text, "<peer> <kind>" (e.g. "scoring unavailable"), as the failure it names."""
     if not text:
@@ -117,35 +113,18 @@ def _failure_from_proto(text: str) -> PeerFailure | None:
 
 
 def verdict_from_proto(response: router_pb2.RouteResponse) -> RouteVerdict:
-    think = response.think
-    z_text_think = None
-    if think.HasField("z_text_think") and think.z_text_think.data:
-        z_text_think = from_proto(think.z_text_think, "think.z_text_think", dtype="float32", shape=(1, None))
     t = response.timings
     return RouteVerdict(
         decision=decision_from_proto(response.decision),
         initial_decision=decision_from_proto(response.initial_decision),
         reason=response.reason,
         bundle_id=response.bundle_id,
-        score_vector=_array(response.score_vector),
+        score_vector=float_vector(response.score_vector),
         score_vector_names=tuple(response.score_vector_names),
-        probabilities=_array(response.probabilities),
-        detector_scores=_array(response.detector_scores),
+        probabilities=float_vector(response.probabilities),
+        detector_scores=float_vector(response.detector_scores),
         detector_names=tuple(response.detector_names),
-        think=ThinkTrace(
-            ran=think.ran,
-            parsed=think.parsed,
-            raw_text=think.raw_text,
-            enriched_instruction=think.enriched_instruction,
-            parse_error=think.parse_error,
-            score_vector_before=_array(think.score_vector_before),
-            score_vector_after=_array(think.score_vector_after),
-            score_vector_after_names=tuple(think.score_vector_after_names),
-            probabilities_before=_array(think.probabilities_before),
-            probabilities_after=_array(think.probabilities_after),
-            decision_after=decision_from_proto(think.decision_after),
-            z_text_think=z_text_think,
-        ),
+        think=think_trace_from_proto(response.think),
         timings=StageTimings(
             score=t.score_seconds, route=t.route_seconds, think=t.think_seconds, total=t.total_seconds
         ),
@@ -198,7 +177,6 @@ def _vector(array: np.ndarray | None) -> np.ndarray | None:
 
 
 def verdict_from_route_result(result: RouteResult) -> RouteVerdict:
-    trace = result.think
     t = result.timings
     return RouteVerdict(
         decision=result.decision,
@@ -210,20 +188,7 @@ def verdict_from_route_result(result: RouteResult) -> RouteVerdict:
         probabilities=_vector(result.probabilities),
         detector_scores=_vector(result.detector_scores),
         detector_names=tuple(result.detector_names),
-        think=ThinkTrace(
-            ran=trace.ran,
-            parsed=trace.parsed,
-            raw_text=trace.raw_text,
-            enriched_instruction=trace.enriched_instruction,
-            parse_error=trace.parse_error,
-            score_vector_before=_vector(trace.score_vector_before),
-            score_vector_after=_vector(trace.score_vector_after),
-            score_vector_after_names=tuple(trace.score_vector_after_names),
-            probabilities_before=_vector(trace.probabilities_before),
-            probabilities_after=_vector(trace.probabilities_after),
-            decision_after=trace.decision_after,
-            z_text_think=trace.z_text_think,
-        ),
+        think=result.think,
         timings=StageTimings(
             score=t.get("score", 0.0),
             route=t.get("route", 0.0),

@@ -6,14 +6,13 @@ from __future__ import annotations
 import functools
 
 import grpc
-import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from att_wire.pb import gateway_pb2, gateway_pb2_grpc, router_pb2, tensor_pb2
+from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import to_proto
 from detector.constants import Decision
-from services.common.decisions import decision_to_proto
 from services.common.errors import handle_errors
+from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.peers import Deadline
 from services.common.server import LATENCY_BUCKETS_S
 from services.gateway.core import (
@@ -24,7 +23,6 @@ from services.gateway.core import (
     PolicyFailure,
     StageTimings,
     StartResult,
-    ThinkTrace,
     TooManyEpisodes,
 )
 
@@ -49,29 +47,6 @@ def timings_to_proto(t: StageTimings) -> tensor_pb2.StageTimings:
     )
 
 
-def _floats(array: np.ndarray | None) -> list[float]:
-    return [] if array is None else [float(x) for x in array]
-
-
-def think_trace_to_proto(trace: ThinkTrace) -> router_pb2.ThinkTrace:
-    think = router_pb2.ThinkTrace(
-        ran=trace.ran,
-        parsed=trace.parsed,
-        raw_text=trace.raw_text,
-        enriched_instruction=trace.enriched_instruction,
-        score_vector_before=_floats(trace.score_vector_before),
-        score_vector_after=_floats(trace.score_vector_after),
-        probabilities_before=_floats(trace.probabilities_before),
-        probabilities_after=_floats(trace.probabilities_after),
-        decision_after=decision_to_proto(trace.decision_after),
-        score_vector_after_names=list(trace.score_vector_after_names),
-        parse_error=trace.parse_error,
-    )
-    if trace.z_text_think is not None:
-        to_proto(trace.z_text_think, out=think.z_text_think)
-    return think
-
-
 def start_result_to_proto(result: StartResult) -> gateway_pb2.StartEpisodeResponse:
     response = gateway_pb2.StartEpisodeResponse(
         episode_id=result.episode_id,
@@ -82,10 +57,10 @@ def start_result_to_proto(result: StartResult) -> gateway_pb2.StartEpisodeRespon
     )
     verdict = result.verdict
     if verdict is not None:
-        response.score_vector.extend(_floats(verdict.score_vector))
+        response.score_vector.extend(floats(verdict.score_vector))
         response.score_vector_names.extend(verdict.score_vector_names)
-        response.probabilities.extend(_floats(verdict.probabilities))
-        response.detector_scores.extend(_floats(verdict.detector_scores))
+        response.probabilities.extend(floats(verdict.probabilities))
+        response.detector_scores.extend(floats(verdict.detector_scores))
         response.detector_names.extend(verdict.detector_names)
         response.think.CopyFrom(think_trace_to_proto(verdict.think))
         response.bundle_id = verdict.bundle_id

@@ -20,6 +20,7 @@ import numpy as np
 
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError, PeerFailure
+from services.common.think import ThinkTrace
 from services.scoring.core import BundleHolder, Scorer, ScoreResult
 
 logger = logging.getLogger(__name__)
@@ -77,22 +78,6 @@ class ThinkingPeer(Protocol):
 
 
 @dataclass
-class ThinkTraceData:
-    ran: bool = False
-    parsed: bool = False
-    raw_text: str = ""
-    enriched_instruction: str = ""
-    parse_error: str = ""
-    score_vector_before: np.ndarray | None = None
-    score_vector_after: np.ndarray | None = None
-    score_vector_after_names: tuple[str, ...] = ()
-    probabilities_before: np.ndarray | None = None
-    probabilities_after: np.ndarray | None = None
-    decision_after: Decision | None = None
-    z_text_think: np.ndarray | None = None
-
-
-@dataclass
 class RouteResult:
     decision: Decision  # ACT or ABSTAIN (THINK only with observation_needed)
     initial_decision: Decision | None  # None when no classification happened (e.g. scoring unavailable)
@@ -103,7 +88,7 @@ class RouteResult:
     probabilities: np.ndarray | None = None
     detector_scores: np.ndarray | None = None
     detector_names: tuple[str, ...] = ()
-    think: ThinkTraceData = field(default_factory=ThinkTraceData)
+    think: ThinkTrace = field(default_factory=ThinkTrace)
     timings: dict[str, float] = field(default_factory=dict)
     # Set when the decision came from a failure rather than from the detectors, e.g. scoring unavailable.
     failure: PeerFailure | None = None
@@ -345,7 +330,7 @@ class Router:
         timings: dict[str, float],
     ) -> RouteResult:
         """Think (paper Sec. III-C): a transitional state, resolved here, once."""
-        trace = ThinkTraceData(ran=True, score_vector_before=base["score_vector"], probabilities_before=p)
+        trace = ThinkTrace(ran=True, score_vector_before=base["score_vector"], probabilities_before=p)
         t = time.perf_counter()
         try:
             thought = self.thinking.think(

@@ -7,7 +7,6 @@ import logging
 from dataclasses import dataclass, field
 
 import grpc
-import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
 from att_wire.channel import create_channel
@@ -20,8 +19,8 @@ from att_wire.pb import (
 from att_wire.services import IDEMPOTENT, ROUTER_SERVICE
 from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
-from services.common.decisions import decision_to_proto
 from services.common.errors import handle_errors
+from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.peers import Deadline, PeerError
 from services.common.server import (
     LATENCY_BUCKETS_S,
@@ -89,35 +88,16 @@ class RouterServiceConfig:
                 raise ValueError(f"{name}: must not be empty")
 
 
-def _floats(array: np.ndarray | None) -> list[float]:
-    return [] if array is None else [float(x) for x in np.asarray(array).reshape(-1)]
-
-
 def route_result_to_proto(result: RouteResult) -> router_pb2.RouteResponse:
-    trace = result.think
-    think = router_pb2.ThinkTrace(
-        ran=trace.ran,
-        parsed=trace.parsed,
-        raw_text=trace.raw_text,
-        enriched_instruction=trace.enriched_instruction,
-        score_vector_before=_floats(trace.score_vector_before),
-        score_vector_after=_floats(trace.score_vector_after),
-        probabilities_before=_floats(trace.probabilities_before),
-        probabilities_after=_floats(trace.probabilities_after),
-        decision_after=decision_to_proto(trace.decision_after),
-        score_vector_after_names=list(trace.score_vector_after_names),
-        parse_error=trace.parse_error,
-    )
-    if trace.z_text_think is not None:
-        think.z_text_think.CopyFrom(to_proto(trace.z_text_think))
+    think = think_trace_to_proto(result.think)
     t = result.timings
     return router_pb2.RouteResponse(
         decision=decision_to_proto(result.decision),
         initial_decision=decision_to_proto(result.initial_decision),
-        score_vector=_floats(result.score_vector),
+        score_vector=floats(result.score_vector),
         score_vector_names=list(result.score_vector_names),
-        probabilities=_floats(result.probabilities),
-        detector_scores=_floats(result.detector_scores),
+        probabilities=floats(result.probabilities),
+        detector_scores=floats(result.detector_scores),
         detector_names=list(result.detector_names),
         think=think,
         reason=result.reason,

@@ -1,0 +1,86 @@
+"""The cores' types <-> att.v1 messages that more than one service sends: decisions and the Think trace, one
+conversion each, used at the router's and the gateway's edges.
+
+detector.Decision <-> att.v1.Decision:
+The wire enum keeps 0 for "unspecified" (ACT=1, THINK=2, ABSTAIN=3); here that is None: no decision was made,
+e.g. when scoring was unreachable before the router MLP could classify.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from att_wire.pb import router_pb2, tensor_pb2
+from att_wire.tensors import from_proto, to_proto
+from detector.constants import Decision
+from services.common.think import ThinkTrace
+
+_TO_PROTO = {
+    Decision.ACT: tensor_pb2.DECISION_ACT,
+    Decision.THINK: tensor_pb2.DECISION_THINK,
+    Decision.ABSTAIN: tensor_pb2.DECISION_ABSTAIN,
+}
+_FROM_PROTO: dict[int, Decision] = {value: decision for decision, value in _TO_PROTO.items()}
+
+
+def decision_to_proto(decision: Decision | None) -> tensor_pb2.Decision.ValueType:
+    return tensor_pb2.DECISION_UNSPECIFIED if decision is None else _TO_PROTO[decision]
+
+
+def decision_from_proto(value: int) -> Decision | None:
+    """None for DECISION_UNSPECIFIED, and for a value this code does not know."""
+    return _FROM_PROTO.get(value)
+
+
+def floats(array: np.ndarray | None) -> list[float]:
+    """A repeated float field's values: the array flattened, [] for None."""
+    return [] if array is None else [float(x) for x in np.asarray(array).reshape(-1)]
+
+
+def float_vector(values: Sequence[float]) -> np.ndarray | None:
+    """A repeated float field as a float32 vector, None when empty."""
+    return np.array(values, dtype=np.float32) if len(values) else None
+
+
+def think_trace_to_proto(trace: ThinkTrace) -> router_pb2.ThinkTrace:
+    message = router_pb2.ThinkTrace(
+        ran=trace.ran,
+        parsed=trace.parsed,
+        raw_text=trace.raw_text,
+        enriched_instruction=trace.enriched_instruction,
+        score_vector_before=floats(trace.score_vector_before),
+        score_vector_after=floats(trace.score_vector_after),
+        probabilities_before=floats(trace.probabilities_before),
+        probabilities_after=floats(trace.probabilities_after),
+        decision_after=decision_to_proto(trace.decision_after),
+        score_vector_after_names=list(trace.score_vector_after_names),
+        parse_error=trace.parse_error,
+    )
+    if trace.z_text_think is not None:
+        to_proto(trace.z_text_think, out=message.z_text_think)
+    return message
+
+
+def think_trace_from_proto(message: router_pb2.ThinkTrace, field: str = "think") -> ThinkTrace:
+    """Raises TensorError (a ValueError naming ``field``) for a malformed z_text_think."""
+    z_text_think = None
+    if message.HasField("z_text_think") and message.z_text_think.data:
+        z_text_think = from_proto(
+            message.z_text_think, f"{field}.z_text_think", dtype="float32", shape=(1, None)
+        )
+    return ThinkTrace(
+        ran=message.ran,
+        parsed=message.parsed,
+        raw_text=message.raw_text,
+        enriched_instruction=message.enriched_instruction,
+        parse_error=message.parse_error,
+        score_vector_before=float_vector(message.score_vector_before),
+        score_vector_after=float_vector(message.score_vector_after),
+        score_vector_after_names=tuple(message.score_vector_after_names),
+        probabilities_before=float_vector(message.probabilities_before),
+        probabilities_after=float_vector(message.probabilities_after),
+        decision_after=decision_from_proto(message.decision_after),
+        z_text_think=z_text_think,
+    )
