@@ -20,13 +20,13 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from clients.expert.record import int_ranges  # noqa: E402  (after the path setup above)
+from tools.expert.record import int_ranges  # noqa: E402  (after the path setup above)
 
 
 def run_task(job: tuple[str, str, int, list[int], bool]) -> dict[str, Any]:
     suite, variant, task_id, inits, hard_reset = job
-    from clients.expert.expert import UnsupportedTask, parse_goals, run_expert
     from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks
+    from tools.expert.expert import UnsupportedTask, parse_goals, run_expert
 
     task = list_tasks(suite, variant)[task_id]
     env = LiberoEpisodeEnv(task, render=False, hard_reset=hard_reset)

@@ -9,7 +9,8 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from clients.expert.expert import (  # noqa: E402
+from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
+from tools.expert.expert import (  # noqa: E402
     ExpertConfig,
     PickPlaceExpert,
     UnsupportedTask,
@@ -17,7 +18,6 @@ from clients.expert.expert import (  # noqa: E402
     run_expert,
     yaw_for_finger_axis,
 )
-from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
 
 
 def test_yaw_puts_the_finger_axis_along_the_direction() -> None:

@@ -140,9 +140,9 @@ def test_recorded_demonstration_replays_to_success_in_libero(tmp_path) -> None:
     import torch
 
     torch.set_num_threads(1)
-    from clients.expert.record import RecordConfig, record_demonstrations
     from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks
     from services.policy.demonstrations import load_demonstrations
+    from tools.expert.record import RecordConfig, record_demonstrations
 
     root = tmp_path / "demos"
     summary = record_demonstrations(

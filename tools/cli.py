@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stack": ("tools.stack.cli", "start / stop the local five-service stack (`att stack up|down|status`)"),
     "serve": ("tools.stack.cli", "run one service in the foreground (`att serve gateway ...`)"),
     "fixtures": ("testing.checkpoints", "build offline random-weight SmolVLA / pi0 checkpoints"),
-    "demos": ("clients.expert.record", "record scripted-expert LIBERO demonstrations (a LeRobotDataset)"),
+    "demos": ("tools.expert.record", "record scripted-expert LIBERO demonstrations (a LeRobotDataset)"),
     "sim": (
         "clients.sim.cli",
         "run LIBERO / LIBERO-PRO episodes (baseline or routed), collect rollouts, report",

@@ -3,7 +3,7 @@
 Stages (each one skipped when its output exists for the same configuration, so a second run is fast):
 
 1. ``checkpoint``  the offline tiny SmolVLA (testing.checkpoints, cached under $ATT_CACHE_DIR).
-2. ``demos``       scripted-expert demonstrations on the seen suites (``python -m clients.expert``), recorded
+2. ``demos``       scripted-expert demonstrations on the seen suites (``python -m tools.expert``), recorded
                    on exactly the initial states the simulation visits, at the backbone's image size.
 3. ``collect``     the stack with the retrieval policy (``--backend retrieval``); ``att sim --mode baseline
                    --collect``: the seen suites' first N base tasks (demonstrated) and their next K base tasks
@@ -493,7 +493,7 @@ class Demo:
             [
                 self.python,
                 "-m",
-                "clients.expert",
+                "tools.expert",
                 "--root",
                 str(root),
                 "--suites",

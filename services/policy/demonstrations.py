@@ -2,7 +2,7 @@
 
 Layout of ``root``: ``meta/info.json``, ``data/...parquet`` and ``meta/att_demonstrations.json`` with, per
 episode index, the suite, variant, task id, init-state index and step count. The writer is
-``clients.expert.record``; this module is the format's reader, so the policy service needs no client code.
+``tools.expert.record``; this module is the format's reader, so the policy service needs no client code.
 """
 
 from __future__ import annotations

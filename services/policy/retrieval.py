@@ -1,6 +1,6 @@
 """Retrieval policy: replay the nearest scripted demonstration, open loop (a PolicyBackend).
 
-The library is a demonstration dataset written by ``clients.expert.record`` (a LeRobotDataset plus
+The library is a demonstration dataset written by ``tools.expert.record`` (a LeRobotDataset plus
 ``meta/att_demonstrations.json``). Each demonstration is keyed by the backbone embedding of its first
 observation and instruction, ``z_fused = fuse(z_vis, z_text)`` (paper Sec. III-A). At the first chunk of an
 episode the backend embeds the observation, picks the demonstration with the highest cosine similarity, and

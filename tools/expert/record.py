@@ -9,7 +9,7 @@ Layout of ``root``: a lerobot v3 dataset (``meta/info.json``, ``data/...parquet`
 parquet files when ``use_videos=False``) plus ``meta/att_demonstrations.json`` with, per episode index, the
 suite, variant, task id, init-state index and step count (the retrieval policy and the bench read it).
 
-    python -m clients.expert.record --root .cache/demos --suites libero_spatial,libero_object --init-states 0-4
+    python -m tools.expert.record --root .cache/demos --suites libero_spatial,libero_object --init-states 0-4
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from clients.expert.expert import ExpertConfig, UnsupportedTask, parse_goals, run_expert
 from clients.sim.libero_env import LiberoEpisodeEnv, TaskSpec, list_tasks
 from services.policy.demonstrations import META_FILE, REPO_ID
+from tools.expert.expert import ExpertConfig, UnsupportedTask, parse_goals, run_expert
 
 logger = logging.getLogger(__name__)
 
@@ -275,7 +275,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m clients.expert.record", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m tools.expert.record", description=__doc__)
     _fill_parser(parser)
     return main(parser.parse_args(argv))
 

@@ -1,9 +1,9 @@
-"""`python -m clients.expert --root DIR ...`: record expert demonstrations."""
+"""`python -m tools.expert --root DIR ...`: record expert demonstrations."""
 
 import logging
 import sys
 
-from clients.expert.record import cli
+from tools.expert.record import cli
 
 if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO)
