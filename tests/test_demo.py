@@ -8,8 +8,10 @@ detector calibrates on (its MLP split needs 4 samples).
 from __future__ import annotations
 
 import contextlib
+import html.parser
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -20,7 +22,10 @@ import numpy as np
 import pytest
 
 from detector.dataset import load_dataset
-from tools.demo import DemoConfig, expert_summary, routing_rows, to_html, to_markdown
+from tools.demo.config import DemoConfig
+from tools.demo.page import index_context, render_index
+from tools.demo.results import expert_summary, routing_rows
+from tools.demo.stages import Demo
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = [
@@ -102,16 +107,146 @@ def test_bad_flag_exits_with_message(tmp_path: Path) -> None:
     assert not (tmp_path / "index.md").exists()
 
 
-def test_index_renders_tables_links_and_escapes() -> None:
-    blocks = [
-        ("h1", "T"),
-        ("p", "see [a](x/a.md) and `c` <b>"),
-        ("table", (["k", "v"], [["1", "2"]])),
-        ("img", ("plot", "ablate/p.png")),
-    ]
-    md, page = to_markdown(blocks), to_html(blocks)
-    assert "| k | v |" in md and "![plot](ablate/p.png)" in md
-    assert '<a href="x/a.md">a</a>' in page and "<code>c</code>" in page and "&lt;b&gt;" in page
+class _HtmlTables(html.parser.HTMLParser):
+    """The text of every table row of a page, cell by cell."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rows: list[list[str]] = []
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        if tag == "tr":
+            self.rows.append([])
+        elif tag in ("td", "th"):
+            self._cell = []
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag in ("td", "th") and self._cell is not None:
+            self.rows[-1].append("".join(self._cell))
+            self._cell = None
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+def _markdown_rows(markdown: str) -> list[list[str]]:
+    rows = []
+    for line in markdown.splitlines():
+        if line.startswith("| "):
+            cells = line[2:-2].split(" | ")
+            rows.append([re.sub(r"\[([^\]]+)\]\([^)]+\)", r"\1", c).replace("`", "") for c in cells])
+    return rows
+
+
+def _write_json(path: Path, value: object) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(value))
+
+
+def _fake_demo(out: Path) -> Demo:
+    """A demo whose calibrate stage failed, with the reports the later stages would have left behind."""
+    demo = Demo(DemoConfig(out=str(out)))
+    demo.checkpoint, demo.image_size = "/ckpt/tiny", 64
+    (out / "logs").mkdir(parents=True)
+    (out / "logs" / "calibrate.log").write_text("log\n")
+    for result in demo.results.values():
+        result.status, result.wall_s, result.message = "done", 3.2, "ok"
+    for name in ("sim", "evaluate"):
+        demo.results[name].status, demo.results[name].message = "not run", "needs calibrate"
+    calibrate = demo.results["calibrate"]
+    calibrate.status, calibrate.wall_s = "failed", 12.4
+    calibrate.message = "`calibrate --config x` exited with code 2: <script>alert(1)</script> | bad"
+    calibrate.log = str(out / "logs" / "calibrate.log")
+    calibrate.outputs = {"manifest": str(out / "bundle" / "manifest.json")}
+    metrics = {
+        "three_class": {"precision": 0.83333, "recall": 0.75, "macro_f1": 0.7},
+        "binary": {"balanced_accuracy": 0.5, "tpr": 1.0, "tnr": 0.0, "roc_auc": None},
+        "counts": {
+            "rows": 6,
+            "initial": {"act": 3, "think": 1, "abstain": 2},
+            "final": {"act": 4, "abstain": 2},
+        },
+    }
+    manifest = {"bundle_id": "b<1>", "config": "gmm_fused", "splits": {"detector": 6, "validation": 3}}
+    _write_json(out / "bundle" / "manifest.json", {**manifest, "metrics": metrics})
+    _write_json(out / "evaluate" / "report.json", {"scope": "the <bundle>'s own dataset", **metrics})
+    baseline = {"sr_mean": 50.0, "sr_std": 0.0, "episodes": 6, "errored": 0, "t_inf_mean_s": 0.25}
+    routed = {**baseline, "act": 4, "abstain": 2, "act_through_think": 1, "abstain_through_think": 0}
+    _write_json(
+        out / "sim" / "report.json",
+        {
+            "rows": [{"suite": "libero_object", "variant": "swap", "baseline": baseline, "routed": routed}],
+            "totals": {"episodes": {"baseline": 6, "routed": 6}, "abstentions": 2, "prevented_failures": 1},
+        },
+    )
+    ablation = {"configs": {"gmm_fused": {"macro_f1": {"mean": 70.0, "std": 1.5}}}}
+    _write_json(out / "ablate" / "component_analysis.json", ablation)
+    (out / "ablate" / "fused_scores_kde.png").write_bytes(b"\x89PNG")
+    return demo
+
+
+def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> None:
+    markdown, page = render_index(index_context(_fake_demo(tmp_path)))
+
+    parser = _HtmlTables()
+    parser.feed(page)
+    assert parser.rows, "the page has tables"
+    # The Markdown tables have the same rows as the HTML ones (a Markdown cell has no column separator).
+    assert _markdown_rows(markdown) == [[c.replace("|", "/") for c in row] for row in parser.rows]
+    rows = parser.rows
+    note = "`calibrate --config x` exited with code 2: <script>alert(1)</script> | bad".replace("`", "")
+    for row in (
+        ["calibrate", "failed", "12", note, "manifest", "log"],
+        ["evaluate", "not run", "3", "needs calibrate", "", ""],
+        ["precision", "0.833"],
+        ["roc_auc", "–"],
+        ["counts", "act", "think", "abstain"],
+        ["initial", "3", "1", "2"],
+        ["final", "4", "–", "2"],
+        ["totals", "baseline", "routed"],
+        ["episodes", "6", "6"],
+        ["prevented_failures", "1"],
+        ["split", "value"],
+        ["validation", "3"],
+        [
+            "libero_object",
+            "swap",
+            "50.0 ± 0.0",
+            "50.0 ± 0.0",
+            "–",
+            "–",
+            "4 (1) / 2 (0)",
+            "0.25",
+            "0.25",
+            "6 (0) / 6 (0)",
+        ],
+        ["gmm_fused", "–", "–", "70.00 ± 1.50", "–", "–"],
+    ):
+        # The detector's metrics appear twice: the bundle's (att calibrate) and att evaluate's.
+        assert rows.count(row) == (2 if row[0] in ("precision", "roc_auc") else 1), row
+
+    # HTML: strings escaped, the stage's links and code spans, the figure; none of the reports as JSON.
+    assert "<script>" not in page and "&lt;script&gt;alert(1)&lt;/script&gt;" in page
+    assert "b&lt;1&gt;" in page and "the &lt;bundle&gt;&#39;s own dataset" in page
+    assert "<code>calibrate --config x</code>" in page
+    assert (
+        '<a href="logs/calibrate.log">log</a>' in page
+        and '<a href="bundle/manifest.json">manifest</a>' in page
+    )
+    assert '<img alt="fused_scores_kde.png" src="ablate/fused_scores_kde.png">' in page
+    assert "Status: FAILED (calibrate, sim, evaluate)" in page
+    assert '"three_class"' not in page and '"episodes"' not in page
+
+    assert "**Status: FAILED (calibrate, sim, evaluate)**" in markdown
+    assert "| `calibrate --config x` exited with code 2: <script>alert(1)</script> / bad |" in markdown
+    assert (
+        "[log](logs/calibrate.log)" in markdown
+        and "![fused_scores_kde.png](ablate/fused_scores_kde.png)" in markdown
+    )
+    assert "| totals | baseline | routed |\n|---|---|---|\n| episodes | 6 | 6 |" in markdown
+    assert "```" in markdown and 'three_class"' not in markdown
     assert routing_rows(None) == [] and expert_summary(Path("/nonexistent")) == []
 
 

@@ -29,7 +29,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "run LIBERO / LIBERO-PRO episodes (baseline or routed), collect rollouts, report",
     ),
     "robot": ("clients.robot.cli", "drive an SO-ARM 101 through the gateway"),
-    "demo": ("tools.demo", "the whole loop on this machine: demonstrations, rollouts, calibration, report"),
+    "demo": (
+        "tools.demo.cli",
+        "the whole loop on this machine: demonstrations, rollouts, calibration, report",
+    ),
 }
 
 

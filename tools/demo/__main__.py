@@ -1,0 +1,5 @@
+import sys
+
+from tools.demo.cli import cli
+
+sys.exit(cli())
