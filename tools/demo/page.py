@@ -71,14 +71,41 @@ def _value(value: Any) -> str:
     return _f(value)
 
 
+# The order the reports are written in (their JSON may come with sorted keys); other keys follow as they come.
+KEY_ORDER = (
+    *("three_class", "binary", "counts"),
+    *("precision", "recall", "macro_f1", "balanced_accuracy", "tpr", "tnr", "roc_auc"),
+    *(
+        "rows",
+        "think_samples",
+        "initial",
+        "final",
+        "think_resolved_with_embedding",
+        "act",
+        "think",
+        "abstain",
+    ),
+    *("episodes", "errored", "successes", "abstentions", "prevented_failures", "added_successes"),
+    *("baseline", "routed"),
+)
+
+
+def _ordered(keys: Any) -> list[str]:
+    keys = list(keys)
+    return sorted(
+        keys, key=lambda k: (KEY_ORDER.index(k) if k in KEY_ORDER else len(KEY_ORDER), keys.index(k))
+    )
+
+
 def section_tables(title: str, values: dict[str, Any]) -> list[Table]:
     """A report's section as tables: its dicts as one grid (a row each, a column per key they hold), its plain
     values as rows of name and value."""
+    values = {k: values[k] for k in _ordered(values)}
     nested = {k: v for k, v in values.items() if isinstance(v, dict)}
     plain: list[list[Cell]] = [[k, _value(v)] for k, v in values.items() if not isinstance(v, dict)]
     tables = []
     if nested:
-        columns = list(dict.fromkeys(c for inner in nested.values() for c in inner))
+        columns = _ordered(dict.fromkeys(c for inner in nested.values() for c in inner))
         rows: list[list[Cell]] = [[k, *(_value(v.get(c)) for c in columns)] for k, v in nested.items()]
         tables.append(Table([title, *columns], rows))
     if plain:
@@ -88,7 +115,7 @@ def section_tables(title: str, values: dict[str, Any]) -> list[Table]:
 
 def metrics_tables(metrics: dict[str, Any]) -> list[Table]:
     """The detector's metrics (three_class, binary, counts): each section's tables, one after the other."""
-    tables = [t for k, v in metrics.items() if isinstance(v, dict) for t in section_tables(k, v)]
+    tables = [t for k in _ordered(metrics) if isinstance(v := metrics[k], dict) for t in section_tables(k, v)]
     plain = {k: v for k, v in metrics.items() if not isinstance(v, dict)}
     return tables + (section_tables("metrics", plain) if plain else [])
 
