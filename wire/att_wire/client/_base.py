@@ -14,9 +14,13 @@ from att_wire.tensors import from_proto
 
 
 def decision_name(decision: int) -> str:
-    """ "act", "think", "abstain" or "unspecified": the proto enum's own name, without its prefix."""
+    """The proto enum's own name without its prefix: "act", "think", "abstain" or "unspecified"."""
     try:
-        return tensor_pb2.Decision.Name(decision).removeprefix("DECISION_").lower()
+        return (
+            tensor_pb2.Decision.Name(tensor_pb2.Decision.ValueType(decision))
+            .removeprefix("DECISION_")
+            .lower()
+        )
     except ValueError:  # a value this version of the wire does not know
         return "unspecified"
 
