@@ -1,5 +1,6 @@
-"""The cores' types <-> att.v1 messages that more than one service sends: decisions and the Think trace, one
-conversion each, used at the router's and the gateway's edges.
+"""The cores' types <-> att.v1 messages that more than one service sends: decisions and the Think trace (the
+router's and the gateway's edges), and the backbone's description (the embedding's and the policy's), one
+conversion each.
 
 detector.Decision <-> att.v1.Decision:
 The wire enum keeps 0 for "unspecified" (ACT=1, THINK=2, ABSTAIN=3); here that is None: no decision was made,
@@ -9,6 +10,7 @@ e.g. when scoring was unreachable before the router MLP could classify.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -83,4 +85,45 @@ def think_trace_from_proto(message: router_pb2.ThinkTrace, field: str = "think")
         probabilities_after=float_vector(message.probabilities_after),
         decision_after=decision_from_proto(message.decision_after),
         z_text_think=z_text_think,
+    )
+
+
+class DescribesBackbone(Protocol):
+    """What the embedding service's backbone and every policy backend say about themselves (read-only)."""
+
+    @property
+    def backbone_id(self) -> str: ...
+
+    @property
+    def vision_dim(self) -> int: ...
+
+    @property
+    def text_dim(self) -> int: ...
+
+    @property
+    def cameras(self) -> Sequence[str]: ...
+
+    @property
+    def state_dim(self) -> int: ...
+
+    @property
+    def action_dim(self) -> int: ...
+
+    @property
+    def image_height(self) -> int: ...
+
+    @property
+    def image_width(self) -> int: ...
+
+
+def backbone_info_to_proto(info: DescribesBackbone) -> tensor_pb2.BackboneInfo:
+    return tensor_pb2.BackboneInfo(
+        backbone_id=info.backbone_id,
+        vision_dim=info.vision_dim,
+        text_dim=info.text_dim,
+        cameras=list(info.cameras),
+        state_dim=info.state_dim,
+        action_dim=info.action_dim,
+        image_height=info.image_height,
+        image_width=info.image_width,
     )

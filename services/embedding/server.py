@@ -18,6 +18,7 @@ from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
 from backbone import Backbone, BackboneConfig, BackboneInfo, load_backbone
 from services.common.errors import handle_errors
+from services.common.messages import backbone_info_to_proto
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.embedding.core import EmbeddingCore, EmbeddingLimits, LimitExceeded
 
@@ -45,19 +46,6 @@ class EmbeddingServiceConfig:
     def __post_init__(self) -> None:
         if self.policy_chunk_length < 0:
             raise ValueError(f"policy_chunk_length: must be >= 0, got {self.policy_chunk_length}")
-
-
-def backbone_info_proto(info: BackboneInfo) -> tensor_pb2.BackboneInfo:
-    return tensor_pb2.BackboneInfo(
-        backbone_id=info.backbone_id,
-        vision_dim=info.vision_dim,
-        text_dim=info.text_dim,
-        cameras=list(info.cameras),
-        state_dim=info.state_dim,
-        action_dim=info.action_dim,
-        image_height=info.image_height,
-        image_width=info.image_width,
-    )
 
 
 def observation_spec(info: BackboneInfo, max_instruction_chars: int, require_state: bool) -> ObservationSpec:
@@ -134,7 +122,7 @@ class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
     def GetBackboneInfo(
         self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
     ) -> tensor_pb2.BackboneInfo:
-        return backbone_info_proto(self.info)
+        return backbone_info_to_proto(self.info)
 
 
 @dataclass

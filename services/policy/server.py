@@ -14,6 +14,7 @@ from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
 from backbone import BackboneConfig
 from services.common.errors import handle_errors
+from services.common.messages import backbone_info_to_proto
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.policy.backend import PolicyBackend
 from services.policy.core import PolicyCore
@@ -47,20 +48,6 @@ class PolicyServiceConfig:
             raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
         if self.max_instruction_chars < 1:
             raise ValueError(f"max_instruction_chars: must be >= 1, got {self.max_instruction_chars}")
-
-
-def backend_info_proto(backend: PolicyBackend) -> tensor_pb2.BackboneInfo:
-    info = backend.info
-    return tensor_pb2.BackboneInfo(
-        backbone_id=info.backbone_id,
-        vision_dim=info.vision_dim,
-        text_dim=info.text_dim,
-        cameras=list(info.cameras),
-        state_dim=info.state_dim,
-        action_dim=info.action_dim,
-        image_height=info.image_height,
-        image_width=info.image_width,
-    )
 
 
 class PolicyServicer(policy_pb2_grpc.PolicyServicer):
@@ -105,7 +92,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
     def GetBackboneInfo(
         self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
     ) -> tensor_pb2.BackboneInfo:
-        return backend_info_proto(self.core.backend)
+        return backbone_info_to_proto(self.core.backend.info)
 
 
 def make_backend(config: PolicyServiceConfig) -> PolicyBackend:
