@@ -3,7 +3,8 @@
 Every server gets grpc.health.v1 (each service NOT_SERVING until ``handle.mark_serving()``, i.e. until its
 model or bundle is loaded), server reflection, message size limits, a metrics interceptor with the
 go-grpc-prometheus names and, optionally, a Prometheus HTTP endpoint backed by a per-server registry (so several
-servers in one process, as in tests, never share or clash on metrics).
+servers in one process, as in tests, never share or clash on metrics). The boundary (TLS, tokens and roles,
+the concurrent-call cap, the refusal of an exposed plaintext server) is services/common/security.py's.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from grpc_reflection.v1alpha import reflection
 from prometheus_client import CollectorRegistry, Counter, Histogram, start_http_server
 
 from att_wire.channel import MiB
+from services.common.security import SecurityInterceptor, TokenTable, check_exposure, load_server_tls
 
 logger = logging.getLogger(__name__)
 
@@ -67,6 +69,35 @@ class ServerConfig:
     shutdown_grace_s: float = field(
         default=5.0, metadata={"help": "seconds in-flight requests get to finish on SIGTERM"}
     )
+    tls_dir: str | None = field(
+        default=None,
+        metadata={
+            "help": "folder of server.pem and server.key (`att certs`): serve TLS; with ca.pem there too, clients "
+            "must present a certificate it signed (mutual TLS). Outbound hops use its ca.pem, client.pem and "
+            "client.key. Unset = plaintext"
+        },
+    )
+    auth_tokens: str | None = field(
+        default=None,
+        metadata={
+            "help": "token file (`att tokens add`): every call but health and reflection needs 'authorization: "
+            "Bearer <token>' of a role allowed to make it. Unset = no authentication"
+        },
+    )
+    allow_insecure_network: bool = field(
+        default=False,
+        metadata={
+            "help": "let a non-loopback host serve without both TLS and tokens (refused otherwise: anyone who "
+            "reaches the port could drive the service)"
+        },
+    )
+    max_concurrent_calls_per_client: int | None = field(
+        default=None,
+        metadata={
+            "help": "calls in flight per client (its token's name, or without tokens its host) beyond which "
+            "calls are refused with RESOURCE_EXHAUSTED; unset = no cap"
+        },
+    )
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -81,6 +112,14 @@ class ServerConfig:
             raise ValueError(f"server.max_message_bytes: must be >= 1024, got {self.max_message_bytes}")
         if self.shutdown_grace_s < 0:
             raise ValueError(f"server.shutdown_grace_s: must be >= 0, got {self.shutdown_grace_s}")
+        for name in ("tls_dir", "auth_tokens"):
+            if getattr(self, name) == "":
+                raise ValueError(f"server.{name}: must be a path or unset, not empty")
+        if self.max_concurrent_calls_per_client is not None and self.max_concurrent_calls_per_client < 1:
+            raise ValueError(
+                "server.max_concurrent_calls_per_client: must be >= 1 or unset, got "
+                f"{self.max_concurrent_calls_per_client}"
+            )
 
 
 class MetricsInterceptor(grpc.ServerInterceptor):
@@ -243,7 +282,16 @@ def build_server(
     ``register`` adds the servicers; ``service_names`` are their full names (e.g. 'att.v1.Scoring').
     Pass ``registry`` when the servicer has its own metrics, so they share the server's endpoint.
     Returns (server, bound port, handle); call ``handle.mark_serving()`` once ready.
+    TLS, tokens and the concurrent-call cap come from ``config`` (services.common.security); a bad TLS folder or
+    token file, or a non-loopback host without both, raises SecurityConfigError before anything binds.
     """
+    # Everything about the boundary is checked before anything binds: a bad file fails the start, not a call.
+    tls = load_server_tls(config.tls_dir) if config.tls_dir is not None else None
+    tokens = TokenTable.load(config.auth_tokens) if config.auth_tokens is not None else None
+    check_exposure(config.host, tls is not None, tokens is not None, config.allow_insecure_network)
+    if tokens is not None or config.max_concurrent_calls_per_client is not None:
+        # Inside the metrics interceptor, so refused calls are counted with their codes.
+        interceptors = [SecurityInterceptor(tokens, config.max_concurrent_calls_per_client), *interceptors]
     registry = registry if registry is not None else CollectorRegistry()
     options = [
         ("grpc.max_receive_message_length", config.max_message_bytes),
@@ -264,7 +312,10 @@ def build_server(
         (*service_names, HEALTH_SERVICE_NAME, reflection.SERVICE_NAME), server
     )
     address = f"{config.host}:{config.port}"
-    port = server.add_insecure_port(address)
+    if tls is None:
+        port = server.add_insecure_port(address)
+    else:
+        port = server.add_secure_port(address, tls.credentials())
     if port == 0:
         raise OSError(f"server.port: could not bind {address}")
     handle = ServerHandle(server, health_servicer, service_names, registry)
@@ -278,10 +329,12 @@ def build_server(
         handle._metrics_http = http_server
         handle.metrics_port = int(http_server.server_port)
     logger.info(
-        "gRPC %s on %s:%d (metrics %s)",
+        "gRPC %s on %s:%d (%s, %s; metrics %s)",
         ", ".join(service_names),
         config.host,
         port,
+        "plaintext" if tls is None else "mutual TLS" if tls.ca is not None else "TLS",
+        "no tokens" if tokens is None else f"{len(tokens.entries)} token(s)",
         f"{config.host}:{handle.metrics_port}" if handle.metrics_port is not None else "off",
     )
     return server, port, handle
