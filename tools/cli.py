@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "run LIBERO / LIBERO-PRO episodes (baseline or routed), collect rollouts, report",
     ),
     "robot": ("clients.robot.cli", "drive an SO-ARM 101 through the gateway"),
+    "certs": ("tools.certs", "write a development CA and server / client certificates (--server-tls-dir)"),
+    "tokens": ("tools.tokens", "add / list / remove the named tokens of a --server-auth-tokens file"),
     "demo": (
         "tools.demo.cli",
         "the whole loop on this machine: demonstrations, rollouts, calibration, report",
