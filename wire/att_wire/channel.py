@@ -2,14 +2,25 @@
 
 Retries are declared in the channel's service config (gRPC's own retry machinery), never hand-rolled, and only
 for methods listed as idempotent: a Think or a PredictChunk that reached the peer must not run twice.
+
+Security (the server side is services/common/security.py): ``tls_ca`` (the CA that signed the server's
+certificate) makes the channel TLS, ``tls_cert`` / ``tls_key`` add the client certificate mutual TLS asks for, and
+``token`` is sent on every call as ``authorization: Bearer <token>``: as call credentials over TLS, and by a
+client interceptor over a plaintext channel (gRPC refuses call credentials there), meant for loopback.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
-from collections.abc import Sequence
+import logging
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import grpc
+
+logger = logging.getLogger(__name__)
 
 MiB = 1024 * 1024
 
@@ -45,14 +56,98 @@ def retry_service_config(
     return json.dumps(config)
 
 
+class _CallDetails(NamedTuple):
+    method: str
+    timeout: float | None
+    metadata: Any
+    credentials: Any
+    wait_for_ready: bool | None
+    compression: Any
+
+
+class _BearerToken(
+    grpc.UnaryUnaryClientInterceptor,
+    grpc.UnaryStreamClientInterceptor,
+    grpc.StreamUnaryClientInterceptor,
+    grpc.StreamStreamClientInterceptor,
+):
+    """Adds ``authorization: Bearer <token>`` to every call of a plaintext channel."""
+
+    def __init__(self, token: str):
+        self._entry = ("authorization", f"Bearer {token}")
+
+    def _details(self, details: grpc.ClientCallDetails) -> grpc.ClientCallDetails:
+        metadata = [*(details.metadata or ()), self._entry]
+        return _CallDetails(  # type: ignore[return-value]
+            details.method,
+            details.timeout,
+            metadata,
+            details.credentials,
+            getattr(details, "wait_for_ready", None),
+            getattr(details, "compression", None),
+        )
+
+    def _call(self, continuation: Callable[..., Any], details: grpc.ClientCallDetails, request: Any) -> Any:
+        return continuation(self._details(details), request)
+
+    intercept_unary_unary = _call
+    intercept_unary_stream = _call
+    intercept_stream_unary = _call
+    intercept_stream_stream = _call
+
+
+def check_token(token: str) -> str:
+    """A token that can travel as metadata: printable ASCII, no spaces (``att tokens add`` makes such tokens)."""
+    if not token or not all(33 <= ord(c) <= 126 for c in token):
+        raise ValueError("token: must be a non-empty string of printable ASCII characters without spaces")
+    return token
+
+
+def _read_pem(name: str, path: str | Path) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{name}: cannot read {path}: {exc.strerror or exc}") from None
+
+
+def _is_loopback_target(target: str) -> bool:
+    host = target.rpartition(":")[0] if ":" in target else target
+    host = host.removeprefix("dns:///").removeprefix("ipv4:").removeprefix("ipv6:").strip("[]")
+    if host.lower() == "localhost" or target.startswith("unix:"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def channel_credentials(
+    tls_ca: str | Path | None = None, tls_cert: str | Path | None = None, tls_key: str | Path | None = None
+) -> grpc.ChannelCredentials:
+    """TLS credentials from PEM files: ``tls_ca`` verifies the server (None: the system's roots), ``tls_cert``
+    and ``tls_key`` (both or neither) are presented for mutual TLS."""
+    if (tls_cert is None) != (tls_key is None):
+        raise ValueError("tls_cert, tls_key: give both (mutual TLS) or neither")
+    return grpc.ssl_channel_credentials(
+        root_certificates=None if tls_ca is None else _read_pem("tls_ca", tls_ca),
+        private_key=None if tls_key is None else _read_pem("tls_key", tls_key),
+        certificate_chain=None if tls_cert is None else _read_pem("tls_cert", tls_cert),
+    )
+
+
 def create_channel(
     target: str,
     *,
     idempotent: Sequence[tuple[str, str]] = (),
     max_attempts: int = 3,
     max_message_bytes: int = 16 * MiB,
+    tls_ca: str | Path | None = None,
+    tls_cert: str | Path | None = None,
+    tls_key: str | Path | None = None,
+    token: str | None = None,
 ) -> grpc.Channel:
-    """An insecure channel to ``target`` with message limits and the retry policy of ``retry_service_config``."""
+    """A channel to ``target`` with message limits and the retry policy of ``retry_service_config``: TLS when
+    any of ``tls_ca`` / ``tls_cert`` / ``tls_key`` is given, plaintext otherwise; ``token`` on every call."""
     options = [
         ("grpc.max_receive_message_length", max_message_bytes),
         ("grpc.max_send_message_length", max_message_bytes),
@@ -62,4 +157,18 @@ def create_channel(
         ("grpc.initial_reconnect_backoff_ms", 100),
         ("grpc.max_reconnect_backoff_ms", 1000),
     ]
-    return grpc.insecure_channel(target, options=options)
+    if token is not None:
+        check_token(token)
+    if tls_ca is None and tls_cert is None and tls_key is None:
+        channel = grpc.insecure_channel(target, options=options)
+        if token is None:
+            return channel
+        if not _is_loopback_target(target):
+            logger.warning("sending a token to %s over plaintext: anyone on the path can read it", target)
+        return grpc.intercept_channel(channel, _BearerToken(token))
+    credentials = channel_credentials(tls_ca, tls_cert, tls_key)
+    if token is not None:
+        credentials = grpc.composite_channel_credentials(
+            credentials, grpc.access_token_call_credentials(token)
+        )
+    return grpc.secure_channel(target, credentials, options=options)

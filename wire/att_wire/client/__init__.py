@@ -7,6 +7,10 @@ Every call has the client's deadline (``timeout_s``); the channel retries UNAVAI
 of att_wire.services.IDEMPOTENT only. Arrays go in and come out as numpy (att_wire.tensors); observations are
 plain dicts ``{"images": {camera: HxWx3 uint8}, "state": float32 (S,), "instruction": str}``. Errors surface
 as ``grpc.RpcError``: ``.code()`` and ``.details()``, which names the offending field.
+
+Every client takes ``tls_ca=``, ``tls_cert=``, ``tls_key=`` (PEM paths) and ``token=`` for a server behind
+``--server-tls-dir`` / ``--server-auth-tokens``: e.g. ``GatewayClient("lab:50051", tls_ca="certs/ca.pem",
+token=os.environ["ATT_TOKEN"])`` (add ``tls_cert`` / ``tls_key`` where the server asks for mutual TLS).
 """
 
 from att_wire.client.embedding import EmbeddingClient

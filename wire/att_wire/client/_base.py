@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, TypeVar
+from pathlib import Path
+from typing import Any, TypedDict, TypeVar
 
 import grpc
 import numpy as np
@@ -76,16 +77,45 @@ def think_trace_dict(t: router_pb2.ThinkTrace) -> dict[str, Any] | None:
 _Client = TypeVar("_Client", bound="ServiceClient")
 
 
+class ChannelSecurity(TypedDict, total=False):
+    """The security options every client takes (att_wire.channel.create_channel): ``tls_ca`` makes the channel
+    TLS, ``tls_cert`` / ``tls_key`` add a client certificate (mutual TLS), ``token`` is sent on every call."""
+
+    tls_ca: str | Path | None
+    tls_cert: str | Path | None
+    tls_key: str | Path | None
+    token: str | None
+
+
 class ServiceClient:
     """A channel to one service with a deadline of ``timeout_s`` on every call. The channel retries UNAVAILABLE
-    for the idempotent methods of att_wire.services.IDEMPOTENT only."""
+    for the idempotent methods of att_wire.services.IDEMPOTENT only. ``tls_ca`` / ``tls_cert`` / ``tls_key`` (PEM
+    file paths) and ``token`` as in att_wire.channel.create_channel."""
 
-    def __init__(self, target: str, *, timeout_s: float = 30.0, max_message_bytes: int = 16 * MiB):
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout_s: float = 30.0,
+        max_message_bytes: int = 16 * MiB,
+        tls_ca: str | Path | None = None,
+        tls_cert: str | Path | None = None,
+        tls_key: str | Path | None = None,
+        token: str | None = None,
+    ):
         if timeout_s <= 0:
             raise ValueError(f"timeout_s: must be > 0, got {timeout_s}")
         self.target = target
         self.timeout_s = timeout_s
-        self.channel = create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_message_bytes)
+        self.channel = create_channel(
+            target,
+            idempotent=IDEMPOTENT,
+            max_message_bytes=max_message_bytes,
+            tls_ca=tls_ca,
+            tls_cert=tls_cert,
+            tls_key=tls_key,
+            token=token,
+        )
 
     def wait_until_ready(self, timeout_s: float = 30.0) -> None:
         """Blocks until the channel connects (raises grpc.FutureTimeoutError otherwise)."""

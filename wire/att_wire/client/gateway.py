@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 
 from att_wire.channel import MiB
 from att_wire.client._base import (
+    ChannelSecurity,
     ServiceClient,
     backbone_info_dict,
     decision_name,
@@ -75,7 +76,8 @@ def episode_start_from_proto(r: gateway_pb2.StartEpisodeResponse) -> EpisodeStar
 
 
 class GatewayClient(ServiceClient):
-    """The episode API. ``jpeg_quality`` sends camera frames as JPEG (needs Pillow) instead of raw bytes."""
+    """The episode API. ``jpeg_quality`` sends camera frames as JPEG (needs Pillow) instead of raw bytes.
+    ``tls_ca``, ``tls_cert``, ``tls_key`` and ``token`` (ChannelSecurity) as for every client."""
 
     def __init__(
         self,
@@ -84,8 +86,9 @@ class GatewayClient(ServiceClient):
         timeout_s: float = 30.0,
         jpeg_quality: int | None = None,
         max_message_bytes: int = 16 * MiB,
+        **security: Unpack[ChannelSecurity],
     ):
-        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes)
+        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes, **security)
         self.jpeg_quality = jpeg_quality
         self.stub = gateway_pb2_grpc.GatewayStub(self.channel)
 

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 
 from att_wire.channel import MiB
-from att_wire.client._base import ServiceClient, backbone_info_dict
+from att_wire.client._base import ChannelSecurity, ServiceClient, backbone_info_dict
 from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.tensors import from_proto
@@ -17,8 +17,15 @@ from att_wire.tensors import from_proto
 class PolicyClient(ServiceClient):
     """Direct access to a policy service (e.g. for baselines that never route)."""
 
-    def __init__(self, target: str, *, timeout_s: float = 30.0, max_message_bytes: int = 16 * MiB):
-        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes)
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout_s: float = 30.0,
+        max_message_bytes: int = 16 * MiB,
+        **security: Unpack[ChannelSecurity],
+    ):
+        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes, **security)
         self.stub = policy_pb2_grpc.PolicyStub(self.channel)
 
     def reset(self, episode_id: str) -> None:

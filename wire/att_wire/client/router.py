@@ -5,12 +5,18 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 
 from att_wire.channel import MiB
-from att_wire.client._base import ServiceClient, decision_name, think_trace_dict, timings_dict
+from att_wire.client._base import (
+    ChannelSecurity,
+    ServiceClient,
+    decision_name,
+    think_trace_dict,
+    timings_dict,
+)
 from att_wire.client.scoring import BundleInfo, bundle_info_from_proto
 from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import router_pb2, router_pb2_grpc, scoring_pb2
@@ -56,8 +62,15 @@ def route_decision_from_proto(r: router_pb2.RouteResponse) -> RouteDecision:
 
 
 class RouterClient(ServiceClient):
-    def __init__(self, target: str, *, timeout_s: float = 30.0, max_message_bytes: int = 16 * MiB):
-        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes)
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout_s: float = 30.0,
+        max_message_bytes: int = 16 * MiB,
+        **security: Unpack[ChannelSecurity],
+    ):
+        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes, **security)
         self.stub = router_pb2_grpc.RouterStub(self.channel)
 
     def classify(self, score_vector: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:

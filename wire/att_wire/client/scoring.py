@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 
 from att_wire.channel import MiB
-from att_wire.client._base import ServiceClient
+from att_wire.client._base import ChannelSecurity, ServiceClient
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.tensors import TensorError, from_proto, to_proto
 
@@ -55,8 +55,15 @@ class Scores:
 
 
 class ScoringClient(ServiceClient):
-    def __init__(self, target: str, *, timeout_s: float = 30.0, max_message_bytes: int = 16 * MiB):
-        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes)
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout_s: float = 30.0,
+        max_message_bytes: int = 16 * MiB,
+        **security: Unpack[ChannelSecurity],
+    ):
+        super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes, **security)
         self.stub = scoring_pb2_grpc.ScoringStub(self.channel)
 
     def score(self, z_vis: np.ndarray, z_text: np.ndarray) -> Scores:
