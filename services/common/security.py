@@ -2,7 +2,7 @@
 
 - TLS: ``--server-tls-dir DIR`` holds server.pem and server.key; with ca.pem there too, clients must present a
   certificate signed by it (mutual TLS). The same folder serves a service's outbound hops: ca.pem verifies the
-  peer, client.pem / client.key are presented (:func:`client_tls_files`).
+  peer, client.pem / client.key are presented, with the token of ``ATT_SERVICE_TOKEN`` (:func:`peer_channel_security`).
 - Tokens: ``--server-auth-tokens FILE``, JSON ``{"version": 1, "tokens": [{"name", "role", "sha256"}]}``. Only the
   sha256 of each token is stored; a presented token (metadata ``authorization: Bearer <token>``) is hashed and
   compared with every entry in constant time. Each full method name has the roles allowed to call it
@@ -27,7 +27,7 @@ import re
 import secrets
 import tempfile
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,7 @@ import grpc
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 
+from att_wire.channel import ChannelSecurity
 from att_wire.services import (
     EMBEDDING_SERVICE,
     GATEWAY_SERVICE,
@@ -150,26 +151,31 @@ def load_server_tls(tls_dir: str | Path) -> ServerTls:
     return ServerTls(_read(TLS_DIR_FLAG, cert), _read(TLS_DIR_FLAG, key), ca_bytes)
 
 
-@dataclass(frozen=True)
-class ClientTlsFiles:
-    """The paths a service's outbound channels use (att_wire.channel.create_channel's tls_ca/tls_cert/tls_key)."""
-
-    ca: str
-    cert: str | None
-    key: str | None
-
-
-def client_tls_files(tls_dir: str | Path) -> ClientTlsFiles:
-    """ca.pem (required: it verifies the peers) and client.pem / client.key (both or neither) of ``tls_dir``."""
-    folder = Path(tls_dir)
-    ca, cert, key = folder / "ca.pem", folder / "client.pem", folder / "client.key"
-    _certificate(TLS_DIR_FLAG, ca)
-    if cert.exists() != key.exists():
-        raise SecurityConfigError(f"{TLS_DIR_FLAG}: {folder} has only one of client.pem and client.key")
-    if not cert.exists():
-        return ClientTlsFiles(str(ca), None, None)
-    _key_matches(TLS_DIR_FLAG, cert, key)
-    return ClientTlsFiles(str(ca), str(cert), str(key))
+def peer_channel_security(
+    tls_dir: str | Path | None, environ: Mapping[str, str] = os.environ
+) -> ChannelSecurity:
+    """create_channel's ``tls_ca`` / ``tls_cert`` / ``tls_key`` / ``token`` for a service's outbound hops: from
+    its own ``tls_dir`` (ca.pem, required, verifies the peers; client.pem / client.key, both or neither, are
+    presented) and the token in ``ATT_SERVICE_TOKEN`` (deploy wiring). Empty when neither is set."""
+    security: ChannelSecurity = {}
+    if tls_dir is not None:
+        folder = Path(tls_dir)
+        ca, cert, key = folder / "ca.pem", folder / "client.pem", folder / "client.key"
+        if not ca.exists():
+            raise SecurityConfigError(
+                f"{TLS_DIR_FLAG}: {folder} has no ca.pem, which verifies this service's peers"
+            )
+        _certificate(TLS_DIR_FLAG, ca)
+        security["tls_ca"] = str(ca)
+        if cert.exists() != key.exists():
+            raise SecurityConfigError(f"{TLS_DIR_FLAG}: {folder} has only one of client.pem and client.key")
+        if cert.exists():
+            _key_matches(TLS_DIR_FLAG, cert, key)
+            security["tls_cert"], security["tls_key"] = str(cert), str(key)
+    token = environ.get(SERVICE_TOKEN_ENV, "").strip()
+    if token:
+        security["token"] = token
+    return security
 
 
 def is_loopback(host: str) -> bool:

@@ -20,6 +20,7 @@ from att_wire.pb import (
     tensor_pb2,
 )
 from att_wire.services import GATEWAY_SERVICE, IDEMPOTENT, ROUTER_SERVICE, SERVICE_BY_ROLE
+from services.common.security import peer_channel_security
 from services.common.server import ServerHandle, build_server, serve_forever
 from services.gateway.config import GatewayServiceConfig
 from services.gateway.core import Gateway
@@ -65,8 +66,9 @@ def build_gateway_server(
     """Waits for the peers to be SERVING, learns the observation format from them, starts, marks SERVING."""
     max_bytes = config.server.max_message_bytes
     router_target = "" if config.route_in_process else config.router_target
+    security = peer_channel_security(config.server.tls_dir)
     channels = {
-        name: create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes)
+        name: create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes, **security)
         for name, target in (
             ("embedding", config.embedding_target),
             ("router", router_target),

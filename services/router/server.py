@@ -22,6 +22,7 @@ from detector.constants import Decision
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.peers import Deadline, PeerError
+from services.common.security import peer_channel_security
 from services.common.server import (
     LATENCY_BUCKETS_S,
     ServerConfig,
@@ -238,17 +239,20 @@ def build_router_server(config: RouterServiceConfig) -> RouterServer:
     )
     max_bytes = config.server.max_message_bytes
     registry = CollectorRegistry()
+    security = peer_channel_security(config.server.tls_dir)
     channels: list[grpc.Channel] = []
     scoring: InProcessScoring | GrpcScoringPeer
     if config.score_in_process:
         scoring = InProcessScoring(holder, ScoreMetrics(registry).observe)
     else:
         channels.append(
-            create_channel(config.scoring_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes)
+            create_channel(
+                config.scoring_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes, **security
+            )
         )
         scoring = GrpcScoringPeer(channels[-1])
     embedding_channel = create_channel(
-        config.embedding_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes
+        config.embedding_target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes, **security
     )
     channels.append(embedding_channel)
     router = Router(

@@ -16,7 +16,7 @@ import json
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypedDict
 
 import grpc
 
@@ -54,6 +54,16 @@ def retry_service_config(
             }
         )
     return json.dumps(config)
+
+
+class ChannelSecurity(TypedDict, total=False):
+    """The security options of create_channel and of every client: ``tls_ca`` makes the channel TLS,
+    ``tls_cert`` / ``tls_key`` add a client certificate (mutual TLS), ``token`` is sent on every call."""
+
+    tls_ca: str | Path | None
+    tls_cert: str | Path | None
+    tls_key: str | Path | None
+    token: str | None
 
 
 class _CallDetails(NamedTuple):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, TypedDict, TypeVar
+from typing import Any, TypeVar
 
 import grpc
 import numpy as np
@@ -75,16 +75,6 @@ def think_trace_dict(t: router_pb2.ThinkTrace) -> dict[str, Any] | None:
 
 
 _Client = TypeVar("_Client", bound="ServiceClient")
-
-
-class ChannelSecurity(TypedDict, total=False):
-    """The security options every client takes (att_wire.channel.create_channel): ``tls_ca`` makes the channel
-    TLS, ``tls_cert`` / ``tls_key`` add a client certificate (mutual TLS), ``token`` is sent on every call."""
-
-    tls_ca: str | Path | None
-    tls_cert: str | Path | None
-    tls_key: str | Path | None
-    token: str | None
 
 
 class ServiceClient:

@@ -7,8 +7,8 @@ from typing import Any, Unpack
 
 import numpy as np
 
-from att_wire.channel import MiB
-from att_wire.client._base import ChannelSecurity, ServiceClient, backbone_info_dict
+from att_wire.channel import ChannelSecurity, MiB
+from att_wire.client._base import ServiceClient, backbone_info_dict
 from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import embedding_pb2, embedding_pb2_grpc, tensor_pb2
 from att_wire.tensors import from_proto

@@ -8,9 +8,8 @@ from typing import Any, Unpack
 
 import numpy as np
 
-from att_wire.channel import MiB
+from att_wire.channel import ChannelSecurity, MiB
 from att_wire.client._base import (
-    ChannelSecurity,
     ServiceClient,
     backbone_info_dict,
     decision_name,

@@ -9,9 +9,8 @@ from typing import Any, Unpack
 
 import numpy as np
 
-from att_wire.channel import MiB
+from att_wire.channel import ChannelSecurity, MiB
 from att_wire.client._base import (
-    ChannelSecurity,
     ServiceClient,
     decision_name,
     think_trace_dict,

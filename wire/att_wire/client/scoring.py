@@ -8,8 +8,8 @@ from typing import Any, Unpack
 
 import numpy as np
 
-from att_wire.channel import MiB
-from att_wire.client._base import ChannelSecurity, ServiceClient
+from att_wire.channel import ChannelSecurity, MiB
+from att_wire.client._base import ServiceClient
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.tensors import TensorError, from_proto, to_proto
 
