@@ -212,6 +212,13 @@ class GatewaySettings:
         default=600.0, metadata={"help": "ended episodes are remembered this long (then NOT_FOUND)"}
     )
     max_episodes: int = field(default=10_000, metadata={"help": "open episodes at most"})
+    max_open_episodes_per_token: int | None = field(
+        default=None,
+        metadata={
+            "help": "open episodes at most per caller (its token's name, or without tokens its host); beyond "
+            "it StartEpisode answers RESOURCE_EXHAUSTED until one ends or expires. Unset = no cap"
+        },
+    )
     chunk_length: int = field(
         default=0, metadata={"help": "actions per chunk asked of the policy; 0 = its own"}
     )
@@ -249,6 +256,10 @@ class GatewaySettings:
             )
         if self.max_episodes < 1:
             raise ValueError(f"max_episodes: must be >= 1, got {self.max_episodes}")
+        if self.max_open_episodes_per_token is not None and self.max_open_episodes_per_token < 1:
+            raise ValueError(
+                f"max_open_episodes_per_token: must be >= 1 or unset, got {self.max_open_episodes_per_token}"
+            )
         if self.chunk_length < 0:
             raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
         if not 0 <= self.answer_margin_s < self.embed_timeout_s:
@@ -281,6 +292,7 @@ class Episode:
     steps: int = 0
     policy_failure: str = ""  # what the policy's failure said, once it ended the episode at a Step
     outcome: str = ""
+    owner: str = ""  # who started it, for the per-owner quota (the caller's token name or host)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
 
@@ -325,6 +337,7 @@ class _Starting:
     tags: dict[str, str]
     deadline: Deadline
     started: float  # time.perf_counter() at the request's start
+    owner: str = ""
     timings: StageTimings = field(default_factory=StageTimings)
     embedding: PendingEmbed | None = None  # the Embed that left before the speculative chunk
     speculative: PendingChunk | None = None  # the speculative chunk, until used or dropped
@@ -392,6 +405,9 @@ class Gateway:
         self.on_episode_closed = on_episode_closed or (lambda outcome: None)
         self._episodes: dict[str, Episode] = {}
         self._open = 0  # episodes in the table that have not ended (kept, not counted, per StartEpisode)
+        # Per owner: open episodes plus StartEpisodes under way (counted when admitted, so parallel starts of one
+        # owner cannot all pass the check); only owners with some, so it is bounded by the episodes.
+        self._open_by_owner: dict[str, int] = {}
         self._lock = threading.Lock()
         self._last_sweep = clock()
 
@@ -411,6 +427,7 @@ class Gateway:
                 elif idle > self.settings.episode_ttl_s:
                     del self._episodes[eid]
                     self._open -= 1
+                    self._release_owner(ep.owner)
                     expired.append(ep)
         for ep in expired:
             logger.info(
@@ -425,6 +442,34 @@ class Gateway:
     def open_episodes(self) -> int:
         with self._lock:
             return self._open
+
+    def open_episodes_of(self, owner: str) -> int:
+        """Open episodes (and StartEpisodes under way) of ``owner``."""
+        with self._lock:
+            return self._open_by_owner.get(owner, 0)
+
+    def _admit_owner(self, owner: str) -> None:
+        limit = self.settings.max_open_episodes_per_token
+        if limit is None:
+            return
+        with self._lock:
+            n = self._open_by_owner.get(owner, 0)
+            if n >= limit:
+                raise TooManyEpisodes(
+                    f"episodes: at most {limit} open episodes per token (--max-open-episodes-per-token); "
+                    f"{owner} has {n}: end one first"
+                )
+            self._open_by_owner[owner] = n + 1
+
+    def _release_owner(self, owner: str) -> None:
+        """Under self._lock: one episode (or start) of ``owner`` fewer."""
+        if self.settings.max_open_episodes_per_token is None:
+            return
+        n = self._open_by_owner.get(owner, 0) - 1
+        if n > 0:
+            self._open_by_owner[owner] = n
+        else:
+            self._open_by_owner.pop(owner, None)
 
     def _lookup(self, episode_id: str) -> Episode:
         if not episode_id:
@@ -447,14 +492,32 @@ class Gateway:
         return error.failure
 
     def start_episode(
-        self, observation: WireObservation, tags: Mapping[str, str], deadline: Deadline
+        self, observation: WireObservation, tags: Mapping[str, str], deadline: Deadline, owner: str = ""
     ) -> StartResult:
+        """Opens an episode for ``owner`` (the caller, for --max-open-episodes-per-token)."""
         started = time.perf_counter()
         decoded = observation_from_proto(observation, self.spec, field="observation")
         tags = check_tags(tags)
         self._sweep(self.clock())
         if self.open_episodes() >= self.settings.max_episodes:
             raise TooManyEpisodes(f"episodes: {self.settings.max_episodes} episodes are open; end some first")
+        self._admit_owner(owner)
+        try:
+            return self._start_episode(owner, observation, decoded, tags, deadline, started)
+        except BaseException:
+            with self._lock:
+                self._release_owner(owner)
+            raise
+
+    def _start_episode(
+        self,
+        owner: str,
+        observation: WireObservation,
+        decoded: DecodedObservation,
+        tags: dict[str, str],
+        deadline: Deadline,
+        started: float,
+    ) -> StartResult:
         start = _Starting(
             uuid.uuid4().hex,
             observation,
@@ -462,6 +525,7 @@ class Gateway:
             tags,
             deadline,
             started,
+            owner=owner,
             policy_instruction=decoded.instruction,
         )
         if self.settings.speculative_first_chunk:
@@ -638,6 +702,7 @@ class Gateway:
             z_text=None if start.z_text is None else np.array(start.z_text[0], dtype=np.float32),
             z_text_think=None if z_text_think is None else np.array(z_text_think[0], dtype=np.float32),
             enriched_instruction=verdict.think.enriched_instruction if verdict is not None else "",
+            owner=start.owner,
         )
         with self._lock:
             self._episodes[start.episode_id] = episode
@@ -759,6 +824,7 @@ class Gateway:
                 # Not swept meanwhile (an expired episode was counted out there).
                 if self._episodes.get(episode_id) is ep:
                     self._open -= 1
+                    self._release_owner(ep.owner)
                 ep.state = EpisodeState.ENDED
             ep.outcome = outcome
             ep.last_seen = self.clock()

@@ -14,6 +14,7 @@ from detector.constants import Decision
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.peers import Deadline
+from services.common.security import client_of
 from services.common.server import LATENCY_BUCKETS_S
 from services.gateway.core import (
     DownstreamFailure,
@@ -145,7 +146,7 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             raise ValueError("observation: required")
         try:
             result = self.gateway.start_episode(
-                request.observation, request.tags, Deadline(context.time_remaining())
+                request.observation, request.tags, Deadline(context.time_remaining()), client_of(context)
             )
         except DownstreamFailure as exc:
             self.metrics.failsafe.labels(exc.error.failure.label).inc()
