@@ -465,22 +465,22 @@ class SecurityInterceptor(grpc.ServerInterceptor):
 
             def behaviour(request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
                 caller = self._admit(method, context)
-                token = _CALLER.set(caller)
+                previous = _CALLER.set(caller)
                 try:
                     yield from wrap(request, context)
                 finally:
-                    _CALLER.reset(token)
+                    _CALLER.reset(previous)
                     self._release(caller)
 
         else:
 
             def behaviour(request: Any, context: grpc.ServicerContext) -> Any:  # type: ignore[misc]
                 caller = self._admit(method, context)
-                token = _CALLER.set(caller)
+                previous = _CALLER.set(caller)
                 try:
                     return wrap(request, context)
                 finally:
-                    _CALLER.reset(token)
+                    _CALLER.reset(previous)
                     self._release(caller)
 
         return make(

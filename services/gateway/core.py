@@ -444,7 +444,8 @@ class Gateway:
             return self._open
 
     def open_episodes_of(self, owner: str) -> int:
-        """Open episodes (and StartEpisodes under way) of ``owner``."""
+        """Open episodes (and StartEpisodes under way) of ``owner``; counted only with a
+        max_open_episodes_per_token (0 otherwise)."""
         with self._lock:
             return self._open_by_owner.get(owner, 0)
 
