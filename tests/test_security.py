@@ -257,6 +257,22 @@ def test_open_episodes_per_token_are_capped_and_freed_by_end_and_expiry(chain, p
             assert _code(lambda: arm1.end_episode(ended.episode_id, True))[0] == grpc.StatusCode.NOT_FOUND  # noqa: B023
 
 
+def test_an_episode_is_stepped_and_ended_only_by_the_token_that_started_it(chain, pki, tokens):
+    started, backbone = chain
+    _, issued = tokens
+    obs = backbone.observation("act task")
+    with (
+        GatewayClient(started.target, timeout_s=10, token=issued["robot"], **_tls(pki)) as owner,
+        GatewayClient(started.target, timeout_s=10, token=issued["robot-2"], **_tls(pki)) as other,
+    ):
+        episode = owner.start_episode(obs).episode_id
+        for call in (lambda: other.step(episode, obs), lambda: other.end_episode(episode, True)):
+            code, details = _code(call)
+            assert code == grpc.StatusCode.NOT_FOUND and "never started, or expired" in details
+        owner.step(episode, obs)
+        assert owner.end_episode(episode, True).steps == 1
+
+
 # ---- concurrent calls per client -----------------------------------------------------------------------------
 class BlockingPolicy(policy_pb2_grpc.PolicyServicer):
     """Reset blocks until released, and says when a call has arrived: calls held in flight, without sleeps."""

@@ -472,14 +472,16 @@ class Gateway:
         else:
             self._open_by_owner.pop(owner, None)
 
-    def _lookup(self, episode_id: str) -> Episode:
+    def _lookup(self, episode_id: str, owner: str | None = None) -> Episode:
+        """The episode; with ``owner`` given, only one that ``owner`` started: another's answers as unknown, so a
+        caller learns nothing of the episodes of other tokens."""
         if not episode_id:
             raise ValueError("episode_id: must not be empty")
         now = self.clock()
         self._sweep(now)
         with self._lock:
             ep = self._episodes.get(episode_id)
-        if ep is None:
+        if ep is None or (owner is not None and ep.owner != owner):
             raise EpisodeNotFound(f"episode_id: no episode {episode_id!r} (never started, or expired)")
         return ep
 
@@ -722,9 +724,12 @@ class Gateway:
         )
 
     # ---- Step ----------------------------------------------------------------------------------------------
-    def step(self, episode_id: str, observation: WireObservation, deadline: Deadline) -> StepResult:
+    def step(
+        self, episode_id: str, observation: WireObservation, deadline: Deadline, owner: str | None = None
+    ) -> StepResult:
+        """One chunk of an acting episode; ``owner`` set = only the caller that started it may step it."""
         start = time.perf_counter()
-        ep = self._lookup(episode_id)
+        ep = self._lookup(episode_id, owner)
         decoded = observation_from_proto(observation, self.spec, field="observation")
         with ep.lock:  # one Step at a time per episode: the policy's per-episode state is sequential
             self._check_can_step(ep)
@@ -776,10 +781,15 @@ class Gateway:
 
     # ---- EndEpisode ----------------------------------------------------------------------------------------
     def end_episode(
-        self, episode_id: str, success: bool | None, deadline: Deadline | None = None
+        self,
+        episode_id: str,
+        success: bool | None,
+        deadline: Deadline | None = None,
+        owner: str | None = None,
     ) -> EndResult:
+        """Ends (and records) an episode; ``owner`` set = only the caller that started it may end it."""
         start = time.perf_counter()
-        ep = self._lookup(episode_id)
+        ep = self._lookup(episode_id, owner)
         with ep.lock:
             if ep.state is EpisodeState.ENDED:
                 raise EpisodeStateError(f"episode_id: episode {episode_id} has already ended ({ep.outcome})")

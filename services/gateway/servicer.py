@@ -14,7 +14,7 @@ from detector.constants import Decision
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.peers import Deadline
-from services.common.security import client_of
+from services.common.security import client_of, current_caller
 from services.common.server import LATENCY_BUCKETS_S
 from services.gateway.core import (
     DownstreamFailure,
@@ -131,6 +131,13 @@ class GatewayMetrics:
                 self.stage_of(stage).observe(seconds)
 
 
+def _token_owner() -> str | None:
+    """With tokens on, the caller's token name: an episode is stepped and ended only by the token that started
+    it. Without tokens, None (anyone who may reach the port may reach every episode, as before)."""
+    caller = current_caller()
+    return caller.client if caller is not None and caller.role is not None else None
+
+
 class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
     def __init__(self, gateway: Gateway, metrics: GatewayMetrics, backbone_info: tensor_pb2.BackboneInfo):
         self.gateway = gateway
@@ -180,7 +187,7 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             raise ValueError("observation: required")
         try:
             result = self.gateway.step(
-                request.episode_id, request.observation, Deadline(context.time_remaining())
+                request.episode_id, request.observation, Deadline(context.time_remaining()), _token_owner()
             )
         except PolicyFailure as exc:
             context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.INTERNAL), f"policy failed: {exc}")
@@ -199,7 +206,10 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
         if request.outcome not in OUTCOMES and request.outcome != gateway_pb2.EPISODE_OUTCOME_UNSPECIFIED:
             raise ValueError(f"outcome: unknown value {request.outcome}")
         result = self.gateway.end_episode(
-            request.episode_id, OUTCOMES.get(request.outcome), Deadline(context.time_remaining())
+            request.episode_id,
+            OUTCOMES.get(request.outcome),
+            Deadline(context.time_remaining()),
+            _token_owner(),
         )
         return gateway_pb2.EndEpisodeResponse(
             recorded=result.recorded,
