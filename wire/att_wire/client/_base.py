@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, TypeVar
 
 import grpc
@@ -78,14 +79,33 @@ _Client = TypeVar("_Client", bound="ServiceClient")
 
 class ServiceClient:
     """A channel to one service with a deadline of ``timeout_s`` on every call. The channel retries UNAVAILABLE
-    for the idempotent methods of att_wire.services.IDEMPOTENT only."""
+    for the idempotent methods of att_wire.services.IDEMPOTENT only. ``tls_ca`` / ``tls_cert`` / ``tls_key`` (PEM
+    file paths) and ``token`` as in att_wire.channel.create_channel."""
 
-    def __init__(self, target: str, *, timeout_s: float = 30.0, max_message_bytes: int = 16 * MiB):
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout_s: float = 30.0,
+        max_message_bytes: int = 16 * MiB,
+        tls_ca: str | Path | None = None,
+        tls_cert: str | Path | None = None,
+        tls_key: str | Path | None = None,
+        token: str | None = None,
+    ):
         if timeout_s <= 0:
             raise ValueError(f"timeout_s: must be > 0, got {timeout_s}")
         self.target = target
         self.timeout_s = timeout_s
-        self.channel = create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_message_bytes)
+        self.channel = create_channel(
+            target,
+            idempotent=IDEMPOTENT,
+            max_message_bytes=max_message_bytes,
+            tls_ca=tls_ca,
+            tls_cert=tls_cert,
+            tls_key=tls_key,
+            token=token,
+        )
 
     def wait_until_ready(self, timeout_s: float = 30.0) -> None:
         """Blocks until the channel connects (raises grpc.FutureTimeoutError otherwise)."""
