@@ -40,6 +40,27 @@ VLM_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 FIXTURE_MARKER = "fixture.json"
 
 
+def check_device(device: str) -> None:
+    """Refuses a device that torch cannot use on this machine, with the reason: never a silent CPU fallback."""
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"device: {device!r} is not a torch device (cpu, cuda, cuda:N)") from None
+    if parsed.type == "cpu":
+        return
+    if parsed.type != "cuda":
+        raise ValueError(f"device: {device!r} is not supported; use cpu, cuda or cuda:N")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device: {device!r} was asked for, but torch sees no CUDA GPU on this machine "
+            f"(torch {torch.__version__}, built for CUDA {torch.version.cuda or 'none'}); "
+            "check the driver and CUDA_VISIBLE_DEVICES, or pass --device cpu"
+        )
+    count = torch.cuda.device_count()
+    if parsed.index is not None and parsed.index >= count:
+        raise ValueError(f"device: {device!r} does not exist here; torch sees {count} CUDA device(s)")
+
+
 @dataclass
 class BackboneConfig:
     checkpoint: str = field(
@@ -74,6 +95,7 @@ class BackboneConfig:
     num_threads: int = field(default=0, metadata={"help": "torch CPU threads; 0 leaves torch's default"})
 
     def __post_init__(self) -> None:
+        check_device(self.device)
         if self.vlm_dtype not in VLM_DTYPES:
             raise ValueError(f"vlm_dtype: must be one of {sorted(VLM_DTYPES)}, got {self.vlm_dtype!r}")
         if self.text_max_tokens < 1 or self.think_max_new_tokens < 1:
