@@ -41,28 +41,38 @@ def _observation(seed: int = 0, size: int = 256):
     )
 
 
-def _median_s(fn, repeats: int) -> float:
+def _sync(device: str) -> None:
+    """CUDA kernels run asynchronously: a timing ends when the GPU has finished, not when Python has."""
+    import torch
+
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _median_s(fn, repeats: int, device: str = "cpu") -> float:
     times = []
     for _ in range(repeats):
+        _sync(device)
         t0 = time.perf_counter()
         fn()
+        _sync(device)
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
 
-def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int) -> dict:
+def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int, device: str = "cpu") -> dict:
     import torch
 
     from backbone import BackboneConfig, load_backbone
 
     t0 = time.perf_counter()
-    bb = load_backbone(BackboneConfig(checkpoint=checkpoint, vlm_dtype=dtype, noise_seed=0))
+    bb = load_backbone(BackboneConfig(checkpoint=checkpoint, vlm_dtype=dtype, noise_seed=0, device=device))
     load_s = time.perf_counter() - t0
-    obs = _observation()
+    obs = _observation(size=bb.info.image_height)
     with torch.no_grad():
         bb.predict_chunk("warmup", obs)  # first-call allocations out of the figures
-        vision = _median_s(lambda: bb._vision_pass([obs]), repeats)
-        text = _median_s(lambda: bb.embed_text([obs.instruction]), repeats)
+        vision = _median_s(lambda: bb._vision_pass([obs]), repeats, device)
+        text = _median_s(lambda: bb.embed_text([obs.instruction]), repeats, device)
         counter = iter(range(10**6))
 
         def routed_shared() -> None:
@@ -83,13 +93,15 @@ def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int) -> dic
                 ("shared", routed_shared),
                 ("separate", routed_separate),
             ):
-                runs[name].append(_median_s(fn, 1))
+                runs[name].append(_median_s(fn, 1, device))
         chunk, ttfa_shared, ttfa_separate = (
             statistics.median(runs[k]) for k in ("own", "shared", "separate")
         )
-        think = _median_s(lambda: bb.think(obs, think_tokens), 1) if think_tokens else float("nan")
+        think = _median_s(lambda: bb.think(obs, think_tokens), 1, device) if think_tokens else float("nan")
     return {
         "dtype": dtype,
+        "device": device,
+        "cameras": len(bb.cameras),
         "load_s": load_s,
         "vision_s": vision,
         "text_s": text,
@@ -103,11 +115,13 @@ def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int) -> dic
     }
 
 
-def _rss_child(checkpoint: str, role: str, dtype: str) -> None:
-    """Runs in a subprocess: host ``role`` services, drive one routed first step through gRPC, print peak RSS."""
+def _rss_child(checkpoint: str, role: str, dtype: str, device: str = "cpu") -> None:
+    """Runs in a subprocess: host ``role`` services, drive one routed first step through gRPC, print peak RSS
+    (and, on CUDA, the peak GPU memory torch's allocator held)."""
     import resource
 
     import grpc
+    import torch
 
     from att_wire.observation import observation_to_proto
     from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc
@@ -116,7 +130,7 @@ def _rss_child(checkpoint: str, role: str, dtype: str) -> None:
     from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
     from services.policy.server import PolicyServiceConfig, build_policy_server
 
-    backbone = BackboneConfig(checkpoint=checkpoint, vlm_dtype=dtype, noise_seed=0)
+    backbone = BackboneConfig(checkpoint=checkpoint, vlm_dtype=dtype, noise_seed=0, device=device)
     if role in ("both", "embedding"):
         cfg = EmbeddingServiceConfig(
             backbone=backbone, serve_policy=role == "both", server=ServerConfig(port=0)
@@ -139,12 +153,16 @@ def _rss_child(checkpoint: str, role: str, dtype: str) -> None:
         )
     channel.close()
     built.stop()
-    print(
-        json.dumps({"role": role, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
-    )
+    peak = {"role": role, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if device.startswith("cuda"):
+        peak["peak_gpu_allocated_mib"] = torch.cuda.max_memory_allocated() / 2**20
+        peak["peak_gpu_reserved_mib"] = torch.cuda.max_memory_reserved() / 2**20
+    print(json.dumps(peak))
 
 
-def peak_rss(checkpoint: str, dtype: str, threads: int) -> dict:
+def peak_rss(checkpoint: str, dtype: str, threads: int, device: str = "cpu") -> dict:
+    """Peak memory of one process serving Embedding + Policy on one model against two processes with one model
+    each: RSS always, GPU memory (torch's allocator, allocated and reserved) on CUDA."""
     out = {}
     for role in ("both", "embedding", "policy"):
         cmd = [
@@ -158,16 +176,24 @@ def peak_rss(checkpoint: str, dtype: str, threads: int) -> dict:
             dtype,
             "--threads",
             str(threads),
+            "--device",
+            device,
         ]
         result = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        out[role] = json.loads(result.stdout.strip().splitlines()[-1])["peak_rss_mib"]
-    return {
-        "dtype": dtype,
-        "one_process_mib": out["both"],
-        "two_processes_mib": out["embedding"] + out["policy"],
-        "embedding_process_mib": out["embedding"],
-        "policy_process_mib": out["policy"],
-    }
+        out[role] = json.loads(result.stdout.strip().splitlines()[-1])
+    mem = {"dtype": dtype, "device": device}
+    for key, name in (("peak_rss_mib", "mib"), ("peak_gpu_allocated_mib", "gpu_mib")):
+        if key in out["both"]:
+            mem[f"one_process_{name}"] = out["both"][key]
+            mem[f"two_processes_{name}"] = out["embedding"][key] + out["policy"][key]
+            mem[f"embedding_process_{name}"] = out["embedding"][key]
+            mem[f"policy_process_{name}"] = out["policy"][key]
+    if "peak_gpu_reserved_mib" in out["both"]:
+        mem["one_process_gpu_reserved_mib"] = out["both"]["peak_gpu_reserved_mib"]
+        mem["two_processes_gpu_reserved_mib"] = (
+            out["embedding"]["peak_gpu_reserved_mib"] + out["policy"]["peak_gpu_reserved_mib"]
+        )
+    return mem
 
 
 def main() -> int:
@@ -183,6 +209,9 @@ def main() -> int:
         "--checkpoint", default="", help="policy dir (default: build full_smolvla in the cache)"
     )
     parser.add_argument("--skip-rss", action="store_true", help="latency only (no memory comparison)")
+    parser.add_argument(
+        "--device", default="cpu", help="torch device (bench/gpu_check.py runs the CUDA side)"
+    )
     parser.add_argument("--rss-child", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
@@ -190,7 +219,7 @@ def main() -> int:
 
     torch.set_num_threads(args.threads)
     if args.rss_child:
-        _rss_child(args.checkpoint, args.rss_child, args.dtypes[0])
+        _rss_child(args.checkpoint, args.rss_child, args.dtypes[0], args.device)
         return 0
     from testing.checkpoints import cached_checkpoint, default_cache_dir
 
@@ -199,7 +228,7 @@ def main() -> int:
     print(f"checkpoint {checkpoint} ready in {time.perf_counter() - t0:.1f}s; torch threads {args.threads}")
     rows = []
     for dtype in args.dtypes:  # each row also goes out as JSON at once: the full model is slow on a busy CPU
-        rows.append(latency(checkpoint, dtype, args.repeats, args.think_tokens))
+        rows.append(latency(checkpoint, dtype, args.repeats, args.think_tokens, args.device))
         print(json.dumps({"latency_row": rows[-1]}), flush=True)
     print(
         f"\nLatency, full-size SmolVLA (random weights), CPU, median of {args.repeats}, 2 cameras 256x256 -> 512:"
@@ -234,7 +263,7 @@ def main() -> int:
     if args.skip_rss:
         print(json.dumps({"latency": rows}))
         return 0
-    mem = peak_rss(checkpoint, args.rss_dtype, args.threads)
+    mem = peak_rss(checkpoint, args.rss_dtype, args.threads, args.device)
     print(
         f"\nPeak RSS (VLM {mem['dtype']}): one process Embedding+Policy {mem['one_process_mib']:.0f} MiB; "
         f"two processes {mem['two_processes_mib']:.0f} MiB (embedding {mem['embedding_process_mib']:.0f} + "

@@ -320,6 +320,62 @@ def synthetic_bundle(
     return directory
 
 
+def bundle_around(
+    directory: str | Path,
+    backbone_id: str,
+    z_vis: np.ndarray,
+    z_text: np.ndarray,
+    *,
+    n: int = 160,
+    seed: int = 0,
+) -> Path:
+    """A real bundle on which a real backbone's observations Act, without rollouts: successes scattered tightly
+    around the given embeddings (B, D), failures around them shifted by several of their own spreads. For
+    benchmarks and tests that need a stack on any checkpoint to Act (bench/gpu_check.py); says so in its meta.
+    Raises ValueError if the fitted bundle does not Act on the given embeddings."""
+    from detector import DetectorSettings, TrainSettings, calibrate, load_dataset, save_dataset
+
+    rng = np.random.default_rng(seed)
+    z_vis, z_text = np.atleast_2d(z_vis).astype(np.float32), np.atleast_2d(z_text).astype(np.float32)
+    half = n // 2
+
+    def rows(z: np.ndarray) -> np.ndarray:
+        scale = float(np.std(z)) or 1.0
+        centres = z[rng.integers(0, len(z), n)]
+        out = centres + rng.normal(scale=0.05 * scale, size=centres.shape)
+        out[half:] += 3.0 * scale * np.sign(rng.normal(size=z.shape[1]))
+        return out.astype(np.float32)
+
+    directory = Path(directory)
+    data = load_dataset(
+        save_dataset(
+            directory.with_suffix(".dataset.npz"),
+            z_vis=rows(z_vis),
+            z_text=rows(z_text),
+            outcome=np.r_[np.ones(half), np.zeros(n - half)].astype(np.int8),
+            episode_id=np.array([f"around-{i}" for i in range(n)]),
+            suite=np.array(["around"] * n),
+            variant=np.array(["base"] * half + ["shifted"] * (n - half)),
+            meta={"backbone_id": backbone_id, "created_by": "testing.synthetic.bundle_around"},
+        )
+    )
+    bundle = calibrate(
+        data,
+        "gmm_fused",
+        seed=seed,
+        detector_settings=DetectorSettings(pca_dim=8, n_init=1),
+        train_settings=TrainSettings(max_epochs=60),
+        evaluate=False,
+    )
+    bundle.save(directory)
+    decisions = np.argmax(bundle.classify(bundle.score_vector(z_vis, z_text)), axis=1)
+    if (decisions != 0).any():
+        raise ValueError(
+            f"bundle_around: the bundle does not Act on the given embeddings ({decisions.tolist()})"
+        )
+    return directory
+
+
 def embeddings_by_decision(
     bundle: Any, backbone: SyntheticBackbone, seed: int = 0
 ) -> Mapping[int, tuple[np.ndarray, np.ndarray]]:
