@@ -29,11 +29,12 @@ from lerobot.utils.errors import DeviceNotConnectedError
 
 from att_wire.client import GatewayClient
 from att_wire.observation import observation_from_proto
-from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
+from att_wire.pb import gateway_pb2, gateway_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.tensors import to_proto
 from clients.robot import cli as robot_cli
 from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
 from clients.robot.mapping import MappingError, RobotLayout, clamp_joint_step, to_observation, to_robot_action
+from clients.robot.report import RobotEpisode, RobotEpisodeStore, build_report
 from clients.robot.runner import (
     ABSTAINED,
     COMPLETED,
@@ -898,3 +899,243 @@ def test_cli_without_the_arm_plugged_in_says_so(
     code = robot_cli.run(robot_cli.config_from_args(args), ask=Operator())  # the real SO101Follower
     assert code == 2 and "Could not connect the robot" in capsys.readouterr().out
     assert stack.servicer.starts == []
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The Table IV protocol: --mode / --regime tags, the robot's episode store, `att robot report STORE`
+# ---------------------------------------------------------------------------------------------------------
+class ScriptedPolicy(policy_pb2_grpc.PolicyServicer):
+    """The policy service's double for baseline runs (no routing): chunks from the observed state."""
+
+    def __init__(self) -> None:
+        self.chunks: list[str] = []
+        self.resets: list[str] = []
+
+    def PredictChunk(self, request: Any, context: grpc.ServicerContext) -> Any:
+        self.chunks.append(request.episode_id)
+        obs = observation_from_proto(request.observation)
+        return policy_pb2.PredictChunkResponse(actions=to_proto(small_moves(obs.state)))
+
+    def Reset(self, request: Any, context: grpc.ServicerContext) -> Any:
+        self.resets.append(request.episode_id)
+        return policy_pb2.ResetResponse()
+
+    def GetBackboneInfo(self, request: Any, context: grpc.ServicerContext) -> Any:
+        context.abort(grpc.StatusCode.UNIMPLEMENTED, "no backbone info")
+
+
+@pytest.fixture
+def policy_service() -> Iterator[tuple[ScriptedPolicy, str]]:
+    servicer = ScriptedPolicy()
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+    policy_pb2_grpc.add_PolicyServicer_to_server(servicer, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    yield servicer, f"127.0.0.1:{port}"
+    server.stop(None).wait()
+
+
+def protocol_args(target: str, store: Path, *extra: str) -> list[str]:
+    return [
+        "--port",
+        "/dev/ttyACM0",
+        "--robot-id",
+        "arm",
+        "--cameras",
+        "front=0",
+        "--instruction",
+        "pick up the cube",
+        "--gateway",
+        target,
+        "--max-steps",
+        "6",
+        "--fps",
+        "1000",
+        "--no-confirm",
+        "--store",
+        str(store),
+        *extra,
+    ]
+
+
+def stored(store: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in (store / "episodes.jsonl").read_text().splitlines()]
+
+
+def test_routed_run_tags_mode_and_regime_and_stores_every_episode(tmp_path: Path, stack: Stack) -> None:
+    arm = make_arm(tmp_path, connect=False)
+    args = parse_robot_args(
+        protocol_args(stack.target, tmp_path / "store", "--regime", "partial", "--episodes", "2")
+    )
+    code = robot_cli.run(
+        robot_cli.config_from_args(args), robot_factory=lambda hw: arm, ask=Operator("y", "n")
+    )
+    assert code == 0
+    assert [tags for _, tags in stack.servicer.starts] == [
+        {
+            "client": "att-robot",
+            "robot": "att_fake_arm",
+            "robot_id": "test_arm",
+            "mode": "routed",
+            "regime": "partial",
+        }
+    ] * 2
+    rows = stored(tmp_path / "store")
+    assert [(r["mode"], r["regime"], r["trial"], r["success"]) for r in rows] == [
+        ("routed", "partial", 1, True),
+        ("routed", "partial", 2, False),
+    ]
+    for r in rows:
+        assert r["decision"] == "act" and r["initial_decision"] == "act" and r["steps"] == 6
+        assert r["task"] == "pick up the cube" and r["episode_id"].startswith("ep-")
+        assert 0 < r["ttfa_s"] <= r["inference_s"] and 0 < r["model_s"] <= r["inference_s"]
+
+
+def test_an_abstained_episode_is_stored_without_an_outcome_or_a_first_action(
+    tmp_path: Path, stack: Stack
+) -> None:
+    stack.servicer.decision = "abstain"
+    arm = make_arm(tmp_path, connect=False)
+    args = parse_robot_args(protocol_args(stack.target, tmp_path / "store", "--regime", "full"))
+    assert robot_cli.run(robot_cli.config_from_args(args), robot_factory=lambda hw: arm, ask=Operator()) == 0
+    (row,) = stored(tmp_path / "store")
+    assert (row["status"], row["decision"], row["success"], row["ttfa_s"], row["steps"]) == (
+        "abstained",
+        "abstain",
+        None,
+        None,
+        0,
+    )
+    assert row["inference_s"] > 0 and arm.sent == []
+
+
+def test_baseline_mode_runs_on_the_policy_service_alone(
+    tmp_path: Path, stack: Stack, policy_service: tuple[ScriptedPolicy, str]
+) -> None:
+    policy, target = policy_service
+    arm = make_arm(tmp_path, connect=False)
+    args = parse_robot_args(
+        protocol_args(
+            stack.target, tmp_path / "store", "--mode", "baseline", "--policy", target, "--max-steps", "9"
+        )
+    )
+    code = robot_cli.run(robot_cli.config_from_args(args), robot_factory=lambda hw: arm, ask=Operator("y"))
+    assert code == 0 and len(arm.sent) == 9
+    assert stack.servicer.starts == []  # the gateway never saw it
+    assert len(policy.chunks) == 3 and len(set(policy.chunks)) == 1  # chunks of 4: first + two Steps
+    assert policy.resets == policy.chunks[:1]  # freed at the end
+    (row,) = stored(tmp_path / "store")
+    assert (row["mode"], row["decision"], row["success"], row["steps"]) == ("baseline", "act", True, 9)
+
+
+def test_protocol_flags_are_checked(capsys: pytest.CaptureFixture) -> None:
+    for flag, value in (("--mode", "shadow"), ("--regime", "ood")):
+        with pytest.raises(SystemExit):
+            parse_robot_args(["--port", "p", "--robot-id", "a", "--instruction", "x", flag, value])
+        assert f"argument {flag}: invalid choice: '{value}'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="policy must be HOST:PORT"):
+        robot_cli.config_from_args(
+            parse_robot_args(
+                [
+                    "--port",
+                    "p",
+                    "--robot-id",
+                    "a",
+                    "--instruction",
+                    "x",
+                    "--mode",
+                    "baseline",
+                    "--policy",
+                    "x",
+                ]
+            )
+        )
+    assert robot_cli.main(parse_robot_args(["--robot-id", "a", "--instruction", "x"])) == 2  # --port missing
+
+
+def episode(mode: str, regime: str, task: str, trial: int, success: bool | None, **kw: Any) -> RobotEpisode:
+    decision = kw.pop("decision", "act")
+    return RobotEpisode(
+        mode=mode,
+        regime=regime,
+        task=task,
+        trial=trial,
+        status=kw.pop("status", "completed" if decision == "act" else "abstained"),
+        decision=decision,
+        initial_decision=kw.pop("initial_decision", decision),
+        success=success,
+        steps=kw.pop("steps", 10 if decision == "act" else 0),
+        ttfa_s=kw.pop("ttfa_s", 0.5 if decision == "act" else None),
+        inference_s=kw.pop("inference_s", 100.0 if decision == "act" else 2.0),
+        model_s=kw.pop("model_s", 5.0),
+    )
+
+
+def test_report_builds_table_iv_per_regime(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    store = RobotEpisodeStore(tmp_path / "store")
+    for e in [
+        # ID, 2 tasks x 2 trials: baseline 3 of 4; routed 4 of 4, one through Think
+        episode("baseline", "id", "a", 1, True, ttfa_s=0.4),
+        episode("baseline", "id", "a", 2, False, ttfa_s=0.4),
+        episode("baseline", "id", "b", 1, True, ttfa_s=0.4),
+        episode("baseline", "id", "b", 2, True, ttfa_s=0.4),
+        episode("routed", "id", "a", 1, True, ttfa_s=0.9),
+        episode("routed", "id", "a", 2, True, ttfa_s=1.9, initial_decision="think"),
+        episode("routed", "id", "b", 1, True, ttfa_s=0.9),
+        episode("routed", "id", "b", 2, True, ttfa_s=0.9),
+        # Fully OOD, 1 task x 2 trials: baseline fails both; routed abstains on both (one after Think)
+        episode("baseline", "full", "c", 1, False, inference_s=200.0),
+        episode("baseline", "full", "c", 2, True, inference_s=150.0),
+        episode("routed", "full", "c", 1, None, decision="abstain", initial_decision="think"),
+        episode("routed", "full", "c", 2, None, decision="abstain"),
+        # a rerun replaces the earlier episode; an errored one counts apart; a skipped outcome is left out
+        episode("routed", "full", "d", 1, None, decision="act", status="gateway_error", inference_s=1.0),
+        episode("routed", "full", "e", 1, None, steps=3),
+    ]:
+        store.append(e)
+    store.append(episode("baseline", "id", "a", 2, True, ttfa_s=0.4))  # rerun of (id, a, 2): now a success
+
+    rows = build_report(store.episodes())
+    assert [r.regime for r in rows] == ["id", "full"]
+    id_row, full = rows
+    assert id_row.baseline is not None and id_row.routed is not None
+    assert (id_row.baseline.episodes, id_row.baseline.successes, id_row.baseline.sr_mean) == (4, 4, 100.0)
+    assert id_row.routed.sr_mean == 100.0 and id_row.routed.sr_std == 0.0 and id_row.routed.trials == 2
+    assert (id_row.routed.act, id_row.routed.act_through_think, id_row.routed.abstain) == (4, 1, 0)
+    assert id_row.routed.prevented_failures == 0 and id_row.routed.paired_with_baseline == 4
+    assert id_row.routed.ttfa_mean_s == pytest.approx(1.15) and id_row.ttfa_overhead_s == pytest.approx(0.75)
+    assert full.baseline is not None and full.routed is not None
+    assert full.baseline.sr_mean == 50.0 and full.baseline.sr_std == pytest.approx(70.71, abs=0.01)
+    assert full.baseline.t_inf_mean_s == 175.0
+    rs = full.routed
+    assert (rs.episodes, rs.errored, rs.successes) == (3, 1, 0)  # c1, c2, d1; e1 (skipped outcome) left out
+    assert (rs.abstain, rs.abstain_through_think, rs.act) == (2, 1, 1)
+    assert (rs.prevented_failures, rs.abstain_on_baseline_success, rs.paired_with_baseline) == (1, 1, 2)
+    assert rs.t_inf_mean_s == pytest.approx((2.0 + 2.0 + 100.0) / 3)  # the errored episode left out
+
+    code = robot_cli.report_main(
+        parse_robot_args(["report", str(tmp_path / "store"), "--out", str(tmp_path / "r")])
+    )
+    assert code == 0
+    markdown = (tmp_path / "r" / "report.md").read_text()
+    assert (
+        "| ID | 100.0 ± 0.0 (n=4) | 100.0 | 0.400 | 100.0 ± 0.0 (n=4) | 0 of 0 | 4 (1) / 0 (0) |" in markdown
+    )
+    assert (
+        "| Fully OOD | 50.0 ± 70.7 (n=2) | 175.0 |" in markdown and "| 1 of 2 | 1 (0) / 2 (1) |" in markdown
+    )
+    assert "| Partially OOD | 36.7 | 190.3 | 50.0 | 11 | 78.2 |" in markdown  # the paper's row, for reference
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert [r["regime"] for r in report["rows"]] == ["id", "full"] and report["paper"]["full"]["pf"] == 23
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_report_of_a_bad_store_names_the_file_and_line(tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    assert robot_cli.report_main(parse_robot_args(["report", str(store)])) == 2  # no store at all
+    RobotEpisodeStore(store).append(episode("routed", "id", "a", 1, True))
+    with (store / "episodes.jsonl").open("a") as handle:
+        handle.write(json.dumps({"version": 1, "mode": "routed", "regime": "mars"}) + "\n")
+    with pytest.raises(ValueError, match=r"episodes.jsonl line 2: "):
+        list(RobotEpisodeStore(store).episodes())
+    assert robot_cli.report_main(parse_robot_args(["report", str(store)])) == 2

@@ -2,6 +2,12 @@
 
     att robot --port /dev/ttyACM0 --robot-id my_follower --cameras front=0 wrist=2 \\
         --instruction "put the red cube in the bowl" --episodes 3 --gateway 127.0.0.1:50051
+
+The paper's Table IV protocol: run each task in both modes and tag its regime, then report::
+
+    att robot ... --mode baseline --policy 127.0.0.1:50055 --regime partial --store runs/arm
+    att robot ... --mode routed --regime partial --store runs/arm
+    att robot report runs/arm          # runs/arm/report.md, report.json
 """
 
 from __future__ import annotations
@@ -19,10 +25,12 @@ import grpc
 import numpy as np
 from lerobot.robots.robot import Robot
 
-from att_wire.client import GatewayClient
+from att_wire.client import GatewayClient, PolicyClient
 from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
+from clients.robot.report import MODES, REGIMES, RobotEpisode, RobotEpisodeStore, write_report
 from clients.robot.runner import (
     FAILED_STATUSES,
+    BaselineSession,
     EpisodeResult,
     IncompatiblePolicyError,
     RobotNotReadyError,
@@ -58,8 +66,34 @@ class RobotClientConfig:
         default=None, metadata={"help": "send frames as JPEG of this quality (1-100); default: raw pixels"}
     )
     tags: dict[str, str] = field(default_factory=dict, metadata={"help": "extra episode tags (key=value)"})
+    # The Table IV protocol (clients/robot/report.py).
+    mode: str = field(
+        default="routed",
+        metadata={"help": "routed: through the gateway; baseline: the policy service alone (--policy)"},
+    )
+    regime: str = field(
+        default="id",
+        metadata={
+            "help": "id | partial (unseen distractors) | full (unseen objects, ambiguous instructions)"
+        },
+    )
+    policy: str = field(
+        default="127.0.0.1:50055", metadata={"help": "HOST:PORT of the policy service (--mode baseline)"}
+    )
+    store: Path | None = field(
+        default=None,
+        metadata={
+            "help": "append each episode (both modes, timings) to DIR/episodes.jsonl for `att robot report`"
+        },
+    )
 
     def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.regime not in REGIMES:
+            raise ValueError(f"regime must be one of {', '.join(REGIMES)}, got {self.regime!r}")
+        if self.mode == "baseline" and ":" not in self.policy:
+            raise ValueError(f"policy must be HOST:PORT, got {self.policy!r}")
         if not self.instruction.strip():
             raise ValueError("instruction must not be empty")
         if self.episodes <= 0:
@@ -129,7 +163,8 @@ def register(subparsers: Any) -> None:
         description="Run routed episodes on an SO-ARM 101 follower (lerobot, Feetech bus, OpenCV cameras).",
     )
     hw, loop, top = So101HardwareConfig, ControlLoopConfig, RobotClientConfig
-    p.add_argument("--port", required=True, help=_help(hw, "port"))
+    # Required unless the command is `att robot report` (checked in main).
+    p.add_argument("--port", default=None, help=_help(hw, "port"))
     p.add_argument("--robot-id", default=None, help=_help(hw, "robot_id"))
     p.add_argument("--calibration", type=Path, default=None, help=_help(hw, "calibration"))
     p.add_argument(
@@ -139,7 +174,7 @@ def register(subparsers: Any) -> None:
         metavar="NAME=INDEX[:WxH][@FPS]",
         help="OpenCV cameras, e.g. front=0 wrist=/dev/video2:640x480@30; names must match the policy's",
     )
-    p.add_argument("--instruction", required=True, help=_help(top, "instruction"))
+    p.add_argument("--instruction", default=None, help=_help(top, "instruction"))
     p.add_argument("--episodes", type=int, default=1, help=_help(top, "episodes"))
     p.add_argument("--gateway", default="127.0.0.1:50051", metavar="HOST:PORT", help=_help(top, "gateway"))
     p.add_argument("--fps", type=float, default=loop.fps, help=_help(loop, "fps"))
@@ -177,7 +212,76 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--tag", type=_tag, action="append", default=[], metavar="KEY=VALUE", help=_help(top, "tags")
     )
+    _add_protocol_arguments(p)
     p.set_defaults(func=main)
+
+
+def _add_protocol_arguments(p: argparse.ArgumentParser) -> None:
+    """Table IV: --mode, --regime, --policy, --store and `att robot report STORE`."""
+    top = RobotClientConfig
+    p.add_argument("--mode", choices=MODES, default=top.mode, help=_help(top, "mode"))
+    p.add_argument("--regime", choices=REGIMES, default=top.regime, help=_help(top, "regime"))
+    p.add_argument("--policy", default=top.policy, metavar="HOST:PORT", help=_help(top, "policy"))
+    p.add_argument("--store", type=Path, default=None, metavar="DIR", help=_help(top, "store"))
+    sub = p.add_subparsers(dest="robot_command", metavar="report")
+    report = sub.add_parser(
+        "report",
+        help="write the Table IV report of an episode store (report.md, report.json)",
+        description="Success rate, decisions, inference time and TTFA per regime and mode, from the episodes "
+        "`att robot --store STORE` recorded.",
+    )
+    report.add_argument("store_dir", type=Path, metavar="STORE", help="the directory given to --store")
+    report.add_argument("--out", type=Path, default=None, help="output directory (default: STORE)")
+    report.set_defaults(func=report_main)
+
+
+def report_main(args: argparse.Namespace) -> int:
+    try:
+        paths = write_report(RobotEpisodeStore(args.store_dir), args.out)
+    except ValueError as exc:
+        logger.error("%s", exc)
+        return 2
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    print(f"wrote {paths['markdown']} and {paths['json']}")
+    return 0
+
+
+def baseline_session(config: RobotClientConfig) -> BaselineSession:
+    """The policy service alone, with the StartEpisode and the Step deadlines."""
+    return BaselineSession(
+        PolicyClient(config.policy, timeout_s=config.start_timeout_s),
+        PolicyClient(config.policy, timeout_s=config.step_timeout_s),
+    )
+
+
+def episode_writer(config: RobotClientConfig, robot: Robot) -> Callable[[EpisodeResult], None] | None:
+    """What appends each finished episode to the store (None without --store)."""
+    if config.store is None:
+        return None
+    store = RobotEpisodeStore(config.store)
+    tags = {"robot": robot.name, "robot_id": str(robot.id), **config.tags}
+
+    def write(result: EpisodeResult) -> None:
+        store.append(
+            RobotEpisode(
+                mode=config.mode,
+                regime=config.regime,
+                task=config.instruction,
+                trial=result.index + 1,
+                status=result.status,
+                decision=result.decision,
+                initial_decision=result.initial_decision,
+                success=result.success,
+                steps=result.steps,
+                ttfa_s=result.ttfa_s,
+                inference_s=result.inference_s,
+                model_s=result.model_s,
+                episode_id=result.episode_id,
+                tags=tags,
+            )
+        )
+
+    return write
 
 
 def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
@@ -209,6 +313,10 @@ def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
         image_size=args.image_size,
         jpeg_quality=args.jpeg_quality,
         tags=dict(args.tag),
+        mode=args.mode,
+        regime=args.regime,
+        policy=args.policy,
+        store=args.store,
     )
 
 
@@ -232,6 +340,8 @@ def run(
     say: Callable[[str], None] = print,
 ) -> int:
     """Connects, runs the episodes, disconnects. 0: all went as routed; 1: an episode failed; 2: not ready."""
+    if gateway_factory is None and config.mode == "baseline":
+        gateway_factory = baseline_session
     gateway = (
         gateway_factory(config)
         if gateway_factory is not None
@@ -241,9 +351,17 @@ def run(
     )
     robot = robot_factory(config.hardware)
     tags = {"client": "att-robot", "robot": robot.name, "robot_id": str(robot.id), **config.tags}
+    tags |= {"mode": config.mode, "regime": config.regime}  # the gateway's store keeps them with the episode
     try:
         runner = RobotRunner(
-            robot, gateway, config.loop, tags=tags, image_size=config.image_size, ask=ask, say=say
+            robot,
+            gateway,
+            config.loop,
+            tags=tags,
+            image_size=config.image_size,
+            ask=ask,
+            say=say,
+            on_result=episode_writer(config, robot),
         )
         try:
             runner.check_compatible()  # before connecting: a mismatched policy never gets the arm
@@ -258,7 +376,8 @@ def run(
             return 2
         mode = "DRY RUN (nothing will move)" if config.loop.dry_run else "LIVE"
         say(
-            f"{mode}: '{config.instruction}' x{config.episodes} via {config.gateway}, {config.loop.fps:g} Hz, "
+            f"{mode}, {config.mode} run, regime {config.regime}: '{config.instruction}' x{config.episodes} via "
+            f"{config.policy if config.mode == 'baseline' else config.gateway}, {config.loop.fps:g} Hz, "
             f"at most {config.loop.max_steps} steps, joint step limit {config.loop.max_joint_step_deg:g} deg. "
             "Ctrl-C stops safely."
         )
@@ -285,6 +404,12 @@ def run(
 
 
 def main(args: argparse.Namespace) -> int:
+    missing = [
+        flag for flag, value in (("--port", args.port), ("--instruction", args.instruction)) if not value
+    ]
+    if missing:
+        logger.error("att robot: %s required (or `att robot report STORE`)", " and ".join(missing))
+        return 2
     try:
         config = config_from_args(args)
     except ValueError as exc:

@@ -17,6 +17,7 @@ import contextlib
 import logging
 import signal
 import time
+import uuid
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -50,6 +51,50 @@ class GatewaySession(Protocol):
     def backbone_info(self) -> dict[str, Any]: ...
 
 
+@dataclass(frozen=True)
+class BaselineStart:
+    """What a baseline episode starts with: the policy's first chunk, no routing."""
+
+    episode_id: str
+    first_chunk: np.ndarray
+    decision: str = "act"
+    initial_decision: str = "act"
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class BaselineEnd:
+    recorded: bool = False
+    reason: str = "baseline episodes bypass the gateway: the outcome goes to the robot's --store only"
+
+
+class BaselineSession:
+    """The paper's baseline column: the same loop on the policy service alone (every episode Acts, nothing is
+    routed). ``start`` and ``step`` are att_wire PolicyClients with the StartEpisode and the Step deadlines."""
+
+    def __init__(self, start: Any, step: Any) -> None:
+        self._start = start
+        self._step = step
+
+    def backbone_info(self) -> dict[str, Any]:
+        return self._start.backbone_info()
+
+    def start_episode(self, observation: dict, tags: dict[str, str] | None = None) -> BaselineStart:
+        episode_id = f"baseline-{uuid.uuid4().hex}"
+        return BaselineStart(episode_id, self._start.predict_chunk(episode_id, observation))
+
+    def step(self, episode_id: str, observation: dict) -> np.ndarray:
+        return self._step.predict_chunk(episode_id, observation)
+
+    def end_episode(self, episode_id: str, success: bool) -> BaselineEnd:
+        self._start.reset(episode_id)  # frees what the episode left in the policy
+        return BaselineEnd()
+
+    def close(self) -> None:
+        self._start.close()
+        self._step.close()
+
+
 class RobotNotReadyError(RuntimeError):
     """The robot is not connected or not calibrated: nothing may move."""
 
@@ -74,6 +119,7 @@ class EpisodeResult:
     status: str
     episode_id: str | None = None
     decision: str | None = None
+    initial_decision: str | None = None  # "think" when the final decision came through Think
     reason: str = ""
     steps: int = 0  # actions executed (printed, in a dry run)
     clamped_steps: int = 0  # steps where the joint-motion limit changed the policy's target
@@ -81,6 +127,16 @@ class EpisodeResult:
     recorded: bool = False  # EndEpisode accepted the outcome
     message: str = ""
     actions: list[dict[str, float]] = field(default_factory=list)  # what was sent (or printed)
+    # Seconds on the runner's clock from the episode's first observation read: to the first action sent (or
+    # printed), and to the end of the control loop (the paper's inference time, the operator's answer left out);
+    # model_s sums the StartEpisode and Step round trips within it.
+    ttfa_s: float | None = None
+    inference_s: float | None = None
+    model_s: float = 0.0
+
+    @property
+    def through_think(self) -> bool:
+        return self.initial_decision == "think"
 
 
 class _EpisodeAbort(Exception):
@@ -108,6 +164,7 @@ class RobotRunner:
 
     ``ask(prompt) -> str`` reads the operator's answers (``input`` by default), ``say`` prints;
     ``sleep`` and ``clock`` pace the loop. ``image_size`` = (H, W) resizes camera frames for the gateway.
+    ``on_result`` gets each episode's result as soon as it is over (e.g. to append it to an episode store).
     """
 
     def __init__(
@@ -122,6 +179,7 @@ class RobotRunner:
         say: Callable[[str], None] = print,
         sleep: Callable[[float], None] = time.sleep,
         clock: Callable[[], float] = time.perf_counter,
+        on_result: Callable[[EpisodeResult], None] | None = None,
     ) -> None:
         self.robot = robot
         self.gateway = gateway
@@ -132,6 +190,7 @@ class RobotRunner:
         self.say = say
         self.sleep = sleep
         self.clock = clock
+        self.on_result = on_result
         self.layout = RobotLayout.of(robot)
         self._stop = False
         self._in_episode = False
@@ -221,6 +280,8 @@ class RobotRunner:
                     break
             result = self.run_episode(instruction, index)
             results.append(result)
+            if self.on_result is not None:
+                self.on_result(result)
             if result.status in FAILED_STATUSES or result.status == STOPPED:
                 break
         return results
@@ -228,14 +289,16 @@ class RobotRunner:
     def run_episode(self, instruction: str, index: int = 0) -> EpisodeResult:
         self.check_ready()
         result = EpisodeResult(index=index, status=COMPLETED)
+        begun = self.clock()
         try:
             self._in_episode = True
             try:
-                self._run_episode(instruction, result)
+                self._run_episode(instruction, result, begun)
             except MappingError as exc:  # the robot's own observation did not fit its features
                 raise _EpisodeAbort(ROBOT_ERROR, str(exc)) from None
             finally:
                 self._in_episode = False
+                result.inference_s = self.clock() - begun
         except _EpisodeAbort as abort:
             result.status, result.message = abort.status, abort.message
             self.say(f"Episode {index + 1}: {abort.message}.")
@@ -257,15 +320,19 @@ class RobotRunner:
                 self._record_outcome(result)
         return result
 
-    def _run_episode(self, instruction: str, result: EpisodeResult) -> None:
+    def _run_episode(self, instruction: str, result: EpisodeResult, begun: float) -> None:
         raw = self._read()
         first = to_observation(raw, self.layout, instruction, self.image_size)
+        asked = self.clock()
         try:
             start = self.gateway.start_episode(first, tags=self.tags)
         except grpc.RpcError as exc:
             raise _rpc_abort(exc, "StartEpisode") from None
+        finally:
+            result.model_s += self.clock() - asked
         result.episode_id = start.episode_id
         result.decision = start.decision
+        result.initial_decision = getattr(start, "initial_decision", None) or start.decision
         result.reason = start.reason
         self._say_decision(result, start)
         if start.decision != "act":
@@ -290,6 +357,8 @@ class RobotRunner:
                     chunk = self.gateway.step(result.episode_id, observation)
                 except grpc.RpcError as exc:
                     raise _rpc_abort(exc, f"Step at step {result.steps}") from None
+                finally:
+                    result.model_s += self.clock() - asked
                 queue = self._chunk_rows(chunk, f"Step at step {result.steps}")
                 self.say(
                     f"  step {result.steps}/{self.loop.max_steps}: next chunk of {len(queue)} actions in "
@@ -314,6 +383,8 @@ class RobotRunner:
             else:
                 self._send(action)
             result.actions.append(action)
+            if result.ttfa_s is None:
+                result.ttfa_s = self.clock() - begun
             result.steps += 1
             next_tick += period
             delay = next_tick - self.clock()
