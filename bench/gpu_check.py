@@ -10,13 +10,14 @@ Sections, each written to the JSON file as soon as it is done (a run cut short k
    the routing overhead stands against the paper's +523 ms (Act, RTX Quadro 6000);
 4. ``stack``: the local stack (`att stack up`, one process per service) with embedding and policy on the GPU:
    StartEpisode and Step p50 / p99 through the gateway, and their non-model overhead (StartEpisode against the
-   in-process routed TTFA of section 3, Step against a direct PredictChunk to the policy service);
+   in-process Embed + PredictChunk on separate vision passes of section 3, which is the model work of the stack's
+   separate embedding and policy processes; Step against a direct PredictChunk to the policy service);
 5. ``memory``: peak GPU memory of Embedding + Policy in one process (one model) and in two (one model each).
 
 ``--device cpu --dry-run`` runs the same code on the tiny SmolVLA with few repeats (tests/test_gpu.py runs it
 on the CPU): only the figures differ.
 
-    .venv/bin/python bench/gpu_check.py --out gpu_check.json [--budget-s 450] [--device cuda] [--dry-run]
+    .venv/bin/python bench/gpu_check.py --out gpu_check.json [--budget-s 420] [--device cuda] [--dry-run]
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -46,6 +48,14 @@ import numpy as np  # noqa: E402
 
 PAPER_ACT_TTFA_OVERHEAD_MS = 523.0  # Section IV-C, SmolVLA and pi0 on an RTX Quadro 6000
 DTYPES = ("float32", "bfloat16")
+
+
+class HardTimeout(Exception):
+    """bench/gpu_check.sh's timeout sent SIGTERM: the section in progress fails, the table is still written."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise HardTimeout("stopped by the hard timeout (SIGTERM)")
 
 
 class Check:
@@ -88,6 +98,9 @@ class Check:
             print(f"[gpu_check {self.elapsed():5.0f} s] {name} ...", flush=True)
             try:
                 entry = {"status": "ok", **fn()}
+            except HardTimeout as exc:
+                entry = {"status": "failed", "error": str(exc)}
+                self.budget_s = 0.0  # nothing more starts
             except Exception as exc:  # noqa: BLE001 - recorded, the other sections still run
                 entry = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
             entry["seconds"] = round(time.monotonic() - t0, 1)
@@ -233,7 +246,7 @@ def stack_section(
         "predict_chunk_direct": _percentiles(direct_s),
         "step_overhead_p50_ms": (float(np.median(step_s)) - float(np.median(direct_s))) * 1e3,
     }
-    if model_ttfa_s is not None:  # in-process Embed + PredictChunk on the shared vision pass, same dtype
+    if model_ttfa_s is not None:  # in-process Embed + PredictChunk on separate vision passes, float32
         out["start_overhead_p50_ms"] = start["p50_ms"] - model_ttfa_s * 1e3
     return out
 
@@ -286,7 +299,7 @@ def table(result: dict[str, Any]) -> str:
         s, p, d = st["start_episode"], st["step"], st["predict_chunk_direct"]
         lines += [
             f"| stack StartEpisode p50 / p99 | {_ms(s['p50_ms'])} / {_ms(s['p99_ms'])} (n={s['n']}) |",
-            f"| stack StartEpisode non-model overhead (p50 - in-process routed TTFA) | "
+            f"| stack StartEpisode non-model overhead (p50 - in-process float32 TTFA, separate vision passes) | "
             f"{_ms(st.get('start_overhead_p50_ms'))} |",
             f"| stack Step p50 / p99 | {_ms(p['p50_ms'])} / {_ms(p['p99_ms'])} (n={p['n']}) |",
             f"| direct PredictChunk p50 / p99 | {_ms(d['p50_ms'])} / {_ms(d['p99_ms'])} |",
@@ -315,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--dry-run", action="store_true", help="tiny SmolVLA, few repeats: the code paths, not the figures"
     )
-    parser.add_argument("--budget-s", type=float, default=450.0, help="skip sections that would not fit")
+    parser.add_argument("--budget-s", type=float, default=420.0, help="skip sections that would not fit")
     parser.add_argument("--repeats", type=int, default=None, help="runs per latency figure (median)")
     parser.add_argument("--episodes", type=int, default=None, help="StartEpisodes measured on the stack")
     parser.add_argument("--steps", type=int, default=None, help="Steps (and direct PredictChunks) measured")
@@ -324,12 +337,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.device == "cpu" and not args.dry_run:
         parser.error("--device cpu measures nothing for the GPU: use it with --dry-run")
     repeats = args.repeats or (2 if args.dry_run else 10)
-    episodes = args.episodes or (5 if args.dry_run else 100)
-    steps = args.steps or (5 if args.dry_run else 100)
+    episodes = args.episodes or (5 if args.dry_run else 50)
+    steps = args.steps or (5 if args.dry_run else 50)
     warmup = 1 if args.dry_run else 5
     think_tokens = 4 if args.dry_run else 32
 
     out = Path(args.out).resolve()
+    signal.signal(signal.SIGTERM, _on_sigterm)
     check = Check(out, args.budget_s, args)
     # 1. Nothing else runs unless the device is there: a CPU fallback would measure the wrong machine.
     if check.section("device", 0, lambda: device_section(args.device)) is None:
@@ -353,7 +367,8 @@ def main(argv: list[str] | None = None) -> int:
         lat = check.section(
             "latency", 90, lambda: latency_section(checkpoint, args.device, repeats, think_tokens)
         )
-        ttfa = lat["rows"]["float32"]["ttfa_routed_shared_s"] if lat else None
+        # The stack's embedding and policy are two processes: each runs its own vision pass.
+        ttfa = lat["rows"]["float32"]["ttfa_routed_separate_s"] if lat else None
         check.section(
             "stack",
             90,

@@ -6,8 +6,9 @@
 #
 # Prints one table and writes FILE.json (default gpu_check.json) and FILE.md. Exit 0: every section ran and
 # passed; 1: a section failed or did not fit the time budget; 2: torch sees no GPU (nothing else ran).
-# Bounded to 8 minutes: the sections share a 450 s budget and a hard timeout ends the run at 480 s, keeping the
-# JSON of the sections done so far (GPU_CHECK_TIMEOUT_S changes that bound, for a slow CPU's dry run).
+# Bounded to 8 minutes: the sections share a 420 s budget (a section that would not fit is skipped) and a hard
+# timeout stops the run at 450 s (SIGTERM: the section in progress fails, the table and the JSON of the sections
+# done so far are still written; SIGKILL 25 s later). GPU_CHECK_TIMEOUT_S changes that bound (a slow CPU's dry run).
 # `bench/gpu_check.sh --device cpu --dry-run --budget-s 3000` runs the same code on the CPU (tiny SmolVLA).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,4 +19,4 @@ if [ ! -x "$PYTHON" ]; then
 fi
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 TOKENIZERS_PARALLELISM=false
 export PYTHONPATH="$PWD:$PWD/wire${PYTHONPATH:+:$PYTHONPATH}"
-exec timeout --signal=TERM --kill-after=10 "${GPU_CHECK_TIMEOUT_S:-480}" "$PYTHON" bench/gpu_check.py "$@"
+exec timeout --signal=TERM --kill-after=25 "${GPU_CHECK_TIMEOUT_S:-450}" "$PYTHON" bench/gpu_check.py "$@"

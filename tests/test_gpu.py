@@ -97,6 +97,26 @@ def test_gpu_check_stops_first_when_torch_sees_no_gpu(no_cuda: None, tmp_path: P
     assert list(result["sections"]) == ["device"]  # nothing else ran
 
 
+def test_gpu_check_after_the_hard_timeout_starts_nothing_more_and_writes_the_table(tmp_path: Path) -> None:
+    sys.path.insert(0, str(ROOT / "bench"))
+    import argparse
+
+    import gpu_check
+
+    out = tmp_path / "check.json"
+    check = gpu_check.Check(out, 1000.0, argparse.Namespace(device="cuda", dry_run=False))
+
+    def cut_short() -> dict:
+        raise gpu_check.HardTimeout("stopped by the hard timeout (SIGTERM)")
+
+    assert check.section("latency", 0, cut_short) is None
+    assert check.section("stack", 1, lambda: {"never": "run"}) is None
+    sections = json.loads(out.read_text())["sections"]
+    assert sections["latency"]["status"] == "failed" and "hard timeout" in sections["latency"]["error"]
+    assert sections["stack"]["status"] == "skipped" and check.failed == ["latency", "stack"]
+    assert "| latency | FAILED: stopped by the hard timeout" in gpu_check.table(check.result)
+
+
 @pytest.mark.timeout(1700)
 def test_gpu_check_dry_run_on_the_cpu_runs_every_section(tmp_path: Path) -> None:
     """The whole script through its shell entry point, on the tiny SmolVLA: what the GPU run will do."""
