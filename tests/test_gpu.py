@@ -117,6 +117,7 @@ def test_gpu_check_after_the_hard_timeout_starts_nothing_more_and_writes_the_tab
     assert "| latency | FAILED: stopped by the hard timeout" in gpu_check.table(check.result)
 
 
+@pytest.mark.slow  # minutes: five service processes and three memory probes, on the CPU
 @pytest.mark.timeout(1700)
 def test_gpu_check_dry_run_on_the_cpu_runs_every_section(tmp_path: Path) -> None:
     """The whole script through its shell entry point, on the tiny SmolVLA: what the GPU run will do."""
