@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import logging
+import statistics
+import time
 from pathlib import Path
 from typing import Any
 
@@ -12,9 +14,10 @@ import numpy as np
 import numpy.typing as npt
 from tqdm.auto import tqdm
 
+from detector.baselines import BaselineSettings
 from detector.bundle import CalibrationBundle
 from detector.calibrate import DetectorSettings, calibrate, fit_detectors
-from detector.constants import CONFIGS, Decision
+from detector.constants import CONFIGS, DETECTOR_BASELINES, Decision
 from detector.dataset import Dataset, split_dataset
 from detector.evaluation import VALIDATION_SEED_OFFSET, evaluate_rows
 from detector.router import TrainSettings, labelled_samples
@@ -177,6 +180,105 @@ def component_markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+# Table II: the detector baselines beside our configuration, binary metrics with Abstain positive.
+BINARY_METRICS = ("balanced_accuracy", "tpr", "tnr", "roc_auc")
+BASELINE_TABLE_NAMES = {"logpzo": "logpZO (FAIL-Detect)", "safe_mlp": "SAFE-MLP"}
+COST_CALLS = 64  # one-sample decisions timed per method and seed (the median is reported)
+
+
+def decision_cost_us(bundle: CalibrationBundle, dataset: Dataset, rows: npt.NDArray[np.int64]) -> float:
+    """Median wall microseconds of one episode's decision (score vector + classify of one row), over
+    COST_CALLS calls cycling through ``rows``: what the scoring and router services spend per Route."""
+    picks = rows[np.arange(COST_CALLS) % rows.size]
+    times = []
+    for row in picks:
+        z_vis, z_text = dataset.z_vis[row : row + 1], dataset.z_text[row : row + 1]
+        start = time.perf_counter()
+        bundle.classify(bundle.score_vector(z_vis, z_text))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1e6
+
+
+def baseline_comparison(
+    dataset: Dataset,
+    seeds: int,
+    baselines: tuple[str, ...] = DETECTOR_BASELINES,
+    ours: str = "gmm_fused",
+    reuse: dict[int, dict[str, CalibrationBundle]] | None = None,
+    baseline_settings: BaselineSettings | None = None,
+    detector_settings: DetectorSettings | None = None,
+    train_settings: TrainSettings | None = None,
+) -> dict[str, Any]:
+    """Table II: each baseline and ``ours`` on the same per-seed split and detector fit, validation rows, with
+    the binary metrics of ``att evaluate`` (a Think counts as its resolution) and the cost of one decision.
+
+    ``reuse`` holds the component analysis' bundles by seed, so ours is not fitted twice.
+    """
+    methods = (*baselines, ours)
+    per_method: dict[str, list[dict[str, float | None]]] = {m: [] for m in methods}
+    bar = tqdm(total=seeds * len(methods), desc="baseline comparison")
+    for seed in range(seeds):
+        splits = split_dataset(dataset.outcome, seed)
+        known = (reuse or {}).get(seed, {})
+        bank = known[ours].detectors if ours in known else None
+        if bank is None:
+            bank = fit_detectors(dataset, splits.detector, seed, detector_settings or DetectorSettings())
+        for method in methods:
+            bundle = known.get(method) or calibrate(
+                dataset,
+                method,
+                seed,
+                splits=splits,
+                detectors=bank,
+                evaluate=False,
+                train_settings=train_settings,
+                baseline_settings=baseline_settings,
+            )
+            result = evaluate_rows(bundle, dataset, splits.validation, seed)
+            row: dict[str, float | None] = dict(result["binary"])
+            row["abstain_rate"] = result["counts"]["final"]["abstain"] / result["counts"]["rows"]
+            row["cost_us"] = decision_cost_us(bundle, dataset, splits.validation)
+            per_method[method].append(row)
+            bar.update()
+    bar.close()
+    metrics = (*BINARY_METRICS, "abstain_rate", "cost_us")
+    return {
+        "seeds": seeds,
+        "rows": len(dataset),
+        "ours": ours,
+        "alpha": (baseline_settings or BaselineSettings()).alpha,
+        "methods": {m: {k: _summary([r[k] for r in per_method[m]]) for k in metrics} for m in methods},
+    }
+
+
+def baseline_markdown(report: dict[str, Any]) -> str:
+    lines = [
+        f"# Failure detection baselines ({report['seeds']} seeds, {report['rows']} rollouts)",
+        "",
+        "Binary execute / abstain decision on each seed's validation rows; Abstain is the positive class; a Think "
+        f"counts as its resolution. Baselines: conformal threshold at alpha = {report['alpha']} on the successful "
+        "rollouts of the MLP split. Cost: median wall time of one episode's decision (scores + rule), one core.",
+        "",
+        "| Method | Bal-Acc | TPR | TNR | ROC-AUC | Abstain (%) | µs / decision |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def cell(stats: dict[str, float | None], scale: float = 100.0, digits: int = 2) -> str:
+        if stats["mean"] is None:
+            return "n/a"
+        return f"{scale * stats['mean']:.{digits}f} ± {scale * (stats['std'] or 0.0):.{digits}f}"
+
+    for method, stats in report["methods"].items():
+        name = BASELINE_TABLE_NAMES.get(method, f"Ours ({TABLE_NAMES.get(method, method)})")
+        row = [
+            name,
+            *(cell(stats[m]) for m in (*BINARY_METRICS, "abstain_rate")),
+            cell(stats["cost_us"], 1.0, 0),
+        ]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_data_scaling(report: dict[str, Any], path: Path) -> None:
     import matplotlib
 
@@ -272,8 +374,11 @@ def run_ablation(
     fractions: tuple[float, ...] = (0.001, 0.01, 0.05, 0.1, 0.25),
     configs: tuple[str, ...] = CONFIGS,
     train_settings: TrainSettings | None = None,
+    baselines: tuple[str, ...] = DETECTOR_BASELINES,
+    baseline_settings: BaselineSettings | None = None,
 ) -> dict[str, Path]:
-    """Write component_analysis.{json,md}, data_scaling.{json,png} and fused_scores_kde.png into ``report_dir``."""
+    """Write component_analysis.{json,md}, data_scaling.{json,png} and fused_scores_kde.png into ``report_dir``,
+    and, with ``baselines``, baseline_comparison.{json,md} (Table II)."""
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
     table, bundles = component_analysis(dataset, seeds, configs, train_settings=train_settings)
@@ -295,4 +400,36 @@ def run_ablation(
     plot_fused_kde(
         fused, dataset, split_dataset(dataset.outcome, 0).validation, 0, paths["fused_scores_kde.png"]
     )
+    if baselines:
+        paths.update(
+            _write_baseline_comparison(
+                dataset, out, seeds, baselines, bundles, baseline_settings, train_settings
+            )
+        )
+    return paths
+
+
+def _write_baseline_comparison(
+    dataset: Dataset,
+    out: Path,
+    seeds: int,
+    baselines: tuple[str, ...],
+    bundles: dict[int, dict[str, CalibrationBundle]],
+    baseline_settings: BaselineSettings | None,
+    train_settings: TrainSettings | None,
+) -> dict[str, Path]:
+    report = baseline_comparison(
+        dataset,
+        seeds,
+        baselines,
+        reuse=bundles,
+        baseline_settings=baseline_settings,
+        train_settings=train_settings,
+    )
+    paths = {
+        "baseline_comparison.json": out / "baseline_comparison.json",
+        "baseline_comparison.md": out / "baseline_comparison.md",
+    }
+    paths["baseline_comparison.json"].write_text(json.dumps(report, indent=2) + "\n")
+    paths["baseline_comparison.md"].write_text(baseline_markdown(report))
     return paths

@@ -26,8 +26,18 @@ import numpy.typing as npt
 from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
+from detector.baselines import (
+    BASELINE_ESTIMATORS,
+    BASELINE_INPUTS,
+    BINARY_RULE,
+    BINARY_RULE_SHAPES,
+    FlowMatchingDetector,
+    SafeMLPDetector,
+    binary_probabilities,
+)
 from detector.constants import (
     BASELINE_FEATURES,
+    DETECTOR_BASELINES,
     DETECTOR_NAMES,
     canonical_config,
     config_scores,
@@ -46,6 +56,7 @@ MANIFEST = "manifest.json"
 DETECTORS_FILE = "detectors.safetensors"
 ROUTER_FILE = "router.safetensors"
 GMM_NAMES = ("gmm_vision", "gmm_text", "gmm_fused")
+BASELINE_PREFIX = "baseline."
 
 
 class BundleError(ValueError):
@@ -237,6 +248,8 @@ class RouterSpec:
         return len(self.input_names)
 
     def classify(self, u: F32) -> F32:
+        if self.architecture == BINARY_RULE:  # a detector baseline's conformal threshold (no MLP)
+            return binary_probabilities(self.arrays, u)
         return forward_numpy(self.architecture, self.arrays, u)
 
 
@@ -249,6 +262,8 @@ def input_names(config: str, vision_dim: int, text_dim: int, pca_dim: int) -> tu
         return tuple(f"z_fused[{i}]" for i in range(vision_dim + text_dim))
     if config == "mlp_pca":
         return tuple(f"pca_fused[{i}]" for i in range(pca_dim))
+    if config in DETECTOR_BASELINES:
+        return (config,)  # the baseline's own score, thresholded by the binary rule
     raise ValueError(f"config: unknown {config!r}")
 
 
@@ -264,8 +279,14 @@ class CalibrationBundle:
         think_router: RouterSpec | None,
         backbone_id: str,
         manifest: dict[str, Any] | None = None,
+        baseline: FlowMatchingDetector | SafeMLPDetector | None = None,
     ) -> None:
         self.config = canonical_config(config)
+        if (self.config in DETECTOR_BASELINES) != (baseline is not None):
+            raise ValueError(
+                f"config {self.config!r}: a baseline estimator is needed exactly for {DETECTOR_BASELINES}"
+            )
+        self.baseline = baseline
         self.detectors = detectors
         self.router = router
         self.think_router = think_router
@@ -303,7 +324,15 @@ class CalibrationBundle:
         vis, text, norms = self._inputs(z_vis, z_text, "z_text", check_finite)
         return self.detectors.scores(vis, text, squared_norms=norms)
 
+    def baseline_scores(self, vis: F32, text: F32) -> F32:
+        """A detector baseline's score (B, 1) for pre-validated float32 batches (logpZO's noise norm or SAFE's s)."""
+        assert self.baseline is not None
+        features = self.detectors.features(BASELINE_INPUTS[self.config], vis, text)
+        return self.baseline.scores(features).astype(np.float32)[:, None]
+
     def _vector(self, spec: RouterSpec, vis: F32, text: F32, norms: tuple[F32, F32] | None) -> F32:
+        if self.baseline is not None:
+            return self.baseline_scores(vis, text)
         if self.config in BASELINE_FEATURES and spec is self.router:
             return self.detectors.features(BASELINE_FEATURES[self.config], vis, text)
         return self.detectors.scores(vis, text, spec.input_names, norms)
@@ -337,11 +366,20 @@ class CalibrationBundle:
         return self._classify(self.think_router or self.router, u, "u_think")
 
     # ----------------------------------------------------------------- disk
+    def _detector_arrays(self) -> dict[str, np.ndarray]:
+        """The detectors file's tensors: the bank's, and a detector baseline's under ``baseline.``."""
+        arrays = self.detectors.arrays()
+        if self.baseline is not None:
+            arrays.update(
+                {f"{BASELINE_PREFIX}{k}": np.ascontiguousarray(v) for k, v in self.baseline.arrays().items()}
+            )
+        return arrays
+
     def save(self, path: str | Path) -> Path:
         """Write the bundle directory (files are written first, the manifest with their checksums last)."""
         out = Path(path)
         out.mkdir(parents=True, exist_ok=True)
-        save_file(self.detectors.arrays(), str(out / DETECTORS_FILE), metadata={"format": BUNDLE_FORMAT})
+        save_file(self._detector_arrays(), str(out / DETECTORS_FILE), metadata={"format": BUNDLE_FORMAT})
         router_arrays = {f"router.{key}": np.ascontiguousarray(v) for key, v in self.router.arrays.items()}
         if self.think_router is not None:
             router_arrays.update(
@@ -382,10 +420,18 @@ class CalibrationBundle:
                     "architecture": self.think_router.architecture,
                     "input_names": list(self.think_router.input_names),
                 },
-                "tensor_shapes": self.detectors.shapes(),
+                "tensor_shapes": {key: list(v.shape) for key, v in self._detector_arrays().items()},
                 "files": files,
             }
         )
+        if self.baseline is not None:
+            manifest["baseline"] = {
+                **dict(manifest.get("baseline") or {}),
+                "name": self.config,
+                "input": BASELINE_INPUTS[self.config],
+                "estimator": type(self.baseline).__name__,
+                "params": self.baseline.get_params(),
+            }
         manifest.setdefault("created_at", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
         manifest.setdefault("library_versions", library_versions())
         (out / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
@@ -468,6 +514,7 @@ class CalibrationBundle:
             think_router = cls._router_from(
                 where, "think_router", manifest["think_router"], arrays[ROUTER_FILE]
             )
+        baseline = cls._baseline_from(where, config, manifest, detector_arrays, expected_detector, detectors)
         pca_dim = detectors.projectors["gmm_fused"].n_components_
         expected_inputs = input_names(
             config, int(bundle_dims["vision_dim"]), int(bundle_dims["text_dim"]), pca_dim
@@ -483,6 +530,7 @@ class CalibrationBundle:
             think_router=think_router,
             backbone_id=str(manifest["backbone_id"]),
             manifest=manifest,
+            baseline=baseline,
         )
         logger.info("loaded bundle %s from %s", bundle.bundle_id, root)
         return bundle
@@ -540,12 +588,56 @@ class CalibrationBundle:
             )
 
     @staticmethod
+    def _baseline_from(
+        where: str,
+        config: str,
+        manifest: dict[str, Any],
+        arrays: dict[str, np.ndarray],
+        expected: dict[str, tuple[int, ...]],
+        detectors: DetectorBank,
+    ) -> FlowMatchingDetector | SafeMLPDetector | None:
+        """A detector baseline's estimator from the ``baseline.`` tensors and the manifest's params (or None)."""
+        if config not in DETECTOR_BASELINES:
+            return None
+        spec = manifest.get("baseline")
+        if (
+            not isinstance(spec, dict)
+            or spec.get("name") != config
+            or not isinstance(spec.get("params"), dict)
+        ):
+            raise BundleError(f"{where}: manifest baseline must name {config!r} and give its params")
+        own = {k.removeprefix(BASELINE_PREFIX): v for k, v in arrays.items() if k.startswith(BASELINE_PREFIX)}
+        for key, value in own.items():
+            if tuple(value.shape) != expected.get(BASELINE_PREFIX + key):
+                raise BundleError(
+                    f"{where}: tensor {BASELINE_PREFIX + key!r} has shape {tuple(value.shape)}, "
+                    f"the manifest says {expected.get(BASELINE_PREFIX + key)}"
+                )
+        estimator = BASELINE_ESTIMATORS[config]
+        if BASELINE_INPUTS[config] == "pca_fused":
+            dim = detectors.projectors["gmm_fused"].n_components_
+        else:
+            dim = detectors.vision_dim + detectors.text_dim
+        try:
+            unknown = set(spec["params"]) - set(estimator().get_params())
+            if unknown:
+                raise ValueError(f"unknown params {sorted(unknown)}")
+            return estimator.from_arrays(spec["params"], own, dim)
+        except (TypeError, ValueError, KeyError) as exc:
+            raise BundleError(f"{where}: baseline {config!r}: {exc}") from exc
+
+    @staticmethod
     def _router_from(where: str, prefix: str, spec: Any, arrays: dict[str, np.ndarray]) -> RouterSpec:
         if not isinstance(spec, dict) or "architecture" not in spec or "input_names" not in spec:
             raise BundleError(f"{where}: manifest {prefix} must give architecture and input_names")
         names = tuple(str(n) for n in spec["input_names"])
         try:
-            shapes = expected_shapes(str(spec["architecture"]), len(names))
+            if spec["architecture"] == BINARY_RULE:
+                if len(names) != 1:
+                    raise ValueError(f"the {BINARY_RULE} rule thresholds one score, got inputs {list(names)}")
+                shapes = dict(BINARY_RULE_SHAPES)
+            else:
+                shapes = expected_shapes(str(spec["architecture"]), len(names))
         except ValueError as exc:
             raise BundleError(f"{where}: manifest {prefix}: {exc}") from exc
         weights: dict[str, np.ndarray] = {}
@@ -560,6 +652,8 @@ class CalibrationBundle:
             if not np.isfinite(arrays[full]).all():
                 raise BundleError(f"{where}: tensor {full!r} contains NaN or Inf")
             weights[key] = arrays[full].astype(np.float32)
+        if spec["architecture"] == BINARY_RULE and not float(weights["scale"][0]) > 0:
+            raise BundleError(f"{where}: tensor '{prefix}.scale' of the {BINARY_RULE} rule must be positive")
         return RouterSpec(architecture=str(spec["architecture"]), input_names=names, arrays=weights)
 
 

@@ -13,6 +13,7 @@ import numpy.typing as npt
 from sklearn.exceptions import ConvergenceWarning
 from tqdm.auto import tqdm
 
+from detector.baselines import BASELINE_INPUTS, BINARY_RULE, BaselineSettings, binary_rule, make_baseline
 from detector.bundle import (
     CalibrationBundle,
     DetectorBank,
@@ -20,7 +21,7 @@ from detector.bundle import (
     input_names,
     needs_think_router,
 )
-from detector.constants import BASELINE_FEATURES, canonical_config, config_scores
+from detector.constants import BASELINE_FEATURES, DETECTOR_BASELINES, canonical_config, config_scores
 from detector.dataset import Dataset, DatasetError, Splits, fuse, split_dataset
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
 from detector.router import TrainSettings, labelled_samples, network_arrays, train_network
@@ -124,9 +125,22 @@ def calibrate(
     evaluate: bool = True,
     dataset_path: str | None = None,
     progress: bool = False,
+    baseline_settings: BaselineSettings | None = None,
 ) -> CalibrationBundle:
     """Fit a bundle for ``config``; ``splits`` / ``detectors`` let the ablation reuse one split and detector fit."""
     config = canonical_config(config)
+    if config in DETECTOR_BASELINES:
+        return calibrate_baseline(
+            dataset,
+            config,
+            seed,
+            settings=baseline_settings,
+            detector_settings=detector_settings,
+            splits=splits,
+            detectors=detectors,
+            evaluate=evaluate,
+            dataset_path=dataset_path,
+        )
     detector_settings = detector_settings or DetectorSettings()
     train_settings = train_settings or TrainSettings()
     splits = splits or split_dataset(dataset.outcome, seed)
@@ -186,4 +200,102 @@ def calibrate(
         bundle.manifest["metrics"] = evaluate_rows(bundle, dataset, splits.validation, seed)
         steps.update()
     steps.close()
+    return bundle
+
+
+def calibrate_baseline(
+    dataset: Dataset,
+    config: str,
+    seed: int = 0,
+    *,
+    settings: BaselineSettings | None = None,
+    detector_settings: DetectorSettings | None = None,
+    splits: Splits | None = None,
+    detectors: DetectorBank | None = None,
+    evaluate: bool = True,
+    dataset_path: str | None = None,
+) -> CalibrationBundle:
+    """A Table II baseline (``logpzo`` or ``safe_mlp``) on the same splits as ours.
+
+    The baseline is fitted on the detector split (logpzo: its successful rollouts, like the GMMs; safe_mlp: all
+    of it, with the outcomes), its conformal threshold is set on the successful rollouts of the MLP split (the
+    rows our router MLP trains on), and it is evaluated on the validation split. The bundle keeps the detector
+    bank too, so u (Eq. 4) is still scored and reported for every episode.
+    """
+    settings = settings or BaselineSettings()
+    detector_settings = detector_settings or DetectorSettings()
+    splits = splits or split_dataset(dataset.outcome, seed)
+    if detectors is None:
+        detectors = fit_detectors(dataset, splits.detector, seed, detector_settings)
+    fit_rows = splits.detector
+    if config == "logpzo":
+        fit_rows = fit_rows[dataset.outcome[fit_rows] == 1]
+    elif np.unique(dataset.outcome[fit_rows]).size < 2:
+        raise DatasetError(
+            "outcome", f"{config} needs both successful and failed rollouts in the detector split"
+        )
+    calibration = splits.mlp[dataset.outcome[splits.mlp] == 1]
+    if calibration.size < 1:
+        raise DatasetError(
+            "outcome", "the MLP split holds no successful rollouts for the conformal threshold"
+        )
+    kind = BASELINE_INPUTS[config]
+    features = detectors.features(kind, dataset.z_vis[fit_rows], dataset.z_text[fit_rows])
+    estimator = make_baseline(config, settings, seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # torch's warnings about thread pools on some hosts
+        if config == "logpzo":
+            estimator.fit(features)
+        else:
+            estimator.fit(features, (dataset.outcome[fit_rows] == 0).astype(np.int64))
+    calibration_scores = estimator.scores(
+        detectors.features(kind, dataset.z_vis[calibration], dataset.z_text[calibration])
+    )
+    rule = binary_rule(calibration_scores, settings.alpha)
+    router = RouterSpec(BINARY_RULE, (config,), rule)
+    manifest: dict[str, Any] = {
+        "seed": seed,
+        "detector_settings": asdict(detector_settings),
+        "baseline": {
+            "settings": asdict(settings),
+            "fit_rows": int(fit_rows.size),
+            "calibration_rows": int(calibration.size),
+            "threshold": float(rule["threshold"][0]),
+        },
+        "dataset": {
+            "sha256": dataset.content_hash(),
+            "path": dataset_path,
+            "rows": len(dataset),
+            "meta": dataset.meta,
+        },
+        "splits": {
+            "detector": int(splits.detector.size),
+            "mlp": int(splits.mlp.size),
+            "validation": int(splits.validation.size),
+        },
+        "validation_episode_ids": [str(e) for e in dataset.episode_id[splits.validation]],
+        "pca_dims": {name: p.n_components_ for name, p in detectors.projectors.items()},
+        "knn_reference_rows": int(detectors.knn.n_samples_fit_),
+    }
+    logger.info(
+        "fitted baseline %s on %d rows; conformal threshold %.4g (alpha %.2f, %d successful calibration rows)",
+        config,
+        fit_rows.size,
+        float(rule["threshold"][0]),
+        settings.alpha,
+        calibration.size,
+    )
+    bundle = CalibrationBundle(
+        config=config,
+        detectors=detectors,
+        router=router,
+        think_router=None,
+        backbone_id=dataset.backbone_id,
+        manifest=manifest,
+        baseline=estimator,
+    )
+    if evaluate:
+        from detector.evaluation import evaluate_rows
+
+        bundle.manifest["metrics"] = evaluate_rows(bundle, dataset, splits.validation, seed)
     return bundle

@@ -6,6 +6,10 @@ import argparse
 import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from detector.baselines import BaselineSettings
 
 logger = logging.getLogger(__name__)
 
@@ -67,10 +71,53 @@ def _add_calibrate(subparsers: argparse._SubParsersAction, configs: tuple[str, .
         "--config",
         default="gmm_fused",
         type=_config,
-        help=f"score configuration: one of {', '.join(configs)} (Table I), or any subset of u as 'u:gmm_vision+knn_vision'",
+        help=f"score configuration: one of {', '.join(configs)} (Table I), any subset of u as "
+        "'u:gmm_vision+knn_vision', or a Table II baseline: logpzo (FAIL-Detect), safe_mlp (SAFE)",
     )
     cal.add_argument("--seed", default=0, type=int, help="seed of the split, EM starts, mixup and MLP")
+    _add_baseline_arguments(cal)
     cal.set_defaults(func=calibrate_main)
+
+
+def _alpha(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {value}")
+    return value
+
+
+def _baselines(text: str) -> tuple[str, ...]:
+    from detector.constants import DETECTOR_BASELINES
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip() and n.strip() != "none")
+    unknown = [n for n in names if n not in DETECTOR_BASELINES]
+    if unknown or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(
+            f"--baselines: a comma-separated list of {', '.join(DETECTOR_BASELINES)} (or 'none'), got {text!r}"
+        )
+    return names
+
+
+def _add_baseline_arguments(parser: argparse.ArgumentParser) -> None:
+    """Table II's detector baselines (--config logpzo / safe_mlp, detector/baselines.py)."""
+    from detector.baselines import BaselineSettings
+
+    group = parser.add_argument_group("Table II baselines (logpzo, safe_mlp)")
+    group.add_argument(
+        "--baseline-alpha",
+        default=BaselineSettings.alpha,
+        type=_alpha,
+        help=str(BaselineSettings.__dataclass_fields__["alpha"].metadata["help"]),
+    )
+
+
+def _baseline_settings(args: argparse.Namespace) -> BaselineSettings:
+    from detector.baselines import BaselineSettings
+
+    return BaselineSettings(alpha=args.baseline_alpha)
 
 
 def _add_evaluate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -96,6 +143,13 @@ def _add_ablate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore
         type=_fractions,
         help="training-data fractions, comma-separated",
     )
+    ab.add_argument(
+        "--baselines",
+        default=("logpzo", "safe_mlp"),
+        type=_baselines,
+        help="Table II baselines beside ours in baseline_comparison.{json,md}: comma-separated, or 'none'",
+    )
+    _add_baseline_arguments(ab)
     ab.set_defaults(func=ablate_main)
 
 
@@ -112,7 +166,14 @@ def calibrate_main(args: argparse.Namespace) -> int:
     _limit_threads()
     try:
         dataset = load_dataset(args.dataset)
-        bundle = calibrate(dataset, args.config, args.seed, dataset_path=str(args.dataset), progress=True)
+        bundle = calibrate(
+            dataset,
+            args.config,
+            args.seed,
+            dataset_path=str(args.dataset),
+            progress=True,
+            baseline_settings=_baseline_settings(args),
+        )
     except (DatasetError, ValueError) as exc:
         logger.error("calibrate: %s", exc)
         return 2
@@ -162,7 +223,14 @@ def ablate_main(args: argparse.Namespace) -> int:
     _limit_threads()
     try:
         dataset = load_dataset(args.dataset)
-        paths = run_ablation(dataset, args.report, seeds=args.seeds, fractions=args.fractions)
+        paths = run_ablation(
+            dataset,
+            args.report,
+            seeds=args.seeds,
+            fractions=args.fractions,
+            baselines=args.baselines,
+            baseline_settings=_baseline_settings(args),
+        )
     except (DatasetError, ValueError) as exc:
         logger.error("ablate: %s", exc)
         return 2

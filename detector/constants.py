@@ -28,6 +28,8 @@ CONFIG_SCORES: dict[str, tuple[str, ...]] = {
 }
 # Baselines feed features, not scores, to the (larger) baseline MLP.
 BASELINE_FEATURES: dict[str, str] = {"mlp_raw": "z_fused", "mlp_pca": "pca_fused"}
+# Table II's failure detectors (detector/baselines.py): binary, one score each, a conformal threshold, no MLP.
+DETECTOR_BASELINES: tuple[str, ...] = ("logpzo", "safe_mlp")
 
 
 class Decision(enum.IntEnum):
@@ -48,14 +50,14 @@ _VISION_SCORES = frozenset({"gmm_vision", "knn_vision"})
 
 
 def config_scores(config: str) -> tuple[str, ...] | None:
-    """The score subset a configuration feeds the router, or None for the feature baselines.
+    """The score subset a configuration feeds the router, or None for the feature and detector baselines.
 
     Besides the Table I names, any non-empty subset of u can be chosen as ``"u:<name>+<name>..."``, e.g.
     ``"u:gmm_vision+knn_vision"``; it is put in DETECTOR_NAMES order. Unknown names raise ValueError.
     """
     if config in CONFIG_SCORES:
         return CONFIG_SCORES[config]
-    if config in BASELINE_FEATURES:
+    if config in BASELINE_FEATURES or config in DETECTOR_BASELINES:
         return None
     if config.startswith(CUSTOM_PREFIX):
         names = [n.strip() for n in config[len(CUSTOM_PREFIX) :].split("+") if n.strip()]
@@ -66,7 +68,8 @@ def config_scores(config: str) -> tuple[str, ...] | None:
             )
         return tuple(n for n in DETECTOR_NAMES if n in names)
     raise ValueError(
-        f"config: unknown {config!r}; choose from {', '.join(CONFIGS)} or 'u:<score>+<score>...'"
+        f"config: unknown {config!r}; choose from {', '.join(CONFIGS + DETECTOR_BASELINES)} "
+        "or 'u:<score>+<score>...'"
     )
 
 
