@@ -13,6 +13,11 @@ The 1-NN search is exact for all of them, but only rows near a seen scene let it
 set: a row of an unseen scene is about as far from many scenes, and ``--structure none`` (every row drawn
 independently, no clusters) makes every query a full scan, the worst case for any exact index.
 
+Then every configuration's decision (``--configs``: ours with GMM, kNN, fused and all four scores, and Table
+II's baselines logpzo and safe_mlp, fitted here on the same rows) on the same batch, interleaved (each repeat
+times every configuration once, in turn): the score vector the configuration needs plus its rule (router MLP or
+conformal threshold), per sample in the batch and for one sample at a time.
+
     .venv/bin/python bench/bench_detector.py [--structure scenes|none] [--unseen-share 0.5] [--batch 10000]
 """
 
@@ -37,7 +42,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
+from detector.baselines import BINARY_RULE, BaselineSettings, binary_rule, make_baseline  # noqa: E402
 from detector.bundle import CalibrationBundle, DetectorBank, RouterSpec  # noqa: E402
+from detector.constants import BASELINE_FEATURES, DETECTOR_BASELINES, canonical_config, config_scores  # noqa: E402
 from detector.dataset import fuse  # noqa: E402
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture  # noqa: E402
 from detector.router import expected_shapes  # noqa: E402
@@ -123,6 +130,102 @@ def build_bank(generator: Generator, reference_rows: int, fit_rows: int, seed: i
         mixtures[name] = ShrunkGaussianMixture(3, n_init=5, random_state=seed).fit(projected)
     knn = NearestNeighborDetector().fit(projectors["gmm_vision"].project(vis))
     return DetectorBank(projectors, mixtures, knn, vis.shape[1], text.shape[1])
+
+
+DEFAULT_CONFIGS = "gmm_vision,knn_vision,gmm_fused,gmm_all_knn,logpzo,safe_mlp"
+
+
+def random_router(config: str, bank: DetectorBank, rng: np.random.Generator) -> RouterSpec:
+    """A router MLP of the configuration's shape with random weights: its cost does not depend on them."""
+    from detector.bundle import input_names
+
+    architecture = "baseline" if config in BASELINE_FEATURES else "router"
+    names = input_names(config, bank.vision_dim, bank.text_dim, bank.projectors["gmm_fused"].n_components_)
+    shapes = expected_shapes(architecture, len(names))
+    arrays = {k: rng.standard_normal(shape).astype(np.float32) for k, shape in shapes.items()}
+    for key in [k for k in arrays if k.endswith("running_var")]:
+        arrays[key] = np.abs(arrays[key]) + 1.0
+    return RouterSpec(architecture, names, arrays)
+
+
+def configuration_bundles(
+    configs: tuple[str, ...], bank: DetectorBank, generator: Generator, fit_rows: int
+) -> dict[str, CalibrationBundle]:
+    """One bundle per configuration on the same detector bank; the baselines fitted with their default sizes on
+    ``fit_rows`` seen-scene rows (logpzo) and as many seen (success) and unseen-scene (failure) rows (safe_mlp)."""
+    rng = np.random.default_rng(2)
+    bundles = {}
+    # The defaults' architectures (what scoring costs) with short training (which it does not depend on).
+    settings = BaselineSettings(flow_train_steps=100, mlp_epochs=20)
+    for config in configs:
+        if config not in DETECTOR_BASELINES:
+            bundles[config] = CalibrationBundle(
+                config=config,
+                detectors=bank,
+                router=random_router(config, bank, rng),
+                think_router=None,
+                backbone_id="bench",
+            )
+            continue
+        vis, text = generator.draw(fit_rows)
+        if config == "logpzo":
+            features, labels = bank.features("pca_fused", vis, text), None
+        else:
+            unseen = [
+                generator._rows(fit_rows, m, "unseen", generator.structure.jitter) for m in ("vision", "text")
+            ]
+            features = fuse(np.concatenate([vis, unseen[0]]), np.concatenate([text, unseen[1]]))
+            labels = np.repeat([0, 1], fit_rows)
+        estimator = make_baseline(config, settings, seed=0).fit(features, labels)
+        rule = binary_rule(estimator.scores(features[:fit_rows]), settings.alpha)
+        bundles[config] = CalibrationBundle(
+            config=config,
+            detectors=bank,
+            router=RouterSpec(BINARY_RULE, (config,), rule),
+            think_router=None,
+            backbone_id="bench",
+            baseline=estimator,
+        )
+    return bundles
+
+
+def time_configurations(
+    bundles: dict[str, CalibrationBundle],
+    z_vis: np.ndarray,
+    z_text: np.ndarray,
+    repeats: int,
+    single_repeats: int,
+) -> dict[str, dict[str, float]]:
+    """CPU medians per configuration of the decision (score vector + rule), interleaved: each repeat times every
+    configuration once, in a rotating order, so a busy moment of the host falls on all of them alike."""
+    names = list(bundles)
+    picks = np.linspace(0, len(z_vis) - 1, 64).astype(int)
+    samples = [(z_vis[i : i + 1], z_text[i : i + 1]) for i in picks]
+    batch: dict[str, list[float]] = {n: [] for n in names}
+    one: dict[str, list[float]] = {n: [] for n in names}
+    for bundle in bundles.values():  # warm-up
+        bundle.classify(bundle.score_vector(z_vis[:256], z_text[:256]))
+    rounds = max(repeats, 1)
+    per_round = max(1, single_repeats // rounds)
+    for r in range(rounds):
+        order = names[r % len(names) :] + names[: r % len(names)]
+        for name in order:
+            bundle = bundles[name]
+            start = time.process_time()
+            bundle.classify(bundle.score_vector(z_vis, z_text))
+            batch[name].append((time.process_time() - start) / len(z_vis))
+            start = time.process_time()
+            for k in range(per_round):
+                v, t = samples[(r * per_round + k) % len(samples)]
+                bundle.classify(bundle.score_vector(v, t))
+            one[name].append((time.process_time() - start) / per_round)
+    return {
+        name: {
+            "batch_us_per_sample": statistics.median(batch[name]) * 1e6,
+            "one_sample_us": statistics.median(one[name]) * 1e6,
+        }
+        for name in names
+    }
 
 
 # Process CPU time, besides wall time: on a shared machine the wall clock also counts time spent waiting for
@@ -224,6 +327,11 @@ def main() -> int:
         default=None,
         help="root of another checkout (git worktree add DIR REV): time its detectors side by side with these",
     )
+    parser.add_argument(
+        "--configs",
+        default=DEFAULT_CONFIGS,
+        help="configurations whose decision cost is timed side by side, comma-separated ('none': skip)",
+    )
     parser.add_argument("--repeats", type=int, default=7, help="repeats of the batch figures (median)")
     parser.add_argument(
         "--single-repeats", type=int, default=2000, help="repeats of the one-sample figures (median)"
@@ -233,6 +341,12 @@ def main() -> int:
         LATENT_SCALE[:] = 1.0 / np.arange(1, LATENT_SCALE.size + 1, dtype=np.float32)
     if not 0.0 <= args.shifted_share + args.unseen_share <= 1.0:
         parser.error("--shifted-share + --unseen-share must lie in [0, 1]")
+    try:
+        configs = tuple(
+            canonical_config(c.strip()) for c in args.configs.split(",") if c.strip() not in ("", "none")
+        )
+    except ValueError as exc:
+        parser.error(f"--configs: {exc}")
     structure = Structure(
         args.scenes if args.structure == "scenes" else 0,
         args.jitter,
@@ -320,6 +434,10 @@ def main() -> int:
         versus = (
             time_against_baseline(args.baseline, bank, z_vis, z_text, args.repeats) if args.baseline else {}
         )
+        fit_start = time.process_time()
+        config_bundles = configuration_bundles(configs, bank, generator, min(args.fit_rows, 2000))
+        baseline_fit_cpu_s = time.process_time() - fit_start
+        per_config = time_configurations(config_bundles, z_vis, z_text, args.repeats, args.single_repeats)
 
     print(
         f"detector scoring, one core ({platform.processor() or platform.machine()}), Dv={args.vision_dim} "
@@ -349,6 +467,18 @@ def main() -> int:
             f"  ({versus['one_speedup']:.2f}x)\n"
             f"  bank load (index build included) baseline {versus['baseline_bank_load_cpu_s']:.2f} s cpu"
         )
+    if per_config:
+        print(
+            f"decision cost per configuration (score vector + rule; cpu medians, interleaved, {args.repeats} rounds; "
+            f"baselines fitted in {baseline_fit_cpu_s:.1f} s cpu):"
+        )
+        print(f"  {'config':<14} {'scores it needs':<44} {'batch, per sample':>18} {'one sample':>12}")
+        for name, figures in per_config.items():
+            needs = config_scores(name) or (name,)
+            print(
+                f"  {name:<14} {'+'.join(needs):<44} {figures['batch_us_per_sample']:15.2f} us "
+                f"{figures['one_sample_us']:9.1f} us"
+            )
     targets = {
         "batch_target_ms": 100.0,
         "single_target_us": 200.0,
@@ -377,6 +507,9 @@ def main() -> int:
         **{k: round(v, 2) for k, v in single_cpu.items()},
         **targets,
         **{k: round(v, 3) for k, v in versus.items()},
+        "configs": {
+            name: {k: round(v, 2) for k, v in figures.items()} for name, figures in per_config.items()
+        },
     }
     print(json.dumps(record))
     return 0

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.special import expit
 from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted, validate_data
 
@@ -75,7 +76,7 @@ class BaselineSettings:
 
 
 def _silu(x: F32) -> F32:
-    return x / (np.float32(1.0) + np.exp(-np.clip(x, -60.0, 60.0)))
+    return x * expit(x)
 
 
 def _time_features(t: float, n_rows: int) -> F32:
@@ -212,10 +213,13 @@ class FlowMatchingDetector(BaseEstimator):
         self._w4 = np.ascontiguousarray(self.weights_["4_weight"].T)
         self._inv_scale = (1.0 / np.asarray(self.scale_, dtype=np.float64)).astype(np.float32)
         self._mean32 = np.asarray(self.mean_, dtype=np.float32)
+        self._stage_bias: dict[float, F32] = {}
 
     def _velocity(self, x: F32, t: float) -> F32:
         w = self.weights_
-        bias0 = _time_features(t, 1)[0] @ self._w0t + w["0_bias"]
+        bias0 = self._stage_bias.get(t)
+        if bias0 is None:  # the RK4 stage times repeat on every call: their first-layer biases are cached
+            bias0 = self._stage_bias[t] = _time_features(t, 1)[0] @ self._w0t + w["0_bias"]
         h = _silu(x @ self._w0x + bias0)
         h = _silu(h @ self._w2 + w["2_bias"])
         return np.asarray(h @ self._w4 + w["4_bias"], dtype=np.float32)

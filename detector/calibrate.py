@@ -241,13 +241,10 @@ def calibrate_baseline(
         )
     kind = BASELINE_INPUTS[config]
     features = detectors.features(kind, dataset.z_vis[fit_rows], dataset.z_text[fit_rows])
-    estimator = make_baseline(config, settings, seed)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # torch's warnings about thread pools on some hosts
-        if config == "logpzo":
-            estimator.fit(features)
-        else:
-            estimator.fit(features, (dataset.outcome[fit_rows] == 0).astype(np.int64))
+    # y = failed; logpzo's rows are all successes and its fit ignores y.
+    estimator = make_baseline(config, settings, seed).fit(
+        features, (dataset.outcome[fit_rows] == 0).astype(np.int64)
+    )
     calibration_scores = estimator.scores(
         detectors.features(kind, dataset.z_vis[calibration], dataset.z_text[calibration])
     )

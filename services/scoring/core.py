@@ -174,7 +174,7 @@ class Scorer:
         if set(names) <= set(DETECTOR_NAMES):
             # A score configuration's u is a subset of the detector scores (Eq. 4): no need to score twice.
             score_vector = detector_scores[:, [DETECTOR_NAMES.index(n) for n in names]]
-        else:  # baseline configurations feed features, not scores
+        else:  # feature baselines feed features; Table II's detector baselines (logpzo, safe_mlp) their own score
             score_vector = np.asarray(bundle.score_vector(z_vis, z_text), dtype=np.float32)
         return ScoreResult(
             detector_scores=detector_scores,
