@@ -224,16 +224,23 @@ def baseline_comparison(
         if bank is None:
             bank = fit_detectors(dataset, splits.detector, seed, detector_settings or DetectorSettings())
         for method in methods:
-            bundle = known.get(method) or calibrate(
-                dataset,
-                method,
-                seed,
-                splits=splits,
-                detectors=bank,
-                evaluate=False,
-                train_settings=train_settings,
-                baseline_settings=baseline_settings,
-            )
+            try:
+                bundle = known.get(method) or calibrate(
+                    dataset,
+                    method,
+                    seed,
+                    splits=splits,
+                    detectors=bank,
+                    evaluate=False,
+                    train_settings=train_settings,
+                    baseline_settings=baseline_settings,
+                )
+            except (
+                ValueError
+            ) as exc:  # e.g. no successful rollout in this seed's MLP split to set a threshold
+                logger.warning("baseline comparison seed %d %s: skipped (%s)", seed, method, exc)
+                bar.update()
+                continue
             result = evaluate_rows(bundle, dataset, splits.validation, seed)
             row: dict[str, float | None] = dict(result["binary"])
             row["abstain_rate"] = result["counts"]["final"]["abstain"] / result["counts"]["rows"]
@@ -242,6 +249,9 @@ def baseline_comparison(
             bar.update()
     bar.close()
     metrics = (*BINARY_METRICS, "abstain_rate", "cost_us")
+    for method, rows in per_method.items():
+        if not rows:
+            logger.warning("baseline comparison: %s could not be fitted on any seed", method)
     return {
         "seeds": seeds,
         "rows": len(dataset),

@@ -132,7 +132,7 @@ def _add_evaluate(subparsers: argparse._SubParsersAction) -> None:  # type: igno
 def _add_ablate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
     ab = subparsers.add_parser(
-        "ablate", help="Table I component analysis, data-scaling sweep and score KDE plot"
+        "ablate", help="Table I component analysis, data-scaling sweep, score KDE plot, Table II baselines"
     )
     ab.add_argument("--dataset", required=True, type=Path, help="rollout dataset .npz")
     ab.add_argument("--report", required=True, type=Path, help="directory for the tables and figures")

@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "fit a calibration bundle (PCA + GMM/kNN + router MLP) on a dataset D",
     ),
     "evaluate": ("detector.cli", "three-class and binary metrics of a bundle on a dataset"),
-    "ablate": ("detector.cli", "Table I component analysis, data-scaling sweep and score KDE plot"),
+    "ablate": ("detector.cli", "Tables I and II, data-scaling sweep, score KDE plot"),
     "episodes": ("services.gateway.store", "export the gateway's recorded episodes as a detector dataset D"),
     "stack": ("tools.stack.cli", "start / stop the local five-service stack (`att stack up|down|status`)"),
     "serve": ("tools.stack.cli", "run one service in the foreground (`att serve gateway ...`)"),
