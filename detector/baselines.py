@@ -28,6 +28,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.special import expit
 from sklearn.base import BaseEstimator
+from sklearn.utils import ClassifierTags
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from detector.constants import DETECTOR_BASELINES
@@ -153,7 +154,9 @@ class FlowMatchingDetector(BaseEstimator):
         data: Array = validate_data(self, X, dtype=[np.float64, np.float32])
         self._check_params()
         if data.shape[0] < 2:
-            raise ValueError(f"{type(self).__name__} needs at least 2 samples to fit, got {data.shape[0]}")
+            raise ValueError(
+                f"{type(self).__name__} needs at least 2 samples to fit, got n_samples = {data.shape[0]}"
+            )
         import torch
         from torch import nn
 
@@ -302,7 +305,8 @@ class SafeMLPDetector(BaseEstimator):
     the first frame, so there is one step): ``w_f * sum_failures(-s) + w_s * sum_successes(s)``, over the batch
     size, with the class weights ``1 / ((count + 1) / n)`` of SAFE's dataset, plus ``l2`` times the sum of the
     squared weights (biases excluded). Adam, ``epochs`` passes in batches of ``batch_size``. ``y`` is 1 for a
-    failed rollout (the positive class, Abstain) and 0 for a success. With ``standardize`` (SAFE's
+    failed rollout (the positive class, Abstain) and 0 for a success (any two labels: the larger is "failed",
+    ``classes_`` holds both). With ``standardize`` (SAFE's
     ``normalize_hidden_states``) each feature is centred and scaled first (``mean_``, ``scale_``): the fused
     embedding's halves are unit vectors whose entries vary by hundredths, and without it the L2 penalty wins
     and the MLP learns nothing (ROC-AUC 0.52 against 0.73 on the tests' synthetic D).
@@ -338,11 +342,15 @@ class SafeMLPDetector(BaseEstimator):
     def fit(self, X: npt.ArrayLike, y: npt.ArrayLike) -> SafeMLPDetector:
         data, labels = validate_data(self, X, y, dtype=[np.float64, np.float32])
         self._check_params()
-        failed = np.asarray(labels)
-        if not np.isin(failed, (0, 1)).all():
-            raise ValueError("y must hold 1 (failed rollout) or 0 (success)")
-        if np.unique(failed).size < 2:
-            raise ValueError("y: SafeMLPDetector needs both failed and successful rollouts")
+        if data.shape[0] < 2:
+            raise ValueError(f"{type(self).__name__} needs at least 2 samples to fit, got n_samples = 1")
+        # Two labels, as scikit-learn classifiers take them: the larger one is "failed" (1 with 0 / 1 labels).
+        self.classes_ = np.unique(labels)
+        if self.classes_.size != 2:
+            raise ValueError(
+                f"y: SafeMLPDetector needs exactly 2 classes (1 = failed rollout, 0 = success), got {self.classes_.size}"
+            )
+        failed = (np.asarray(labels) == self.classes_[1]).astype(np.int64)
         import torch
         from torch import nn
 
@@ -378,6 +386,12 @@ class SafeMLPDetector(BaseEstimator):
             }
         )
         return self
+
+    def __sklearn_tags__(self):  # type: ignore[no-untyped-def]
+        tags = super().__sklearn_tags__()
+        tags.target_tags.required = True  # fit needs the outcomes
+        tags.classifier_tags = ClassifierTags(multi_class=False)  # two classes: failed and success
+        return tags
 
     def _install(self, weights: Mapping[str, np.ndarray]) -> None:
         self.weights_ = {key: np.ascontiguousarray(value, dtype=np.float32) for key, value in weights.items()}

@@ -15,6 +15,7 @@ import torch
 from sklearn.base import clone
 from sklearn.exceptions import NotFittedError
 from sklearn.metrics import roc_auc_score
+from sklearn.utils.estimator_checks import estimator_checks_generator
 
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.tensors import from_proto, to_proto
@@ -96,6 +97,23 @@ def test_logpzo_is_seeded_and_follows_the_estimator_contract() -> None:
         flow.fit(rows[:1])
 
 
+# scikit-learn's own estimator checks, as for detector/estimators.py (check_array_api_input left out: numpy only).
+_CHECKS = [
+    pytest.param(estimator, check, id=f"{type(estimator).__name__}-{getattr(check, 'func', check).__name__}")
+    for template in (
+        FlowMatchingDetector(hidden_dim=8, train_steps=3, batch_size=16, ode_steps=1),
+        SafeMLPDetector(hidden_dim=8, epochs=2),
+    )
+    for estimator, check in estimator_checks_generator(template)
+    if getattr(check, "func", check).__name__ != "check_array_api_input"
+]
+
+
+@pytest.mark.parametrize(("estimator", "check"), _CHECKS)
+def test_sklearn_estimator_contract(estimator, check) -> None:  # type: ignore[no-untyped-def]
+    check(estimator)
+
+
 # ----------------------------------------------------------------------------- SAFE-MLP
 
 
@@ -120,10 +138,10 @@ def test_safe_mlp_learns_a_separable_toy() -> None:
     # Separable: every failure lies above the conformal threshold; about alpha of the successes do too.
     flagged = score >= threshold
     assert flagged[y_test == 1].all() and 0.6 <= (~flagged[y_test == 0]).mean() < 1.0
-    with pytest.raises(ValueError, match="both failed and successful"):
+    with pytest.raises(ValueError, match="needs exactly 2 classes"):
         SafeMLPDetector(epochs=1).fit(x_train, np.zeros(200))
-    with pytest.raises(ValueError, match="1 .failed rollout. or 0"):
-        SafeMLPDetector(epochs=1).fit(x_train, np.full(200, 2))
+    with pytest.raises(ValueError, match="needs exactly 2 classes"):
+        SafeMLPDetector(epochs=1).fit(x_train, np.arange(200) % 3)
 
 
 # ----------------------------------------------------------------------------- the binary rule
