@@ -32,7 +32,7 @@ from att_wire.observation import DecodedObservation, ObservationSpec, observatio
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError, PeerFailure
 from services.common.think import ThinkTrace
-from services.gateway.store import EpisodeRecord, EpisodeStore
+from services.gateway.store import EpisodeRecord, EpisodeStore, StoreWriteError
 
 logger = logging.getLogger(__name__)
 
@@ -709,6 +709,16 @@ class Gateway:
         raise EpisodeStateError(f"episode_id: episode {ep.episode_id} has ended ({ep.outcome})")
 
     # ---- EndEpisode ----------------------------------------------------------------------------------------
+    def _record(self, record: EpisodeRecord) -> tuple[bool, str]:
+        """(recorded, reason): a store that cannot write is said so to the robot, never a silent loss."""
+        assert self.store is not None
+        try:
+            self.store.append(record)
+        except StoreWriteError as exc:
+            logger.error("episode %s: outcome NOT recorded: %s", record.episode_id, exc)
+            return False, f"not recorded: {exc.strerror}"
+        return True, ""
+
     def end_episode(
         self, episode_id: str, success: bool | None, deadline: Deadline | None = None
     ) -> EndResult:
@@ -727,7 +737,7 @@ class Gateway:
                 elif ep.z_vis is None or ep.z_text is None:
                     reason = "the episode has no embeddings"
                 else:
-                    self.store.append(
+                    recorded, reason = self._record(
                         EpisodeRecord(
                             episode_id=ep.episode_id,
                             z_vis=ep.z_vis,
@@ -748,7 +758,6 @@ class Gateway:
                             ended_at=self.wall_clock(),
                         )
                     )
-                    recorded = True
             elif ep.state is EpisodeState.ABSTAINED:
                 outcome = "abstained"
                 reason = "the episode abstained: the policy never ran, so its outcome says nothing about the policy"

@@ -1,7 +1,10 @@
 """The append-only episode store: one small ``.npz`` per ended episode, exported as the detector's dataset.
 
-Each EndEpisode of an acted episode writes one shard (temporary file, then an atomic rename), never modified
-afterwards, so a crash can lose at most the episode being written and readers never see half a file.
+Each EndEpisode of an acted episode writes one shard (temporary file, fsync, atomic rename, fsync of the
+directory), never modified afterwards, so a crash or a power cut can lose at most the episode being written
+(whose EndEpisode was not yet acknowledged) and readers never see half a file. Temporary files a crash left
+behind are removed when the store opens. A write that fails (disk full, read-only, the directory gone) raises
+``StoreWriteError`` and leaves no file: the gateway then answers ``recorded=false`` with the reason.
 ``export`` gathers the shards into the rollout dataset format of ``detector.dataset`` (via
 ``save_dataset``), ready for the next calibration. No pickle: string arrays and a JSON string only.
 """
@@ -25,6 +28,7 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 SHARD_SUFFIX = ".npz"
+TMP_PREFIX = ".tmp-"
 _SAFE = re.compile(r"[^A-Za-z0-9_.-]")
 
 
@@ -49,12 +53,20 @@ class EpisodeRecord:
     ended_at: float = 0.0
 
 
+class StoreWriteError(OSError):
+    """A shard could not be written (nothing of it is left in the store)."""
+
+
 class EpisodeStore:
     """Shards under ``directory``; ``append`` from any thread, ``export`` to a dataset file."""
 
     def __init__(self, directory: str | Path):
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
+        # Only a writer killed between mkstemp and rename leaves one; no writer of this store runs yet.
+        for stale in self.directory.glob(f"{TMP_PREFIX}*"):
+            logger.warning("episode store: removing %s, left by an interrupted write", stale)
+            stale.unlink(missing_ok=True)
 
     def append(self, record: EpisodeRecord) -> Path:
         z_vis = np.asarray(record.z_vis, dtype=np.float32).reshape(-1)
@@ -86,19 +98,35 @@ class EpisodeStore:
             "info_json": np.array(json.dumps(info, sort_keys=True)),
         }
         name = f"{time.time_ns():020d}-{_SAFE.sub('_', record.episode_id)}{SHARD_SUFFIX}"
-        fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=".tmp-", suffix=SHARD_SUFFIX)
+        try:
+            return self._write(name, arrays)
+        except OSError as exc:
+            raise StoreWriteError(
+                exc.errno, f"episode store {self.directory}: shard not written: {exc.strerror or exc}"
+            ) from exc
+
+    def _write(self, name: str, arrays: Mapping[str, np.ndarray]) -> Path:
+        fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=TMP_PREFIX, suffix=SHARD_SUFFIX)
         try:
             with os.fdopen(fd, "wb") as handle:
                 np.savez(handle, **arrays)  # type: ignore[arg-type]
+                handle.flush()
+                os.fsync(handle.fileno())
             final = self.directory / name
             os.replace(tmp, final)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
+        # The rename itself is durable only once the directory is.
+        dir_fd = os.open(self.directory, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
         return final
 
     def shards(self) -> list[Path]:
-        return sorted(p for p in self.directory.glob(f"*{SHARD_SUFFIX}") if not p.name.startswith(".tmp-"))
+        return sorted(p for p in self.directory.glob(f"*{SHARD_SUFFIX}") if not p.name.startswith(TMP_PREFIX))
 
     def records(self) -> Iterator[dict[str, Any]]:
         """Every shard as a dict (arrays plus the decoded info), oldest first."""

@@ -1,5 +1,6 @@
 """The local stack: the five services as local processes (`att stack up|down|status`, `att serve NAME`).
 
+``att stack restart NAME`` stops one service and starts it again with the same flags and ports.
 ``att stack up`` starts ``python -m services.<name>`` for gateway, embedding, scoring, router and policy, each
 with its gRPC and metrics ports, waits until every one answers SERVING on grpc.health.v1 and prints where they
 are. Pid files, logs and a ``stack.json`` describing the running stack live in the run dir
@@ -40,7 +41,7 @@ from tools.stack.config import (
     parse_service_options,
     service_config,
 )
-from tools.stack.supervisor import describe, stack_down, stack_status, stack_up
+from tools.stack.supervisor import describe, restart_service, stack_down, stack_status, stack_up
 
 logger = logging.getLogger(__name__)
 
@@ -104,6 +105,11 @@ def _cmd_stack(args: argparse.Namespace) -> int:
         if args.action == "up":
             stack = stack_up(config_from_args(args))
             print(describe(stack))
+        elif args.action == "restart":
+            if not args.name:
+                raise StackError("restart: name the service (one of " + ", ".join(SERVICE_NAMES) + ")")
+            proc = restart_service(args.name, run_dir, grace_s=args.grace, timeout_s=args.timeout)
+            print(f"restarted {proc.name} (pid {proc.pid}) on port {proc.port}")
         elif args.action == "down":
             stopped = stack_down(run_dir, grace_s=args.grace)
             print(
@@ -198,7 +204,10 @@ def register(subparsers: Any) -> None:
             description=__doc__,
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
-        stack.add_argument("action", choices=("up", "down", "status"))
+        stack.add_argument("action", choices=("up", "down", "status", "restart"))
+        stack.add_argument(
+            "name", nargs="?", choices=SERVICE_NAMES, help="restart: the one service to stop and start again"
+        )
         stack.add_argument(
             "--run-dir", default=None, help="pid files, logs, stack.json (default $ATT_CACHE_DIR/stack)"
         )

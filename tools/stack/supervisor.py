@@ -3,7 +3,7 @@
 ``stack_up`` starts ``python -m services.<name>`` for the five services at once, each with its gRPC and metrics
 ports, and waits until every one answers SERVING on grpc.health.v1. Pid files, logs and a ``stack.json``
 describing the running stack live in the run dir; ``stack_down`` stops what that file names (SIGTERM, then
-SIGKILL after a grace).
+SIGKILL after a grace); ``restart_service`` stops and starts one service with its argv and ports as before.
 """
 
 from __future__ import annotations
@@ -355,6 +355,38 @@ def stack_down(run_dir: Path | None = None, grace_s: float = 20.0) -> list[Servi
     stop_processes(live, grace_s)
     clear_state(run_dir, procs)
     return live
+
+
+def restart_service(
+    name: str, run_dir: Path | None = None, *, grace_s: float = 20.0, timeout_s: float = 600.0
+) -> ServiceProcess:
+    """Stops one service of the running stack (if it still runs) and starts it again with the same argv, hence
+    the same ports, the others untouched; waits until it is SERVING and records its new pid in stack.json."""
+    run_dir = run_dir or default_run_dir()
+    state_path = run_dir / STATE_FILE
+    procs = read_state(run_dir)
+    if not procs:
+        raise StackError(f"no stack recorded in {run_dir}; start one with `att stack up`")
+    try:
+        old = next(p for p in procs if p.name == name)
+    except StopIteration:
+        raise StackError(
+            f"name: {name!r} is not a service of the stack in {run_dir} ({', '.join(p.name for p in procs)})"
+        ) from None
+    extra = {k: v for k, v in json.loads(state_path.read_text()).items() if k != "services"}
+    host = str(extra.get("host", "127.0.0.1"))
+    stop_processes([old], grace_s)  # only if it is still ours: a recycled pid is left alone
+    for label, port in (("port", old.port), ("metrics port", old.metrics_port)):
+        deadline = time.monotonic() + grace_s
+        while port_in_use(host, port) and time.monotonic() < deadline:
+            time.sleep(0.1)  # the old process's sockets may take a moment to close
+        if port_in_use(host, port):
+            raise StackError(f"{name} {label} {host}:{port} is still in use; cannot restart {name} on it")
+    new = _start_process(name, list(old.argv), run_dir, old.port, old.metrics_port)
+    logger.info("restarted %s (pid %d, was %d), log %s", name, new.pid, old.pid, new.log)
+    _write_state(run_dir, [new if p.name == name else p for p in procs], extra)
+    wait_serving([new], host, timeout_s)
+    return new
 
 
 def stack_status(run_dir: Path | None = None) -> list[dict[str, Any]]:
