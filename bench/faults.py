@@ -451,8 +451,10 @@ def stop_downstream(c: Campaign, name: str, *, deadline_s: float = 2.0, calls: i
     checks: dict[str, bool] = {}
     with c.client(timeout_s=60) as client, c.client(timeout_s=deadline_s) as short:
         # The same concurrency once before counting, so the server's thread pool has grown to it already.
-        def burst() -> tuple[list[tuple[str, Any, float]], list[str]]:
-            ids = [c.open_acting(client, f"stop-{name}") for _ in range(calls)] if name == "policy" else []
+        def opened() -> list[str]:  # Steps need acting episodes, opened while the policy runs
+            return [c.open_acting(client, f"stop-{name}") for _ in range(calls)] if name == "policy" else []
+
+        def burst(ids: list[str]) -> tuple[list[tuple[str, Any, float]], list[str]]:
 
             def one(i: int) -> tuple[str, Any, float]:
                 if name == "policy":
@@ -467,11 +469,12 @@ def stop_downstream(c: Campaign, name: str, *, deadline_s: float = 2.0, calls: i
             for episode_id in ids:
                 c.end(client, episode_id, True)
 
-        end_all(burst()[1])
+        end_all(burst(opened())[1])
         before = proc_counts(gateway_pid)
+        ids = opened()
         pid = c.signal(name, signal.SIGSTOP)
         try:
-            results, ids = burst()
+            results, ids = burst(ids)
         finally:
             os.kill(pid, signal.SIGCONT)
         end_all(ids)

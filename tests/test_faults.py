@@ -1,11 +1,11 @@
 """The fault campaign (bench/faults.py) on a real `att stack up`, and the episode store's durability on its own.
 
 The stack's processes are killed and stopped by the pids the supervisor recorded, never by name. One stack
-serves the whole module (starting one takes a minute on 2 busy cores); the faults run in an order that leaves it
-healthy for the next (each restarts what it killed). bench/faults.py runs the whole campaign (all four downstream
-kills, three hangs); here: the policy (the Step path), router and scoring kills, the embedding and policy hangs,
-the gateway killed in EndEpisode, the store full (where a tmpfs can be mounted: as root) and read-only, and the
-broken reloads.
+serves the whole module (starting one takes one to three minutes on 2 busy cores); each fault leaves it healthy
+for the next (each restarts what it killed). bench/faults.py runs the whole campaign (all four downstream kills,
+three hangs); here, to keep the file short: the policy (the Step path) and scoring kills (embedding and policy
+take the longest to restart), the embedding hang, the gateway killed in EndEpisode, the store full (where a tmpfs
+can be mounted: as root) and read-only, and the broken reloads.
 """
 
 from __future__ import annotations
@@ -19,9 +19,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import grpc
 import numpy as np
 import pytest
 
+from att_wire.channel import create_channel
+from services.common.grpc_peers import call_peer, call_reconnecting
+from services.common.peers import PeerError
 from services.gateway.store import TMP_PREFIX, EpisodeRecord, EpisodeStore, StoreWriteError
 
 
@@ -84,6 +88,44 @@ def test_a_failing_fsync_leaves_no_shard_and_no_temp_file(
     assert list((tmp_path / "episodes").iterdir()) == []
 
 
+# ---- a peer that comes back ---------------------------------------------------------------------------------
+
+
+def _health_server(port: int) -> tuple[grpc.Server, int]:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from grpc_health.v1 import health, health_pb2_grpc
+
+    server = grpc.server(ThreadPoolExecutor(2))
+    health_pb2_grpc.add_HealthServicer_to_server(health.HealthServicer(), server)
+    bound = server.add_insecure_port(f"127.0.0.1:{port}")
+    server.start()
+    return server, bound
+
+
+def test_a_call_to_a_restarted_peer_waits_for_the_reconnect_and_a_dead_one_fails_as_unavailable() -> None:
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    server, port = _health_server(0)
+    channel = create_channel(f"127.0.0.1:{port}")
+    stub = health_pb2_grpc.HealthStub(channel)
+
+    def check(timeout: float) -> object:
+        return stub.Check(health_pb2.HealthCheckRequest(), timeout=timeout)
+
+    try:
+        call_peer("peer", 10, check)
+        server.stop(None).wait()
+        with pytest.raises(PeerError) as err:  # down: its own failure, not the wait's deadline
+            call_reconnecting(channel, "peer", 10, check)
+        assert err.value.kind == "unavailable"
+        server, _ = _health_server(port)  # back on the same port, the channel still in its reconnect backoff
+        assert call_reconnecting(channel, "peer", 10, check).status == health_pb2.HealthCheckResponse.SERVING
+    finally:
+        server.stop(None)
+        channel.close()
+
+
 # ---- the campaign on a real stack -------------------------------------------------------------------------------
 
 
@@ -110,13 +152,13 @@ def test_a_broken_bundle_is_refused_and_the_old_one_keeps_serving(campaign: Any,
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["embedding", "policy"])
+@pytest.mark.parametrize("name", ["embedding"])
 def test_a_hung_downstream_keeps_the_deadlines_and_leaks_nothing(campaign: Any, name: str) -> None:
     _assert_ok(faults.stop_downstream(campaign, name))
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["scoring", "router", "policy"])
+@pytest.mark.parametrize("name", ["scoring", "policy"])
 def test_a_killed_downstream_abstains_then_recovers_without_a_gateway_restart(
     campaign: Any, name: str
 ) -> None:

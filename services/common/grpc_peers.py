@@ -1,7 +1,8 @@
-"""RpcError -> PeerError, for servicer-side adapters of remote peers."""
+"""RpcError -> PeerError, for servicer-side adapters of remote peers; a call retried once a dropped connection is back."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -34,3 +35,34 @@ def call_peer[T](peer: str, timeout_s: float, call: Callable[[float], T]) -> T:
         return call(timeout_s)
     except grpc.RpcError as exc:
         raise peer_error(peer, exc) from None
+
+
+# The channels cap their reconnect backoff at 1 s (att_wire.channel): a peer that is back is connected by then.
+RECONNECT_WAIT_S = 1.5
+
+
+def _never_sent(exc: PeerError) -> bool:
+    """The call failed before leaving: the channel had no connection (gRPC's pick failure)."""
+    return exc.kind == "unavailable" and "failed to connect" in exc.remote_detail.lower()
+
+
+def call_reconnecting[T](channel: grpc.Channel, peer: str, timeout_s: float, call: Callable[[float], T]) -> T:
+    """``call_peer``, except that a call that never left because the channel had no connection is sent once more
+    after waiting, at most ``RECONNECT_WAIT_S`` and within the deadline, for the channel to connect. Without
+    this, the first calls after a peer restarts fail while the channel sits out its reconnect backoff (a Step
+    then ends its episode); with it, a restarted peer is used as soon as it is up, and a dead one costs at most
+    that wait before the caller abstains. Any call can be sent again: the first one never reached the peer."""
+    started = time.monotonic()
+    try:
+        return call_peer(peer, timeout_s, call)
+    except PeerError as exc:
+        if not _never_sent(exc):
+            raise
+        left = timeout_s - (time.monotonic() - started)
+        ready = grpc.channel_ready_future(channel)
+        try:
+            ready.result(timeout=max(0.0, min(left, RECONNECT_WAIT_S)))
+        except grpc.FutureTimeoutError:
+            ready.cancel()  # unsubscribes from the channel's state
+            raise exc from None  # still down: the original failure, as the caller's metrics expect
+    return call_peer(peer, timeout_s - (time.monotonic() - started), call)

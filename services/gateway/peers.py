@@ -27,7 +27,7 @@ from att_wire.pb import (
 )
 from att_wire.services import EMBEDDING_SERVICE
 from att_wire.tensors import from_proto, to_proto
-from services.common.grpc_peers import call_peer, peer_error
+from services.common.grpc_peers import call_reconnecting, peer_error
 from services.common.messages import decision_from_proto, float_vector, think_trace_from_proto
 from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
 from services.gateway.core import RouteVerdict, StageTimings
@@ -39,13 +39,18 @@ logger = logging.getLogger(__name__)
 
 class GrpcEmbeddingPeer:
     def __init__(self, channel: grpc.Channel):
+        self.channel = channel
         self.stub = embedding_pb2_grpc.EmbeddingStub(channel)
 
     def embed(
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
     ) -> tuple[np.ndarray, np.ndarray, str]:
         request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
-        return _embedded(call_peer("embedding", timeout_s, lambda t: self.stub.Embed(request, timeout=t)))
+        return _embedded(
+            call_reconnecting(
+                self.channel, "embedding", timeout_s, lambda t: self.stub.Embed(request, timeout=t)
+            )
+        )
 
     def start_embed(
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
@@ -85,6 +90,7 @@ def _embedded(response: embedding_pb2.EmbedResponse) -> tuple[np.ndarray, np.nda
 
 class GrpcRouterPeer:
     def __init__(self, channel: grpc.Channel):
+        self.channel = channel
         self.stub = router_pb2_grpc.RouterStub(channel)
 
     def route(self, episode_id: str, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> RouteVerdict:
@@ -92,7 +98,9 @@ class GrpcRouterPeer:
             episode_id=episode_id, z_vis=to_proto(z_vis), z_text=to_proto(z_text)
         )
         return verdict_from_proto(
-            call_peer("router", timeout_s, lambda t: self.stub.Route(request, timeout=t))
+            call_reconnecting(
+                self.channel, "router", timeout_s, lambda t: self.stub.Route(request, timeout=t)
+            )
         )
 
     def continue_route(
@@ -100,7 +108,9 @@ class GrpcRouterPeer:
     ) -> RouteVerdict:
         request = router_pb2.ContinueRouteRequest(episode_id=episode_id, observation=observation)
         return verdict_from_proto(
-            call_peer("router", timeout_s, lambda t: self.stub.ContinueRoute(request, timeout=t))
+            call_reconnecting(
+                self.channel, "router", timeout_s, lambda t: self.stub.ContinueRoute(request, timeout=t)
+            )
         )
 
 
@@ -259,11 +269,12 @@ class GrpcPendingChunk:
 
 class GrpcPolicyPeer:
     def __init__(self, channel: grpc.Channel):
+        self.channel = channel
         self.stub = policy_pb2_grpc.PolicyStub(channel)
 
     def reset(self, episode_id: str, timeout_s: float) -> None:
         request = policy_pb2.ResetRequest(episode_id=episode_id)
-        call_peer("policy", timeout_s, lambda t: self.stub.Reset(request, timeout=t))
+        call_reconnecting(self.channel, "policy", timeout_s, lambda t: self.stub.Reset(request, timeout=t))
 
     def reset_in_background(self, episode_id: str, timeout_s: float) -> None:
         future = self.stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
@@ -286,7 +297,11 @@ class GrpcPolicyPeer:
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
         request.observation.instruction = instruction  # the robot's own, or the enriched one after Think
-        return _actions(call_peer("policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t)))
+        return _actions(
+            call_reconnecting(
+                self.channel, "policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t)
+            )
+        )
 
     def start_predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float

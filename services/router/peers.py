@@ -11,7 +11,7 @@ import numpy as np
 
 from att_wire.pb import embedding_pb2, embedding_pb2_grpc, scoring_pb2, scoring_pb2_grpc, tensor_pb2
 from att_wire.tensors import from_proto, to_proto
-from services.common.grpc_peers import call_peer
+from services.common.grpc_peers import call_reconnecting
 from services.common.peers import PeerError
 from services.router.core import ThinkOutput
 from services.scoring.core import ScoreResult
@@ -19,11 +19,14 @@ from services.scoring.core import ScoreResult
 
 class GrpcScoringPeer:
     def __init__(self, channel: grpc.Channel):
+        self.channel = channel
         self.stub = scoring_pb2_grpc.ScoringStub(channel)
 
     def score(self, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> ScoreResult:
         request = scoring_pb2.ScoreRequest(z_vis=to_proto(z_vis), z_text=to_proto(z_text))
-        response = call_peer("scoring", timeout_s, lambda t: self.stub.Score(request, timeout=t))
+        response = call_reconnecting(
+            self.channel, "scoring", timeout_s, lambda t: self.stub.Score(request, timeout=t)
+        )
         n = z_vis.shape[0]
         try:
             det = from_proto(
@@ -41,12 +44,15 @@ class GrpcScoringPeer:
 
 class GrpcThinkingPeer:
     def __init__(self, channel: grpc.Channel, max_new_tokens: int = 0):
+        self.channel = channel
         self.stub = embedding_pb2_grpc.EmbeddingStub(channel)
         self.max_new_tokens = max_new_tokens
 
     def think(self, observation: tensor_pb2.Observation, timeout_s: float) -> ThinkOutput:
         request = embedding_pb2.ThinkRequest(observation=observation, max_new_tokens=self.max_new_tokens)
-        response = call_peer("think", timeout_s, lambda t: self.stub.Think(request, timeout=t))
+        response = call_reconnecting(
+            self.channel, "think", timeout_s, lambda t: self.stub.Think(request, timeout=t)
+        )
         z_text = None
         if response.parsed and response.HasField("z_text"):
             try:
