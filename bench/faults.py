@@ -10,8 +10,10 @@ Processes are signalled by the pids the supervisor recorded in stack.json, never
   During the outage StartEpisode must answer Abstain within its deadline; with the policy dead a Step fails
   its episode with UNAVAILABLE; the other open episodes go on and, once the service is back, a new episode
   acts again, the gateway never restarted.
-- ``stop-<svc>``: SIGSTOP (a hang, not a death): every call still answers within its deadline, and the
-  gateway's threads (/proc/PID/task) and descriptors (/proc/PID/fd) are back where they were after SIGCONT.
+- ``stop-<svc>``: SIGSTOP (a hang, not a death) while 8 calls are made: every call still answers within its
+  deadline, and after SIGCONT the gateway's descriptors (/proc/PID/fd) are back where they were and its threads
+  (/proc/PID/task) at most ``POOL_SLACK`` above (a leak per hung call would be +8; the server's pool may add a
+  thread when calls overlap, up to the highest concurrency seen).
 - ``kill-gateway-in-end``: SIGKILL the gateway while EndEpisodes are in flight, restart it: no partial shard in
   the episode store and every outcome acknowledged with recorded=true is there.
 - ``store-full`` / ``store-read-only``: the store's file system (a tmpfs mounted for the campaign when this
@@ -69,6 +71,7 @@ ABSTAIN_INSTRUCTION = "zq vex the lorn blicket under the far plinth"
 DOWNSTREAMS = ("embedding", "scoring", "router", "policy")
 BUNDLE_VERSION = 1
 STORE_FS_BYTES = 8 * 1024 * 1024
+POOL_SLACK = 2  # threads the gateway's server pool may add in a stop fault (see stop_downstream)
 
 
 # ---- observations and the campaign's bundle --------------------------------------------------------------------
@@ -498,10 +501,12 @@ def stop_downstream(c: Campaign, name: str, *, deadline_s: float = 2.0, calls: i
         after = before
         for _ in range(50):  # threads of finished calls go back to the pool; give them a moment
             after = proc_counts(gateway_pid)
-            if after[0] <= before[0] and after[1] <= before[1]:
+            if after[0] <= before[0] + POOL_SLACK and after[1] <= before[1]:
                 break
             time.sleep(0.1)
-        checks["no thread leak in the gateway"] = after[0] <= before[0]
+        # A thread kept per hung call would show +calls; the server's pool may still add one or two when a reply
+        # and the next request overlap (it grows to the highest concurrency seen, then stays).
+        checks["no thread leak in the gateway"] = after[0] <= before[0] + POOL_SLACK
         checks["no descriptor leak in the gateway"] = after[1] <= before[1]
     saw = f"{calls} calls: {'/'.join(codes)}, slowest {slowest:.2f}s; gateway threads {before[0]}->{after[0]}, fds {before[1]}->{after[1]}"
     return FaultResult(f"stop-{name}", saw, c.lost(), checks)
