@@ -578,7 +578,8 @@ def store_unwritable(c: Campaign, how: str) -> FaultResult:
     with c.client() as client:
         episode_id = c.open_acting(client, f"store-{how}")
         context = c.fs.full() if how == "full" else c.fs.read_only()
-        with context as what:
+        with context as state:
+            what = f"disk full ({state} bytes free)" if how == "full" else state
             reply = c.end(client, episode_id, True)
             readable = len(list(EpisodeStore(c.fs.store).records())) >= len(before)
         checks["EndEpisode says recorded=false"] = not reply.recorded
