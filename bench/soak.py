@@ -4,7 +4,8 @@ Against the stack `make up` runs (the default run dir's stack.json) when one run
 episodes (``--episode-store``); otherwise against a stack this starts itself as bench/faults.py does (free
 ports, the campaign's bundle, on which episodes of its first instruction Act and are recorded), stopped at the
 end. Each robot is a thread with its own GatewayClient; three in four episodes use observations that Act, one in
-four one that abstains. Every EndEpisode answered recorded=true is counted as acknowledged; at the end the store's
+four one that abstains. (`make up`'s default bootstrap bundle routes these random frames to Think and then
+Abstain, so against it few outcomes are recorded and StartEpisode includes a Think; the stack started here Acts.) Every EndEpisode answered recorded=true is counted as acknowledged; at the end the store's
 records of this run (tag ``soak``) are counted: the two must be equal.
 
 Prints per-RPC p50 / p99, errors by status code, acknowledged vs stored, and each service's RSS, threads and
