@@ -422,6 +422,7 @@ def start_chain(
     backbone: SyntheticBackbone,
     bundle: str | Path,
     *,
+    bundle_root: str | Path | None = None,
     episode_store: str | Path = "",
     server: ServerConfig | None = None,
     score_in_process: bool = False,
@@ -430,7 +431,8 @@ def start_chain(
     """The whole StartEpisode -> Step -> EndEpisode chain on port 0: synthetic embedding + policy (``backbone``),
     real scoring and router on ``bundle`` (the router's ``score_in_process`` as given), real gateway
     (``gateway_options``: further GatewayServiceConfig fields; ``route_in_process`` routes on ``bundle`` too).
-    Whatever started is stopped again if a later part fails to start."""
+    ReloadBundle names bundles under ``bundle_root`` (default: the folder ``bundle`` lies in, so its siblings
+    reload by their folder names). Whatever started is stopped again if a later part fails to start."""
     from services.gateway.config import GatewayServiceConfig
     from services.gateway.server import build_gateway_server
     from services.router.server import RouterServiceConfig, build_router_server
@@ -440,18 +442,20 @@ def start_chain(
         # server unset: each keeps its own default (the gateway and router want more threads than the rest)
         return config if server is None else dataclasses.replace(config, server=server)  # type: ignore[type-var]
 
+    root = str(Path(bundle).parent if bundle_root is None else bundle_root)
     started: list[Any] = []
     try:
         embedding = start_synthetic_embedding(backbone, server)
         started.append(embedding.stop)
         policy = start_synthetic_policy(backbone, server)
         started.append(policy.stop)
-        scoring = build_scoring_server(own(ScoringServiceConfig(bundle=str(bundle))))
+        scoring = build_scoring_server(own(ScoringServiceConfig(bundle=str(bundle), bundle_root=root)))
         started.append(lambda: scoring.stop(None))
         router = build_router_server(
             own(
                 RouterServiceConfig(
                     bundle=str(bundle),
+                    bundle_root=root,
                     scoring_target=f"127.0.0.1:{scoring.port}",
                     embedding_target=embedding.target,
                     score_in_process=score_in_process,
@@ -462,6 +466,7 @@ def start_chain(
         gateway_options.setdefault("startup_timeout_s", 60.0)
         if gateway_options.get("route_in_process"):
             gateway_options.setdefault("bundle", str(bundle))
+            gateway_options.setdefault("bundle_root", root)
         gateway = build_gateway_server(
             own(
                 GatewayServiceConfig(

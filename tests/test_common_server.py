@@ -154,7 +154,7 @@ def test_retries_only_idempotent_methods(echo_server):
         assert stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5).bundle_id == "echo"
         assert servicer.info_calls == 2  # the first attempt's UNAVAILABLE was retried by gRPC
         with pytest.raises(grpc.RpcError) as err:
-            stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path="x"), timeout=5)
+            stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name="x"), timeout=5)
         assert err.value.code() == grpc.StatusCode.UNAVAILABLE
         assert servicer.reload_calls == 1  # not idempotent: never retried
 

@@ -408,7 +408,12 @@ def test_routing_in_process_serves_the_router_api_metrics_and_reloads(world, tmp
     from att_wire.services import ROUTER_SERVICE
 
     stack, client = _start_stack(
-        world, tmp_path, route_in_process=True, bundle=str(world["bundle_path"]), speculative_first_chunk=True
+        world,
+        tmp_path,
+        route_in_process=True,
+        bundle=str(world["bundle_path"]),
+        bundle_root=str(world["bundle_path"].parent),
+        speculative_first_chunk=True,
     )
     stack["router"].stop()
     stack["scoring"].stop()
@@ -434,11 +439,12 @@ def test_routing_in_process_serves_the_router_api_metrics_and_reloads(world, tmp
 
         other = cached_synthetic_bundle(CACHE, SyntheticBackbone(backbone_id="synthetic:other"), seed=0)
         with pytest.raises(grpc.RpcError) as err:
-            router.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(other)), timeout=30)
+            router.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=other.name), timeout=30)
         assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "backbone" in err.value.details()
-        assert err.value.details().count(str(other)) == 1, err.value.details()
+        assert err.value.details().count(other.name) == 1, err.value.details()
+        assert str(other.parent) not in err.value.details()
         newer = cached_synthetic_bundle(CACHE, backbone, seed=1)
-        reloaded = router.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(newer)), timeout=30)
+        reloaded = router.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=newer.name), timeout=30)
         assert reloaded.bundle_id != info.bundle_id
         after = client.start_episode(backbone.observation("act task"))
         assert after.bundle_id == reloaded.bundle_id

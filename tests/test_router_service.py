@@ -65,6 +65,7 @@ def services(world):
     router = build_router_server(
         RouterServiceConfig(
             bundle=str(world["path_a"]),
+            bundle_root=str(world["path_a"].parent),
             scoring_target=f"127.0.0.1:{scoring.port}",
             embedding_target=embedding.target,
             settings=RouterSettings(score_timeout_s=2.0, think_timeout_s=1.0),
@@ -182,13 +183,13 @@ def test_failures_abstain_with_the_reason(services, world):
     embedding.controls.fail_code = None
     assert failed.decision == ABSTAIN and "think failed" in failed.reason
     # The router's bundle differs from the scoring service's: no evidence.
-    services["router"].servicer.router.holder.reload(world["path_b"])
+    services["router"].servicer.router.holder.reload(world["path_b"].name)
     mismatch = _route(stub, world, 0)
     assert mismatch.decision == ABSTAIN and "bundle" in mismatch.reason
     assert mismatch.initial_decision == tensor_pb2.DECISION_UNSPECIFIED
     info = stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5)
     assert info.bundle_id == CalibrationBundle.load(world["path_b"]).bundle_id
-    stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(world["path_a"])), timeout=30)
+    stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=world["path_a"].name), timeout=30)
     assert _route(stub, world, 0).decision == ACT
     # Scoring goes away: Abstain, never Act.
     services["scoring"].stop()
@@ -272,6 +273,7 @@ def test_in_process_scoring_decides_alike_without_the_scoring_service(services, 
     router = build_router_server(
         RouterServiceConfig(
             bundle=str(world["path_a"]),
+            bundle_root=str(world["path_a"].parent),
             score_in_process=True,
             scoring_target="",
             embedding_target=services["embedding"].target,
@@ -297,7 +299,7 @@ def test_in_process_scoring_decides_alike_without_the_scoring_service(services, 
         assert 'att_detector_score_count{detector="gmm_fused"} 3.0' in text
         assert "att_scored_embeddings_total 3.0" in text
 
-        reloaded = local.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(world["path_b"])), timeout=30)
+        reloaded = local.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=world["path_b"].name), timeout=30)
         after = _route(local, world, 0)
         assert after.bundle_id == reloaded.bundle_id == CalibrationBundle.load(world["path_b"]).bundle_id
         assert after.failure == ""  # the scores and the MLP come from one bundle: no mismatch is possible

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import threading
 from pathlib import Path
 
@@ -39,7 +40,11 @@ def bundles() -> dict[str, Path]:
 @pytest.fixture
 def scoring(bundles):
     built = build_scoring_server(
-        ScoringServiceConfig(bundle=str(bundles["a"]), server=ServerConfig(metrics_port=0))
+        ScoringServiceConfig(
+            bundle=str(bundles["a"]),
+            bundle_root=str(bundles["a"].parent),
+            server=ServerConfig(metrics_port=0),
+        )
     )
     channel = grpc.insecure_channel(f"127.0.0.1:{built.port}")
     yield built, scoring_pb2_grpc.ScoringStub(channel), channel
@@ -115,21 +120,24 @@ def test_reload_swaps_and_refuses_mismatched_bundles(scoring, bundles):
     b = CalibrationBundle.load(bundles["b"])
     assert a.bundle_id != b.bundle_id
     z_vis, z_text = _batch(3, seed=4)
-    info = stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(bundles["b"])), timeout=30)
-    assert info.bundle_id == b.bundle_id
+    info = stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=bundles["b"].name), timeout=30)
+    assert info.bundle_id == b.bundle_id and info.path == bundles["b"].name
     response = _score(stub, z_vis, z_text)
     assert response.bundle_id == b.bundle_id
     np.testing.assert_array_equal(from_proto(response.score_vector, "u"), b.score_vector(z_vis, z_text))
 
     with pytest.raises(grpc.RpcError) as err:
-        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(bundles["other"])), timeout=30)
+        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=bundles["other"].name), timeout=30)
     assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
     assert "synthetic:other" in err.value.details() or "vision_dim" in err.value.details()
+    assert (
+        str(bundles["other"].parent) not in err.value.details()
+    )  # the bundle is named, the server's path not
     with pytest.raises(grpc.RpcError) as err:
-        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(bundles["a"]) + "-missing"), timeout=30)
-    assert err.value.code() == grpc.StatusCode.NOT_FOUND and err.value.details().startswith("path")
+        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=bundles["a"].name + "-missing"), timeout=30)
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND and err.value.details().startswith("name")
     with pytest.raises(grpc.RpcError) as err:
-        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=""), timeout=30)
+        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=""), timeout=30)
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     # The refused bundles changed nothing.
     assert stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5).bundle_id == b.bundle_id
@@ -168,7 +176,7 @@ def test_reload_under_load_never_mixes_bundles(scoring, bundles):
     for t in threads:
         t.start()
     for i in range(6):
-        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(bundles["ab"[i % 2 == 0]])), timeout=30)
+        stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=bundles["ab"[i % 2 == 0]].name), timeout=30)
     stop.set()
     for t in threads:
         t.join(timeout=30)
@@ -189,3 +197,64 @@ def test_refuses_to_start_on_a_mismatched_bundle(bundles):
         )
     with pytest.raises(ValueError, match="bundle"):
         ScoringServiceConfig(bundle="")
+
+
+def test_reload_is_confined_to_the_bundle_root(bundles, tmp_path):
+    """ReloadBundle takes a name under --bundle-root: paths, "..", symlinks out of the root and hostile bytes are
+    INVALID_ARGUMENT naming the field, a missing name NOT_FOUND, a folder that is not a bundle
+    FAILED_PRECONDITION; no answer says anything about the file system outside the root."""
+    root = tmp_path / "bundles"
+    shutil.copytree(bundles["b"], root / "lab" / "b")
+    (root / "empty").mkdir()
+    (root / "inside").symlink_to(root / "lab" / "b")  # a symlink within the root is fine
+    (root / "escape").symlink_to(bundles["b"])  # a valid bundle, but outside the root
+    (root / "up").symlink_to("..")
+    (root / "loop").symlink_to("loop")
+    outside = tmp_path / "outside"
+    outside.mkdir()  # a folder that exists outside the root: no answer may tell it apart from a missing one
+    built = build_scoring_server(ScoringServiceConfig(bundle=str(bundles["a"]), bundle_root=str(root)))
+    channel = grpc.insecure_channel(f"127.0.0.1:{built.port}")
+    stub = scoring_pb2_grpc.ScoringStub(channel)
+
+    def reload(name: str):
+        return stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=name), timeout=30)
+
+    try:
+        b = CalibrationBundle.load(bundles["b"])
+        for name in ("lab/b", "inside"):
+            assert reload(name).bundle_id == b.bundle_id
+        refused = {
+            str(root / "lab" / "b"): grpc.StatusCode.INVALID_ARGUMENT,  # absolute, even inside the root
+            "/etc": grpc.StatusCode.INVALID_ARGUMENT,
+            "../outside": grpc.StatusCode.INVALID_ARGUMENT,
+            "lab/../lab/b": grpc.StatusCode.INVALID_ARGUMENT,
+            "lab//b": grpc.StatusCode.INVALID_ARGUMENT,
+            "./lab/b": grpc.StatusCode.INVALID_ARGUMENT,
+            "escape": grpc.StatusCode.INVALID_ARGUMENT,
+            "up/outside": grpc.StatusCode.INVALID_ARGUMENT,
+            "up": grpc.StatusCode.INVALID_ARGUMENT,
+            "loop": grpc.StatusCode.NOT_FOUND,  # a symlink loop inside the root names nothing
+            "lab\\b": grpc.StatusCode.INVALID_ARGUMENT,
+            "lab/b\x00": grpc.StatusCode.INVALID_ARGUMENT,
+            "x" * 5000: grpc.StatusCode.INVALID_ARGUMENT,
+            "lab/" + "y" * 300: grpc.StatusCode.INVALID_ARGUMENT,
+            "": grpc.StatusCode.INVALID_ARGUMENT,
+            "missing": grpc.StatusCode.NOT_FOUND,
+            "lab/missing/deeper": grpc.StatusCode.NOT_FOUND,
+            "empty": grpc.StatusCode.FAILED_PRECONDITION,
+            "lab": grpc.StatusCode.FAILED_PRECONDITION,
+            "lab/b/manifest.json": grpc.StatusCode.FAILED_PRECONDITION,
+        }
+        for name, code in refused.items():
+            with pytest.raises(grpc.RpcError) as err:
+                reload(name)
+            assert err.value.code() == code, (name[:40], err.value.code(), err.value.details())
+            assert err.value.details().startswith("name"), err.value.details()
+            if (
+                str(tmp_path) not in name
+            ):  # the caller's own string may come back, nothing else of the server's
+                assert str(tmp_path) not in err.value.details(), err.value.details()
+        assert stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5).path == "inside"
+    finally:
+        channel.close()
+        built.stop()

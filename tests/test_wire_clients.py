@@ -70,9 +70,9 @@ def test_scoring_client_scores_and_tells_its_bundle(chain):
         np.testing.assert_allclose(scores.score_vector, bundle.score_vector(z_vis, z_text), rtol=1e-6)
         err = _rpc_error(lambda: client.score(z_vis, z_text[:, :3]))
         assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("z_text")
-        assert client.reload_bundle(chain["path"]).bundle_id == bundle.bundle_id
-        err = _rpc_error(lambda: client.reload_bundle(""))
-        assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("path")
+        assert client.reload_bundle(chain["path"].name).bundle_id == bundle.bundle_id
+        err = _rpc_error(lambda: client.reload_bundle(str(chain["path"])))
+        assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("name")
 
 
 def test_router_client_classifies_routes_and_continues_a_think(chain):
@@ -101,9 +101,9 @@ def test_router_client_classifies_routes_and_continues_a_think(chain):
         two = np.stack([cases[0][0]] * 2)
         err = _rpc_error(lambda: client.route("wire-two", two, np.stack([cases[0][1]] * 2)))
         assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("z_vis")
-        assert client.reload_bundle(chain["path"]).bundle_id == bundle.bundle_id
-        err = _rpc_error(lambda: client.reload_bundle(""))
-        assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("path")
+        assert client.reload_bundle(chain["path"].name).bundle_id == bundle.bundle_id
+        err = _rpc_error(lambda: client.reload_bundle(str(chain["path"])))
+        assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("name")
 
 
 def test_embedding_and_policy_clients(chain):

@@ -88,6 +88,7 @@ def build_gateway_server(
         if config.route_in_process:
             local_router = embedded_router(
                 config.bundle,
+                config.bundle_root,
                 _bundle_expectation(embedding_info),
                 channels["embedding"],
                 registry,

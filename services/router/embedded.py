@@ -35,14 +35,16 @@ class EmbeddedRouter:
 
 def embedded_router(
     bundle: str,
+    bundle_root: str,
     expectation: BundleExpectation,
     embedding_channel: grpc.Channel,
     registry: CollectorRegistry,
     settings: RouterSettings,
 ) -> EmbeddedRouter:
     """A router on its own copy of ``bundle``, which must meet ``expectation`` (refused at startup and at every
-    reload otherwise); it scores in process and thinks through ``embedding_channel``."""
-    holder = BundleHolder(bundle, expectation)
+    reload otherwise; reloads by name under ``bundle_root``); it scores in process and thinks through
+    ``embedding_channel``."""
+    holder = BundleHolder(bundle, expectation, bundle_root)
     router = Router(
         holder,
         InProcessScoring(holder, ScoreMetrics(registry).observe),

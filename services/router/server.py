@@ -21,6 +21,7 @@ from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
+from services.common.paths import default_bundle_root
 from services.common.peers import Deadline, PeerError
 from services.common.server import (
     LATENCY_BUCKETS_S,
@@ -39,7 +40,12 @@ from services.router.core import (
     classify,
 )
 from services.router.peers import GrpcScoringPeer, GrpcThinkingPeer
-from services.scoring.core import BundleExpectation, BundleHolder, BundleMismatch, BundleMissing
+from services.scoring.core import (
+    BundleExpectation,
+    BundleHolder,
+    BundleMismatch,
+    BundleMissing,
+)
 from services.scoring.metrics import ScoreMetrics
 
 logger = logging.getLogger(__name__)
@@ -54,7 +60,11 @@ class RouterServiceConfig:
     """The router service: its bundle, its peers, their deadlines, where to listen."""
 
     bundle: str = field(
-        default="", metadata={"help": "calibration bundle path (required; the scoring service's)"}
+        default="", metadata={"help": "calibration bundle path to start on (required; the scoring service's)"}
+    )
+    bundle_root: str = field(
+        default_factory=lambda: str(default_bundle_root()),
+        metadata={"help": "the folder whose bundles ReloadBundle may load, by name relative to it"},
     )
     scoring_target: str = field(default="127.0.0.1:50053", metadata={"help": "scoring service host:port"})
     score_in_process: bool = field(
@@ -82,6 +92,8 @@ class RouterServiceConfig:
     def __post_init__(self) -> None:
         if not self.bundle:
             raise ValueError("bundle: a calibration bundle path is required")
+        if not self.bundle_root:
+            raise ValueError("bundle_root: must not be empty")
         required = ("embedding_target",) + (() if self.score_in_process else ("scoring_target",))
         for name in required:
             if not getattr(self, name):
@@ -206,9 +218,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
     def ReloadBundle(
         self, request: scoring_pb2.ReloadBundleRequest, context: grpc.ServicerContext
     ) -> scoring_pb2.BundleInfo:
-        if not request.path:
-            raise ValueError("path: must not be empty")
-        return scoring_pb2.BundleInfo(**self.router.holder.reload(request.path).info)
+        return scoring_pb2.BundleInfo(**self.router.holder.reload(request.name).info)
 
     @handle_errors()
     def GetBundleInfo(
@@ -234,7 +244,9 @@ class RouterServer:
 def build_router_server(config: RouterServiceConfig) -> RouterServer:
     """Loads the bundle, opens the peer channels (connecting lazily), starts, and marks SERVING."""
     holder = BundleHolder(
-        config.bundle, BundleExpectation(config.backbone_id, config.vision_dim, config.text_dim)
+        config.bundle,
+        BundleExpectation(config.backbone_id, config.vision_dim, config.text_dim),
+        config.bundle_root,
     )
     max_bytes = config.server.max_message_bytes
     registry = CollectorRegistry()

@@ -3,6 +3,10 @@
 A request takes one reference to the current bundle and uses it to the end, so a reload never changes the bundle
 under a request in flight; reloads are serialised and swap the reference only after the new bundle has loaded and
 passed the expectation check (backbone id and embedding sizes), so a bad bundle never replaces a good one.
+
+The bundle loaded at startup is the operator's path; a reload names a bundle under the holder's root
+(``services.common.paths.resolve_under``: absolute paths, ".." and symlinks out of the root are refused), and its
+errors quote that name, never a path of the server.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from services.common.paths import resolve_under
+
 logger = logging.getLogger(__name__)
 
 
@@ -24,7 +30,7 @@ class BundleMismatch(ValueError):
 
 
 class BundleMissing(LookupError):
-    """No bundle file at the path given."""
+    """No bundle at the path or under the name given."""
 
 
 @dataclass(frozen=True)
@@ -56,16 +62,22 @@ class BundleExpectation:
         )
 
 
-def load_bundle(path: str | Path, expectation: BundleExpectation) -> Any:
+def load_bundle(path: str | Path, expectation: BundleExpectation, *, name: str | None = None) -> Any:
     """``detector.CalibrationBundle.load`` plus our own expectation check.
 
-    Raises BundleMissing when there is no file, BundleMismatch for any bundle that cannot serve here.
+    Raises BundleMissing when there is nothing at ``path``, BundleMismatch for anything else that cannot serve
+    here (not a bundle, unreadable, corrupt, another backbone). With ``name`` (a client's name under a bundle
+    root) the messages say ``name`` where they would say the path.
     """
     from detector import BundleError, CalibrationBundle
 
     p = Path(path)
+    field_name, shown = ("name", repr(name)) if name is not None else ("path", repr(str(path)))
     if not str(path) or not p.exists():
-        raise BundleMissing(f"path: no bundle at {str(path)!r}")
+        where = " under the bundle root" if name is not None else ""
+        raise BundleMissing(f"{field_name}: no bundle {shown}{where}")
+    if not (p / "manifest.json").is_file():
+        raise BundleMismatch(f"{field_name}: {shown} is not a bundle (no manifest.json)")
     try:
         bundle = CalibrationBundle.load(
             p,
@@ -74,8 +86,12 @@ def load_bundle(path: str | Path, expectation: BundleExpectation) -> Any:
             text_dim=expectation.text_dim,
         )
     except BundleError as exc:
-        raise BundleMismatch(str(exc)) from exc  # CalibrationBundle.load's errors name the bundle already
-    expectation.check(bundle, str(p))
+        # CalibrationBundle.load's errors name the bundle by its path already
+        raise BundleMismatch(str(exc) if name is None else str(exc).replace(str(p), shown)) from exc
+    except (OSError, TypeError, AttributeError, KeyError, IndexError) as exc:
+        # unreadable files, or a manifest of the wrong shape that CalibrationBundle.load does not check
+        raise BundleMismatch(f"{field_name}: {shown} cannot be loaded ({type(exc).__name__})") from exc
+    expectation.check(bundle, str(p) if name is None else shown)
     return bundle
 
 
@@ -103,10 +119,13 @@ class LoadedBundle:
 
 
 class BundleHolder:
-    """The current bundle behind one reference, swapped atomically by ``reload``."""
+    """The current bundle behind one reference, swapped atomically by ``reload``.
 
-    def __init__(self, path: str | Path, expectation: BundleExpectation):
+    ``path`` (the first bundle) is the operator's; ``reload`` takes a name under ``root``."""
+
+    def __init__(self, path: str | Path, expectation: BundleExpectation, root: str | Path):
         bundle = load_bundle(path, expectation)
+        self.root = Path(root)
         self._expectation = expectation.pinned_to(bundle)
         self._current = LoadedBundle(bundle, str(path), bundle_info(bundle, str(path)))
         self._reload_lock = threading.Lock()
@@ -122,10 +141,14 @@ class BundleHolder:
     def expectation(self) -> BundleExpectation:
         return self._expectation
 
-    def reload(self, path: str | Path) -> LoadedBundle:
+    def reload(self, name: str) -> LoadedBundle:
+        """Loads the bundle ``name`` under ``root`` and swaps it in. UnsafeName (a ValueError) for a name that
+        is not a plain relative name or leads out of ``root``, BundleMissing, BundleMismatch. The BundleInfo
+        path of a reloaded bundle is its name."""
+        path = resolve_under(self.root, name, "name")
         with self._reload_lock:
-            bundle = load_bundle(path, self._expectation)
-            loaded = LoadedBundle(bundle, str(path), bundle_info(bundle, str(path)))
+            bundle = load_bundle(path, self._expectation, name=name)
+            loaded = LoadedBundle(bundle, name, bundle_info(bundle, name))
             previous = self._current
             self._current = loaded
         logger.info(

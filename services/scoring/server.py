@@ -12,6 +12,7 @@ from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.services import SCORING_SERVICE
 from att_wire.tensors import from_proto, to_proto
 from services.common.errors import handle_errors
+from services.common.paths import default_bundle_root
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.scoring.core import (
     BundleExpectation,
@@ -36,7 +37,11 @@ BUNDLE_ERRORS = {
 class ScoringServiceConfig:
     """The scoring service: which bundle, what it must match, where to listen."""
 
-    bundle: str = field(default="", metadata={"help": "calibration bundle path (required)"})
+    bundle: str = field(default="", metadata={"help": "calibration bundle path to start on (required)"})
+    bundle_root: str = field(
+        default_factory=lambda: str(default_bundle_root()),
+        metadata={"help": "the folder whose bundles ReloadBundle may load, by name relative to it"},
+    )
     expectation: BundleExpectation = field(default_factory=BundleExpectation, metadata={"flatten": True})
     max_batch: int = field(default=1024, metadata={"help": "largest batch one Score call may carry"})
     server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
@@ -44,6 +49,8 @@ class ScoringServiceConfig:
     def __post_init__(self) -> None:
         if not self.bundle:
             raise ValueError("bundle: a calibration bundle path is required")
+        if not self.bundle_root:
+            raise ValueError("bundle_root: must not be empty")
         if self.max_batch < 1:
             raise ValueError(f"max_batch: must be >= 1, got {self.max_batch}")
         for name in ("vision_dim", "text_dim"):
@@ -80,12 +87,9 @@ class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
     def ReloadBundle(
         self, request: scoring_pb2.ReloadBundleRequest, context: grpc.ServicerContext
     ) -> scoring_pb2.BundleInfo:
-        if not request.path:
-            self.reloads.labels("refused").inc()
-            raise ValueError("path: must not be empty")
         try:
-            loaded = self.scorer.holder.reload(request.path)
-        except (BundleMissing, BundleMismatch):
+            loaded = self.scorer.holder.reload(request.name)
+        except (ValueError, BundleMissing, BundleMismatch):
             self.reloads.labels("refused").inc()
             raise
         self.reloads.labels("loaded").inc()
@@ -111,7 +115,7 @@ class ScoringServer:
 
 def build_scoring_server(config: ScoringServiceConfig) -> ScoringServer:
     """Loads the bundle (raising if it cannot serve), then starts the server and marks it SERVING."""
-    holder = BundleHolder(config.bundle, config.expectation)
+    holder = BundleHolder(config.bundle, config.expectation, config.bundle_root)
     registry = CollectorRegistry()
     servicer = ScoringServicer(Scorer(holder, max_batch=config.max_batch), registry)
     server, port, handle = build_server(

@@ -98,9 +98,9 @@ class RouterClient(ServiceClient):
             self.stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=self.timeout_s)
         )
 
-    def reload_bundle(self, path: str) -> BundleInfo:
-        """Loads the router's own copy of the bundle at ``path``; Route abstains while it differs from the
-        scoring service's."""
+    def reload_bundle(self, name: str) -> BundleInfo:
+        """Loads the router's own copy of the bundle ``name`` under its --bundle-root (never a path); Route
+        abstains while it differs from the scoring service's."""
         return bundle_info_from_proto(
-            self.stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(path)), timeout=self.timeout_s)
+            self.stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=name), timeout=self.timeout_s)
         )

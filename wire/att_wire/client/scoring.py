@@ -82,8 +82,9 @@ class ScoringClient(ServiceClient):
             self.stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=self.timeout_s)
         )
 
-    def reload_bundle(self, path: str) -> BundleInfo:
-        """Loads the bundle at ``path`` (on the service's machine); requests in flight finish on the old one."""
+    def reload_bundle(self, name: str) -> BundleInfo:
+        """Loads the bundle ``name`` under the service's --bundle-root (a name such as "demo", never a path);
+        requests in flight finish on the old one."""
         return bundle_info_from_proto(
-            self.stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(path=str(path)), timeout=self.timeout_s)
+            self.stub.ReloadBundle(scoring_pb2.ReloadBundleRequest(name=name), timeout=self.timeout_s)
         )
