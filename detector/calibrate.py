@@ -93,7 +93,7 @@ def fit_detectors(
             projectors[name], mixtures[name] = projector, mixture
             if name == "gmm_vision":
                 projected_vision = projected
-    assert projected_vision is not None
+    assert projected_vision is not None  # noqa: S101  gmm_vision is always fitted (narrows the type)
     knn = NearestNeighborDetector().fit(projected_vision)
     logger.info(
         "fitted detectors on %d successful rollouts (+%d Think-augmented fused rows), D'=%s",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import pickle
 import sys
 from pathlib import Path
 
@@ -500,8 +499,8 @@ def test_bundle_round_trip_gives_identical_scores(
     def no_pickle(*args: object, **kwargs: object) -> None:
         raise AssertionError("bundle loading must never unpickle")
 
-    monkeypatch.setattr(pickle, "load", no_pickle)
-    monkeypatch.setattr(pickle, "loads", no_pickle)
+    monkeypatch.setattr("pickle.load", no_pickle)
+    monkeypatch.setattr("pickle.loads", no_pickle)
     loaded = CalibrationBundle.load(bundle_dir, backbone_id="synthetic-smolvla", vision_dim=48, text_dim=40)
     assert loaded.config == "gmm_fused" and loaded.score_vector_names == ("gmm_fused",)
     assert loaded.bundle_id == json.loads((bundle_dir / "manifest.json").read_text())["bundle_id"]

@@ -138,7 +138,7 @@ class So101HardwareConfig:
     def resolved_robot_id(self) -> str:
         if self.robot_id is not None:
             return self.robot_id
-        assert self.calibration is not None  # guaranteed by __post_init__
+        assert self.calibration is not None  # noqa: S101  guaranteed by __post_init__ (narrows the type)
         return self.calibration.stem
 
     def to_lerobot(self) -> SO101FollowerConfig:

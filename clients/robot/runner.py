@@ -391,7 +391,7 @@ class RobotRunner:
 
     def _close_abstained(self, result: EpisodeResult) -> None:
         # The gateway records acted episodes only; EndEpisode here just closes the episode.
-        assert result.episode_id is not None
+        assert result.episode_id is not None  # noqa: S101  narrows the type: only started episodes come here
         try:
             self.gateway.end_episode(result.episode_id, False)
         except grpc.RpcError as exc:
@@ -413,7 +413,7 @@ class RobotRunner:
             self.say("Please type y or n (or s to skip).")
 
     def _record_outcome(self, result: EpisodeResult) -> None:
-        assert result.episode_id is not None
+        assert result.episode_id is not None  # noqa: S101  narrows the type: only started episodes come here
         if self.loop.dry_run:
             self.say("[dry run] outcome not recorded.")
             return

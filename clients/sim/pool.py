@@ -34,7 +34,7 @@ def _worker_init(config_json: str, env_factory: Callable[..., Any] | None) -> No
 
 
 def _worker_run(spec_json: str) -> str:
-    assert _WORKER is not None, "worker not initialised"
+    assert _WORKER is not None, "worker not initialised"  # noqa: S101  set by the pool initialiser
     spec = EpisodeSpec(**json.loads(spec_json))
     try:
         return _WORKER.run(spec).to_json()

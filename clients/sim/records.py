@@ -158,7 +158,7 @@ def describe_error(exc: BaseException) -> str:
     if callable(code) and callable(details):
         try:
             return f"{code().name}: {details()}"
-        except Exception:  # not a real RpcError after all
+        except Exception:  # noqa: S110  not a real RpcError after all
             pass
     return f"{type(exc).__name__}: {exc}"
 

@@ -389,7 +389,7 @@ class EpisodeWorker:
     def _save_embeddings(self, record: EpisodeRecord, embeddings: dict[str, np.ndarray]) -> str:
         out_dir = self.config.embedding_dir
         out_dir.mkdir(parents=True, exist_ok=True)
-        name = hashlib.sha1(record.key.encode()).hexdigest()[:16] + ".npz"
+        name = hashlib.sha1(record.key.encode(), usedforsecurity=False).hexdigest()[:16] + ".npz"
         tmp = out_dir / (name + ".tmp.npz")
         np.savez(tmp, **embeddings)  # type: ignore[arg-type]
         os.replace(tmp, out_dir / name)

@@ -255,7 +255,8 @@ def index_context(demo: Demo) -> dict[str, Any]:
 
 def _code_spans(text: str) -> Markup:
     """Escaped text with its `code` spans (as in the stages' messages) as <code>."""
-    return Markup(re.sub(r"`([^`]+)`", r"<code>\1</code>", str(escape(text))))
+    escaped = str(escape(text))
+    return Markup(re.sub(r"`([^`]+)`", r"<code>\1</code>", escaped))  # noqa: S704  escaped above
 
 
 def _md_cell(text: str) -> str:

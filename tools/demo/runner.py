@@ -177,10 +177,10 @@ class StageRunner:
             log.flush()
             # A process group of its own: on Ctrl-C / SIGTERM / failure the whole group (att sim and its env
             # worker processes) is stopped by _kill_child, not just its leader.
-            self._child = subprocess.Popen(
+            self._child = subprocess.Popen(  # noqa: S603  argv is a list this tool built, no shell
                 argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True
             )
-            assert self._child.stdout is not None
+            assert self._child.stdout is not None  # noqa: S101  stdout=PIPE (narrows the type)
             while chunk := os.read(self._child.stdout.fileno(), 65536):
                 log.write(chunk)
                 log.flush()

@@ -213,7 +213,7 @@ class PickPlaceExpert:
         for name, fx in self.env.fixtures_dict.items():
             try:
                 bid = self.model.body(fx.root_body).id
-            except Exception:  # a fixture without its own body (rare); ignore for clearance
+            except Exception:  # noqa: S112  a fixture without its own body (rare); ignore for clearance
                 continue
             self._fixture_geoms[name] = collision_geoms(self.model, int(bid))
         self._gripper_geoms = {
@@ -358,7 +358,7 @@ class PickPlaceExpert:
         a = np.zeros(7)
         a[:3] = np.clip(POS_GAIN * (target - pos) - VEL_GAIN * vel, -1.0, 1.0)
         r_cur = _quat_xyzw_to_mat(raw_obs["robot0_eef_quat"])
-        assert self._r0 is not None
+        assert self._r0 is not None  # noqa: S101  set at reset (narrows the type)
         err = _mat_to_axis_angle(_rotz(yaw) @ self._r0 @ r_cur.T)
         a[3:6] = np.clip(0.8 * err / ORI_SCALE, -1.0, 1.0)
         a[6] = grip
@@ -370,7 +370,7 @@ class PickPlaceExpert:
         self.phase_t = 0
 
     def _yaw_now(self, raw_obs: dict[str, Any]) -> float:
-        assert self._r0 is not None
+        assert self._r0 is not None  # noqa: S101  set at reset (narrows the type)
         r = _quat_xyzw_to_mat(raw_obs["robot0_eef_quat"]) @ self._r0.T
         return float(np.arctan2(r[1, 0], r[0, 0]))
 
@@ -391,7 +391,7 @@ class PickPlaceExpert:
             self._grip_cmd = -1.0
             self._set("hover")
         plan = self._plan
-        assert plan is not None
+        assert plan is not None  # noqa: S101  planned above (narrows the type)
         hover = plan.point + np.array([0.0, 0.0, cfg.hover_height])
 
         if self.phase == "hover":
@@ -519,7 +519,7 @@ class PickPlaceExpert:
     def _plan_carry_z(self, pos: np.ndarray) -> float:
         """eef height that keeps the held object's bottom above obstacles between grasp and target."""
         g = self.goal
-        assert self._plan is not None
+        assert self._plan is not None  # noqa: S101  planned before it moves (narrows the type)
         obj_bottom = float(self._corners(g.obj)[:, 2].min())
         below = pos[2] - obj_bottom
         start = self._plan.point[:2]

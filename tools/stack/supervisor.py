@@ -182,7 +182,7 @@ def _start_process(name: str, argv: list[str], run_dir: Path, port: int, metrics
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n".encode())
         log.flush()
         # A session of its own: the service outlives `att stack up` and ignores the terminal's Ctrl-C.
-        popen = subprocess.Popen(
+        popen = subprocess.Popen(  # noqa: S603  argv is a list built from the stack config, no shell
             argv,
             stdin=subprocess.DEVNULL,
             stdout=log,
