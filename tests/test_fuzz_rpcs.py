@@ -1,0 +1,504 @@
+"""Every RPC of every att.v1 service, driven with random and hostile messages, answers a precise status.
+
+The services and their methods come from the generated descriptors of att.v1 (every ``*_pb2`` module of
+``att_wire.pb``), so a new RPC is fuzzed without touching this file, and a new service fails here until it has a
+server below. The servers are the real five, in this process on port 0: embedding and policy on the tiny
+offline SmolVLA, scoring and router on a synthetic bundle of that backbone's sizes, the gateway in front of them.
+
+Each request is either built from the descriptor alone (every field random: huge and empty strings, NUL bytes,
+NaN and infinities, unknown enum values, tensors of wrong shapes, dtypes and byte counts) or a well-formed request
+with a few fields replaced that way, so that the fuzz also gets past the first validation. Every answer must be
+OK with a non-empty response whose tensors decode, or a status other than UNKNOWN and INTERNAL; afterwards the
+server must still be SERVING on grpc.health.v1. Hypothesis is derandomized (CI runs the same examples) and has
+no deadline (a slow CI core is not a failure).
+"""
+
+# ruff: noqa: F811  (pytest fixtures imported from backbone_fixtures)
+from __future__ import annotations
+
+import importlib
+import os
+import pkgutil
+from collections.abc import Iterator
+from typing import Any
+
+import grpc
+import numpy as np
+import pytest
+from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
+from google.protobuf import message_factory
+from google.protobuf.descriptor import Descriptor, FieldDescriptor, MethodDescriptor
+from google.protobuf.message import Message
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import att_wire.pb
+from att_wire.observation import observation_to_proto
+from att_wire.pb import tensor_pb2
+from att_wire.tensors import TensorError, from_proto, to_proto
+from backbone import BackboneConfig
+from services.common.config import cache_dir
+from services.common.server import ServerConfig
+from testing.synthetic import SyntheticBackbone, cached_synthetic_bundle
+
+# Per RPC (19 of them); ATT_FUZZ_EXAMPLES=500 for a deeper search by hand.
+MAX_EXAMPLES = int(os.environ.get("ATT_FUZZ_EXAMPLES", "40"))
+MAX_MESSAGE = 1024 * 1024
+TIMEOUT_S = 30.0
+FORBIDDEN = (grpc.StatusCode.UNKNOWN, grpc.StatusCode.INTERNAL)
+
+
+def _discover() -> list[tuple[str, MethodDescriptor]]:
+    found = []
+    for module_info in pkgutil.iter_modules(att_wire.pb.__path__):
+        if not module_info.name.endswith("_pb2"):
+            continue
+        module = importlib.import_module(f"att_wire.pb.{module_info.name}")
+        for service in module.DESCRIPTOR.services_by_name.values():
+            found += [(service.full_name, method) for method in service.methods]
+    return sorted(found, key=lambda item: (item[0], item[1].name))
+
+
+RPCS = _discover()
+
+
+def _message_class(descriptor: Descriptor) -> type[Message]:
+    return message_factory.GetMessageClass(descriptor)
+
+
+# ---------------------------------------------------------------------------------------------------- values
+
+HOSTILE_TEXT = st.one_of(
+    st.text(max_size=24),
+    st.sampled_from(
+        [
+            "",
+            "\x00",
+            "a\x00b",
+            "../../../../etc/passwd",
+            "/etc",
+            "..",
+            "image",
+            "wrist_image",
+            "fuzz",
+            "demo",
+            " ",
+            "\n",
+            "\u202e",
+            "é" * 300,
+        ]
+    ),
+    st.integers(1000, 200_000).map(lambda n: "x" * n),
+)
+HOSTILE_BYTES = st.one_of(
+    st.binary(max_size=64),
+    st.just(b""),
+    st.just(b"\xff\xd8\xff\xe0" + b"\x00" * 32),
+    st.just(b"\x00" * 70_000),
+)
+FLOATS64 = st.floats(allow_nan=True, allow_infinity=True)
+FLOATS32 = st.floats(allow_nan=True, allow_infinity=True, width=32)
+INT32 = st.one_of(st.integers(-(2**31), 2**31 - 1), st.sampled_from([0, -1, 1, 2**31 - 1]))
+INT64 = st.one_of(st.integers(-(2**63), 2**63 - 1), st.integers(-3, 1 << 20))
+UINT32 = st.integers(0, 2**32 - 1)
+UINT64 = st.integers(0, 2**64 - 1)
+SHAPES = st.lists(st.one_of(st.integers(-2, 70), st.sampled_from([2**31, 2**40, 2**62])), max_size=4)
+
+_SCALARS: dict[int, st.SearchStrategy[Any]] = {
+    FieldDescriptor.TYPE_STRING: HOSTILE_TEXT,
+    FieldDescriptor.TYPE_BYTES: HOSTILE_BYTES,
+    FieldDescriptor.TYPE_DOUBLE: FLOATS64,
+    FieldDescriptor.TYPE_FLOAT: FLOATS32,
+    FieldDescriptor.TYPE_INT32: INT32,
+    FieldDescriptor.TYPE_SINT32: INT32,
+    FieldDescriptor.TYPE_SFIXED32: INT32,
+    FieldDescriptor.TYPE_INT64: INT64,
+    FieldDescriptor.TYPE_SINT64: INT64,
+    FieldDescriptor.TYPE_SFIXED64: INT64,
+    FieldDescriptor.TYPE_UINT32: UINT32,
+    FieldDescriptor.TYPE_FIXED32: UINT32,
+    FieldDescriptor.TYPE_UINT64: UINT64,
+    FieldDescriptor.TYPE_FIXED64: UINT64,
+    FieldDescriptor.TYPE_BOOL: st.booleans(),
+    FieldDescriptor.TYPE_ENUM: st.integers(-3, 12),  # proto3 enums are open: unknown values reach the server
+}
+
+
+ITEMSIZE = {1: 1, 2: 1, 3: 4, 4: 8, 5: 2, 6: 2, 7: 4, 8: 8, 9: 1}  # att.v1.DType -> bytes
+DIMS = st.sampled_from([0, 1, 1, 2, 3, 4, 8, 32, 64, 65])  # the tiny backbone's Dv 32, Dt 64, images 64
+
+
+@st.composite
+def tensors(draw: st.DrawFn) -> tensor_pb2.Tensor:
+    """Tensors that are wrong in one way or another, or right: a well-typed array of a nearby shape (float32
+    mostly, NaN and infinities sometimes, the byte count sometimes off), or dtype, shape and bytes drawn apart."""
+    if draw(st.booleans()):
+        dtype = draw(
+            st.sampled_from([np.float32, np.float32, np.float32, np.uint8, np.float64, np.int64, np.bool_])
+        )
+        shape = tuple(draw(st.lists(DIMS, min_size=1, max_size=3)))
+        if int(np.prod(shape)) > 20_000:
+            shape = shape[:1]
+        rng = np.random.default_rng(draw(st.integers(0, 2**16)))
+        array = (rng.normal(size=shape) * draw(st.sampled_from([1.0, 1e3, 1e30]))).astype(dtype)
+        if dtype == np.float32 and array.size and draw(st.booleans()):
+            array.flat[draw(st.integers(0, array.size - 1))] = draw(
+                st.sampled_from([np.nan, np.inf, -np.inf])
+            )
+        tensor = to_proto(array)
+        corruption = draw(st.sampled_from(["none", "none", "none", "short", "long", "shape"]))
+        if corruption == "short":
+            tensor.data = tensor.data[:-1]
+        elif corruption == "long":
+            tensor.data += b"\x00"
+        elif corruption == "shape":
+            tensor.shape.append(draw(st.integers(-1, 3)))
+        return tensor
+    dtype = draw(st.integers(-1, 12))
+    shape = draw(SHAPES)
+    kind = draw(st.sampled_from(["consistent", "random", "empty"]))
+    if kind == "consistent" and all(0 <= d <= 70 for d in shape):
+        size = int(np.prod(shape, dtype=np.int64)) * ITEMSIZE.get(dtype, 4)
+        fill = draw(st.sampled_from([b"\x00", b"\xff", b"\x7f\xc0\x00\x00", b"\x00\x00\x80\x7f", b"\x01"]))
+        data = (fill * (size // len(fill) + 1))[:size]
+    elif kind == "random":
+        data = draw(HOSTILE_BYTES)
+    else:
+        data = b""
+    return tensor_pb2.Tensor(dtype=dtype, shape=shape, data=data)
+
+
+def _fill(draw: st.DrawFn, message: Message, depth: int) -> None:
+    """Sets a random subset of the fields of ``message`` to random values (messages to depth 3)."""
+    for field in message.DESCRIPTOR.fields:
+        if not draw(st.booleans()):
+            continue
+        _set_random(draw, message, field, depth)
+
+
+def _random_message(draw: st.DrawFn, descriptor: Descriptor, depth: int) -> Message:
+    if descriptor.full_name == "att.v1.Tensor":
+        return draw(tensors())
+    message = _message_class(descriptor)()
+    if depth < 3:
+        _fill(draw, message, depth + 1)
+    return message
+
+
+def _set_random(draw: st.DrawFn, message: Message, field: FieldDescriptor, depth: int) -> None:
+    name = field.name
+    if field.message_type is not None and field.message_type.GetOptions().map_entry:
+        key_field, value_field = (
+            field.message_type.fields_by_name["key"],
+            field.message_type.fields_by_name["value"],
+        )
+        target = getattr(message, name)
+        for _ in range(draw(st.integers(0, 3))):
+            key = draw(_SCALARS[key_field.type])
+            if value_field.message_type is not None:
+                target[key].CopyFrom(_random_message(draw, value_field.message_type, depth))
+            else:
+                target[key] = draw(_SCALARS[value_field.type])
+        return
+    if field.is_repeated:
+        target = getattr(message, name)
+        del target[:]
+        count = draw(st.integers(0, 3 if field.message_type is not None else 6))
+        if field.message_type is not None:
+            target.extend(_random_message(draw, field.message_type, depth) for _ in range(count))
+        else:
+            target.extend(draw(_SCALARS[field.type]) for _ in range(count))
+        return
+    if field.message_type is not None:
+        getattr(message, name).CopyFrom(_random_message(draw, field.message_type, depth))
+        return
+    setattr(message, name, draw(_SCALARS[field.type]))
+
+
+def _perturb_tensor(draw: st.DrawFn, tensor: tensor_pb2.Tensor) -> None:
+    """One thing wrong with a well-formed tensor: its rows, its last dimension, its dtype, a NaN, its bytes."""
+    try:
+        array = from_proto(tensor, "seed")
+    except TensorError:  # already broken by an earlier mutation: break it afresh
+        tensor.CopyFrom(draw(tensors()))
+        return
+    how = draw(st.sampled_from(["rows", "rows", "columns", "dtype", "nan", "bytes", "rank"]))
+    if how in ("rows", "columns") and array.ndim:
+        axis = 0 if how == "rows" else array.ndim - 1
+        n = draw(DIMS)
+        array = (
+            np.resize(array, array.shape[:axis] + (n,) + array.shape[axis + 1 :])
+            if n
+            else array.take([], axis)
+        )
+    elif how == "dtype":
+        array = array.astype(draw(st.sampled_from([np.float64, np.float16, np.uint8, np.int32, np.bool_])))
+    elif how == "nan" and array.size and array.dtype.kind == "f":
+        array = array.copy()
+        array.flat[draw(st.integers(0, array.size - 1))] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+    elif how == "rank":
+        array = array.reshape(-1) if array.ndim > 1 else array[None]
+    tensor.CopyFrom(to_proto(array))
+    if how == "bytes":
+        tensor.data = tensor.data[: draw(st.integers(0, max(len(tensor.data) - 1, 0)))]
+
+
+def _mutate(draw: st.DrawFn, message: Message) -> None:
+    """Replaces or clears one field somewhere in ``message`` (descending into set sub-messages)."""
+    fields = message.DESCRIPTOR.fields
+    if not fields:
+        return
+    field = draw(st.sampled_from(list(fields)))
+    value = getattr(message, field.name)
+    if (
+        field.message_type is not None
+        and field.message_type.full_name == "att.v1.Tensor"
+        and not field.is_repeated
+        and message.HasField(field.name)
+        and draw(st.integers(0, 2))
+    ):
+        _perturb_tensor(draw, value)
+        return
+    descend = (
+        field.message_type is not None
+        and not field.is_repeated
+        and message.HasField(field.name)
+        and field.message_type.fields
+        and draw(st.booleans())
+    )
+    if descend:
+        _mutate(draw, value)
+    elif draw(st.integers(0, 4)) == 0:
+        message.ClearField(field.name)
+    else:
+        _set_random(draw, message, field, 1)
+
+
+# ------------------------------------------------------------------------------------------- well-formed seeds
+
+
+def _seed_values(world: dict[str, Any]) -> dict[str, Any]:
+    """Well-formed values by field name: a request of any att.v1 method starts from these where it has them."""
+    observation = observation_to_proto(*_obs_parts(make_observation(7, size=world["image_size"])))
+    return {
+        "observation": observation,
+        "observations": [observation],
+        "episode_id": "fuzz-episode",
+        "z_vis": to_proto(np.zeros((1, world["vision_dim"]), np.float32)),
+        "z_text": to_proto(np.zeros((1, world["text_dim"]), np.float32)),
+        "score_vector": to_proto(np.ones((1, world["score_dim"]), np.float32)),
+        "texts": ["pick up the bowl"],
+        "name": world["bundle_name"],
+        "success": True,
+    }
+
+
+def _obs_parts(obs: Any) -> tuple[Any, Any, str]:
+    return obs.images, obs.state, obs.instruction
+
+
+def _seed(descriptor: Descriptor, values: dict[str, Any]) -> Message:
+    message = _message_class(descriptor)()
+    for field in descriptor.fields:
+        if field.name not in values:
+            continue
+        value = values[field.name]
+        if field.is_repeated:
+            getattr(message, field.name).extend(value)
+        elif field.message_type is not None:
+            getattr(message, field.name).CopyFrom(value)
+        elif field.type == FieldDescriptor.TYPE_STRING and isinstance(value, str):
+            setattr(message, field.name, value)
+        elif field.type == FieldDescriptor.TYPE_BOOL and isinstance(value, bool):
+            setattr(message, field.name, value)
+    return message
+
+
+@st.composite
+def requests(draw: st.DrawFn, descriptor: Descriptor, values: dict[str, Any]) -> Message:
+    if draw(st.booleans()):
+        message = _random_message(draw, descriptor, 0)
+    else:
+        message = _seed(descriptor, values)
+        for _ in range(draw(st.integers(0, 3))):
+            _mutate(draw, message)
+    return message
+
+
+# ------------------------------------------------------------------------------------------------- the servers
+
+
+@pytest.fixture(scope="module")
+def world(tiny_backbone, tiny_checkpoint) -> Iterator[dict[str, Any]]:  # noqa: F811
+    from services.embedding.core import EmbeddingLimits
+    from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
+    from services.gateway.config import GatewayServiceConfig
+    from services.gateway.server import build_gateway_server
+    from services.policy.backend import LerobotPolicyBackend
+    from services.policy.server import PolicyServiceConfig, build_policy_server
+    from services.router.core import RouterSettings
+    from services.router.server import RouterServiceConfig, build_router_server
+    from services.scoring.server import ScoringServiceConfig, build_scoring_server
+
+    info = tiny_backbone.info
+    shape = SyntheticBackbone(
+        backbone_id=info.backbone_id, vision_dim=info.vision_dim, text_dim=info.text_dim
+    )
+    bundle = cached_synthetic_bundle(cache_dir(), shape, seed=0)
+    server = ServerConfig(port=0, max_message_bytes=MAX_MESSAGE, max_workers=4)
+    stops: list[Any] = []
+    try:
+        embedding = build_embedding_server(
+            EmbeddingServiceConfig(
+                backbone=BackboneConfig(checkpoint=str(tiny_checkpoint), think_max_new_tokens=4),
+                limits=EmbeddingLimits(max_batch=4, max_instruction_chars=200, max_new_tokens=8),
+                server=server,
+            ),
+            backbone=tiny_backbone,
+        )
+        stops.append(embedding.stop)
+        policy = build_policy_server(
+            PolicyServiceConfig(backbone=BackboneConfig(checkpoint=str(tiny_checkpoint)), server=server),
+            backend=LerobotPolicyBackend(tiny_backbone, chunk_length=4),
+        )
+        stops.append(policy.stop)
+        scoring = build_scoring_server(
+            ScoringServiceConfig(bundle=str(bundle), bundle_root=str(bundle.parent), server=server)
+        )
+        stops.append(scoring.stop)
+        router = build_router_server(
+            RouterServiceConfig(
+                bundle=str(bundle),
+                bundle_root=str(bundle.parent),
+                scoring_target=f"127.0.0.1:{scoring.port}",
+                embedding_target=f"127.0.0.1:{embedding.port}",
+                settings=RouterSettings(think_timeout_s=10.0, think_max_new_tokens=4),
+                server=server,
+            )
+        )
+        stops.append(router.stop)
+        gateway = build_gateway_server(
+            GatewayServiceConfig(
+                embedding_target=f"127.0.0.1:{embedding.port}",
+                router_target=f"127.0.0.1:{router.port}",
+                policy_target=f"127.0.0.1:{policy.port}",
+                scoring_target=f"127.0.0.1:{scoring.port}",
+                max_instruction_chars=200,
+                startup_timeout_s=60.0,
+                server=server,
+            )
+        )
+        stops.append(gateway.stop)
+        ports = {
+            "att.v1.Embedding": embedding.port,
+            "att.v1.Policy": policy.port,
+            "att.v1.Scoring": scoring.port,
+            "att.v1.Router": router.port,
+            "att.v1.Gateway": gateway.port,
+        }
+        options = [("grpc.max_send_message_length", 4 * MAX_MESSAGE)]
+        channels = {
+            name: grpc.insecure_channel(f"127.0.0.1:{port}", options=options) for name, port in ports.items()
+        }
+        from detector import CalibrationBundle
+
+        world = {
+            "channels": channels,
+            "image_size": info.image_height or 64,
+            "vision_dim": info.vision_dim,
+            "text_dim": info.text_dim,
+            "score_dim": len(CalibrationBundle.load(bundle).score_vector_names),
+            "bundle_name": bundle.name,
+        }
+        world["values"] = _seed_values(world)
+        yield world
+        for channel in channels.values():
+            channel.close()
+    finally:
+        for stop in reversed(stops):
+            stop()
+
+
+def test_every_service_has_a_server(world):
+    assert sorted({service for service, _ in RPCS}) == sorted(world["channels"]), (
+        "a new service needs a server"
+    )
+    assert len(RPCS) >= 19
+
+
+def test_the_well_formed_seeds_are_answered_ok(world):
+    """The seeds reach past validation (else the mutations around them would test little)."""
+    ok = set()
+    for service, method in RPCS:
+        request = _seed(method.input_type, world["values"])
+        try:
+            _call(world, service, method, request)
+            ok.add(method.name)
+        except grpc.RpcError as exc:
+            assert exc.code() not in FORBIDDEN, (method.full_name, exc.code(), exc.details())
+    assert {
+        "StartEpisode",
+        "Embed",
+        "EmbedText",
+        "Think",
+        "PredictChunk",
+        "Score",
+        "Route",
+        "Classify",
+    } <= ok, ok
+    assert {"ReloadBundle", "GetBundleInfo", "GetBackboneInfo"} <= ok, ok
+
+
+def _call(world: dict[str, Any], service: str, method: MethodDescriptor, request: Message) -> Message:
+    response_class = _message_class(method.output_type)
+    call = world["channels"][service].unary_unary(
+        f"/{service}/{method.name}",
+        request_serializer=lambda m: m.SerializeToString(),
+        response_deserializer=response_class.FromString,
+    )
+    return call(request, timeout=TIMEOUT_S)
+
+
+def _check_well_formed(message: Message, where: str) -> None:
+    """Every tensor in an OK response decodes; sub-messages likewise."""
+    for field, value in message.ListFields():
+        if field.message_type is None or field.message_type.GetOptions().map_entry:
+            continue
+        for item in value if field.is_repeated else [value]:
+            if field.message_type.full_name == "att.v1.Tensor":
+                from_proto(item, f"{where}.{field.name}")
+            else:
+                _check_well_formed(item, f"{where}.{field.name}")
+
+
+@pytest.mark.parametrize(("service", "method"), RPCS, ids=[f"{s.split('.')[-1]}.{m.name}" for s, m in RPCS])
+def test_rpc_answers_a_precise_status_and_keeps_serving(world, service: str, method: MethodDescriptor):
+    health = health_pb2_grpc.HealthStub(world["channels"][service])
+
+    @settings(
+        max_examples=MAX_EXAMPLES,
+        deadline=None,
+        derandomize=True,
+        database=None,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    )
+    @given(request=requests(method.input_type, world["values"]))
+    def fuzz(request: Message) -> None:
+        try:
+            response = _call(world, service, method, request)
+        except grpc.RpcError as exc:
+            code, details = exc.code(), exc.details() or ""
+            assert code not in FORBIDDEN, f"{method.full_name}: {code.name}: {details}"
+            # A deadline the client ran out of is a hang, not an answer.
+            assert not (code == grpc.StatusCode.DEADLINE_EXCEEDED and details == "Deadline Exceeded"), (
+                method.name
+            )
+        else:
+            if method.output_type.fields:
+                assert response.ListFields(), f"{method.full_name}: OK with an empty response"
+            _check_well_formed(response, method.output_type.name)
+        status = health.Check(health_pb2.HealthCheckRequest(service=service), timeout=10).status
+        assert status == health_pb2.HealthCheckResponse.SERVING, method.full_name
+
+    fuzz()
