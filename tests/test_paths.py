@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.common.paths import MAX_COMPONENT_BYTES, MAX_NAME_CHARS, UnsafeName, resolve_under
+from services.common.paths import MAX_COMPONENT_BYTES, MAX_NAME_CHARS, UnsafeName, bundle_root, resolve_under
 
 SETTINGS = settings(
     max_examples=200,
@@ -26,6 +26,14 @@ def root(tmp_path: Path) -> Path:
     (root / "out").symlink_to(tmp_path)
     (root / "a" / "up").symlink_to("../..")
     return root
+
+
+def test_the_bundle_root_defaults_to_the_caches_bundles(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("ATT_CACHE_DIR", str(tmp_path))
+    assert bundle_root() == bundle_root("") == tmp_path.resolve() / "bundles"
+    assert bundle_root("/srv/bundles") == Path("/srv/bundles")
 
 
 def test_plain_names_resolve_inside(root: Path) -> None:

@@ -21,9 +21,9 @@ MAX_NAME_CHARS = 1024
 MAX_COMPONENT_BYTES = 255  # NAME_MAX of the usual Linux file systems
 
 
-def default_bundle_root() -> Path:
-    """Where ReloadBundle finds bundles by name unless ``--bundle-root`` says otherwise: $ATT_CACHE_DIR/bundles."""
-    return cache_dir() / "bundles"
+def bundle_root(configured: str = "") -> Path:
+    """Where ReloadBundle finds bundles by name: ``--bundle-root`` if given, else $ATT_CACHE_DIR/bundles."""
+    return Path(configured) if configured else cache_dir() / "bundles"
 
 
 class UnsafeName(ValueError):

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from att_wire.observation import DEFAULT_MAX_INSTRUCTION_CHARS
-from services.common.paths import default_bundle_root
 from services.common.server import ServerConfig
 from services.gateway.core import GatewaySettings
 
@@ -32,8 +31,11 @@ class GatewayServiceConfig:
         default="", metadata={"help": "calibration bundle path, for route_in_process (required then)"}
     )
     bundle_root: str = field(
-        default_factory=lambda: str(default_bundle_root()),
-        metadata={"help": "with route_in_process: the folder whose bundles ReloadBundle may load, by name"},
+        default="",
+        metadata={
+            "help": "with route_in_process: the folder whose bundles ReloadBundle loads, by name; "
+            "empty: $ATT_CACHE_DIR/bundles"
+        },
     )
     think_timeout_s: float = field(
         default=120.0, metadata={"help": "deadline of a Think call with route_in_process, seconds"}

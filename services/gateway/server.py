@@ -20,6 +20,7 @@ from att_wire.pb import (
     tensor_pb2,
 )
 from att_wire.services import GATEWAY_SERVICE, IDEMPOTENT, ROUTER_SERVICE, SERVICE_BY_ROLE
+from services.common.paths import bundle_root
 from services.common.server import ServerHandle, build_server, serve_forever
 from services.gateway.config import GatewayServiceConfig
 from services.gateway.core import Gateway
@@ -88,7 +89,7 @@ def build_gateway_server(
         if config.route_in_process:
             local_router = embedded_router(
                 config.bundle,
-                config.bundle_root,
+                bundle_root(config.bundle_root),
                 _bundle_expectation(embedding_info),
                 channels["embedding"],
                 registry,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import grpc
 from prometheus_client import CollectorRegistry
@@ -35,7 +36,7 @@ class EmbeddedRouter:
 
 def embedded_router(
     bundle: str,
-    bundle_root: str,
+    bundle_root: str | Path,
     expectation: BundleExpectation,
     embedding_channel: grpc.Channel,
     registry: CollectorRegistry,

@@ -21,7 +21,7 @@ from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
-from services.common.paths import default_bundle_root
+from services.common.paths import bundle_root
 from services.common.peers import Deadline, PeerError
 from services.common.server import (
     LATENCY_BUCKETS_S,
@@ -63,8 +63,11 @@ class RouterServiceConfig:
         default="", metadata={"help": "calibration bundle path to start on (required; the scoring service's)"}
     )
     bundle_root: str = field(
-        default_factory=lambda: str(default_bundle_root()),
-        metadata={"help": "the folder whose bundles ReloadBundle may load, by name relative to it"},
+        default="",
+        metadata={
+            "help": "the folder whose bundles ReloadBundle loads, by name relative to it; "
+            "empty: $ATT_CACHE_DIR/bundles"
+        },
     )
     scoring_target: str = field(default="127.0.0.1:50053", metadata={"help": "scoring service host:port"})
     score_in_process: bool = field(
@@ -92,8 +95,6 @@ class RouterServiceConfig:
     def __post_init__(self) -> None:
         if not self.bundle:
             raise ValueError("bundle: a calibration bundle path is required")
-        if not self.bundle_root:
-            raise ValueError("bundle_root: must not be empty")
         required = ("embedding_target",) + (() if self.score_in_process else ("scoring_target",))
         for name in required:
             if not getattr(self, name):
@@ -246,7 +247,7 @@ def build_router_server(config: RouterServiceConfig) -> RouterServer:
     holder = BundleHolder(
         config.bundle,
         BundleExpectation(config.backbone_id, config.vision_dim, config.text_dim),
-        config.bundle_root,
+        bundle_root(config.bundle_root),
     )
     max_bytes = config.server.max_message_bytes
     registry = CollectorRegistry()

@@ -12,7 +12,7 @@ from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.services import SCORING_SERVICE
 from att_wire.tensors import from_proto, to_proto
 from services.common.errors import handle_errors
-from services.common.paths import default_bundle_root
+from services.common.paths import bundle_root
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.scoring.core import (
     BundleExpectation,
@@ -39,8 +39,11 @@ class ScoringServiceConfig:
 
     bundle: str = field(default="", metadata={"help": "calibration bundle path to start on (required)"})
     bundle_root: str = field(
-        default_factory=lambda: str(default_bundle_root()),
-        metadata={"help": "the folder whose bundles ReloadBundle may load, by name relative to it"},
+        default="",
+        metadata={
+            "help": "the folder whose bundles ReloadBundle loads, by name relative to it; "
+            "empty: $ATT_CACHE_DIR/bundles"
+        },
     )
     expectation: BundleExpectation = field(default_factory=BundleExpectation, metadata={"flatten": True})
     max_batch: int = field(default=1024, metadata={"help": "largest batch one Score call may carry"})
@@ -49,8 +52,6 @@ class ScoringServiceConfig:
     def __post_init__(self) -> None:
         if not self.bundle:
             raise ValueError("bundle: a calibration bundle path is required")
-        if not self.bundle_root:
-            raise ValueError("bundle_root: must not be empty")
         if self.max_batch < 1:
             raise ValueError(f"max_batch: must be >= 1, got {self.max_batch}")
         for name in ("vision_dim", "text_dim"):
@@ -115,7 +116,7 @@ class ScoringServer:
 
 def build_scoring_server(config: ScoringServiceConfig) -> ScoringServer:
     """Loads the bundle (raising if it cannot serve), then starts the server and marks it SERVING."""
-    holder = BundleHolder(config.bundle, config.expectation, config.bundle_root)
+    holder = BundleHolder(config.bundle, config.expectation, bundle_root(config.bundle_root))
     registry = CollectorRegistry()
     servicer = ScoringServicer(Scorer(holder, max_batch=config.max_batch), registry)
     server, port, handle = build_server(
