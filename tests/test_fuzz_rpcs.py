@@ -17,6 +17,7 @@ no deadline (a slow CI core is not a failure).
 from __future__ import annotations
 
 import importlib
+import itertools
 import os
 import pkgutil
 from collections.abc import Iterator
@@ -141,7 +142,8 @@ def tensors(draw: st.DrawFn) -> tensor_pb2.Tensor:
         if int(np.prod(shape)) > 20_000:
             shape = shape[:1]
         rng = np.random.default_rng(draw(st.integers(0, 2**16)))
-        array = (rng.normal(size=shape) * draw(st.sampled_from([1.0, 1e3, 1e30]))).astype(dtype)
+        with np.errstate(over="ignore", invalid="ignore"):  # 1e30 overflows float32 to inf, on purpose
+            array = (rng.normal(size=shape) * draw(st.sampled_from([1.0, 1e3, 1e30]))).astype(dtype)
         if dtype == np.float32 and array.size and draw(st.booleans()):
             array.flat[draw(st.integers(0, array.size - 1))] = draw(
                 st.sampled_from([np.nan, np.inf, -np.inf])
@@ -284,7 +286,7 @@ def _seed_values(world: dict[str, Any]) -> dict[str, Any]:
     return {
         "observation": observation,
         "observations": [observation],
-        "episode_id": "fuzz-episode",
+        "episode_id": "fuzz-episode",  # the world replaces it with a fresh id per request
         "z_vis": to_proto(np.zeros((1, world["vision_dim"]), np.float32)),
         "z_text": to_proto(np.zeros((1, world["text_dim"]), np.float32)),
         "score_vector": to_proto(np.ones((1, world["score_dim"]), np.float32)),
@@ -298,12 +300,13 @@ def _obs_parts(obs: Any) -> tuple[Any, Any, str]:
     return obs.images, obs.state, obs.instruction
 
 
-def _seed(descriptor: Descriptor, values: dict[str, Any]) -> Message:
+def _seed(service: str, descriptor: Descriptor, values: dict[str, Any]) -> Message:
     message = _message_class(descriptor)()
     for field in descriptor.fields:
         if field.name not in values:
             continue
         value = values[field.name]
+        value = value(service) if callable(value) else value
         if field.is_repeated:
             getattr(message, field.name).extend(value)
         elif field.message_type is not None:
@@ -316,11 +319,11 @@ def _seed(descriptor: Descriptor, values: dict[str, Any]) -> Message:
 
 
 @st.composite
-def requests(draw: st.DrawFn, descriptor: Descriptor, values: dict[str, Any]) -> Message:
+def requests(draw: st.DrawFn, service: str, descriptor: Descriptor, values: dict[str, Any]) -> Message:
     if draw(st.booleans()):
         message = _random_message(draw, descriptor, 0)
     else:
-        message = _seed(descriptor, values)
+        message = _seed(service, descriptor, values)
         for _ in range(draw(st.integers(0, 3))):
             _mutate(draw, message)
     return message
@@ -412,6 +415,25 @@ def world(tiny_backbone, tiny_checkpoint) -> Iterator[dict[str, Any]]:  # noqa: 
             "bundle_name": bundle.name,
         }
         world["values"] = _seed_values(world)
+        from att_wire.pb import gateway_pb2, gateway_pb2_grpc
+
+        gateway_stub = gateway_pb2_grpc.GatewayStub(channels["att.v1.Gateway"])
+        observation = world["values"]["observation"]
+
+        fresh = itertools.count()
+
+        def episode_id(service: str) -> str:
+            """For the gateway an episode it has just started (so Step and EndEpisode get past the lookup); for
+            the others an id they have not seen (so the router's Route is a first one)."""
+            if service != "att.v1.Gateway":
+                return f"fuzz-{next(fresh)}"
+            request = gateway_pb2.StartEpisodeRequest(observation=observation)
+            try:
+                return gateway_stub.StartEpisode(request, timeout=TIMEOUT_S).episode_id
+            except grpc.RpcError:  # e.g. the episode table is full: a made-up id then
+                return "fuzz-episode"
+
+        world["values"]["episode_id"] = episode_id
         yield world
         for channel in channels.values():
             channel.close()
@@ -431,7 +453,7 @@ def test_the_well_formed_seeds_are_answered_ok(world):
     """The seeds reach past validation (else the mutations around them would test little)."""
     ok = set()
     for service, method in RPCS:
-        request = _seed(method.input_type, world["values"])
+        request = _seed(service, method.input_type, world["values"])
         try:
             _call(world, service, method, request)
             ok.add(method.name)
@@ -483,7 +505,7 @@ def test_rpc_answers_a_precise_status_and_keeps_serving(world, service: str, met
         database=None,
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     )
-    @given(request=requests(method.input_type, world["values"]))
+    @given(request=requests(service, method.input_type, world["values"]))
     def fuzz(request: Message) -> None:
         try:
             response = _call(world, service, method, request)
