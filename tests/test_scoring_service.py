@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import threading
 from pathlib import Path
@@ -210,6 +211,9 @@ def test_reload_is_confined_to_the_bundle_root(bundles, tmp_path):
     (root / "escape").symlink_to(bundles["b"])  # a valid bundle, but outside the root
     (root / "up").symlink_to("..")
     (root / "loop").symlink_to("loop")
+    (root / "locked").mkdir()
+    shutil.copytree(bundles["b"], root / "locked" / "b")
+    (root / "locked").chmod(0o000)  # a folder this process may not read (as root it still can)
     outside = tmp_path / "outside"
     outside.mkdir()  # a folder that exists outside the root: no answer may tell it apart from a missing one
     built = build_scoring_server(ScoringServiceConfig(bundle=str(bundles["a"]), bundle_root=str(root)))
@@ -245,6 +249,8 @@ def test_reload_is_confined_to_the_bundle_root(bundles, tmp_path):
             "lab": grpc.StatusCode.FAILED_PRECONDITION,
             "lab/b/manifest.json": grpc.StatusCode.FAILED_PRECONDITION,
         }
+        if os.geteuid() != 0:
+            refused["locked/b"] = grpc.StatusCode.FAILED_PRECONDITION
         for name, code in refused.items():
             with pytest.raises(grpc.RpcError) as err:
                 reload(name)
@@ -256,5 +262,19 @@ def test_reload_is_confined_to_the_bundle_root(bundles, tmp_path):
                 assert str(tmp_path) not in err.value.details(), err.value.details()
         assert stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=5).path == "inside"
     finally:
+        (root / "locked").chmod(0o755)
         channel.close()
         built.stop()
+
+
+def test_an_unreadable_bundle_is_refused_not_an_internal_error(bundles, monkeypatch):
+    """A folder the service may not read (EACCES; the test may run as root, so the error is raised here)."""
+    from services.scoring.core import load_bundle
+
+    def denied(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "exists", denied)
+    with pytest.raises(BundleMismatch, match="^name: 'locked' cannot be read") as err:
+        load_bundle(bundles["b"], BundleExpectation(), name="locked")
+    assert str(bundles["b"]) not in str(err.value)

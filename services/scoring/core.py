@@ -73,10 +73,14 @@ def load_bundle(path: str | Path, expectation: BundleExpectation, *, name: str |
 
     p = Path(path)
     field_name, shown = ("name", repr(name)) if name is not None else ("path", repr(str(path)))
-    if not str(path) or not p.exists():
+    try:
+        exists, has_manifest = p.exists(), (p / "manifest.json").is_file()
+    except OSError as exc:  # e.g. a folder this process may not read
+        raise BundleMismatch(f"{field_name}: {shown} cannot be read ({type(exc).__name__})") from exc
+    if not str(path) or not exists:
         where = " under the bundle root" if name is not None else ""
         raise BundleMissing(f"{field_name}: no bundle {shown}{where}")
-    if not (p / "manifest.json").is_file():
+    if not has_manifest:
         raise BundleMismatch(f"{field_name}: {shown} is not a bundle (no manifest.json)")
     try:
         bundle = CalibrationBundle.load(
