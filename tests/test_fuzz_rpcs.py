@@ -494,8 +494,7 @@ def _check_well_formed(message: Message, where: str) -> None:
                 _check_well_formed(item, f"{where}.{field.name}")
 
 
-@pytest.mark.parametrize(("service", "method"), RPCS, ids=[f"{s.split('.')[-1]}.{m.name}" for s, m in RPCS])
-def test_rpc_answers_a_precise_status_and_keeps_serving(world, service: str, method: MethodDescriptor):
+def _fuzz(world: dict[str, Any], service: str, method: MethodDescriptor) -> None:
     health = health_pb2_grpc.HealthStub(world["channels"][service])
 
     @settings(
@@ -524,3 +523,79 @@ def test_rpc_answers_a_precise_status_and_keeps_serving(world, service: str, met
         assert status == health_pb2.HealthCheckResponse.SERVING, method.full_name
 
     fuzz()
+
+
+def _ids(rpcs: list[tuple[str, MethodDescriptor]]) -> list[str]:
+    return [f"{service.split('.')[-1]}.{method.name}" for service, method in rpcs]
+
+
+@pytest.mark.parametrize(("service", "method"), RPCS, ids=_ids(RPCS))
+def test_rpc_answers_a_precise_status_and_keeps_serving(world, service: str, method: MethodDescriptor):
+    _fuzz(world, service, method)
+
+
+# ------------------------------------------------------- the gateway routing in process, on episodes that Act
+
+GATEWAY_RPCS = [(s, m) for s, m in RPCS if s in ("att.v1.Gateway", "att.v1.Router")]
+
+
+@pytest.fixture(scope="module")
+def acting_world(tmp_path_factory) -> Iterator[dict[str, Any]]:
+    """The synthetic chain with the gateway routing in process (so it serves att.v1.Router too): its "act task"
+    episodes Act, so Step reaches the policy with the fuzzed observations."""
+    from detector import CalibrationBundle
+    from testing.synthetic import embeddings_by_decision, start_chain
+
+    backbone = SyntheticBackbone()
+    path = cached_synthetic_bundle(cache_dir(), backbone, seed=0)
+    bundle = CalibrationBundle.load(path)
+    backbone.embeddings["act task"] = embeddings_by_decision(bundle, backbone)[0]
+    chain = start_chain(
+        backbone,
+        path,
+        episode_store=tmp_path_factory.mktemp("fuzz-episodes"),
+        route_in_process=True,
+        server=ServerConfig(port=0, max_message_bytes=MAX_MESSAGE, max_workers=4),
+    )
+    channel = grpc.insecure_channel(chain.target, options=[("grpc.max_send_message_length", 4 * MAX_MESSAGE)])
+    try:
+        obs = backbone.observation("act task")
+        observation = observation_to_proto(obs["images"], obs["state"], obs["instruction"])
+        from att_wire.pb import gateway_pb2, gateway_pb2_grpc
+
+        gateway = gateway_pb2_grpc.GatewayStub(channel)
+        start = gateway.StartEpisode(
+            gateway_pb2.StartEpisodeRequest(observation=observation), timeout=TIMEOUT_S
+        )
+        assert start.decision == tensor_pb2.DECISION_ACT, start.reason
+        fresh = itertools.count()
+
+        def episode_id(service: str) -> str:
+            if service != "att.v1.Gateway":
+                return f"fuzz-{next(fresh)}"
+            request = gateway_pb2.StartEpisodeRequest(observation=observation)
+            try:
+                return gateway.StartEpisode(request, timeout=TIMEOUT_S).episode_id
+            except grpc.RpcError:
+                return "fuzz-episode"
+
+        values = {
+            "observation": observation,
+            "episode_id": episode_id,
+            "z_vis": to_proto(np.zeros((1, backbone.vision_dim), np.float32)),
+            "z_text": to_proto(np.zeros((1, backbone.text_dim), np.float32)),
+            "score_vector": to_proto(np.ones((1, len(bundle.score_vector_names)), np.float32)),
+            "name": path.name,
+            "success": True,
+        }
+        yield {"channels": {"att.v1.Gateway": channel, "att.v1.Router": channel}, "values": values}
+    finally:
+        channel.close()
+        chain.stop()
+
+
+@pytest.mark.parametrize(("service", "method"), GATEWAY_RPCS, ids=_ids(GATEWAY_RPCS))
+def test_gateway_routing_in_process_answers_a_precise_status(
+    acting_world, service: str, method: MethodDescriptor
+):
+    _fuzz(acting_world, service, method)
