@@ -138,7 +138,7 @@ def tests_section(out_dir: Path, require_run: bool) -> dict[str, Any]:
     proc = subprocess.run(
         [*cmd, "tests/test_gpu.py"], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False
     )
-    suite = ET.parse(junit).getroot()
+    suite = ET.parse(junit).getroot()  # noqa: S314  the junit file pytest just wrote here
     suite = suite.find("testsuite") if suite.tag == "testsuites" else suite
     assert suite is not None
     counts = {k: int(suite.get(k, 0)) for k in ("tests", "failures", "errors", "skipped")}

@@ -326,7 +326,8 @@ class CalibrationBundle:
 
     def baseline_scores(self, vis: F32, text: F32) -> F32:
         """A detector baseline's score (B, 1) for pre-validated float32 batches (logpZO's noise norm or SAFE's s)."""
-        assert self.baseline is not None
+        if self.baseline is None:
+            raise BundleError(f"config {self.config!r} has no baseline detector")
         features = self.detectors.features(BASELINE_INPUTS[self.config], vis, text)
         return self.baseline.scores(features).astype(np.float32)[:, None]
 

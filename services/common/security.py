@@ -49,7 +49,7 @@ logger = logging.getLogger(__name__)
 
 ROLES = ("robot", "service", "admin")
 TOKEN_FILE_VERSION = 1
-SERVICE_TOKEN_ENV = "ATT_SERVICE_TOKEN"  # deploy wiring: the token a service presents on its outbound hops
+SERVICE_TOKEN_ENV = "ATT_SERVICE_TOKEN"  # noqa: S105  a variable name, not a secret; deploy wiring: the token a service presents on its outbound hops
 
 # The flags as a server's command line spells them (ServerConfig is the nested ``server`` field of each service).
 TLS_DIR_FLAG = "--server-tls-dir"

@@ -30,6 +30,13 @@ class GatewayServiceConfig:
     bundle: str = field(
         default="", metadata={"help": "calibration bundle path, for route_in_process (required then)"}
     )
+    bundle_root: str = field(
+        default="",
+        metadata={
+            "help": "with route_in_process: the folder whose bundles ReloadBundle loads, by name; "
+            "empty: $ATT_CACHE_DIR/bundles"
+        },
+    )
     think_timeout_s: float = field(
         default=120.0, metadata={"help": "deadline of a Think call with route_in_process, seconds"}
     )

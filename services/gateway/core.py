@@ -782,7 +782,8 @@ class Gateway:
     # ---- EndEpisode ----------------------------------------------------------------------------------------
     def _record(self, record: EpisodeRecord) -> tuple[bool, str]:
         """(recorded, reason): a store that cannot write is said so to the robot, never a silent loss."""
-        assert self.store is not None
+        if self.store is None:
+            return False, "not recorded: this gateway has no episode store"
         try:
             self.store.append(record)
         except StoreWriteError as exc:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import grpc
 from prometheus_client import CollectorRegistry
@@ -35,14 +36,16 @@ class EmbeddedRouter:
 
 def embedded_router(
     bundle: str,
+    bundle_root: str | Path,
     expectation: BundleExpectation,
     embedding_channel: grpc.Channel,
     registry: CollectorRegistry,
     settings: RouterSettings,
 ) -> EmbeddedRouter:
     """A router on its own copy of ``bundle``, which must meet ``expectation`` (refused at startup and at every
-    reload otherwise); it scores in process and thinks through ``embedding_channel``."""
-    holder = BundleHolder(bundle, expectation)
+    reload otherwise; reloads by name under ``bundle_root``); it scores in process and thinks through
+    ``embedding_channel``."""
+    holder = BundleHolder(bundle, expectation, bundle_root)
     router = Router(
         holder,
         InProcessScoring(holder, ScoreMetrics(registry).observe),
