@@ -263,7 +263,7 @@ def test_scoring_service_and_router_serve_a_baseline_bundle(
     finally:
         channel.close()
         built.stop()
-    holder = BundleHolder(path, BundleExpectation())
+    holder = BundleHolder(path, BundleExpectation(), root=path.parent)
     router = Router(holder, InProcessScoring(holder), _NoThink(), RouterSettings())  # type: ignore[arg-type]
     expected = np.argmax(bundle.classify(bundle.score_vector(dataset.z_vis, dataset.z_text)), axis=1)
     seen = set()
