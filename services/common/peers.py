@@ -27,6 +27,19 @@ class PeerFailure:
         return f"{self.peer} {self.kind}"
 
 
+# The router's own fail-safe: the bundle does not fit the embeddings it was sent.
+BUNDLE_MISMATCH = PeerFailure("bundle", "mismatch")
+
+
+def failure_labels(peers: tuple[str, ...]) -> tuple[str, ...]:
+    """Every fail-safe label a process calling ``peers`` can count ("<peer> <kind>", and "bundle mismatch"): its
+    fail-safe counters start at zero with these, so ``rate()`` works before the first failure."""
+    return (
+        *(PeerFailure(peer, kind).label for peer in peers for kind in PEER_FAILURE_KINDS),
+        BUNDLE_MISMATCH.label,
+    )
+
+
 class PeerError(RuntimeError):
     """A call to ``peer`` failed; ``kind`` is one of PEER_FAILURE_KINDS, ``code`` the remote status name.
 

@@ -69,6 +69,8 @@ class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
         self.thinks = Counter(
             "att_think_total", "Think generations by parse result.", ["result"], registry=registry
         )
+        for result in ("parsed", "unparsed"):  # at zero from startup, so rate() works before the first Think
+            self.thinks.labels(result)
 
     @handle_errors(extra=ERRORS)
     def Embed(

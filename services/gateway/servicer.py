@@ -13,7 +13,7 @@ from att_wire.tensors import to_proto
 from detector.constants import Decision
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
-from services.common.peers import Deadline
+from services.common.peers import Deadline, failure_labels
 from services.common.server import LATENCY_BUCKETS_S
 from services.gateway.core import (
     DownstreamFailure,
@@ -34,6 +34,12 @@ ERRORS = {
     TooManyEpisodes: grpc.StatusCode.RESOURCE_EXHAUSTED,
 }
 OUTCOMES = {gateway_pb2.EPISODE_OUTCOME_SUCCESS: True, gateway_pb2.EPISODE_OUTCOME_FAILURE: False}
+# The label values the gateway's metrics can take, each series exported at zero from startup (rate() and the
+# dashboard work before the first episode). Failures: the gateway's peers, and those the router relays.
+EPISODE_OUTCOMES = ("success", "failure", "abstained", "policy_failed", "expired")
+THINK_RESOLUTIONS = (Decision.ACT, Decision.ABSTAIN)
+SPECULATION_RESULTS = ("used", "discarded")
+FAILSAFE_PEERS = ("embedding", "router", "policy", "scoring", "think")
 
 
 def timings_to_proto(t: StageTimings) -> tensor_pb2.StageTimings:
@@ -104,7 +110,7 @@ class GatewayMetrics:
         )
         self.episodes = Counter(
             "att_episodes_total",
-            "Closed episodes by outcome (success, failure, abstained, policy_failed, expired).",
+            f"Closed episodes by outcome ({', '.join(EPISODE_OUTCOMES)}).",
             ["outcome"],
             registry=registry,
         )
@@ -122,6 +128,19 @@ class GatewayMetrics:
         self.decision_of = functools.cache(self.decisions.labels)
         self.initial_decision_of = functools.cache(self.initial_decisions.labels)
         self.episodes_of = functools.cache(self.episodes.labels)
+        for decision in Decision:
+            self.decision_of(decision.label)
+            self.initial_decision_of(decision.label)
+        for resolution in THINK_RESOLUTIONS:
+            self.think.labels(resolution.label)
+        for reason in failure_labels(FAILSAFE_PEERS):
+            self.failsafe.labels(reason)
+        for stage in STAGES:
+            self.stage_of(stage)
+        for outcome in EPISODE_OUTCOMES:
+            self.episodes_of(outcome)
+        for speculation in SPECULATION_RESULTS:
+            self.speculative.labels(speculation)
 
     def observe_stages(self, timings: StageTimings, stages: tuple[str, ...]) -> None:
         for stage in stages:

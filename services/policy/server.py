@@ -67,6 +67,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             ["vision"],
             registry=registry,
         )
+        for vision in ("shared", "own"):  # at zero from startup, so rate() works before the first chunk
+            self.chunks.labels(vision)
 
     @handle_errors()
     def Reset(

@@ -21,7 +21,7 @@ from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
-from services.common.peers import Deadline, PeerError
+from services.common.peers import Deadline, PeerError, failure_labels
 from services.common.server import (
     LATENCY_BUCKETS_S,
     ServerConfig,
@@ -113,6 +113,9 @@ def route_result_to_proto(result: RouteResult) -> router_pb2.RouteResponse:
     )
 
 
+ROUTE_STAGES = ("score", "route", "think", "total")
+
+
 class RouterServicer(router_pb2_grpc.RouterServicer):
     def __init__(self, router: Router, registry: CollectorRegistry):
         self.router = router
@@ -144,6 +147,16 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         # labels() takes a lock and builds a key per call; every request asks for the same few children.
         self.decision_of = functools.cache(self.decisions.labels)
         self.stage_of = functools.cache(self.stage.labels)
+        # Every series a label can take, at zero from startup: rate() and the dashboard work before any traffic.
+        for decision in Decision:
+            self.decision_of("initial", decision.label)
+            self.decision_of("final", decision.label)
+        for resolution in (Decision.ACT, Decision.ABSTAIN):
+            self.think_resolutions.labels(resolution.label)
+        for reason in failure_labels(("scoring", "think")):
+            self.failures.labels(reason)
+        for stage in ROUTE_STAGES:
+            self.stage_of(stage)
 
     @handle_errors()
     def Classify(
@@ -168,7 +181,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             self.think_resolutions.labels((Decision.ABSTAIN if after is None else after).label).inc()
         if result.failure is not None:
             self.failures.labels(result.failure.label).inc()
-        for stage in ("score", "route", "think", "total"):
+        for stage in ROUTE_STAGES:
             if result.timings.get(stage):
                 self.stage_of(stage).observe(result.timings[stage])
 

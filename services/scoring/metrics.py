@@ -7,6 +7,7 @@ import functools
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
+from detector.constants import DETECTOR_NAMES
 from services.scoring.core import ScoreResult
 
 # Detector scores are distances (Mahalanobis, Euclidean in PCA space): spread buckets over three decades.
@@ -28,6 +29,8 @@ class ScoreMetrics:
         self.scored = Counter("att_scored_embeddings_total", "Embeddings scored.", registry=registry)
         # labels() takes a lock and builds a key per call; every request asks for the same few children.
         self.detector_score_of = functools.cache(self.detector_score.labels)
+        for name in DETECTOR_NAMES:  # at zero from startup, so rate() works before the first score
+            self.detector_score_of(name)
 
     def observe(self, result: ScoreResult) -> None:
         for column, name in enumerate(result.detector_names):

@@ -59,6 +59,8 @@ class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
         self.reloads = Counter(
             "att_bundle_reloads_total", "Bundle reload requests by result.", ["result"], registry=registry
         )
+        for result in ("loaded", "refused"):
+            self.reloads.labels(result)
 
     @handle_errors()
     def Score(
