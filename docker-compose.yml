@@ -8,6 +8,15 @@
 # (labelled by source, not by outcome: see tools/bootstrap.py) into the shared att-cache volume;
 # set both to paths inside that volume (or a mounted one) to serve a real checkpoint and calibration.
 # Validated without an engine by `docker-compose -f docker-compose.yml config` (tests/test_deploy.py).
+#
+# Plaintext, no tokens: each server binds 0.0.0.0 inside its container so its peers reach it over the private
+# compose network, which the servers refuse without TLS and tokens unless --server-allow-insecure-network is
+# given; it is given here because nothing outside this host reaches them: every port is published on 127.0.0.1
+# only (ATT_PUBLISH_HOST). To serve robots on a lab network, add the secure override, which turns on TLS and tokens
+# on all five services and every internal hop and drops that flag:
+#   docker compose -f docker-compose.yml -f docker-compose.secure.yml up -d   (docker-compose.secure.yml says how)
+# and only then publish the gRPC ports beyond this host (ATT_PUBLISH_HOST=0.0.0.0). Metrics, Prometheus and
+# Grafana stay on 127.0.0.1 either way.
 
 x-att-service: &att-service
   restart: unless-stopped
@@ -51,8 +60,9 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50052
       - --server-metrics-port=9102
+      - --server-allow-insecure-network=true
       - --backbone-device=cuda
-    ports: ["50052:50052", "9102:9102"]
+    ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50052:50052", "127.0.0.1:9102:9102"]
     deploy: *gpu
     depends_on:
       bootstrap:
@@ -74,9 +84,10 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50055
       - --server-metrics-port=9105
+      - --server-allow-insecure-network=true
       - --backend=lerobot
       - --backbone-device=cuda
-    ports: ["50055:50055", "9105:9105"]
+    ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50055:50055", "127.0.0.1:9105:9105"]
     deploy: *gpu
     depends_on:
       bootstrap:
@@ -98,7 +109,8 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50053
       - --server-metrics-port=9103
-    ports: ["50053:50053", "9103:9103"]
+      - --server-allow-insecure-network=true
+    ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50053:50053", "127.0.0.1:9103:9103"]
     depends_on:
       bootstrap:
         condition: service_completed_successfully
@@ -119,11 +131,12 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50054
       - --server-metrics-port=9104
+      - --server-allow-insecure-network=true
       - --scoring-target=scoring:50053
       # true: the router scores with its own copy of the bundle, one hop fewer per StartEpisode (docs/deployment.md)
       - --score-in-process=${ATT_ROUTER_SCORE_IN_PROCESS:-false}
       - --embedding-target=embedding:50052
-    ports: ["50054:50054", "9104:9104"]
+    ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50054:50054", "127.0.0.1:9104:9104"]
     depends_on:
       bootstrap:
         condition: service_completed_successfully
@@ -146,6 +159,7 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50051
       - --server-metrics-port=9101
+      - --server-allow-insecure-network=true
       - --embedding-target=embedding:50052
       - --scoring-target=scoring:50053
       - --router-target=router:50054
@@ -156,7 +170,7 @@ services:
       - --route-in-process=${ATT_GATEWAY_ROUTE_IN_PROCESS:-false}
       # true: the first PredictChunk runs alongside Embed and Route (docs/deployment.md)
       - --speculative-first-chunk=${ATT_GATEWAY_SPECULATIVE_FIRST_CHUNK:-false}
-    ports: ["50051:50051", "9101:9101"]
+    ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50051:50051", "127.0.0.1:9101:9101"]
     depends_on:
       embedding:
         condition: service_healthy
@@ -183,7 +197,7 @@ services:
     volumes:
       - ./deploy/prometheus:/etc/prometheus:ro
       - prometheus-data:/prometheus
-    ports: ["9090:9090"]
+    ports: ["127.0.0.1:9090:9090"]
     depends_on: [gateway, embedding, scoring, router, policy]
 
   grafana:
@@ -197,7 +211,7 @@ services:
       - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
       - ./deploy/grafana/dashboard.json:/var/lib/grafana/dashboards/att/dashboard.json:ro
       - grafana-data:/var/lib/grafana
-    ports: ["3000:3000"]
+    ports: ["127.0.0.1:3000:3000"]
     depends_on: [prometheus]
 
 volumes:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import shutil
 import socket
@@ -28,14 +29,16 @@ PROM_DIR = ROOT / "deploy" / "prometheus"
 RULES = PROM_DIR / "rules.yml"
 DASHBOARD = ROOT / "deploy" / "grafana" / "dashboard.json"
 COMPOSE = ROOT / "docker-compose.yml"
+SECURE_COMPOSE = ROOT / "docker-compose.secure.yml"
+INSECURE_FLAG = "--server-allow-insecure-network=true"
 PROMTOOL = shutil.which("promtool") or "/usr/bin/promtool"
 PROMETHEUS = shutil.which("prometheus") or "/usr/bin/prometheus"
 DOCKER_COMPOSE = shutil.which("docker-compose") or "/usr/bin/docker-compose"
 GPU_SERVICES = {"embedding", "policy"}
 
 
-def run(*argv: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(argv, cwd=cwd, capture_output=True, text=True, timeout=120)
+def run(*argv: str, cwd: Path = ROOT, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(argv, cwd=cwd, capture_output=True, text=True, timeout=120, env=env)
 
 
 def recording_rules() -> dict[str, str]:
@@ -176,12 +179,26 @@ def test_compose_rejects_a_broken_file(tmp_path: Path) -> None:
     assert run(DOCKER_COMPOSE, "-f", str(broken), "config", cwd=tmp_path).returncode != 0
 
 
+def published_ports(service: dict[str, Any]) -> set[tuple[str, int, int]]:
+    """(host ip, published, target) of each port, from either form `docker-compose config` writes."""
+    ports = set()
+    for entry in service["ports"]:
+        if isinstance(entry, dict):
+            ports.add((entry.get("host_ip", ""), int(entry["published"]), int(entry["target"])))
+        else:
+            host, published, target = str(entry).removesuffix("/tcp").rsplit(":", 2)
+            ports.add((host, int(published), int(target)))
+    return ports
+
+
 @pytest.mark.parametrize("name", SERVICE_NAMES)
 def test_compose_service_ports_health_check_and_gpu(compose: dict[str, Any], name: str) -> None:
     service = compose["services"][name]
     port, metrics = DEFAULT_PORTS[name], DEFAULT_METRICS_PORTS[name]
-    published = {(int(p["target"]), int(p["published"])) for p in service["ports"]}
-    assert published == {(port, port), (metrics, metrics)}
+    # Plaintext on the compose network (the flag says so), so nothing is published beyond this host.
+    assert published_ports(service) == {("127.0.0.1", port, port), ("127.0.0.1", metrics, metrics)}
+    assert "--server-host=0.0.0.0" in service["command"] and INSECURE_FLAG in service["command"]
+    assert not any(arg.startswith(("--server-tls-dir", "--server-auth-tokens")) for arg in service["command"])
     assert f"--server-port={port}" in service["command"]
     assert f"--server-metrics-port={metrics}" in service["command"]
     test = service["healthcheck"]["test"]
@@ -204,6 +221,102 @@ def test_compose_gateway_reaches_its_peers_by_service_name(compose: dict[str, An
     assert {"--route-in-process=false", "--speculative-first-chunk=false"} <= set(command)
     mounts = " ".join(str(v) for v in compose["services"]["prometheus"]["volumes"])
     assert "deploy/prometheus" in mounts
+
+
+def test_compose_prometheus_and_grafana_stay_on_this_host(compose: dict[str, Any]) -> None:
+    assert published_ports(compose["services"]["prometheus"]) == {("127.0.0.1", 9090, 9090)}
+    assert published_ports(compose["services"]["grafana"]) == {("127.0.0.1", 3000, 3000)}
+
+
+# ---- the secure override ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def secrets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """Real certificates (att certs), a real token file with a service and a robot token (att tokens), and the
+    service token's env file, as docker-compose.secure.yml documents them."""
+    from tools.certs import make_certificates
+    from tools.tokens import add_token
+
+    folder = tmp_path_factory.mktemp("secrets")
+    make_certificates(folder / "tls")
+    tokens = folder / "tokens.json"
+    service_token = add_token(tokens, "compose", "service")
+    add_token(tokens, "arm-1", "robot")
+    env_file = folder / "service.env"
+    env_file.write_text(f"ATT_SERVICE_TOKEN={service_token}\n")
+    env = {
+        **os.environ,  # as the base file's `config` sees it, so the two compare
+        "ATT_TLS_DIR": str(folder / "tls"),
+        "ATT_AUTH_TOKENS": str(tokens),
+        "ATT_SERVICE_ENV_FILE": str(env_file),
+    }
+    return {"folder": folder, "tokens": tokens, "service_token": service_token, "env": env}
+
+
+@pytest.fixture(scope="module")
+def secure_compose(secrets: dict[str, Any]) -> dict[str, Any]:
+    result = run(DOCKER_COMPOSE, "-f", str(COMPOSE), "-f", str(SECURE_COMPOSE), "config", env=secrets["env"])
+    assert result.returncode == 0, result.stderr
+    return yaml.safe_load(result.stdout)
+
+
+@pytest.mark.parametrize("name", SERVICE_NAMES)
+def test_secure_override_turns_on_tls_and_tokens_on_every_service(
+    compose: dict[str, Any], secure_compose: dict[str, Any], secrets: dict[str, Any], name: str
+) -> None:
+    from services.common.security import TokenTable, client_tls_files, load_server_tls
+
+    base, service = compose["services"][name], secure_compose["services"][name]
+    command = service["command"]
+    assert {"--server-tls-dir=/run/att/tls", "--server-auth-tokens=/run/secrets/att_tokens"} <= set(command)
+    assert INSECURE_FLAG not in command
+    # Everything else of the base's command is kept (the override restates the list, which replaces it).
+    assert [a for a in command if not a.startswith(("--server-tls-dir", "--server-auth-tokens"))] == [
+        a for a in base["command"] if a != INSECURE_FLAG
+    ]
+    assert f"{secrets['folder'] / 'tls'}:/run/att/tls:ro" in service["volumes"]
+    assert [s["source"] for s in service["secrets"]] == ["att_tokens"]
+    assert Path(secure_compose["secrets"]["att_tokens"]["file"]) == secrets["tokens"]
+    # The service token reaches the process in its environment only: never on a command line.
+    token = secrets["service_token"]
+    assert service["environment"]["ATT_SERVICE_TOKEN"] == token
+    assert not any(token in arg for arg in command + service["healthcheck"]["test"])
+    entry = TokenTable.load(secrets["tokens"]).lookup(token)
+    assert entry is not None and entry.role == "service"
+    # The mounted folder is one a server and its outbound hops accept (mutual TLS: ca.pem and a client pair).
+    assert load_server_tls(secrets["folder"] / "tls") is not None
+    assert client_tls_files(secrets["folder"] / "tls").cert is not None
+    test = service["healthcheck"]["test"]
+    assert test[:2] == ["CMD", "grpc_health_probe"] and f"-addr=127.0.0.1:{DEFAULT_PORTS[name]}" in test
+    assert {
+        "-tls",
+        "-tls-ca-cert=/run/att/tls/ca.pem",
+        "-tls-client-cert=/run/att/tls/client.pem",
+        "-tls-client-key=/run/att/tls/client.key",
+        f"-tls-server-name={name}",
+    } <= set(test)
+    # Ports and the GPU reservation are the base's.
+    assert published_ports(service) == published_ports(base)
+    assert service.get("deploy") == base.get("deploy")
+
+
+def test_secure_override_leaves_prometheus_grafana_and_the_bootstrap_alone(
+    compose: dict[str, Any], secure_compose: dict[str, Any]
+) -> None:
+    def normalised(
+        service: dict[str, Any],
+    ) -> dict[str, Any]:  # docker-compose lists volumes in no fixed order
+        return {**service, "volumes": sorted(service.get("volumes", []))}
+
+    for name in ("prometheus", "grafana", "bootstrap"):
+        assert normalised(secure_compose["services"][name]) == normalised(compose["services"][name])
+
+
+def test_secure_override_needs_the_service_token_file(secrets: dict[str, Any], tmp_path: Path) -> None:
+    env = dict(secrets["env"], ATT_SERVICE_ENV_FILE=str(tmp_path / "missing.env"))
+    result = run(DOCKER_COMPOSE, "-f", str(COMPOSE), "-f", str(SECURE_COMPOSE), "config", env=env)
+    assert result.returncode != 0 and "missing.env" in result.stderr
 
 
 @pytest.mark.parametrize("name", SERVICE_NAMES)
