@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import grpc
 import numpy as np
@@ -401,3 +403,192 @@ def test_a_service_past_the_deadline_is_named_and_everything_is_stopped(
     logged = {p.name for p in (tmp_path / "logs").iterdir()}
     assert logged == {f"{n}.log" for n in SERVICE_NAMES}
     assert len(started_pids) == 5 and pids_alive(started_pids) == []
+
+
+# ---- TLS and tokens (`att stack up --tls-dir DIR --auth-tokens FILE`) -----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """Real certificates (att certs) and a token file with a robot and an admin token (att tokens)."""
+    from tools.certs import make_certificates
+    from tools.tokens import add_token
+
+    folder = tmp_path_factory.mktemp("secured")
+    make_certificates(folder / "tls")
+    tokens = folder / "tokens.json"
+    robot = add_token(tokens, "arm-1", "robot")
+    admin = add_token(tokens, "ops", "admin")
+    return {"tls": folder / "tls", "tokens": tokens, "robot": robot, "admin": admin}
+
+
+def test_stack_passes_the_tls_dir_and_its_own_token_file_to_every_service(
+    tmp_path: Path, secured: dict[str, object]
+) -> None:
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(
+        ["stack", "up", "--run-dir", str(tmp_path), "--tls-dir", str(secured["tls"])]
+        + ["--auth-tokens", str(secured["tokens"])]
+    )
+    config = config_from_args(args)
+    assert config.tls_dir == str(secured["tls"]) and config.auth_tokens == str(secured["tokens"])
+    ports = {n: 7000 + i for i, n in enumerate(SERVICE_NAMES)}
+    artifacts = Artifacts(checkpoint="ckpt", bundle=str(tmp_path / "bundle"), bundle_kind="configured")
+    for name in SERVICE_NAMES:
+        built = service_config(name, config, ports, ports, artifacts, parse_service_options(name, []))
+        assert built.server.tls_dir == str(Path(str(secured["tls"])).resolve())
+        # The services read the run dir's file (the user's tokens and the stack's service token), not the user's.
+        assert built.server.auth_tokens == str(tmp_path.resolve() / "auth_tokens.json")
+        assert parse_service_flags(name, service_argv(config.python, name, built)[3:]) == built
+    # Without the flags nothing changes: plaintext, no tokens.
+    plain = service_config("gateway", StackConfig(run_dir=str(tmp_path)), ports, ports, artifacts, args)
+    assert plain.server.tls_dir is None and plain.server.auth_tokens is None
+    with pytest.raises(ValueError, match="tls_dir: .* is not a directory"):
+        StackConfig(tls_dir=str(tmp_path / "missing"))
+    with pytest.raises(ValueError, match="auth_tokens: .* is not a file"):
+        StackConfig(auth_tokens=str(tmp_path))
+
+
+def test_the_stack_makes_a_service_token_known_only_to_its_children(
+    tmp_path: Path, secured: dict[str, object]
+) -> None:
+    from services.common.security import SERVICE_TOKEN_ENV, TokenTable, read_token_file
+    from tools.stack.security import SERVICE_TOKEN_NAME, write_stack_tokens
+
+    user_file = Path(str(secured["tokens"]))
+    before = user_file.read_text()
+    config = StackConfig(run_dir=str(tmp_path), auth_tokens=str(user_file))
+    env = write_stack_tokens(config)
+    assert set(env) == {SERVICE_TOKEN_ENV}
+    path = tmp_path / "auth_tokens.json"
+    assert path.stat().st_mode & 0o777 == 0o600
+    assert env[SERVICE_TOKEN_ENV] not in path.read_text()  # hashes only
+    table = TokenTable.load(path)
+    entry = table.lookup(env[SERVICE_TOKEN_ENV])
+    assert entry is not None and (entry.name, entry.role) == (SERVICE_TOKEN_NAME, "service")
+    robot = table.lookup(str(secured["robot"]))
+    assert robot is not None and robot.role == "robot"  # the user's tokens are all there
+    assert user_file.read_text() == before  # and the user's file is left as it was
+    # A second stack makes a new token.
+    assert write_stack_tokens(config)[SERVICE_TOKEN_ENV] != env[SERVICE_TOKEN_ENV]
+    assert write_stack_tokens(StackConfig(run_dir=str(tmp_path))) == {}
+    # The stack's name is reserved.
+    from services.common.security import write_token_file
+
+    clash = tmp_path / "clash.json"
+    write_token_file(clash, [*read_token_file(user_file), *read_token_file(path)[-1:]])
+    with pytest.raises(StackError, match=f"named '{SERVICE_TOKEN_NAME}'"):
+        write_stack_tokens(StackConfig(run_dir=str(tmp_path / "other"), auth_tokens=str(clash)))
+
+
+def test_a_certificates_folder_without_a_server_pair_is_refused_before_anything_starts(
+    tmp_path: Path,
+) -> None:
+    (tmp_path / "tls").mkdir()
+    with pytest.raises(StackError, match="--server-tls-dir"):
+        supervisor.stack_up(all_free(tmp_path / "run", tls_dir=str(tmp_path / "tls")), progress=False)
+    assert not (tmp_path / "run" / "stack.json").exists() and not (tmp_path / "run" / "logs").exists()
+
+
+def observation_for(info: dict[str, Any], seed: int = 0) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    size = (info["image_height"], info["image_width"], 3)
+    return {
+        "images": {cam: rng.integers(0, 256, size).astype(np.uint8) for cam in info["cameras"]},
+        "state": rng.normal(size=info["state_dim"]).astype(np.float32),
+        "instruction": "pick up the black bowl and place it on the plate",
+    }
+
+
+@pytest.mark.slow
+def test_a_stack_with_tls_and_tokens_serves_a_robot_and_refuses_the_rest(
+    tmp_path: Path, artifacts: Artifacts, secured: dict[str, object], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from att_wire.client import GatewayClient, ScoringClient
+    from clients.connection import Connection
+    from clients.robot.cli import DeadlineGateway
+    from clients.sim.planning import RunConfig, preflight
+    from services.common.security import SERVICE_TOKEN_ENV, hash_token
+
+    tls = Path(str(secured["tls"]))
+    config = all_free(
+        tmp_path / "run",
+        bundle=artifacts.bundle,
+        tls_dir=str(tls),
+        auth_tokens=str(secured["tokens"]),
+        startup_timeout_s=600,
+        stop_grace_s=20,
+    )
+    up = supervisor.stack_up(config, progress=False)
+    try:
+        run_dir = up.run_dir
+        state = json.loads((run_dir / "stack.json").read_text())
+        assert state["tls_dir"] == str(tls.resolve()) and state["auth"] is True
+        assert "TLS" in supervisor.describe(up) and "tokens     required" in supervisor.describe(up)
+        # The service token is in the children's environment only: not on a command line, in stack.json or a log.
+        environ = Path(f"/proc/{up.by_name('gateway').pid}/environ").read_bytes().split(b"\0")
+        token = next(e for e in environ if e.startswith(f"{SERVICE_TOKEN_ENV}=".encode())).split(b"=", 1)[1]
+        assert hash_token(token.decode()) in (run_dir / "auth_tokens.json").read_text()
+        for proc in up.services:
+            assert token not in Path(f"/proc/{proc.pid}/cmdline").read_bytes()
+            assert token not in Path(proc.log).read_bytes()
+        assert token not in (run_dir / "stack.json").read_bytes()
+
+        # Health and `att stack status` speak TLS (with no token); plaintext reaches nothing.
+        assert [r["health"] for r in supervisor.stack_status(run_dir)] == ["SERVING"] * 5
+        parser = argparse.ArgumentParser()
+        register(parser.add_subparsers(dest="command"))
+        args = parser.parse_args(["stack", "status", "--run-dir", str(run_dir)])
+        assert args.func(args) == 0 and capsys.readouterr().out.count("SERVING") == 5
+        assert supervisor.health_status(up.target("gateway"), timeout_s=2) != "SERVING"
+
+        robot = Connection(
+            str(tls / "ca.pem"), str(tls / "client.pem"), str(tls / "client.key"), str(secured["robot"])
+        )
+        # att sim's client code path (its preflight asks the gateway what it expects) with the robot token.
+        sim = RunConfig(
+            modes=("routed",), gateway=up.target("gateway"), timeout_s=60, **dataclasses.asdict(robot)
+        )
+        assert "token" not in sim.to_dict() and str(secured["robot"]) not in repr(sim)
+        info = preflight(sim, check_image_size=False)["routed"]
+        assert info["action_dim"] > 0
+
+        # A whole episode through att robot's gateway (both its deadlines), with the robot token.
+        gateway = DeadlineGateway(up.target("gateway"), 120, 60, connection=robot)
+        try:
+            observation = observation_for(gateway.backbone_info())
+            start = gateway.start_episode(observation, tags={"suite": "test"})
+            assert start.episode_id and start.decision in ("act", "abstain") and start.bundle_id
+            if (
+                start.acts
+            ):  # the gateway reached embedding, router, scoring and policy over TLS with its token
+                assert np.isfinite(gateway.step(start.episode_id, observation)).all()
+            gateway.end_episode(start.episode_id, success=False)
+        finally:
+            gateway.close()
+        # Every hop answered (TLS and the stack's service token): no fail-safe Abstain was counted.
+        import urllib.request
+
+        page = f"http://127.0.0.1:{up.by_name('gateway').metrics_port}/metrics"
+        with urllib.request.urlopen(page, timeout=5) as r:
+            failsafe = [line for line in r.read().decode().splitlines() if line.startswith("att_failsafe")]
+        assert failsafe and all(line.endswith(" 0.0") for line in failsafe), failsafe
+
+        # No token: UNAUTHENTICATED. The robot's token on an admin call: PERMISSION_DENIED. The admin's: served.
+        anonymous_tls = dataclasses.replace(robot, token=None).security
+        with GatewayClient(up.target("gateway"), timeout_s=30, **anonymous_tls) as anonymous:
+            with pytest.raises(grpc.RpcError) as err:
+                anonymous.start_episode(observation)
+            assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        with ScoringClient(up.target("scoring"), timeout_s=30, **robot.security) as scoring:
+            with pytest.raises(grpc.RpcError) as err:
+                scoring.reload_bundle("bootstrap")  # refused before its argument is looked at
+            assert err.value.code() == grpc.StatusCode.PERMISSION_DENIED
+        admin = dataclasses.replace(robot, token=str(secured["admin"]))
+        with ScoringClient(up.target("scoring"), timeout_s=30, **admin.security) as scoring:
+            assert scoring.bundle_info().bundle_id == start.bundle_id
+    finally:
+        pids = [p.pid for p in up.services]
+        supervisor.stack_down(up.run_dir, grace_s=20)
+    assert pids_alive(pids) == [] and not (up.run_dir / "auth_tokens.json").exists()

@@ -20,6 +20,7 @@ import numpy as np
 from lerobot.robots.robot import Robot
 
 from att_wire.client import GatewayClient
+from clients.connection import Connection, add_connection_arguments, connection_from_args
 from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
 from clients.robot.runner import (
     FAILED_STATUSES,
@@ -58,6 +59,9 @@ class RobotClientConfig:
         default=None, metadata={"help": "send frames as JPEG of this quality (1-100); default: raw pixels"}
     )
     tags: dict[str, str] = field(default_factory=dict, metadata={"help": "extra episode tags (key=value)"})
+    connection: Connection = field(
+        default_factory=Connection, metadata={"help": "TLS files and token for the gateway (never printed)"}
+    )
 
     def __post_init__(self) -> None:
         if not self.instruction.strip():
@@ -78,10 +82,16 @@ class DeadlineGateway:
     """One GatewayClient per deadline: a generous one for StartEpisode / EndEpisode, a tight one for Step."""
 
     def __init__(
-        self, target: str, start_timeout_s: float, step_timeout_s: float, jpeg_quality: int | None = None
+        self,
+        target: str,
+        start_timeout_s: float,
+        step_timeout_s: float,
+        jpeg_quality: int | None = None,
+        connection: Connection | None = None,
     ) -> None:
-        self._start = GatewayClient(target, timeout_s=start_timeout_s, jpeg_quality=jpeg_quality)
-        self._step = GatewayClient(target, timeout_s=step_timeout_s, jpeg_quality=jpeg_quality)
+        security = (connection or Connection()).security
+        self._start = GatewayClient(target, timeout_s=start_timeout_s, jpeg_quality=jpeg_quality, **security)
+        self._step = GatewayClient(target, timeout_s=step_timeout_s, jpeg_quality=jpeg_quality, **security)
 
     def backbone_info(self) -> dict[str, Any]:
         return self._start.backbone_info()
@@ -177,6 +187,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--tag", type=_tag, action="append", default=[], metavar="KEY=VALUE", help=_help(top, "tags")
     )
+    add_connection_arguments(p)
     p.set_defaults(func=main)
 
 
@@ -209,6 +220,7 @@ def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
         image_size=args.image_size,
         jpeg_quality=args.jpeg_quality,
         tags=dict(args.tag),
+        connection=connection_from_args(args),
     )
 
 
@@ -236,7 +248,11 @@ def run(
         gateway_factory(config)
         if gateway_factory is not None
         else DeadlineGateway(
-            config.gateway, config.start_timeout_s, config.step_timeout_s, config.jpeg_quality
+            config.gateway,
+            config.start_timeout_s,
+            config.step_timeout_s,
+            config.jpeg_quality,
+            config.connection,
         )
     )
     robot = robot_factory(config.hardware)
@@ -258,7 +274,8 @@ def run(
             return 2
         mode = "DRY RUN (nothing will move)" if config.loop.dry_run else "LIVE"
         say(
-            f"{mode}: '{config.instruction}' x{config.episodes} via {config.gateway}, {config.loop.fps:g} Hz, "
+            f"{mode}: '{config.instruction}' x{config.episodes} via {config.gateway} "
+            f"({config.connection.describe()}), {config.loop.fps:g} Hz, "
             f"at most {config.loop.max_steps} steps, joint step limit {config.loop.max_joint_step_deg:g} deg. "
             "Ctrl-C stops safely."
         )

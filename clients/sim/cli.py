@@ -17,6 +17,8 @@ import logging
 import os
 from pathlib import Path
 
+from clients.connection import add_connection_arguments, connection_from_args
+
 logger = logging.getLogger(__name__)
 
 
@@ -82,6 +84,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="render the cameras on every step (default: only the frames sent to a service)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_connection_arguments(p)
     p.set_defaults(func=main)
 
 
@@ -119,6 +122,7 @@ def main(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             video_dir=None if args.video_dir is None else str(args.video_dir),
             render_every_step=args.render_every_step,
+            **dataclasses.asdict(connection_from_args(args)),
         )
         infos = preflight(config, check_image_size=args.image_size is not None)
         if args.image_size is None:

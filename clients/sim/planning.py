@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from clients.connection import Connection
 from clients.sim.libero_env import ACTION_DIM, CAMERAS, STATE_DIM, list_tasks
 from clients.sim.records import MODES, EpisodeSpec, RunnerError, describe_error
 
@@ -54,6 +55,16 @@ class RunConfig:
             "help": "write mp4 clips of the first episode (seed 0, first init state) of each task and mode"
         },
     )
+    tls_ca: str | None = field(
+        default=None, metadata={"help": "CA certificate (PEM): speak TLS to the services"}
+    )
+    tls_cert: str | None = field(default=None, metadata={"help": "client certificate (PEM) for mutual TLS"})
+    tls_key: str | None = field(default=None, metadata={"help": "the client certificate's key (PEM)"})
+    token: str | None = field(
+        default=None,
+        repr=False,
+        metadata={"help": "bearer token for the services; never written to the report, the cache or a log"},
+    )
 
     def __post_init__(self) -> None:
         self.suites = _csv(self.suites)
@@ -81,6 +92,10 @@ class RunConfig:
             raise RunnerError(f"settle_steps: must be >= 0, got {self.settle_steps}")
         if self.timeout_s <= 0:
             raise RunnerError(f"timeout_s: must be > 0, got {self.timeout_s}")
+        try:
+            self.connection  # noqa: B018 - validates the TLS files and the token
+        except ValueError as exc:
+            raise RunnerError(str(exc)) from None
         if self.tasks is not None:
             self.tasks = tuple(int(t) for t in self.tasks)
             if any(t < 0 for t in self.tasks):
@@ -90,8 +105,16 @@ class RunConfig:
     def embedding_dir(self) -> Path:
         return Path(self.cache_path).parent / "embeddings"
 
+    @property
+    def connection(self) -> Connection:
+        """The TLS files and token every client of the run uses."""
+        return Connection(self.tls_ca, self.tls_cert, self.tls_key, self.token)
+
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Everything but the token (this goes into the report and to the worker processes' arguments)."""
+        data = asdict(self)
+        del data["token"]
+        return data
 
 
 def plan_episodes(
@@ -148,7 +171,7 @@ def preflight(
     ):
         if mode not in config.modes:
             continue
-        client = cls(target, timeout_s=min(config.timeout_s, 10.0))
+        client = cls(target, timeout_s=min(config.timeout_s, 10.0), **config.connection.security)
         try:
             info = client.backbone_info()
         except Exception as exc:

@@ -23,13 +23,15 @@ logger = logging.getLogger(__name__)
 _WORKER: EpisodeWorker | None = None
 
 
-def _worker_init(config_json: str, env_factory: Callable[..., Any] | None) -> None:
+def _worker_init(config_json: str, env_factory: Callable[..., Any] | None, token: str | None) -> None:
+    """``token`` travels apart from the configuration (which leaves it out), through the pool's pipe."""
     global _WORKER
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     logging.basicConfig(level=logging.WARNING)
     data = json.loads(config_json)
     data["progress"] = False
+    data["token"] = token
     _WORKER = EpisodeWorker(RunConfig(**data), env_factory=env_factory)
 
 
@@ -68,7 +70,9 @@ def episode_results(
         return
     ctx = multiprocessing.get_context("spawn")
     n = min(config.workers, len(todo))
-    with ctx.Pool(n, initializer=_worker_init, initargs=(json.dumps(config.to_dict()), env_factory)) as pool:
+    with ctx.Pool(
+        n, initializer=_worker_init, initargs=(json.dumps(config.to_dict()), env_factory, config.token)
+    ) as pool:
         # Contiguous blocks keep one task on one worker, so each env is built once per block.
         for line in pool.imap(_worker_run, [_spec_json(s) for s in _interleave_blocks(todo, n)], chunksize=1):
             yield EpisodeRecord.from_dict(json.loads(line))

@@ -109,7 +109,9 @@ class EpisodeWorker:
         if self._policy is None:
             from att_wire.client import PolicyClient
 
-            self._policy = PolicyClient(self.config.policy, timeout_s=self.config.timeout_s)
+            self._policy = PolicyClient(
+                self.config.policy, timeout_s=self.config.timeout_s, **self.config.connection.security
+            )
         return self._policy
 
     @property
@@ -117,7 +119,9 @@ class EpisodeWorker:
         if self._gateway is None:
             from att_wire.client import GatewayClient
 
-            self._gateway = GatewayClient(self.config.gateway, timeout_s=self.config.timeout_s)
+            self._gateway = GatewayClient(
+                self.config.gateway, timeout_s=self.config.timeout_s, **self.config.connection.security
+            )
         return self._gateway
 
     @property
@@ -125,7 +129,9 @@ class EpisodeWorker:
         if self._embedding is None:
             from att_wire.client import EmbeddingClient
 
-            self._embedding = EmbeddingClient(self.config.embedding, timeout_s=self.config.timeout_s)
+            self._embedding = EmbeddingClient(
+                self.config.embedding, timeout_s=self.config.timeout_s, **self.config.connection.security
+            )
         return self._embedding
 
     def _task(self, suite: str, variant: str, task_id: int) -> Any:

@@ -14,6 +14,11 @@ of ``make demo`` when it exists and otherwise the bootstrap bundle of :mod:`tool
 Ports: flag > environment variable (deploy wiring, e.g. ``ATT_GATEWAY_PORT``, ``ATT_SCORING_METRICS_PORT``) >
 default (gateway 50051, embedding 50052, scoring 50053, router 50054, policy 50055; metrics 9101..9105).
 Port 0 means "a free port", chosen here before the processes start so the gateway knows where its peers are.
+
+Security (docs/deployment.md): ``--tls-dir DIR`` (from ``att certs``) puts all five services and every internal hop
+on TLS, mutual when DIR holds ca.pem; ``--auth-tokens FILE`` (from ``att tokens``) makes every service require a
+token of a role allowed the call, and the stack makes a service token of its own for the internal hops (in the
+children's environment only). stack.json records the TLS folder and whether tokens are on, never a token.
 """
 
 from __future__ import annotations
@@ -95,6 +100,8 @@ def config_from_args(args: argparse.Namespace) -> StackConfig:
         startup_timeout_s=args.timeout,
         stop_grace_s=args.grace,
         extra_args=extra,
+        tls_dir=args.tls_dir or "",
+        auth_tokens=args.auth_tokens or "",
     )
 
 
@@ -223,6 +230,20 @@ def register(subparsers: Any) -> None:
         stack.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for SERVING")
         # Services take their own shutdown grace (5 s) plus interpreter teardown (torch): seconds on a busy CPU.
         stack.add_argument("--grace", type=float, default=20.0, help="seconds between SIGTERM and SIGKILL")
+        stack.add_argument(
+            "--tls-dir",
+            default=None,
+            metavar="DIR",
+            help="certificates folder (`att certs --out DIR`): all five serve TLS, mutual as ca.pem is there, "
+            "and their hops, health probes and `att stack status` speak it",
+        )
+        stack.add_argument(
+            "--auth-tokens",
+            default=None,
+            metavar="FILE",
+            help="token file (`att tokens add`): all five require a token of a role allowed the call; the stack "
+            "makes its own service token for the internal hops",
+        )
         stack.add_argument(
             "--service-arg",
             action="append",

@@ -47,6 +47,10 @@ CONFIG_CLASSES: dict[str, tuple[str, str]] = {
 }
 
 
+# In the run dir: the user's tokens plus the stack's service token (hashes only, 0600), while a stack runs.
+STACK_TOKENS_FILE = "auth_tokens.json"
+
+
 class StackError(RuntimeError):
     """The stack could not start, stop or be inspected; the message names the service and its log."""
 
@@ -114,6 +118,20 @@ class StackConfig:
         },
     )
     python: str = field(default=sys.executable, metadata={"help": "interpreter that runs the services"})
+    tls_dir: str = field(
+        default="",
+        metadata={
+            "help": "certificates folder (`att certs`): all five serve TLS (mutual: ca.pem is there) and speak "
+            "it on their hops; empty = plaintext"
+        },
+    )
+    auth_tokens: str = field(
+        default="",
+        metadata={
+            "help": "token file (`att tokens`): all five require tokens; the stack adds a service token of its "
+            "own for the internal hops; empty = no tokens"
+        },
+    )
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -140,10 +158,21 @@ class StackConfig:
             raise ValueError(f"checkpoint: {self.checkpoint} does not exist")
         if self.bundle and not Path(self.bundle).exists():
             raise ValueError(f"bundle: {self.bundle} does not exist")
+        if self.tls_dir and not Path(self.tls_dir).is_dir():
+            raise ValueError(f"tls_dir: {self.tls_dir} is not a directory (make one with `att certs --out`)")
+        if self.auth_tokens and not Path(self.auth_tokens).is_file():
+            raise ValueError(
+                f"auth_tokens: {self.auth_tokens} is not a file (make one with `att tokens add`)"
+            )
 
     @property
     def run_path(self) -> Path:
         return Path(self.run_dir) if self.run_dir else default_run_dir()
+
+    @property
+    def stack_tokens_path(self) -> Path | None:
+        """The token file the services read: the user's tokens and the stack's own service token (auth only)."""
+        return self.run_path / STACK_TOKENS_FILE if self.auth_tokens else None
 
     def port(self, service: str) -> int:
         """Flag, then ATT_<NAME>_PORT, then the default."""
@@ -250,8 +279,14 @@ def service_config(
     """
     cls = config_class(name)
     target = {peer: f"{config.host}:{ports[peer]}" for peer in SERVICE_NAMES}
+    tokens = config.stack_tokens_path
     server = dataclasses.replace(
-        field_default(cls, "server"), host=config.host, port=ports[name], metrics_port=metrics[name]
+        field_default(cls, "server"),
+        host=config.host,
+        port=ports[name],
+        metrics_port=metrics[name],
+        tls_dir=str(Path(config.tls_dir).resolve()) if config.tls_dir else None,
+        auth_tokens=str(tokens.resolve()) if tokens is not None else None,
     )
     values: dict[str, Any] = {"server": server}
     if name == "gateway":

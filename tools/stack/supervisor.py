@@ -21,11 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from att_wire.channel import ChannelSecurity, create_channel
 from services.common.config import to_argv
 from tools.stack.artifacts import bundle_is_bootstrap, resolve_artifacts
 from tools.stack.config import (
     ENV_PREFIX,
     SERVICE_NAMES,
+    STACK_TOKENS_FILE,
     Artifacts,
     StackConfig,
     StackError,
@@ -35,6 +37,7 @@ from tools.stack.config import (
     resolve_ports,
     service_config,
 )
+from tools.stack.security import check_tls_dir, probe_security, write_stack_tokens
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +68,13 @@ class Stack:
     host: str
     services: list[ServiceProcess]
     artifacts: Artifacts
+    tls_dir: str | None = None  # the certificates folder every service serves TLS with
+    auth: bool = False  # whether every service requires tokens
+
+    @property
+    def security(self) -> ChannelSecurity:
+        """What a client of this stack's health (and nothing else: no token) needs: its CA, and its client pair."""
+        return probe_security(self.tls_dir)
 
     def target(self, name: str) -> str:
         return f"{self.host}:{self.by_name(name).port}"
@@ -85,12 +95,13 @@ def service_argv(python: str, name: str, config: Any) -> list[str]:
 # Health
 
 
-def health_status(target: str, timeout_s: float = 1.0) -> str:
-    """grpc.health.v1 status of the server as a whole ("SERVING", "NOT_SERVING", ...) or "UNREACHABLE"."""
+def health_status(target: str, timeout_s: float = 1.0, security: ChannelSecurity | None = None) -> str:
+    """grpc.health.v1 status of the server as a whole ("SERVING", "NOT_SERVING", ...) or "UNREACHABLE";
+    over TLS with ``security`` (:func:`probe_security`)."""
     import grpc
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    with grpc.insecure_channel(target) as channel:
+    with create_channel(target, **(security or {})) as channel:
         try:
             reply = health_pb2_grpc.HealthStub(channel).Check(
                 health_pb2.HealthCheckRequest(service=""), timeout=timeout_s
@@ -169,13 +180,23 @@ def clear_state(run_dir: Path, procs: Sequence[ServiceProcess]) -> None:
             (run_dir / f"{proc.name}.pid").unlink()
     with contextlib.suppress(FileNotFoundError):
         (run_dir / STATE_FILE).unlink()
+    with contextlib.suppress(FileNotFoundError):  # the service token's hash dies with the stack
+        (run_dir / STACK_TOKENS_FILE).unlink()
 
 
-def _start_process(name: str, argv: list[str], run_dir: Path, port: int, metrics_port: int) -> ServiceProcess:
+def _start_process(
+    name: str,
+    argv: list[str],
+    run_dir: Path,
+    port: int,
+    metrics_port: int,
+    environ: Mapping[str, str] | None = None,
+) -> ServiceProcess:
+    """Starts one service; ``environ`` is added to this process's environment (deploy wiring: the service token)."""
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     log_path = logs / f"{name}.log"
-    env = dict(os.environ)
+    env = dict(os.environ) | dict(environ or {})
     env.setdefault("HF_HUB_OFFLINE", "1")
     env.setdefault("PYTHONUNBUFFERED", "1")
     with open(log_path, "ab") as log:
@@ -243,7 +264,12 @@ def stop_processes(procs: Sequence[ServiceProcess], grace_s: float) -> list[str]
 
 
 def wait_serving(
-    procs: Sequence[ServiceProcess], host: str, timeout_s: float, *, poll_s: float = 0.25
+    procs: Sequence[ServiceProcess],
+    host: str,
+    timeout_s: float,
+    *,
+    poll_s: float = 0.25,
+    security: ChannelSecurity | None = None,
 ) -> None:
     """Blocks until every service answers SERVING; raises StackError naming the first that died or stayed down."""
     deadline = time.monotonic() + timeout_s
@@ -256,7 +282,9 @@ def wait_serving(
                 raise StackError(
                     f"{name} exited with code {code} before reporting SERVING; log: {proc.log}\n{_log_tail(proc.log)}"
                 )
-            status[name] = health_status(f"{host}:{proc.port}", timeout_s=min(1.0, max(0.05, poll_s)))
+            status[name] = health_status(
+                f"{host}:{proc.port}", timeout_s=min(1.0, max(0.05, poll_s)), security=security
+            )
             if status[name] == "SERVING":
                 logger.info("%s is SERVING on %s:%d", name, host, proc.port)
                 del pending[name]
@@ -323,8 +351,9 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
                     f"(--{name}-{'metrics-' if label != 'port' else ''}port or "
                     f"{ENV_PREFIX}{name.upper()}_{'METRICS_' if label != 'port' else ''}PORT)"
                 )
-    # The user's options are checked before the artifacts, which may take minutes to build.
+    # The user's options and the security files are checked before the artifacts, which may take minutes to build.
     options = {name: parse_service_options(name, config.extra_args.get(name, ())) for name in SERVICE_NAMES}
+    security = check_tls_dir(config.tls_dir)
     artifacts = resolve_artifacts(config, progress=progress)
     argvs = {
         name: service_argv(
@@ -334,17 +363,29 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
     }
     procs: list[ServiceProcess] = []
     try:
+        service_env = write_stack_tokens(config)
         for name in SERVICE_NAMES:
-            procs.append(_start_process(name, argvs[name], run_dir, ports[name], metrics[name]))
+            procs.append(_start_process(name, argvs[name], run_dir, ports[name], metrics[name], service_env))
             logger.info("started %s (pid %d), log %s", name, procs[-1].pid, procs[-1].log)
-        _write_state(run_dir, procs, {"host": config.host, "artifacts": dataclasses.asdict(artifacts)})
-        wait_serving(procs, config.host, config.startup_timeout_s)
+        tls_dir = str(Path(config.tls_dir).resolve()) if config.tls_dir else None
+        # Where clients find the TLS folder and whether they need a token (never the token itself).
+        _write_state(
+            run_dir,
+            procs,
+            {
+                "host": config.host,
+                "artifacts": dataclasses.asdict(artifacts),
+                "tls_dir": tls_dir,
+                "auth": bool(config.auth_tokens),
+            },
+        )
+        wait_serving(procs, config.host, config.startup_timeout_s, security=security)
     except BaseException:
         stop_processes(procs, config.stop_grace_s)
         clear_state(run_dir, procs)
         raise
     write_prometheus_config(run_dir, config.host, metrics)
-    return Stack(run_dir, config.host, procs, artifacts)
+    return Stack(run_dir, config.host, procs, artifacts, tls_dir, bool(config.auth_tokens))
 
 
 def stack_down(run_dir: Path | None = None, grace_s: float = 20.0) -> list[ServiceProcess]:
@@ -362,7 +403,9 @@ def stack_status(run_dir: Path | None = None) -> list[dict[str, Any]]:
     run_dir = run_dir or default_run_dir()
     rows = []
     state_path = run_dir / STATE_FILE
-    host = json.loads(state_path.read_text()).get("host", "127.0.0.1") if state_path.exists() else "127.0.0.1"
+    state = json.loads(state_path.read_text()) if state_path.exists() else {}
+    host = state.get("host", "127.0.0.1")
+    security = probe_security(state.get("tls_dir"))
     for proc in read_state(run_dir):
         alive = _is_our_process(proc)
         target = f"{host}:{proc.port}"
@@ -372,7 +415,7 @@ def stack_status(run_dir: Path | None = None) -> list[dict[str, Any]]:
                 "pid": proc.pid,
                 "alive": alive,
                 "target": target,
-                "health": health_status(target) if alive else "STOPPED",
+                "health": health_status(target, security=security) if alive else "STOPPED",
                 "metrics": f"http://{host}:{proc.metrics_port}/metrics",
                 "log": proc.log,
             }
@@ -394,6 +437,12 @@ def describe(stack: Stack) -> str:
             "  NOTE: bootstrap bundle, labelled by source (LIBERO base = Act, PRO swap/task = Abstain),"
         )
         lines.append("        not by rollout outcome; run `make demo` for an outcome-calibrated bundle.")
+    if stack.tls_dir:
+        lines.append(f"  TLS        {stack.tls_dir} (clients: --tls-ca ca.pem, and client.pem/key if mutual)")
+    if stack.auth:
+        lines.append(
+            "  tokens     required (clients: --token or ATT_TOKEN; the internal hops use the stack's own)"
+        )
     lines.append(
         f"  robot controllers connect to the gateway at {stack.target('gateway')}; stop with `make down`"
     )
