@@ -616,11 +616,25 @@ def test_real_prometheus_scrapes_the_services_and_evaluates_recording_rules(
             lambda: len([r for r in query(url, 'up{job=~"att-.*"} == 1')]) == len(chain["metrics"]),
             60,
         )
-        # Counters with labels appear at their first increment; rate() needs the series seen before it grows.
+        # Every decision's series is there at zero from startup, so the rate rules record 0 before the first
+        # episode (and the first increment is seen as one).
+        zero = poll(
+            "att:decisions:rate5m to record 0 for every decision before any episode",
+            lambda: (
+                {
+                    r["metric"]["decision"]
+                    for r in query(url, "att:decisions:rate5m")
+                    if float(r["value"][1]) == 0
+                }
+                >= {"act", "think", "abstain"}
+            ),
+            60,
+        )
+        assert zero and not query(url, "sum(att_decisions_total) > 0")
+        # The interceptor's grpc_ series are born at a method's first call, so rate() sees a second batch only.
         first = start_episodes(chain["gateway"].port, chain["info"], 2, seed=1)
         poll("att_decisions_total to be scraped", lambda: query(url, "sum(att_decisions_total) >= 2"), 60)
-        second = start_episodes(chain["gateway"].port, chain["info"], 3, seed=2)
-        decisions = first + second
+        decisions = first + start_episodes(chain["gateway"].port, chain["info"], 3, seed=2)
         rates = poll(
             "att:decisions:rate5m > 0",
             lambda: [r for r in query(url, "att:decisions:rate5m") if float(r["value"][1]) > 0],
@@ -632,7 +646,6 @@ def test_real_prometheus_scrapes_the_services_and_evaluates_recording_rules(
         ratio = poll("att:abstain:ratio_rate5m", lambda: query(url, "att:abstain:ratio_rate5m"), 60)
         value = float(ratio[0]["value"][1])
         assert 0.0 <= value <= 1.0
-        # Series born in the second batch have no observed increase yet, so only the one-sided cases are exact.
         if all(d == tensor_pb2.DECISION_ABSTAIN for d in decisions):
             assert value == pytest.approx(1.0)
         elif all(d == tensor_pb2.DECISION_ACT for d in decisions):
