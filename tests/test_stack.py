@@ -560,9 +560,8 @@ def test_a_stack_with_tls_and_tokens_serves_a_robot_and_refuses_the_rest(
             observation = observation_for(gateway.backbone_info())
             start = gateway.start_episode(observation, tags={"suite": "test"})
             assert start.episode_id and start.decision in ("act", "abstain") and start.bundle_id
-            if (
-                start.acts
-            ):  # the gateway reached embedding, router, scoring and policy over TLS with its token
+            # The gateway reached embedding, router and scoring (on Act the policy) over TLS with its token.
+            if start.acts:
                 assert np.isfinite(gateway.step(start.episode_id, observation)).all()
             gateway.end_episode(start.episode_id, success=False)
         finally:
@@ -572,8 +571,9 @@ def test_a_stack_with_tls_and_tokens_serves_a_robot_and_refuses_the_rest(
 
         page = f"http://127.0.0.1:{up.by_name('gateway').metrics_port}/metrics"
         with urllib.request.urlopen(page, timeout=5) as r:
-            failsafe = [line for line in r.read().decode().splitlines() if line.startswith("att_failsafe")]
-        assert failsafe and all(line.endswith(" 0.0") for line in failsafe), failsafe
+            lines = r.read().decode().splitlines()
+        failsafe = [line for line in lines if line.startswith("att_failsafe_abstains_total{")]
+        assert failsafe and [line for line in failsafe if not line.endswith(" 0.0")] == []
 
         # No token: UNAUTHENTICATED. The robot's token on an admin call: PERMISSION_DENIED. The admin's: served.
         anonymous_tls = dataclasses.replace(robot, token=None).security

@@ -71,11 +71,6 @@ class Stack:
     tls_dir: str | None = None  # the certificates folder every service serves TLS with
     auth: bool = False  # whether every service requires tokens
 
-    @property
-    def security(self) -> ChannelSecurity:
-        """What a client of this stack's health (and nothing else: no token) needs: its CA, and its client pair."""
-        return probe_security(self.tls_dir)
-
     def target(self, name: str) -> str:
         return f"{self.host}:{self.by_name(name).port}"
 
