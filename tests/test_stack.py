@@ -510,6 +510,7 @@ def test_a_stack_with_tls_and_tokens_serves_a_robot_and_refuses_the_rest(
     from clients.robot.cli import DeadlineGateway
     from clients.sim.planning import RunConfig, preflight
     from services.common.security import SERVICE_TOKEN_ENV, hash_token
+    from tools.stack.security import inherited_service_env
 
     tls = Path(str(secured["tls"]))
     config = all_free(
@@ -529,6 +530,8 @@ def test_a_stack_with_tls_and_tokens_serves_a_robot_and_refuses_the_rest(
         # The service token is in the children's environment only: not on a command line, in stack.json or a log.
         environ = Path(f"/proc/{up.by_name('gateway').pid}/environ").read_bytes().split(b"\0")
         token = next(e for e in environ if e.startswith(f"{SERVICE_TOKEN_ENV}=".encode())).split(b"=", 1)[1]
+        # A service restarted into this stack takes it from a running sibling (it is kept nowhere else).
+        assert inherited_service_env([p.pid for p in up.services]) == {SERVICE_TOKEN_ENV: token.decode()}
         assert hash_token(token.decode()) in (run_dir / "auth_tokens.json").read_text()
         for proc in up.services:
             assert token not in Path(f"/proc/{proc.pid}/cmdline").read_bytes()

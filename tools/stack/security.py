@@ -9,6 +9,7 @@ as ``ATT_SERVICE_TOKEN``, never on a command line or to disk, and the file is re
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from att_wire.channel import ChannelSecurity
@@ -66,3 +67,18 @@ def write_stack_tokens(config: StackConfig) -> dict[str, str]:
     token = new_token()
     write_token_file(path, [*entries, TokenEntry(SERVICE_TOKEN_NAME, "service", hash_token(token))])
     return {SERVICE_TOKEN_ENV: token}
+
+
+def inherited_service_env(pids: Sequence[int]) -> dict[str, str]:
+    """The service token's environment, taken from a running service of the stack (``pids``): what a service
+    restarted into a running stack with tokens needs, as the token is kept nowhere else. Empty if none has one."""
+    prefix = f"{SERVICE_TOKEN_ENV}=".encode()
+    for pid in pids:
+        try:
+            environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        for entry in environ:
+            if entry.startswith(prefix):
+                return {SERVICE_TOKEN_ENV: entry[len(prefix) :].decode()}
+    return {}
