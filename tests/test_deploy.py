@@ -265,7 +265,7 @@ def secure_compose(secrets: dict[str, Any]) -> dict[str, Any]:
 def test_secure_override_turns_on_tls_and_tokens_on_every_service(
     compose: dict[str, Any], secure_compose: dict[str, Any], secrets: dict[str, Any], name: str
 ) -> None:
-    from services.common.security import TokenTable, client_tls_files, load_server_tls
+    from services.common.security import TokenTable, load_server_tls, peer_channel_security
 
     base, service = compose["services"][name], secure_compose["services"][name]
     command = service["command"]
@@ -286,7 +286,7 @@ def test_secure_override_turns_on_tls_and_tokens_on_every_service(
     assert entry is not None and entry.role == "service"
     # The mounted folder is one a server and its outbound hops accept (mutual TLS: ca.pem and a client pair).
     assert load_server_tls(secrets["folder"] / "tls") is not None
-    assert client_tls_files(secrets["folder"] / "tls").cert is not None
+    assert peer_channel_security(secrets["folder"] / "tls", environ={}).get("tls_cert")
     test = service["healthcheck"]["test"]
     assert test[:2] == ["CMD", "grpc_health_probe"] and f"-addr=127.0.0.1:{DEFAULT_PORTS[name]}" in test
     assert {
