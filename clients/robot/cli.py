@@ -26,6 +26,7 @@ import numpy as np
 from lerobot.robots.robot import Robot
 
 from att_wire.client import GatewayClient, PolicyClient
+from clients.connection import Connection, add_connection_arguments, connection_from_args
 from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
 from clients.robot.report import MODES, REGIMES, RobotEpisode, RobotEpisodeStore, write_report
 from clients.robot.runner import (
@@ -86,6 +87,10 @@ class RobotClientConfig:
             "help": "append each episode (both modes, timings) to DIR/episodes.jsonl for `att robot report`"
         },
     )
+    connection: Connection = field(
+        default_factory=Connection,
+        metadata={"help": "TLS files and token for the gateway or the policy service (never printed)"},
+    )
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -112,10 +117,16 @@ class DeadlineGateway:
     """One GatewayClient per deadline: a generous one for StartEpisode / EndEpisode, a tight one for Step."""
 
     def __init__(
-        self, target: str, start_timeout_s: float, step_timeout_s: float, jpeg_quality: int | None = None
+        self,
+        target: str,
+        start_timeout_s: float,
+        step_timeout_s: float,
+        jpeg_quality: int | None = None,
+        connection: Connection | None = None,
     ) -> None:
-        self._start = GatewayClient(target, timeout_s=start_timeout_s, jpeg_quality=jpeg_quality)
-        self._step = GatewayClient(target, timeout_s=step_timeout_s, jpeg_quality=jpeg_quality)
+        security = (connection or Connection()).security
+        self._start = GatewayClient(target, timeout_s=start_timeout_s, jpeg_quality=jpeg_quality, **security)
+        self._step = GatewayClient(target, timeout_s=step_timeout_s, jpeg_quality=jpeg_quality, **security)
 
     def backbone_info(self) -> dict[str, Any]:
         return self._start.backbone_info()
@@ -213,6 +224,7 @@ def register(subparsers: Any) -> None:
         "--tag", type=_tag, action="append", default=[], metavar="KEY=VALUE", help=_help(top, "tags")
     )
     _add_protocol_arguments(p)
+    add_connection_arguments(p)
     p.set_defaults(func=main)
 
 
@@ -247,10 +259,11 @@ def report_main(args: argparse.Namespace) -> int:
 
 
 def baseline_session(config: RobotClientConfig) -> BaselineSession:
-    """The policy service alone, with the StartEpisode and the Step deadlines."""
+    """The policy service alone, with the StartEpisode and the Step deadlines (its calls need a service token)."""
+    security = config.connection.security
     return BaselineSession(
-        PolicyClient(config.policy, timeout_s=config.start_timeout_s),
-        PolicyClient(config.policy, timeout_s=config.step_timeout_s),
+        PolicyClient(config.policy, timeout_s=config.start_timeout_s, **security),
+        PolicyClient(config.policy, timeout_s=config.step_timeout_s, **security),
     )
 
 
@@ -317,6 +330,7 @@ def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
         regime=args.regime,
         policy=args.policy,
         store=args.store,
+        connection=connection_from_args(args),
     )
 
 
@@ -346,7 +360,11 @@ def run(
         gateway_factory(config)
         if gateway_factory is not None
         else DeadlineGateway(
-            config.gateway, config.start_timeout_s, config.step_timeout_s, config.jpeg_quality
+            config.gateway,
+            config.start_timeout_s,
+            config.step_timeout_s,
+            config.jpeg_quality,
+            config.connection,
         )
     )
     robot = robot_factory(config.hardware)
@@ -377,7 +395,8 @@ def run(
         mode = "DRY RUN (nothing will move)" if config.loop.dry_run else "LIVE"
         say(
             f"{mode}, {config.mode} run, regime {config.regime}: '{config.instruction}' x{config.episodes} via "
-            f"{config.policy if config.mode == 'baseline' else config.gateway}, {config.loop.fps:g} Hz, "
+            f"{config.policy if config.mode == 'baseline' else config.gateway} ({config.connection.describe()}), "
+            f"{config.loop.fps:g} Hz, "
             f"at most {config.loop.max_steps} steps, joint step limit {config.loop.max_joint_step_deg:g} deg. "
             "Ctrl-C stops safely."
         )
