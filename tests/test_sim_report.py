@@ -12,7 +12,7 @@ import pytest
 from clients.sim.collection import write_collection
 from clients.sim.planning import RunConfig, plan_episodes
 from clients.sim.records import EpisodeRecord, EpisodeSpec, RunnerError, append_cache, read_cache, record_for
-from clients.sim.report import build_report, to_markdown, totals, write_report
+from clients.sim.report import build_report, suite_totals, to_markdown, totals, write_report
 from clients.sim.worker import ChunkError, check_chunk, observation_for_wire
 from detector.dataset import load_dataset
 
@@ -108,7 +108,9 @@ def test_report_rows_match_hand_computed_figures() -> None:
         900 * sum(t for t, _ in executed) / sum(n for _, n in executed)
     )
     assert o.ttfa_act_mean_s == pytest.approx(0.9) and o.ttfa_think_mean_s == pytest.approx(2.1)
-    assert base.ttfa_overhead_s == pytest.approx(0.9 - 0.5)
+    # TTFA overhead per path (paper Sec. IV-C): Act straight away and Act through Think, minus the baseline's.
+    assert base.ttfa_overhead_act_s == pytest.approx(0.9 - 0.5)
+    assert base.ttfa_overhead_think_s == pytest.approx(2.1 - 0.5)
     swap = rows[1]
     assert swap.baseline is None and swap.routed is not None
     assert swap.routed.prevented_failures is None and swap.routed.abstain == 1
@@ -121,19 +123,67 @@ def test_report_files_markdown_json_csv(tmp_path: Path) -> None:
     paths = write_report(_synthetic(), tmp_path, extra={"run": {"note": "synthetic"}})
     md = paths["markdown"].read_text()
     lines = [ln for ln in md.splitlines() if ln.startswith("| ")]
-    assert len(lines) == 3  # header + two rows
+    assert len(lines) == 4  # header, two rows, the pooled row (one suite: no per-variant pooled rows)
     assert "| Goal | base | 50.00 ± 23.57 | 89.00 | 33.33 ± 47.14 | 2 | 2 (1) / 3 (1) |" in lines[1]
+    assert "| 0.500 / 1.500 | 0.400 / 1.600 | 6 (1) / 6 (1) |" in lines[1]
     assert "| position (`swap`) |" in lines[2] and "| – | 0 (0) / 1 (0) |" in lines[2]
+    assert lines[3].startswith("| **All suites** | all | 50.00 ± 23.57 |") and "| 2 (1) / 4 (1) |" in lines[3]
+    assert "TTFA overhead Act / Think (s)" in lines[0]
     data = json.loads(paths["json"].read_text())
     assert data["run"] == {"note": "synthetic"}
     assert data["rows"][0]["routed"]["prevented_failures"] == 2
+    assert data["rows"][0]["ttfa_overhead_think_s"] == pytest.approx(1.6)
     assert data["rows"][1]["baseline"] is None
+    (pooled,) = data["suite_totals"]
+    assert (pooled["suite"], pooled["variant"]) == ("all", "all")
+    assert pooled["routed"]["episodes"] == 7 and pooled["routed"]["abstain"] == 4
     with paths["csv"].open() as handle:
         rows = list(csv.DictReader(handle))
-    assert [r["variant"] for r in rows] == ["base", "swap"]
+    assert [(r["suite"], r["variant"]) for r in rows] == [
+        ("libero_goal", "base"),
+        ("libero_goal", "swap"),
+        ("all", "all"),
+    ]
     assert rows[0]["baseline_errored"] == "1" and rows[0]["routed_errored"] == "1"
+    assert rows[0]["ttfa_overhead_act_s"] == "0.4" and float(rows[0]["ttfa_overhead_think_s"]) == 1.6
     assert rows[1]["prevented_failures"] == "" and rows[1]["abstain"] == "1"
+    assert rows[1]["ttfa_overhead_act_s"] == ""
     assert to_markdown([]).count("\n| ") == 1  # an empty run still gives the header
+
+
+def test_suite_totals_pool_the_suites_per_variant_and_overall() -> None:
+    """Table III's totals beside its per-suite rows: pooled episodes, SR over seeds, summed counts."""
+    goal = _synthetic()
+    obj = [
+        _rec("baseline", 0, 0, success=False, suite="libero_object", t=20.0),
+        _rec("baseline", 1, 3, success=True, suite="libero_object", t=30.0, ttfa=1.5),
+        _rec("routed", 0, 0, decision="abstain", suite="libero_object", t=1.0),
+        _rec("routed", 1, 3, success=True, decision="act", initial="think", suite="libero_object", ttfa=3.5),
+    ]
+    rows = build_report(goal + obj)
+    assert [(r.suite, r.variant) for r in rows] == [
+        ("libero_goal", "base"),
+        ("libero_goal", "swap"),
+        ("libero_object", "base"),
+    ]
+    pooled = suite_totals(goal + obj)
+    assert [(r.suite, r.variant) for r in pooled] == [("all", "base"), ("all", "swap"), ("all", "all")]
+    base = pooled[0]
+    assert base.baseline is not None and base.routed is not None
+    # seed 0: goal 2/3 + object 0/1 -> 50 %; seed 1: goal 1/3 + object 1/1 -> 50 % (errored ones count)
+    assert base.baseline.sr_per_seed == pytest.approx({"0": 50.0, "1": 50.0})
+    assert (base.baseline.episodes, base.baseline.successes) == (8, 4)
+    assert base.routed.prevented_failures == 2 + 1 and base.routed.abstain_on_baseline_success == 1
+    assert (base.routed.act, base.routed.act_through_think) == (3, 2)
+    # Act-through-Think TTFA pooled over the suites: (2.1 + 3.5) / 2; baseline TTFA over 7 non-errored: mean
+    baseline_ttfa = np.mean([0.5] * 5 + [0.5, 1.5])
+    assert base.ttfa_overhead_think_s == pytest.approx((2.1 + 3.5) / 2 - baseline_ttfa)
+    assert base.ttfa_overhead_act_s == pytest.approx(0.9 - baseline_ttfa)
+    everything = pooled[-1]
+    assert everything.routed is not None and everything.routed.episodes == 6 + 1 + 2
+    assert suite_totals([]) == []
+    # The pooled counts are the per-suite rows' sums.
+    assert everything.routed.abstain == sum(r.routed.abstain for r in rows if r.routed is not None)
 
 
 def test_errored_episode_is_never_a_success() -> None:

@@ -1,4 +1,4 @@
-"""The simulation report (paper Table III) from episode records: markdown, JSON and CSV.
+"""The simulation report (paper Table III) from episode records: markdown, JSON and CSV (pooled rows last).
 
 Per suite and variant, for each mode that was run:
 
@@ -6,11 +6,16 @@ Per suite and variant, for each mode that was run:
   denominator; errored and abstained episodes are never successes. Errored episodes are also counted apart.
 - T_inf: mean episode inference time in seconds (first request to end, env steps included), errored
   episodes left out.
-- TTFA: mean time to first action (episodes that got an action).
+- TTFA: mean time to first action (episodes that got an action). The routed overhead is given per path, as
+  the paper does: routed TTFA of episodes acted on straight away, and of those acted on through Think, each minus
+  the baseline TTFA of the same suite and variant.
 - Routed only: PF, prevented failures = final abstentions on episodes whose baseline run failed (needs the
   baseline of the same episode; None when it was not run); A (T) / Ab (T) = final Act and Abstain counts,
   in parentheses those reached through Think; steps saved by abstaining (the suite step limit each) and the
   time saved against the baseline of the same episodes.
+
+Beside the per-suite rows, ``suite_totals`` pools the episodes over suites: one row per variant (suite ``all``)
+when more than one suite ran, and one row over everything (suite and variant ``all``).
 """
 
 from __future__ import annotations
@@ -36,6 +41,8 @@ SUITE_NAMES = {
 }
 # LIBERO-PRO suffix -> the paper's name of the shift.
 VARIANT_NAMES = {"base": "base", "object": "object", "swap": "position", "lan": "semantic", "task": "task"}
+# The pooled rows of suite_totals.
+ALL = "all"
 SUITE_ORDER = ("libero_goal", "libero_object", "libero_spatial", "libero_10", "libero_90")
 VARIANT_ORDER = ("base", "object", "swap", "lan", "task")
 
@@ -77,7 +84,8 @@ class ReportRow:
     variant: str
     baseline: ModeStats | None = None
     routed: RoutedStats | None = None
-    ttfa_overhead_s: float | None = None  # routed TTFA (Act path) - baseline TTFA
+    ttfa_overhead_act_s: float | None = None  # routed TTFA (Act straight away) - baseline TTFA
+    ttfa_overhead_think_s: float | None = None  # routed TTFA (Act through Think) - baseline TTFA
 
 
 def _mean(values: Sequence[float]) -> float | None:
@@ -106,69 +114,105 @@ def _fill_common(stats: ModeStats, recs: list[EpisodeRecord]) -> None:
     stats.steps_mean = _mean([float(r.steps) for r in ok])
 
 
+def _order(key: tuple[str, str]) -> tuple[int, str, int, str]:
+    s, v = key
+    return (
+        SUITE_ORDER.index(s) if s in SUITE_ORDER else 99,
+        s,
+        VARIANT_ORDER.index(v) if v in VARIANT_ORDER else 99,
+        v,
+    )
+
+
+def _seconds_per_step(recs: Sequence[EpisodeRecord]) -> float | None:
+    executed = [r for r in recs if not r.errored and r.steps > 0 and r.inference_s is not None]
+    total_steps = sum(r.steps for r in executed)
+    return sum(float(r.inference_s or 0.0) for r in executed) / total_steps if total_steps else None
+
+
+def _row(
+    suite: str,
+    variant: str,
+    recs: Sequence[EpisodeRecord],
+    baseline_by_pair: dict[str, EpisodeRecord],
+    s_per_step: float | None,
+) -> ReportRow:
+    row = ReportRow(suite=suite, variant=variant)
+    baseline = [r for r in recs if r.mode == "baseline"]
+    routed = [r for r in recs if r.mode == "routed"]
+    if baseline:
+        row.baseline = ModeStats()
+        _fill_common(row.baseline, baseline)
+    if routed:
+        rs = RoutedStats()
+        _fill_common(rs, routed)
+        ok = [r for r in routed if not r.errored]
+        for r in ok:
+            if r.decision == "act":
+                rs.act += 1
+                rs.act_through_think += int(r.through_think)
+            elif r.decision == "abstain":
+                rs.abstain += 1
+                rs.abstain_through_think += int(r.through_think)
+        rs.steps_saved = sum(r.saved_steps for r in ok if r.decision == "abstain")
+        rs.time_saved_est_s = rs.steps_saved * s_per_step if s_per_step is not None else None
+        rs.ttfa_act_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and not r.through_think])
+        rs.ttfa_think_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and r.through_think])
+        # PF and time saved need the baseline of the same episode, and a baseline that did not error.
+        paired = [
+            (r, baseline_by_pair[r.pair_key])
+            for r in ok
+            if r.pair_key in baseline_by_pair and not baseline_by_pair[r.pair_key].errored
+        ]
+        rs.paired_with_baseline = len(paired)
+        if paired:
+            rs.prevented_failures = sum(r.decision == "abstain" and not b.success for r, b in paired)
+            rs.abstain_on_baseline_success = sum(r.decision == "abstain" and b.success for r, b in paired)
+            saved = [
+                b.inference_s - r.inference_s
+                for r, b in paired
+                if r.inference_s is not None and b.inference_s is not None
+            ]
+            rs.time_saved_s = float(np.sum(saved)) if saved else None
+        row.routed = rs
+    if row.baseline is not None and row.routed is not None and row.baseline.ttfa_mean_s is not None:
+        if row.routed.ttfa_act_mean_s is not None:
+            row.ttfa_overhead_act_s = row.routed.ttfa_act_mean_s - row.baseline.ttfa_mean_s
+        if row.routed.ttfa_think_mean_s is not None:
+            row.ttfa_overhead_think_s = row.routed.ttfa_think_mean_s - row.baseline.ttfa_mean_s
+    return row
+
+
 def build_report(records: Iterable[EpisodeRecord]) -> list[ReportRow]:
     """Rows in the paper's order (Goal, Object, Spatial, Long; base, object, position, semantic, task)."""
     recs = list(records)
-    groups: dict[tuple[str, str], dict[str, list[EpisodeRecord]]] = {}
+    groups: dict[tuple[str, str], list[EpisodeRecord]] = {}
     for r in recs:
-        groups.setdefault((r.suite, r.variant), {"baseline": [], "routed": []})[r.mode].append(r)
+        groups.setdefault((r.suite, r.variant), []).append(r)
     baseline_by_pair = {r.pair_key: r for r in recs if r.mode == "baseline"}
-    executed = [r for r in recs if not r.errored and r.steps > 0 and r.inference_s is not None]
-    total_steps = sum(r.steps for r in executed)
-    s_per_step = sum(float(r.inference_s or 0.0) for r in executed) / total_steps if total_steps else None
+    s_per_step = _seconds_per_step(recs)
+    return [
+        _row(key[0], key[1], groups[key], baseline_by_pair, s_per_step) for key in sorted(groups, key=_order)
+    ]
 
-    def order(key: tuple[str, str]) -> tuple[int, str, int, str]:
-        s, v = key
-        return (
-            SUITE_ORDER.index(s) if s in SUITE_ORDER else 99,
-            s,
-            VARIANT_ORDER.index(v) if v in VARIANT_ORDER else 99,
-            v,
-        )
 
-    rows: list[ReportRow] = []
-    for key in sorted(groups, key=order):
-        g = groups[key]
-        row = ReportRow(suite=key[0], variant=key[1])
-        if g["baseline"]:
-            row.baseline = ModeStats()
-            _fill_common(row.baseline, g["baseline"])
-        if g["routed"]:
-            rs = RoutedStats()
-            _fill_common(rs, g["routed"])
-            ok = [r for r in g["routed"] if not r.errored]
-            for r in ok:
-                if r.decision == "act":
-                    rs.act += 1
-                    rs.act_through_think += int(r.through_think)
-                elif r.decision == "abstain":
-                    rs.abstain += 1
-                    rs.abstain_through_think += int(r.through_think)
-            rs.steps_saved = sum(r.saved_steps for r in ok if r.decision == "abstain")
-            rs.time_saved_est_s = rs.steps_saved * s_per_step if s_per_step is not None else None
-            rs.ttfa_act_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and not r.through_think])
-            rs.ttfa_think_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and r.through_think])
-            # PF and time saved need the baseline of the same episode, and a baseline that did not error.
-            paired = [
-                (r, baseline_by_pair[r.pair_key])
-                for r in ok
-                if r.pair_key in baseline_by_pair and not baseline_by_pair[r.pair_key].errored
-            ]
-            rs.paired_with_baseline = len(paired)
-            if paired:
-                rs.prevented_failures = sum(r.decision == "abstain" and not b.success for r, b in paired)
-                rs.abstain_on_baseline_success = sum(r.decision == "abstain" and b.success for r, b in paired)
-                saved = [
-                    b.inference_s - r.inference_s
-                    for r, b in paired
-                    if r.inference_s is not None and b.inference_s is not None
-                ]
-                rs.time_saved_s = float(np.sum(saved)) if saved else None
-            row.routed = rs
-        if row.baseline is not None and row.routed is not None:
-            if row.baseline.ttfa_mean_s is not None and row.routed.ttfa_act_mean_s is not None:
-                row.ttfa_overhead_s = row.routed.ttfa_act_mean_s - row.baseline.ttfa_mean_s
-        rows.append(row)
+def suite_totals(records: Iterable[EpisodeRecord]) -> list[ReportRow]:
+    """The episodes pooled over suites: per variant (when more than one suite ran), then over everything.
+
+    SR mean ± std is over seeds of the pooled episodes; counts are sums; T_inf and TTFA are episode means.
+    """
+    recs = list(records)
+    if not recs:
+        return []
+    baseline_by_pair = {r.pair_key: r for r in recs if r.mode == "baseline"}
+    s_per_step = _seconds_per_step(recs)
+    rows = []
+    if len({r.suite for r in recs}) > 1:
+        variants = sorted({r.variant for r in recs}, key=lambda v: _order((ALL, v)))
+        for variant in variants:
+            pooled = [r for r in recs if r.variant == variant]
+            rows.append(_row(ALL, variant, pooled, baseline_by_pair, s_per_step))
+    rows.append(_row(ALL, ALL, recs, baseline_by_pair, s_per_step))
     return rows
 
 
@@ -210,30 +254,41 @@ def _decisions(rs: RoutedStats | None) -> str:
     return f"{rs.act} ({rs.act_through_think}) / {rs.abstain} ({rs.abstain_through_think})"
 
 
-def to_markdown(rows: Sequence[ReportRow], title: str = "Simulation evaluation") -> str:
+def _markdown_row(r: ReportRow, suite: str) -> str:
+    variant = VARIANT_NAMES.get(r.variant, r.variant)
+    if variant != r.variant:
+        variant = f"{variant} (`{r.variant}`)"
+    b, o = r.baseline, r.routed
+    pf = "–" if o is None or o.prevented_failures is None else str(o.prevented_failures)
+    ttfa = f"{_fmt(b.ttfa_mean_s if b else None, 3)} / {_fmt(o.ttfa_mean_s if o else None, 3)}"
+    overhead = f"{_fmt(r.ttfa_overhead_act_s, 3)} / {_fmt(r.ttfa_overhead_think_s, 3)}"
+    eps = (
+        f"{b.episodes if b else 0} ({b.errored if b else 0}) / {o.episodes if o else 0} "
+        f"({o.errored if o else 0})"
+    )
+    return (
+        f"| {suite} | {variant} | {_sr(b)} | {_fmt(b.t_inf_mean_s if b else None)} | {_sr(o)} | {pf} | "
+        f"{_decisions(o)} | {_fmt(o.t_inf_mean_s if o else None)} | {ttfa} | {overhead} | {eps} |"
+    )
+
+
+def to_markdown(
+    rows: Sequence[ReportRow], title: str = "Simulation evaluation", pooled: Sequence[ReportRow] = ()
+) -> str:
+    """Table III: the per-suite rows, then ``pooled`` (suite_totals) under "All suites"."""
     header = (
         "| Suite | Variant | Baseline SR (%) ↑ | Baseline T_inf (s) ↓ | Ours SR (%) ↑ | PF | A (T) / Ab (T) "
-        "| Ours T_inf (s) ↓ | TTFA base / ours (s) | Episodes (errored) base / ours |"
+        "| Ours T_inf (s) ↓ | TTFA base / ours (s) | TTFA overhead Act / Think (s) "
+        "| Episodes (errored) base / ours |"
     )
-    lines = [f"## {title}", "", header, "|" + "---|" * 10]
+    lines = [f"## {title}", "", header, "|" + "---|" * 11]
     last_suite = None
     for r in rows:
         suite = SUITE_NAMES.get(r.suite, r.suite) if r.suite != last_suite else ""
         last_suite = r.suite
-        variant = VARIANT_NAMES.get(r.variant, r.variant)
-        if variant != r.variant:
-            variant = f"{variant} (`{r.variant}`)"
-        b, o = r.baseline, r.routed
-        pf = "–" if o is None or o.prevented_failures is None else str(o.prevented_failures)
-        ttfa = f"{_fmt(b.ttfa_mean_s if b else None, 3)} / {_fmt(o.ttfa_mean_s if o else None, 3)}"
-        eps = (
-            f"{b.episodes if b else 0} ({b.errored if b else 0}) / {o.episodes if o else 0} "
-            f"({o.errored if o else 0})"
-        )
-        lines.append(
-            f"| {suite} | {variant} | {_sr(b)} | {_fmt(b.t_inf_mean_s if b else None)} | {_sr(o)} | {pf} | "
-            f"{_decisions(o)} | {_fmt(o.t_inf_mean_s if o else None)} | {ttfa} | {eps} |"
-        )
+        lines.append(_markdown_row(r, suite))
+    for i, r in enumerate(pooled):
+        lines.append(_markdown_row(r, "**All suites**" if i == 0 else ""))
     t = totals(rows)
     lines += [
         "",
@@ -242,7 +297,9 @@ def to_markdown(rows: Sequence[ReportRow], title: str = "Simulation evaluation")
         "SR over all planned episodes (errored and abstained count as not successful), mean ± std over seeds; "
         "PF = final abstentions on episodes whose baseline run failed; A (T) / Ab (T) = final Act / Abstain, "
         "in parentheses through Think; T_inf = mean episode time (first request to end, env steps included); "
-        "TTFA = time to first action.",
+        "TTFA = time to first action; its overhead = routed TTFA minus baseline TTFA, for episodes acted on "
+        "straight away (Act) and through Think (Think). All suites: the episodes pooled over suites, per "
+        "variant and over every variant (`all`).",
     ]
     return "\n".join(lines) + "\n"
 
@@ -269,7 +326,8 @@ CSV_COLUMNS = (
     "routed_ttfa_s",
     "ttfa_act_s",
     "ttfa_think_s",
-    "ttfa_overhead_s",
+    "ttfa_overhead_act_s",
+    "ttfa_overhead_think_s",
     "steps_saved",
     "time_saved_s",
     "time_saved_est_s",
@@ -303,7 +361,8 @@ def to_csv_rows(rows: Sequence[ReportRow]) -> list[dict[str, Any]]:
                 "routed_ttfa_s": o.ttfa_mean_s if o else "",
                 "ttfa_act_s": o.ttfa_act_mean_s if o else "",
                 "ttfa_think_s": o.ttfa_think_mean_s if o else "",
-                "ttfa_overhead_s": r.ttfa_overhead_s if r.ttfa_overhead_s is not None else "",
+                "ttfa_overhead_act_s": r.ttfa_overhead_act_s,
+                "ttfa_overhead_think_s": r.ttfa_overhead_think_s,
                 "steps_saved": o.steps_saved if o else "",
                 "time_saved_est_s": o.time_saved_est_s if o and o.time_saved_est_s is not None else "",
                 "time_saved_s": o.time_saved_s if o and o.time_saved_s is not None else "",
@@ -315,8 +374,15 @@ def to_csv_rows(rows: Sequence[ReportRow]) -> list[dict[str, Any]]:
     return out
 
 
-def to_json_dict(rows: Sequence[ReportRow], extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    return {"rows": [asdict(r) for r in rows], "totals": totals(rows), **(extra or {})}
+def to_json_dict(
+    rows: Sequence[ReportRow], extra: dict[str, Any] | None = None, pooled: Sequence[ReportRow] = ()
+) -> dict[str, Any]:
+    return {
+        "rows": [asdict(r) for r in rows],
+        "suite_totals": [asdict(r) for r in pooled],
+        "totals": totals(rows),
+        **(extra or {}),
+    }
 
 
 def write_report(
@@ -327,16 +393,17 @@ def write_report(
     title: str = "Simulation evaluation",
 ) -> dict[str, Path]:
     """Writes report.md, report.json and report.csv into ``out_dir``; returns their paths."""
-    rows = build_report(records)
+    records = list(records)
+    rows, pooled = build_report(records), suite_totals(records)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out / "report.md", "json": out / "report.json", "csv": out / "report.csv"}
-    paths["markdown"].write_text(to_markdown(rows, title), encoding="utf-8")
+    paths["markdown"].write_text(to_markdown(rows, title, pooled), encoding="utf-8")
     paths["json"].write_text(
-        json.dumps(to_json_dict(rows, extra), indent=2, sort_keys=True), encoding="utf-8"
+        json.dumps(to_json_dict(rows, extra, pooled), indent=2, sort_keys=True), encoding="utf-8"
     )
     with paths["csv"].open("w", newline="", encoding="utf-8") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(CSV_COLUMNS))
         writer.writeheader()
-        writer.writerows(to_csv_rows(rows))
+        writer.writerows(to_csv_rows([*rows, *pooled]))
     return paths
