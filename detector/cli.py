@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 from pathlib import Path
 
 logger = logging.getLogger(__name__)
@@ -77,9 +78,32 @@ def _add_evaluate(subparsers: argparse._SubParsersAction) -> None:  # type: igno
 
     ev = subparsers.add_parser("evaluate", help="three-class and binary metrics of a bundle on a dataset")
     ev.add_argument("--bundle", required=True, type=Path, help="bundle directory from `att calibrate`")
-    ev.add_argument("--dataset", required=True, type=Path, help="rollout dataset .npz")
-    ev.add_argument("--report", required=True, type=Path, help="directory for report.json")
+    ev.add_argument(
+        "--dataset",
+        required=True,
+        action="append",
+        type=_named_dataset,
+        help="rollout dataset .npz, as PATH (named by its file stem) or NAME=PATH; repeat for one Table II "
+        "column per dataset, e.g. --dataset LIBERO=D.npz --dataset LIBERO-PRO=pro_test.npz",
+    )
+    ev.add_argument("--report", required=True, type=Path, help="directory for report.json and report.md")
     ev.set_defaults(func=evaluate_main)
+
+
+_DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
+
+
+def _named_dataset(text: str) -> tuple[str, Path]:
+    """--dataset PATH or NAME=PATH; the name is only a column label (letters, digits, _ . + -)."""
+    name, sep, path = text.partition("=")
+    if sep and _DATASET_NAME.fullmatch(name):
+        return name, Path(path)
+    stem = Path(text).stem
+    if not _DATASET_NAME.fullmatch(stem):
+        raise argparse.ArgumentTypeError(
+            f"--dataset: {stem!r} cannot name a column; write NAME=PATH (NAME: letters, digits, _ . + -)"
+        )
+    return stem, Path(text)
 
 
 def _add_ablate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -123,34 +147,25 @@ def calibrate_main(args: argparse.Namespace) -> int:
 
 
 def evaluate_main(args: argparse.Namespace) -> int:
-    from detector.bundle import BundleError, CalibrationBundle
-    from detector.dataset import DatasetError, load_dataset
-    from detector.evaluation import evaluate_rows, evaluation_rows
+    """report.json (one column per --dataset; detector.evaluation.evaluation_report) and report.md (Table II)."""
+    from detector.bundle import BundleError
+    from detector.dataset import DatasetError
+    from detector.evaluation import evaluate_dataset, evaluation_report, table2_markdown
 
+    names = [name for name, _ in args.dataset]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        logger.error("evaluate: --dataset names %s given twice; write NAME=PATH to tell them apart", repeated)
+        return 2
     try:
-        dataset = load_dataset(args.dataset)
-        bundle = CalibrationBundle.load(
-            args.bundle,
-            backbone_id=dataset.backbone_id or None,
-            vision_dim=dataset.vision_dim,
-            text_dim=dataset.text_dim,
-        )
-        rows, scope = evaluation_rows(bundle, dataset)
-        if rows.size == 0:
-            raise DatasetError("episode_id", "none of the bundle's validation episodes are in this dataset")
-        result = evaluate_rows(bundle, dataset, rows, int(bundle.manifest.get("seed", 0)))
+        columns = [evaluate_dataset(args.bundle, name, path) for name, path in args.dataset]
     except (BundleError, DatasetError, ValueError) as exc:
         logger.error("evaluate: %s", exc)
         return 2
-    report = {
-        "bundle_id": bundle.bundle_id,
-        "config": bundle.config,
-        "dataset": str(args.dataset),
-        "scope": scope,
-        **result,
-    }
+    report = evaluation_report(columns)
     args.report.mkdir(parents=True, exist_ok=True)
     (args.report / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (args.report / "report.md").write_text(table2_markdown(report))
     print(json.dumps(report, indent=2))
     return 0
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -97,3 +98,80 @@ def evaluation_rows(bundle: CalibrationBundle, dataset: Dataset) -> tuple[npt.ND
         rows = np.flatnonzero(np.isin(dataset.episode_id, list(wanted))).astype(np.int64)
         return rows, f"the bundle's own dataset: {rows.size} validation episodes"
     return np.arange(len(dataset), dtype=np.int64), f"a new dataset: all {len(dataset)} rows"
+
+
+# Table II: one column per test dataset. The metrics a column shows, in the paper's order.
+TABLE2_METRICS = ("balanced_accuracy", "tpr", "tnr", "roc_auc")
+
+
+def evaluate_dataset(bundle_path: str | Path, name: str, dataset_path: str | Path) -> dict[str, Any]:
+    """One column of Table II: the bundle on one dataset (its validation episodes when it is the bundle's own)."""
+    from detector.dataset import DatasetError, load_dataset
+
+    dataset = load_dataset(dataset_path)
+    bundle = CalibrationBundle.load(
+        bundle_path,
+        backbone_id=dataset.backbone_id or None,
+        vision_dim=dataset.vision_dim,
+        text_dim=dataset.text_dim,
+    )
+    rows, scope = evaluation_rows(bundle, dataset)
+    if rows.size == 0:
+        raise DatasetError(
+            "episode_id", f"{name}: none of the bundle's validation episodes are in this dataset"
+        )
+    result = evaluate_rows(bundle, dataset, rows, int(bundle.manifest.get("seed", 0)))
+    return {
+        "name": name,
+        "bundle_id": bundle.bundle_id,
+        "config": bundle.config,
+        "dataset": str(dataset_path),
+        "scope": scope,
+        **result,
+    }
+
+
+def evaluation_report(columns: list[dict[str, Any]]) -> dict[str, Any]:
+    """report.json of `att evaluate`: one dataset keeps the single-column layout (bundle_id, config, dataset,
+    scope, three_class, binary, counts); several give {bundle_id, config, datasets: [column, ...]}."""
+    if not columns:
+        raise ValueError("datasets: at least one is needed")
+    if len(columns) == 1:
+        return {k: v for k, v in columns[0].items() if k != "name"}
+    first = columns[0]
+    return {"bundle_id": first["bundle_id"], "config": first["config"], "datasets": columns}
+
+
+def report_columns(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """The columns of either report.json layout, each with its name (a single dataset: its file stem)."""
+    if isinstance(report.get("datasets"), list):
+        return [c for c in report["datasets"] if isinstance(c, dict)]
+    if "binary" in report:
+        return [{"name": Path(str(report.get("dataset", "dataset"))).stem, **report}]
+    return []
+
+
+def table2_markdown(report: dict[str, Any]) -> str:
+    """Table II's layout: a row for the bundle, Bal-Acc / TPR / TNR / ROC-AUC (%) under each dataset."""
+    columns = report_columns(report)
+    head = ["Method", *(f"{c['name']} {m}" for c in columns for m in ("Bal-Acc", "TPR", "TNR", "ROC-AUC"))]
+
+    def pct(value: Any) -> str:
+        return "–" if value is None else f"{100.0 * float(value):.2f}"
+
+    cells = [
+        str(report.get("config", "?")),
+        *(pct(c["binary"].get(m)) for c in columns for m in TABLE2_METRICS),
+    ]
+    lines = [
+        "## Failure detection (Table II layout)",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+        "| " + " | ".join(cells) + " |",
+        "",
+        "Abstain is the positive class; a Think decision counts as its resolution. Rows per dataset: "
+        + "; ".join(f"{c['name']}: {c['scope']}" for c in columns)
+        + ".",
+    ]
+    return "\n".join(lines) + "\n"

@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -78,6 +79,59 @@ def _demo(args: list[str]) -> subprocess.CompletedProcess[str]:
         proc.wait(timeout=60)
         raise
     return subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr)
+
+
+def _att(*argv: str) -> int:
+    from tools.cli import main
+
+    return main(list(argv))
+
+
+def test_evaluate_reports_one_column_per_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`att evaluate --dataset A --dataset NAME=B`: Table II's two test columns, each scored on its own rows."""
+    from detector_synthetic import make_three_regime_dataset
+
+    from detector.calibrate import calibrate
+    from detector.dataset import save_dataset
+    from detector.evaluation import report_columns
+    from detector.router import TrainSettings
+
+    def save(ds: Any, path: Path) -> Path:
+        fields = ("z_vis", "z_text", "z_text_think", "outcome", "episode_id", "suite", "variant", "meta")
+        return save_dataset(path, **{f: getattr(ds, f) for f in fields})
+
+    own = make_three_regime_dataset(n=120, seed=3)
+    own_path = save(own, tmp_path / "libero_test.npz")
+    pro_path = save(make_three_regime_dataset(n=40, seed=9), tmp_path / "pro.npz")
+    bundle = calibrate(load_dataset(own_path), "gmm_fused", 0, train_settings=TrainSettings(max_epochs=20))
+    bundle.save(tmp_path / "bundle")
+    argv = ["evaluate", "--bundle", str(tmp_path / "bundle"), "--report", str(tmp_path / "r")]
+    assert _att(*argv, "--dataset", str(own_path), "--dataset", f"LIBERO-PRO={pro_path}") == 0
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    columns = report_columns(report)
+    assert [c["name"] for c in columns] == ["libero_test", "LIBERO-PRO"]
+    # The bundle's own dataset: its validation episodes only; another: every row.
+    assert columns[0]["counts"]["rows"] == 30 and columns[1]["counts"]["rows"] == 40
+    assert "validation episodes" in columns[0]["scope"] and "all 40 rows" in columns[1]["scope"]
+    for c in columns:
+        assert set(c["binary"]) == {"balanced_accuracy", "tpr", "tnr", "roc_auc"}
+    assert columns[0]["binary"] != columns[1]["binary"]
+    table = (tmp_path / "r" / "report.md").read_text()
+    assert "| Method | libero_test Bal-Acc | libero_test TPR |" in table and "| LIBERO-PRO ROC-AUC |" in table
+    auc = columns[1]["binary"]["roc_auc"]
+    assert f"| {100 * auc:.2f} |" in table
+
+    # One dataset keeps the single-column layout that consumers of report.json read.
+    assert _att(*argv, "--dataset", str(pro_path)) == 0
+    single = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert "datasets" not in single and single["binary"] == columns[1]["binary"]
+    assert [c["name"] for c in report_columns(single)] == ["pro"]
+
+    # Two columns of one name, and a name that is not a label, are refused before anything is scored.
+    assert _att(*argv, "--dataset", str(pro_path), "--dataset", str(pro_path)) == 2
+    with pytest.raises(SystemExit):
+        _att(*argv, "--dataset", str(tmp_path / "bad name!.npz"))
+    capsys.readouterr()
 
 
 def test_config_errors_name_the_field() -> None:
