@@ -104,6 +104,14 @@ def fit_detectors(
     return DetectorBank(projectors, mixtures, knn, dataset.vision_dim, dataset.text_dim)
 
 
+def fused_reference_rows(dataset: Dataset, rows: npt.ArrayLike) -> dict[str, int]:
+    """What fit_detectors puts in the fused GMM's reference set: the detector split's successful rollouts and,
+    beside them, the Think-augmented (CoT) fused embeddings of those that have z_text_think."""
+    idx = np.asarray(rows, dtype=np.int64)
+    success = idx[dataset.outcome[idx] == 1]
+    return {"successes": int(success.size), "think_augmented": int(dataset.has_think[success].sum())}
+
+
 def router_inputs(config: str, bank: DetectorBank, z_vis: F32, z_text: F32) -> F32:
     scores = config_scores(config)
     if scores is not None:
@@ -171,6 +179,7 @@ def calibrate(
         "validation_episode_ids": [str(e) for e in dataset.episode_id[splits.validation]],
         "pca_dims": {name: p.n_components_ for name, p in detectors.projectors.items()},
         "knn_reference_rows": int(detectors.knn.n_samples_fit_),
+        "fused_reference_rows": fused_reference_rows(dataset, splits.detector),
     }
     bundle = CalibrationBundle(
         config=config,

@@ -7,6 +7,7 @@ Act, Think -> Act, Abstain, a policy and a gateway that fail mid-episode. The cl
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from concurrent import futures
@@ -36,7 +37,7 @@ from att_wire.tensors import to_proto  # noqa: E402
 from clients.sim.collection import write_collection  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402
 from clients.sim.planning import RunConfig  # noqa: E402
-from clients.sim.records import EpisodeSpec, read_cache  # noqa: E402
+from clients.sim.records import EpisodeSpec, RunnerError, read_cache  # noqa: E402
 from clients.sim.report import build_report  # noqa: E402
 from clients.sim.runner import run_episodes  # noqa: E402
 from detector.dataset import load_dataset  # noqa: E402
@@ -149,6 +150,7 @@ class ScriptedGateway(gateway_pb2_grpc.GatewayServicer):
 class MeanEmbedding(embedding_pb2_grpc.EmbeddingServicer):
     def __init__(self) -> None:
         self.calls: list[np.ndarray] = []
+        self.thinks: list[Any] = []
 
     def Embed(self, request: embedding_pb2.EmbedRequest, context: grpc.ServicerContext) -> Any:
         obs = [observation_from_proto(o, SPEC) for o in request.observations]
@@ -157,6 +159,20 @@ class MeanEmbedding(embedding_pb2_grpc.EmbeddingServicer):
         self.calls.append(z_vis)
         return embedding_pb2.EmbedResponse(
             z_vis=to_proto(z_vis), z_text=to_proto(z_text), backbone_id="test-backbone"
+        )
+
+    def Think(self, request: embedding_pb2.ThinkRequest, context: grpc.ServicerContext) -> Any:
+        """Parses on every other call (the first one does), as a VLM that follows the format only sometimes."""
+        obs = observation_from_proto(request.observation, SPEC)
+        self.thinks.append(obs)
+        if len(self.thinks) % 2 == 0:
+            return embedding_pb2.ThinkResponse(parsed=False, raw_text="hmm", parse_error="no fields found")
+        z_think = np.full((1, DT), 0.25 * len(self.thinks), np.float32)
+        return embedding_pb2.ThinkResponse(
+            parsed=True,
+            enriched_instruction=obs.instruction + ". Objects: soup. Target: soup. Plan: grasp; place.",
+            z_text=to_proto(z_think),
+            backbone_id="test-backbone",
         )
 
     def GetBackboneInfo(self, request: Any, context: grpc.ServicerContext) -> tensor_pb2.BackboneInfo:
@@ -355,6 +371,40 @@ def test_collection_is_a_detector_dataset(run, stack) -> None:
         [first_routed["images"][c].reshape(-1, 3).mean(0) for c in ("image", "wrist_image")]
     ).astype(np.float32)
     np.testing.assert_allclose(ds.z_vis[2], expected, rtol=1e-6)
+
+
+def test_think_offline_on_the_first_frame_gives_z_text_think(run, stack, tmp_path) -> None:
+    """--think-offline: Think on each collected episode's first frame; parsed answers become z_text_think, and a
+    cache collected without Think is run again for it."""
+    config = dataclasses.replace(run["config"], cache_path=str(tmp_path / "episodes.jsonl"), video_dir=None)
+    specs = [EpisodeSpec("libero_object", "base", 0, i, 0, "baseline") for i in (0, 2)]
+    env: RecordingEnv = run["env"]
+    first = run_episodes(config, specs, env_factory=lambda *a: env)
+    assert [r.think_offline for r in first.records] == [{}, {}] and stack["embedding"].thinks == []
+
+    thinking = dataclasses.replace(config, think_offline=True)
+    resets = len(env.resets)
+    again = run_episodes(thinking, specs, env_factory=lambda *a: env)
+    assert (again.ran, again.cached) == (2, 0)
+    # Think saw each episode's first frame, the one the Embedding service embedded.
+    for think_obs, first_obs in zip(stack["embedding"].thinks, env.resets[resets:], strict=True):
+        np.testing.assert_array_equal(think_obs.images["image"], first_obs["images"]["image"])
+        assert think_obs.instruction == first_obs["instruction"]
+    parsed = [r.think_offline["parsed"] for r in again.records]
+    assert parsed == [True, False]
+    assert again.records[1].think_offline["parse_error"] == "no fields found"
+    assert all(r.think_offline["seconds"] >= 0 and not r.errored for r in again.records)
+
+    summary = write_collection(again.records, thinking.cache_path, tmp_path / "D.npz")
+    assert (summary.rows, summary.think_rows, summary.think_unparsed) == (2, 1, 1)
+    ds = load_dataset(tmp_path / "D.npz")
+    assert ds.has_think.tolist() == [True, False]
+    np.testing.assert_array_equal(ds.z_text_think[0], np.full(DT, 0.25, np.float32))
+    # Now the cache has Think: nothing runs again.
+    cached = run_episodes(thinking, specs, env_factory=lambda *a: pytest.fail("nothing should run"))
+    assert (cached.ran, cached.cached) == (0, 2)
+    with pytest.raises(RunnerError, match="think_offline: needs collect"):
+        dataclasses.replace(thinking, collect=False)
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -304,3 +305,46 @@ def test_collection_from_records_loads_in_detector(tmp_path: Path) -> None:
     assert list(ds.episode_id) == [recs[0].key, recs[1].key]
     with_abstained = write_collection(recs, cache, tmp_path / "D2.npz", include_abstained=True)
     assert with_abstained.rows == 3 and load_dataset(tmp_path / "D2.npz").outcome.tolist() == [1, 0, 0]
+
+
+def test_think_offline_rows_reach_the_bundle(tmp_path: Path) -> None:
+    """--think-offline's z_text_think, through write_collection, augments the fused reference set of the bundle."""
+    from detector_synthetic import make_three_regime_dataset
+
+    from detector.calibrate import calibrate
+    from detector.router import TrainSettings
+
+    source = make_three_regime_dataset(n=120, seed=4)
+    cache = tmp_path / "episodes.jsonl"
+    (tmp_path / "embeddings").mkdir()
+    recs = []
+    for i in range(len(source)):
+        rec = record_for(
+            EpisodeSpec("libero_goal", "base", 0, i, 0, "baseline"), success=bool(source.outcome[i])
+        )
+        arrays = {"z_vis": source.z_vis[i : i + 1], "z_text": source.z_text[i : i + 1]}
+        parsed = bool(source.has_think[i])
+        if parsed:
+            arrays["z_text_think"] = source.z_text_think[i : i + 1]
+        rec.think_offline = {"parsed": parsed, "parse_error": "" if parsed else "no fields", "seconds": 0.1}
+        np.savez(tmp_path / "embeddings" / f"{i}.npz", **arrays)
+        rec.embedding_file = f"embeddings/{i}.npz"
+        recs.append(rec)
+    summary = write_collection(recs, cache, tmp_path / "D.npz", meta={"backbone_id": "synthetic-smolvla"})
+    assert summary.think_rows == int(source.has_think.sum()) > 0
+    assert summary.think_unparsed == len(source) - summary.think_rows
+    ds = load_dataset(tmp_path / "D.npz")
+    np.testing.assert_array_equal(ds.has_think, source.has_think)
+
+    settings = TrainSettings(max_epochs=5)
+    bundle = calibrate(ds, "gmm_fused", 0, train_settings=settings, evaluate=False)
+    rows = bundle.manifest["fused_reference_rows"]
+    assert rows["think_augmented"] > 0 and rows["successes"] > rows["think_augmented"]
+    # The same split without Think: the fused GMM sees the successes only, and scores differently.
+    plain = calibrate(
+        dataclasses.replace(ds, z_text_think=None), "gmm_fused", 0, train_settings=settings, evaluate=False
+    )
+    assert plain.manifest["fused_reference_rows"] == {"successes": rows["successes"], "think_augmented": 0}
+    with_think = bundle.detectors.scores(ds.z_vis, ds.z_text, ("gmm_fused",))
+    without = plain.detectors.scores(ds.z_vis, ds.z_text, ("gmm_fused",))
+    assert not np.allclose(with_think, without)

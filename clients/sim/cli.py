@@ -1,7 +1,7 @@
 """`att sim`: LIBERO / LIBERO-PRO episodes (baseline or routed), rollout collection and the Table III report.
 
     att sim --suite libero_object,libero_goal --variants base,swap --episodes 1 --seeds 3 \\
-            --mode routed --report out/sim [--collect out/D.npz] [--gateway HOST:PORT] [--workers 2]
+            --mode routed --report out/sim [--collect out/D.npz [--think-offline]] [--gateway HOST:PORT]
 
 Episodes land in REPORT/episodes.jsonl (one JSON line each); rerunning the same command skips what is there,
 so an interrupted run continues. The report is always rebuilt from every cached episode of the plan, so running
@@ -48,6 +48,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default="routed", help="baseline | routed | baseline,routed")
     p.add_argument("--report", required=True, type=Path, help="output directory (report.md/json/csv, cache)")
     p.add_argument("--collect", type=Path, default=None, help="write the rollout dataset D (.npz) here")
+    p.add_argument(
+        "--think-offline",
+        action="store_true",
+        help="with --collect: Think on each episode's first frame before it runs; its enriched instruction's "
+        "embedding is D's z_text_think where the answer parses (the CoT-augmented fused reference set)",
+    )
     p.add_argument(
         "--collect-abstained",
         action="store_true",
@@ -115,6 +121,7 @@ def main(args: argparse.Namespace) -> int:
             timeout_s=args.timeout,
             cache_path=str(report_dir / "episodes.jsonl"),
             collect=args.collect is not None,
+            think_offline=args.think_offline,
             retry_errored=args.retry_errored,
             progress=not args.no_progress,
             video_dir=None if args.video_dir is None else str(args.video_dir),
@@ -164,6 +171,8 @@ def main(args: argparse.Namespace) -> int:
             "skipped_errored": collected.skipped_errored,
             "skipped_abstained": collected.skipped_abstained,
             "skipped_missing_embeddings": collected.skipped_missing,
+            "think_rows": collected.think_rows,
+            "think_unparsed": collected.think_unparsed,
         }
         logger.info("collection: %s", json.dumps(run_info["collection"]))
     paths = write_report(records, report_dir, extra={"run": run_info})

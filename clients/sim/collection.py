@@ -24,6 +24,8 @@ class CollectionSummary:
     skipped_errored: int
     skipped_abstained: int
     skipped_missing: int
+    think_rows: int = 0  # rows with z_text_think (Think parsed, offline or in the routed run)
+    think_unparsed: int = 0  # rows whose offline Think ran and did not parse (no z_text_think)
 
 
 def write_collection(
@@ -46,6 +48,7 @@ def write_collection(
         k: [] for k in ("z_vis", "z_text", "z_text_think", "outcome", "episode_id", "suite", "variant")
     }
     skipped = {"errored": 0, "abstained": 0, "missing": 0}
+    think_unparsed = 0
     any_think = False
     backbones: set[str] = set()
     for rec in records:
@@ -65,6 +68,7 @@ def write_collection(
                 np.asarray(npz["z_text_think"], np.float32).reshape(-1) if "z_text_think" in npz else None
             )
         any_think |= z_think is not None
+        think_unparsed += int(z_think is None and bool(rec.think_offline))
         backbones.add(rec.backbone_id)
         rows["z_vis"].append(z_vis)
         rows["z_text"].append(z_text)
@@ -74,7 +78,15 @@ def write_collection(
         rows["suite"].append(rec.suite)
         rows["variant"].append(rec.variant)
     n = len(rows["outcome"])
-    summary = CollectionSummary(None, n, skipped["errored"], skipped["abstained"], skipped["missing"])
+    summary = CollectionSummary(
+        None,
+        n,
+        skipped["errored"],
+        skipped["abstained"],
+        skipped["missing"],
+        think_rows=sum(z is not None for z in rows["z_text_think"]),
+        think_unparsed=think_unparsed,
+    )
     if n == 0:
         logger.warning("no rollout with embeddings to collect; %s not written", out_path)
         return summary

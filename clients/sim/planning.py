@@ -42,6 +42,13 @@ class RunConfig:
     timeout_s: float = field(default=60.0, metadata={"help": "deadline of each policy / gateway call"})
     cache_path: str = field(default="sim_cache/episodes.jsonl", metadata={"help": "resumable JSONL cache"})
     collect: bool = field(default=False, metadata={"help": "store first-timestep embeddings per episode"})
+    think_offline: bool = field(
+        default=False,
+        metadata={
+            "help": "with collect: run Think (Embedding.Think, the Fig. 2 prompt) on each episode's first frame "
+            "before it runs, and store the enriched instruction's embedding as z_text_think when it parses"
+        },
+    )
     retry_errored: bool = field(default=False, metadata={"help": "rerun episodes the cache holds as errored"})
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
     render_every_step: bool = field(
@@ -81,6 +88,10 @@ class RunConfig:
             raise RunnerError(f"settle_steps: must be >= 0, got {self.settle_steps}")
         if self.timeout_s <= 0:
             raise RunnerError(f"timeout_s: must be > 0, got {self.timeout_s}")
+        if self.think_offline and not self.collect:
+            raise RunnerError(
+                "think_offline: needs collect (z_text_think is stored with the collected embeddings)"
+            )
         if self.tasks is not None:
             self.tasks = tuple(int(t) for t in self.tasks)
             if any(t < 0 for t in self.tasks):

@@ -98,8 +98,10 @@ class EpisodeRecord:
     bundle_id: str = ""
     gateway_timings: dict[str, float] = field(default_factory=dict)
     error: str = ""
-    error_stage: str = ""  # "policy" | "gateway" | "embedding" | "env" | "chunk"
+    error_stage: str = ""  # "policy" | "gateway" | "embedding" | "think" | "env" | "chunk"
     embedding_file: str = ""  # relative to the cache's directory; "" when not collected
+    # Think run offline on the first frame (--think-offline): parsed, parse_error, seconds; {} when not run.
+    think_offline: dict[str, Any] = field(default_factory=dict)
     video_file: str = ""
     backbone_id: str = ""  # of the Embedding service that gave the collected embeddings
     finished_at: float = 0.0

@@ -26,6 +26,13 @@ class RunSummary:
     wall_s: float
 
 
+def _rerun(config: RunConfig, cached: EpisodeRecord) -> bool:
+    """An errored episode with --retry-errored; a collected one that lacks the Think that --think-offline asks."""
+    if cached.errored:
+        return config.retry_errored
+    return config.think_offline and not cached.think_offline
+
+
 def run_episodes(
     config: RunConfig,
     specs: Iterable[EpisodeSpec] | None = None,
@@ -34,7 +41,7 @@ def run_episodes(
     """Runs every planned episode that the cache does not hold yet; returns all records of the plan."""
     plan = list(specs) if specs is not None else plan_episodes(config)
     cache = read_cache(config.cache_path)
-    todo = [s for s in plan if s.key not in cache or (config.retry_errored and cache[s.key].errored)]
+    todo = [s for s in plan if s.key not in cache or _rerun(config, cache[s.key])]
     cached = len(plan) - len(todo)
     logger.info("%d episodes planned, %d in the cache, %d to run", len(plan), cached, len(todo))
     t0 = time.perf_counter()

@@ -11,7 +11,8 @@ fully rendered run would send (``clients.sim.libero_env``, tests/test_sim_render
 
 Rollout collection: with ``collect`` set, every finished episode also stores its first-timestep embeddings
 (z_vis, z_text from the Embedding service on the first observation, and z_text_think from the gateway's Think
-trace where Think ran) in a small ``.npz`` next to the cache, for :func:`clients.sim.collection.write_collection`.
+trace where Think ran, or with ``think_offline`` from Embedding.Think on that first frame where its answer parsed)
+in a small ``.npz`` next to the cache, for :func:`clients.sim.collection.write_collection`.
 """
 
 from __future__ import annotations
@@ -204,6 +205,20 @@ class EpisodeWorker:
                     instruction=env.instruction,
                     finished_at=time.time(),
                 )
+        think_offline: dict[str, Any] = {}
+        if self.config.think_offline and embeddings:
+            try:
+                think_offline = self._think_offline(obs, embeddings)
+            except Exception as exc:  # asked for and not got: errored, so that --retry-errored runs it again
+                return record_for(
+                    spec,
+                    status=STATUS_ERRORED,
+                    error=describe_error(exc),
+                    error_stage="think",
+                    max_steps=env.max_steps,
+                    instruction=env.instruction,
+                    finished_at=time.time(),
+                )
         self._video = self._video_for(spec)
         if self._video is not None:
             self._video.label = spec.mode
@@ -223,10 +238,24 @@ class EpisodeWorker:
                 record.inference_s = max(record.inference_s - video.seconds, 0.0)
         record.finished_at = time.time()
         record.worker_pid = os.getpid()
+        record.think_offline = think_offline
         if self.config.collect and embeddings and not record.errored:
             record.embedding_file = self._save_embeddings(record, embeddings)
             record.backbone_id = str(self._embedding_backbone().get("backbone_id", ""))
         return record
+
+    def _think_offline(self, obs: dict[str, Any], embeddings: dict[str, np.ndarray]) -> dict[str, Any]:
+        """Think on the first frame before the episode runs (not counted in its T_inf); the enriched
+        instruction's embedding becomes z_text_think when the generation parsed (paper Sec. III-D: the fused
+        reference set holds the CoT-augmented embeddings)."""
+        t0 = time.perf_counter()
+        result = self.embedding.think(observation_for_wire(obs))
+        seconds = time.perf_counter() - t0
+        z_think = result.get("z_text")
+        parsed = bool(result.get("parsed")) and z_think is not None and np.asarray(z_think).size > 0
+        if parsed:
+            embeddings["z_text_think"] = np.asarray(z_think, np.float32).reshape(1, -1)
+        return {"parsed": parsed, "parse_error": str(result.get("parse_error", "")), "seconds": seconds}
 
     def _embedding_backbone(self) -> dict[str, Any]:
         """The Embedding service's BackboneInfo, asked once per worker; {} when it cannot tell."""
