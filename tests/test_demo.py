@@ -225,17 +225,55 @@ def _fake_demo(out: Path) -> Demo:
     }
     manifest = {"bundle_id": "b<1>", "config": "gmm_fused", "splits": {"detector": 6, "validation": 3}}
     _write_json(out / "bundle" / "manifest.json", {**manifest, "metrics": metrics})
-    _write_json(out / "evaluate" / "report.json", {"scope": "the <bundle>'s own dataset", **metrics})
-    baseline = {"sr_mean": 50.0, "sr_std": 0.0, "episodes": 6, "errored": 0, "t_inf_mean_s": 0.25}
+    pro_metrics = {**metrics, "binary": {"balanced_accuracy": 0.75, "tpr": 0.5, "tnr": 1.0, "roc_auc": 0.875}}
+    _write_json(
+        out / "evaluate" / "report.json",
+        {
+            "bundle_id": "b<1>",
+            "config": "gmm_fused",
+            "datasets": [
+                {"name": "LIBERO", "scope": "the <bundle>'s own dataset", **metrics},
+                {"name": "LIBERO-PRO", "scope": "a new dataset: all 6 rows", **pro_metrics},
+            ],
+        },
+    )
+    # A baseline configuration's report in a sub-folder (one dataset: the single-column layout).
+    logpzo = {"config": "logpzo", "dataset": "/x/LIBERO.npz", "scope": "own", **pro_metrics}
+    _write_json(out / "evaluate" / "logpzo" / "report.json", logpzo)
+    baseline = {
+        "sr_mean": 50.0,
+        "sr_std": 0.0,
+        "episodes": 6,
+        "errored": 0,
+        "t_inf_mean_s": 0.25,
+    }
     routed = {**baseline, "act": 4, "abstain": 2, "act_through_think": 1, "abstain_through_think": 0}
+    row = {"suite": "libero_object", "variant": "swap", "baseline": baseline, "routed": routed}
+    pooled = {
+        **row,
+        "suite": "all",
+        "variant": "all",
+        "ttfa_overhead_act_s": 0.0125,
+        "ttfa_overhead_think_s": None,
+    }
     _write_json(
         out / "sim" / "report.json",
         {
-            "rows": [{"suite": "libero_object", "variant": "swap", "baseline": baseline, "routed": routed}],
+            "rows": [{**row, "ttfa_overhead_act_s": 0.0125}],
+            "suite_totals": [pooled],
             "totals": {"episodes": {"baseline": 6, "routed": 6}, "abstentions": 2, "prevented_failures": 1},
         },
     )
-    ablation = {"configs": {"gmm_fused": {"macro_f1": {"mean": 70.0, "std": 1.5}}}}
+    collection = {"rows": 12, "think_rows": 0, "think_unparsed": 12}
+    _write_json(out / "collect" / "report.json", {"run": {"collection": collection}})
+    ablation = {
+        "seeds": 1,
+        "rows": 12,
+        "configs": {
+            "gmm_fused": {"macro_f1": {"mean": 0.7, "std": 0.015}},
+            "safe_mlp": {"macro_f1": {"mean": 0.5, "std": 0.0}},
+        },
+    }
     _write_json(out / "ablate" / "component_analysis.json", ablation)
     (out / "ablate" / "fused_scores_kde.png").write_bytes(b"\x89PNG")
     return demo
@@ -250,12 +288,13 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
     # The Markdown tables have the same rows as the HTML ones (a Markdown cell has no column separator).
     assert _markdown_rows(markdown) == [[c.replace("|", "/") for c in row] for row in parser.rows]
     rows = parser.rows
+    this_run = f"this run: tiny random-weight SmolVLA, retrieval policy, {os.cpu_count()} CPU cores"
+    paper_arm = "paper: SmolVLA fine-tuned on 100 SO-ARM 101 trajectories, 10 tasks per regime x 3 trials"
     note = "`calibrate --config x` exited with code 2: <script>alert(1)</script> | bad".replace("`", "")
     for row in (
         ["calibrate", "failed", "12", note, "manifest", "log"],
         ["evaluate", "not run", "3", "needs calibrate", "", ""],
         ["precision", "0.833"],
-        ["roc_auc", "–"],
         ["counts", "act", "think", "abstain"],
         ["initial", "3", "1", "2"],
         ["final", "4", "–", "2"],
@@ -264,9 +303,38 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
         ["prevented_failures", "1"],
         ["split", "value"],
         ["validation", "3"],
+        # Table I: every configuration the report holds, then the paper's that it lacks; paper columns beside.
         [
-            "libero_object",
-            "swap",
+            "gmm_fused",
+            "MLP + GMM (fused)",
+            "–",
+            "–",
+            "70.00 ± 1.50",
+            "–",
+            "–",
+            "86.82 / 85.95 / 85.79",
+            "88.66 / 87.66 / 87.47",
+        ],
+        ["safe_mlp", "SAFE-MLP", "–", "–", "50.00 ± 0.00", "–", "–", "–", "–"],
+        ["mlp_raw", "MLP (Raw features)", *["not run"] * 5, "80.08 / 69.70 / 62.34", "80.73 / 69.97 / 62.77"],
+        # Table II: one column group per dataset of the report; the baseline's report has LIBERO only.
+        [
+            "method",
+            "ran on",
+            *(f"{d} {m}" for d in ("LIBERO", "LIBERO-PRO") for m in ("Bal-Acc", "TPR", "TNR", "ROC-AUC")),
+        ],
+        ["MLP + GMM (fused)", this_run, "50.00", "100.00", "0.00", "–", "75.00", "50.00", "100.00", "87.50"],
+        ["logpZO (FAIL-Detect)", this_run, "75.00", "50.00", "100.00", "87.50", "–", "–", "–", "–"],
+        [
+            "SAFE-MLP",
+            "paper: pi0 (lerobot/pi0_libero_base), fine-tuned on LIBERO",
+            *("76.33", "70.27", "82.40", "82.23", "89.50", "90.01", "88.98", "89.45"),
+        ],
+        # Table III: our row, then the paper's rows of the same suite and shift, then the pooled row.
+        [
+            "Object",
+            "position (swap)",
+            this_run,
             "50.0 ± 0.0",
             "50.0 ± 0.0",
             "–",
@@ -274,16 +342,45 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
             "4 (1) / 2 (0)",
             "0.25",
             "0.25",
+            "0.013 / –",
             "6 (0) / 6 (0)",
         ],
-        ["gmm_fused", "–", "–", "70.00 ± 1.50", "–", "–"],
+        [
+            "Object",
+            "position (swap)",
+            "paper: SmolVLA (HuggingFaceVLA/smolvla_libero), fine-tuned on LIBERO",
+            "0.0 ± 0.0",
+            "3.3 ± 5.8",
+            "28",
+            "1",
+            "1 (1) / 29 (5)",
+            "154.80",
+            "8.58",
+            "– / –",
+            "30 / 30",
+        ],
+        [
+            "Table III: TTFA overhead Act / Think (s)",
+            "0.013 / –",
+            "0.523 / 1.612 (SmolVLA, NVIDIA RTX Quadro 6000)",
+        ],
+        [
+            "Table II: MLP + GMM (fused) Bal-Acc / ROC-AUC (%), LIBERO-PRO",
+            "75.00 / 87.50",
+            "93.58 / 94.12 (pi0)",
+        ],
+        ["ID", paper_arm, "90.0 ± 10.0", "114.8", "96.7 ± 5.8", "0", "30 (4) / 0 (0)", "108.6"],
     ):
-        # The detector's metrics appear twice: the bundle's (att calibrate) and att evaluate's.
-        assert rows.count(row) == (2 if row[0] in ("precision", "roc_auc") else 1), row
+        # The three-class metrics appear four times: the bundle's (att calibrate) and each evaluated column's.
+        repeated = row[0] in ("precision", "counts", "initial", "final")
+        assert rows.count(row) == (4 if repeated else 1), row
+    assert "Think parsed on 0 of 12 first frames" in page
+    assert '<tr class="ref"><td>SAFE-MLP</td>' in page
 
     # HTML: strings escaped, the stage's links and code spans, the figure; none of the reports as JSON.
     assert "<script>" not in page and "&lt;script&gt;alert(1)&lt;/script&gt;" in page
     assert "b&lt;1&gt;" in page and "the &lt;bundle&gt;&#39;s own dataset" in page
+    assert '<a href="evaluate/logpzo/report.json">logpZO (FAIL-Detect)</a>' in page
     assert "<code>calibrate --config x</code>" in page
     assert (
         '<a href="logs/calibrate.log">log</a>' in page
@@ -315,7 +412,7 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok"
     assert {name: s["status"] for name, s in summary["stages"].items()} == dict.fromkeys(
-        ("checkpoint", "demos", "collect", "calibrate", "sim", "evaluate", "ablate"), "done"
+        ("checkpoint", "demos", "collect", "collect_pro", "calibrate", "sim", "evaluate", "ablate"), "done"
     )
     # Expert: one task, six init states attempted on libero_object.
     (expert,) = summary["expert"]
@@ -333,6 +430,22 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
 
     manifest = json.loads((out / "bundle" / "manifest.json").read_text())
     assert manifest["dataset"]["rows"] == 12
+    # Think ran offline on every collected first frame; what parsed (a random VLM: maybe nothing) is z_text_think
+    # and, for the successes of the detector split, the fused GMM's CoT-augmented reference rows.
+    collection = json.loads((out / "collect" / "report.json").read_text())["run"]["collection"]
+    assert collection["think_rows"] + collection["think_unparsed"] == 12
+    assert collection["think_rows"] == int(dataset.has_think.sum())
+    fused_rows = manifest["fused_reference_rows"]
+    assert fused_rows["think_augmented"] <= min(fused_rows["successes"], collection["think_rows"])
+
+    # The LIBERO-PRO test set: the baseline runs of the evaluated shifted variant, outcomes from the baseline.
+    pro = load_dataset(out / "pro_test.npz")
+    assert len(pro) == 6 and set(pro.variant.tolist()) == {"swap"}
+    sim_cache = (out / "sim" / "episodes.jsonl").read_text()
+    for key in pro.episode_id.tolist():
+        assert f'"key": "{key}"' in sim_cache, (
+            "the sim stage reuses the collected LIBERO-PRO baseline episodes"
+        )
 
     # The simulation report: base and swap, baseline and routed, 6 episodes each, nothing errored.
     report = json.loads((out / "sim" / "report.json").read_text())
@@ -347,7 +460,16 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     assert rows[("libero_object", "base")]["baseline_sr"] >= 100.0 * expert["recorded"] / 6 - 1e-9
 
     evaluation = json.loads((out / "evaluate" / "report.json").read_text())
-    assert set(evaluation["binary"]) >= {"balanced_accuracy", "tpr", "tnr", "roc_auc"}
+    libero, libero_pro = evaluation["datasets"]
+    assert (libero["name"], libero_pro["name"]) == ("LIBERO", "LIBERO-PRO")
+    assert libero["counts"]["rows"] == len(manifest["validation_episode_ids"])
+    assert libero_pro["counts"]["rows"] == 6
+    for column in (libero, libero_pro):
+        assert set(column["binary"]) == {"balanced_accuracy", "tpr", "tnr", "roc_auc"}
+    assert "| Method | LIBERO Bal-Acc |" in (out / "evaluate" / "report.md").read_text()
+    pooled = report["suite_totals"]
+    assert [(r["suite"], r["variant"]) for r in pooled] == [("all", "all")]
+    assert pooled[0]["routed"]["episodes"] == 12
     table = json.loads((out / "ablate" / "component_analysis.json").read_text())
     assert len(table["configs"]) == 8
     for name in ("data_scaling.png", "fused_scores_kde.png"):
@@ -367,6 +489,7 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
         assert (out / link).exists(), link
     html_page = (out / "index.html").read_text()
     assert 'href="sim/report.md"' in html_page and "fused_scores_kde.png" in html_page
+    assert "LIBERO-PRO Bal-Acc" in html_page and '<tr class="ref">' in html_page
     assert not list((out / "stack").glob("*.pid")), "the stack must be down after the demo"
 
     # Second run, same configuration: every stage comes from the cache.

@@ -1,7 +1,9 @@
 """The index page: index.md and index.html rendered from the templates in templates/, and summary.json.
 
 The context holds only text and tables read from the stages' outputs; the two templates lay out the same
-sections and rows, the HTML one escaped (autoescape), the Markdown one as written.
+sections and rows, the HTML one escaped (autoescape), the Markdown one as written. Every table of the paper is
+laid beside the paper's own numbers (tools/demo/paper.py): its reference rows say the backbone and policy they
+ran on, and rows come from whatever the reports hold (any detector configuration, any test dataset).
 """
 
 from __future__ import annotations
@@ -18,14 +20,17 @@ from typing import TYPE_CHECKING, Any
 import jinja2
 from markupsafe import Markup, escape
 
+from tools.demo import paper
 from tools.demo.config import HOLD_MARGIN_STEPS
-from tools.demo.results import dataset_summary, expert_summary, read_json, routing_rows
+from tools.demo.results import dataset_summary, evaluation_reports, expert_summary, read_json, routing_rows
 
 if TYPE_CHECKING:
     from tools.demo.stages import Demo
 
-ABLATE_METRICS = ("precision", "recall", "macro_f1", "balanced_accuracy", "roc_auc")
 ABLATE_FIGURES = ("data_scaling.png", "fused_scores_kde.png")
+# Table II's metrics, in its order, and the paper's column names of our test datasets.
+TABLE2_METRICS = (("balanced_accuracy", "Bal-Acc"), ("tpr", "TPR"), ("tnr", "TNR"), ("roc_auc", "ROC-AUC"))
+PAPER_COLUMNS = {"LIBERO": "libero", "LIBERO-PRO": "libero_pro"}
 
 
 @dataclass(frozen=True)
@@ -42,6 +47,8 @@ Cell = str | list[Link]
 class Table:
     header: list[str]
     rows: list[list[Cell]]
+    # Row indices that hold the paper's numbers (shaded on the page).
+    reference: frozenset[int] = frozenset()
 
 
 def _f(value: Any, digits: int = 1) -> str:
@@ -60,6 +67,21 @@ def _pm(value: Any) -> str:
     if not isinstance(value, dict) or value.get("mean") is None:
         return "–"
     return f"{value['mean']:.2f} ± {_f(value.get('std'), 2)}"
+
+
+def _pct(value: Any) -> str:
+    """A fraction in [0, 1] as % with two decimals, as the paper prints it."""
+    return "–" if value is None else f"{100.0 * float(value):.2f}"
+
+
+def _pct_pm(stats: Any) -> str:
+    if not isinstance(stats, dict) or stats.get("mean") is None:
+        return "–"
+    return f"{100.0 * stats['mean']:.2f} ± {100.0 * (stats.get('std') or 0.0):.2f}"
+
+
+def _joined(values: Any, digits: int = 2) -> str:
+    return " / ".join(f"{v:.{digits}f}" for v in values) if values else "–"
 
 
 def _value(value: Any) -> str:
@@ -166,28 +188,154 @@ def _bundle(demo: Demo) -> dict[str, Any] | None:
     }
 
 
+def _this_run(demo: Demo) -> str:
+    """What our rows ran on, in the words of the paper's "backbone" column."""
+    return f"this run: tiny random-weight SmolVLA, retrieval policy, {os.cpu_count()} CPU cores"
+
+
+def _config_names() -> dict[str, str]:
+    from detector.ablate import TABLE_NAMES
+
+    return {**TABLE_NAMES, **{r.config: r.method for r in paper.TABLE2 if r.config not in TABLE_NAMES}}
+
+
+def _table1(demo: Demo) -> dict[str, Any] | None:
+    """Table I: our component analysis (every configuration att ablate ran) beside the paper's P / R / F1."""
+    ca = read_json(demo.path("ablate", "component_analysis.json"))
+    ours = ca.get("configs") if isinstance(ca, dict) else None
+    if not isinstance(ours, dict):
+        return None
+    names = _config_names()
+    header = [
+        "config",
+        "method (paper's name)",
+        "P (%)",
+        "R (%)",
+        "F1 (%)",
+        "Bal-Acc (%)",
+        "ROC-AUC (%)",
+        "paper SmolVLA P / R / F1",
+        "paper pi0 P / R / F1",
+    ]
+    rows: list[list[Cell]] = []
+    for config in [*ours, *(c for c in paper.TABLE1 if c not in ours)]:
+        vals = ours.get(config) or {}
+        ref = paper.TABLE1.get(config, {})
+        metrics = ("precision", "recall", "macro_f1", "balanced_accuracy", "roc_auc")
+        rows.append(
+            [
+                config,
+                names.get(config, config),
+                *(_pct_pm(vals.get(m)) if config in ours else "not run" for m in metrics),
+                _joined(ref.get("SmolVLA")),
+                _joined(ref.get("pi0")),
+            ]
+        )
+    return {
+        "table": Table(header, rows),
+        "seeds": ca.get("seeds"),
+        "rows": ca.get("rows"),
+        "figures": [n for n in ABLATE_FIGURES if demo.path("ablate", n).is_file()],
+        "fig4": paper.FIG4_TEXT,
+    }
+
+
+def _table2(demo: Demo) -> dict[str, Any] | None:
+    """Table II: a row per att evaluate report (one column group per test dataset) and the paper's rows."""
+    from detector.evaluation import report_columns
+
+    reports = evaluation_reports(demo.path("evaluate"))
+    if not reports:
+        return None
+    names = _config_names()
+    columns: list[str] = []
+    ours: list[tuple[str, str, dict[str, dict[str, Any]]]] = []
+    details: list[dict[str, Any]] = []
+    for folder, report in reports:
+        by_name = {str(c.get("name")): c for c in report_columns(report)}
+        columns += [n for n in by_name if n not in columns]
+        config = str(report.get("config", "?"))
+        ours.append((folder, config, by_name))
+        for name, column in by_name.items():
+            details.append(
+                {
+                    "title": f"{names.get(config, config)} on {name}",
+                    "folder": folder,
+                    "scope": _f(column.get("scope")),
+                    "metrics": metrics_tables(
+                        {k: column[k] for k in ("three_class", "counts") if column.get(k) is not None}
+                    ),
+                }
+            )
+    header = ["method", "ran on", *(f"{col} {label}" for col in columns for _, label in TABLE2_METRICS)]
+    rows: list[list[Cell]] = []
+    for folder, config, by_name in ours:
+        cells = [
+            _pct((by_name.get(col) or {}).get("binary", {}).get(metric))
+            for col in columns
+            for metric, _ in TABLE2_METRICS
+        ]
+        rows.append([[Link(names.get(config, config), f"{folder}/report.json")], _this_run(demo), *cells])
+    reference = []
+    for ref in paper.TABLE2:
+        reference.append(len(rows))
+        values = {"libero": ref.libero, "libero_pro": ref.libero_pro}
+        cells = []
+        for col in columns:
+            found = values.get(PAPER_COLUMNS.get(col, ""))
+            cells += [f"{v:.2f}" for v in found] if found else ["–"] * len(TABLE2_METRICS)
+        rows.append([ref.method, f"paper: {paper.BACKBONES[paper.TABLE2_BACKBONE]}", *cells])
+    binary = {config: {n: c.get("binary") or {} for n, c in by_name.items()} for _, config, by_name in ours}
+    return {
+        "table": Table(header, rows, frozenset(reference)),
+        "details": details,
+        "columns": columns,
+        "binary": binary,
+    }
+
+
+def _sim_cells(r: dict[str, Any]) -> list[Cell]:
+    return [
+        _sr(r["baseline_sr"], r["baseline_sr_std"]),
+        _sr(r["routed_sr"], r["routed_sr_std"]),
+        _f(r["pf"]),
+        _f(r["unnecessary"]),
+        f"{_f(r['act'])} ({_f(r['act_t'])}) / {_f(r['abstain'])} ({_f(r['abstain_t'])})",
+        _f(r["baseline_t_inf"], 2),
+        _f(r["routed_t_inf"], 2),
+        f"{_f(r.get('ttfa_overhead_act_s'), 3)} / {_f(r.get('ttfa_overhead_think_s'), 3)}",
+        f"{_f(r['baseline_n'])} ({_f(r['baseline_errored'])}) / {_f(r['routed_n'])} ({_f(r['routed_errored'])})",
+    ]
+
+
+def _paper_sim_cells(ref: paper.Table3Ref, ttfa: str = "– / –") -> list[Cell]:
+    a, at, ab, abt = ref.decisions
+    n = paper.TABLE3_EPISODES
+    return [
+        _sr(ref.baseline_sr, ref.baseline_sr_std),
+        _sr(ref.routed_sr, ref.routed_sr_std),
+        str(ref.pf),
+        str(ab - ref.pf),  # the paper: abstentions beyond PF are the unnecessary ones
+        f"{a} ({at}) / {ab} ({abt})",
+        f"{ref.baseline_t_inf:.2f}",
+        f"{ref.routed_t_inf:.2f}",
+        ttfa,
+        f"{n} / {n}",
+    ]
+
+
 def _sim(demo: Demo) -> dict[str, Any] | None:
+    """Table III: our rows (per suite, then pooled over suites), each followed by the paper's rows for the same
+    suite and shift, SmolVLA and pi0."""
+    from clients.sim.report import SUITE_NAMES, VARIANT_NAMES
+
     sim = read_json(demo.path("sim", "report.json"))
     if not sim:
         return None
-    rows: list[list[Cell]] = [
-        [
-            r["suite"],
-            r["variant"],
-            _sr(r["baseline_sr"], r["baseline_sr_std"]),
-            _sr(r["routed_sr"], r["routed_sr_std"]),
-            _f(r["pf"]),
-            _f(r["unnecessary"]),
-            f"{_f(r['act'])} ({_f(r['act_t'])}) / {_f(r['abstain'])} ({_f(r['abstain_t'])})",
-            _f(r["baseline_t_inf"], 2),
-            _f(r["routed_t_inf"], 2),
-            f"{_f(r['baseline_n'])} ({_f(r['baseline_errored'])}) / {_f(r['routed_n'])} ({_f(r['routed_errored'])})",
-        ]
-        for r in routing_rows(sim)
-    ]
     header = [
         "suite",
         "variant",
+        "ran on",
         "SR without routing (%)",
         "SR with routing (%)",
         "prevented failures",
@@ -195,43 +343,146 @@ def _sim(demo: Demo) -> dict[str, Any] | None:
         "A (T) / Ab (T)",
         "T_inf base (s)",
         "T_inf routed (s)",
+        "TTFA overhead Act / Think (s)",
         "episodes (errored) base / routed",
     ]
+    rows: list[list[Cell]] = []
+    reference: list[int] = []
+    ttfa_ref = f"{paper.TTFA_OVERHEAD_S['act']:.3f} / {paper.TTFA_OVERHEAD_S['think']:.3f}"
+    for r in [*routing_rows(sim), *routing_rows(sim, "suite_totals")]:
+        variant = VARIANT_NAMES.get(r["variant"], r["variant"])
+        pooled = r["suite"] == "all"
+        suite = "all suites" if pooled else SUITE_NAMES.get(r["suite"], r["suite"])
+        shown = variant if variant == r["variant"] else f"{variant} ({r['variant']})"
+        rows.append([suite, shown, _this_run(demo), *_sim_cells(r)])
+        if pooled and r["variant"] == "all":
+            # The paper quotes the overheads over all its episodes (SmolVLA, Sec. IV-D), not per row.
+            reference.append(len(rows))
+            blank = ["–"] * 7
+            rows.append([suite, shown, f"paper: {paper.BACKBONES['SmolVLA']}", *blank, ttfa_ref, "720 / 720"])
+            continue
+        for backbone, ref in paper.TABLE3.get((suite, variant), {}).items():
+            reference.append(len(rows))
+            rows.append([suite, shown, f"paper: {paper.BACKBONES[backbone]}", *_paper_sim_cells(ref)])
     totals = sim.get("totals")
     return {
-        "table": Table(header, rows),
+        "table": Table(header, rows, frozenset(reference)),
         "totals": section_tables("totals", totals) if isinstance(totals, dict) else [],
+        "paper_totals": [f"{paper.BACKBONES[k]}: {v}" for k, v in paper.TABLE3_TOTALS.items()],
+        "gpu": paper.GPU,
     }
 
 
-def _evaluation(demo: Demo) -> dict[str, Any] | None:
-    ev = read_json(demo.path("evaluate", "report.json"))
-    if not ev:
-        return None
-    return {
-        "scope": _f(ev.get("scope")),
-        "metrics": metrics_tables({k: ev.get(k) for k in ("three_class", "binary") if ev.get(k) is not None}),
-    }
-
-
-def _ablation(demo: Demo) -> dict[str, Any] | None:
-    ca = read_json(demo.path("ablate", "component_analysis.json"))
-    if not (ca and isinstance(ca.get("configs"), dict)):
-        return None
-    rows: list[list[Cell]] = [
-        [name, *(_pm(vals.get(m)) for m in ABLATE_METRICS)] for name, vals in ca["configs"].items()
+def _table4() -> Table:
+    header = [
+        "regime",
+        "ran on",
+        "SR without routing (%)",
+        "T_inf base (s)",
+        "SR with routing (%)",
+        "prevented failures",
+        "A (T) / Ab (T)",
+        "T_inf routed (s)",
     ]
-    return {
-        "table": Table(["config", *ABLATE_METRICS], rows),
-        "figures": [n for n in ABLATE_FIGURES if demo.path("ablate", n).is_file()],
-    }
+    rows: list[list[Cell]] = []
+    for ref in paper.TABLE4:
+        a, at, ab, abt = ref.decisions
+        rows.append(
+            [
+                ref.regime,
+                f"paper: {paper.TABLE4_SETUP}",
+                _sr(*ref.baseline_sr),
+                f"{ref.baseline_t_inf:.1f}",
+                _sr(*ref.routed_sr),
+                str(ref.pf),
+                f"{a} ({at}) / {ab} ({abt})",
+                f"{ref.routed_t_inf:.1f}",
+            ]
+        )
+    return Table(header, rows, frozenset(range(len(rows))))
+
+
+def _standing(context: dict[str, Any], sim: Any) -> Table:
+    """The headline figure of each table, this run against the paper, side by side."""
+    rows: list[list[Cell]] = []
+    t1 = context["table1"]
+    if t1:
+        fused = next((r for r in t1["table"].rows if r[0] == "gmm_fused"), None)
+        ours = fused[4] if fused else "–"
+        rows.append(
+            [
+                "Table I: MLP + GMM (fused) macro-F1 (%)",
+                ours,
+                _joined(paper.TABLE1["gmm_fused"]["SmolVLA"][2:])
+                + " (SmolVLA), "
+                + _joined(paper.TABLE1["gmm_fused"]["pi0"][2:])
+                + " (pi0)",
+            ]
+        )
+    t2 = context["table2"] or {}
+    ours_ref = next(r for r in paper.TABLE2 if r.config == "gmm_fused")
+    fused = (t2.get("binary") or {}).get("gmm_fused") or {}
+    for col in t2.get("columns", []):
+        ref = {"libero": ours_ref.libero, "libero_pro": ours_ref.libero_pro}.get(PAPER_COLUMNS.get(col, ""))
+        if col not in fused:
+            continue
+        rows.append(
+            [
+                f"Table II: MLP + GMM (fused) Bal-Acc / ROC-AUC (%), {col}",
+                f"{_pct(fused[col].get('balanced_accuracy'))} / {_pct(fused[col].get('roc_auc'))}",
+                f"{ref[0]:.2f} / {ref[3]:.2f} (pi0)" if ref else "–",
+            ]
+        )
+    pooled = routing_rows(sim, "suite_totals")
+    everything = next((r for r in pooled if r["variant"] == "all"), None)
+    if everything:
+        rows.append(
+            [
+                "Table III: prevented failures / abstentions, all rows",
+                f"{_f(everything['pf'])} / {_f(everything['abstain'])}",
+                "641 / 682 (SmolVLA)",
+            ]
+        )
+        rows.append(
+            [
+                "Table III: TTFA overhead Act / Think (s)",
+                f"{_f(everything['ttfa_overhead_act_s'], 3)} / {_f(everything['ttfa_overhead_think_s'], 3)}",
+                f"{paper.TTFA_OVERHEAD_S['act']:.3f} / {paper.TTFA_OVERHEAD_S['think']:.3f} (SmolVLA, {paper.GPU})",
+            ]
+        )
+    rows.append(
+        ["Table IV: real robot", "no arm here (att robot --regime, att robot report)", paper.TABLE4_SETUP]
+    )
+    return Table(["table", "this run", "paper"], rows)
+
+
+def _think(demo: Demo) -> list[str]:
+    """What Think offline gave D and the LIBERO-PRO test set (att sim --think-offline), and the bundle's use of it."""
+    lines = []
+    for name, label in (("collect", "D"), ("collect_pro", "LIBERO-PRO test set")):
+        run = (read_json(demo.path(name, "report.json")) or {}).get("run") or {}
+        collection = run.get("collection")
+        if isinstance(collection, dict) and "think_rows" in collection:
+            lines.append(
+                f"{label}: Think parsed on {collection['think_rows']} of {collection.get('rows')} first frames "
+                f"(z_text_think), unparsed on {collection.get('think_unparsed')}"
+            )
+    manifest = read_json(demo.path("bundle", "manifest.json")) or {}
+    fused = manifest.get("fused_reference_rows")
+    if isinstance(fused, dict):
+        lines.append(
+            f"fused GMM reference set: {fused.get('successes')} successful rollouts + "
+            f"{fused.get('think_augmented')} Think-augmented (CoT) embeddings"
+        )
+    return lines
 
 
 def index_context(demo: Demo) -> dict[str, Any]:
     """Everything the templates show, read from the stages' results and outputs."""
     c = demo.config
     wall = time.time() - demo.started
-    return {
+    sim_report = read_json(demo.path("sim", "report.json"))
+    context = {
         "failed": demo.failed_stages(),
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
         "wall_s": f"{wall:.0f}",
@@ -246,11 +497,16 @@ def index_context(demo: Demo) -> dict[str, Any]:
         "stages": _stage_table(demo),
         "expert": _expert(demo),
         "dataset": _dataset(demo),
+        "think": _think(demo),
         "bundle": _bundle(demo),
         "sim": _sim(demo),
-        "evaluation": _evaluation(demo),
-        "ablation": _ablation(demo),
+        "table1": _table1(demo),
+        "table2": _table2(demo),
+        "table4": _table4(),
+        "paper_backbones": paper.BACKBONES,
     }
+    context["standing"] = _standing(context, sim_report)
+    return context
 
 
 def _code_spans(text: str) -> Markup:
@@ -295,6 +551,7 @@ def write_index(demo: Demo) -> Path:
         "expert": expert_summary(demo.path("demos")),
         "dataset": dataset_summary(demo.path("D.npz")),
         "routing": routing_rows(read_json(demo.path("sim", "report.json"))),
+        "routing_pooled": routing_rows(read_json(demo.path("sim", "report.json")), "suite_totals"),
     }
     demo.path("summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return index

@@ -53,10 +53,11 @@ def dataset_summary(path: Path) -> dict[str, Any] | None:
         }
 
 
-def routing_rows(report: Any) -> list[dict[str, Any]]:
-    """Per suite and variant, from att sim's report.json: SR without / with routing, PF, unnecessary abstentions."""
+def routing_rows(report: Any, section: str = "rows") -> list[dict[str, Any]]:
+    """Per suite and variant, from att sim's report.json: SR without / with routing, PF, unnecessary abstentions,
+    TTFA overheads; ``section="suite_totals"``: the rows pooled over suites (suite "all")."""
     out = []
-    for row in (report or {}).get("rows", []):
+    for row in (report or {}).get(section) or []:
         b, r = row.get("baseline") or {}, row.get("routed") or {}
         out.append(
             {
@@ -78,6 +79,19 @@ def routing_rows(report: Any) -> list[dict[str, Any]]:
                 "abstain_t": r.get("abstain_through_think"),
                 "baseline_t_inf": b.get("t_inf_mean_s"),
                 "routed_t_inf": r.get("t_inf_mean_s"),
+                "ttfa_overhead_act_s": row.get("ttfa_overhead_act_s"),
+                "ttfa_overhead_think_s": row.get("ttfa_overhead_think_s"),
             }
         )
     return out
+
+
+def evaluation_reports(folder: Path) -> list[tuple[str, dict[str, Any]]]:
+    """att evaluate's report.json in ``folder`` and in its sub-folders (one per detector configuration, e.g.
+    evaluate/logpzo/report.json), as (relative folder, report): the rows of Table II, whatever they are."""
+    found = []
+    for path in [folder / "report.json", *sorted(folder.glob("*/report.json"))]:
+        report = read_json(path)
+        if isinstance(report, dict):
+            found.append((str(path.parent.relative_to(folder.parent)), report))
+    return found

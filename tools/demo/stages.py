@@ -1,4 +1,5 @@
-"""The demo's stages: checkpoint, demonstrations, collection, calibration, evaluation runs, evaluate, ablate.
+"""The demo's stages: checkpoint, demonstrations, collection (D and the LIBERO-PRO test set), calibration,
+evaluation runs, evaluate, ablate.
 
 Each one skips itself when its key and outputs are unchanged (StageRunner.cached), runs `att` / the expert as a
 child process, and raises StageFailed with the reason and its log when its output is missing.
@@ -20,6 +21,8 @@ from tools.demo.runner import RECIPE_VERSION, Stage, StageFailed, StageResult, S
 
 # The recipe of the evaluation episodes only (2: LIBERO-PRO lan/task episodes carry their BDDL instruction).
 SIM_RECIPE_VERSION = 2
+# The test datasets of `att evaluate`, as Table II's column names.
+LIBERO_TEST, LIBERO_PRO_TEST = "LIBERO", "LIBERO-PRO"
 
 
 class Demo(StageRunner):
@@ -32,9 +35,10 @@ class Demo(StageRunner):
                 Stage("checkpoint", self.stage_checkpoint),
                 Stage("demos", self.stage_demos, ("checkpoint",)),
                 Stage("collect", self.stage_collect, ("demos",)),
+                Stage("collect_pro", self.stage_collect_pro, ("demos",)),
                 Stage("calibrate", self.stage_calibrate, ("collect",)),
                 Stage("sim", self.stage_sim, ("calibrate",)),
-                Stage("evaluate", self.stage_evaluate, ("calibrate",)),
+                Stage("evaluate", self.stage_evaluate, ("calibrate", "collect_pro")),
                 Stage("ablate", self.stage_ablate, ("collect",)),
             ],
         )
@@ -192,8 +196,6 @@ class Demo(StageRunner):
             )
 
     def stage_collect(self, result: StageResult) -> None:
-        from tools.stack.artifacts import demo_bundle_path
-
         c = self.config
         report = self.path("collect")
         dataset = self.path("D.npz")
@@ -207,28 +209,80 @@ class Demo(StageRunner):
                 c.seeds,
                 self.image_size,
                 self.max_steps,
+                "think_offline",
             ],
         )
         if self.cached(result, key, {"dataset": str(dataset), "report": str(report / "report.json")}):
             return
+        suites = (*c.suites, *c.unseen_suites)
+        self._collect(result, report, dataset, suites, ["base"], c.collect_task_ids)
+        result.message = f"D: {self._collected(report)}"
+
+    def stage_collect_pro(self, result: StageResult) -> None:
+        """The LIBERO-PRO test set (Table II's second column): the baseline runs of the evaluated shifted variants,
+        with their embeddings and outcomes; never part of D. The sim stage reuses these baseline episodes."""
+        c = self.config
+        report = self.path("collect_pro")
+        dataset = self.path("pro_test.npz")
+        shifted = [v for v in c.variants if v != "base"]
+        if not shifted:
+            result.key = self.key("collect_pro", [])
+            result.message = "no LIBERO-PRO variant evaluated (--variants base): LIBERO column only"
+            _remove(report)
+            _remove(dataset)
+            return
+        key = self.key(
+            "collect_pro",
+            [
+                c.suites,
+                shifted,
+                c.task_ids,
+                c.init_states,
+                c.seeds,
+                self.image_size,
+                self.max_steps,
+                SIM_RECIPE_VERSION,
+            ],
+        )
+        if self.cached(result, key, {"dataset": str(dataset), "report": str(report / "report.json")}):
+            return
+        self._collect(result, report, dataset, c.suites, shifted, c.task_ids)
+        result.message = f"LIBERO-PRO test set ({', '.join(shifted)}): {self._collected(report)}"
+
+    def _collect(
+        self,
+        result: StageResult,
+        report: Path,
+        dataset: Path,
+        suites: Sequence[str],
+        variants: Sequence[str],
+        tasks: str,
+    ) -> None:
+        """Baseline episodes into ``dataset``, Think run offline on each first frame (z_text_think)."""
+        from tools.stack.artifacts import demo_bundle_path
+
         _remove(report)
         _remove(dataset)
         # Baseline collection never consults scoring / router; they serve what `att stack up` would.
         bundle = str(demo_bundle_path()) if (demo_bundle_path() / "manifest.json").exists() else ""
         with self.stack(result, bundle) as stack:
-            suites = (*c.suites, *c.unseen_suites)
             self.att(
                 result,
-                *self._sim_args(stack, suites, ["base"], "baseline", report, c.collect_task_ids),
+                *self._sim_args(stack, suites, variants, "baseline", report, tasks),
                 "--collect",
                 str(dataset),
+                "--think-offline",
             )
         if not dataset.is_file():
             raise StageFailed(f"att sim wrote no {dataset}; log {result.log}")
+
+    @staticmethod
+    def _collected(report: Path) -> str:
         collection = ((read_json(report / "report.json") or {}).get("run") or {}).get("collection") or {}
-        result.message = (
-            f"{collection.get('rows', '?')} rollouts in D; errored (left out): "
-            f"{collection.get('skipped_errored', '?')}"
+        return (
+            f"{collection.get('rows', '?')} rollouts, errored (left out): {collection.get('skipped_errored', '?')}; "
+            f"Think offline parsed on {collection.get('think_rows', '?')}, "
+            f"unparsed on {collection.get('think_unparsed', '?')}"
         )
 
     def stage_calibrate(self, result: StageResult) -> None:
@@ -278,11 +332,13 @@ class Demo(StageRunner):
             _remove(report)
             report.mkdir(parents=True)
             marker.write_text(cache_key + "\n")
-            # The collected base episodes are this evaluation's baseline base episodes (same policy, same
-            # initial states, deterministic): reuse them instead of running them again.
-            collected = self.path("collect", "episodes.jsonl")
-            if collected.is_file():
-                shutil.copyfile(collected, report / "episodes.jsonl")
+            # The collected base and LIBERO-PRO episodes are this evaluation's baseline episodes (same policy,
+            # same initial states, deterministic): reuse them instead of running them again.
+            with open(report / "episodes.jsonl", "wb") as cache:
+                for name in ("collect", "collect_pro"):
+                    collected = self.path(name, "episodes.jsonl")
+                    if collected.is_file():
+                        cache.write(collected.read_bytes())
         with self.stack(result, str(self.path("bundle"))) as stack:
             self.att(
                 result, *self._sim_args(stack, c.suites, c.variants, "baseline,routed", report, c.task_ids)
@@ -294,21 +350,20 @@ class Demo(StageRunner):
         result.message = f"episodes {totals.get('episodes')}, errored {totals.get('errored')}"
 
     def stage_evaluate(self, result: StageResult) -> None:
+        """Table II's columns: D's validation episodes (LIBERO) and the LIBERO-PRO test set, when there is one."""
         report = self.path("evaluate")
-        key = self.key("evaluate", [])
-        if self.cached(result, key, {"report": str(report / "report.json")}):
+        columns = [(LIBERO_TEST, self.path("D.npz"))]
+        if self.path("pro_test.npz").is_file():
+            columns.append((LIBERO_PRO_TEST, self.path("pro_test.npz")))
+        key = self.key("evaluate", [name for name, _ in columns])
+        if self.cached(
+            result, key, {"report": str(report / "report.json"), "table": str(report / "report.md")}
+        ):
             return
         _remove(report)
-        self.att(
-            result,
-            "evaluate",
-            "--bundle",
-            str(self.path("bundle")),
-            "--dataset",
-            str(self.path("D.npz")),
-            "--report",
-            str(report),
-        )
+        datasets = [arg for name, path in columns for arg in ("--dataset", f"{name}={path}")]
+        self.att(result, "evaluate", "--bundle", str(self.path("bundle")), *datasets, "--report", str(report))
+        result.message = f"Table II columns: {', '.join(name for name, _ in columns)}"
 
     def stage_ablate(self, result: StageResult) -> None:
         c = self.config
