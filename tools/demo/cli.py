@@ -6,17 +6,21 @@ Stages (each one skipped when its output exists for the same configuration, so a
 2. ``demos``       scripted-expert demonstrations on the seen suites (``python -m tools.expert``), recorded
                    on exactly the initial states the simulation visits, at the backbone's image size.
 3. ``collect``     the stack with the retrieval policy (``--backend retrieval``); ``att sim --mode baseline
-                   --collect``: the seen suites' first N base tasks (demonstrated) and their next K base tasks
-                   (not demonstrated: the policy replays a wrong demonstration), plus any unseen suites, into
-                   D.npz. LIBERO-PRO stays out of D, as in the paper.
-4. ``calibrate``   ``att calibrate`` on D (the bundle; published as $ATT_CACHE_DIR/demo/bundle for the
+                   --collect --think-offline``: the seen suites' first N base tasks (demonstrated) and their next
+                   K base tasks (not demonstrated: the policy replays a wrong demonstration), plus any unseen
+                   suites, into D.npz, Think run on each first frame (z_text_think where it parses). LIBERO-PRO
+                   stays out of D, as in the paper.
+4. ``collect_pro`` the LIBERO-PRO test set (pro_test.npz): the baseline runs of the evaluated shifted variants,
+                   collected the same way, outcomes from the baseline policy (Table II's second column).
+5. ``calibrate``   ``att calibrate`` on D (the bundle; published as $ATT_CACHE_DIR/demo/bundle for the
                    default output folder, which ``att stack up`` then serves).
-5. ``sim``         the stack restarted with that bundle; ``att sim --mode baseline,routed`` on the seen suites'
-                   LIBERO base and LIBERO-PRO variants (the base baseline episodes are the collected ones:
-                   LIBERO and the open-loop retrieval policy are deterministic from an initial state).
-6. ``evaluate``    ``att evaluate`` (the bundle's validation episodes of D).
-7. ``ablate``      ``att ablate`` on D: Table I component analysis, data scaling, fused-score KDE.
-8. ``index``       index.md / index.html linking everything, with the timings of each stage.
+6. ``sim``         the stack restarted with that bundle; ``att sim --mode baseline,routed`` on the seen suites'
+                   LIBERO base and LIBERO-PRO variants (the baseline episodes are the collected ones: LIBERO and
+                   the open-loop retrieval policy are deterministic from an initial state).
+7. ``evaluate``    ``att evaluate --dataset LIBERO=D.npz --dataset LIBERO-PRO=pro_test.npz`` (D: the bundle's
+                   validation episodes).
+8. ``ablate``      ``att ablate`` on D: Table I component analysis, data scaling, fused-score KDE.
+9. ``index``       index.md / index.html: every table beside the paper's own numbers, the timings of each stage.
 
 The stack always stops at the end (also on error and Ctrl-C). A failed stage is marked in the index, later
 stages that need it are marked as not run, and the command exits non-zero. No figure is ever filled in.
