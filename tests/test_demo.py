@@ -327,7 +327,7 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
         ["logpZO (FAIL-Detect)", this_run, "75.00", "50.00", "100.00", "87.50", "–", "–", "–", "–"],
         [
             "SAFE-MLP",
-            "paper: pi0 (lerobot/pi0_libero_base), fine-tuned on LIBERO",
+            "paper: pi0 pi0_libero_base, backbone and policy",
             *("76.33", "70.27", "82.40", "82.23", "89.50", "90.01", "88.98", "89.45"),
         ],
         # Table III: our row, then the paper's rows of the same suite and shift, then the pooled row.
@@ -348,7 +348,7 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
         [
             "Object",
             "position (swap)",
-            "paper: SmolVLA (HuggingFaceVLA/smolvla_libero), fine-tuned on LIBERO",
+            "paper: SmolVLA smolvla_libero, backbone and policy",
             "0.0 ± 0.0",
             "3.3 ± 5.8",
             "28",

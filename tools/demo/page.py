@@ -503,7 +503,7 @@ def index_context(demo: Demo) -> dict[str, Any]:
         "table1": _table1(demo),
         "table2": _table2(demo),
         "table4": _table4(),
-        "paper_backbones": paper.BACKBONES,
+        "paper_backbones": paper.CHECKPOINTS,
     }
     context["standing"] = _standing(context, sim_report)
     return context

@@ -11,9 +11,14 @@ from __future__ import annotations
 from typing import NamedTuple
 
 # What each backbone of the paper is (Sec. III-D, IV-B) and where its timings come from (Sec. IV-D).
+# Each checkpoint is both the backbone (its VLM) and the policy (the VLA) of the paper's rows.
 BACKBONES = {
-    "SmolVLA": "SmolVLA (HuggingFaceVLA/smolvla_libero), fine-tuned on LIBERO",
-    "pi0": "pi0 (lerobot/pi0_libero_base), fine-tuned on LIBERO",
+    "SmolVLA": "SmolVLA smolvla_libero, backbone and policy",
+    "pi0": "pi0 pi0_libero_base, backbone and policy",
+}
+CHECKPOINTS = {
+    "SmolVLA": "HuggingFaceVLA/smolvla_libero (SmolVLA fine-tuned on LIBERO)",
+    "pi0": "lerobot/pi0_libero_base (pi0 fine-tuned on LIBERO)",
 }
 GPU = "NVIDIA RTX Quadro 6000"
 
