@@ -368,7 +368,7 @@ def _sim(demo: Demo) -> dict[str, Any] | None:
     return {
         "table": Table(header, rows, frozenset(reference)),
         "totals": section_tables("totals", totals) if isinstance(totals, dict) else [],
-        "paper_totals": [f"{paper.BACKBONES[k]}: {v}" for k, v in paper.TABLE3_TOTALS.items()],
+        "paper_totals": [f"{k}: {v}" for k, v in paper.TABLE3_TOTALS.items()],
         "gpu": paper.GPU,
     }
 
