@@ -264,6 +264,10 @@ def _fake_demo(out: Path) -> Demo:
             "totals": {"episodes": {"baseline": 6, "routed": 6}, "abstentions": 2, "prevented_failures": 1},
         },
     )
+    # Another decision rule on the same configuration, evaluated and run: its rows carry its folder's name.
+    conformal = {"config": "gmm_fused", "dataset": "/x/LIBERO.npz", "scope": "own", **metrics}
+    _write_json(out / "evaluate" / "conformal" / "report.json", conformal)
+    _write_json(out / "sim" / "conformal" / "report.json", {"rows": [{**row, "ttfa_overhead_act_s": 0.5}]})
     collection = {"rows": 12, "think_rows": 0, "think_unparsed": 12}
     _write_json(out / "collect" / "report.json", {"run": {"collection": collection}})
     ablation = {
@@ -348,6 +352,21 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
         [
             "Object",
             "position (swap)",
+            f"{this_run} (conformal)",
+            "50.0 ± 0.0",
+            "50.0 ± 0.0",
+            "–",
+            "–",
+            "4 (1) / 2 (0)",
+            "0.25",
+            "0.25",
+            "0.500 / –",
+            "6 (0) / 6 (0)",
+        ],
+        ["MLP + GMM (fused) (conformal)", this_run, "50.00", "100.00", "0.00", "–", "–", "–", "–", "–"],
+        [
+            "Object",
+            "position (swap)",
             "paper: SmolVLA smolvla_libero, backbone and policy",
             "0.0 ± 0.0",
             "3.3 ± 5.8",
@@ -371,9 +390,9 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
         ],
         ["ID", paper_arm, "90.0 ± 10.0", "114.8", "96.7 ± 5.8", "0", "30 (4) / 0 (0)", "108.6"],
     ):
-        # The three-class metrics appear four times: the bundle's (att calibrate) and each evaluated column's.
+        # The three-class metrics appear five times: the bundle's (att calibrate) and each evaluated column's.
         repeated = row[0] in ("precision", "counts", "initial", "final")
-        assert rows.count(row) == (4 if repeated else 1), row
+        assert rows.count(row) == (5 if repeated else 1), row
     assert "Think parsed on 0 of 12 first frames" in page
     assert '<tr class="ref"><td>SAFE-MLP</td>' in page
 

@@ -240,6 +240,14 @@ def _table1(demo: Demo) -> dict[str, Any] | None:
     }
 
 
+def _label(names: dict[str, str], config: str, folder: str) -> str:
+    """A Table II row's method: its configuration's name, and the sub-folder it came from when that says more
+    (evaluate/conformal/ for a decision rule on the same configuration)."""
+    label = names.get(config, config)
+    sub = Path(folder).name
+    return label if "/" not in folder or sub == config else f"{label} ({sub})"
+
+
 def _table2(demo: Demo) -> dict[str, Any] | None:
     """Table II: a row per att evaluate report (one column group per test dataset) and the paper's rows."""
     from detector.evaluation import report_columns
@@ -259,7 +267,7 @@ def _table2(demo: Demo) -> dict[str, Any] | None:
         for name, column in by_name.items():
             details.append(
                 {
-                    "title": f"{names.get(config, config)} on {name}",
+                    "title": f"{_label(names, config, folder)} on {name}",
                     "folder": folder,
                     "scope": _f(column.get("scope")),
                     "metrics": metrics_tables(
@@ -275,7 +283,7 @@ def _table2(demo: Demo) -> dict[str, Any] | None:
             for col in columns
             for metric, _ in TABLE2_METRICS
         ]
-        rows.append([[Link(names.get(config, config), f"{folder}/report.json")], _this_run(demo), *cells])
+        rows.append([[Link(_label(names, config, folder), f"{folder}/report.json")], _this_run(demo), *cells])
     reference = []
     for ref in paper.TABLE2:
         reference.append(len(rows))
@@ -285,7 +293,10 @@ def _table2(demo: Demo) -> dict[str, Any] | None:
             found = values.get(PAPER_COLUMNS.get(col, ""))
             cells += [f"{v:.2f}" for v in found] if found else ["–"] * len(TABLE2_METRICS)
         rows.append([ref.method, f"paper: {paper.BACKBONES[paper.TABLE2_BACKBONE]}", *cells])
-    binary = {config: {n: c.get("binary") or {} for n, c in by_name.items()} for _, config, by_name in ours}
+    binary = {
+        _label(names, config, folder): {n: c.get("binary") or {} for n, c in by_name.items()}
+        for folder, config, by_name in ours
+    }
     return {
         "table": Table(header, rows, frozenset(reference)),
         "details": details,
@@ -349,13 +360,23 @@ def _sim(demo: Demo) -> dict[str, Any] | None:
     rows: list[list[Cell]] = []
     reference: list[int] = []
     ttfa_ref = f"{paper.TTFA_OVERHEAD_S['act']:.3f} / {paper.TTFA_OVERHEAD_S['think']:.3f}"
-    for r in [*routing_rows(sim), *routing_rows(sim, "suite_totals")]:
-        variant = VARIANT_NAMES.get(r["variant"], r["variant"])
-        pooled = r["suite"] == "all"
-        suite = "all suites" if pooled else SUITE_NAMES.get(r["suite"], r["suite"])
-        shown = variant if variant == r["variant"] else f"{variant} ({r['variant']})"
-        rows.append([suite, shown, _this_run(demo), *_sim_cells(r)])
-        if pooled and r["variant"] == "all":
+    # Another routed configuration (e.g. a decision rule) may leave its report in sim/<name>/: its rows follow
+    # ours, labelled by that name, before the paper's.
+    others = [(f.parent.name, read_json(f)) for f in sorted(demo.path("sim").glob("*/report.json"))]
+    runs = [("", sim), *((name, report) for name, report in others if isinstance(report, dict))]
+    by_key: dict[tuple[str, str], list[tuple[str, dict[str, Any]]]] = {}
+    for name, report in runs:
+        for r in [*routing_rows(report), *routing_rows(report, "suite_totals")]:
+            by_key.setdefault((r["suite"], r["variant"]), []).append((name, r))
+    for (suite_key, variant_key), entries in by_key.items():
+        variant = VARIANT_NAMES.get(variant_key, variant_key)
+        pooled = suite_key == "all"
+        suite = "all suites" if pooled else SUITE_NAMES.get(suite_key, suite_key)
+        shown = variant if variant == variant_key else f"{variant} ({variant_key})"
+        for name, r in entries:
+            ran_on = _this_run(demo) + (f" ({name})" if name else "")
+            rows.append([suite, shown, ran_on, *_sim_cells(r)])
+        if pooled and variant_key == "all":
             # The paper quotes the overheads over all its episodes (SmolVLA, Sec. IV-D), not per row.
             reference.append(len(rows))
             blank = ["–"] * 7
@@ -421,7 +442,7 @@ def _standing(context: dict[str, Any], sim: Any) -> Table:
         )
     t2 = context["table2"] or {}
     ours_ref = next(r for r in paper.TABLE2 if r.config == "gmm_fused")
-    fused = (t2.get("binary") or {}).get("gmm_fused") or {}
+    fused = (t2.get("binary") or {}).get(_config_names()["gmm_fused"]) or {}
     for col in t2.get("columns", []):
         ref = {"libero": ours_ref.libero, "libero_pro": ours_ref.libero_pro}.get(PAPER_COLUMNS.get(col, ""))
         if col not in fused:
