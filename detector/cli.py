@@ -101,7 +101,7 @@ def _named_dataset(text: str) -> tuple[str, Path]:
     stem = Path(text).stem
     if not _DATASET_NAME.fullmatch(stem):
         raise argparse.ArgumentTypeError(
-            f"--dataset: {stem!r} cannot name a column; write NAME=PATH (NAME: letters, digits, _ . + -)"
+            f"{stem!r} cannot name a column; write NAME=PATH (NAME: letters, digits, _ . + -)"
         )
     return stem, Path(text)
 
