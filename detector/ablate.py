@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from pathlib import Path
@@ -14,7 +15,7 @@ from tqdm.auto import tqdm
 
 from detector.bundle import CalibrationBundle
 from detector.calibrate import DetectorSettings, calibrate, fit_detectors
-from detector.constants import CONFIGS, Decision
+from detector.constants import CONFIGS, DEFAULT_NORMALISATION, NORMALISATIONS, Decision
 from detector.dataset import Dataset, split_dataset
 from detector.evaluation import VALIDATION_SEED_OFFSET, evaluate_rows
 from detector.router import TrainSettings, labelled_samples
@@ -83,6 +84,77 @@ def component_analysis(
         "configs": {c: {m: _summary([r[m] for r in per_config[c]]) for m in METRICS} for c in configs},
     }
     return report, bundles
+
+
+def normalisation_comparison(
+    dataset: Dataset,
+    seeds: int,
+    configs: tuple[str, ...] = CONFIGS,
+    normalisations: tuple[str, ...] = NORMALISATIONS,
+    detector_settings: DetectorSettings | None = None,
+    train_settings: TrainSettings | None = None,
+) -> dict[str, Any]:
+    """Table I under each normalisation before PCA (detector.constants.NORMALISATIONS), on the same per-seed
+    splits, and the one with the higher mean macro-F1 of the default configuration (gmm_fused) and its mean over
+    the configurations. mlp_raw is left out: it sees z_fused, which no normalisation choice changes."""
+    compared = tuple(c for c in configs if c != "mlp_raw")
+    base = detector_settings or DetectorSettings()
+    per: dict[str, dict[str, Any]] = {}
+    for normalisation in normalisations:
+        settings = dataclasses.replace(base, normalisation=normalisation)
+        table, _ = component_analysis(dataset, seeds, compared, settings, train_settings)
+        per[normalisation] = table["configs"]
+
+    def mean_f1(normalisation: str, config: str) -> float:
+        value = per[normalisation].get(config, {}).get("macro_f1", {}).get("mean")
+        return -1.0 if value is None else float(value)
+
+    lead = "gmm_fused" if "gmm_fused" in compared else compared[0]
+    overall = {n: float(np.mean([mean_f1(n, c) for c in compared])) for n in normalisations}
+    winner = max(normalisations, key=lambda n: (mean_f1(n, lead), overall[n]))
+    return {
+        "seeds": seeds,
+        "rows": len(dataset),
+        "default": DEFAULT_NORMALISATION,
+        "winner": winner,
+        "criterion": f"mean macro-F1 of {lead}, then the mean over the configurations",
+        "mean_macro_f1": overall,
+        "normalisations": per,
+    }
+
+
+def normalisation_markdown(report: dict[str, Any]) -> str:
+    """The comparison as a section under Table I: one row per (configuration, normalisation)."""
+    lines = [
+        "",
+        f"## Normalisation before PCA ({report['seeds']} seeds, {report['rows']} rollouts)",
+        "",
+        "`l2`: every modality's rows L2-normalised, PCA centres only (the paper's Sec. III-A); `standardise`: "
+        "raw vision / text rows, every feature standardised before PCA. z_fused is the concatenation of the "
+        f"L2-normalised parts either way. Winner ({report['criterion']}): **{report['winner']}**; the "
+        f"default is {report['default']}.",
+        "",
+        "| Method | normalisation | P | R | F1 | Bal-Acc | ROC-AUC |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    configs = next(iter(report["normalisations"].values())).keys()
+    for config in configs:
+        for normalisation, table in report["normalisations"].items():
+            metrics = table[config]
+            row = [TABLE_NAMES.get(config, config), normalisation]
+            row += [
+                _cell(metrics[m]) for m in ("precision", "recall", "macro_f1", "balanced_accuracy", "roc_auc")
+            ]
+            lines.append("| " + " | ".join(row) + " |")
+    means = ", ".join(f"{n} {100 * v:.2f}" for n, v in report["mean_macro_f1"].items())
+    lines += ["", f"Mean macro-F1 over these configurations: {means}."]
+    return "\n".join(lines) + "\n"
+
+
+def _cell(stats: dict[str, float | None]) -> str:
+    if stats["mean"] is None:
+        return "n/a"
+    return f"{100 * stats['mean']:.2f} ± {100 * (stats['std'] or 0.0):.2f}"
 
 
 def data_scaling(
@@ -165,14 +237,11 @@ def component_markdown(report: dict[str, Any]) -> str:
         "|---|---|---|---|---|---|",
     ]
 
-    def cell(stats: dict[str, float | None]) -> str:
-        if stats["mean"] is None:
-            return "n/a"
-        return f"{100 * stats['mean']:.2f} ± {100 * (stats['std'] or 0.0):.2f}"
-
     for config, metrics in report["configs"].items():
         row = [TABLE_NAMES.get(config, config)]
-        row += [cell(metrics[m]) for m in ("precision", "recall", "macro_f1", "balanced_accuracy", "roc_auc")]
+        row += [
+            _cell(metrics[m]) for m in ("precision", "recall", "macro_f1", "balanced_accuracy", "roc_auc")
+        ]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
@@ -233,18 +302,18 @@ def plot_fused_kde(
                 grid, gaussian_kde(values)(grid), alpha=0.3, color=colours[decision], label=labels[decision]
             )
     if bundle.score_vector_names == ("gmm_fused",):
-        top = np.argmax(bundle.classify(grid[:, None].astype(np.float32)), axis=1)
+        grid_u = grid[:, None].astype(np.float32)
+        top = bundle.decide(grid_u, bundle.classify(grid_u))
         for x in grid[1:][np.diff(top) != 0]:
             ax.axvline(float(x), linestyle="--", color="black", linewidth=1)
-        think = np.flatnonzero(
-            np.argmax(bundle.classify(scores[: rows.size, None]), axis=1) == int(Decision.THINK)
-        )
+        real_u = scores[: rows.size, None]
+        think = np.flatnonzero(bundle.decide(real_u, bundle.classify(real_u)) == int(Decision.THINK))
         think = think[dataset.has_think[rows[think]]]
         if think.size and dataset.z_text_think is not None:
             before = scores[think]
             u_after = bundle.think_score_vector(dataset.z_vis[rows[think]], dataset.z_text_think[rows[think]])
             after = u_after[:, 0]
-            final = resolve_decisions(bundle.classify_think(u_after))
+            final = resolve_decisions(bundle.decide_think(u_after, bundle.classify_think(u_after)))
             ymax = ax.get_ylim()[1]
             for b, a, d in zip(before, after, final, strict=True):
                 colour = colours[Decision(int(d))]
@@ -272,8 +341,12 @@ def run_ablation(
     fractions: tuple[float, ...] = (0.001, 0.01, 0.05, 0.1, 0.25),
     configs: tuple[str, ...] = CONFIGS,
     train_settings: TrainSettings | None = None,
+    normalisations: tuple[str, ...] = NORMALISATIONS,
 ) -> dict[str, Path]:
-    """Write component_analysis.{json,md}, data_scaling.{json,png} and fused_scores_kde.png into ``report_dir``."""
+    """Write component_analysis.{json,md}, data_scaling.{json,png} and fused_scores_kde.png into ``report_dir``.
+
+    With more than one of ``normalisations``, component_analysis.{json,md} also hold their comparison
+    (``normalisation_comparison``) under the key / section "normalisation"."""
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
     table, bundles = component_analysis(dataset, seeds, configs, train_settings=train_settings)
@@ -284,8 +357,14 @@ def run_ablation(
         "data_scaling.png": out / "data_scaling.png",
         "fused_scores_kde.png": out / "fused_scores_kde.png",
     }
+    markdown = component_markdown(table)
+    if len(normalisations) > 1:
+        table["normalisation"] = normalisation_comparison(
+            dataset, seeds, configs, normalisations, train_settings=train_settings
+        )
+        markdown += normalisation_markdown(table["normalisation"])
     paths["component_analysis.json"].write_text(json.dumps(table, indent=2) + "\n")
-    paths["component_analysis.md"].write_text(component_markdown(table))
+    paths["component_analysis.md"].write_text(markdown)
     scaling = data_scaling(dataset, seeds, fractions, configs, train_settings=train_settings)
     paths["data_scaling.json"].write_text(json.dumps(scaling, indent=2) + "\n")
     plot_data_scaling(scaling, paths["data_scaling.png"])

@@ -29,11 +29,14 @@ from safetensors.numpy import load_file, save_file
 from detector.constants import (
     BASELINE_FEATURES,
     DETECTOR_NAMES,
+    NORMALISATIONS,
+    Decision,
     canonical_config,
     config_scores,
     is_vision_only,
 )
 from detector.dataset import fuse
+from detector.decision import CONFORMAL_SCORE, DEFAULT_RULE, RULES, ConformalRule
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
 from detector.router import expected_shapes, forward_numpy
 
@@ -88,6 +91,9 @@ class DetectorBank:
     knn: NearestNeighborDetector
     vision_dim: int
     text_dim: int
+    # detector.constants.NORMALISATIONS: "l2" projects the L2-normalised vision / text rows (the fused input is
+    # normalised per part either way); "standardise" projects the raw rows (the standardisation is in the map).
+    normalisation: str = "standardise"
 
     def project(self, name: str, features: F32) -> F32:
         return np.asarray(self.projectors[name].project(features), dtype=np.float32)
@@ -119,7 +125,8 @@ class DetectorBank:
         W_f = [W_fv ; W_ft], fuse(v, t) @ W_f = (v @ W_fv) / |v| + (t @ W_ft) / |t|, so v @ [W_v | W_fv] and
         t @ [W_t | W_ft] hold every projection. All three are always computed the same way, so a detector's
         score does not depend on which other detectors were requested. ``squared_norms`` are the rows'
-        ||v||^2 and ||t||^2 when the caller has them already (from the finite check).
+        ||v||^2 and ||t||^2 when the caller has them already (from the finite check). With the "l2"
+        normalisation the unimodal projections are scaled by the same inverse norms: (v / |v|) @ W_v.
         """
         vis_weight, text_weight = self._stacked_weights()
         vis_dim = self.projectors["gmm_vision"].n_components_
@@ -132,9 +139,12 @@ class DetectorBank:
         fused = by_vis[:, vis_dim:] * inv_vis[:, None]
         fused += by_text[:, text_dim:] * inv_text[:, None]
         fused += self.projectors["gmm_fused"]._bias32
+        vis, text = by_vis[:, :vis_dim], by_text[:, :text_dim]
+        if self.normalisation == "l2":
+            vis, text = vis * inv_vis[:, None], text * inv_text[:, None]
         return {
-            "gmm_vision": by_vis[:, :vis_dim] + self.projectors["gmm_vision"]._bias32,
-            "gmm_text": by_text[:, :text_dim] + self.projectors["gmm_text"]._bias32,
+            "gmm_vision": vis + self.projectors["gmm_vision"]._bias32,
+            "gmm_text": text + self.projectors["gmm_text"]._bias32,
             "gmm_fused": fused,
         }
 
@@ -183,7 +193,9 @@ class DetectorBank:
         return {key: list(value.shape) for key, value in self.arrays().items()}
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], vision_dim: int, text_dim: int) -> DetectorBank:
+    def from_arrays(
+        cls, arrays: dict[str, np.ndarray], vision_dim: int, text_dim: int, normalisation: str = "standardise"
+    ) -> DetectorBank:
         projectors = {
             name: FeatureProjector.from_affine(
                 arrays[f"{name}.projection_weight"], arrays[f"{name}.projection_bias"]
@@ -197,7 +209,7 @@ class DetectorBank:
             for name in GMM_NAMES
         }
         knn = NearestNeighborDetector.from_reference(arrays["knn_vision.reference"])
-        return cls(projectors, mixtures, knn, vision_dim, text_dim)
+        return cls(projectors, mixtures, knn, vision_dim, text_dim, normalisation)
 
 
 def _sha256(path: Path) -> str:
@@ -274,6 +286,73 @@ class CalibrationBundle:
         self.text_dim = detectors.text_dim
         self.manifest: dict[str, Any] = dict(manifest or {})
         self.bundle_id: str = str(self.manifest.get("bundle_id", f"{config}-unsaved"))
+        self.decision_rule, self.conformal, self.conformal_unavailable = self._decision_from_manifest()
+
+    # ----------------------------------------------------------------- decisions
+    def _decision_from_manifest(self) -> tuple[str, ConformalRule | None, str]:
+        """The manifest's ``decision`` entry (absent: the MLP rule); ValueError naming the field if malformed."""
+        entry = self.manifest.get("decision")
+        if entry is None:
+            return DEFAULT_RULE, None, "the bundle has no conformal thresholds"
+        if not isinstance(entry, dict) or entry.get("rule") not in RULES:
+            raise ValueError(f"decision.rule: must be one of {', '.join(RULES)}, got {entry!r}")
+        conformal = None
+        if entry.get("conformal") is not None:
+            conformal = ConformalRule.from_manifest(entry["conformal"])
+            missing = [
+                names
+                for names in (self.score_vector_names, self.think_score_vector_names)
+                if CONFORMAL_SCORE not in names
+            ]
+            if missing:
+                raise ValueError(
+                    f"decision.conformal: thresholds {CONFORMAL_SCORE}, which config {self.config!r} does not score"
+                )
+        if entry["rule"] == "conformal" and conformal is None:
+            raise ValueError("decision.conformal: the conformal rule needs its thresholds")
+        return str(entry["rule"]), conformal, str(entry.get("conformal_unavailable") or "")
+
+    @property
+    def available_rules(self) -> tuple[str, ...]:
+        """The decision rules this bundle can apply: always the MLP's, the conformal one where fitted."""
+        return RULES if self.conformal is not None else (DEFAULT_RULE,)
+
+    def _rule(self, rule: str | None) -> str:
+        rule = self.decision_rule if rule is None else rule
+        if rule not in self.available_rules:
+            raise ValueError(
+                f"rule: {rule!r} is not available in bundle {self.bundle_id} ({self.available_rules})"
+            )
+        return rule
+
+    def decide(
+        self, u: npt.ArrayLike, probabilities: npt.ArrayLike, rule: str | None = None
+    ) -> npt.NDArray[np.int64]:
+        """Act / Think / Abstain per row of u (B, k), by the bundle's rule (or ``rule``).
+
+        ``probabilities`` are the MLP's for the same rows (``classify(u)``): the MLP rule takes their argmax;
+        the conformal rule thresholds u's fused GMM column. A row with a non-finite entry never Acts.
+        """
+        return self._decide(self.score_vector_names, u, probabilities, rule)
+
+    def decide_think(
+        self, u_think: npt.ArrayLike, probabilities: npt.ArrayLike, rule: str | None = None
+    ) -> npt.NDArray[np.int64]:
+        """``decide`` for post-Think vectors (``think_score_vector``) and their ``classify_think`` probabilities."""
+        return self._decide(self.think_score_vector_names, u_think, probabilities, rule)
+
+    def _decide(
+        self, names: tuple[str, ...], u: npt.ArrayLike, probabilities: npt.ArrayLike, rule: str | None
+    ) -> npt.NDArray[np.int64]:
+        p = np.asarray(probabilities, dtype=np.float32).reshape(-1, 3)
+        if self._rule(rule) == "conformal":
+            assert self.conformal is not None
+            values = np.asarray(u, dtype=np.float32).reshape(p.shape[0], len(names))
+            decisions = self.conformal.decide(values[:, names.index(CONFORMAL_SCORE)])
+        else:
+            decisions = np.argmax(p, axis=1).astype(np.int64)
+        decisions[~np.isfinite(p).all(axis=1)] = int(Decision.ABSTAIN)
+        return decisions
 
     # ----------------------------------------------------------------- scoring
     @property
@@ -355,8 +434,10 @@ class CalibrationBundle:
             name: {"sha256": _sha256(out / name), "bytes": (out / name).stat().st_size}
             for name in (DETECTORS_FILE, ROUTER_FILE)
         }
+        # The decision rule is part of what a bundle is (two rules on the same files decide differently).
+        rule = [] if self.decision_rule == DEFAULT_RULE else [self.manifest.get("decision")]
         identity = hashlib.sha256(
-            json.dumps([self.config, self.backbone_id, files], sort_keys=True).encode()
+            json.dumps([self.config, self.backbone_id, files, *rule], sort_keys=True).encode()
         ).hexdigest()
         self.bundle_id = f"{self.config}-{identity[:12]}"
         manifest = dict(self.manifest)
@@ -384,6 +465,7 @@ class CalibrationBundle:
                 },
                 "tensor_shapes": self.detectors.shapes(),
                 "files": files,
+                "normalisation": self.detectors.normalisation,
             }
         )
         manifest.setdefault("created_at", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
@@ -459,8 +541,13 @@ class CalibrationBundle:
         detector_arrays = arrays[DETECTORS_FILE]
         expected_detector = {key: tuple(shape) for key, shape in manifest["tensor_shapes"].items()}
         cls._check_detector_shapes(where, detector_arrays, expected_detector, bundle_dims)
+        normalisation = manifest.get("normalisation", "standardise")  # bundles before the field: standardised
+        if normalisation not in NORMALISATIONS:
+            raise BundleError(
+                f"{where}: manifest normalisation must be one of {', '.join(NORMALISATIONS)}, got {normalisation!r}"
+            )
         detectors = DetectorBank.from_arrays(
-            detector_arrays, int(bundle_dims["vision_dim"]), int(bundle_dims["text_dim"])
+            detector_arrays, int(bundle_dims["vision_dim"]), int(bundle_dims["text_dim"]), normalisation
         )
         router = cls._router_from(where, "router", manifest["router"], arrays[ROUTER_FILE])
         think_router = None
@@ -476,14 +563,17 @@ class CalibrationBundle:
             raise BundleError(
                 f"{where}: router inputs {list(router.input_names)[:6]} do not fit config {config!r}"
             )
-        bundle = cls(
-            config=config,
-            detectors=detectors,
-            router=router,
-            think_router=think_router,
-            backbone_id=str(manifest["backbone_id"]),
-            manifest=manifest,
-        )
+        try:
+            bundle = cls(
+                config=config,
+                detectors=detectors,
+                router=router,
+                think_router=think_router,
+                backbone_id=str(manifest["backbone_id"]),
+                manifest=manifest,
+            )
+        except ValueError as exc:
+            raise BundleError(f"{where}: manifest {exc}") from exc
         logger.info("loaded bundle %s from %s", bundle.bundle_id, root)
         return bundle
 

@@ -3,6 +3,7 @@ router MLP on the MLP split, evaluate on the validation split, and pack everythi
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -20,14 +21,54 @@ from detector.bundle import (
     input_names,
     needs_think_router,
 )
-from detector.constants import BASELINE_FEATURES, canonical_config, config_scores
-from detector.dataset import Dataset, DatasetError, Splits, fuse, split_dataset
+from detector.constants import (
+    BASELINE_FEATURES,
+    DEFAULT_NORMALISATION,
+    NORMALISATIONS,
+    canonical_config,
+    config_scores,
+)
+from detector.dataset import Dataset, DatasetError, Splits, fuse, split_dataset, unit_rows
+from detector.decision import CONFORMAL_SCORE, DEFAULT_ALPHA, RULES, fit_conformal
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
 from detector.router import TrainSettings, labelled_samples, network_arrays, train_network
 
 logger = logging.getLogger(__name__)
 
 F32 = npt.NDArray[np.float32]
+
+
+# `--gmm-components auto` (paper Sec. III-D): K from these, the smallest whose validation macro-F1 is within
+# GMM_COMPONENT_TOLERANCE of the best (a larger K that merely ties fits local noise).
+GMM_COMPONENT_CANDIDATES = (1, 2, 3, 4, 5)
+GMM_COMPONENT_TOLERANCE = 0.01
+# The PCA should keep this share of each modality's variance (paper Sec. III-B); calibrate warns below it.
+MIN_EXPLAINED_VARIANCE = 0.95
+
+
+@dataclass(frozen=True)
+class DecisionSettings:
+    """How the bundle decides (detector.decision): the MLP's argmax or split-conformal thresholds."""
+
+    rule: str = field(default="mlp", metadata={"help": f"decision rule, one of {RULES}"})
+    alpha: float = field(
+        default=DEFAULT_ALPHA,
+        metadata={"help": "conformal: at most this share of successes is not sent to Act"},
+    )
+    abstain_alpha: float | None = field(
+        default=None,
+        metadata={
+            "help": "conformal: at most this share of successes abstains without Think (default alpha/2)"
+        },
+    )
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {self.rule!r}")
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"alpha must be in (0, 1), got {self.alpha}")
+        if self.abstain_alpha is not None and not 0.0 < self.abstain_alpha < self.alpha:
+            raise ValueError(f"abstain_alpha must be in (0, alpha={self.alpha}), got {self.abstain_alpha}")
 
 
 @dataclass(frozen=True)
@@ -37,16 +78,30 @@ class DetectorSettings:
     pca_dim: int = field(
         default=64, metadata={"help": "PCA output dimension D' (capped by the reference-set size)"}
     )
-    n_components: int = field(default=3, metadata={"help": "GMM components K"})
+    n_components: int | str = field(
+        default=3,
+        metadata={
+            "help": f"GMM components K, or 'auto': K in {GMM_COMPONENT_CANDIDATES} by validation macro-F1"
+        },
+    )
     n_init: int = field(default=5, metadata={"help": "EM random starts per GMM"})
     shrinkage: float = field(default=0.01, metadata={"help": "covariance shrinkage rho toward (tr/d) I"})
-    with_std: bool = field(default=True, metadata={"help": "standardise each feature before PCA"})
+    normalisation: str = field(
+        default=DEFAULT_NORMALISATION,
+        metadata={"help": f"before PCA, one of {NORMALISATIONS} (detector.constants.NORMALISATIONS)"},
+    )
 
     def __post_init__(self) -> None:
         if self.pca_dim < 1:
             raise ValueError(f"pca_dim must be >= 1, got {self.pca_dim}")
-        if self.n_components < 1:
-            raise ValueError(f"n_components must be >= 1, got {self.n_components}")
+        if self.n_components != "auto" and (
+            not isinstance(self.n_components, int)
+            or isinstance(self.n_components, bool)
+            or self.n_components < 1
+        ):
+            raise ValueError(f"n_components must be an integer >= 1 or 'auto', got {self.n_components!r}")
+        if self.normalisation not in NORMALISATIONS:
+            raise ValueError(f"normalisation must be one of {NORMALISATIONS}, got {self.normalisation!r}")
         if self.n_init < 1:
             raise ValueError(f"n_init must be >= 1, got {self.n_init}")
         if not 0.0 <= self.shrinkage <= 1.0:
@@ -61,6 +116,8 @@ def fit_detectors(
     The fused reference set also holds the Think-augmented fused embeddings of those rollouts, where
     ``z_text_think`` exists.
     """
+    if not isinstance(settings.n_components, int):
+        raise ValueError("n_components: resolve 'auto' with choose_gmm_components before fitting")
     idx = np.asarray(rows, dtype=np.int64)
     success = idx[dataset.outcome[idx] == 1]
     if success.size < 2:
@@ -72,7 +129,10 @@ def fit_detectors(
     think = dataset.has_think[success]
     if think.any() and dataset.z_text_think is not None:
         fused = np.concatenate([fused, fuse(vis[think], dataset.z_text_think[success][think])], axis=0)
+    if settings.normalisation == "l2":
+        vis, text = unit_rows(vis), unit_rows(text)
     references = {"gmm_vision": vis, "gmm_text": text, "gmm_fused": fused}
+    with_std = settings.normalisation == "standardise"
     projectors: dict[str, FeatureProjector] = {}
     mixtures: dict[str, ShrunkGaussianMixture] = {}
     projected_vision: F32 | None = None
@@ -80,7 +140,7 @@ def fit_detectors(
         # Repetitive instructions give duplicate text rows; k-means init then warns about fewer distinct clusters.
         warnings.simplefilter("ignore", ConvergenceWarning)
         for name, reference in references.items():
-            projector = FeatureProjector(settings.pca_dim, with_std=settings.with_std, random_state=seed).fit(
+            projector = FeatureProjector(settings.pca_dim, with_std=with_std, random_state=seed).fit(
                 reference
             )
             projected = projector.project(reference.astype(np.float32))
@@ -101,7 +161,97 @@ def fit_detectors(
         int(think.sum()),
         {name: p.n_components_ for name, p in projectors.items()},
     )
-    return DetectorBank(projectors, mixtures, knn, dataset.vision_dim, dataset.text_dim)
+    return DetectorBank(
+        projectors, mixtures, knn, dataset.vision_dim, dataset.text_dim, settings.normalisation
+    )
+
+
+def explained_variance(bank: DetectorBank) -> dict[str, float]:
+    """Share of each modality's (normalised) variance its PCA keeps, for a freshly fitted bank."""
+    return {
+        name: float(np.sum(projector.explained_variance_ratio_))
+        for name, projector in bank.projectors.items()
+    }
+
+
+def variance_warnings(variances: dict[str, float], floor: float = MIN_EXPLAINED_VARIANCE) -> list[str]:
+    """One sentence per modality whose PCA keeps less than ``floor`` of the variance (paper Sec. III-B: 95%)."""
+    return [
+        f"PCA of {name} keeps {100 * share:.1f}% of the variance, below {100 * floor:.0f}% "
+        "(raise --pca-dim, or expect that modality's GMM to miss what the dropped directions carry)"
+        for name, share in variances.items()
+        if share < floor
+    ]
+
+
+def choose_gmm_components(
+    dataset: Dataset,
+    config: str,
+    seed: int,
+    splits: Splits,
+    detector_settings: DetectorSettings,
+    train_settings: TrainSettings,
+    think_ratio: float = 0.5,
+    candidates: tuple[int, ...] = GMM_COMPONENT_CANDIDATES,
+) -> tuple[int, dict[int, float]]:
+    """K for ``--gmm-components auto`` (paper Sec. III-D): each candidate's macro-F1 on the validation split
+    (detectors on the detector split, the MLP on the MLP split, as in calibrate); the smallest K within
+    GMM_COMPONENT_TOLERANCE of the best. Selection uses the validation split, so the bundle's validation metrics
+    are then optimistic (as the paper's are); the manifest says so."""
+    from detector.evaluation import evaluate_rows
+
+    scores = config_scores(config)
+    if scores is None or not any(name.startswith("gmm_") for name in scores):
+        raise ValueError(
+            f"gmm_components: 'auto' chooses K by the router's F1, and config {config!r} feeds it no GMM score"
+        )
+    f1: dict[int, float] = {}
+    for k in candidates:
+        settings = dataclasses.replace(detector_settings, n_components=k)
+        bundle = calibrate(
+            dataset,
+            config,
+            seed,
+            detector_settings=settings,
+            train_settings=train_settings,
+            think_ratio=think_ratio,
+            splits=splits,
+            evaluate=False,
+        )
+        f1[k] = float(
+            evaluate_rows(bundle, dataset, splits.validation, seed, think_ratio)["three_class"]["macro_f1"]
+        )
+        logger.info("gmm components K=%d: validation macro-F1 %.4f", k, f1[k])
+    best = max(f1.values())
+    return min(k for k, value in f1.items() if value >= best - GMM_COMPONENT_TOLERANCE), f1
+
+
+def conformal_entry(
+    config: str,
+    detectors: DetectorBank,
+    dataset: Dataset,
+    rows: npt.NDArray[np.int64],
+    decision: DecisionSettings,
+) -> dict[str, Any]:
+    """The manifest's ``decision``: the rule, and the conformal thresholds from the successes of ``rows`` (the MLP
+    split, held out from the detector fit) where the config scores the fused GMM and there are enough of them.
+    Asked for and impossible, it raises DatasetError / ValueError saying why."""
+    success = rows[dataset.outcome[rows] == 1]
+    reason = ""
+    conformal = None
+    if CONFORMAL_SCORE not in (config_scores(config) or ()):
+        reason = f"config {config!r} does not score {CONFORMAL_SCORE}"
+        if decision.rule == "conformal":
+            raise ValueError(f"decision: the conformal rule thresholds {CONFORMAL_SCORE}; {reason}")
+    else:
+        scores = detectors.scores(dataset.z_vis[success], dataset.z_text[success], (CONFORMAL_SCORE,))[:, 0]
+        try:
+            conformal = fit_conformal(scores, decision.alpha, decision.abstain_alpha).to_manifest()
+        except ValueError as exc:
+            if decision.rule == "conformal":
+                raise DatasetError("outcome", str(exc)) from exc
+            reason = str(exc)
+    return {"rule": decision.rule, "conformal": conformal, "conformal_unavailable": reason or None}
 
 
 def router_inputs(config: str, bank: DetectorBank, z_vis: F32, z_text: F32) -> F32:
@@ -118,6 +268,7 @@ def calibrate(
     *,
     detector_settings: DetectorSettings | None = None,
     train_settings: TrainSettings | None = None,
+    decision_settings: DecisionSettings | None = None,
     think_ratio: float = 0.5,
     splits: Splits | None = None,
     detectors: DetectorBank | None = None,
@@ -130,9 +281,28 @@ def calibrate(
     detector_settings = detector_settings or DetectorSettings()
     train_settings = train_settings or TrainSettings()
     splits = splits or split_dataset(dataset.outcome, seed)
+    decision_settings = decision_settings or DecisionSettings()
+    components: dict[str, Any] = {"requested": detector_settings.n_components}
+    if detector_settings.n_components == "auto" and detectors is None:
+        chosen, f1 = choose_gmm_components(
+            dataset, config, seed, splits, detector_settings, train_settings, think_ratio
+        )
+        detector_settings = dataclasses.replace(detector_settings, n_components=chosen)
+        components.update(
+            {
+                "validation_macro_f1": {str(k): v for k, v in f1.items()},
+                "criterion": f"smallest K within {GMM_COMPONENT_TOLERANCE} of the best validation macro-F1; "
+                "the validation metrics below are therefore optimistic",
+            }
+        )
     steps = tqdm(total=3 if evaluate else 2, desc=f"calibrate {config}", disable=not progress, leave=False)
+    variances: dict[str, float] = {}
     if detectors is None:
         detectors = fit_detectors(dataset, splits.detector, seed, detector_settings)
+        variances = explained_variance(detectors)
+    components["chosen"] = detector_settings.n_components
+    # What each GMM got: fewer components than K when its reference set has fewer rows.
+    components["fitted"] = {name: int(m.n_components_) for name, m in detectors.mixtures.items()}
     steps.update()
     samples = labelled_samples(dataset, splits.mlp, np.random.default_rng(seed + 1), think_ratio)
     if len(np.unique(samples.labels)) < 2:
@@ -171,7 +341,13 @@ def calibrate(
         "validation_episode_ids": [str(e) for e in dataset.episode_id[splits.validation]],
         "pca_dims": {name: p.n_components_ for name, p in detectors.projectors.items()},
         "knn_reference_rows": int(detectors.knn.n_samples_fit_),
+        "gmm_components": components,
+        "pca_explained_variance": variances,
+        "warnings": variance_warnings(variances),
+        "decision": conformal_entry(config, detectors, dataset, splits.mlp, decision_settings),
     }
+    for warning in manifest["warnings"]:
+        logger.warning("calibrate %s: %s", config, warning)
     bundle = CalibrationBundle(
         config=config,
         detectors=detectors,

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from pathlib import Path
+from typing import Any
 
 logger = logging.getLogger(__name__)
 
@@ -70,7 +72,102 @@ def _add_calibrate(subparsers: argparse._SubParsersAction, configs: tuple[str, .
         help=f"score configuration: one of {', '.join(configs)} (Table I), or any subset of u as 'u:gmm_vision+knn_vision'",
     )
     cal.add_argument("--seed", default=0, type=int, help="seed of the split, EM starts, mixup and MLP")
+    _add_choice_arguments(cal)
     cal.set_defaults(func=calibrate_main)
+
+
+def _gmm_components(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return _positive(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"--gmm-components: an integer >= 1 or 'auto', got {text!r}"
+        ) from exc
+
+
+def _unit_interval(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text!r}")
+    return value
+
+
+def _add_choice_arguments(cal: argparse.ArgumentParser) -> None:
+    """The paper's choices (Sec. III-B, III-D) and the decision rule, recorded in the bundle's manifest."""
+    from detector.calibrate import DecisionSettings, DetectorSettings
+    from detector.constants import NORMALISATIONS
+    from detector.decision import RULES
+
+    default = DetectorSettings()
+    choices = cal.add_argument_group("detector choices (paper Sec. III-B, III-D)")
+    choices.add_argument(
+        "--gmm-components",
+        default=default.n_components,
+        type=_gmm_components,
+        help=f"GMM components K, or 'auto': K in 1..5 by validation macro-F1 (default {default.n_components})",
+    )
+    choices.add_argument(
+        "--pca-dim",
+        default=default.pca_dim,
+        type=_positive,
+        help=f"PCA dimension D' (default {default.pca_dim})",
+    )
+    choices.add_argument(
+        "--shrinkage",
+        default=default.shrinkage,
+        type=float,
+        help=f"covariance shrinkage rho in [0, 1] (default {default.shrinkage})",
+    )
+    choices.add_argument(
+        "--normalisation",
+        default=default.normalisation,
+        choices=NORMALISATIONS,
+        help="before PCA: 'l2' (rows L2-normalised, PCA centres; the paper's) or 'standardise' (raw rows, every "
+        f"feature standardised); default {default.normalisation} (docs/calibration.md)",
+    )
+    decision = DecisionSettings()
+    rule = cal.add_argument_group("decision rule (detector/decision.py)")
+    rule.add_argument(
+        "--decision",
+        default=decision.rule,
+        choices=RULES,
+        help="'mlp': the router MLP's argmax (paper Eq. 6); 'conformal': thresholds on the fused GMM score from "
+        "held-out successes, with a stated false-abstain rate",
+    )
+    rule.add_argument(
+        "--alpha",
+        default=decision.alpha,
+        type=_unit_interval,
+        help=f"conformal: at most this share of successes is not sent to Act (default {decision.alpha})",
+    )
+    rule.add_argument(
+        "--abstain-alpha",
+        default=None,
+        type=_unit_interval,
+        help="conformal: at most this share of successes abstains without Think (default alpha / 2)",
+    )
+
+
+def _choice_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """calibrate()'s detector_settings and decision_settings from the flags of _add_choice_arguments."""
+    from detector.calibrate import DecisionSettings, DetectorSettings
+
+    return {
+        "detector_settings": DetectorSettings(
+            pca_dim=args.pca_dim,
+            n_components=args.gmm_components,
+            shrinkage=args.shrinkage,
+            normalisation=args.normalisation,
+        ),
+        "decision_settings": DecisionSettings(
+            rule=args.decision, alpha=args.alpha, abstain_alpha=args.abstain_alpha
+        ),
+    }
 
 
 def _add_evaluate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -96,7 +193,32 @@ def _add_ablate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore
         type=_fractions,
         help="training-data fractions, comma-separated",
     )
+    _add_normalisation_argument(ab)
     ab.set_defaults(func=ablate_main)
+
+
+def _normalisations(text: str) -> tuple[str, ...]:
+    from detector.constants import NORMALISATIONS
+
+    values = tuple(part.strip() for part in text.split(",") if part.strip())
+    bad = [v for v in values if v not in NORMALISATIONS]
+    if not values or bad or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(
+            f"--normalisations: distinct names from {', '.join(NORMALISATIONS)}, comma-separated; got {text!r}"
+        )
+    return values
+
+
+def _add_normalisation_argument(ab: argparse.ArgumentParser) -> None:
+    from detector.constants import NORMALISATIONS
+
+    ab.add_argument(
+        "--normalisations",
+        default=NORMALISATIONS,
+        type=_normalisations,
+        help="normalisations before PCA compared under Table I (one: no comparison); default all: "
+        + ",".join(NORMALISATIONS),
+    )
 
 
 def _limit_threads() -> None:
@@ -112,19 +234,38 @@ def calibrate_main(args: argparse.Namespace) -> int:
     _limit_threads()
     try:
         dataset = load_dataset(args.dataset)
-        bundle = calibrate(dataset, args.config, args.seed, dataset_path=str(args.dataset), progress=True)
+        bundle = calibrate(
+            dataset,
+            args.config,
+            args.seed,
+            dataset_path=str(args.dataset),
+            progress=True,
+            **_choice_settings(args),
+        )
     except (DatasetError, ValueError) as exc:
         logger.error("calibrate: %s", exc)
         return 2
     bundle.save(args.out)
     metrics = bundle.manifest.get("metrics", {})
-    print(json.dumps({"bundle": str(args.out), "bundle_id": bundle.bundle_id, **metrics}, indent=2))
+    for warning in bundle.manifest.get("warnings", []):
+        print(f"att calibrate: warning: {warning}", file=sys.stderr)
+    summary = {
+        "bundle": str(args.out),
+        "bundle_id": bundle.bundle_id,
+        "decision": bundle.manifest["decision"],
+        "gmm_components": bundle.manifest["gmm_components"],
+        "pca_explained_variance": bundle.manifest["pca_explained_variance"],
+        "warnings": bundle.manifest["warnings"],
+        **metrics,
+    }
+    print(json.dumps(summary, indent=2))
     return 0
 
 
 def evaluate_main(args: argparse.Namespace) -> int:
     from detector.bundle import BundleError, CalibrationBundle
     from detector.dataset import DatasetError, load_dataset
+    from detector.decision import rules_side_by_side
     from detector.evaluation import evaluate_rows, evaluation_rows
 
     try:
@@ -139,6 +280,7 @@ def evaluate_main(args: argparse.Namespace) -> int:
         if rows.size == 0:
             raise DatasetError("episode_id", "none of the bundle's validation episodes are in this dataset")
         result = evaluate_rows(bundle, dataset, rows, int(bundle.manifest.get("seed", 0)))
+        result["rules"] = rules_side_by_side(bundle, dataset, rows)
     except (BundleError, DatasetError, ValueError) as exc:
         logger.error("evaluate: %s", exc)
         return 2
@@ -162,7 +304,13 @@ def ablate_main(args: argparse.Namespace) -> int:
     _limit_threads()
     try:
         dataset = load_dataset(args.dataset)
-        paths = run_ablation(dataset, args.report, seeds=args.seeds, fractions=args.fractions)
+        paths = run_ablation(
+            dataset,
+            args.report,
+            seeds=args.seeds,
+            fractions=args.fractions,
+            normalisations=args.normalisations,
+        )
     except (DatasetError, ValueError) as exc:
         logger.error("ablate: %s", exc)
         return 2

@@ -26,6 +26,13 @@ CONFIG_SCORES: dict[str, tuple[str, ...]] = {
     "gmm_vision": ("gmm_vision",),
     "gmm_fused": ("gmm_fused",),
 }
+# How each modality's rows are normalised before PCA (paper Sec. III-A / III-D). Both keep z_fused as the
+# concatenation of the L2-normalised parts. "l2": the vision and text rows are L2-normalised too, and PCA only
+# centres (the paper's normalisation). "standardise": the vision and text rows stay raw, and every feature of
+# every modality is standardised (zero mean, unit variance) before PCA.
+NORMALISATIONS: tuple[str, ...] = ("l2", "standardise")
+DEFAULT_NORMALISATION = "l2"
+
 # Baselines feed features, not scores, to the (larger) baseline MLP.
 BASELINE_FEATURES: dict[str, str] = {"mlp_raw": "z_fused", "mlp_pca": "pca_fused"}
 

@@ -42,16 +42,21 @@ class DatasetError(ValueError):
         super().__init__(f"{array}: {problem}")
 
 
+def unit_rows(z: npt.ArrayLike) -> F32:
+    """Each row divided by its L2 norm, float32; a zero row stays zero instead of becoming NaN."""
+    rows = np.asarray(z, dtype=np.float32)
+    return (rows / np.maximum(np.linalg.norm(rows, axis=1, keepdims=True), np.float32(1e-12))).astype(
+        np.float32, copy=False
+    )
+
+
 def fuse(z_vis: npt.ArrayLike, z_text: npt.ArrayLike) -> F32:
     """Late fusion z_fused = [z_vis / |z_vis| || z_text / |z_text|] (paper Sec. III-A), float32 (B, Dv + Dt)."""
     vis = np.asarray(z_vis, dtype=np.float32)
     text = np.asarray(z_text, dtype=np.float32)
     if vis.ndim != 2 or text.ndim != 2 or vis.shape[0] != text.shape[0]:
         raise ValueError(f"fuse: need (B, Dv) and (B, Dt) with the same B, got {vis.shape} and {text.shape}")
-    # A zero vector stays zero instead of becoming NaN.
-    vis_norm = np.maximum(np.linalg.norm(vis, axis=1, keepdims=True), np.float32(1e-12))
-    text_norm = np.maximum(np.linalg.norm(text, axis=1, keepdims=True), np.float32(1e-12))
-    return np.concatenate([vis / vis_norm, text / text_norm], axis=1).astype(np.float32, copy=False)
+    return np.concatenate([unit_rows(vis), unit_rows(text)], axis=1)
 
 
 @dataclass

@@ -13,6 +13,7 @@ from sklearn.metrics import precision_recall_fscore_support, roc_auc_score
 from detector.bundle import CalibrationBundle
 from detector.constants import Decision
 from detector.dataset import Dataset
+from detector.decision import CONFORMAL_SCORE
 from detector.router import labelled_samples
 from detector.think import resolve_decisions
 
@@ -46,13 +47,20 @@ def binary_metrics(
 
 
 def evaluate_rows(
-    bundle: CalibrationBundle, dataset: Dataset, rows: npt.ArrayLike, seed: int, think_ratio: float = 0.5
+    bundle: CalibrationBundle,
+    dataset: Dataset,
+    rows: npt.ArrayLike,
+    seed: int,
+    think_ratio: float = 0.5,
+    rule: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``bundle`` on ``rows`` of ``dataset``.
 
     three_class: the real rows (success -> Act, failure -> Abstain) plus Think samples synthesised by mixup,
     seeded with ``seed + 1000``. binary: the real rows only; a Think decision counts as its resolution, which
     uses ``z_text_think`` where the row has it and is Abstain where it does not (no evidence, no Act).
+    ``rule`` is the decision rule (default: the bundle's; see detector.decision); ROC-AUC ranks by the MLP's
+    abstain probability under the MLP rule and by the fused GMM score under the conformal rule.
     """
 
     idx = np.asarray(rows, dtype=np.int64)
@@ -61,8 +69,9 @@ def evaluate_rows(
     samples = labelled_samples(
         dataset, idx, np.random.default_rng(seed + VALIDATION_SEED_OFFSET), think_ratio
     )
-    probabilities = bundle.classify(bundle.score_vector(samples.z_vis, samples.z_text))
-    predictions = np.argmax(probabilities, axis=1)
+    u = bundle.score_vector(samples.z_vis, samples.z_text)
+    probabilities = bundle.classify(u)
+    predictions = bundle.decide(u, probabilities, rule)
     three = three_class_metrics(samples.labels, predictions)
 
     real = slice(0, idx.size)
@@ -75,10 +84,16 @@ def evaluate_rows(
         u_think = bundle.think_score_vector(
             dataset.z_vis[idx[resolvable]], dataset.z_text_think[idx[resolvable]]
         )
-        decisions[resolvable] = resolve_decisions(bundle.classify_think(u_think))
+        decisions[resolvable] = resolve_decisions(
+            bundle.decide_think(u_think, bundle.classify_think(u_think), rule)
+        )
     decisions[np.setdiff1d(think_rows, resolvable)] = int(Decision.ABSTAIN)
     failed = dataset.outcome[idx] == 0
-    binary = binary_metrics(failed, decisions == int(Decision.ABSTAIN), real_prob[:, int(Decision.ABSTAIN)])
+    if (rule or bundle.decision_rule) == "conformal":
+        ranking = u[real, bundle.score_vector_names.index(CONFORMAL_SCORE)]
+    else:
+        ranking = real_prob[:, int(Decision.ABSTAIN)]
+    binary = binary_metrics(failed, decisions == int(Decision.ABSTAIN), ranking)
     counts = {
         "rows": int(idx.size),
         "think_samples": int((samples.labels == int(Decision.THINK)).sum()),
@@ -86,7 +101,7 @@ def evaluate_rows(
         "final": {d.label: int((decisions == int(d)).sum()) for d in (Decision.ACT, Decision.ABSTAIN)},
         "think_resolved_with_embedding": int(resolvable.size),
     }
-    return {"three_class": three, "binary": binary, "counts": counts}
+    return {"three_class": three, "binary": binary, "counts": counts, "rule": rule or bundle.decision_rule}
 
 
 def evaluation_rows(bundle: CalibrationBundle, dataset: Dataset) -> tuple[npt.NDArray[np.int64], str]:

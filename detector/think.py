@@ -16,13 +16,14 @@ class ThinkResolution:
     """Outcome of the post-Think check: ``decision`` is ACT or ABSTAIN, never THINK."""
 
     decision: Decision
-    probabilities: npt.NDArray[np.float32]  # (3,) Act, Think, Abstain of the re-classification
+    probabilities: npt.NDArray[np.float32]  # (3,) Act, Think, Abstain of the MLP's re-classification
     score_vector: npt.NDArray[np.float32]  # (k_think,) the re-scored input
+    reclassified: Decision  # what the bundle's decision rule says of the re-scored input
 
 
-def resolve_decisions(probabilities: npt.NDArray[np.float32]) -> npt.NDArray[np.int64]:
-    """ACT where the re-classification's argmax is ACT; a second THINK or an ABSTAIN both resolve to ABSTAIN."""
-    top = np.argmax(probabilities, axis=1)
+def resolve_decisions(reclassified: npt.ArrayLike) -> npt.NDArray[np.int64]:
+    """ACT where the re-classification is ACT; a second THINK or an ABSTAIN both resolve to ABSTAIN."""
+    top = np.asarray(reclassified)
     return np.where(top == int(Decision.ACT), int(Decision.ACT), int(Decision.ABSTAIN)).astype(np.int64)
 
 
@@ -32,7 +33,8 @@ def resolve_think(
     """Pure function for one episode: z_vis (Dv,) or (1, Dv), z_text_think (Dt,) or (1, Dt).
 
     Rebuilds the fused vector with the enriched text, re-scores it (fused GMM for vision-only configurations),
-    re-classifies, and resolves to ACT only if the re-classification is ACT.
+    re-classifies with the bundle's decision rule (the MLP's argmax, or the conformal thresholds), and resolves
+    to ACT only if the re-classification is ACT.
     """
     for name, value in (("z_vis", z_vis), ("z_text_think", z_text_think)):
         shape = np.shape(value)
@@ -40,5 +42,11 @@ def resolve_think(
             raise ValueError(f"{name}: resolve_think handles one episode, got {shape[0]} rows")
     u = bundle.think_score_vector(z_vis, z_text_think)
     probabilities = bundle.classify_think(u)
-    decision = Decision(int(resolve_decisions(probabilities)[0]))
-    return ThinkResolution(decision=decision, probabilities=probabilities[0], score_vector=u[0])
+    reclassified = bundle.decide_think(u, probabilities)
+    decision = Decision(int(resolve_decisions(reclassified)[0]))
+    return ThinkResolution(
+        decision=decision,
+        probabilities=probabilities[0],
+        score_vector=u[0],
+        reclassified=Decision(int(reclassified[0])),
+    )

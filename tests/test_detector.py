@@ -542,11 +542,14 @@ def test_detector_scores_match_the_estimators_in_float64(small_ds: Dataset, bund
         ],
         axis=1,
     )
-    vision_pca = bank.projectors["gmm_vision"].transform(vis)
+    # The unimodal projectors see L2-normalised rows under the "l2" normalisation, raw rows under "standardise".
+    unit = bank.normalisation == "l2"
+    vision_pca = bank.projectors["gmm_vision"].transform(fused[:, : vis.shape[1]] if unit else vis)
+    text_in = fused[:, vis.shape[1] :] if unit else text
     expected = np.stack(
         [
             bank.mixtures["gmm_vision"].gmm_score(vision_pca),
-            bank.mixtures["gmm_text"].gmm_score(bank.projectors["gmm_text"].transform(text)),
+            bank.mixtures["gmm_text"].gmm_score(bank.projectors["gmm_text"].transform(text_in)),
             bank.mixtures["gmm_fused"].gmm_score(bank.projectors["gmm_fused"].transform(fused)),
             np.sqrt(
                 ((vision_pca[:, None, :] - bank.knn.reference_[None].astype(np.float64)) ** 2).sum(-1)

@@ -1,8 +1,9 @@
 """The first-timestep decision of an episode (paper Sec. III-C), with no gRPC here.
 
-``route``: score (scoring peer) -> MLP probabilities and argmax (Eq. 5-6) -> on Think, run Think once (thinking
+``route``: score (scoring peer) -> MLP probabilities (Eq. 5) and the bundle's decision rule (the MLP's argmax,
+Eq. 6, or conformal thresholds on the fused score: ``bundle.decide``) -> on Think, run Think once (thinking
 peer: the Fig. 2 prompt, the enriched instruction and its text embedding) -> ``detector.resolve_think``
-re-scores and re-classifies: Act only if that says Act, anything else Abstain. Every failure on the way, and
+re-scores and re-classifies with the same rule: Act only if that says Act, anything else Abstain. Every failure on the way, and
 anything that is not clear evidence for Act, resolves to Abstain with the reason.
 """
 
@@ -126,7 +127,7 @@ class RouterSettings:
 
 
 def classify(bundle: Any, score_vector: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """MLP probabilities (B, 3) and argmax decisions (B,) for score vectors (B, k)."""
+    """MLP probabilities (B, 3) and the bundle's decisions (B,) for score vectors (B, k)."""
     k = len(bundle.score_vector_names)
     if score_vector.ndim != 2 or score_vector.shape[1] != k:
         raise ValueError(
@@ -135,10 +136,24 @@ def classify(bundle: Any, score_vector: np.ndarray) -> tuple[np.ndarray, np.ndar
     if score_vector.shape[0] == 0:
         raise ValueError("score_vector: empty batch")
     probabilities = np.asarray(bundle.classify(score_vector), dtype=np.float32)
-    decisions = np.argmax(probabilities, axis=1)
+    decisions = np.asarray(bundle.decide(score_vector, probabilities), dtype=np.int64)
     # Evidence only: a row whose probabilities are not finite can never Act.
     decisions[~np.isfinite(probabilities).all(axis=1)] = int(Decision.ABSTAIN)
     return probabilities, decisions
+
+
+def _evidence(
+    bundle: Any, decision: Decision, p: np.ndarray, u: np.ndarray, names: tuple[str, ...] | None = None
+) -> str:
+    """What the decision rests on, for the reason: the MLP's probability or the conformal threshold."""
+    rule = bundle.conformal
+    if bundle.decision_rule == "conformal" and rule is not None:
+        score = float(u[list(names or bundle.score_vector_names).index(rule.score)])
+        if decision == Decision.ACT:
+            return f"{rule.score}={score:.3f} <= {rule.act_threshold:.3f}, conformal alpha={rule.alpha:g}"
+        edge = rule.act_threshold if decision == Decision.THINK else rule.abstain_threshold
+        return f"{rule.score}={score:.3f} > {edge:.3f}, conformal alpha={rule.alpha:g}"
+    return f"p_{decision.label}={p[decision]:.3f}"
 
 
 class NoThinkPending(RuntimeError):
@@ -272,23 +287,21 @@ class Router:
         p = probabilities[0]
         base["probabilities"] = p
         if initial == Decision.ACT:
-            return done(
-                RouteResult(
-                    Decision.ACT, Decision.ACT, f"in distribution: Act (p_act={p[Decision.ACT]:.3f})", **base
-                )
-            )
+            why = _evidence(bundle, initial, p, scored.score_vector[0])
+            return done(RouteResult(Decision.ACT, Decision.ACT, f"in distribution: Act ({why})", **base))
         if initial == Decision.ABSTAIN:
             return done(
                 RouteResult(
                     Decision.ABSTAIN,
                     Decision.ABSTAIN,
-                    f"out of distribution: Abstain (p_abstain={p[Decision.ABSTAIN]:.3f})",
+                    f"out of distribution: Abstain ({_evidence(bundle, initial, p, scored.score_vector[0])})",
                     **base,
                 )
             )
         if observation is None:
             self._park(episode_id, PendingThink(bundle, z_vis, z_text, base, p, self.clock()))
-            reason = f"partially out of distribution: Think (p_think={p[Decision.THINK]:.3f}); send the observation"
+            why = _evidence(bundle, initial, p, scored.score_vector[0])
+            reason = f"partially out of distribution: Think ({why}); send the observation"
             return done(RouteResult(Decision.THINK, Decision.THINK, reason, observation_needed=True, **base))
         return done(self._think(episode_id, observation, bundle, z_vis, z_text, base, p, deadline, timings))
 
@@ -381,13 +394,15 @@ class Router:
         trace.probabilities_after = after
         trace.score_vector_after = np.asarray(resolution.score_vector, dtype=np.float32).reshape(-1)
         trace.score_vector_after_names = tuple(getattr(bundle, "think_score_vector_names", ()) or ())
-        post = Decision(int(np.argmax(after))) if np.isfinite(after).all() else Decision.ABSTAIN
+        # The bundle's rule re-applied to the re-scored input (the same rule as the first decision).
+        post = Decision(int(bundle.decide_think(trace.score_vector_after[None, :], after[None, :])[0]))
         resolved = Decision(int(resolution.decision))
         # resolve_think already says Act only on a post-Think Act; re-check, so nothing else can ever Act here.
         final = Decision.ACT if (resolved == Decision.ACT and post == Decision.ACT) else Decision.ABSTAIN
         trace.decision_after = final
         if final == Decision.ACT:
-            reason = f"Think resolved to Act (post-Think p_act={after[Decision.ACT]:.3f})"
+            why = _evidence(bundle, final, after, trace.score_vector_after, bundle.think_score_vector_names)
+            reason = f"Think resolved to Act (post-Think {why})"
         else:
             reason = f"Think resolved to Abstain (post-Think classification {post.label})"
         return RouteResult(final, Decision.THINK, reason, think=trace, **base)
