@@ -194,17 +194,26 @@ def choose_gmm_components(
     think_ratio: float = 0.5,
     candidates: tuple[int, ...] = GMM_COMPONENT_CANDIDATES,
 ) -> tuple[int, dict[int, float]]:
-    """K for ``--gmm-components auto`` (paper Sec. III-D): each candidate's macro-F1 on the validation split
-    (detectors on the detector split, the MLP on the MLP split, as in calibrate); the smallest K within
-    GMM_COMPONENT_TOLERANCE of the best. Selection uses the validation split, so the bundle's validation metrics
-    are then optimistic (as the paper's are); the manifest says so."""
-    from detector.evaluation import evaluate_rows
+    """K for ``--gmm-components auto`` (paper Sec. III-D): detectors on the detector split and the MLP on the MLP
+    split for each candidate, as in calibrate, scored by the macro-F1 of its first decisions on the validation
+    split's real rollouts (success = Act, failure = Abstain, a Think counts as wrong), weighted so that both
+    outcomes count alike: the paper's "validation set balanced between successful and failed rollouts". Mixup
+    Think samples are left out of this criterion: their labels are synthetic, and on a small split their noise
+    would swamp the difference K makes. Returns the smallest K within GMM_COMPONENT_TOLERANCE of the best, and
+    every candidate's F1. Selection uses the validation split, so the bundle's validation metrics are then
+    optimistic (as the paper's are); the manifest says so."""
+    from sklearn.metrics import f1_score
+
+    from detector.constants import Decision
 
     scores = config_scores(config)
     if scores is None or not any(name.startswith("gmm_") for name in scores):
         raise ValueError(
             f"gmm_components: 'auto' chooses K by the router's F1, and config {config!r} feeds it no GMM score"
         )
+    rows = splits.validation
+    labels = np.where(dataset.outcome[rows] == 1, int(Decision.ACT), int(Decision.ABSTAIN))
+    weights = 1.0 / np.bincount(labels, minlength=3)[labels]
     f1: dict[int, float] = {}
     for k in candidates:
         settings = dataclasses.replace(detector_settings, n_components=k)
@@ -218,8 +227,17 @@ def choose_gmm_components(
             splits=splits,
             evaluate=False,
         )
+        u = bundle.score_vector(dataset.z_vis[rows], dataset.z_text[rows])
+        predicted = bundle.decide(u, bundle.classify(u))
         f1[k] = float(
-            evaluate_rows(bundle, dataset, splits.validation, seed, think_ratio)["three_class"]["macro_f1"]
+            f1_score(
+                labels,
+                predicted,
+                labels=[int(Decision.ACT), int(Decision.ABSTAIN)],
+                average="macro",
+                sample_weight=weights,
+                zero_division=0,
+            )
         )
         logger.info("gmm components K=%d: validation macro-F1 %.4f", k, f1[k])
     best = max(f1.values())

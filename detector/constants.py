@@ -31,7 +31,7 @@ CONFIG_SCORES: dict[str, tuple[str, ...]] = {
 # centres (the paper's normalisation). "standardise": the vision and text rows stay raw, and every feature of
 # every modality is standardised (zero mean, unit variance) before PCA.
 NORMALISATIONS: tuple[str, ...] = ("l2", "standardise")
-DEFAULT_NORMALISATION = "l2"
+DEFAULT_NORMALISATION = "standardise"
 
 # Baselines feed features, not scores, to the (larger) baseline MLP.
 BASELINE_FEATURES: dict[str, str] = {"mlp_raw": "z_fused", "mlp_pca": "pca_fused"}

@@ -258,3 +258,28 @@ def choose_decision_rule(
 
 def _pct(value: float | None) -> str:
     return "n/a" if value is None else f"{100 * value:.1f}%"
+
+
+def with_decision_rule(bundle: CalibrationBundle, rule: str) -> CalibrationBundle:
+    """The same detectors and MLP deciding by ``rule`` (one of ``bundle.available_rules``); save it to serve it.
+
+    Its id changes on save (the rule is part of what a bundle is); the validation metrics in its manifest are
+    those of the rule it was calibrated with, so re-evaluate (``rules_side_by_side``) for the new one's.
+    """
+    from detector.bundle import CalibrationBundle
+
+    if rule not in bundle.available_rules:
+        raise ValueError(
+            f"rule: {rule!r} is not available in bundle {bundle.bundle_id} "
+            f"({bundle.conformal_unavailable or 'choose from ' + ', '.join(bundle.available_rules)})"
+        )
+    manifest = {key: value for key, value in bundle.manifest.items() if key not in ("bundle_id", "files")}
+    manifest["decision"] = {**manifest.get("decision", {}), "rule": rule}
+    return CalibrationBundle(
+        config=bundle.config,
+        detectors=bundle.detectors,
+        router=bundle.router,
+        think_router=bundle.think_router,
+        backbone_id=bundle.backbone_id,
+        manifest=manifest,
+    )
