@@ -437,3 +437,24 @@ def test_router_serves_a_conformal_bundle(tmp_path: Path) -> None:
         channel.close()
         router.stop()
         embedding.stop()
+
+
+def test_ablate_compares_the_normalisations_under_table_one() -> None:
+    from detector.ablate import normalisation_comparison, normalisation_markdown
+
+    data = _regimes(120, seed=3)
+    report = normalisation_comparison(
+        data,
+        1,
+        ("mlp_raw", "gmm_vision", "gmm_fused"),
+        detector_settings=DetectorSettings(pca_dim=6, n_init=1),
+        train_settings=FAST_TRAIN,
+    )
+    assert set(report["normalisations"]) == {"l2", "standardise"}
+    for table in report["normalisations"].values():
+        assert set(table) == {"gmm_vision", "gmm_fused"}  # mlp_raw sees z_fused, which neither changes
+    f1 = {n: t["gmm_fused"]["macro_f1"]["mean"] for n, t in report["normalisations"].items()}
+    assert report["winner"] == max(f1, key=f1.__getitem__) or f1["l2"] == f1["standardise"]
+    text = normalisation_markdown(report)
+    assert "## Normalisation before PCA" in text and f"**{report['winner']}**" in text
+    assert text.count("| MLP + GMM (fused) |") == 2
