@@ -18,7 +18,6 @@ class ThinkResolution:
     decision: Decision
     probabilities: npt.NDArray[np.float32]  # (3,) Act, Think, Abstain of the MLP's re-classification
     score_vector: npt.NDArray[np.float32]  # (k_think,) the re-scored input
-    reclassified: Decision  # what the bundle's decision rule says of the re-scored input
 
 
 def resolve_decisions(reclassified: npt.ArrayLike) -> npt.NDArray[np.int64]:
@@ -42,11 +41,5 @@ def resolve_think(
             raise ValueError(f"{name}: resolve_think handles one episode, got {shape[0]} rows")
     u = bundle.think_score_vector(z_vis, z_text_think)
     probabilities = bundle.classify_think(u)
-    reclassified = bundle.decide_think(u, probabilities)
-    decision = Decision(int(resolve_decisions(reclassified)[0]))
-    return ThinkResolution(
-        decision=decision,
-        probabilities=probabilities[0],
-        score_vector=u[0],
-        reclassified=Decision(int(reclassified[0])),
-    )
+    decision = Decision(int(resolve_decisions(bundle.decide_think(u, probabilities))[0]))
+    return ThinkResolution(decision=decision, probabilities=probabilities[0], score_vector=u[0])

@@ -3,8 +3,8 @@
 ``route``: score (scoring peer) -> MLP probabilities (Eq. 5) and the bundle's decision rule (the MLP's argmax,
 Eq. 6, or conformal thresholds on the fused score: ``bundle.decide``) -> on Think, run Think once (thinking
 peer: the Fig. 2 prompt, the enriched instruction and its text embedding) -> ``detector.resolve_think``
-re-scores and re-classifies with the same rule: Act only if that says Act, anything else Abstain. Every failure on the way, and
-anything that is not clear evidence for Act, resolves to Abstain with the reason.
+re-scores and re-classifies with the same rule: Act only if that says Act, anything else Abstain. Every
+failure on the way, and anything that is not clear evidence for Act, resolves to Abstain with the reason.
 """
 
 from __future__ import annotations
