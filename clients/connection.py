@@ -14,7 +14,7 @@ from pathlib import Path
 
 from att_wire.channel import ChannelSecurity, check_token
 
-TOKEN_ENV = "ATT_TOKEN"
+TOKEN_ENV = "ATT_TOKEN"  # noqa: S105  the variable's name, not a token
 
 
 @dataclass(frozen=True)

@@ -367,7 +367,8 @@ class CalibrationBundle:
     ) -> npt.NDArray[np.int64]:
         p = np.asarray(probabilities, dtype=np.float32).reshape(-1, 3)
         if self._rule(rule) == "conformal":
-            assert self.conformal is not None
+            if self.conformal is None:  # _rule admits conformal only with its thresholds
+                raise ValueError("rule: conformal needs the bundle's conformal thresholds")
             values = np.asarray(u, dtype=np.float32).reshape(p.shape[0], len(names))
             decisions = self.conformal.decide(values[:, names.index(CONFORMAL_SCORE)])
         else:

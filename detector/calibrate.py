@@ -31,7 +31,16 @@ from detector.constants import (
     config_scores,
 )
 from detector.dataset import Dataset, DatasetError, Splits, fuse, split_dataset, unit_rows
-from detector.decision import CONFORMAL_SCORE, DEFAULT_ALPHA, RULES, fit_conformal
+from detector.decision import (
+    AUTO_RULE,
+    CONFORMAL_SCORE,
+    DECISION_CHOICES,
+    DEFAULT_ALPHA,
+    DEFAULT_RULE,
+    choose_decision_rule,
+    fit_conformal,
+    with_decision_rule,
+)
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
 from detector.router import TrainSettings, labelled_samples, network_arrays, train_network
 
@@ -52,7 +61,12 @@ MIN_EXPLAINED_VARIANCE = 0.95
 class DecisionSettings:
     """How the bundle decides (detector.decision): the MLP's argmax or split-conformal thresholds."""
 
-    rule: str = field(default="mlp", metadata={"help": f"decision rule, one of {RULES}"})
+    rule: str = field(
+        default="mlp",
+        metadata={
+            "help": f"decision rule, one of {DECISION_CHOICES} ('auto': the validation split's choice)"
+        },
+    )
     alpha: float = field(
         default=DEFAULT_ALPHA,
         metadata={"help": "conformal: at most this share of successes is not sent to Act"},
@@ -65,8 +79,8 @@ class DecisionSettings:
     )
 
     def __post_init__(self) -> None:
-        if self.rule not in RULES:
-            raise ValueError(f"rule must be one of {RULES}, got {self.rule!r}")
+        if self.rule not in DECISION_CHOICES:
+            raise ValueError(f"rule must be one of {DECISION_CHOICES}, got {self.rule!r}")
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"alpha must be in (0, 1), got {self.alpha}")
         if self.abstain_alpha is not None and not 0.0 < self.abstain_alpha < self.alpha:
@@ -390,7 +404,16 @@ def calibrate(
         "gmm_components": components,
         "pca_explained_variance": variances,
         "warnings": variance_warnings(variances),
-        "decision": conformal_entry(config, detectors, dataset, splits.mlp, decision_settings),
+        "decision": conformal_entry(
+            config,
+            detectors,
+            dataset,
+            splits.mlp,
+            # auto starts from the paper's rule, with the conformal thresholds where they can be fitted
+            dataclasses.replace(decision_settings, rule=DEFAULT_RULE)
+            if decision_settings.rule == AUTO_RULE
+            else decision_settings,
+        ),
     }
     for warning in manifest["warnings"]:
         logger.warning("calibrate %s: %s", config, warning)
@@ -402,12 +425,31 @@ def calibrate(
         backbone_id=dataset.backbone_id,
         manifest=manifest,
     )
+    if decision_settings.rule == AUTO_RULE:
+        bundle = choose_rule(bundle, dataset, splits.validation)
     if evaluate:
         from detector.evaluation import evaluate_rows
 
         bundle.manifest["metrics"] = evaluate_rows(bundle, dataset, splits.validation, seed)
         steps.update()
     steps.close()
+    return bundle
+
+
+def choose_rule(
+    bundle: CalibrationBundle, dataset: Dataset, rows: npt.NDArray[np.int64]
+) -> CalibrationBundle:
+    """``--decision auto``: the bundle deciding by the rule its validation ``rows`` prefer
+    (detector.decision.choose_decision_rule), with the choice and its reason in the manifest's ``decision``."""
+    choice = choose_decision_rule(bundle, dataset, rows)
+    if choice.rule != bundle.decision_rule:
+        bundle = with_decision_rule(bundle, choice.rule)
+    bundle.manifest["decision"]["chosen"] = {
+        "by": "validation split (balanced accuracy, then TNR, then the paper's rule); its metrics are "
+        "therefore optimistic",
+        "reason": choice.reason,
+    }
+    logger.info("decision rule %s: %s", choice.rule, choice.reason)
     return bundle
 
 

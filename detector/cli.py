@@ -138,7 +138,7 @@ def _add_choice_arguments(cal: argparse.ArgumentParser) -> None:
     """The paper's choices (Sec. III-B, III-D) and the decision rule, recorded in the bundle's manifest."""
     from detector.calibrate import DecisionSettings, DetectorSettings
     from detector.constants import NORMALISATIONS
-    from detector.decision import RULES
+    from detector.decision import DECISION_CHOICES
 
     default = DetectorSettings()
     choices = cal.add_argument_group("detector choices (paper Sec. III-B, III-D)")
@@ -172,9 +172,10 @@ def _add_choice_arguments(cal: argparse.ArgumentParser) -> None:
     rule.add_argument(
         "--decision",
         default=decision.rule,
-        choices=RULES,
+        choices=DECISION_CHOICES,
         help="'mlp': the router MLP's argmax (paper Eq. 6); 'conformal': thresholds on the fused GMM score from "
-        "held-out successes, with a stated false-abstain rate",
+        "held-out successes, with a stated false-abstain rate; 'auto': the one the validation split prefers "
+        "(the manifest's decision.chosen says why)",
     )
     rule.add_argument(
         "--alpha",

@@ -36,6 +36,9 @@ if TYPE_CHECKING:
     from detector.dataset import Dataset
 
 RULES = ("mlp", "conformal")
+# What `att calibrate --decision` takes: a rule, or "auto" (the one the validation split prefers: choose_decision_rule).
+AUTO_RULE = "auto"
+DECISION_CHOICES = (*RULES, AUTO_RULE)
 DEFAULT_RULE = "mlp"
 CONFORMAL_SCORE = "gmm_fused"
 DEFAULT_ALPHA = 0.1

@@ -223,17 +223,37 @@ def _fake_demo(out: Path) -> Demo:
             "final": {"act": 4, "abstain": 2},
         },
     }
-    manifest = {"bundle_id": "b<1>", "config": "gmm_fused", "splits": {"detector": 6, "validation": 3}}
+    manifest = {
+        "bundle_id": "b<1>",
+        "config": "gmm_fused",
+        "splits": {"detector": 6, "validation": 3},
+        "decision": {
+            "rule": "mlp",
+            "chosen": {"reason": "mlp: higher balanced accuracy on 3 validation rows"},
+        },
+    }
     _write_json(out / "bundle" / "manifest.json", {**manifest, "metrics": metrics})
     pro_metrics = {**metrics, "binary": {"balanced_accuracy": 0.75, "tpr": 0.5, "tnr": 1.0, "roc_auc": 0.875}}
+    # Ours under both decision rules on the same rows (att evaluate's `rules`); it serves the MLP's.
+    conformal_binary = {"balanced_accuracy": 0.625, "tpr": 0.5, "tnr": 0.75, "roc_auc": 0.5}
+    rules = {
+        "mlp": {**metrics, "rule": "mlp"},
+        "conformal": {**metrics, "binary": conformal_binary, "rule": "conformal"},
+    }
     _write_json(
         out / "evaluate" / "report.json",
         {
             "bundle_id": "b<1>",
             "config": "gmm_fused",
             "datasets": [
-                {"name": "LIBERO", "scope": "the <bundle>'s own dataset", **metrics},
-                {"name": "LIBERO-PRO", "scope": "a new dataset: all 6 rows", **pro_metrics},
+                {
+                    "name": "LIBERO",
+                    "scope": "the <bundle>'s own dataset",
+                    **metrics,
+                    "rule": "mlp",
+                    "rules": rules,
+                },
+                {"name": "LIBERO-PRO", "scope": "a new dataset: all 6 rows", **pro_metrics, "rule": "mlp"},
             ],
         },
     )
@@ -264,9 +284,7 @@ def _fake_demo(out: Path) -> Demo:
             "totals": {"episodes": {"baseline": 6, "routed": 6}, "abstentions": 2, "prevented_failures": 1},
         },
     )
-    # Another decision rule on the same configuration, evaluated and run: its rows carry its folder's name.
-    conformal = {"config": "gmm_fused", "dataset": "/x/LIBERO.npz", "scope": "own", **metrics}
-    _write_json(out / "evaluate" / "conformal" / "report.json", conformal)
+    # The other decision rule's routed run (stage sim_rule): its rows carry the rule's name.
     _write_json(out / "sim" / "conformal" / "report.json", {"rows": [{**row, "ttfa_overhead_act_s": 0.5}]})
     collection = {"rows": 12, "think_rows": 0, "think_unparsed": 12}
     _write_json(out / "collect" / "report.json", {"run": {"collection": collection}})
@@ -327,7 +345,31 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
             "ran on",
             *(f"{d} {m}" for d in ("LIBERO", "LIBERO-PRO") for m in ("Bal-Acc", "TPR", "TNR", "ROC-AUC")),
         ],
-        ["MLP + GMM (fused)", this_run, "50.00", "100.00", "0.00", "–", "75.00", "50.00", "100.00", "87.50"],
+        [
+            "MLP + GMM (fused), mlp rule",
+            this_run,
+            "50.00",
+            "100.00",
+            "0.00",
+            "–",
+            "75.00",
+            "50.00",
+            "100.00",
+            "87.50",
+        ],
+        # The other rule's row: LIBERO only (the LIBERO-PRO column carries no rules here).
+        [
+            "MLP + GMM (fused), conformal rule",
+            this_run,
+            "62.50",
+            "50.00",
+            "75.00",
+            "50.00",
+            "–",
+            "–",
+            "–",
+            "–",
+        ],
         ["logpZO (FAIL-Detect)", this_run, "75.00", "50.00", "100.00", "87.50", "–", "–", "–", "–"],
         [
             "SAFE-MLP",
@@ -338,7 +380,7 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
         [
             "Object",
             "position (swap)",
-            this_run,
+            f"{this_run} (mlp rule)",
             "50.0 ± 0.0",
             "50.0 ± 0.0",
             "–",
@@ -352,7 +394,7 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
         [
             "Object",
             "position (swap)",
-            f"{this_run} (conformal)",
+            f"{this_run} (conformal rule)",
             "50.0 ± 0.0",
             "50.0 ± 0.0",
             "–",
@@ -363,7 +405,6 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
             "0.500 / –",
             "6 (0) / 6 (0)",
         ],
-        ["MLP + GMM (fused) (conformal)", this_run, "50.00", "100.00", "0.00", "–", "–", "–", "–", "–"],
         [
             "Object",
             "position (swap)",
@@ -390,9 +431,10 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
         ],
         ["ID", paper_arm, "90.0 ± 10.0", "114.8", "96.7 ± 5.8", "0", "30 (4) / 0 (0)", "108.6"],
     ):
-        # The three-class metrics appear five times: the bundle's (att calibrate) and each evaluated column's.
+        # The three-class metrics appear four times: the bundle's (att calibrate) and each evaluated column's.
         repeated = row[0] in ("precision", "counts", "initial", "final")
-        assert rows.count(row) == (5 if repeated else 1), row
+        assert rows.count(row) == (4 if repeated else 1), row
+    assert "The bundle serves the mlp rule, chosen by D&#39;s validation split: mlp: higher balanced" in page
     assert "Think parsed on 0 of 12 first frames" in page
     assert '<tr class="ref"><td>SAFE-MLP</td>' in page
 
@@ -431,7 +473,18 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok"
     assert {name: s["status"] for name, s in summary["stages"].items()} == dict.fromkeys(
-        ("checkpoint", "demos", "collect", "collect_pro", "calibrate", "sim", "evaluate", "ablate"), "done"
+        (
+            "checkpoint",
+            "demos",
+            "collect",
+            "collect_pro",
+            "calibrate",
+            "sim",
+            "sim_rule",
+            "evaluate",
+            "ablate",
+        ),
+        "done",
     )
     # Expert: one task, six init states attempted on libero_object.
     (expert,) = summary["expert"]
@@ -449,6 +502,16 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
 
     manifest = json.loads((out / "bundle" / "manifest.json").read_text())
     assert manifest["dataset"]["rows"] == 12
+    # --decision auto: the served rule is the validation split's choice, and the manifest says why.
+    decision = manifest["decision"]
+    assert decision["rule"] in ("mlp", "conformal") and decision["rule"] in decision["chosen"]["reason"]
+    sim_rule = summary["stages"]["sim_rule"]["message"]
+    if decision["conformal"] is None:  # 12 rows: too few held-out successes for alpha 0.1
+        assert "skipped: the bundle serves mlp only" in sim_rule and not list(
+            (out / "sim").glob("*/report.json")
+        )
+    else:
+        assert (out / "sim" / ({"mlp", "conformal"} - {decision["rule"]}).pop() / "report.json").is_file()
     # Think ran offline on every collected first frame; what parsed (a random VLM: maybe nothing) is z_text_think
     # and, for the successes of the detector split, the fused GMM's CoT-augmented reference rows.
     collection = json.loads((out / "collect" / "report.json").read_text())["run"]["collection"]
@@ -486,6 +549,17 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     for column in (libero, libero_pro):
         assert set(column["binary"]) == {"balanced_accuracy", "tpr", "tnr", "roc_auc"}
     assert "| Method | LIBERO Bal-Acc |" in (out / "evaluate" / "report.md").read_text()
+    assert "rules" in libero and libero["rules"]["mlp"]["counts"]["rows"] == libero["counts"]["rows"]
+    # The Table II baselines on the same split: a report with both columns, or the reason it could not be fitted.
+    for name in ("logpzo", "safe_mlp"):
+        folder = out / "evaluate" / name
+        if (folder / "report.json").is_file():
+            columns = json.loads((folder / "report.json").read_text())["datasets"]
+            assert [c["name"] for c in columns] == ["LIBERO", "LIBERO-PRO"]
+            assert json.loads((out / "baselines" / name / "manifest.json").read_text())["config"] == name
+        else:
+            assert "exited with code" in json.loads((folder / "skipped.json").read_text())["reason"]
+            assert "not fitted on this D: " in summary["stages"]["evaluate"]["message"]
     pooled = report["suite_totals"]
     assert [(r["suite"], r["variant"]) for r in pooled] == [("all", "all")]
     assert pooled[0]["routed"]["episodes"] == 12
@@ -509,6 +583,7 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     html_page = (out / "index.html").read_text()
     assert 'href="sim/report.md"' in html_page and "fused_scores_kde.png" in html_page
     assert "LIBERO-PRO Bal-Acc" in html_page and '<tr class="ref">' in html_page
+    assert "The bundle serves the " in html_page
     assert not list((out / "stack").glob("*.pid")), "the stack must be down after the demo"
 
     # Second run, same configuration: every stage comes from the cache.

@@ -339,6 +339,40 @@ def test_conformal_bundle_calibrates_on_held_out_successes_and_covers_fresh_ones
         )
 
 
+def test_decision_auto_serves_the_rule_the_validation_split_prefers(tmp_path: Path) -> None:
+    data = _regimes(240, seed=1)
+    settings = DetectorSettings(pca_dim=6, n_init=1)
+    auto = calibrate(
+        data,
+        "gmm_fused",
+        0,
+        detector_settings=settings,
+        train_settings=FAST_TRAIN,
+        decision_settings=DecisionSettings(rule="auto", alpha=0.2),
+    )
+    splits = split_dataset(data.outcome, 0)
+    # The same choice as the chooser makes on the MLP-rule bundle of the same fit, recorded with its reason.
+    mlp = calibrate(
+        data,
+        "gmm_fused",
+        0,
+        detector_settings=settings,
+        train_settings=FAST_TRAIN,
+        decision_settings=DecisionSettings(rule="mlp", alpha=0.2),
+    )
+    expected = choose_decision_rule(mlp, data, splits.validation)
+    assert auto.decision_rule == expected.rule
+    chosen = auto.manifest["decision"]["chosen"]
+    assert chosen["reason"] == expected.reason and "optimistic" in chosen["by"]
+    # Its validation metrics are the chosen rule's, and it round-trips as that rule.
+    assert auto.manifest["metrics"]["rule"] == expected.rule
+    loaded = CalibrationBundle.load(auto.save(tmp_path / "auto"))
+    assert loaded.decision_rule == expected.rule and loaded.manifest["decision"]["chosen"] == chosen
+    # A baseline has no router to choose for; auto K is refused for it, by name.
+    with pytest.raises(ValueError, match="baseline 'safe_mlp' has no router"):
+        calibrate(data, "safe_mlp", 0, detector_settings=DetectorSettings(n_components="auto"))
+
+
 def _decision_cases(
     bundle: CalibrationBundle, backbone: SyntheticBackbone
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:

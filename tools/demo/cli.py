@@ -12,13 +12,16 @@ Stages (each one skipped when its output exists for the same configuration, so a
                    stays out of D, as in the paper.
 4. ``collect_pro`` the LIBERO-PRO test set (pro_test.npz): the baseline runs of the evaluated shifted variants,
                    collected the same way, outcomes from the baseline policy (Table II's second column).
-5. ``calibrate``   ``att calibrate`` on D (the bundle; published as $ATT_CACHE_DIR/demo/bundle for the
+5. ``calibrate``   ``att calibrate --decision auto`` on D (the bundle, deciding by the rule D's validation
+                   split prefers, the manifest saying why; published as $ATT_CACHE_DIR/demo/bundle for the
                    default output folder, which ``att stack up`` then serves).
 6. ``sim``         the stack restarted with that bundle; ``att sim --mode baseline,routed`` on the seen suites'
                    LIBERO base and LIBERO-PRO variants (the baseline episodes are the collected ones: LIBERO and
                    the open-loop retrieval policy are deterministic from an initial state).
 7. ``evaluate``    ``att evaluate --dataset LIBERO=D.npz --dataset LIBERO-PRO=pro_test.npz`` (D: the bundle's
-                   validation episodes).
+                   validation episodes), both decision rules side by side; then the Table II baselines
+                   (``--baselines logpzo,safe_mlp``) calibrated on the same split and evaluated the same way
+                   into evaluate/NAME/.
 8. ``ablate``      ``att ablate`` on D: Table I component analysis, data scaling, fused-score KDE.
 9. ``index``       index.md / index.html: every table beside the paper's own numbers, the timings of each stage.
 
@@ -28,8 +31,9 @@ stages that need it are marked as not run, and the command exits non-zero. No fi
     att demo [--suites libero_object] [--tasks-per-suite 3] [--unseen-tasks 4] [--unseen-suites '']
              [--init-states 2] [--seeds 3] [--variants base,swap] [--max-steps 0] [--workers 2] [--out DIR]
 
-The default size (18 demonstrations, D of 42 rollouts, 54 evaluation episodes) finishes within 30 minutes on
-2 CPU cores, also from nothing; the cameras render only for the frames a service gets, so an episode costs a few
+The default size (18 demonstrations, D of 42 rollouts, 54 evaluation episodes) took 28.4 minutes on 2 CPU
+cores from nothing, measured before offline Think, the LIBERO-PRO test set and the baselines were added
+(docs/performance.md); the cameras render only for the frames a service gets, so an episode costs a few
 seconds and the demonstrations (rendered on every step, as a dataset must be) are the longest stage. Scale up
 with e.g. ``--variants base,lan,object,swap,task`` (all LIBERO-PRO variants, ~10 more minutes) or
 ``--tasks-per-suite 5 --unseen-tasks 5 --suites libero_object,libero_spatial``.
@@ -72,7 +76,15 @@ def _arg_type(f: dataclasses.Field[Any]) -> Callable[[str], Any]:
     if isinstance(default, tuple):
         inner = float if default and isinstance(default[0], float) else str
         return lambda text: tuple(inner(v) for v in csv_items(text))
+    if isinstance(default, bool):
+        return _flag
     return type(default)
+
+
+def _flag(text: str) -> bool:
+    if text.lower() not in ("true", "false"):
+        raise argparse.ArgumentTypeError(f"true or false, got {text!r}")
+    return text.lower() == "true"
 
 
 def register(subparsers: Any) -> None:

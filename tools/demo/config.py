@@ -66,6 +66,27 @@ class DemoConfig:
     )
     detector_config: str = field(default="gmm_fused", metadata={"help": "att calibrate --config"})
     calibration_seed: int = field(default=0, metadata={"help": "att calibrate --seed"})
+    decision: str = field(
+        default="auto",
+        metadata={
+            "help": "att calibrate --decision: mlp (the paper's argmax), conformal, or auto (the rule D's "
+            "validation split prefers; the bundle's manifest says why)"
+        },
+    )
+    compare_rules: bool = field(
+        default=True,
+        metadata={
+            "help": "also run Table III's routed episodes with the bundle's other decision rule (sim/<rule>/), "
+            "when it has one: true or false"
+        },
+    )
+    baselines: tuple[str, ...] = field(
+        default=("logpzo", "safe_mlp"),
+        metadata={
+            "help": "Table II baselines calibrated on D's split and evaluated on both test sets beside ours "
+            "(evaluate/NAME/); 'none': no baselines"
+        },
+    )
     ablate_seeds: int = field(default=3, metadata={"help": "att ablate --seeds"})
     ablate_fractions: tuple[float, ...] = field(
         default=(0.25, 0.5, 0.75),
@@ -83,6 +104,7 @@ class DemoConfig:
         self.unseen_suites = csv_items(self.unseen_suites)
         self.variants = csv_items(self.variants)
         self.ablate_fractions = tuple(float(f) for f in self.ablate_fractions)
+        self.baselines = tuple(b for b in csv_items(self.baselines) if b != "none")
         if not self.suites:
             raise ValueError("suites: at least one seen suite is required")
         for name in ("suites", "unseen_suites"):
@@ -110,6 +132,16 @@ class DemoConfig:
             raise ValueError(f"max_steps: must be >= -1 (-1: auto, 0: suite limit), got {self.max_steps}")
         if not self.ablate_fractions or any(not 0.0 < f <= 1.0 for f in self.ablate_fractions):
             raise ValueError(f"ablate_fractions: each in (0, 1], got {self.ablate_fractions}")
+        from detector.constants import DETECTOR_BASELINES
+        from detector.decision import DECISION_CHOICES
+
+        if self.decision not in DECISION_CHOICES:
+            raise ValueError(f"decision: one of {', '.join(DECISION_CHOICES)}, got {self.decision!r}")
+        bad = [b for b in self.baselines if b not in DETECTOR_BASELINES]
+        if bad or len(set(self.baselines)) != len(self.baselines):
+            raise ValueError(
+                f"baselines: some of {', '.join(DETECTOR_BASELINES)} (or 'none'), each once; got {self.baselines}"
+            )
         if self.timeout_s <= 0:
             raise ValueError(f"timeout_s: must be > 0, got {self.timeout_s}")
 

@@ -240,12 +240,19 @@ def _table1(demo: Demo) -> dict[str, Any] | None:
     }
 
 
-def _label(names: dict[str, str], config: str, folder: str) -> str:
-    """A Table II row's method: its configuration's name, and the sub-folder it came from when that says more
-    (evaluate/conformal/ for a decision rule on the same configuration)."""
+def _label(names: dict[str, str], config: str, folder: str, rule: str | None = None) -> str:
+    """A Table II row's method: its configuration's name, the sub-folder it came from when that says more, and
+    the decision rule of ours (the MLP's argmax or conformal thresholds; a baseline has its one binary rule)."""
     label = names.get(config, config)
     sub = Path(folder).name
-    return label if "/" not in folder or sub == config else f"{label} ({sub})"
+    label = label if "/" not in folder or sub == config else f"{label} ({sub})"
+    return f"{label}, {rule} rule" if rule in ("mlp", "conformal") else label
+
+
+def _rule(by_name: dict[str, dict[str, Any]]) -> str | None:
+    """The decision rule of a row of ours (whose columns carry ``rules``); None for a baseline's."""
+    first = next(iter(by_name.values()), {})
+    return str(first.get("rule")) if first.get("rules") else None
 
 
 def _table2(demo: Demo) -> dict[str, Any] | None:
@@ -264,6 +271,22 @@ def _table2(demo: Demo) -> dict[str, Any] | None:
         columns += [n for n in by_name if n not in columns]
         config = str(report.get("config", "?"))
         ours.append((folder, config, by_name))
+        # The other decision rule of the same bundle, on the same rows (detector.decision.rules_side_by_side).
+        served = {str(c.get("rule")) for c in by_name.values()}
+        other_rules = {
+            rule
+            for c in by_name.values()
+            for rule, result in (c.get("rules") or {}).items()
+            if rule not in served and "unavailable" not in result
+        }
+        for rule in sorted(other_rules):
+            ours.append(
+                (
+                    folder,
+                    config,
+                    {n: {**c, **c["rules"][rule]} for n, c in by_name.items() if rule in c.get("rules", {})},
+                )
+            )
         for name, column in by_name.items():
             details.append(
                 {
@@ -283,7 +306,8 @@ def _table2(demo: Demo) -> dict[str, Any] | None:
             for col in columns
             for metric, _ in TABLE2_METRICS
         ]
-        rows.append([[Link(_label(names, config, folder), f"{folder}/report.json")], _this_run(demo), *cells])
+        label = _label(names, config, folder, _rule(by_name))
+        rows.append([[Link(label, f"{folder}/report.json")], _this_run(demo), *cells])
     reference = []
     for ref in paper.TABLE2:
         reference.append(len(rows))
@@ -293,16 +317,29 @@ def _table2(demo: Demo) -> dict[str, Any] | None:
             found = values.get(PAPER_COLUMNS.get(col, ""))
             cells += [f"{v:.2f}" for v in found] if found else ["–"] * len(TABLE2_METRICS)
         rows.append([ref.method, f"paper: {paper.BACKBONES[paper.TABLE2_BACKBONE]}", *cells])
-    binary = {
-        _label(names, config, folder): {n: c.get("binary") or {} for n, c in by_name.items()}
-        for folder, config, by_name in ours
-    }
+    # Keyed by method; a report's served rule comes first and takes the plain name (the summary's "ours").
+    binary: dict[str, dict[str, Any]] = {}
+    for folder, config, by_name in ours:
+        plain = _label(names, config, folder)
+        key = plain if plain not in binary else _label(names, config, folder, _rule(by_name))
+        binary[key] = {n: c.get("binary") or {} for n, c in by_name.items()}
     return {
         "table": Table(header, rows, frozenset(reference)),
         "details": details,
         "columns": columns,
         "binary": binary,
+        "decision": _served_rule(demo),
     }
+
+
+def _served_rule(demo: Demo) -> str:
+    """The sentence saying which decision rule the demo's bundle serves (Table III's routed runs), and why."""
+    decision = (read_json(demo.path("bundle", "manifest.json")) or {}).get("decision") or {}
+    rule = decision.get("rule", "mlp")
+    reason = (decision.get("chosen") or {}).get("reason")
+    return f"The bundle serves the {rule} rule" + (
+        f", chosen by D's validation split: {reason}." if reason else " (as calibrated)."
+    )
 
 
 def _sim_cells(r: dict[str, Any]) -> list[Cell]:
@@ -364,6 +401,10 @@ def _sim(demo: Demo) -> dict[str, Any] | None:
     # ours, labelled by that name, before the paper's.
     others = [(f.parent.name, read_json(f)) for f in sorted(demo.path("sim").glob("*/report.json"))]
     runs = [("", sim), *((name, report) for name, report in others if isinstance(report, dict))]
+    if len(runs) > 1:  # the served decision rule's run beside the other rule's (stage sim_rule)
+        served = ((read_json(demo.path("bundle", "manifest.json")) or {}).get("decision") or {}).get("rule")
+        runs[0] = (str(served or "mlp"), sim)
+    rule_runs = {"mlp", "conformal"}
     by_key: dict[tuple[str, str], list[tuple[str, dict[str, Any]]]] = {}
     for name, report in runs:
         for r in [*routing_rows(report), *routing_rows(report, "suite_totals")]:
@@ -374,7 +415,8 @@ def _sim(demo: Demo) -> dict[str, Any] | None:
         suite = "all suites" if pooled else SUITE_NAMES.get(suite_key, suite_key)
         shown = variant if variant == variant_key else f"{variant} ({variant_key})"
         for name, r in entries:
-            ran_on = _this_run(demo) + (f" ({name})" if name else "")
+            label = f"{name} rule" if name in rule_runs else name
+            ran_on = _this_run(demo) + (f" ({label})" if label else "")
             rows.append([suite, shown, ran_on, *_sim_cells(r)])
         if pooled and variant_key == "all":
             # The paper quotes the overheads over all its episodes (SmolVLA, Sec. IV-D), not per row.

@@ -38,6 +38,7 @@ class Demo(StageRunner):
                 Stage("collect_pro", self.stage_collect_pro, ("demos",)),
                 Stage("calibrate", self.stage_calibrate, ("collect",)),
                 Stage("sim", self.stage_sim, ("calibrate",)),
+                Stage("sim_rule", self.stage_sim_rule, ("sim",)),
                 Stage("evaluate", self.stage_evaluate, ("calibrate", "collect_pro")),
                 Stage("ablate", self.stage_ablate, ("collect",)),
             ],
@@ -288,9 +289,10 @@ class Demo(StageRunner):
     def stage_calibrate(self, result: StageResult) -> None:
         c = self.config
         bundle = self.path("bundle")
-        key = self.key("calibrate", [c.detector_config, c.calibration_seed])
+        key = self.key("calibrate", [c.detector_config, c.calibration_seed, c.decision])
         if self.cached(result, key, {"bundle": str(bundle), "manifest": str(bundle / "manifest.json")}):
             self._publish(bundle)
+            result.message = self._decision(bundle)
             return
         _remove(bundle)
         self.att(
@@ -304,10 +306,21 @@ class Demo(StageRunner):
             c.detector_config,
             "--seed",
             str(c.calibration_seed),
+            "--decision",
+            c.decision,
         )
         if not (bundle / "manifest.json").is_file():
             raise StageFailed(f"att calibrate wrote no {bundle / 'manifest.json'}; log {result.log}")
         self._publish(bundle)
+        result.message = self._decision(bundle)
+        say(f"   {result.message}")
+
+    @staticmethod
+    def _decision(bundle: Path) -> str:
+        """Which decision rule the bundle serves and, when the demo let the validation split choose, why."""
+        decision = (read_json(bundle / "manifest.json") or {}).get("decision") or {}
+        reason = (decision.get("chosen") or {}).get("reason")
+        return f"decision rule {decision.get('rule', 'mlp')}" + (f": {reason}" if reason else "")
 
     def _publish(self, bundle: Path) -> None:
         """For the default output folder the bundle already is $ATT_CACHE_DIR/demo/bundle (`att stack up`)."""
@@ -317,11 +330,40 @@ class Demo(StageRunner):
             say(f"   `att stack up` now serves this bundle ({bundle})")
 
     def stage_sim(self, result: StageResult) -> None:
+        self._routed_runs(result, self.path("sim"), self.path("bundle"), "sim")
+
+    def stage_sim_rule(self, result: StageResult) -> None:
+        """Table III with the bundle's other decision rule (sim/<rule>/), beside the served one's: the same
+        detectors and MLP, the same episodes. Skipped when the bundle has one rule only (a small D gives the
+        conformal rule too few held-out successes)."""
+        from detector.bundle import CalibrationBundle
+        from detector.decision import with_decision_rule
+
+        try:
+            bundle = CalibrationBundle.load(self.path("bundle"))
+        except Exception as exc:  # noqa: BLE001 - any unreadable bundle: say so, the sim stage read it already
+            raise StageFailed(f"bundle: {exc}") from exc
+        others = [rule for rule in bundle.available_rules if rule != bundle.decision_rule]
+        if not self.config.compare_rules or not others:
+            result.message = (
+                "not asked (--compare-rules false)"
+                if not self.config.compare_rules
+                else f"skipped: the bundle serves {bundle.decision_rule} only ({bundle.conformal_unavailable})"
+            )
+            return
+        rule = others[0]
+        variant = self.path(f"bundle-{rule}")
+        _remove(variant)
+        with_decision_rule(bundle, rule).save(variant)  # a second, cheap to write: same arrays, other rule
+        self._routed_runs(result, self.path("sim", rule), variant, "sim_rule")
+        result.message = f"{rule} rule: {result.message}"
+
+    def _routed_runs(self, result: StageResult, report: Path, bundle: Path, recipe: str) -> None:
+        """att sim baseline + routed on the evaluated suites and variants into ``report``, with ``bundle``."""
         c = self.config
-        report = self.path("sim")
         # The episode cache of att sim stays valid while policy, bundle and rendering are unchanged; the plan
         # (variants, seeds, ...) may grow, and att sim runs only what its cache lacks.
-        cache_key = self.key("sim", [self.image_size, self.max_steps, SIM_RECIPE_VERSION])
+        cache_key = self.key(recipe, [self.image_size, self.max_steps, SIM_RECIPE_VERSION])
         key = config_key([cache_key, c.suites, c.variants, c.task_ids, c.init_states, c.seeds])
         if self.cached(
             result, key, {"report": str(report / "report.json"), "markdown": str(report / "report.md")}
@@ -339,7 +381,7 @@ class Demo(StageRunner):
                     collected = self.path(name, "episodes.jsonl")
                     if collected.is_file():
                         cache.write(collected.read_bytes())
-        with self.stack(result, str(self.path("bundle"))) as stack:
+        with self.stack(result, str(bundle)) as stack:
             self.att(
                 result, *self._sim_args(stack, c.suites, c.variants, "baseline,routed", report, c.task_ids)
             )
@@ -355,15 +397,65 @@ class Demo(StageRunner):
         columns = [(LIBERO_TEST, self.path("D.npz"))]
         if self.path("pro_test.npz").is_file():
             columns.append((LIBERO_PRO_TEST, self.path("pro_test.npz")))
-        key = self.key("evaluate", [name for name, _ in columns])
-        if self.cached(
-            result, key, {"report": str(report / "report.json"), "table": str(report / "report.md")}
-        ):
+        c = self.config
+        key = self.key("evaluate", [[name for name, _ in columns], c.baselines])
+        outputs = {"report": str(report / "report.json"), "table": str(report / "report.md")}
+        outputs |= {name: str(report / name) for name in c.baselines}  # report.json, or skipped.json
+        if self.cached(result, key, outputs):
             return
         _remove(report)
         datasets = [arg for name, path in columns for arg in ("--dataset", f"{name}={path}")]
         self.att(result, "evaluate", "--bundle", str(self.path("bundle")), *datasets, "--report", str(report))
-        result.message = f"Table II columns: {', '.join(name for name, _ in columns)}"
+        log = result.log
+        skipped = [
+            name for name in c.baselines if not self._evaluate_baseline(result, name, datasets, report)
+        ]
+        result.log = log
+        result.message = f"Table II columns: {', '.join(name for name, _ in columns)}" + (
+            f"; baselines beside ours: {', '.join(c.baselines)}" if c.baselines else ""
+        )
+        if skipped:
+            result.message += f" (not fitted on this D: {', '.join(skipped)}; see evaluate/NAME/skipped.json)"
+
+    def _evaluate_baseline(self, result: StageResult, name: str, datasets: list[str], report: Path) -> bool:
+        """A Table II baseline on the same split (same D, same seed) as ours, a row of its own in evaluate/NAME/.
+        One that cannot be fitted on this D (a small D may lack an outcome in a split) is recorded as skipped,
+        with the reason, and the stage goes on: ours does not depend on it."""
+        c = self.config
+        bundle = self.path("baselines", name)
+        _remove(bundle)
+        try:
+            self.att(
+                result,
+                "calibrate",
+                "--dataset",
+                str(self.path("D.npz")),
+                "--out",
+                str(bundle),
+                "--config",
+                name,
+                "--seed",
+                str(c.calibration_seed),
+                log_name=f"evaluate-{name}",
+            )
+            self.att(
+                result,
+                "evaluate",
+                "--bundle",
+                str(bundle),
+                *datasets,
+                "--report",
+                str(report / name),
+                log_name=f"evaluate-{name}",
+            )
+        except StageFailed as exc:
+            say(f"   baseline {name} skipped: {exc}")
+            (report / name).mkdir(parents=True, exist_ok=True)
+            (report / name / "skipped.json").write_text(
+                json.dumps({"baseline": name, "reason": str(exc)}) + "\n"
+            )
+            return False
+        return True
 
     def stage_ablate(self, result: StageResult) -> None:
         c = self.config

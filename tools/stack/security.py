@@ -27,7 +27,7 @@ from services.common.security import (
 from tools.stack.config import StackConfig, StackError
 
 # The name of the token the stack makes for its services' internal hops (role service).
-SERVICE_TOKEN_NAME = "att-stack-service"
+SERVICE_TOKEN_NAME = "att-stack-service"  # noqa: S105  the token's name, not its value
 
 
 def probe_security(tls_dir: str | Path | None) -> ChannelSecurity:
