@@ -46,6 +46,9 @@ TINY = [
     "1",
     "--ablate-fractions",
     "0.5,0.75",
+    # 2 held-out successes in the tiny D: conformal thresholds need alpha >= 1/3 (so both rules are compared)
+    "--alpha",
+    "0.34",
 ]
 
 
@@ -506,12 +509,12 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     decision = manifest["decision"]
     assert decision["rule"] in ("mlp", "conformal") and decision["rule"] in decision["chosen"]["reason"]
     sim_rule = summary["stages"]["sim_rule"]["message"]
-    if decision["conformal"] is None:  # 12 rows: too few held-out successes for alpha 0.1
-        assert "skipped: the bundle serves mlp only" in sim_rule and not list(
-            (out / "sim").glob("*/report.json")
-        )
-    else:
-        assert (out / "sim" / ({"mlp", "conformal"} - {decision["rule"]}).pop() / "report.json").is_file()
+    # With --alpha 0.34 the 2 held-out successes give conformal thresholds: Table III runs with the other rule.
+    assert decision["conformal"]["alpha"] == 0.34
+    other = ({"mlp", "conformal"} - {decision["rule"]}).pop()
+    assert sim_rule.startswith(f"{other} rule: ")
+    other_sim = json.loads((out / "sim" / other / "report.json").read_text())
+    assert {r["routed_n"] for r in routing_rows(other_sim)} == {6}
     # Think ran offline on every collected first frame; what parsed (a random VLM: maybe nothing) is z_text_think
     # and, for the successes of the detector split, the fused GMM's CoT-augmented reference rows.
     collection = json.loads((out / "collect" / "report.json").read_text())["run"]["collection"]
@@ -583,7 +586,7 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     html_page = (out / "index.html").read_text()
     assert 'href="sim/report.md"' in html_page and "fused_scores_kde.png" in html_page
     assert "LIBERO-PRO Bal-Acc" in html_page and '<tr class="ref">' in html_page
-    assert "The bundle serves the " in html_page
+    assert "The bundle serves the " in html_page and f"CPU cores ({other} rule)" in html_page
     assert not list((out / "stack").glob("*.pid")), "the stack must be down after the demo"
 
     # Second run, same configuration: every stage comes from the cache.

@@ -73,6 +73,13 @@ class DemoConfig:
             "validation split prefers; the bundle's manifest says why)"
         },
     )
+    alpha: float = field(
+        default=0.1,
+        metadata={
+            "help": "att calibrate --alpha: the conformal rule's false-abstain rate (needs at least 1/alpha - 1 "
+            "held-out successes; a tiny D needs a large alpha)"
+        },
+    )
     compare_rules: bool = field(
         default=True,
         metadata={
@@ -142,6 +149,8 @@ class DemoConfig:
             raise ValueError(
                 f"baselines: some of {', '.join(DETECTOR_BASELINES)} (or 'none'), each once; got {self.baselines}"
             )
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"alpha: must be in (0, 1), got {self.alpha}")
         if self.timeout_s <= 0:
             raise ValueError(f"timeout_s: must be > 0, got {self.timeout_s}")
 

@@ -289,10 +289,10 @@ class Demo(StageRunner):
     def stage_calibrate(self, result: StageResult) -> None:
         c = self.config
         bundle = self.path("bundle")
-        key = self.key("calibrate", [c.detector_config, c.calibration_seed, c.decision])
+        key = self.key("calibrate", [c.detector_config, c.calibration_seed, c.decision, c.alpha])
         if self.cached(result, key, {"bundle": str(bundle), "manifest": str(bundle / "manifest.json")}):
             self._publish(bundle)
-            result.message = self._decision(bundle)
+            result.message += f"; {self._decision(bundle)}"
             return
         _remove(bundle)
         self.att(
@@ -308,6 +308,8 @@ class Demo(StageRunner):
             str(c.calibration_seed),
             "--decision",
             c.decision,
+            "--alpha",
+            f"{c.alpha:g}",
         )
         if not (bundle / "manifest.json").is_file():
             raise StageFailed(f"att calibrate wrote no {bundle / 'manifest.json'}; log {result.log}")
@@ -336,15 +338,17 @@ class Demo(StageRunner):
         """Table III with the bundle's other decision rule (sim/<rule>/), beside the served one's: the same
         detectors and MLP, the same episodes. Skipped when the bundle has one rule only (a small D gives the
         conformal rule too few held-out successes)."""
-        from detector.bundle import CalibrationBundle
+        from detector.bundle import BundleError, CalibrationBundle
         from detector.decision import with_decision_rule
 
         try:
             bundle = CalibrationBundle.load(self.path("bundle"))
-        except Exception as exc:  # noqa: BLE001 - any unreadable bundle: say so, the sim stage read it already
+        except BundleError as exc:
             raise StageFailed(f"bundle: {exc}") from exc
         others = [rule for rule in bundle.available_rules if rule != bundle.decision_rule]
         if not self.config.compare_rules or not others:
+            if self.cached(result, self.key("sim_rule", [self.config.compare_rules, bundle.bundle_id]), {}):
+                return
             result.message = (
                 "not asked (--compare-rules false)"
                 if not self.config.compare_rules
