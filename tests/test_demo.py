@@ -599,9 +599,11 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     broken = _demo([*TINY, "--detector-config", "no_such_config", "--out", str(out)])
     # `att demo` exits 1; run through make, make reports a failed recipe with its own status 2.
     assert broken.returncode == (2 if broken.args[0] == "make" else 1), broken.stderr[-3000:]
-    assert "FAILED stages: calibrate, sim, evaluate" in broken.stdout + broken.stderr
+    assert "FAILED stages: calibrate, sim, sim_rule, evaluate" in broken.stdout + broken.stderr
     stages = json.loads((out / "summary.json").read_text())["stages"]
     assert stages["calibrate"]["status"] == "failed"
-    assert stages["sim"]["status"] == stages["evaluate"]["status"] == "not run"
+    assert (
+        stages["sim"]["status"] == stages["sim_rule"]["status"] == stages["evaluate"]["status"] == "not run"
+    )
     assert stages["ablate"]["status"] == "cached"
-    assert "**Status: FAILED (calibrate, sim, evaluate)**" in (out / "index.md").read_text()
+    assert "**Status: FAILED (calibrate, sim, sim_rule, evaluate)**" in (out / "index.md").read_text()

@@ -335,7 +335,9 @@ def _table2(demo: Demo) -> dict[str, Any] | None:
 def _served_rule(demo: Demo) -> str:
     """The sentence saying which decision rule the demo's bundle serves (Table III's routed runs), and why."""
     decision = (read_json(demo.path("bundle", "manifest.json")) or {}).get("decision") or {}
-    rule = decision.get("rule", "mlp")
+    if not decision:  # no bundle (its stage failed), or one from before the rule was recorded
+        return ""
+    rule = decision["rule"]
     reason = (decision.get("chosen") or {}).get("reason")
     return f"The bundle serves the {rule} rule" + (
         f", chosen by D's validation split: {reason}." if reason else " (as calibrated)."

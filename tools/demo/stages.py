@@ -294,22 +294,8 @@ class Demo(StageRunner):
             self._publish(bundle)
             result.message += f"; {self._decision(bundle)}"
             return
-        _remove(bundle)
-        self.att(
-            result,
-            "calibrate",
-            "--dataset",
-            str(self.path("D.npz")),
-            "--out",
-            str(bundle),
-            "--config",
-            c.detector_config,
-            "--seed",
-            str(c.calibration_seed),
-            "--decision",
-            c.decision,
-            "--alpha",
-            f"{c.alpha:g}",
+        self._calibrate(
+            result, bundle, c.detector_config, "--decision", c.decision, "--alpha", f"{c.alpha:g}"
         )
         if not (bundle / "manifest.json").is_file():
             raise StageFailed(f"att calibrate wrote no {bundle / 'manifest.json'}; log {result.log}")
@@ -323,6 +309,24 @@ class Demo(StageRunner):
         decision = (read_json(bundle / "manifest.json") or {}).get("decision") or {}
         reason = (decision.get("chosen") or {}).get("reason")
         return f"decision rule {decision.get('rule', 'mlp')}" + (f": {reason}" if reason else "")
+
+    def _calibrate(
+        self, result: StageResult, bundle: Path, config: str, *flags: str, log_name: str | None = None
+    ) -> None:
+        """`att calibrate` of ``config`` on D into a fresh ``bundle`` folder, on the demo's calibration seed."""
+        _remove(bundle)
+        seed = str(self.config.calibration_seed)
+        argv = [
+            "--dataset",
+            str(self.path("D.npz")),
+            "--out",
+            str(bundle),
+            "--config",
+            config,
+            "--seed",
+            seed,
+        ]
+        self.att(result, "calibrate", *argv, *flags, log_name=log_name)
 
     def _publish(self, bundle: Path) -> None:
         """For the default output folder the bundle already is $ATT_CACHE_DIR/demo/bundle (`att stack up`)."""
@@ -425,23 +429,9 @@ class Demo(StageRunner):
         """A Table II baseline on the same split (same D, same seed) as ours, a row of its own in evaluate/NAME/.
         One that cannot be fitted on this D (a small D may lack an outcome in a split) is recorded as skipped,
         with the reason, and the stage goes on: ours does not depend on it."""
-        c = self.config
         bundle = self.path("baselines", name)
-        _remove(bundle)
         try:
-            self.att(
-                result,
-                "calibrate",
-                "--dataset",
-                str(self.path("D.npz")),
-                "--out",
-                str(bundle),
-                "--config",
-                name,
-                "--seed",
-                str(c.calibration_seed),
-                log_name=f"evaluate-{name}",
-            )
+            self._calibrate(result, bundle, name, log_name=f"evaluate-{name}")
             self.att(
                 result,
                 "evaluate",
