@@ -31,9 +31,9 @@ stages that need it are marked as not run, and the command exits non-zero. No fi
     att demo [--suites libero_object] [--tasks-per-suite 3] [--unseen-tasks 4] [--unseen-suites '']
              [--init-states 2] [--seeds 3] [--variants base,swap] [--max-steps 0] [--workers 2] [--out DIR]
 
-The default size (18 demonstrations, D of 42 rollouts, 54 evaluation episodes) took 28.4 minutes on 2 CPU
-cores from nothing, measured before offline Think, the LIBERO-PRO test set and the baselines were added
-(docs/performance.md); the cameras render only for the frames a service gets, so an episode costs a few
+The default size (18 demonstrations, D of 42 rollouts, the LIBERO-PRO test set of 18, 36 routed episodes per
+decision rule) takes about 29 minutes on 2 CPU cores from nothing (24.7 measured with one rule, plus 262 s
+for the second; docs/performance.md); the cameras render only for the frames a service gets, so an episode costs a few
 seconds and the demonstrations (rendered on every step, as a dataset must be) are the longest stage. Scale up
 with e.g. ``--variants base,lan,object,swap,task`` (all LIBERO-PRO variants, ~10 more minutes) or
 ``--tasks-per-suite 5 --unseen-tasks 5 --suites libero_object,libero_spatial``.

@@ -74,10 +74,12 @@ class DemoConfig:
         },
     )
     alpha: float = field(
-        default=0.1,
+        # The default size's D holds 5 held-out successes in its MLP split: 0.1 would need 9 (att calibrate's
+        # default), so the demo could not compare the two rules at all.
+        default=0.2,
         metadata={
             "help": "att calibrate --alpha: the conformal rule's false-abstain rate (needs at least 1/alpha - 1 "
-            "held-out successes; a tiny D needs a large alpha)"
+            "held-out successes; a small D needs a large alpha)"
         },
     )
     compare_rules: bool = field(
