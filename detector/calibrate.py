@@ -288,6 +288,29 @@ def conformal_entry(
     return {"rule": decision.rule, "conformal": conformal, "conformal_unavailable": reason or None}
 
 
+def fit_record(
+    dataset: Dataset, splits: Splits, detectors: DetectorBank, dataset_path: str | None
+) -> dict[str, Any]:
+    """The manifest's record of what a bundle was fitted on: the dataset, its splits, the validation episodes
+    (``att evaluate`` scores those) and the detector bank's sizes; the same for ours and the baselines."""
+    return {
+        "dataset": {
+            "sha256": dataset.content_hash(),
+            "path": dataset_path,
+            "rows": len(dataset),
+            "meta": dataset.meta,
+        },
+        "splits": {
+            "detector": int(splits.detector.size),
+            "mlp": int(splits.mlp.size),
+            "validation": int(splits.validation.size),
+        },
+        "validation_episode_ids": [str(e) for e in dataset.episode_id[splits.validation]],
+        "pca_dims": {name: p.n_components_ for name, p in detectors.projectors.items()},
+        "knn_reference_rows": int(detectors.knn.n_samples_fit_),
+    }
+
+
 def fused_reference_rows(dataset: Dataset, rows: npt.ArrayLike) -> dict[str, int]:
     """What fit_detectors puts in the fused GMM's reference set: the detector split's successful rollouts and,
     beside them, the Think-augmented (CoT) fused embeddings of those that have z_text_think."""
@@ -386,20 +409,7 @@ def calibrate(
         "think_ratio": think_ratio,
         "detector_settings": asdict(detector_settings),
         "train_settings": asdict(train_settings),
-        "dataset": {
-            "sha256": dataset.content_hash(),
-            "path": dataset_path,
-            "rows": len(dataset),
-            "meta": dataset.meta,
-        },
-        "splits": {
-            "detector": int(splits.detector.size),
-            "mlp": int(splits.mlp.size),
-            "validation": int(splits.validation.size),
-        },
-        "validation_episode_ids": [str(e) for e in dataset.episode_id[splits.validation]],
-        "pca_dims": {name: p.n_components_ for name, p in detectors.projectors.items()},
-        "knn_reference_rows": int(detectors.knn.n_samples_fit_),
+        **fit_record(dataset, splits, detectors, dataset_path),
         "fused_reference_rows": fused_reference_rows(dataset, splits.detector),
         "gmm_components": components,
         "pca_explained_variance": variances,
@@ -509,20 +519,7 @@ def calibrate_baseline(
             "calibration_rows": int(calibration.size),
             "threshold": float(rule["threshold"][0]),
         },
-        "dataset": {
-            "sha256": dataset.content_hash(),
-            "path": dataset_path,
-            "rows": len(dataset),
-            "meta": dataset.meta,
-        },
-        "splits": {
-            "detector": int(splits.detector.size),
-            "mlp": int(splits.mlp.size),
-            "validation": int(splits.validation.size),
-        },
-        "validation_episode_ids": [str(e) for e in dataset.episode_id[splits.validation]],
-        "pca_dims": {name: p.n_components_ for name, p in detectors.projectors.items()},
-        "knn_reference_rows": int(detectors.knn.n_samples_fit_),
+        **fit_record(dataset, splits, detectors, dataset_path),
     }
     logger.info(
         "fitted baseline %s on %d rows; conformal threshold %.4g (alpha %.2f, %d successful calibration rows)",
