@@ -1,5 +1,6 @@
 """How a client program reaches a secured stack: TLS files and a bearer token, as flags shared by `att sim` and
-`att robot` (``--tls-ca``, ``--tls-cert``, ``--tls-key``, ``--token``, env ``ATT_TOKEN``).
+`att robot` (``--tls-ca``, ``--tls-cert``, ``--tls-key``, ``--token``, env ``ATT_TOKEN``), and where a local
+stack's services listen (its ``stack.json``).
 
 The token is a secret: it is never printed, logged or written into a report (``repr`` hides it and
 :meth:`Connection.describe` says only whether one is set).
@@ -8,6 +9,7 @@ The token is a secret: it is never printed, logged or written into a report (``r
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -85,3 +87,27 @@ def connection_from_args(args: argparse.Namespace) -> Connection:
     """The connection the flags ask for (the token from --token, else ATT_TOKEN); ValueError naming the field."""
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENV, "")
     return Connection(args.tls_ca, args.tls_cert, args.tls_key, token.strip() or None)
+
+
+STACK_NAMES = ("gateway", "embedding", "policy")
+
+
+def default_stack_dir() -> Path:
+    """Where `att stack up` records a running stack by default ($ATT_CACHE_DIR/stack, as tools.stack)."""
+    return Path(os.environ.get("ATT_CACHE_DIR") or ".cache").resolve() / "stack"
+
+
+def stack_targets(run_dir: Path | None = None) -> tuple[dict[str, str], str | None]:
+    """(service -> host:port, TLS folder) of the stack `att stack up` recorded in ``run_dir``'s stack.json;
+    ({}, None) when none is recorded there. A stack.json that cannot be read is a ValueError naming it."""
+    path = (run_dir or default_stack_dir()) / "stack.json"
+    if not path.is_file():
+        return {}, None
+    try:
+        state = json.loads(path.read_text())
+        host = str(state.get("host", "127.0.0.1"))
+        targets = {str(s["name"]): f"{host}:{int(s['port'])}" for s in state["services"]}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"stack: {path} cannot be read ({exc})") from None
+    tls_dir = state.get("tls_dir")
+    return {n: t for n, t in targets.items() if n in STACK_NAMES}, str(tls_dir) if tls_dir else None

@@ -498,8 +498,8 @@ def test_routing_in_process_refuses_a_bundle_of_another_backbone(world, tmp_path
     finally:
         embedding.stop()
         policy.stop()
-    with pytest.raises(ValueError, match="^bundle: "):
-        GatewayServiceConfig(route_in_process=True, router_target="")
+    # no bundle with route_in_process is collection mode (tests/test_bundles.py), not an error
+    assert GatewayServiceConfig(route_in_process=True, router_target="").bundle == ""
 
 
 def test_speculative_first_chunk_is_the_act_answer(speculative, world):

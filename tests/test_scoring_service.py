@@ -196,8 +196,6 @@ def test_refuses_to_start_on_a_mismatched_bundle(bundles):
                 bundle=str(bundles["a"]), expectation=BundleExpectation(backbone_id="smolvla:elsewhere")
             )
         )
-    with pytest.raises(ValueError, match="bundle"):
-        ScoringServiceConfig(bundle="")
 
 
 def test_reload_is_confined_to_the_bundle_root(bundles, tmp_path):

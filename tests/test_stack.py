@@ -188,9 +188,14 @@ def test_serve_fills_in_stack_defaults_but_keeps_given_flags(
         serve_config("gateway", ["--route-in-process=perhaps"])
 
 
-def test_a_checkpoint_without_a_bundle_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(StackError, match="bundle: a checkpoint was given without a bundle"):
-        resolve_bundle(StackConfig(checkpoint=str(tmp_path)), str(tmp_path))
+def test_a_checkpoint_without_a_bundle_starts_in_collection_mode(tmp_path: Path) -> None:
+    assert resolve_bundle(StackConfig(checkpoint=str(tmp_path)), str(tmp_path)) == ("", "collection")
+    config = StackConfig(checkpoint=str(tmp_path), bundle_root=str(tmp_path / "reg"))
+    ports = {n: 1000 + i for i, n in enumerate(SERVICE_NAMES)}
+    artifacts = Artifacts(str(tmp_path), "", "collection")
+    for name in ("scoring", "router", "gateway"):
+        built = service_config(name, config, ports, ports, artifacts, parse_service_options(name, []))
+        assert built.bundle == "" and built.bundle_root == str((tmp_path / "reg").resolve())
     with pytest.raises(ValueError, match="checkpoint: .* does not exist"):
         StackConfig(checkpoint=str(tmp_path / "missing"))
 

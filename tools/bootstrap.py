@@ -250,6 +250,19 @@ def _backbone_image_size(info: dict[str, Any]) -> int:
     return height
 
 
+def check_libero_cameras(info: dict[str, Any], checkpoint: Path) -> None:
+    """The bootstrap renders LIBERO's cameras: refuses (before minutes of rendering) a backbone taking others."""
+    from clients.sim.libero_env import CAMERAS
+
+    missing = [c for c in info.get("cameras") or () if c not in CAMERAS]
+    if missing:
+        raise ValueError(
+            f"checkpoint: {checkpoint} takes cameras {list(info['cameras'])} but LIBERO renders {list(CAMERAS)}; "
+            "the bootstrap bundle needs a checkpoint with LIBERO's cameras (collect rollouts of your own instead: "
+            "`att stack up --checkpoint` without --bootstrap starts in collection mode)"
+        )
+
+
 def build_bootstrap(
     checkpoint: Path,
     out_dir: Path,
@@ -265,6 +278,7 @@ def build_bootstrap(
     started = time.monotonic()
     backbone = load_backbone(BackboneConfig(checkpoint=str(checkpoint), device=device))
     info = _backbone_info(backbone)
+    check_libero_cameras(info, checkpoint)
     image_size = spec.image_size or _backbone_image_size(info)
     frames = render_first_frames(spec, image_size, progress=progress)
     logger.info(

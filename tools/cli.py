@@ -20,6 +20,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("detector.cli", "three-class and binary metrics of a bundle on a dataset"),
     "ablate": ("detector.cli", "Tables I and II, data-scaling sweep, score KDE plot"),
     "episodes": ("services.gateway.store", "export the gateway's recorded episodes as a detector dataset D"),
+    "bundles": (
+        "tools.bundles",
+        "the bundle registry: list / show / add / promote / rollback a running stack's",
+    ),
+    "recalibrate": (
+        "tools.recalibrate",
+        "candidate bundle from D plus the recorded outcomes, promoted only if not worse (`--out DIR`)",
+    ),
     "stack": ("tools.stack.cli", "start / stop the local five-service stack (`att stack up|down|status`)"),
     "serve": ("tools.stack.cli", "run one service in the foreground (`att serve gateway ...`)"),
     "fixtures": ("testing.checkpoints", "build offline random-weight SmolVLA / pi0 checkpoints"),

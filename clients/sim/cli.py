@@ -29,6 +29,27 @@ def _positive_int(text: str) -> int:
     return value
 
 
+DEFAULTS = {"gateway": "127.0.0.1:50051", "policy": "127.0.0.1:50055", "embedding": "127.0.0.1:50052"}
+
+
+def resolve_targets(args: argparse.Namespace) -> dict[str, str]:
+    """Each service's address: the flag, else the running stack's (its stack.json), else the default port; the
+    stack's TLS folder's CA (and client pair, when mutual) unless --tls-* are given."""
+    from clients.connection import stack_targets
+
+    recorded, tls_dir = stack_targets(args.stack)
+    if args.stack is not None and not recorded:
+        raise ValueError(f"stack: no stack recorded in {args.stack} (start one with `att stack up`)")
+    if recorded:
+        logger.info("the stack recorded in %s: %s", args.stack or "$ATT_CACHE_DIR/stack", recorded)
+    if tls_dir and args.tls_ca is None:
+        folder = Path(tls_dir)
+        args.tls_ca = str(folder / "ca.pem")
+        if args.tls_cert is None and (folder / "client.pem").is_file() and (folder / "client.key").is_file():
+            args.tls_cert, args.tls_key = str(folder / "client.pem"), str(folder / "client.key")
+    return {n: getattr(args, n) or recorded.get(n) or DEFAULTS[n] for n in DEFAULTS}
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "sim",
@@ -61,9 +82,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="put abstained routed episodes into D as failures (default: left out, they never ran)",
     )
-    p.add_argument("--gateway", default="127.0.0.1:50051", help="gateway HOST:PORT (routed)")
-    p.add_argument("--policy", default="127.0.0.1:50055", help="policy service HOST:PORT (baseline)")
-    p.add_argument("--embedding", default="127.0.0.1:50052", help="embedding service HOST:PORT (--collect)")
+    p.add_argument(
+        "--stack",
+        type=Path,
+        default=None,
+        metavar="RUN_DIR",
+        help="the run dir of a stack from `att stack up` (default $ATT_CACHE_DIR/stack): the services' addresses "
+        "(and TLS folder) not given below come from its stack.json, in collection mode as in routed mode",
+    )
+    p.add_argument(
+        "--gateway",
+        default=None,
+        help=f"gateway HOST:PORT (routed; default: the stack's, else {DEFAULTS['gateway']})",
+    )
+    p.add_argument(
+        "--policy",
+        default=None,
+        help=f"policy service HOST:PORT (baseline; default: the stack's, else {DEFAULTS['policy']})",
+    )
+    p.add_argument(
+        "--embedding",
+        default=None,
+        help=f"embedding service HOST:PORT (--collect; default: the stack's, else {DEFAULTS['embedding']})",
+    )
     p.add_argument("--workers", type=int, default=1, help="parallel env processes (0: in this process)")
     p.add_argument(
         "--image-size",
@@ -105,6 +146,7 @@ def main(args: argparse.Namespace) -> int:
 
     report_dir: Path = args.report
     try:
+        targets = resolve_targets(args)
         tasks = None if args.tasks is None else tuple(int(t) for t in args.tasks.split(",") if t.strip())
         config = RunConfig(
             suites=args.suite,
@@ -113,9 +155,9 @@ def main(args: argparse.Namespace) -> int:
             seeds=args.seeds,
             tasks=tasks,
             modes=args.mode,
-            gateway=args.gateway,
-            policy=args.policy,
-            embedding=args.embedding,
+            gateway=targets["gateway"],
+            policy=targets["policy"],
+            embedding=targets["embedding"],
             workers=args.workers,
             image_size=args.image_size or 256,
             max_steps=args.max_steps,

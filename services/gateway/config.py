@@ -28,7 +28,11 @@ class GatewayServiceConfig:
         },
     )
     bundle: str = field(
-        default="", metadata={"help": "calibration bundle path, for route_in_process (required then)"}
+        default="",
+        metadata={
+            "help": "calibration bundle path, for route_in_process; empty: collection mode (StartEpisode refused "
+            "until a ReloadBundle)"
+        },
     )
     bundle_root: str = field(
         default="",
@@ -72,8 +76,6 @@ class GatewayServiceConfig:
         for name in required:
             if not getattr(self, name):
                 raise ValueError(f"{name}: must not be empty")
-        if self.route_in_process and not self.bundle:
-            raise ValueError("bundle: a calibration bundle path is required with route_in_process")
         if self.think_max_new_tokens < 0:
             raise ValueError(f"think_max_new_tokens: must be >= 0, got {self.think_max_new_tokens}")
         for name in ("startup_timeout_s", "think_timeout_s"):

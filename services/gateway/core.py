@@ -30,6 +30,7 @@ import numpy as np
 
 from att_wire.observation import DecodedObservation, ObservationSpec, observation_from_proto
 from detector.constants import Decision
+from services.common.bundles import NoBundle, is_no_bundle
 from services.common.peers import Deadline, PeerError, PeerFailure
 from services.common.think import ThinkTrace
 from services.gateway.store import EpisodeRecord, EpisodeStore, StoreWriteError
@@ -605,6 +606,8 @@ class Gateway:
                     ),
                 )
         except PeerError as exc:
+            if exc.code == "FAILED_PRECONDITION" and is_no_bundle(exc.remote_detail):
+                raise NoBundle(exc.remote_detail) from None  # collection mode: nothing to route with yet
             start.failure = self._fail_or_abstain(exc)
             start.initial_decision = None if verdict is None else verdict.initial_decision
             start.reason = f"no evidence, abstaining: {exc}"

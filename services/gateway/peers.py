@@ -27,6 +27,7 @@ from att_wire.pb import (
 )
 from att_wire.services import EMBEDDING_SERVICE
 from att_wire.tensors import from_proto, to_proto
+from services.common.bundles import NoBundle
 from services.common.grpc_peers import call_reconnecting, peer_error
 from services.common.messages import decision_from_proto, float_vector, think_trace_from_proto
 from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
@@ -159,7 +160,7 @@ class InProcessRouterPeer:
             result = decide()
         except PeerError:  # on_downstream_failure="error": scoring failed, and the gateway fails the call
             raise
-        except (AlreadyRouted, NoThinkPending) as exc:
+        except (AlreadyRouted, NoThinkPending, NoBundle) as exc:
             raise PeerError("router", "failed", str(exc), code="FAILED_PRECONDITION") from None
         except ValueError as exc:
             raise PeerError("router", "invalid", str(exc), code="INVALID_ARGUMENT") from None

@@ -11,6 +11,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import to_proto
 from detector.constants import Decision
+from services.common.bundles import NoBundle
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.peers import Deadline, failure_labels
@@ -30,6 +31,7 @@ from services.gateway.core import (
 STAGES = ("embed", "score", "route", "think", "policy", "total")
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
 ERRORS = {
+    NoBundle: grpc.StatusCode.FAILED_PRECONDITION,  # collection mode: the message names the next command
     EpisodeNotFound: grpc.StatusCode.NOT_FOUND,
     EpisodeStateError: grpc.StatusCode.FAILED_PRECONDITION,
     TooManyEpisodes: grpc.StatusCode.RESOURCE_EXHAUSTED,

@@ -242,9 +242,11 @@ class Router:
             raise ValueError(f"z_vis: expected {exp.vision_dim} columns, got {z_vis.shape[1]}")
         if exp.text_dim is not None and z_text.shape[1] != exp.text_dim:
             raise ValueError(f"z_text: expected {exp.text_dim} columns, got {z_text.shape[1]}")
+        # One bundle for the whole decision, even if a reload lands meanwhile; taken before the episode is
+        # claimed, so that a refusal in collection mode (NoBundle) leaves nothing behind.
+        loaded = self.holder.current
         self._claim(episode_id)
         start = time.perf_counter()
-        loaded = self.holder.current  # one bundle for the whole decision, even if a reload lands meanwhile
         bundle = loaded.bundle
         bundle_id = str(bundle.bundle_id)
         timings = {"score": 0.0, "route": 0.0, "think": 0.0}

@@ -52,5 +52,5 @@ def embedded_router(
         GrpcThinkingPeer(embedding_channel, settings.think_max_new_tokens),
         settings,
     )
-    logger.info("routing in process on bundle %s", holder.current.info["bundle_id"])
+    logger.info("routing in process on bundle %s", holder.info.get("bundle_id") or "none (collection mode)")
     return EmbeddedRouter(router, RouterServicer(router, registry))

@@ -19,6 +19,7 @@ from att_wire.pb import (
 from att_wire.services import IDEMPOTENT, ROUTER_SERVICE
 from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
+from services.common.bundles import NoBundle
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.paths import bundle_root
@@ -53,6 +54,7 @@ logger = logging.getLogger(__name__)
 
 SERVICE_NAME = ROUTER_SERVICE
 
+NO_BUNDLE = {NoBundle: grpc.StatusCode.FAILED_PRECONDITION}
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
 
 
@@ -61,7 +63,11 @@ class RouterServiceConfig:
     """The router service: its bundle, its peers, their deadlines, where to listen."""
 
     bundle: str = field(
-        default="", metadata={"help": "calibration bundle path to start on (required; the scoring service's)"}
+        default="",
+        metadata={
+            "help": "calibration bundle path to start on (the scoring service's); empty: collection mode, Route "
+            "refused until a ReloadBundle"
+        },
     )
     bundle_root: str = field(
         default="",
@@ -94,8 +100,6 @@ class RouterServiceConfig:
     )
 
     def __post_init__(self) -> None:
-        if not self.bundle:
-            raise ValueError("bundle: a calibration bundle path is required")
         required = ("embedding_target",) + (() if self.score_in_process else ("scoring_target",))
         for name in required:
             if not getattr(self, name):
@@ -172,7 +176,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         for stage in ROUTE_STAGES:
             self.stage_of(stage)
 
-    @handle_errors()
+    @handle_errors(extra=NO_BUNDLE)
     def Classify(
         self, request: router_pb2.ClassifyRequest, context: grpc.ServicerContext
     ) -> router_pb2.ClassifyResponse:
@@ -199,7 +203,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             if result.timings.get(stage):
                 self.stage_of(stage).observe(result.timings[stage])
 
-    @handle_errors(extra={AlreadyRouted: grpc.StatusCode.FAILED_PRECONDITION})
+    @handle_errors(extra={AlreadyRouted: grpc.StatusCode.FAILED_PRECONDITION, **NO_BUNDLE})
     def Route(
         self, request: router_pb2.RouteRequest, context: grpc.ServicerContext
     ) -> router_pb2.RouteResponse:
@@ -233,13 +237,14 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
     def ReloadBundle(
         self, request: scoring_pb2.ReloadBundleRequest, context: grpc.ServicerContext
     ) -> scoring_pb2.BundleInfo:
-        return scoring_pb2.BundleInfo(**self.router.holder.reload(request.name).info)
+        loaded = self.router.holder.reload(request.name, validate_only=request.validate_only)
+        return scoring_pb2.BundleInfo(**loaded.info)
 
     @handle_errors()
     def GetBundleInfo(
         self, request: scoring_pb2.GetBundleInfoRequest, context: grpc.ServicerContext
     ) -> scoring_pb2.BundleInfo:
-        return scoring_pb2.BundleInfo(**self.router.holder.current.info)
+        return scoring_pb2.BundleInfo(**self.router.holder.info)
 
 
 @dataclass

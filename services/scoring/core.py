@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common.bundles import NoBundle
 from services.common.paths import resolve_under
 
 logger = logging.getLogger(__name__)
@@ -125,38 +126,63 @@ class LoadedBundle:
 class BundleHolder:
     """The current bundle behind one reference, swapped atomically by ``reload``.
 
-    ``path`` (the first bundle) is the operator's; ``reload`` takes a name under ``root``."""
+    ``path`` (the first bundle) is the operator's; ``reload`` takes a name under ``root``. An empty ``path``
+    starts in collection mode: ``current`` raises NoBundle until the first reload, whose bundle then pins the
+    expectation as a startup bundle would."""
 
     def __init__(self, path: str | Path, expectation: BundleExpectation, root: str | Path):
-        bundle = load_bundle(path, expectation)
         self.root = Path(root)
+        self._reload_lock = threading.Lock()
+        self._expectation = expectation
+        self._current: LoadedBundle | None = None
+        if not str(path):
+            logger.warning("no bundle: collection mode until a bundle is promoted (ReloadBundle)")
+            return
+        bundle = load_bundle(path, expectation)
         self._expectation = expectation.pinned_to(bundle)
         self._current = LoadedBundle(bundle, str(path), bundle_info(bundle, str(path)))
-        self._reload_lock = threading.Lock()
         logger.info(
             "bundle %s (%s, %s) loaded from %s", bundle.bundle_id, bundle.config, bundle.backbone_id, path
         )
 
     @property
     def current(self) -> LoadedBundle:
-        return self._current  # one attribute read: atomic under the GIL
+        """The bundle in service; NoBundle in collection mode."""
+        loaded = self._current  # one attribute read: atomic under the GIL
+        if loaded is None:
+            raise NoBundle()
+        return loaded
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """The BundleInfo fields of the bundle in service; all empty in collection mode."""
+        loaded = self._current
+        return {} if loaded is None else loaded.info
 
     @property
     def expectation(self) -> BundleExpectation:
         return self._expectation
 
-    def reload(self, name: str) -> LoadedBundle:
-        """Loads the bundle ``name`` under ``root`` and swaps it in. UnsafeName (a ValueError) for a name that
-        is not a plain relative name or leads out of ``root``, BundleMissing, BundleMismatch. The BundleInfo
-        path of a reloaded bundle is its name."""
+    def reload(self, name: str, *, validate_only: bool = False) -> LoadedBundle:
+        """Loads the bundle ``name`` under ``root`` and swaps it in (``validate_only``: loads and checks it, and
+        keeps the current one: phase one of a promotion). UnsafeName (a ValueError) for a name that is not a
+        plain relative name or leads out of ``root``, BundleMissing, BundleMismatch. The BundleInfo path of a
+        reloaded bundle is its name."""
         path = resolve_under(self.root, name, "name")
         with self._reload_lock:
             bundle = load_bundle(path, self._expectation, name=name)
             loaded = LoadedBundle(bundle, name, bundle_info(bundle, name))
+            if validate_only:
+                return loaded
             previous = self._current
+            if previous is None:
+                self._expectation = self._expectation.pinned_to(bundle)
             self._current = loaded
         logger.info(
-            "bundle reloaded: %s -> %s (%s)", previous.info["bundle_id"], loaded.info["bundle_id"], path
+            "bundle reloaded: %s -> %s (%s)",
+            "none" if previous is None else previous.info["bundle_id"],
+            loaded.info["bundle_id"],
+            path,
         )
         return loaded
 

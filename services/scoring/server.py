@@ -11,6 +11,7 @@ from prometheus_client import CollectorRegistry, Counter
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.services import SCORING_SERVICE
 from att_wire.tensors import from_proto, to_proto
+from services.common.bundles import NoBundle
 from services.common.errors import handle_errors
 from services.common.paths import bundle_root
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
@@ -30,6 +31,7 @@ SERVICE_NAME = SCORING_SERVICE
 BUNDLE_ERRORS = {
     BundleMissing: grpc.StatusCode.NOT_FOUND,
     BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION,
+    NoBundle: grpc.StatusCode.FAILED_PRECONDITION,
 }
 
 
@@ -37,7 +39,10 @@ BUNDLE_ERRORS = {
 class ScoringServiceConfig:
     """The scoring service: which bundle, what it must match, where to listen."""
 
-    bundle: str = field(default="", metadata={"help": "calibration bundle path to start on (required)"})
+    bundle: str = field(
+        default="",
+        metadata={"help": "calibration bundle path to start on; empty: collection mode until a ReloadBundle"},
+    )
     bundle_root: str = field(
         default="",
         metadata={
@@ -50,8 +55,6 @@ class ScoringServiceConfig:
     server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
 
     def __post_init__(self) -> None:
-        if not self.bundle:
-            raise ValueError("bundle: a calibration bundle path is required")
         if self.max_batch < 1:
             raise ValueError(f"max_batch: must be >= 1, got {self.max_batch}")
         for name in ("vision_dim", "text_dim"):
@@ -70,7 +73,7 @@ class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
         for result in ("loaded", "refused"):
             self.reloads.labels(result)
 
-    @handle_errors()
+    @handle_errors(extra=BUNDLE_ERRORS)
     def Score(
         self, request: scoring_pb2.ScoreRequest, context: grpc.ServicerContext
     ) -> scoring_pb2.ScoreResponse:
@@ -91,7 +94,7 @@ class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
         self, request: scoring_pb2.ReloadBundleRequest, context: grpc.ServicerContext
     ) -> scoring_pb2.BundleInfo:
         try:
-            loaded = self.scorer.holder.reload(request.name)
+            loaded = self.scorer.holder.reload(request.name, validate_only=request.validate_only)
         except (ValueError, BundleMissing, BundleMismatch):
             self.reloads.labels("refused").inc()
             raise
@@ -102,7 +105,7 @@ class ScoringServicer(scoring_pb2_grpc.ScoringServicer):
     def GetBundleInfo(
         self, request: scoring_pb2.GetBundleInfoRequest, context: grpc.ServicerContext
     ) -> scoring_pb2.BundleInfo:
-        return scoring_pb2.BundleInfo(**self.scorer.holder.current.info)
+        return scoring_pb2.BundleInfo(**self.scorer.holder.info)
 
 
 @dataclass

@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 from services.common.config import cache_dir
-from tools.stack.config import Artifacts, StackConfig, StackError
+from tools.stack.config import Artifacts, StackConfig
 
 
 def demo_bundle_path() -> Path:
@@ -29,17 +29,18 @@ def resolve_checkpoint(config: StackConfig) -> str:
 
 
 def resolve_bundle(config: StackConfig, checkpoint: str, *, progress: bool = True) -> tuple[str, str]:
-    """(bundle path, kind): the configured one, else demo's outcome-labelled one, else the cached bootstrap."""
+    """(bundle path, kind): the configured one, else demo's outcome-labelled one, else the cached bootstrap.
+
+    A checkpoint of the user's with no bundle: the bootstrap built for it with ``config.bootstrap``, otherwise
+    no bundle at all ("collection": the stack serves embedding and policy, and the gateway refuses StartEpisode
+    naming the next command, until ``att bundles promote``)."""
     if config.bundle:
         return config.bundle, "configured"
     demo = demo_bundle_path()
     if not config.checkpoint and (demo / "manifest.json").exists():
         return str(demo), "demo"
-    if config.checkpoint:
-        raise StackError(
-            "bundle: a checkpoint was given without a bundle; the bootstrap bundle is built for the offline tiny "
-            "backbone only. Pass --bundle (a bundle calibrated on this checkpoint's embeddings)."
-        )
+    if config.checkpoint and not config.bootstrap:
+        return "", "collection"
     from tools.bootstrap import bootstrap_bundle
 
     return str(

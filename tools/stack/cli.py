@@ -96,6 +96,8 @@ def config_from_args(args: argparse.Namespace) -> StackConfig:
         metrics_ports=metrics,
         checkpoint=args.checkpoint or os.environ.get(f"{ENV_PREFIX}CHECKPOINT", ""),
         bundle=args.bundle or os.environ.get(f"{ENV_PREFIX}BUNDLE", ""),
+        bootstrap=args.bootstrap,
+        bundle_root=args.bundle_root or os.environ.get(f"{ENV_PREFIX}BUNDLE_ROOT", ""),
         device=args.device,
         cpu_threads=args.cpu_threads,
         startup_timeout_s=args.timeout,
@@ -134,11 +136,23 @@ def _cmd_stack(args: argparse.Namespace) -> int:
                     f"{row['name']:<10} {row['health']:<12} {row['target']:<22} pid {row['pid']:<8} "
                     f"{row['metrics']}  log {row['log']}"
                 )
+            print(f"mode       {_mode(run_dir)}")
             return 0 if all(r["health"] == "SERVING" for r in rows) else 1
     except (StackError, ValueError) as exc:
         print(f"att stack {args.action}: {exc}", file=sys.stderr)
         return 1
     return 0
+
+
+def _mode(run_dir: Path) -> str:
+    """Collection or routing (on which bundle), from what the stack's bundle holders say they serve."""
+    from tools.bundles import RegistryError, read_stack, served_bundles, stack_mode
+
+    try:
+        stack = read_stack(run_dir, os.environ.get("ATT_TOKEN") or None)
+    except RegistryError as exc:
+        return f"unknown: {exc}"
+    return stack_mode(served_bundles(stack.holders, stack.security, timeout_s=2.0))
 
 
 def serve_config(name: str, argv: Sequence[str]) -> Any:
@@ -230,7 +244,19 @@ def register(subparsers: Any) -> None:
         stack.add_argument(
             "--bundle",
             default=None,
-            help="calibration bundle (env ATT_BUNDLE; default: demo's, else the bootstrap)",
+            help="calibration bundle (env ATT_BUNDLE; default: demo's, else the bootstrap; with --checkpoint: "
+            "none, collection mode, unless --bootstrap)",
+        )
+        stack.add_argument(
+            "--bootstrap",
+            action="store_true",
+            help="with --checkpoint and no --bundle: build the checkpoint's bootstrap bundle (LIBERO cameras; "
+            "labelled by source, its manifest says so) instead of starting in collection mode",
+        )
+        stack.add_argument(
+            "--bundle-root",
+            default=None,
+            help="bundle registry folder (`att bundles`; env ATT_BUNDLE_ROOT; default $ATT_CACHE_DIR/bundles)",
         )
         stack.add_argument("--device", default="cpu", help="torch device for embedding and policy")
         stack.add_argument(

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from services.common.config import ConfigError, cache_dir, config_parser, dataclass_from_args, field_default
+from services.common.paths import bundle_root
 
 SERVICE_NAMES: tuple[str, ...] = ("gateway", "embedding", "scoring", "router", "policy")
 DEFAULT_PORTS: dict[str, int] = {
@@ -103,6 +104,20 @@ class StackConfig:
         default="",
         metadata={"help": "calibration bundle for scoring and router (default: demo's, else bootstrap)"},
     )
+    bootstrap: bool = field(
+        default=False,
+        metadata={
+            "help": "with a checkpoint and no bundle: build that checkpoint's bootstrap bundle (LIBERO cameras; "
+            "labelled by source) instead of starting in collection mode"
+        },
+    )
+    bundle_root: str = field(
+        default="",
+        metadata={
+            "help": "the bundle registry: the folder scoring, router and gateway reload bundles from by name "
+            "(`att bundles`); empty: $ATT_CACHE_DIR/bundles"
+        },
+    )
     device: str = field(default="cpu", metadata={"help": "torch device for embedding and policy"})
     cpu_threads: int = field(default=1, metadata={"help": "torch threads of embedding and policy on the CPU"})
     startup_timeout_s: float = field(
@@ -168,6 +183,11 @@ class StackConfig:
     @property
     def run_path(self) -> Path:
         return Path(self.run_dir) if self.run_dir else default_run_dir()
+
+    @property
+    def bundle_root_path(self) -> Path:
+        """The registry every bundle-holding service reloads from (absolute: the services may run elsewhere)."""
+        return bundle_root(self.bundle_root).resolve()
 
     @property
     def stack_tokens_path(self) -> Path | None:
@@ -244,7 +264,7 @@ class Artifacts:
 
     checkpoint: str
     bundle: str
-    bundle_kind: str  # "configured" | "demo" | "bootstrap"
+    bundle_kind: str  # "configured" | "demo" | "bootstrap" | "collection" (no bundle)
 
 
 def config_class(name: str) -> type:
@@ -298,15 +318,17 @@ def service_config(
             "policy_target": target["policy"],
             "episode_store": str(config.run_path / "episodes"),
             "bundle": artifacts.bundle,
+            "bundle_root": str(config.bundle_root_path),
         }
     elif name == "router":
         values |= {
             "bundle": artifacts.bundle,
+            "bundle_root": str(config.bundle_root_path),
             "embedding_target": target["embedding"],
             "scoring_target": target["scoring"],
         }
     elif name == "scoring":
-        values["bundle"] = artifacts.bundle
+        values |= {"bundle": artifacts.bundle, "bundle_root": str(config.bundle_root_path)}
     else:
         backbone = dataclasses.replace(
             field_default(cls, "backbone"), checkpoint=artifacts.checkpoint, device=config.device

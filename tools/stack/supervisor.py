@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from att_wire.channel import ChannelSecurity, create_channel
+from services.common.bundles import NEXT_STEPS
 from services.common.config import to_argv
 from tools.stack.artifacts import bundle_is_bootstrap, resolve_artifacts
 from tools.stack.config import (
@@ -350,12 +351,12 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
     options = {name: parse_service_options(name, config.extra_args.get(name, ())) for name in SERVICE_NAMES}
     security = check_tls_dir(config.tls_dir)
     artifacts = resolve_artifacts(config, progress=progress)
-    argvs = {
-        name: service_argv(
-            config.python, name, service_config(name, config, ports, metrics, artifacts, options[name])
-        )
-        for name in SERVICE_NAMES
+    configs = {
+        name: service_config(name, config, ports, metrics, artifacts, options[name]) for name in SERVICE_NAMES
     }
+    argvs = {name: service_argv(config.python, name, configs[name]) for name in SERVICE_NAMES}
+    # Every process that holds a bundle, which a promotion must reach (`att bundles promote`).
+    holders = ["scoring", "router"] + (["gateway"] if configs["gateway"].route_in_process else [])
     procs: list[ServiceProcess] = []
     try:
         service_env = write_stack_tokens(config)
@@ -372,6 +373,8 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
                 "artifacts": dataclasses.asdict(artifacts),
                 "tls_dir": tls_dir,
                 "auth": bool(config.auth_tokens),
+                "bundle_root": str(config.bundle_root_path),
+                "bundle_holders": holders,
             },
         )
         wait_serving(procs, config.host, config.startup_timeout_s, security=security)
@@ -461,8 +464,16 @@ def describe(stack: Stack) -> str:
             f"  pid {proc.pid}  log {proc.log}"
         )
     lines.append(f"  checkpoint {stack.artifacts.checkpoint}")
-    lines.append(f"  bundle     {stack.artifacts.bundle} ({stack.artifacts.bundle_kind})")
-    if stack.artifacts.bundle_kind == "bootstrap" or bundle_is_bootstrap(stack.artifacts.bundle):
+    if stack.artifacts.bundle_kind == "collection":
+        lines.append(
+            "  bundle     none: COLLECTION MODE (StartEpisode is refused until a bundle is promoted)"
+        )
+        lines.append(f"        next: {NEXT_STEPS}")
+    else:
+        lines.append(f"  bundle     {stack.artifacts.bundle} ({stack.artifacts.bundle_kind})")
+    if stack.artifacts.bundle and (
+        stack.artifacts.bundle_kind == "bootstrap" or bundle_is_bootstrap(stack.artifacts.bundle)
+    ):
         lines.append(
             "  NOTE: bootstrap bundle, labelled by source (LIBERO base = Act, PRO swap/task = Abstain),"
         )
