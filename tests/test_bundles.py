@@ -10,6 +10,7 @@ from pathlib import Path
 
 import grpc
 import pytest
+from metrics_page import metrics_text
 
 from att_wire.client import GatewayClient
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
@@ -17,6 +18,7 @@ from att_wire.tensors import to_proto
 from detector import CalibrationBundle
 from services.common.bundles import NO_BUNDLE_PREFIX
 from services.common.config import cache_dir
+from services.common.server import ServerConfig
 from testing.synthetic import SyntheticBackbone, cached_synthetic_bundle, embeddings_by_decision, start_chain
 from tools.bundles import (
     Holder,
@@ -74,7 +76,13 @@ def _holders(chain, route_in_process: bool) -> tuple[Holder, ...]:
 @pytest.mark.parametrize("route_in_process", [False, True], ids=["router-service", "route-in-process"])
 def test_collection_mode_refuses_with_the_next_command_until_a_promotion(world, tmp_path, route_in_process):
     root = _root_with(tmp_path, world["a"])
-    chain = start_chain(world["bb"], "", bundle_root=root, route_in_process=route_in_process)
+    chain = start_chain(
+        world["bb"],
+        "",
+        bundle_root=root,
+        route_in_process=route_in_process,
+        server=ServerConfig(metrics_port=0),
+    )
     try:
         holders = _holders(chain, route_in_process)
         assert served_bundles(holders, {}) == {h.name: "" for h in holders}
@@ -102,7 +110,14 @@ def test_collection_mode_refuses_with_the_next_command_until_a_promotion(world, 
         start = client.start_episode(world["bb"].observation("act task"))
         assert start.bundle_id == world["id_a"]
         assert start.acts, start.reason
+        client.end_episode(start.episode_id, success=True)
         client.close()
+        # decisions and outcomes per bundle: the refused StartEpisode decided nothing and is not counted
+        page = metrics_text(chain.gateway.handle.metrics_port)
+        a = world["id_a"]
+        assert f'att_bundle_decisions_total{{bundle_id="{a}",decision="act"}} 1.0' in page
+        assert f'att_bundle_episodes_total{{bundle_id="{a}",outcome="success"}} 1.0' in page
+        assert 'att_bundle_decisions_total{bundle_id=""' not in page
     finally:
         chain.stop()
 
@@ -270,3 +285,18 @@ def test_from_a_checkpoint_to_a_routing_stack_in_five_commands(tmp_path, capsys)
             client.end_episode(start.episode_id, success=False)
     finally:
         stack_down(run, grace_s=20)
+
+
+def test_the_dashboard_shows_the_abstain_rate_per_bundle():
+    from prometheus_client import CollectorRegistry
+
+    from services.gateway.servicer import GatewayMetrics
+
+    dashboard = json.loads((Path(__file__).parents[1] / "deploy" / "grafana" / "dashboard.json").read_text())
+    panel = next(p for p in dashboard["panels"] if p["title"] == "Abstain rate per bundle")
+    (target,) = panel["targets"]
+    assert "by (bundle_id)" in target["expr"] and target["legendFormat"] == "{{bundle_id}}"
+    registry = CollectorRegistry()
+    GatewayMetrics(registry)
+    families = {f.name: f for f in registry.collect()}
+    assert "att_bundle_decisions" in families and "att_bundle_episodes" in families  # prometheus drops _total

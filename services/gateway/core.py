@@ -392,7 +392,7 @@ class Gateway:
         store: EpisodeStore | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
-        on_episode_closed: Callable[[str], None] | None = None,
+        on_episode_closed: Callable[[str, str], None] | None = None,
     ):
         self.embedding = embedding
         self.router = router
@@ -403,7 +403,8 @@ class Gateway:
         self.store = store
         self.clock = clock
         self.wall_clock = wall_clock
-        self.on_episode_closed = on_episode_closed or (lambda outcome: None)
+        # (outcome, bundle id the episode was routed on): the metrics count outcomes per bundle.
+        self.on_episode_closed = on_episode_closed or (lambda outcome, bundle_id: None)
         self._episodes: dict[str, Episode] = {}
         self._open = 0  # episodes in the table that have not ended (kept, not counted, per StartEpisode)
         # Per owner: open episodes plus StartEpisodes under way (counted when admitted, so parallel starts of one
@@ -435,7 +436,7 @@ class Gateway:
                 "episode %s expired after %.0f s idle (%s)", ep.episode_id, now - ep.last_seen, ep.state.value
             )
             self.policy.reset_in_background(ep.episode_id, self.settings.reset_timeout_s)
-            self.on_episode_closed("expired")
+            self.on_episode_closed("expired", ep.bundle_id)
 
     def expire_now(self) -> None:
         self._sweep(self.clock(), force=True)
@@ -863,6 +864,6 @@ class Gateway:
             )
         except PeerError as exc:
             logger.warning("episode %s: policy Reset after the end failed: %s", episode_id, exc)
-        self.on_episode_closed(outcome)
+        self.on_episode_closed(outcome, ep.bundle_id)
         timings = StageTimings(total=time.perf_counter() - start)
         return EndResult(recorded, ep.decision, reason, ep.steps, outcome, timings)

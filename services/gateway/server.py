@@ -142,7 +142,7 @@ def build_gateway_server(
             action_dim=policy_info.action_dim or None,
             store=EpisodeStore(config.episode_store) if config.episode_store else None,
             clock=clock,
-            on_episode_closed=lambda outcome: metrics.episodes_of(outcome).inc(),
+            on_episode_closed=metrics.episode_closed,
         )
         servicer = GatewayServicer(gateway, metrics, info)
 

@@ -125,6 +125,20 @@ class GatewayMetrics:
             registry=registry,
         )
         self.open = Gauge("att_open_episodes", "Episodes currently open.", registry=registry)
+        # Per bundle, so that a promotion's effect on the abstain rate shows (deploy/grafana); "" = no bundle
+        # decided (a fail-safe abstain before routing). Few series: one per bundle ever served by this process.
+        self.bundle_decisions = Counter(
+            "att_bundle_decisions_total",
+            "Final episode decisions by the bundle that routed them.",
+            ["bundle_id", "decision"],
+            registry=registry,
+        )
+        self.bundle_episodes = Counter(
+            "att_bundle_episodes_total",
+            f"Closed episodes by the bundle that routed them and outcome ({', '.join(EPISODE_OUTCOMES)}).",
+            ["bundle_id", "outcome"],
+            registry=registry,
+        )
 
         # labels() takes a lock and builds a key per call; every request asks for the same few children.
         self.stage_of = functools.cache(self.stage.labels)
@@ -144,6 +158,10 @@ class GatewayMetrics:
             self.episodes_of(outcome)
         for speculation in SPECULATION_RESULTS:
             self.speculative.labels(speculation)
+
+    def episode_closed(self, outcome: str, bundle_id: str) -> None:
+        self.episodes_of(outcome).inc()
+        self.bundle_episodes.labels(bundle_id, outcome).inc()
 
     def observe_stages(self, timings: StageTimings, stages: tuple[str, ...]) -> None:
         for stage in stages:
@@ -185,6 +203,9 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
     def _observe_start(self, result: StartResult) -> None:
         m = self.metrics
         m.decision_of(result.decision.label).inc()
+        m.bundle_decisions.labels(
+            result.verdict.bundle_id if result.verdict else "", result.decision.label
+        ).inc()
         if result.initial_decision is not None:
             m.initial_decision_of(result.initial_decision.label).inc()
         if result.failure is not None:
