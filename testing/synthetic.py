@@ -522,7 +522,7 @@ def start_chain(
         gateway_options.setdefault("startup_timeout_s", 60.0)
         if gateway_options.get("route_in_process"):
             gateway_options.setdefault("bundle", str(bundle))
-            gateway_options.setdefault("bundle_root", root)
+        gateway_options.setdefault("bundle_root", root)  # ReloadBundle (routing in process) and ShadowBundle
         gateway = build_gateway_server(
             own(
                 GatewayServiceConfig(

@@ -13,7 +13,7 @@ import pytest
 from metrics_page import metrics_text
 
 from att_wire.client import GatewayClient
-from att_wire.pb import scoring_pb2, scoring_pb2_grpc
+from att_wire.pb import gateway_pb2, gateway_pb2_grpc, scoring_pb2, scoring_pb2_grpc
 from att_wire.tensors import to_proto
 from detector import CalibrationBundle
 from services.common.bundles import NO_BUNDLE_PREFIX
@@ -102,6 +102,10 @@ def test_collection_mode_refuses_with_the_next_command_until_a_promotion(world, 
                     timeout=5,
                 )
             assert score_refused.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+            info = scoring_pb2_grpc.ScoringStub(channel).GetBundleInfo(
+                scoring_pb2.GetBundleInfoRequest(), timeout=5
+            )
+            assert info.collection_mode and not info.bundle_id
 
         # promotion without a restart: the same processes now route
         served = reload_everywhere(holders, world["id_a"], {}, root=root)
@@ -280,6 +284,11 @@ def test_from_a_checkpoint_to_a_routing_stack_in_five_commands(tmp_path, capsys)
             assert att_cli.main(["bundles", "list", "--run-dir", str(run)]) == 0
             assert capsys.readouterr().out.startswith(f"* {bundle_id}")
 
+            # a restarted holder comes back on its startup argv (no bundle) and is given the promoted one
+            assert att_cli.main(["stack", "restart", "scoring", "--run-dir", str(run)]) == 0
+            assert att_cli.main(["stack", "status", "--run-dir", str(run)]) == 0
+            assert f"mode       routing on bundle {bundle_id}" in capsys.readouterr().out
+
             start = client.start_episode(observation)
             assert start.bundle_id == bundle_id and start.decision in ("act", "abstain") and start.reason
             client.end_episode(start.episode_id, success=False)
@@ -300,3 +309,93 @@ def test_the_dashboard_shows_the_abstain_rate_per_bundle():
     GatewayMetrics(registry)
     families = {f.name: f for f in registry.collect()}
     assert "att_bundle_decisions" in families and "att_bundle_episodes" in families  # prometheus drops _total
+
+
+def test_shadow_mode_counts_disagreements_and_routes_with_the_bundle_in_service(world, tmp_path):
+    import numpy as np
+
+    from tools.bundles import shadow
+
+    root = _root_with(tmp_path, world["a"], world["b"])
+    bundle_b = CalibrationBundle.load(world["b"])
+    rng = np.random.default_rng(3)
+    # first embeddings of each decision of bundle a, and a spread of others
+    cases = embeddings_by_decision(CalibrationBundle.load(world["a"]), BACKBONE)
+    embeddings = {f"case {d}": v for d, v in cases.items()}
+    for i in range(12):
+        scale = 1.0 + i / 2
+        embeddings[f"random {i}"] = (
+            (rng.normal(size=BACKBONE.vision_dim) * scale).astype(np.float32),
+            (rng.normal(size=BACKBONE.text_dim) * scale).astype(np.float32),
+        )
+    backbone = SyntheticBackbone(embeddings=embeddings)
+    chain = start_chain(backbone, root / world["id_a"], bundle_root=root, server=ServerConfig(metrics_port=0))
+    try:
+        stack = StackBundles(_holders(chain, False), root, {}, chain.target)
+        with pytest.raises(RegistryError, match="neither a bundle id"):
+            shadow(stack, "no-such-bundle-here")
+        with grpc.insecure_channel(chain.target) as channel:  # the gateway's own checks
+            stub = gateway_pb2_grpc.GatewayStub(channel)
+            for name, code in (("nothing", "NOT_FOUND"), ("../up", "INVALID_ARGUMENT")):
+                with pytest.raises(grpc.RpcError) as refused:
+                    stub.ShadowBundle(gateway_pb2.ShadowBundleRequest(name=name), timeout=5)
+                assert refused.value.code().name == code and refused.value.details().startswith("name: ")
+        assert shadow(stack, world["id_b"]) == world["id_b"]
+        client = GatewayClient(chain.target)
+        expected = 0
+        for instruction, (z_vis, z_text) in embeddings.items():
+            start = client.start_episode(backbone.observation(instruction))
+            assert start.bundle_id == world["id_a"]  # routed with the bundle in service
+            u = bundle_b.score_vector(z_vis[None], z_text[None])
+            shadow_decision = int(bundle_b.decide(u, bundle_b.classify(u))[0])
+            expected += start.initial_decision != ("act", "think", "abstain")[shadow_decision]
+        assert expected > 0, "the two bundles should disagree somewhere"
+        page = metrics_text(chain.gateway.handle.metrics_port)
+        a, b = world["id_a"], world["id_b"]
+        line = f'att_shadow_disagreements_total{{served_bundle_id="{a}",shadow_bundle_id="{b}"}} {float(expected)}'
+        assert line in page
+        shadowed = sum(
+            float(row.rsplit(" ", 1)[1])
+            for row in page.splitlines()
+            if row.startswith(f'att_shadow_decisions_total{{bundle_id="{b}"')
+        )
+        assert shadowed == len(embeddings)
+        assert shadow(stack, "none") == ""
+        client.start_episode(backbone.observation("case 0"))
+        assert metrics_text(chain.gateway.handle.metrics_port).count(
+            "att_shadow_decisions_total{"
+        ) == page.count("att_shadow_decisions_total{")
+        client.close()
+    finally:
+        chain.stop()
+
+
+def test_att_sim_takes_the_services_from_the_stack_json_unless_flags_say_otherwise(tmp_path):
+    import argparse
+
+    from clients.sim.cli import register as register_sim
+    from clients.sim.cli import resolve_targets
+
+    run = tmp_path / "run"
+    run.mkdir()
+    services = [{"name": n, "port": p} for n, p in (("gateway", 7001), ("embedding", 7002), ("policy", 7005))]
+    (run / "stack.json").write_text(json.dumps({"services": services, "host": "127.0.0.2", "tls_dir": None}))
+    parser = argparse.ArgumentParser()
+    register_sim(parser.add_subparsers())
+    base = ["sim", "--suite", "libero_object", "--report", str(tmp_path / "r"), "--stack", str(run)]
+    targets = resolve_targets(parser.parse_args(base))  # routed (gateway) and baseline / collect alike
+    assert targets == {"gateway": "127.0.0.2:7001", "policy": "127.0.0.2:7005", "embedding": "127.0.0.2:7002"}
+    assert resolve_targets(parser.parse_args([*base, "--policy", "h:1"]))["policy"] == "h:1"
+    with pytest.raises(ValueError, match="no stack recorded"):
+        resolve_targets(parser.parse_args([*base[:-1], str(tmp_path / "nothing")]))
+    (run / "stack.json").write_text("{not json")
+    with pytest.raises(ValueError, match="stack: .* cannot be read"):
+        resolve_targets(parser.parse_args(base))
+
+
+def test_the_bootstrap_refuses_a_checkpoint_without_liberos_cameras():
+    from tools.bootstrap import check_libero_cameras
+
+    check_libero_cameras({"cameras": ["image", "wrist_image"]}, Path("ckpt"))
+    with pytest.raises(ValueError, match=r"checkpoint: ckpt takes cameras \['top'\] but LIBERO renders"):
+        check_libero_cameras({"cameras": ["top"]}, Path("ckpt"))

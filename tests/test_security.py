@@ -96,7 +96,7 @@ def test_every_rpc_in_proto_has_a_role_entry_and_nothing_else_does():
     admin = {m for m, roles in METHOD_ROLES.items() if "admin" in roles}
     assert admin == {
         f"/att.v1.{s}/{m}" for s in ("Scoring", "Router") for m in ("ReloadBundle", "GetBundleInfo")
-    }
+    } | {f"/{GATEWAY_SERVICE}/ShadowBundle"}
 
 
 # ---- a chain over mutual TLS with tokens ---------------------------------------------------------------------

@@ -198,6 +198,7 @@ def test_a_checkpoint_without_a_bundle_starts_in_collection_mode(tmp_path: Path)
         assert built.bundle == "" and built.bundle_root == str((tmp_path / "reg").resolve())
     with pytest.raises(ValueError, match="checkpoint: .* does not exist"):
         StackConfig(checkpoint=str(tmp_path / "missing"))
+    assert StackConfig(checkpoint="lerobot/smolvla_base").checkpoint == "lerobot/smolvla_base"  # a hub id
 
 
 def test_a_busy_port_is_reported_before_anything_starts(tmp_path: Path) -> None:

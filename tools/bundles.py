@@ -1,4 +1,4 @@
-"""`att bundles list|show|add|promote|rollback`: the bundle registry, and promotion to a running stack.
+"""`att bundles list|show|add|promote|rollback|shadow`: the bundle registry, and promotion to a running stack.
 
 The registry is the bundle root the stack's scoring, router and (routing in process) gateway reload from by name
 (``--bundle-root``, default ``$ATT_CACHE_DIR/bundles``; a running stack's is in its ``stack.json``). Every bundle
@@ -17,6 +17,10 @@ validation passed (the process died in between): the processes already swapped a
 bundle they had (when the registry has it) and the promotion is reported refused. Between the swaps of one
 promotion the router abstains ("bundle mismatch") on the few requests that see its bundle differ from the
 scoring service's: never a decision on mixed bundles.
+
+``shadow BUNDLE`` has the gateway score every StartEpisode with BUNDLE too, beside the bundle in service, and
+count where their first decisions disagree (``att_shadow_disagreements_total``), routing as before; ``shadow
+none`` stops it. Look at the disagreements, then promote (or not).
 """
 
 from __future__ import annotations
@@ -192,6 +196,7 @@ class StackBundles:
     holders: tuple[Holder, ...]
     root: Path
     security: dict[str, Any]
+    gateway: str = ""  # the gateway's host:port (shadow mode)
 
 
 def read_stack(run_dir: Path | None = None, token: str | None = None) -> StackBundles:
@@ -214,7 +219,8 @@ def read_stack(run_dir: Path | None = None, token: str | None = None) -> StackBu
     security = dict(probe_security(state.get("tls_dir")))
     if token:
         security["token"] = token
-    return StackBundles(holders, Path(state.get("bundle_root") or bundle_root("")), security)
+    gateway = f"{host}:{ports['gateway']}" if "gateway" in ports else ""
+    return StackBundles(holders, Path(state.get("bundle_root") or bundle_root("")), security, gateway)
 
 
 def _stub(holder: Holder, channel: Any) -> Any:
@@ -340,18 +346,26 @@ def reload_everywhere(
     return served
 
 
+def registered(root: Path, bundle: str) -> str:
+    """The registry id of ``bundle``: an id of the registry, a bundle folder under the root, or a bundle folder
+    elsewhere (copied in); RegistryError for anything else."""
+    if bundle in read_registry(root)["bundles"]:
+        return bundle
+    with contextlib.suppress(ValueError):
+        check_name(bundle, "bundle")
+        if (Path(root) / bundle / "manifest.json").is_file():
+            return add_bundle(root, Path(root) / bundle)
+    if Path(bundle).is_dir():
+        return add_bundle(root, bundle)
+    raise RegistryError(
+        f"bundle: {bundle!r} is neither a bundle id of {root} (`att bundles list`) nor a bundle folder"
+    )
+
+
 def promote(stack: StackBundles, bundle: str, *, action: str = "promote") -> tuple[str, dict[str, str]]:
     """Registers ``bundle`` (an id in the registry, or a bundle folder) and promotes it on every holder."""
     root = stack.root
-    registry = read_registry(root)
-    if bundle in registry["bundles"]:
-        bundle_id = bundle
-    elif Path(bundle).is_dir():
-        bundle_id = add_bundle(root, bundle)
-    else:
-        raise RegistryError(
-            f"bundle: {bundle!r} is neither a bundle id of {root} (`att bundles list`) nor a bundle folder"
-        )
+    bundle_id = registered(root, bundle)
     served = reload_everywhere(stack.holders, bundle_id, stack.security, root=root)
     with _locked(root):
         registry = read_registry(root)
@@ -361,6 +375,28 @@ def promote(stack: StackBundles, bundle: str, *, action: str = "promote") -> tup
             registry["history"].append(bundle_id)
         _write_registry(root, registry)
     return bundle_id, served
+
+
+def shadow(stack: StackBundles, bundle: str, timeout_s: float = 60.0) -> str:
+    """Shadow mode: the gateway scores with ``bundle`` (an id or a folder, registered here) beside the bundle in
+    service and counts disagreements; "" (or "none") stops it. Returns the shadow bundle id ("" when stopped)."""
+    import grpc
+
+    from att_wire.channel import create_channel
+    from att_wire.pb import gateway_pb2, gateway_pb2_grpc
+
+    name = "" if bundle in ("", "none") else registered(stack.root, bundle)
+    if not stack.gateway:
+        raise RegistryError("shadow: the stack records no gateway")
+    with create_channel(stack.gateway, **stack.security) as channel:
+        try:
+            reply = gateway_pb2_grpc.GatewayStub(channel).ShadowBundle(
+                gateway_pb2.ShadowBundleRequest(name=name), timeout=timeout_s
+            )
+        except grpc.RpcError as exc:
+            code = exc.code().name if isinstance(exc, grpc.Call) else "UNKNOWN"
+            raise RegistryError(f"shadow: the gateway refused {name!r}: {code}: {exc.details()}") from None
+    return str(reply.bundle_id)
 
 
 def rollback(stack: StackBundles) -> tuple[str, dict[str, str]]:
@@ -423,7 +459,15 @@ def _cmd(args: argparse.Namespace) -> int:
             token = args.token if args.token is not None else os.environ.get("ATT_TOKEN") or None
             stack = read_stack(Path(args.run_dir) if args.run_dir else None, token)
             if args.root:
-                stack = StackBundles(stack.holders, Path(args.root), stack.security)
+                stack = StackBundles(stack.holders, Path(args.root), stack.security, stack.gateway)
+            if args.action == "shadow":
+                shadowed = shadow(stack, args.bundle or "")
+                print(
+                    f"shadow: the gateway scores with {shadowed} beside the bundle in service"
+                    if shadowed
+                    else "shadow: off"
+                )
+                return 0
             if args.action == "promote":
                 if not args.bundle:
                     raise RegistryError("promote: name the bundle (an id of `att bundles list`, or a folder)")
@@ -444,8 +488,12 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("action", choices=("list", "show", "add", "promote", "rollback"))
-    p.add_argument("bundle", nargs="?", help="show / promote: a bundle id; add / promote: a bundle folder")
+    p.add_argument("action", choices=("list", "show", "add", "promote", "rollback", "shadow"))
+    p.add_argument(
+        "bundle",
+        nargs="?",
+        help="show / promote / shadow: a bundle id; add / promote / shadow: a bundle folder; shadow none: stop",
+    )
     p.add_argument(
         "--run-dir", default=None, help="the running stack's run dir (default $ATT_CACHE_DIR/stack)"
     )

@@ -13,6 +13,9 @@ not worse than the bundle in service on episodes neither was fitted on.
    0: not worse). An undefined metric (a held-out set with one outcome only) refuses. ``report.json`` and
    ``report.md`` say what was compared and why it was or was not promoted, either way.
 
+``--shadow`` runs a candidate that passed beside the one in service on live traffic first (``att bundles shadow``)
+instead of promoting it.
+
 The candidate, D' and the report land in ``--out``; the candidate is registered either way (so that ``att
 bundles show`` can tell its story), promoted only when it passed.
 """
@@ -291,6 +294,7 @@ def main(args: argparse.Namespace) -> int:
         read_registry,
         read_stack,
         registry_root,
+        shadow,
     )
     from tools.stack.config import default_run_dir
 
@@ -322,6 +326,17 @@ def main(args: argparse.Namespace) -> int:
                 f"kept {served_id}: the candidate {report['candidate_bundle_id']} is registered, not promoted"
             )
             return 3
+        if args.shadow:
+            stack = read_stack(run_dir, args.token or os.environ.get("ATT_TOKEN") or None)
+            shadowed = shadow(
+                StackBundles(stack.holders, root, stack.security, stack.gateway),
+                report["candidate_bundle_id"],
+            )
+            print(
+                f"shadow: the gateway now scores with {shadowed} beside {served_id} and counts disagreements "
+                f"(att_shadow_disagreements_total); promote with `att bundles promote {shadowed}`"
+            )
+            return 0
         if args.no_promote:
             print(f"not promoted (--no-promote): `att bundles promote {report['candidate_bundle_id']}`")
             return 0

@@ -1,4 +1,4 @@
-"""Collection mode: a service started without a calibration bundle (no gRPC here).
+"""The errors of a service's calibration bundle, and collection mode: a service started without one (no gRPC).
 
 Scoring, router and a gateway that routes in process may start with no bundle: they serve, and every call that
 needs one is refused with ``NoBundle`` (FAILED_PRECONDITION at the RPC edge) whose message names the next
@@ -14,6 +14,14 @@ NEXT_STEPS = (
     "fit a bundle with `att calibrate --dataset D.npz --out BUNDLE`, then serve it with "
     "`att bundles promote BUNDLE`"
 )
+
+
+class BundleMismatch(ValueError):
+    """A bundle does not fit the backbone this service expects (id or embedding sizes), or cannot be used."""
+
+
+class BundleMissing(LookupError):
+    """No bundle at the path or under the name given."""
 
 
 class NoBundle(RuntimeError):

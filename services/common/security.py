@@ -82,6 +82,7 @@ METHOD_ROLES: dict[str, frozenset[str]] = {
     **dict.fromkeys(
         _methods(SCORING_SERVICE, "ReloadBundle") + _methods(ROUTER_SERVICE, "ReloadBundle"), ADMIN
     ),
+    **dict.fromkeys(_methods(GATEWAY_SERVICE, "ShadowBundle"), ADMIN),
 }
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")

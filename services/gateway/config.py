@@ -37,8 +37,8 @@ class GatewayServiceConfig:
     bundle_root: str = field(
         default="",
         metadata={
-            "help": "with route_in_process: the folder whose bundles ReloadBundle loads, by name; "
-            "empty: $ATT_CACHE_DIR/bundles"
+            "help": "the folder whose bundles ReloadBundle (with route_in_process) and ShadowBundle load, by "
+            "name; empty: $ATT_CACHE_DIR/bundles"
         },
     )
     think_timeout_s: float = field(

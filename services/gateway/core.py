@@ -379,6 +379,23 @@ def check_chunk(actions: np.ndarray, action_dim: int | None) -> np.ndarray:
     return actions
 
 
+class ShadowPeer(Protocol):
+    """Shadow mode's candidate bundle (``services.router.embedded.ShadowRouter``)."""
+
+    bundle_id: str
+
+    def set(self, name: str) -> str: ...
+
+    def observe(
+        self,
+        episode_id: str,
+        z_vis: np.ndarray,
+        z_text: np.ndarray,
+        served_bundle_id: str,
+        served: Decision | None,
+    ) -> Decision | None: ...
+
+
 class Gateway:
     def __init__(
         self,
@@ -393,8 +410,10 @@ class Gateway:
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
         on_episode_closed: Callable[[str, str], None] | None = None,
+        shadow: ShadowPeer | None = None,
     ):
         self.embedding = embedding
+        self.shadow = shadow
         self.router = router
         self.policy = policy
         self.spec = spec
@@ -542,6 +561,7 @@ class Gateway:
                 self._route(start, start.z_vis, start.z_text)
             if start.verdict is not None:
                 self._take_verdict(start, start.verdict)
+                self._shadow(start, start.verdict)
             if start.decision is Decision.ACT:
                 self._first_chunk(start)
             if start.speculative is not None:  # no Act: the chunk never leaves; release what the policy kept
@@ -551,6 +571,17 @@ class Gateway:
             if speculative is not None:
                 speculative.discard(self.settings.reset_timeout_s)
             raise
+
+    def _shadow(self, start: _Starting, verdict: RouteVerdict) -> None:
+        """Shadow mode: the candidate's first decision beside the served one; it never changes the episode."""
+        if self.shadow is None or start.z_vis is None or start.z_text is None or verdict.failure is not None:
+            return
+        try:
+            self.shadow.observe(
+                start.episode_id, start.z_vis, start.z_text, verdict.bundle_id, verdict.initial_decision
+            )
+        except Exception:  # noqa: BLE001 - a shadow that fails must not fail the episode it only watches
+            logger.exception("shadow scoring failed for episode %s", start.episode_id)
 
     def _send_embed_and_first_chunk(self, start: _Starting) -> None:
         # Embed leaves first: it is on the critical path, and the chunk has Embed and Route to catch up.

@@ -37,7 +37,7 @@ from services.gateway.peers import (
 from services.gateway.servicer import GatewayMetrics, GatewayServicer
 from services.gateway.store import EpisodeStore
 from services.router.core import RouterSettings
-from services.router.embedded import embedded_router
+from services.router.embedded import ShadowRouter, embedded_router
 from services.scoring.core import BundleExpectation
 
 logger = logging.getLogger(__name__)
@@ -143,6 +143,10 @@ def build_gateway_server(
             store=EpisodeStore(config.episode_store) if config.episode_store else None,
             clock=clock,
             on_episode_closed=metrics.episode_closed,
+            # inactive until ShadowBundle names a candidate under the bundle root
+            shadow=ShadowRouter(
+                bundle_root(config.bundle_root), _bundle_expectation(embedding_info), registry
+            ),
         )
         servicer = GatewayServicer(gateway, metrics, info)
 

@@ -11,7 +11,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import to_proto
 from detector.constants import Decision
-from services.common.bundles import NoBundle
+from services.common.bundles import BundleMismatch, BundleMissing, NoBundle
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.peers import Deadline, failure_labels
@@ -35,6 +35,10 @@ ERRORS = {
     EpisodeNotFound: grpc.StatusCode.NOT_FOUND,
     EpisodeStateError: grpc.StatusCode.FAILED_PRECONDITION,
     TooManyEpisodes: grpc.StatusCode.RESOURCE_EXHAUSTED,
+}
+SHADOW_ERRORS = {
+    BundleMissing: grpc.StatusCode.NOT_FOUND,
+    BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION,
 }
 OUTCOMES = {gateway_pb2.EPISODE_OUTCOME_SUCCESS: True, gateway_pb2.EPISODE_OUTCOME_FAILURE: False}
 # The label values the gateway's metrics can take, each series exported at zero from startup (rate() and the
@@ -260,6 +264,16 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             reason=result.reason,
             steps=result.steps,
         )
+
+    @handle_errors(extra=SHADOW_ERRORS)
+    def ShadowBundle(
+        self, request: gateway_pb2.ShadowBundleRequest, context: grpc.ServicerContext
+    ) -> gateway_pb2.ShadowBundleResponse:
+        if self.gateway.shadow is None:
+            context.abort(grpc.StatusCode.UNIMPLEMENTED, "shadow mode is not available in this gateway")
+        bundle_id = self.gateway.shadow.set(request.name)
+        message = f"shadowing {bundle_id} beside the bundle in service" if bundle_id else "shadow mode off"
+        return gateway_pb2.ShadowBundleResponse(bundle_id=bundle_id, message=message)
 
     @handle_errors()
     def GetBackboneInfo(

@@ -20,18 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from services.common.bundles import NoBundle
+from services.common.bundles import BundleMismatch, BundleMissing, NoBundle
 from services.common.paths import resolve_under
 
 logger = logging.getLogger(__name__)
-
-
-class BundleMismatch(ValueError):
-    """A bundle does not fit the backbone this service expects (id or embedding sizes), or cannot be used."""
-
-
-class BundleMissing(LookupError):
-    """No bundle at the path or under the name given."""
 
 
 @dataclass(frozen=True)
@@ -155,9 +147,9 @@ class BundleHolder:
 
     @property
     def info(self) -> dict[str, Any]:
-        """The BundleInfo fields of the bundle in service; all empty in collection mode."""
+        """The BundleInfo fields of the bundle in service; in collection mode only ``collection_mode``."""
         loaded = self._current
-        return {} if loaded is None else loaded.info
+        return {"collection_mode": True} if loaded is None else loaded.info
 
     @property
     def expectation(self) -> BundleExpectation:

@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import importlib
 import os
+import re
 import socket
 import sys
 from collections.abc import Mapping, Sequence
@@ -38,6 +39,8 @@ DEFAULT_METRICS_PORTS: dict[str, int] = {
     "policy": 9105,
 }
 ENV_PREFIX = "ATT_"
+# A Hugging Face hub id ("lerobot/smolvla_base"), which the backbone loader downloads (HF_HUB_OFFLINE=0).
+HUB_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*")
 # Where each service's configuration class lives; imported only when a stack is built (the models pull in torch).
 CONFIG_CLASSES: dict[str, tuple[str, str]] = {
     "gateway": ("services.gateway.config", "GatewayServiceConfig"),
@@ -98,7 +101,10 @@ class StackConfig:
     )
     checkpoint: str = field(
         default="",
-        metadata={"help": "backbone checkpoint for embedding and policy (default: the offline tiny SmolVLA)"},
+        metadata={
+            "help": "backbone checkpoint for embedding and policy, a folder or a hub id (default: the offline "
+            "tiny SmolVLA)"
+        },
     )
     bundle: str = field(
         default="",
@@ -169,8 +175,8 @@ class StackConfig:
             raise ValueError(f"cpu_threads: must be >= 1, got {self.cpu_threads}")
         if self.stop_grace_s < 0:
             raise ValueError(f"stop_grace_s: must be >= 0, got {self.stop_grace_s}")
-        if self.checkpoint and not Path(self.checkpoint).exists():
-            raise ValueError(f"checkpoint: {self.checkpoint} does not exist")
+        if self.checkpoint and not Path(self.checkpoint).exists() and not HUB_ID.fullmatch(self.checkpoint):
+            raise ValueError(f"checkpoint: {self.checkpoint} does not exist (and is not a hub id OWNER/NAME)")
         if self.bundle and not Path(self.bundle).exists():
             raise ValueError(f"bundle: {self.bundle} does not exist")
         if self.tls_dir and not Path(self.tls_dir).is_dir():

@@ -428,7 +428,29 @@ def restart_service(
     logger.info("restarted %s (pid %d, was %d), log %s", name, new.pid, old.pid, new.log)
     _write_state(run_dir, [new if p.name == name else p for p in procs], extra)
     wait_serving([new], host, timeout_s, security=security)
+    _restore_promoted_bundle(name, f"{host}:{new.port}", extra, security)
     return new
+
+
+def _restore_promoted_bundle(
+    name: str, target: str, state: Mapping[str, Any], security: ChannelSecurity
+) -> None:
+    """A restarted bundle holder comes back with its startup argv: give it the bundle promoted since, if any."""
+    from tools.bundles import Holder, RegistryError, in_service, read_registry, reload_everywhere
+
+    if name not in (state.get("bundle_holders") or ()) or not state.get("bundle_root"):
+        return
+    promoted = in_service(read_registry(Path(state["bundle_root"])))
+    if promoted is None:
+        return
+    if state.get("auth"):  # the stack's own token may not swap bundles (admin only)
+        logger.warning("%s restarted on its startup bundle: run `att bundles promote %s`", name, promoted)
+        return
+    try:
+        reload_everywhere([Holder(name, target)], promoted, security)
+        logger.info("%s restarted, back on the promoted bundle %s", name, promoted)
+    except RegistryError as exc:
+        logger.warning("%s restarted but the promoted bundle %s was refused: %s", name, promoted, exc)
 
 
 def stack_status(run_dir: Path | None = None) -> list[dict[str, Any]]:
