@@ -175,8 +175,16 @@ def test_att_recalibrate_promotes_a_sound_candidate_and_keeps_the_bundle_for_a_w
         holders = read_stack_holders(run)
         assert set(served_bundles(holders, {}).values()) == {served["id"]}
         good = _store(tmp_path / "good", 80, noisy=False, seed=2)
-        assert att_cli.main([*argv, "--store", str(good.directory), "--out", str(tmp_path / "r2")]) == 0
+        good_run = [*argv, "--store", str(good.directory), "--out", str(tmp_path / "r2")]
+        assert att_cli.main([*good_run, "--shadow"]) == 0  # first beside the served bundle, on live traffic
         candidate = json.loads((tmp_path / "r2" / "report.json").read_text())["candidate_bundle_id"]
+        assert (
+            f"shadow: the gateway now scores with {candidate} beside {served['id']}"
+            in capsys.readouterr().out
+        )
+        assert chain.gateway.gateway.shadow.bundle_id == candidate
+        assert set(served_bundles(holders, {}).values()) == {served["id"]}
+        assert att_cli.main(good_run) == 0
         assert f"promoted {candidate} to scoring, router" in capsys.readouterr().out
         assert set(served_bundles(holders, {}).values()) == {candidate}
         assert read_registry(root)["history"] == [served["id"], candidate]

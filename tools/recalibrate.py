@@ -375,6 +375,12 @@ def register(subparsers: Any) -> None:
         "--no-promote", action="store_true", help="judge and register the candidate, promote nothing"
     )
     p.add_argument(
+        "--shadow",
+        action="store_true",
+        help="a candidate that passed is not promoted but shadowed: the gateway scores with it beside the bundle "
+        "in service on live traffic and counts disagreements (`att bundles promote` it after)",
+    )
+    p.add_argument(
         "--token", default=None, help="admin token when the stack requires tokens (default env ATT_TOKEN)"
     )
     defaults = RecalibrationSettings()
