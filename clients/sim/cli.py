@@ -40,14 +40,16 @@ def resolve_targets(args: argparse.Namespace) -> dict[str, str]:
     recorded, tls_dir = stack_targets(args.stack)
     if args.stack is not None and not recorded:
         raise ValueError(f"stack: no stack recorded in {args.stack} (start one with `att stack up`)")
-    if recorded:
-        logger.info("the stack recorded in %s: %s", args.stack or "$ATT_CACHE_DIR/stack", recorded)
-    if tls_dir and args.tls_ca is None:
+    from_stack = {n: recorded[n] for n in DEFAULTS if getattr(args, n) is None and n in recorded}
+    if from_stack:
+        logger.info("the stack recorded in %s: %s", args.stack or "$ATT_CACHE_DIR/stack", from_stack)
+    # its TLS folder only for the services taken from it (flags name services of their own, TLS flags and all)
+    if from_stack and tls_dir and args.tls_ca is None:
         folder = Path(tls_dir)
         args.tls_ca = str(folder / "ca.pem")
         if args.tls_cert is None and (folder / "client.pem").is_file() and (folder / "client.key").is_file():
             args.tls_cert, args.tls_key = str(folder / "client.pem"), str(folder / "client.key")
-    return {n: getattr(args, n) or recorded.get(n) or DEFAULTS[n] for n in DEFAULTS}
+    return {n: getattr(args, n) or from_stack.get(n) or DEFAULTS[n] for n in DEFAULTS}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
