@@ -227,7 +227,7 @@ def _stub(holder: Holder, channel: Any) -> Any:
     from att_wire.pb import router_pb2_grpc, scoring_pb2_grpc
 
     # A gateway that routes in process serves att.v1.Router's ReloadBundle / GetBundleInfo for its router.
-    if holder.name == "scoring":
+    if holder.name.startswith("scoring"):  # "scoring", or a replica's name under it
         return scoring_pb2_grpc.ScoringStub(channel)
     return router_pb2_grpc.RouterStub(channel)
 
