@@ -30,6 +30,7 @@ import numpy as np
 
 from att_wire.observation import DecodedObservation, ObservationSpec, observation_from_proto
 from detector.constants import Decision
+from services.common.bundles import NoBundle, is_no_bundle
 from services.common.peers import Deadline, PeerError, PeerFailure
 from services.common.think import ThinkTrace
 from services.gateway.store import EpisodeRecord, EpisodeStore, StoreWriteError
@@ -378,6 +379,23 @@ def check_chunk(actions: np.ndarray, action_dim: int | None) -> np.ndarray:
     return actions
 
 
+class ShadowPeer(Protocol):
+    """Shadow mode's candidate bundle (``services.router.embedded.ShadowRouter``)."""
+
+    bundle_id: str
+
+    def set(self, name: str) -> str: ...
+
+    def observe(
+        self,
+        episode_id: str,
+        z_vis: np.ndarray,
+        z_text: np.ndarray,
+        served_bundle_id: str,
+        served: Decision | None,
+    ) -> Decision | None: ...
+
+
 class Gateway:
     def __init__(
         self,
@@ -391,9 +409,11 @@ class Gateway:
         store: EpisodeStore | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
-        on_episode_closed: Callable[[str], None] | None = None,
+        on_episode_closed: Callable[[str, str], None] | None = None,
+        shadow: ShadowPeer | None = None,
     ):
         self.embedding = embedding
+        self.shadow = shadow
         self.router = router
         self.policy = policy
         self.spec = spec
@@ -402,7 +422,8 @@ class Gateway:
         self.store = store
         self.clock = clock
         self.wall_clock = wall_clock
-        self.on_episode_closed = on_episode_closed or (lambda outcome: None)
+        # (outcome, bundle id the episode was routed on): the metrics count outcomes per bundle.
+        self.on_episode_closed = on_episode_closed or (lambda outcome, bundle_id: None)
         self._episodes: dict[str, Episode] = {}
         self._open = 0  # episodes in the table that have not ended (kept, not counted, per StartEpisode)
         # Per owner: open episodes plus StartEpisodes under way (counted when admitted, so parallel starts of one
@@ -434,7 +455,7 @@ class Gateway:
                 "episode %s expired after %.0f s idle (%s)", ep.episode_id, now - ep.last_seen, ep.state.value
             )
             self.policy.reset_in_background(ep.episode_id, self.settings.reset_timeout_s)
-            self.on_episode_closed("expired")
+            self.on_episode_closed("expired", ep.bundle_id)
 
     def expire_now(self) -> None:
         self._sweep(self.clock(), force=True)
@@ -540,6 +561,7 @@ class Gateway:
                 self._route(start, start.z_vis, start.z_text)
             if start.verdict is not None:
                 self._take_verdict(start, start.verdict)
+                self._shadow(start, start.verdict)
             if start.decision is Decision.ACT:
                 self._first_chunk(start)
             if start.speculative is not None:  # no Act: the chunk never leaves; release what the policy kept
@@ -549,6 +571,17 @@ class Gateway:
             if speculative is not None:
                 speculative.discard(self.settings.reset_timeout_s)
             raise
+
+    def _shadow(self, start: _Starting, verdict: RouteVerdict) -> None:
+        """Shadow mode: the candidate's first decision beside the served one; it never changes the episode."""
+        if self.shadow is None or start.z_vis is None or start.z_text is None or verdict.failure is not None:
+            return
+        try:
+            self.shadow.observe(
+                start.episode_id, start.z_vis, start.z_text, verdict.bundle_id, verdict.initial_decision
+            )
+        except Exception:  # noqa: BLE001 - a shadow that fails must not fail the episode it only watches
+            logger.exception("shadow scoring failed for episode %s", start.episode_id)
 
     def _send_embed_and_first_chunk(self, start: _Starting) -> None:
         # Embed leaves first: it is on the critical path, and the chunk has Embed and Route to catch up.
@@ -605,6 +638,8 @@ class Gateway:
                     ),
                 )
         except PeerError as exc:
+            if exc.code == "FAILED_PRECONDITION" and is_no_bundle(exc.remote_detail):
+                raise NoBundle(exc.remote_detail) from None  # collection mode: nothing to route with yet
             start.failure = self._fail_or_abstain(exc)
             start.initial_decision = None if verdict is None else verdict.initial_decision
             start.reason = f"no evidence, abstaining: {exc}"
@@ -860,6 +895,6 @@ class Gateway:
             )
         except PeerError as exc:
             logger.warning("episode %s: policy Reset after the end failed: %s", episode_id, exc)
-        self.on_episode_closed(outcome)
+        self.on_episode_closed(outcome, ep.bundle_id)
         timings = StageTimings(total=time.perf_counter() - start)
         return EndResult(recorded, ep.decision, reason, ep.steps, outcome, timings)

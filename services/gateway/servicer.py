@@ -11,6 +11,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import to_proto
 from detector.constants import Decision
+from services.common.bundles import BundleMismatch, BundleMissing, NoBundle
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto
 from services.common.peers import Deadline, failure_labels
@@ -30,9 +31,14 @@ from services.gateway.core import (
 STAGES = ("embed", "score", "route", "think", "policy", "total")
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
 ERRORS = {
+    NoBundle: grpc.StatusCode.FAILED_PRECONDITION,  # collection mode: the message names the next command
     EpisodeNotFound: grpc.StatusCode.NOT_FOUND,
     EpisodeStateError: grpc.StatusCode.FAILED_PRECONDITION,
     TooManyEpisodes: grpc.StatusCode.RESOURCE_EXHAUSTED,
+}
+SHADOW_ERRORS = {
+    BundleMissing: grpc.StatusCode.NOT_FOUND,
+    BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION,
 }
 OUTCOMES = {gateway_pb2.EPISODE_OUTCOME_SUCCESS: True, gateway_pb2.EPISODE_OUTCOME_FAILURE: False}
 # The label values the gateway's metrics can take, each series exported at zero from startup (rate() and the
@@ -123,6 +129,20 @@ class GatewayMetrics:
             registry=registry,
         )
         self.open = Gauge("att_open_episodes", "Episodes currently open.", registry=registry)
+        # Per bundle, so that a promotion's effect on the abstain rate shows (deploy/grafana); "" = no bundle
+        # decided (a fail-safe abstain before routing). Few series: one per bundle ever served by this process.
+        self.bundle_decisions = Counter(
+            "att_bundle_decisions_total",
+            "Final episode decisions by the bundle that routed them.",
+            ["bundle_id", "decision"],
+            registry=registry,
+        )
+        self.bundle_episodes = Counter(
+            "att_bundle_episodes_total",
+            f"Closed episodes by the bundle that routed them and outcome ({', '.join(EPISODE_OUTCOMES)}).",
+            ["bundle_id", "outcome"],
+            registry=registry,
+        )
 
         # labels() takes a lock and builds a key per call; every request asks for the same few children.
         self.stage_of = functools.cache(self.stage.labels)
@@ -142,6 +162,10 @@ class GatewayMetrics:
             self.episodes_of(outcome)
         for speculation in SPECULATION_RESULTS:
             self.speculative.labels(speculation)
+
+    def episode_closed(self, outcome: str, bundle_id: str) -> None:
+        self.episodes_of(outcome).inc()
+        self.bundle_episodes.labels(bundle_id, outcome).inc()
 
     def observe_stages(self, timings: StageTimings, stages: tuple[str, ...]) -> None:
         for stage in stages:
@@ -183,6 +207,9 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
     def _observe_start(self, result: StartResult) -> None:
         m = self.metrics
         m.decision_of(result.decision.label).inc()
+        m.bundle_decisions.labels(
+            result.verdict.bundle_id if result.verdict else "", result.decision.label
+        ).inc()
         if result.initial_decision is not None:
             m.initial_decision_of(result.initial_decision.label).inc()
         if result.failure is not None:
@@ -237,6 +264,16 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             reason=result.reason,
             steps=result.steps,
         )
+
+    @handle_errors(extra=SHADOW_ERRORS)
+    def ShadowBundle(
+        self, request: gateway_pb2.ShadowBundleRequest, context: grpc.ServicerContext
+    ) -> gateway_pb2.ShadowBundleResponse:
+        if self.gateway.shadow is None:
+            context.abort(grpc.StatusCode.UNIMPLEMENTED, "shadow mode is not available in this gateway")
+        bundle_id = self.gateway.shadow.set(request.name)
+        message = f"shadowing {bundle_id} beside the bundle in service" if bundle_id else "shadow mode off"
+        return gateway_pb2.ShadowBundleResponse(bundle_id=bundle_id, message=message)
 
     @handle_errors()
     def GetBackboneInfo(

@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import importlib
 import os
+import re
 import socket
 import sys
 from collections.abc import Mapping, Sequence
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from services.common.config import ConfigError, cache_dir, config_parser, dataclass_from_args, field_default
+from services.common.paths import bundle_root
 
 SERVICE_NAMES: tuple[str, ...] = ("gateway", "embedding", "scoring", "router", "policy")
 DEFAULT_PORTS: dict[str, int] = {
@@ -37,6 +39,8 @@ DEFAULT_METRICS_PORTS: dict[str, int] = {
     "policy": 9105,
 }
 ENV_PREFIX = "ATT_"
+# A Hugging Face hub id ("lerobot/smolvla_base"), which the backbone loader downloads (HF_HUB_OFFLINE=0).
+HUB_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*")
 # Where each service's configuration class lives; imported only when a stack is built (the models pull in torch).
 CONFIG_CLASSES: dict[str, tuple[str, str]] = {
     "gateway": ("services.gateway.config", "GatewayServiceConfig"),
@@ -97,11 +101,28 @@ class StackConfig:
     )
     checkpoint: str = field(
         default="",
-        metadata={"help": "backbone checkpoint for embedding and policy (default: the offline tiny SmolVLA)"},
+        metadata={
+            "help": "backbone checkpoint for embedding and policy, a folder or a hub id (default: the offline "
+            "tiny SmolVLA)"
+        },
     )
     bundle: str = field(
         default="",
         metadata={"help": "calibration bundle for scoring and router (default: demo's, else bootstrap)"},
+    )
+    bootstrap: bool = field(
+        default=False,
+        metadata={
+            "help": "with a checkpoint and no bundle: build that checkpoint's bootstrap bundle (LIBERO cameras; "
+            "labelled by source) instead of starting in collection mode"
+        },
+    )
+    bundle_root: str = field(
+        default="",
+        metadata={
+            "help": "the bundle registry: the folder scoring, router and gateway reload bundles from by name "
+            "(`att bundles`); empty: $ATT_CACHE_DIR/bundles"
+        },
     )
     device: str = field(default="cpu", metadata={"help": "torch device for embedding and policy"})
     cpu_threads: int = field(default=1, metadata={"help": "torch threads of embedding and policy on the CPU"})
@@ -154,8 +175,8 @@ class StackConfig:
             raise ValueError(f"cpu_threads: must be >= 1, got {self.cpu_threads}")
         if self.stop_grace_s < 0:
             raise ValueError(f"stop_grace_s: must be >= 0, got {self.stop_grace_s}")
-        if self.checkpoint and not Path(self.checkpoint).exists():
-            raise ValueError(f"checkpoint: {self.checkpoint} does not exist")
+        if self.checkpoint and not Path(self.checkpoint).exists() and not HUB_ID.fullmatch(self.checkpoint):
+            raise ValueError(f"checkpoint: {self.checkpoint} does not exist (and is not a hub id OWNER/NAME)")
         if self.bundle and not Path(self.bundle).exists():
             raise ValueError(f"bundle: {self.bundle} does not exist")
         if self.tls_dir and not Path(self.tls_dir).is_dir():
@@ -168,6 +189,11 @@ class StackConfig:
     @property
     def run_path(self) -> Path:
         return Path(self.run_dir) if self.run_dir else default_run_dir()
+
+    @property
+    def bundle_root_path(self) -> Path:
+        """The registry every bundle-holding service reloads from (absolute: the services may run elsewhere)."""
+        return bundle_root(self.bundle_root).resolve()
 
     @property
     def stack_tokens_path(self) -> Path | None:
@@ -244,7 +270,7 @@ class Artifacts:
 
     checkpoint: str
     bundle: str
-    bundle_kind: str  # "configured" | "demo" | "bootstrap"
+    bundle_kind: str  # "configured" | "demo" | "bootstrap" | "collection" (no bundle)
 
 
 def config_class(name: str) -> type:
@@ -298,15 +324,17 @@ def service_config(
             "policy_target": target["policy"],
             "episode_store": str(config.run_path / "episodes"),
             "bundle": artifacts.bundle,
+            "bundle_root": str(config.bundle_root_path),
         }
     elif name == "router":
         values |= {
             "bundle": artifacts.bundle,
+            "bundle_root": str(config.bundle_root_path),
             "embedding_target": target["embedding"],
             "scoring_target": target["scoring"],
         }
     elif name == "scoring":
-        values["bundle"] = artifacts.bundle
+        values |= {"bundle": artifacts.bundle, "bundle_root": str(config.bundle_root_path)}
     else:
         backbone = dataclasses.replace(
             field_default(cls, "backbone"), checkpoint=artifacts.checkpoint, device=config.device

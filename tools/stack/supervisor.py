@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from att_wire.channel import ChannelSecurity, create_channel
+from services.common.bundles import NEXT_STEPS
 from services.common.config import to_argv
 from tools.stack.artifacts import bundle_is_bootstrap, resolve_artifacts
 from tools.stack.config import (
@@ -350,12 +351,12 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
     options = {name: parse_service_options(name, config.extra_args.get(name, ())) for name in SERVICE_NAMES}
     security = check_tls_dir(config.tls_dir)
     artifacts = resolve_artifacts(config, progress=progress)
-    argvs = {
-        name: service_argv(
-            config.python, name, service_config(name, config, ports, metrics, artifacts, options[name])
-        )
-        for name in SERVICE_NAMES
+    configs = {
+        name: service_config(name, config, ports, metrics, artifacts, options[name]) for name in SERVICE_NAMES
     }
+    argvs = {name: service_argv(config.python, name, configs[name]) for name in SERVICE_NAMES}
+    # Every process that holds a bundle, which a promotion must reach (`att bundles promote`).
+    holders = ["scoring", "router"] + (["gateway"] if configs["gateway"].route_in_process else [])
     procs: list[ServiceProcess] = []
     try:
         service_env = write_stack_tokens(config)
@@ -372,6 +373,8 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
                 "artifacts": dataclasses.asdict(artifacts),
                 "tls_dir": tls_dir,
                 "auth": bool(config.auth_tokens),
+                "bundle_root": str(config.bundle_root_path),
+                "bundle_holders": holders,
             },
         )
         wait_serving(procs, config.host, config.startup_timeout_s, security=security)
@@ -425,7 +428,29 @@ def restart_service(
     logger.info("restarted %s (pid %d, was %d), log %s", name, new.pid, old.pid, new.log)
     _write_state(run_dir, [new if p.name == name else p for p in procs], extra)
     wait_serving([new], host, timeout_s, security=security)
+    _restore_promoted_bundle(name, f"{host}:{new.port}", extra, security)
     return new
+
+
+def _restore_promoted_bundle(
+    name: str, target: str, state: Mapping[str, Any], security: ChannelSecurity
+) -> None:
+    """A restarted bundle holder comes back with its startup argv: give it the bundle promoted since, if any."""
+    from tools.bundles import Holder, RegistryError, in_service, read_registry, reload_everywhere
+
+    if name not in (state.get("bundle_holders") or ()) or not state.get("bundle_root"):
+        return
+    promoted = in_service(read_registry(Path(state["bundle_root"])))
+    if promoted is None:
+        return
+    if state.get("auth"):  # the stack's own token may not swap bundles (admin only)
+        logger.warning("%s restarted on its startup bundle: run `att bundles promote %s`", name, promoted)
+        return
+    try:
+        reload_everywhere([Holder(name, target)], promoted, security)
+        logger.info("%s restarted, back on the promoted bundle %s", name, promoted)
+    except RegistryError as exc:
+        logger.warning("%s restarted but the promoted bundle %s was refused: %s", name, promoted, exc)
 
 
 def stack_status(run_dir: Path | None = None) -> list[dict[str, Any]]:
@@ -461,8 +486,16 @@ def describe(stack: Stack) -> str:
             f"  pid {proc.pid}  log {proc.log}"
         )
     lines.append(f"  checkpoint {stack.artifacts.checkpoint}")
-    lines.append(f"  bundle     {stack.artifacts.bundle} ({stack.artifacts.bundle_kind})")
-    if stack.artifacts.bundle_kind == "bootstrap" or bundle_is_bootstrap(stack.artifacts.bundle):
+    if stack.artifacts.bundle_kind == "collection":
+        lines.append(
+            "  bundle     none: COLLECTION MODE (StartEpisode is refused until a bundle is promoted)"
+        )
+        lines.append(f"        next: {NEXT_STEPS}")
+    else:
+        lines.append(f"  bundle     {stack.artifacts.bundle} ({stack.artifacts.bundle_kind})")
+    if stack.artifacts.bundle and (
+        stack.artifacts.bundle_kind == "bootstrap" or bundle_is_bootstrap(stack.artifacts.bundle)
+    ):
         lines.append(
             "  NOTE: bootstrap bundle, labelled by source (LIBERO base = Act, PRO swap/task = Abstain),"
         )
