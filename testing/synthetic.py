@@ -107,8 +107,9 @@ class PeerControls:
         self._changed = threading.Condition(self._lock)
 
     def enter(self, method: str, context: grpc.ServicerContext) -> None:
-        with self._lock:
+        with self._changed:
             self.calls[method] = self.calls.get(method, 0) + 1
+            self._changed.notify_all()
         # A hung peer returns when released or when the caller gives up (its deadline passes or it cancels).
         while not self.release.wait(timeout=0.05):
             if not context.is_active():
@@ -121,6 +122,11 @@ class PeerControls:
         with self._changed:
             self.finished[method] = self.finished.get(method, 0) + 1
             self._changed.notify_all()
+
+    def wait_called(self, method: str, count: int, timeout_s: float) -> bool:
+        """Blocks until ``count`` calls of ``method`` have arrived (e.g. one now hanging on ``release``)."""
+        with self._changed:
+            return self._changed.wait_for(lambda: self.calls.get(method, 0) >= count, timeout_s)
 
     def wait_finished(self, method: str, count: int, timeout_s: float) -> bool:
         """Blocks until ``count`` calls of ``method`` have finished (e.g. a Reset sent in the background)."""
@@ -205,6 +211,9 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
         self.controls = controls
         self.resets: list[str] = []
         self.instructions: list[str] = []
+        # Set: each chunk's first action dimension is the observation's state[0], so a test can tell whose
+        # observation a chunk answers (pipelining: chunks of different episodes never mix).
+        self.echo_state = False
 
     def Reset(
         self, request: policy_pb2.ResetRequest, context: grpc.ServicerContext
@@ -224,6 +233,8 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
             n = request.chunk_length or self.backbone.chunk_length
             actions = np.zeros((n, self.backbone.action_dim), np.float32)
             actions[:, -1] = -1.0  # gripper open
+            if self.echo_state:
+                actions[:, 0] = decoded.state[0]
             self.controls.finish("PredictChunk")
             return policy_pb2.PredictChunkResponse(actions=to_proto(actions))
 

@@ -50,6 +50,15 @@ class EpisodeStateError(RuntimeError):
     """The episode exists but cannot do this (abstained, ended, failed)."""
 
 
+class StepInFlight(EpisodeStateError):
+    """A Step of this episode is still in flight: a pipelined client asks for one chunk at a time, and the
+    policy's per-episode state is sequential."""
+
+
+class TimestepOutOfOrder(RuntimeError):
+    """A Step's observation timestep lies before the episode's previous one (a stale or replayed request)."""
+
+
 class TooManyEpisodes(RuntimeError):
     """The episode table is full."""
 
@@ -294,6 +303,9 @@ class Episode:
     outcome: str = ""
     owner: str = ""  # who started it, for the per-owner quota (the caller's token name or host)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    # Pipelining: held by the one Step in flight (a second is refused, not queued); the last Step's timestep.
+    stepping: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    last_timestep: int | None = None
 
 
 @dataclass
@@ -315,6 +327,7 @@ class StepResult:
     actions: np.ndarray
     step_index: int
     timings: StageTimings
+    actions_from_timestep: int | None = None  # actions[i] is for this timestep + i (when the request had one)
 
 
 @dataclass
@@ -725,14 +738,43 @@ class Gateway:
 
     # ---- Step ----------------------------------------------------------------------------------------------
     def step(
-        self, episode_id: str, observation: WireObservation, deadline: Deadline, owner: str | None = None
+        self,
+        episode_id: str,
+        observation: WireObservation,
+        deadline: Deadline,
+        owner: str | None = None,
+        timestep: int | None = None,
     ) -> StepResult:
-        """One chunk of an acting episode; ``owner`` set = only the caller that started it may step it."""
+        """One chunk of an acting episode; ``owner`` set = only the caller that started it may step it.
+        ``timestep``: when the observation was taken (pipelined clients), see :meth:`_take_timestep`."""
         start = time.perf_counter()
+        if timestep is not None and timestep < 0:
+            raise ValueError(f"timestep: must be >= 0, got {timestep}")
         ep = self._lookup(episode_id, owner)
         decoded = observation_from_proto(observation, self.spec, field="observation")
+        if not ep.stepping.acquire(blocking=False):
+            raise StepInFlight(
+                f"episode_id: episode {episode_id} already has a Step in flight; at most one at a time per "
+                "episode (send the next when its chunk has arrived)"
+            )
+        try:
+            return self._step(ep, observation, decoded, deadline, timestep, start)
+        finally:
+            ep.stepping.release()
+
+    def _step(
+        self,
+        ep: Episode,
+        observation: WireObservation,
+        decoded: DecodedObservation,
+        deadline: Deadline,
+        timestep: int | None,
+        start: float,
+    ) -> StepResult:
+        episode_id = ep.episode_id
         with ep.lock:  # one Step at a time per episode: the policy's per-episode state is sequential
             self._check_can_step(ep)
+            self._take_timestep(ep, timestep)
             if decoded.instruction != ep.instruction:
                 raise ValueError(
                     "observation.instruction: differs from the episode's instruction (its routing decision covers only that one)"
@@ -762,8 +804,24 @@ class Gateway:
             ep.last_seen = self.clock()
             step_index = ep.steps
         return StepResult(
-            actions, step_index, StageTimings(policy=policy_s, total=time.perf_counter() - start)
+            actions,
+            step_index,
+            StageTimings(policy=policy_s, total=time.perf_counter() - start),
+            actions_from_timestep=timestep,
         )
+
+    @staticmethod
+    def _take_timestep(ep: Episode, timestep: int | None) -> None:
+        """Timesteps never go back: an observation older than the previous Step's is stale (its chunk would be
+        for actions the robot has executed already). The same timestep again is a retry and is answered."""
+        if timestep is None:
+            return
+        if ep.last_timestep is not None and timestep < ep.last_timestep:
+            raise TimestepOutOfOrder(
+                f"timestep: {timestep} is before the episode's previous Step at timestep {ep.last_timestep}; "
+                "timesteps never go back"
+            )
+        ep.last_timestep = timestep
 
     @staticmethod
     def _check_can_step(ep: Episode) -> None:

@@ -24,6 +24,7 @@ from services.gateway.core import (
     PolicyFailure,
     StageTimings,
     StartResult,
+    TimestepOutOfOrder,
     TooManyEpisodes,
 )
 
@@ -33,6 +34,7 @@ ERRORS = {
     EpisodeNotFound: grpc.StatusCode.NOT_FOUND,
     EpisodeStateError: grpc.StatusCode.FAILED_PRECONDITION,
     TooManyEpisodes: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    TimestepOutOfOrder: grpc.StatusCode.OUT_OF_RANGE,
 }
 OUTCOMES = {gateway_pb2.EPISODE_OUTCOME_SUCCESS: True, gateway_pb2.EPISODE_OUTCOME_FAILURE: False}
 # The label values the gateway's metrics can take, each series exported at zero from startup (rate() and the
@@ -206,17 +208,24 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             raise ValueError("observation: required")
         try:
             result = self.gateway.step(
-                request.episode_id, request.observation, Deadline(context.time_remaining()), _token_owner()
+                request.episode_id,
+                request.observation,
+                Deadline(context.time_remaining()),
+                _token_owner(),
+                timestep=request.timestep if request.HasField("timestep") else None,
             )
         except PolicyFailure as exc:
             context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.INTERNAL), f"policy failed: {exc}")
         self.metrics.steps.inc()
         self.metrics.observe_stages(result.timings, ("policy",))
-        return gateway_pb2.StepResponse(
+        response = gateway_pb2.StepResponse(
             actions=to_proto(result.actions),
             timings=timings_to_proto(result.timings),
             step_index=result.step_index,
         )
+        if result.actions_from_timestep is not None:
+            response.actions_from_timestep = result.actions_from_timestep
+        return response
 
     @handle_errors(extra=ERRORS)
     def EndEpisode(

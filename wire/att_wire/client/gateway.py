@@ -53,6 +53,15 @@ class EpisodeEnd:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class TimedChunk:
+    """A Step's chunk with its timing: ``actions[i]`` is for timestep ``from_timestep + i``."""
+
+    actions: np.ndarray
+    from_timestep: int
+    step_index: int
+
+
 def episode_start_from_proto(r: gateway_pb2.StartEpisodeResponse) -> EpisodeStart:
     first_chunk = None
     if r.decision == tensor_pb2.DECISION_ACT and r.HasField("first_chunk"):
@@ -108,6 +117,20 @@ class GatewayClient(ServiceClient):
         )
         response = self.stub.Step(request, timeout=self.timeout_s)
         return np.array(from_proto(response.actions, "actions", dtype="float32", ndim=2, finite=True))
+
+    def step_at(self, episode_id: str, observation: Mapping[str, Any], timestep: int) -> TimedChunk:
+        """The next chunk for an observation taken at ``timestep`` (actions executed since the episode began),
+        for pipelined clients: the answer says from which timestep its actions apply."""
+        request = gateway_pb2.StepRequest(
+            episode_id=episode_id,
+            observation=observation_dict_to_proto(observation, jpeg_quality=self.jpeg_quality),
+            timestep=timestep,
+        )
+        response = self.stub.Step(request, timeout=self.timeout_s)
+        actions = np.array(from_proto(response.actions, "actions", dtype="float32", ndim=2, finite=True))
+        if not response.HasField("actions_from_timestep"):
+            raise ValueError("actions_from_timestep: the gateway did not say it (a gateway without pipelining)")
+        return TimedChunk(actions, int(response.actions_from_timestep), int(response.step_index))
 
     def end_episode(self, episode_id: str, success: bool) -> EpisodeEnd:
         outcome = gateway_pb2.EPISODE_OUTCOME_SUCCESS if success else gateway_pb2.EPISODE_OUTCOME_FAILURE
