@@ -89,6 +89,38 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="render the cameras on every step (default: only the frames sent to a service)",
     )
+    pipelining = p.add_mutually_exclusive_group()
+    pipelining.add_argument(
+        "--sync",
+        dest="sync",
+        action="store_true",
+        default=True,
+        help="routed: ask for the next chunk when the current one is used up, and wait (default)",
+    )
+    pipelining.add_argument(
+        "--pipelined",
+        dest="sync",
+        action="store_false",
+        help="routed: ask for the next chunk in the background at --chunk-threshold and go on executing",
+    )
+    p.add_argument(
+        "--chunk-threshold",
+        type=float,
+        default=0.5,
+        help="--pipelined: ask when the queue falls to this fraction of a chunk (lerobot's chunk_size_threshold)",
+    )
+    p.add_argument(
+        "--aggregate",
+        default="latest",
+        choices=("latest", "average", "weighted"),
+        help="--pipelined: how the overlap of a new chunk with the queue is merged (lerobot's aggregate functions)",
+    )
+    p.add_argument(
+        "--control-fps",
+        type=float,
+        default=0.0,
+        help="routed: pace the control loop at this rate, holding on ticks with no action ready (0: unpaced)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_connection_arguments(p)
     p.set_defaults(func=main)
@@ -129,6 +161,10 @@ def main(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             video_dir=None if args.video_dir is None else str(args.video_dir),
             render_every_step=args.render_every_step,
+            sync=args.sync,
+            chunk_threshold=args.chunk_threshold,
+            aggregate=args.aggregate,
+            control_fps=args.control_fps,
             **dataclasses.asdict(connection_from_args(args)),
         )
         infos = preflight(config, check_image_size=args.image_size is not None)

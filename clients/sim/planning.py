@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.connection import Connection
+from clients.pipelining import check_pipelining
 from clients.sim.libero_env import ACTION_DIM, CAMERAS, STATE_DIM, list_tasks
 from clients.sim.records import MODES, EpisodeSpec, RunnerError, describe_error
 
@@ -62,6 +63,26 @@ class RunConfig:
             "help": "write mp4 clips of the first episode (seed 0, first init state) of each task and mode"
         },
     )
+    sync: bool = field(
+        default=True,
+        metadata={
+            "help": "routed episodes ask for the next chunk only when the current one is used up, and wait "
+            "(False: pipelined, the next chunk is asked in the background at chunk_threshold)"
+        },
+    )
+    chunk_threshold: float = field(
+        default=0.5, metadata={"help": "pipelined: ask when the queue falls to this fraction of a chunk"}
+    )
+    aggregate: str = field(
+        default="latest", metadata={"help": "pipelined: merge of overlapping actions, latest|average|weighted"}
+    )
+    control_fps: float = field(
+        default=0.0,
+        metadata={
+            "help": "pace the routed control loop at this rate, holding on ticks with no action ready (as a "
+            "robot would); 0 = unpaced (a dry queue waits for its chunk)"
+        },
+    )
     tls_ca: str | None = field(
         default=None, metadata={"help": "CA certificate (PEM): speak TLS to the services"}
     )
@@ -103,6 +124,12 @@ class RunConfig:
             self.connection  # noqa: B018 - validates the TLS files and the token
         except ValueError as exc:
             raise RunnerError(str(exc)) from None
+        try:
+            check_pipelining(self.chunk_threshold, self.aggregate)
+        except ValueError as exc:
+            raise RunnerError(str(exc)) from None
+        if self.control_fps < 0:
+            raise RunnerError(f"control_fps: must be >= 0, got {self.control_fps}")
         if self.think_offline and not self.collect:
             raise RunnerError(
                 "think_offline: needs collect (z_text_think is stored with the collected embeddings)"

@@ -106,6 +106,9 @@ class EpisodeRecord:
     backbone_id: str = ""  # of the Embedding service that gave the collected embeddings
     finished_at: float = 0.0
     worker_pid: int = 0
+    # Pipelined routed episodes (sync False or control_fps): clients.pipelining's stats, seam jerk and
+    # wall time of the control loop; {} for the synchronous loop.
+    pipeline: dict[str, Any] = field(default_factory=dict)
 
     @property
     def key(self) -> str:

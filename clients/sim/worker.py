@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from clients.pipelining import ChunkPipeline, seam_jerk
 from clients.sim.libero_env import ACTION_DIM, LiberoEpisodeEnv, list_tasks
 from clients.sim.planning import RunConfig
 from clients.sim.records import (
@@ -380,7 +381,10 @@ class EpisodeWorker:
             chunk = check_chunk(start.first_chunk, "StartEpisode.first_chunk")
             record.n_chunks = 1
             record.ttfa_s = time.perf_counter() - t0
-            while True:
+            if not self.config.sync or self.config.control_fps:
+                stage = "gateway"  # where a pipelined loop's failure comes from, unless the env raises
+                self._run_pipelined(env, obs, chunk, record)
+            while not record.pipeline:
                 stage = "env"
                 obs, ended = self._execute(env, chunk, record)
                 if ended:
@@ -401,6 +405,78 @@ class EpisodeWorker:
         stage = "gateway"
         self._end(record, success=record.success)
         return record
+
+    def _run_pipelined(
+        self, env: Any, obs: dict[str, Any], first_chunk: np.ndarray, record: EpisodeRecord
+    ) -> None:
+        """The routed loop with the next chunk asked in the background (clients.pipelining); with control_fps
+        paced like a robot, holding (the env not stepped) on ticks with no action ready. Raises the failure of a
+        Step (the episode errors, as in the synchronous loop)."""
+        config = self.config
+        latest = {"obs": obs}
+
+        def request(observation: dict[str, Any], timestep: int) -> tuple[np.ndarray, int]:
+            t_call = time.perf_counter()
+            timed = self.gateway.step_at(record.episode_id, observation, timestep)
+            record.policy_s += time.perf_counter() - t_call
+            return check_chunk(timed.actions, "Step.actions"), timed.from_timestep
+
+        pipe = ChunkPipeline(
+            request,
+            chunk_threshold=config.chunk_threshold,
+            aggregate=config.aggregate,
+            sync=config.sync,
+        )
+        pipe.begin(first_chunk)
+        period = 1.0 / config.control_fps if config.control_fps else 0.0
+        executed: list[np.ndarray] = []
+        started = next_tick = time.perf_counter()
+        try:
+            while True:
+                action = pipe.tick(lambda: observation_for_wire(latest["obs"]))
+                if action is None:
+                    if not period:
+                        pipe.wait(config.timeout_s)  # unpaced: nothing to hold against, wait for the chunk
+                else:
+                    # Render where the next tick may send this frame: at or below the threshold (a chunk that
+                    # arrives meanwhile can leave the queue that low too).
+                    low = len(pipe.queue) <= config.chunk_threshold * pipe.chunk_size
+                    render = (
+                        config.render_every_step
+                        or self._video is not None
+                        or (pipe.wants_chunk() if config.sync else low)
+                    )
+                    latest["obs"], success, done = env.step(action, render=render)
+                    executed.append(action)
+                    record.steps += 1
+                    if self._video is not None:
+                        self._video.add(latest["obs"])
+                    if done:
+                        record.success = bool(success)
+                        break
+                if period:
+                    next_tick += period
+                    delay = next_tick - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+        finally:
+            pipe.close(config.timeout_s)
+            stats = pipe.stats
+            record.n_chunks = 1 + len(stats.seams)
+            record.pipeline = {
+                "sync": config.sync,
+                "aggregate": config.aggregate,
+                "chunk_threshold": config.chunk_threshold,
+                "control_fps": config.control_fps,
+                "wall_s": time.perf_counter() - started,
+                "ticks": stats.ticks,
+                "ticks_without_action": stats.ticks_without_action,
+                "stale_actions_dropped": stats.stale_actions_dropped,
+                "queue_at_request": stats.queue_at_request,
+                "chunk_ages_s": stats.chunk_ages_s,
+                "seams": stats.seams,
+                "seam_jerk": seam_jerk(np.asarray(executed), stats.seams) if executed else float("nan"),
+            }
 
     def _end(self, record: EpisodeRecord, success: bool) -> None:
         """EndEpisode is bookkeeping: its failure is logged, it does not change the episode's outcome."""
