@@ -38,7 +38,9 @@ ChunkRequest = Callable[[Any, int], tuple[np.ndarray, int]]
 def check_pipelining(chunk_threshold: float, aggregate: str) -> None:
     """ValueError naming the option (the CLIs' --chunk-threshold and --aggregate)."""
     if not 0.0 <= chunk_threshold <= 1.0:
-        raise ValueError(f"chunk_threshold: must be in [0, 1] (a fraction of the chunk), got {chunk_threshold}")
+        raise ValueError(
+            f"chunk_threshold: must be in [0, 1] (a fraction of the chunk), got {chunk_threshold}"
+        )
     if aggregate not in AGGREGATE_FUNCTIONS:
         raise ValueError(f"aggregate: must be one of {sorted(AGGREGATE_FUNCTIONS)}, got {aggregate!r}")
 

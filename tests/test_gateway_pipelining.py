@@ -1,3 +1,4 @@
+# ruff: noqa: F811  (the world fixture imported from test_gateway)
 """Pipelined Step on the gateway (issue #18): timesteps on the wire, one Step in flight per episode, chunks of
 different episodes never mixed. Real gateway, scoring and router servers on loopback, synthetic peers."""
 
@@ -15,14 +16,16 @@ from att_wire.pb import gateway_pb2, gateway_pb2_grpc
 
 
 @pytest.fixture
-def stack(world, tmp_path):  # noqa: F811
+def stack(world, tmp_path):
     stack, client = _start_stack(world, tmp_path)
     yield stack, client
     _stop_stack(stack, client)
 
 
 def _step_request(episode_id: str, observation: dict, timestep: int | None) -> gateway_pb2.StepRequest:
-    request = gateway_pb2.StepRequest(episode_id=episode_id, observation=observation_dict_to_proto(observation))
+    request = gateway_pb2.StepRequest(
+        episode_id=episode_id, observation=observation_dict_to_proto(observation)
+    )
     if timestep is not None:
         request.timestep = timestep
     return request

@@ -87,7 +87,9 @@ class ManualRequests:
 
 def test_pipeline_asks_at_the_threshold_executes_meanwhile_and_times_the_chunk():
     clock, requests = FakeClock(), ManualRequests()
-    pipe = ChunkPipeline(requests, chunk_threshold=0.5, aggregate="latest", clock=clock, submit=requests.submit)
+    pipe = ChunkPipeline(
+        requests, chunk_threshold=0.5, aggregate="latest", clock=clock, submit=requests.submit
+    )
     pipe.begin(chunk([0, 1, 2, 3]))
     observed = []
 

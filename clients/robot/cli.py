@@ -28,6 +28,7 @@ from lerobot.robots.robot import Robot
 from att_wire.client import GatewayClient, PolicyClient
 from clients.connection import Connection, add_connection_arguments, connection_from_args
 from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
+from clients.robot.metrics import PipelineMetrics
 from clients.robot.report import MODES, REGIMES, RobotEpisode, RobotEpisodeStore, write_report
 from clients.robot.runner import (
     FAILED_STATUSES,
@@ -91,6 +92,13 @@ class RobotClientConfig:
         default_factory=Connection,
         metadata={"help": "TLS files and token for the gateway or the policy service (never printed)"},
     )
+    metrics_port: int | None = field(
+        default=None,
+        metadata={
+            "help": "serve the pipelining metrics (queue length at each request, ticks without an action, "
+            "chunk age on arrival) for Prometheus on 127.0.0.1:PORT; unset = none"
+        },
+    )
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -137,12 +145,24 @@ class DeadlineGateway:
     def step(self, episode_id: str, observation: dict) -> np.ndarray:
         return self._step.step(episode_id, observation)
 
+    def step_at(self, episode_id: str, observation: dict, timestep: int) -> Any:
+        return self._step.step_at(episode_id, observation, timestep)
+
     def end_episode(self, episode_id: str, success: bool) -> Any:
         return self._start.end_episode(episode_id, success)
 
     def close(self) -> None:
         self._start.close()
         self._step.close()
+
+
+def _serve_metrics(config: RobotClientConfig, say: Callable[[str], None]) -> PipelineMetrics | None:
+    if config.metrics_port is None:
+        return None
+    metrics = PipelineMetrics()
+    port = metrics.serve(config.metrics_port)
+    say(f"Pipelining metrics on http://127.0.0.1:{port}/metrics")
+    return metrics
 
 
 def _help(cls: type, name: str) -> str:
@@ -200,6 +220,17 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--chunk-steps", type=int, default=None, help=_help(loop, "chunk_steps"))
     p.add_argument("--dry-run", action="store_true", help=_help(loop, "dry_run"))
+    p.add_argument("--pipelined", action="store_true", help=_help(loop, "pipelined"))
+    p.add_argument(
+        "--chunk-threshold", type=float, default=loop.chunk_threshold, help=_help(loop, "chunk_threshold")
+    )
+    p.add_argument(
+        "--aggregate",
+        choices=("latest", "average", "weighted"),
+        default="latest",
+        help=_help(loop, "aggregate"),
+    )
+    p.add_argument("--metrics-port", type=int, default=None, help=_help(top, "metrics_port"))
     p.add_argument(
         "--disable-torque-on-stop", action="store_true", help=_help(loop, "disable_torque_on_stop")
     )
@@ -312,6 +343,9 @@ def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
         max_joint_step_deg=args.max_joint_step_deg,
         chunk_steps=args.chunk_steps,
         dry_run=args.dry_run,
+        pipelined=args.pipelined,
+        chunk_threshold=args.chunk_threshold,
+        aggregate=args.aggregate,
         disable_torque_on_stop=args.disable_torque_on_stop,
         confirm_start=not args.no_confirm,
     )
@@ -325,6 +359,7 @@ def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
         step_timeout_s=args.step_timeout_s,
         image_size=args.image_size,
         jpeg_quality=args.jpeg_quality,
+        metrics_port=args.metrics_port,
         tags=dict(args.tag),
         mode=args.mode,
         regime=args.regime,
@@ -380,6 +415,7 @@ def run(
             ask=ask,
             say=say,
             on_result=episode_writer(config, robot),
+            metrics=_serve_metrics(config, say),
         )
         try:
             runner.check_compatible()  # before connecting: a mismatched policy never gets the arm

@@ -14,6 +14,8 @@ from lerobot.cameras.opencv import OpenCVCameraConfig
 from lerobot.robots.robot import Robot
 from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig
 
+from clients.pipelining import check_pipelining
+
 DEFAULT_CAMERA_WIDTH = 640
 DEFAULT_CAMERA_HEIGHT = 480
 DEFAULT_CAMERA_FPS = 30
@@ -193,7 +195,26 @@ class ControlLoopConfig:
         default=True, metadata={"help": "wait for ENTER before each episode (time to reset the scene)"}
     )
 
+    pipelined: bool = field(
+        default=False,
+        metadata={
+            "help": "ask for the next chunk in the background when the queue falls to chunk_threshold and go "
+            "on executing (off: ask when the chunk is used up, and wait)"
+        },
+    )
+    chunk_threshold: float = field(
+        default=0.5,
+        metadata={"help": "pipelined: the queue's fraction of a chunk at which the next is asked"},
+    )
+    aggregate: str = field(
+        default="latest",
+        metadata={
+            "help": "pipelined: merge of a new chunk's overlap with the queue: latest|average|weighted"
+        },
+    )
+
     def __post_init__(self) -> None:
+        check_pipelining(self.chunk_threshold, self.aggregate)
         if not self.fps > 0:
             raise ValueError(f"fps must be positive, got {self.fps}")
         if self.max_steps <= 0:

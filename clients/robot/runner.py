@@ -26,6 +26,8 @@ import grpc
 import numpy as np
 from lerobot.robots.robot import Robot
 
+from att_wire.client import TimedChunk
+from clients.pipelining import ChunkPipeline
 from clients.robot.config import ControlLoopConfig
 from clients.robot.mapping import (
     MappingError,
@@ -85,6 +87,10 @@ class BaselineSession:
 
     def step(self, episode_id: str, observation: dict) -> np.ndarray:
         return self._step.predict_chunk(episode_id, observation)
+
+    def step_at(self, episode_id: str, observation: dict, timestep: int) -> TimedChunk:
+        # The policy keeps no timesteps: its chunk is for the observation it was given.
+        return TimedChunk(self._step.predict_chunk(episode_id, observation), timestep, 0)
 
     def end_episode(self, episode_id: str, success: bool) -> BaselineEnd:
         self._start.reset(episode_id)  # frees what the episode left in the policy
@@ -180,7 +186,10 @@ class RobotRunner:
         sleep: Callable[[float], None] = time.sleep,
         clock: Callable[[], float] = time.perf_counter,
         on_result: Callable[[EpisodeResult], None] | None = None,
+        metrics: Any = None,
     ) -> None:
+        self.metrics = metrics  # clients.robot.metrics.PipelineMetrics of pipelined episodes, or None
+        self.pipeline: ChunkPipeline | None = None  # the current (or last) pipelined episode's
         self.robot = robot
         self.gateway = gateway
         self.loop = loop
@@ -343,6 +352,9 @@ class RobotRunner:
             self._close_abstained(result)
             return
         queue = self._chunk_rows(start.first_chunk, "StartEpisode.first_chunk")
+        if self.loop.pipelined:
+            self._run_pipelined(instruction, result, begun, queue)
+            return
         period = 1.0 / self.loop.fps
         next_tick = self.clock()
         while result.steps < self.loop.max_steps:
@@ -394,6 +406,82 @@ class RobotRunner:
                 # Far behind (a slow Step): restart the schedule rather than rushing to catch up.
                 next_tick = self.clock()
         result.status = COMPLETED
+
+    def _run_pipelined(
+        self, instruction: str, result: EpisodeResult, begun: float, first: list[np.ndarray]
+    ) -> None:
+        """The control loop with the next chunk asked in the background (clients.pipelining): the arm never
+        waits for it. A tick with no action ready sends nothing (the servos keep their last goal: the arm
+        holds); the actions of a late chunk for timesteps already executed are dropped, never replayed."""
+        assert result.episode_id is not None  # noqa: S101  narrows the type: only started episodes come here
+        episode_id = result.episode_id
+
+        def request(observation: dict, timestep: int) -> tuple[np.ndarray, int]:
+            asked = self.clock()
+            try:
+                timed = self.gateway.step_at(episode_id, observation, timestep)  # type: ignore[attr-defined]
+            finally:
+                result.model_s += self.clock() - asked
+            return np.stack(
+                self._chunk_rows(timed.actions, f"Step at timestep {timestep}")
+            ), timed.from_timestep
+
+        pipe = ChunkPipeline(
+            request,
+            chunk_threshold=self.loop.chunk_threshold,
+            aggregate=self.loop.aggregate,
+            clock=self.clock,
+        )
+        self.pipeline = pipe
+        pipe.begin(np.stack(first))
+        if self.metrics is not None:
+            self.metrics.begin_episode()
+        period = 1.0 / self.loop.fps
+        next_tick = self.clock()
+        try:
+            while result.steps < self.loop.max_steps:
+                if self._stop:
+                    result.status = STOPPED
+                    return
+                raw = self._read()
+                try:
+                    target = pipe.tick(
+                        lambda raw=raw: to_observation(raw, self.layout, instruction, self.image_size)
+                    )
+                except grpc.RpcError as exc:
+                    raise _rpc_abort(exc, f"Step at step {result.steps}") from None
+                finally:
+                    if self.metrics is not None:
+                        self.metrics.observe(pipe.stats)
+                if target is not None:
+                    self._execute_target(target, raw, result, begun)
+                next_tick += period
+                delay = next_tick - self.clock()
+                if delay > 0:
+                    self.sleep(delay)
+                elif -delay > period:
+                    next_tick = self.clock()
+            result.status = COMPLETED
+        finally:
+            pipe.close(timeout_s=0)  # a Step still in flight ends on its own deadline; nobody waits for it
+
+    def _execute_target(
+        self, target: np.ndarray, raw: dict[str, Any], result: EpisodeResult, begun: float
+    ) -> None:
+        """Clamps one joint target to the motion limit around the current position and sends (or prints) it."""
+        current = joint_positions(raw, self.layout)
+        safe, clamped = clamp_joint_step(target, current, self.loop.max_joint_step_deg)
+        action = to_robot_action(safe, self.layout)
+        if clamped.any():
+            result.clamped_steps += 1
+        if self.loop.dry_run:
+            self.say(f"[dry run] step {result.steps:4d}: {_format_action(action)}")
+        else:
+            self._send(action)
+        result.actions.append(action)
+        if result.ttfa_s is None:
+            result.ttfa_s = self.clock() - begun
+        result.steps += 1
 
     # -- pieces -----------------------------------------------------------------------------------------
     def _read(self) -> dict[str, Any]:

@@ -74,7 +74,8 @@ class RunConfig:
         default=0.5, metadata={"help": "pipelined: ask when the queue falls to this fraction of a chunk"}
     )
     aggregate: str = field(
-        default="latest", metadata={"help": "pipelined: merge of overlapping actions, latest|average|weighted"}
+        default="latest",
+        metadata={"help": "pipelined: merge of overlapping actions, latest|average|weighted"},
     )
     control_fps: float = field(
         default=0.0,

@@ -129,7 +129,9 @@ class GatewayClient(ServiceClient):
         response = self.stub.Step(request, timeout=self.timeout_s)
         actions = np.array(from_proto(response.actions, "actions", dtype="float32", ndim=2, finite=True))
         if not response.HasField("actions_from_timestep"):
-            raise ValueError("actions_from_timestep: the gateway did not say it (a gateway without pipelining)")
+            raise ValueError(
+                "actions_from_timestep: the gateway did not say it (a gateway without pipelining)"
+            )
         return TimedChunk(actions, int(response.actions_from_timestep), int(response.step_index))
 
     def end_episode(self, episode_id: str, success: bool) -> EpisodeEnd:

@@ -1,0 +1,163 @@
+"""The robot client's pipelined loop (issue #18) against the fake SO-101 arm and a scripted gateway on a real
+gRPC server (loopback, port 0): the next chunk is asked in the background with the observation's timestep; a
+gateway stall mid-chunk leaves the arm holding once the queue runs dry, and the late chunk's actions for
+timesteps already executed are dropped, never replayed. Control ticks run on a fake clock."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from concurrent import futures
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+import pytest
+from metrics_page import metrics_text
+from test_robot_client import START_POSITIONS, Operator, ScriptedGateway, make_arm, make_runner, positions_of
+
+from att_wire.client import GatewayClient
+from att_wire.pb import gateway_pb2, gateway_pb2_grpc
+from att_wire.tensors import to_proto
+from clients.robot.config import ControlLoopConfig
+from clients.robot.metrics import PipelineMetrics
+from clients.robot.runner import COMPLETED, DEADLINE_MISSED
+
+CHUNK = 8
+STEP_DEG = 0.5  # joint 1 moves this much per timestep: the sent targets say which timestep they were for
+
+
+def timed_chunk(from_timestep: int, chunk_no: int) -> np.ndarray:
+    """Targets for timesteps from_timestep .. +CHUNK-1; joint 0 carries the chunk's number (0.01 deg each)."""
+    t = np.arange(from_timestep, from_timestep + CHUNK, dtype=np.float64)
+    rows = np.tile(START_POSITIONS, (CHUNK, 1))
+    rows[:, 1] += STEP_DEG * t
+    rows[:, 0] += 0.01 * chunk_no
+    return rows.astype(np.float32)
+
+
+class TimedGateway(ScriptedGateway):
+    """Answers each Step with the chunk for its timestep; ``stall`` holds the first Step until released."""
+
+    def __init__(self) -> None:
+        super().__init__(chunk_fn=lambda state: timed_chunk(0, 0))
+        self.timesteps: list[int] = []
+        self.stall = threading.Event()
+        self.stall.set()
+        self.stalled = threading.Event()
+
+    def Step(self, request: Any, context: grpc.ServicerContext) -> Any:
+        self.timesteps.append(request.timestep)
+        if len(self.timesteps) == 1 and not self.stall.is_set():
+            self.stalled.set()
+            self.stall.wait(timeout=30)
+        return gateway_pb2.StepResponse(
+            actions=to_proto(timed_chunk(request.timestep, len(self.timesteps))),
+            step_index=len(self.timesteps),
+            actions_from_timestep=request.timestep,
+        )
+
+
+@pytest.fixture
+def gateway() -> Iterator[tuple[TimedGateway, GatewayClient]]:
+    servicer = TimedGateway()
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    gateway_pb2_grpc.add_GatewayServicer_to_server(servicer, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    client = GatewayClient(f"127.0.0.1:{port}", timeout_s=10.0)
+    yield servicer, client
+    servicer.stall.set()
+    client.close()
+    server.stop(None).wait()
+
+
+def sent_timesteps(arm) -> list[int]:
+    return [round((positions_of(a)[1] - START_POSITIONS[1]) / STEP_DEG) for a in arm.sent]
+
+
+def chunk_numbers(arm) -> list[int]:
+    return [round((positions_of(a)[0] - START_POSITIONS[0]) / 0.01) for a in arm.sent]
+
+
+def test_a_gateway_stall_mid_chunk_holds_the_arm_and_never_replays_stale_actions(tmp_path: Path, gateway):
+    servicer, client = gateway
+    servicer.stall.clear()
+    arm = make_arm(tmp_path)
+    metrics = PipelineMetrics()
+    runner = make_runner(
+        arm,
+        client,
+        Operator("", "y"),
+        [],
+        max_steps=16,
+        pipelined=True,
+        chunk_threshold=0.5,
+        max_joint_step_deg=30,
+    )
+    runner.metrics = metrics
+    sends_while_dry: list[int] = []
+    sleep = runner.sleep
+
+    def tick_done(seconds: float) -> None:  # after each control tick
+        sleep(seconds)
+        pipe = runner.pipeline
+        if pipe.in_flight and len(pipe.queue) == 0:  # the queue is dry: this tick held
+            sends_while_dry.append(len(arm.sent))
+            if pipe.stats.ticks_without_action >= 3:  # the stall lasted three ticks: the gateway answers
+                servicer.stall.set()
+            if servicer.stall.is_set():
+                assert pipe.wait(timeout_s=10)  # the chunk's arrival, taken by the next tick
+
+    runner.sleep = tick_done
+    (result,) = runner.run("stack the cubes")
+
+    assert result.status == COMPLETED and result.steps == 16, result.message
+    assert servicer.stalled.is_set() and servicer.timesteps[0] == 4  # asked with 4 of 8 queued, at timestep 4
+    # The arm went on through timesteps 4-7 while the Step was stalled, then held: nothing was sent while dry.
+    assert sends_while_dry[:3] == [8, 8, 8]
+    # Every timestep once, in order: the stalled chunk's actions for 4-7 were dropped, its 8-11 executed.
+    assert sent_timesteps(arm) == list(range(16))
+    assert chunk_numbers(arm)[:12] == [0] * 8 + [1] * 4
+    stats = runner.pipeline.stats
+    assert stats.stale_actions_dropped >= 4 and stats.ticks_without_action >= 3
+    assert servicer.timesteps == sorted(servicer.timesteps)
+    text = metrics_text(metrics.serve(0))
+    assert f"att_robot_ticks_without_action_total {float(stats.ticks_without_action)}" in text
+    assert f"att_robot_action_queue_length_at_request_count {float(len(stats.queue_at_request))}" in text
+    assert f"att_robot_chunk_age_on_arrival_seconds_count {float(len(stats.chunk_ages_s))}" in text
+    assert (
+        'att_robot_action_queue_length_at_request_bucket{le="4.0"} ' + f"{float(len(stats.queue_at_request))}"
+        in text
+    )
+
+
+def test_a_step_that_misses_its_deadline_holds_as_in_the_synchronous_loop(tmp_path: Path, gateway):
+    servicer, _ = gateway
+    servicer.stall.clear()
+    short = GatewayClient(gateway[1].target, timeout_s=0.5)
+    arm = make_arm(tmp_path)
+    runner = make_runner(arm, short, Operator(""), [], max_steps=40, pipelined=True, max_joint_step_deg=30)
+    sleep = runner.sleep
+
+    def tick_done(seconds: float) -> None:
+        sleep(seconds)
+        if runner.pipeline.in_flight and len(runner.pipeline.queue) == 0:
+            runner.pipeline.wait(timeout_s=10)  # until the deadline fails the Step
+
+    runner.sleep = tick_done
+    try:
+        (result,) = runner.run("stack the cubes")
+    finally:
+        short.close()
+    assert result.status == DEADLINE_MISSED and result.steps == CHUNK, result.message
+    assert sent_timesteps(arm)[:CHUNK] == list(range(CHUNK))
+    assert np.allclose(arm.goal, positions_of(arm.sent[-1]))  # the hold: the last goal, nothing new
+
+
+def test_pipelining_options_are_checked():
+    with pytest.raises(ValueError, match="chunk_threshold: must be in"):
+        ControlLoopConfig(pipelined=True, chunk_threshold=-0.1)
+    with pytest.raises(ValueError, match="aggregate: must be one of"):
+        ControlLoopConfig(pipelined=True, aggregate="conservative")
