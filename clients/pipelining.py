@@ -104,7 +104,8 @@ class ChunkPipeline:
     control period; it returns the action to execute, or None (hold).
 
     ``observe()`` in :meth:`tick` is called only when a chunk is to be asked (the clients render / read cameras
-    only then). ``clock`` times the chunk ages (a fake one in tests); ``submit`` runs a request in the background
+    only then); pipelined, it may return None (no frame this tick: the sim renders only where
+    :meth:`wants_chunk` said so) and the chunk is asked at a later tick. ``clock`` times the chunk ages (a fake one in tests); ``submit`` runs a request in the background
     (a one-thread executor by default).
     """
 
@@ -158,8 +159,11 @@ class ChunkPipeline:
         action (None: hold). A failed request raises here."""
         self.stats.ticks += 1
         self._take_arrived()
-        if self.wants_chunk():
-            observation, timestep = observe(), self.queue.timestep
+        observation = observe() if self.wants_chunk() else None
+        if observation is None and self.sync and self.wants_chunk():
+            raise ValueError("observation: none to ask the next chunk with")
+        if observation is not None:
+            timestep = self.queue.timestep
             self.stats.queue_at_request.append(len(self.queue))
             self._asked_at = self.clock()
             if self.sync:

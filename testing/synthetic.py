@@ -531,6 +531,7 @@ def start_chain(
         )
         started.append(lambda: router.stop(None))
         gateway_options.setdefault("startup_timeout_s", 60.0)
+        gateway_options.setdefault("policy_target", policy.target)  # another policy service (benchmarks)
         if gateway_options.get("route_in_process"):
             gateway_options.setdefault("bundle", str(bundle))
             gateway_options.setdefault("bundle_root", root)
@@ -539,7 +540,6 @@ def start_chain(
                 GatewayServiceConfig(
                     embedding_target=embedding.target,
                     router_target=f"127.0.0.1:{router.port}",
-                    policy_target=policy.target,
                     scoring_target=f"127.0.0.1:{scoring.port}",
                     episode_store=str(episode_store),
                     **gateway_options,

@@ -433,19 +433,16 @@ class EpisodeWorker:
         started = next_tick = time.perf_counter()
         try:
             while True:
-                action = pipe.tick(lambda: observation_for_wire(latest["obs"]))
+                # A frame not rendered (a chunk that arrived left the queue low meanwhile) is asked with next tick.
+                action = pipe.tick(
+                    lambda: observation_for_wire(latest["obs"]) if latest["obs"].get("images") else None
+                )
                 if action is None:
                     if not period:
                         pipe.wait(config.timeout_s)  # unpaced: nothing to hold against, wait for the chunk
                 else:
-                    # Render where the next tick may send this frame: at or below the threshold (a chunk that
-                    # arrives meanwhile can leave the queue that low too).
-                    low = len(pipe.queue) <= config.chunk_threshold * pipe.chunk_size
-                    render = (
-                        config.render_every_step
-                        or self._video is not None
-                        or (pipe.wants_chunk() if config.sync else low)
-                    )
+                    # The cameras render only for the frame the next tick sends (~130 ms a rendered step here).
+                    render = config.render_every_step or self._video is not None or pipe.wants_chunk()
                     latest["obs"], success, done = env.step(action, render=render)
                     executed.append(action)
                     record.steps += 1
@@ -459,6 +456,8 @@ class EpisodeWorker:
                     delay = next_tick - time.perf_counter()
                     if delay > 0:
                         time.sleep(delay)
+                    elif -delay > period:  # far behind (a blocking Step): restart the schedule, never rush
+                        next_tick = time.perf_counter()
         finally:
             pipe.close(config.timeout_s)
             stats = pipe.stats
