@@ -8,7 +8,11 @@ the queue dry), the episode's wall time, the median chunk age on arrival (observ
 (the mean norm of the third difference of the executed actions at each chunk's first action). Routing is the
 synthetic embedding peer's table (the episode Acts) with the real scoring, router and gateway services.
 
-    .venv/bin/python bench/bench_async.py [--latencies 0.1,0.5,2] [--steps 40] [--fps 20] [--episodes 1]
+    .venv/bin/python bench/bench_async.py [--latencies 0.1,0.5,2] [--steps 24] [--fps 5] [--episodes 1]
+
+A pipelined request hides a latency up to the time the queue lasts at the threshold (threshold x chunk / fps:
+0.8 s with the tiny SmolVLA's 8-action chunks at 5 Hz); beyond it the queue runs dry anyway, and each late chunk
+brings only its actions after the timesteps executed meanwhile.
 
 What random weights cannot show: the tiny SmolVLA's chunks are noise, so the jerk compares how each mode
 stitches chunks together, not how smooth a trained policy's seams would be.
@@ -85,8 +89,14 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--latencies", default="0.1,0.5,2", help="added seconds per chunk, comma-separated")
-    parser.add_argument("--steps", type=int, default=40, help="env steps per episode")
-    parser.add_argument("--fps", type=float, default=20.0, help="control rate (LIBERO's 20 Hz)")
+    parser.add_argument("--steps", type=int, default=24, help="env steps per episode")
+    parser.add_argument(
+        "--fps",
+        type=float,
+        default=5.0,
+        help="control rate; the default is one the 2-core development machine's LIBERO env keeps up with "
+        "while the policy computes beside it (LIBERO's own is 20 Hz)",
+    )
     parser.add_argument("--episodes", type=int, default=1, help="init states (the same ones for every mode)")
     parser.add_argument("--chunk-threshold", type=float, default=0.5)
     args = parser.parse_args()
