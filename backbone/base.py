@@ -128,7 +128,7 @@ def observation_digest(observation: DecodedObservation) -> str:
         img = np.ascontiguousarray(observation.images[name])
         h.update(name.encode())
         h.update(str(img.shape).encode())
-        h.update(img.tobytes())
+        h.update(img.data)  # the pixels in place: no copy of a 1.8 MB observation just to hash it
     return h.hexdigest()
 
 
@@ -242,7 +242,8 @@ class Backbone:
                 raise ValueError(
                     f"observation.images[{camera!r}]: must be HxWx3 uint8, got {img.dtype} {img.shape}"
                 )
-            frame[key] = torch.from_numpy(np.array(img, copy=True)).permute(2, 0, 1).float().div_(255.0)
+            # One pass from the wire's read-only uint8 view to a float32 array torch may own (no uint8 copy first).
+            frame[key] = torch.from_numpy(img.astype(np.float32)).permute(2, 0, 1).div_(255.0)
         if self.state_dim:
             if observation.state is None and require_state:
                 raise ValueError("observation.state: is required by this policy")
@@ -306,6 +307,11 @@ class Backbone:
                         self._remember(eid, observation_digest(obs), [h[i : i + 1] for h in hidden])
         return z_vis.astype(np.float32), z_text
 
+    def _holds_features_of(self, episode_id: str) -> bool:
+        """Whether an Embed pass left features for the episode: only then is the observation's digest worth its
+        time (every Step after the first chunk has none)."""
+        return any(key[0] == episode_id for key in self._features)
+
     def _remember(self, episode_id: str, digest: str, features: list[torch.Tensor]) -> None:
         key = (episode_id, digest)
         self._features[key] = features
@@ -355,7 +361,7 @@ class Backbone:
         with self._lock:
             cached = (
                 self._features.pop((episode_id, observation_digest(observation)), None)
-                if episode_id
+                if episode_id and self._holds_features_of(episode_id)
                 else None
             )
             self.policy.reset()  # one observation step per call; the service keeps episodes apart

@@ -189,7 +189,7 @@ def main() -> int:
                         f"| {latency:g} s | {name} | {rate:.1f} | {idle:.0%} | "
                         f"{statistics.median(walls):.2f} | {age} | {jerk} |"
                     )
-            print("| any | RTC | not run: --rtc is refused by the policy service (see README) | | | | |")
+            print("| any | RTC | not run: not wired through the policy service yet (see README) | | | | |")
     finally:
         env.env.close()
         chain.stop()
