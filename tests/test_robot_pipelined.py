@@ -15,11 +15,20 @@ import grpc
 import numpy as np
 import pytest
 from metrics_page import metrics_text
-from test_robot_client import START_POSITIONS, Operator, ScriptedGateway, make_arm, make_runner, positions_of
+from test_robot_client import (
+    START_POSITIONS,
+    Operator,
+    ScriptedGateway,
+    make_arm,
+    make_runner,
+    parse_robot_args,
+    positions_of,
+)
 
 from att_wire.client import GatewayClient
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc
 from att_wire.tensors import to_proto
+from clients.robot import cli as robot_cli
 from clients.robot.config import ControlLoopConfig
 from clients.robot.metrics import PipelineMetrics
 from clients.robot.runner import COMPLETED, DEADLINE_MISSED
@@ -161,3 +170,29 @@ def test_pipelining_options_are_checked():
         ControlLoopConfig(pipelined=True, chunk_threshold=-0.1)
     with pytest.raises(ValueError, match="aggregate: must be one of"):
         ControlLoopConfig(pipelined=True, aggregate="conservative")
+
+
+def test_cli_flags_reach_the_loop_and_the_metrics_port():
+    base = ["--port", "/dev/ttyACM0", "--robot-id", "arm", "--instruction", "pick up the cube"]
+    config = robot_cli.config_from_args(
+        parse_robot_args(
+            [
+                *base,
+                "--pipelined",
+                "--chunk-threshold",
+                "0.3",
+                "--aggregate",
+                "weighted",
+                "--metrics-port",
+                "0",
+            ]
+        )
+    )
+    assert (
+        config.loop.pipelined and config.loop.chunk_threshold == 0.3 and config.loop.aggregate == "weighted"
+    )
+    assert config.metrics_port == 0
+    plain = robot_cli.config_from_args(parse_robot_args(base))
+    assert not plain.loop.pipelined and plain.metrics_port is None
+    with pytest.raises(ValueError, match="chunk_threshold: must be in"):
+        robot_cli.config_from_args(parse_robot_args([*base, "--pipelined", "--chunk-threshold", "3"]))
