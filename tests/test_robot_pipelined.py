@@ -114,7 +114,10 @@ def test_a_gateway_stall_mid_chunk_holds_the_arm_and_never_replays_stale_actions
         pipe = runner.pipeline
         if pipe.in_flight and len(pipe.queue) == 0:  # the queue is dry: this tick held
             sends_while_dry.append(len(arm.sent))
-            if pipe.stats.ticks_without_action >= 3:  # the stall lasted three ticks: the gateway answers
+            if pipe.stats.ticks_without_action >= 3 and not servicer.stall.is_set():
+                # Three ticks held: the gateway answers, once the stalled Step has reached it (the fake clock's
+                # ticks are instant, so the arm can run dry before the call is even on the server).
+                assert servicer.stalled.wait(timeout=10)
                 servicer.stall.set()
             if servicer.stall.is_set():
                 assert pipe.wait(timeout_s=10)  # the chunk's arrival, taken by the next tick
