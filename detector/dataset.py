@@ -7,6 +7,11 @@ Format (read with ``numpy.load(path, allow_pickle=False)``):
 - ``outcome`` int8 (N,): 1 success, 0 failure.
 - ``episode_id``, ``suite``, ``variant``: unicode string arrays (N,).
 - ``meta_json``: 0-d unicode array holding a JSON object (backbone_id, vision_dim, text_dim, created_by, created_at).
+- Per-step arrays (optional, all three or none; the monitor's, detector/monitor.py): ``steps_z_vis`` float32
+  (N, T, Dv), the vision embedding at each chunk boundary; ``steps_valid`` bool (N, T), True on a prefix of each
+  row (False past the episode's last entry); ``steps_t`` int32 (N, T), the env step of each entry (increasing
+  over the valid prefix). ``steps_action_disagreement`` float32 (N, T), optional with them: the chunk
+  disagreement at each entry, NaN where unknown. Entries past the valid prefix are ignored (write zeros).
 
 ``z_fused`` is never stored: it is always derived by :func:`fuse`.
 """
@@ -30,7 +35,8 @@ logger = logging.getLogger(__name__)
 F32 = npt.NDArray[np.float32]
 
 REQUIRED_ARRAYS = ("z_vis", "z_text", "outcome", "episode_id", "suite", "variant", "meta_json")
-OPTIONAL_ARRAYS = ("z_text_think",)
+STEP_ARRAYS = ("steps_z_vis", "steps_valid", "steps_t")
+OPTIONAL_ARRAYS = ("z_text_think", *STEP_ARRAYS, "steps_action_disagreement")
 
 
 class DatasetError(ValueError):
@@ -72,6 +78,10 @@ class Dataset:
     meta: dict[str, Any] = field(default_factory=dict)
     z_text_think: F32 | None = None
     source_hash: str = ""
+    steps_z_vis: F32 | None = None
+    steps_valid: npt.NDArray[np.bool_] | None = None
+    steps_t: npt.NDArray[np.int32] | None = None
+    steps_action_disagreement: F32 | None = None
 
     def __len__(self) -> int:
         return int(self.z_vis.shape[0])
@@ -99,6 +109,16 @@ class Dataset:
             return np.zeros(len(self), dtype=bool)
         return np.all(np.isfinite(self.z_text_think), axis=1)
 
+    @property
+    def has_steps(self) -> bool:
+        """Whether the per-step arrays (the monitor's) are present."""
+        return self.steps_z_vis is not None
+
+    def step_arrays(self) -> dict[str, np.ndarray]:
+        """The per-step arrays present, by file name."""
+        names = (*STEP_ARRAYS, "steps_action_disagreement")
+        return {name: getattr(self, name) for name in names if getattr(self, name) is not None}
+
     def subset(self, rows: npt.ArrayLike) -> Dataset:
         idx = np.asarray(rows)
         return Dataset(
@@ -111,6 +131,7 @@ class Dataset:
             meta=dict(self.meta),
             z_text_think=None if self.z_text_think is None else self.z_text_think[idx],
             source_hash=self.source_hash,
+            **{name: array[idx] for name, array in self.step_arrays().items()},
         )
 
     def content_hash(self) -> str:
@@ -122,6 +143,8 @@ class Dataset:
             digest.update(np.ascontiguousarray(array).tobytes())
         if self.z_text_think is not None:
             digest.update(np.ascontiguousarray(self.z_text_think).tobytes())
+        for array in self.step_arrays().values():
+            digest.update(np.ascontiguousarray(array).tobytes())
         return digest.hexdigest()
 
 
@@ -158,6 +181,59 @@ def _check_strings(name: str, array: np.ndarray, n_rows: int) -> None:
         raise DatasetError(name, f"must have shape ({n_rows},), got {array.shape}")
 
 
+def _validate_steps(ds: Dataset, n_rows: int) -> None:
+    """The per-step arrays: all three core ones or none, consistent shapes, a valid prefix per row."""
+    present = [name for name in STEP_ARRAYS if getattr(ds, name) is not None]
+    if not present:
+        if ds.steps_action_disagreement is not None:
+            raise DatasetError(
+                "steps_action_disagreement", f"needs the per-step arrays {', '.join(STEP_ARRAYS)}"
+            )
+        return
+    if len(present) != len(STEP_ARRAYS):
+        missing = next(name for name in STEP_ARRAYS if name not in present)
+        raise DatasetError(
+            missing, f"missing while {', '.join(present)} present (the per-step arrays go together)"
+        )
+    vis, valid, steps = ds.steps_z_vis, ds.steps_valid, ds.steps_t
+    if vis is None or valid is None or steps is None:  # all present (checked above); narrows for mypy
+        return
+    if valid.dtype != np.bool_ or valid.ndim != 2 or valid.shape[0] != n_rows:
+        raise DatasetError("steps_valid", f"must be bool (N={n_rows}, T), got {valid.dtype} {valid.shape}")
+    shape = valid.shape
+    if vis.dtype != np.float32 or vis.shape != (*shape, ds.vision_dim):
+        raise DatasetError(
+            "steps_z_vis",
+            f"must be float32 {(*shape, ds.vision_dim)} (Dv as z_vis), got {vis.dtype} {vis.shape}",
+        )
+    if steps.dtype != np.int32 or steps.shape != shape:
+        raise DatasetError("steps_t", f"must be int32 {shape}, got {steps.dtype} {steps.shape}")
+    # A prefix: once False, False to the end of the row.
+    if (valid[:, 1:] & ~valid[:, :-1]).any():
+        row = int(np.flatnonzero((valid[:, 1:] & ~valid[:, :-1]).any(axis=1))[0])
+        raise DatasetError(
+            "steps_valid", f"row {row} has a valid entry after an invalid one (must be a prefix)"
+        )
+    if not np.isfinite(vis[valid]).all():
+        raise DatasetError("steps_z_vis", "contains NaN or Inf at a valid entry")
+    if (steps[valid] < 0).any():
+        raise DatasetError("steps_t", "has a negative env step at a valid entry")
+    rising = np.diff(steps, axis=1) > 0
+    if (valid[:, 1:] & ~rising).any():
+        row = int(np.flatnonzero((valid[:, 1:] & ~rising).any(axis=1))[0])
+        raise DatasetError("steps_t", f"row {row} does not increase over its valid entries")
+    disagreement = ds.steps_action_disagreement
+    if disagreement is not None:
+        if disagreement.dtype != np.float32 or disagreement.shape != shape:
+            raise DatasetError(
+                "steps_action_disagreement",
+                f"must be float32 {shape}, got {disagreement.dtype} {disagreement.shape}",
+            )
+        known = disagreement[valid]
+        if np.isinf(known).any() or (known[np.isfinite(known)] < 0).any():
+            raise DatasetError("steps_action_disagreement", "must be >= 0 or NaN (unknown) at valid entries")
+
+
 def validate_dataset(ds: Dataset) -> None:
     """Raise :class:`DatasetError` naming the first array that breaks the format."""
     _check_float_matrix("z_vis", ds.z_vis, None)
@@ -186,6 +262,7 @@ def validate_dataset(ds: Dataset) -> None:
     for key, dim in (("vision_dim", ds.vision_dim), ("text_dim", ds.text_dim)):
         if key in ds.meta and int(ds.meta[key]) != dim:
             raise DatasetError("meta_json", f"{key}={ds.meta[key]} but the embeddings have {dim} columns")
+    _validate_steps(ds, n_rows)
 
 
 def _file_sha256(path: Path) -> str:
@@ -241,6 +318,7 @@ def load_dataset(path: str | Path) -> Dataset:
         meta=meta,
         z_text_think=arrays.get("z_text_think"),
         source_hash=_file_sha256(path),
+        **{name: arrays[name] for name in OPTIONAL_ARRAYS[1:] if name in arrays},
     )
     validate_dataset(ds)
     logger.info("loaded %s: %d rollouts, Dv=%d, Dt=%d", path, len(ds), ds.vision_dim, ds.text_dim)
@@ -258,8 +336,17 @@ def save_dataset(
     variant: npt.ArrayLike,
     meta: Mapping[str, Any] | None = None,
     z_text_think: npt.ArrayLike | None = None,
+    steps: Mapping[str, npt.ArrayLike] | None = None,
 ) -> Path:
-    """Validate and write a dataset ``.npz`` (compressed); ``meta`` gets vision_dim / text_dim filled in."""
+    """Validate and write a dataset ``.npz`` (compressed); ``meta`` gets vision_dim / text_dim filled in.
+
+    ``steps`` holds the optional per-step arrays by name (``steps_z_vis``, ``steps_valid``, ``steps_t`` and
+    optionally ``steps_action_disagreement``).
+    """
+    step_arrays = {name: np.asarray(value) for name, value in dict(steps or {}).items()}
+    unknown = sorted(set(step_arrays) - set(OPTIONAL_ARRAYS[1:]))
+    if unknown:
+        raise DatasetError(unknown[0], f"is not a per-step array ({', '.join(OPTIONAL_ARRAYS[1:])})")
     vis = np.asarray(z_vis)
     text = np.asarray(z_text)
     meta_full = {"vision_dim": int(vis.shape[-1]), "text_dim": int(text.shape[-1]), **dict(meta or {})}
@@ -272,6 +359,10 @@ def save_dataset(
         variant=np.asarray(variant),
         meta=meta_full,
         z_text_think=None if z_text_think is None else np.asarray(z_text_think),
+        steps_z_vis=step_arrays.get("steps_z_vis"),
+        steps_valid=step_arrays.get("steps_valid"),
+        steps_t=step_arrays.get("steps_t"),
+        steps_action_disagreement=step_arrays.get("steps_action_disagreement"),
     )
     validate_dataset(ds)
     arrays: dict[str, np.ndarray] = {
@@ -285,6 +376,7 @@ def save_dataset(
     }
     if ds.z_text_think is not None:
         arrays["z_text_think"] = ds.z_text_think
+    arrays.update(ds.step_arrays())
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **arrays)  # type: ignore[arg-type]

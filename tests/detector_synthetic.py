@@ -64,3 +64,50 @@ def make_three_regime_dataset(
         z_text_think=z_text_think,
     )
     return ds
+
+
+def add_step_arrays(
+    ds: Dataset,
+    steps: int = 12,
+    chunk: int = 10,
+    seed: int = 0,
+    drift: float = 1.5,
+    shift: float = 4.0,
+    disagreement: bool = True,
+) -> Dataset:
+    """The dataset with per-step arrays: each episode's z_vis drifts along a task-specific path over time.
+
+    Successes follow their first frame plus ``drift`` x progress along one direction (the same for every
+    episode: "the scene changes as the task proceeds"); a failed episode leaves the path at a random onset in
+    the first two thirds, by ``shift`` in its own random direction, and its chunk disagreement rises there.
+    Episode lengths vary (failures often run to the horizon; successes stop early), so ``steps_valid`` is a
+    prefix of varying length. The env step of entry j is j * chunk.
+    """
+    rng = np.random.default_rng(seed)
+    n, dv = ds.z_vis.shape
+    direction = rng.standard_normal(dv)
+    direction /= np.linalg.norm(direction)
+    length = np.where(ds.outcome == 1, rng.integers(steps // 2, steps + 1, size=n), steps)
+    valid = np.arange(steps)[None, :] < length[:, None]
+    progress = np.arange(steps)[None, :] / steps
+    z = ds.z_vis[:, None, :] + drift * progress[..., None] * direction
+    z = z + rng.standard_normal((n, steps, dv)) * 0.2
+    onset = rng.integers(1, max(2, 2 * steps // 3), size=n)
+    failed = ds.outcome == 0
+    away = rng.standard_normal((n, dv))
+    away /= np.linalg.norm(away, axis=1, keepdims=True)
+    after = (np.arange(steps)[None, :] >= onset[:, None]) & failed[:, None]
+    z = z + after[..., None] * shift * away[:, None, :]
+    out = {
+        "steps_z_vis": np.where(valid[..., None], z, 0.0).astype(np.float32),
+        "steps_valid": valid,
+        "steps_t": (np.arange(steps, dtype=np.int32)[None, :] * chunk).repeat(n, axis=0).astype(np.int32),
+    }
+    if disagreement:
+        noise = np.abs(rng.standard_normal((n, steps))) * 0.05
+        value = noise + after * 0.3
+        value[:, 0] = np.nan  # the first chunk has no previous one to disagree with
+        out["steps_action_disagreement"] = np.where(valid, value, np.nan).astype(np.float32)
+    for name, array in out.items():
+        setattr(ds, name, array)
+    return ds
