@@ -5,6 +5,9 @@ A bundle is a directory::
     manifest.json            configuration, dims, backbone id, dataset hash, validation ids, metrics, checksums
     detectors.safetensors    PCA maps, GMM parameters (shrunk covariances), kNN reference rows
     router.safetensors       router MLP weights (and the post-Think router for vision-only configurations)
+    monitor.safetensors      optional (``att calibrate --monitor``): the run-time monitor's projections, per-progress
+                             GMMs / kNN references, probe and conformal band (detector/monitor.py); the manifest's
+                             ``monitor`` entry says what it holds
 
 Loading reads JSON and safetensors only (never pickle), verifies sha256 checksums and every tensor's shape, and
 refuses a bundle whose backbone id or feature dims differ from what the caller expects.
@@ -48,6 +51,7 @@ from detector.constants import (
 from detector.dataset import fuse
 from detector.decision import CONFORMAL_SCORE, DEFAULT_RULE, RULES, ConformalRule
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
+from detector.monitor import StepMonitor
 from detector.router import expected_shapes, forward_numpy
 
 logger = logging.getLogger(__name__)
@@ -58,6 +62,7 @@ BUNDLE_FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 DETECTORS_FILE = "detectors.safetensors"
 ROUTER_FILE = "router.safetensors"
+MONITOR_FILE = "monitor.safetensors"
 GMM_NAMES = ("gmm_vision", "gmm_text", "gmm_fused")
 BASELINE_PREFIX = "baseline."
 
@@ -223,6 +228,26 @@ class DetectorBank:
         return cls(projectors, mixtures, knn, vision_dim, text_dim, normalisation)
 
 
+def _load_checked(where: str, root: Path, manifest: dict[str, Any], name: str) -> dict[str, np.ndarray]:
+    """A bundle file's tensors, after checking its sha256 against the manifest's."""
+    file_path = root / name
+    entry = manifest["files"].get(name) if isinstance(manifest.get("files"), dict) else None
+    if not isinstance(entry, dict) or "sha256" not in entry:
+        raise BundleError(f"{where}: {MANIFEST} has no checksum for {name}")
+    if not file_path.is_file():
+        raise BundleError(f"{where}: {name} is missing")
+    actual = _sha256(file_path)
+    if actual != entry["sha256"]:
+        raise BundleError(
+            f"{where}: {name} sha256 {actual[:16]}... does not match the manifest's {str(entry['sha256'])[:16]}... "
+            "(file changed or truncated)"
+        )
+    try:
+        return load_file(str(file_path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise BundleError(f"{where}: {name} is not a readable safetensors file: {exc}") from exc
+
+
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as handle:
@@ -292,6 +317,7 @@ class CalibrationBundle:
         backbone_id: str,
         manifest: dict[str, Any] | None = None,
         baseline: FlowMatchingDetector | SafeMLPDetector | None = None,
+        monitor: StepMonitor | None = None,
     ) -> None:
         self.config = canonical_config(config)
         if (self.config in DETECTOR_BASELINES) != (baseline is not None):
@@ -299,6 +325,15 @@ class CalibrationBundle:
                 f"config {self.config!r}: a baseline estimator is needed exactly for {DETECTOR_BASELINES}"
             )
         self.baseline = baseline
+        self.monitor = monitor
+        if monitor is not None and (monitor.vision_dim_, monitor.text_dim_) != (
+            detectors.vision_dim,
+            detectors.text_dim,
+        ):
+            raise ValueError(
+                f"monitor: fitted on dims ({monitor.vision_dim_}, {monitor.text_dim_}), the detectors have "
+                f"({detectors.vision_dim}, {detectors.text_dim})"
+            )
         self.detectors = detectors
         self.router = router
         self.think_router = think_router
@@ -470,9 +505,16 @@ class CalibrationBundle:
                 }
             )
         save_file(router_arrays, str(out / ROUTER_FILE), metadata={"format": BUNDLE_FORMAT})
+        names = [DETECTORS_FILE, ROUTER_FILE]
+        if self.monitor is not None:
+            save_file(self.monitor.arrays(), str(out / MONITOR_FILE), metadata={"format": BUNDLE_FORMAT})
+            names.append(MONITOR_FILE)
+        elif (out / MONITOR_FILE).exists():
+            (
+                out / MONITOR_FILE
+            ).unlink()  # a monitor of an earlier save in this directory is not this bundle's
         files = {
-            name: {"sha256": _sha256(out / name), "bytes": (out / name).stat().st_size}
-            for name in (DETECTORS_FILE, ROUTER_FILE)
+            name: {"sha256": _sha256(out / name), "bytes": (out / name).stat().st_size} for name in names
         }
         # The decision rule is part of what a bundle is (two rules on the same files decide differently).
         rule = [] if self.decision_rule == DEFAULT_RULE else [self.manifest.get("decision")]
@@ -508,6 +550,13 @@ class CalibrationBundle:
                 "normalisation": self.detectors.normalisation,
             }
         )
+        manifest.pop("monitor", None)
+        if self.monitor is not None:
+            # Calibration adds where the monitor's rows came from; the monitor's own entry says what it holds.
+            manifest["monitor"] = {
+                **dict(self.manifest.get("monitor") or {}),
+                **self.monitor.manifest_entry(),
+            }
         if self.baseline is not None:
             manifest["baseline"] = {
                 **dict(manifest.get("baseline") or {}),
@@ -570,22 +619,7 @@ class CalibrationBundle:
                 raise BundleError(f"{where}: {key} {bundle_dims[key]} does not match the expected {expected}")
         arrays: dict[str, dict[str, np.ndarray]] = {}
         for name in (DETECTORS_FILE, ROUTER_FILE):
-            file_path = root / name
-            entry = manifest["files"].get(name) if isinstance(manifest["files"], dict) else None
-            if entry is None or "sha256" not in entry:
-                raise BundleError(f"{where}: {MANIFEST} has no checksum for {name}")
-            if not file_path.is_file():
-                raise BundleError(f"{where}: {name} is missing")
-            actual = _sha256(file_path)
-            if actual != entry["sha256"]:
-                raise BundleError(
-                    f"{where}: {name} sha256 {actual[:16]}... does not match the manifest's {str(entry['sha256'])[:16]}... "
-                    "(file changed or truncated)"
-                )
-            try:
-                arrays[name] = load_file(str(file_path))
-            except (SafetensorError, OSError, ValueError) as exc:
-                raise BundleError(f"{where}: {name} is not a readable safetensors file: {exc}") from exc
+            arrays[name] = _load_checked(where, root, manifest, name)
         detector_arrays = arrays[DETECTORS_FILE]
         expected_detector = {key: tuple(shape) for key, shape in manifest["tensor_shapes"].items()}
         cls._check_detector_shapes(where, detector_arrays, expected_detector, bundle_dims)
@@ -604,6 +638,7 @@ class CalibrationBundle:
                 where, "think_router", manifest["think_router"], arrays[ROUTER_FILE]
             )
         baseline = cls._baseline_from(where, config, manifest, detector_arrays, expected_detector, detectors)
+        monitor = cls._monitor_from(where, root, manifest)
         pca_dim = detectors.projectors["gmm_fused"].n_components_
         expected_inputs = input_names(
             config, int(bundle_dims["vision_dim"]), int(bundle_dims["text_dim"]), pca_dim
@@ -621,11 +656,26 @@ class CalibrationBundle:
                 backbone_id=str(manifest["backbone_id"]),
                 manifest=manifest,
                 baseline=baseline,
+                monitor=monitor,
             )
         except ValueError as exc:
             raise BundleError(f"{where}: manifest {exc}") from exc
         logger.info("loaded bundle %s from %s", bundle.bundle_id, root)
         return bundle
+
+    @staticmethod
+    def _monitor_from(where: str, root: Path, manifest: dict[str, Any]) -> StepMonitor | None:
+        """The run-time monitor when the manifest has one (checksummed like the other files), else None."""
+        entry = manifest.get("monitor")
+        if entry is None:
+            return None
+        if not isinstance(entry, dict):
+            raise BundleError(f"{where}: manifest monitor must be a JSON object")
+        arrays = _load_checked(where, root, manifest, MONITOR_FILE)
+        try:
+            return StepMonitor.from_arrays(entry, arrays)
+        except ValueError as exc:
+            raise BundleError(f"{where}: {MONITOR_FILE}: {exc}") from exc
 
     @staticmethod
     def _check_detector_shapes(

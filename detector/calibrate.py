@@ -543,3 +543,65 @@ def calibrate_baseline(
 
         bundle.manifest["metrics"] = evaluate_rows(bundle, dataset, splits.validation, seed)
     return bundle
+
+
+@dataclass(frozen=True)
+class MonitorSettings:
+    """The run-time monitor's hyper-parameters (``att calibrate --monitor``; detector/monitor.py)."""
+
+    alpha: float = field(
+        default=0.05,
+        metadata={"help": "at most this share of successful episodes raises an alarm, in expectation"},
+    )
+    progress_bins: int = field(
+        default=4, metadata={"help": "reference GMM / kNN per equal-width bin of normalised progress"}
+    )
+    band_cells: int = field(default=10, metadata={"help": "progress cells of the conformal band's shape"})
+    probe: bool = field(default=True, metadata={"help": "also fit SAFE's per-step MLP probe (a baseline)"})
+    probe_epochs: int = field(default=100, metadata={"help": "the probe's training epochs"})
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"monitor alpha must be in (0, 1), got {self.alpha}")
+        for name in ("progress_bins", "band_cells", "probe_epochs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"monitor {name} must be >= 1, got {getattr(self, name)}")
+
+
+def attach_monitor(
+    bundle: CalibrationBundle, dataset: Dataset, splits: Splits, seed: int, settings: MonitorSettings
+) -> CalibrationBundle:
+    """Fit the run-time monitor into ``bundle``: references and probe on the detector split, the band on the MLP
+    split's successes (held out from both the references and the validation rows ``att evaluate`` scores)."""
+    from detector.monitor import Rollouts, StepMonitor
+
+    if not dataset.has_steps:
+        raise DatasetError(
+            "steps_z_vis", "the monitor needs the per-step arrays (record them with att sim --collect)"
+        )
+    monitor = StepMonitor(
+        alpha=settings.alpha,
+        n_progress_bins=settings.progress_bins,
+        n_band_cells=settings.band_cells,
+        n_components=int(bundle.detectors.mixtures["gmm_fused"].n_components_),
+        pca_components=int(bundle.detectors.projectors["gmm_fused"].n_components_),
+        probe=settings.probe,
+        probe_epochs=settings.probe_epochs,
+        random_state=seed,
+    ).fit(Rollouts.from_dataset(dataset, splits.detector), Rollouts.from_dataset(dataset, splits.mlp))
+    manifest = dict(bundle.manifest)
+    manifest["monitor"] = {
+        "settings": asdict(settings),
+        "reference_rows": "detector split (successes; the probe also its failures)",
+        "calibration_rows": "MLP split successes",
+    }
+    return CalibrationBundle(
+        config=bundle.config,
+        detectors=bundle.detectors,
+        router=bundle.router,
+        think_router=bundle.think_router,
+        backbone_id=bundle.backbone_id,
+        manifest=manifest,
+        baseline=bundle.baseline,
+        monitor=monitor,
+    )

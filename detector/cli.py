@@ -79,7 +79,37 @@ def _add_calibrate(subparsers: argparse._SubParsersAction, configs: tuple[str, .
     cal.add_argument("--seed", default=0, type=int, help="seed of the split, EM starts, mixup and MLP")
     _add_choice_arguments(cal)
     _add_baseline_arguments(cal)
+    _add_monitor_arguments(cal)
     cal.set_defaults(func=calibrate_main)
+
+
+def _add_monitor_arguments(cal: argparse.ArgumentParser) -> None:
+    from detector.calibrate import MonitorSettings
+
+    default = MonitorSettings()
+    group = cal.add_argument_group(
+        "run-time monitor (detector/monitor.py; needs the dataset's per-step arrays)"
+    )
+    group.add_argument(
+        "--monitor",
+        action="store_true",
+        help="also fit the per-chunk monitor and its conformal alarm band into the bundle",
+    )
+    group.add_argument(
+        "--monitor-alpha",
+        default=None,
+        type=_unit_interval,
+        help="at most this share of successful episodes alarms, in expectation (default: --alpha)",
+    )
+    group.add_argument(
+        "--monitor-progress-bins",
+        default=default.progress_bins,
+        type=_positive,
+        help=f"reference GMM / kNN per bin of normalised progress (default {default.progress_bins})",
+    )
+    group.add_argument(
+        "--no-monitor-probe", action="store_true", help="skip SAFE's per-step MLP probe (the baseline)"
+    )
 
 
 def _gmm_components(text: str) -> int | str:
@@ -221,6 +251,12 @@ def _add_evaluate(subparsers: argparse._SubParsersAction) -> None:  # type: igno
         "column per dataset, e.g. --dataset LIBERO=D.npz --dataset LIBERO-PRO=pro_test.npz",
     )
     ev.add_argument("--report", required=True, type=Path, help="directory for report.json and report.md")
+    ev.add_argument(
+        "--monitor",
+        action="store_true",
+        help="also evaluate the bundle's run-time monitor on the datasets' per-step arrays (report.json's "
+        "monitor object, monitor_auc[_NAME].png)",
+    )
     ev.set_defaults(func=evaluate_main)
 
 
@@ -311,6 +347,19 @@ def calibrate_main(args: argparse.Namespace) -> int:
             baseline_settings=_baseline_settings(args),
             **_choice_settings(args),
         )
+        if args.monitor:
+            from detector.calibrate import MonitorSettings, attach_monitor
+            from detector.dataset import split_dataset
+
+            settings = MonitorSettings(
+                alpha=args.alpha if args.monitor_alpha is None else args.monitor_alpha,
+                progress_bins=args.monitor_progress_bins,
+                probe=not args.no_monitor_probe,
+            )
+            # calibrate() splits with the same seed: the monitor's band uses the MLP split's successes.
+            bundle = attach_monitor(
+                bundle, dataset, split_dataset(dataset.outcome, args.seed), args.seed, settings
+            )
     except (DatasetError, ValueError) as exc:
         logger.error("calibrate: %s", exc)
         return 2
@@ -323,7 +372,14 @@ def calibrate_main(args: argparse.Namespace) -> int:
         "bundle_id": bundle.bundle_id,
         **{
             key: bundle.manifest[key]
-            for key in ("decision", "gmm_components", "pca_explained_variance", "warnings", "baseline")
+            for key in (
+                "decision",
+                "gmm_components",
+                "pca_explained_variance",
+                "warnings",
+                "baseline",
+                "monitor",
+            )
             if key in bundle.manifest
         },
         **metrics,
@@ -336,7 +392,7 @@ def evaluate_main(args: argparse.Namespace) -> int:
     """report.json (one column per --dataset; detector.evaluation.evaluation_report) and report.md (Table II)."""
     from detector.bundle import BundleError
     from detector.dataset import DatasetError
-    from detector.evaluation import evaluate_dataset, evaluation_report, table2_markdown
+    from detector.evaluation import evaluate_dataset, evaluation_report, monitor_plot, table2_markdown
 
     names = [name for name, _ in args.dataset]
     repeated = sorted({n for n in names if names.count(n) > 1})
@@ -344,7 +400,7 @@ def evaluate_main(args: argparse.Namespace) -> int:
         logger.error("evaluate: --dataset names %s given twice; write NAME=PATH to tell them apart", repeated)
         return 2
     try:
-        columns = [evaluate_dataset(args.bundle, name, path) for name, path in args.dataset]
+        columns = [evaluate_dataset(args.bundle, name, path, args.monitor) for name, path in args.dataset]
     except (BundleError, DatasetError, ValueError) as exc:
         logger.error("evaluate: %s", exc)
         return 2
@@ -352,6 +408,9 @@ def evaluate_main(args: argparse.Namespace) -> int:
     args.report.mkdir(parents=True, exist_ok=True)
     (args.report / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (args.report / "report.md").write_text(table2_markdown(report))
+    for column in columns if args.monitor else []:
+        suffix = "" if len(columns) == 1 else f"_{column['name']}"
+        monitor_plot(column["monitor"], args.report / f"monitor_auc{suffix}.png")
     print(json.dumps(report, indent=2))
     return 0
 

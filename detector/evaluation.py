@@ -119,8 +119,113 @@ def evaluation_rows(bundle: CalibrationBundle, dataset: Dataset) -> tuple[npt.ND
 TABLE2_METRICS = ("balanced_accuracy", "tpr", "tnr", "roc_auc")
 
 
-def evaluate_dataset(bundle_path: str | Path, name: str, dataset_path: str | Path) -> dict[str, Any]:
-    """One column of Table II: the bundle on one dataset (its validation episodes when it is the bundle's own)."""
+# Normalised times (first alarm's env step over the episode's length, as SAFE reports it) of the monitor's
+# ROC-AUC-against-time curve.
+MONITOR_TIMES = tuple(round(0.1 * i, 1) for i in range(1, 11))
+
+
+def _running_max_auc(
+    values: npt.NDArray[np.floating], elapsed: npt.NDArray[np.float64], failed: npt.NDArray[np.bool_]
+) -> list[float | None]:
+    """ROC-AUC (failure positive) of each episode's running max of ``values`` up to each of MONITOR_TIMES."""
+    out: list[float | None] = []
+    for tau in MONITOR_TIMES:
+        seen = np.where(elapsed <= tau + 1e-9, values, np.nan)
+        known = np.isfinite(seen)
+        running = np.where(known, seen, -np.inf).max(axis=1)
+        has = known.any(axis=1)
+        if not has.any() or failed.all() or not failed.any():
+            out.append(None)
+            continue
+        # An episode with nothing seen yet ranks below every other (it has shown no evidence).
+        floor = float(running[has].min()) - 1.0
+        ranked = np.where(has, running, floor)
+        out.append(float(roc_auc_score(failed, ranked)))
+    return out
+
+
+def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.ArrayLike) -> dict[str, Any]:
+    """report.json's ``monitor`` object: the alarm's coverage check and detection, and its signals' ROC-AUC.
+
+    false_alarm_rate: share of successful episodes (with at least one step) that alarm, against ``alpha``;
+    failures_caught: share of failed episodes that alarm before they end; detection_time: median over caught
+    failures of the first alarm's env step over the episode's length. ``roc_auc_by_time``: for every signal,
+    the alarm's standardised statistic and the probe, the ROC-AUC of the running maximum at MONITOR_TIMES.
+    ``probe_baseline``: the same three rates for SAFE's probe alone under its own band.
+    """
+    from detector.monitor import PROBE, Rollouts
+
+    monitor = bundle.monitor
+    if monitor is None:
+        raise ValueError(f"monitor: bundle {bundle.bundle_id} has none (calibrate with --monitor)")
+    rollouts = Rollouts.from_dataset(dataset, rows)
+    has_steps = rollouts.valid.any(axis=1)
+    failed = rollouts.outcome == 0
+    lengths = np.maximum(rollouts.lengths(), 1.0)
+    elapsed = np.where(rollouts.valid, rollouts.t / lengths[:, None], np.inf)
+    scores = monitor.score_trajectories(rollouts)
+
+    def rates(statistic: npt.NDArray[np.floating], quantile: float) -> dict[str, Any]:
+        fired = np.asarray(statistic > quantile, dtype=bool)
+        alarmed: npt.NDArray[np.bool_] = np.asarray(fired.any(axis=1))
+        first = np.argmax(fired, axis=1)
+        caught = alarmed & failed & has_steps
+        detection = rollouts.t[np.flatnonzero(caught), first[caught]] / lengths[caught]
+        ok, bad = ~failed & has_steps, failed & has_steps
+        return {
+            "false_alarm_rate": float(alarmed[ok].mean()) if ok.any() else None,
+            "failures_caught": float(alarmed[bad].mean()) if bad.any() else None,
+            "detection_time": float(np.median(detection)) if detection.size else None,
+            "episodes_alarmed": int(alarmed.sum()),
+        }
+
+    statistic = monitor.alarm_statistic(rollouts)
+    curves = {"alarm": _running_max_auc(np.where(np.isfinite(statistic), statistic, np.nan), elapsed, failed)}
+    for name, values in scores.items():
+        if np.isfinite(values).any():
+            curves[name] = _running_max_auc(values, elapsed, failed)
+    report: dict[str, Any] = {
+        "alpha": float(monitor.alpha),
+        **rates(statistic, monitor.band_.quantile_),
+        "alarm_signals": list(monitor.alarm_signals_),
+        "successes": int((~failed & has_steps).sum()),
+        "failures": int((failed & has_steps).sum()),
+        "roc_auc_times": list(MONITOR_TIMES),
+        "roc_auc_by_time": curves,
+    }
+    if monitor.probe_band_ is not None:
+        probe = monitor._running(monitor.probe_band_, scores[PROBE][..., None], rollouts)
+        report["probe_baseline"] = rates(probe, monitor.probe_band_.quantile_)
+    return report
+
+
+def monitor_plot(report: dict[str, Any], path: Path) -> Path:
+    """ROC-AUC of each signal's running max against normalised time (SAFE's accuracy-vs-time figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(5, 3.5))
+    for name, curve in report["roc_auc_by_time"].items():
+        points = [(t, v) for t, v in zip(report["roc_auc_times"], curve, strict=True) if v is not None]
+        if points:
+            axis.plot(*zip(*points, strict=True), marker="o", label=name)
+    axis.set_xlabel("normalised time (env step / episode length)")
+    axis.set_ylabel("ROC-AUC of the running max")
+    axis.set_ylim(0.0, 1.02)
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def evaluate_dataset(
+    bundle_path: str | Path, name: str, dataset_path: str | Path, monitor: bool = False
+) -> dict[str, Any]:
+    """One column of Table II: the bundle on one dataset (its validation episodes when it is the bundle's own);
+    with ``monitor``, also the run-time monitor's ``monitor`` object (:func:`monitor_metrics`)."""
     from detector.dataset import DatasetError, load_dataset
 
     dataset = load_dataset(dataset_path)
@@ -140,6 +245,10 @@ def evaluate_dataset(bundle_path: str | Path, name: str, dataset_path: str | Pat
         from detector.decision import rules_side_by_side
 
         result["rules"] = rules_side_by_side(bundle, dataset, rows)
+    if monitor:
+        if not dataset.has_steps:
+            raise DatasetError("steps_z_vis", f"{name}: --monitor needs the dataset's per-step arrays")
+        result["monitor"] = monitor_metrics(bundle, dataset, rows)
     return {
         "name": name,
         "bundle_id": bundle.bundle_id,

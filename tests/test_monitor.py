@@ -236,3 +236,97 @@ def test_step_arrays_round_trip_and_are_validated(tmp_path, rollouts_dataset) ->
     negative = {**ds.step_arrays(), "steps_action_disagreement": -np.ones_like(ds.steps_action_disagreement)}
     with pytest.raises(DatasetError, match="steps_action_disagreement"):
         save_dataset(tmp_path / "x.npz", **common, steps=negative)
+
+
+# ----------------------------------------------------------------------------- bundle, calibrate, evaluate
+
+
+def _att(*argv: str) -> int:
+    from tools.cli import main
+
+    return main(list(argv))
+
+
+def test_calibrate_monitor_into_the_bundle_and_evaluate_it(tmp_path, rollouts_dataset, capsys) -> None:
+    import json
+
+    from detector.bundle import MONITOR_FILE, BundleError, CalibrationBundle
+
+    ds = rollouts_dataset.subset(np.arange(320))  # smaller: two calibrations run here
+    data = save_dataset(
+        tmp_path / "d.npz",
+        z_vis=ds.z_vis,
+        z_text=ds.z_text,
+        outcome=ds.outcome,
+        episode_id=ds.episode_id,
+        suite=ds.suite,
+        variant=ds.variant,
+        meta=ds.meta,
+        z_text_think=ds.z_text_think,
+        steps=ds.step_arrays(),
+    )
+    out = tmp_path / "bundle"
+    argv = ("calibrate", "--dataset", str(data), "--out", str(out), "--monitor", "--alpha", "0.1")
+    assert _att(*argv) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    entry = manifest["monitor"]
+    assert entry["params"]["alpha"] == 0.1 and entry["calibration_rows"] == "MLP split successes"
+    assert entry["alarm_signals"] == ["gmm_fused", "knn_vision", DISAGREEMENT]
+    assert MONITOR_FILE in manifest["files"]
+    bundle = CalibrationBundle.load(out)
+    assert bundle.monitor is not None and bundle.monitor.band_.quantile_ == pytest.approx(
+        entry["band_quantile"]
+    )
+    capsys.readouterr()
+    report_dir = tmp_path / "report"
+    assert (
+        _att(
+            "evaluate", "--bundle", str(out), "--dataset", str(data), "--report", str(report_dir), "--monitor"
+        )
+        == 0
+    )
+    report = json.loads((report_dir / "report.json").read_text())["monitor"]
+    assert report["alpha"] == 0.1
+    n_ok = report["successes"]
+    assert report["false_alarm_rate"] <= 0.1 + 3 * math.sqrt(0.09 / n_ok)
+    assert report["failures_caught"] > 0.8 and 0.0 <= report["detection_time"] <= 1.0
+    assert len(report["roc_auc_by_time"]["alarm"]) == 10 and report["roc_auc_by_time"]["alarm"][-1] > 0.9
+    assert set(report["probe_baseline"]) >= {"false_alarm_rate", "failures_caught"}
+    assert (report_dir / "monitor_auc.png").stat().st_size > 0
+    # A bundle without a monitor: --monitor is a clear error; a tampered monitor file fails the checksum.
+    plain = tmp_path / "plain"
+    assert _att("calibrate", "--dataset", str(data), "--out", str(plain)) == 0
+    assert "monitor" not in json.loads((plain / "manifest.json").read_text())
+    assert CalibrationBundle.load(plain).monitor is None
+    assert (
+        _att(
+            "evaluate",
+            "--bundle",
+            str(plain),
+            "--dataset",
+            str(data),
+            "--report",
+            str(report_dir),
+            "--monitor",
+        )
+        == 2
+    )
+    (out / MONITOR_FILE).write_bytes((out / MONITOR_FILE).read_bytes()[:-8])
+    with pytest.raises(BundleError, match="monitor.safetensors sha256"):
+        CalibrationBundle.load(out)
+
+
+def test_calibrate_monitor_needs_the_step_arrays(tmp_path, rollouts_dataset, caplog) -> None:
+    ds = rollouts_dataset.subset(np.arange(200))
+    data = save_dataset(
+        tmp_path / "d.npz",
+        z_vis=ds.z_vis,
+        z_text=ds.z_text,
+        outcome=ds.outcome,
+        episode_id=ds.episode_id,
+        suite=ds.suite,
+        variant=ds.variant,
+        meta=ds.meta,
+    )
+    assert _att("calibrate", "--dataset", str(data), "--out", str(tmp_path / "b"), "--monitor") == 2
+    assert "steps_z_vis" in caplog.text
