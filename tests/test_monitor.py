@@ -117,6 +117,14 @@ def test_band_follows_the_time_varying_scores_and_names_its_inputs() -> None:
 # ----------------------------------------------------------------------------- the monitor
 
 
+def _false_alarm_bound(alpha: float, n_calibration: int, n_fresh: int) -> float:
+    """alpha plus 3 standard deviations of one calibration draw's false-alarm rate on n_fresh successes: the
+    draw's coverage is Beta(k, n + 1 - k)-distributed, and the fresh episodes add their binomial noise."""
+    k = math.ceil((n_calibration + 1) * (1 - alpha))
+    beta_var = k * (n_calibration + 1 - k) / ((n_calibration + 1) ** 2 * (n_calibration + 2))
+    return alpha + 3 * math.sqrt(beta_var + alpha * (1 - alpha) / n_fresh)
+
+
 @pytest.fixture(scope="module")
 def rollouts_dataset():
     return add_step_arrays(make_three_regime_dataset(n=500, seed=3), seed=3)
@@ -139,7 +147,7 @@ def test_monitor_alarms_on_failures_and_rarely_on_successes(fitted) -> None:
     fired = (statistic > monitor.band_.quantile_).any(axis=1)
     successes, failures = held_out.outcome == 1, held_out.outcome == 0
     n_ok = int(successes.sum())
-    assert fired[successes].mean() <= 0.1 + 3 * math.sqrt(0.1 * 0.9 / n_ok)
+    assert fired[successes].mean() <= _false_alarm_bound(0.1, monitor.band_.n_calibration_, n_ok)
     assert fired[failures].mean() > 0.8  # the synthetic failures leave the successes' path
     scores = monitor.score_trajectories(held_out)
     assert np.isnan(scores["gmm_fused"][~held_out.valid]).all()
@@ -287,8 +295,16 @@ def test_calibrate_monitor_into_the_bundle_and_evaluate_it(tmp_path, rollouts_da
     )
     report = json.loads((report_dir / "report.json").read_text())["monitor"]
     assert report["alpha"] == 0.1
-    n_ok = report["successes"]
-    assert report["false_alarm_rate"] <= 0.1 + 3 * math.sqrt(0.09 / n_ok)
+    # The report is the library's evaluation of the loaded bundle on its validation rows (coverage itself is
+    # tested over many seeds above; one small calibration draw says little about it).
+    from detector.evaluation import evaluation_rows, monitor_metrics
+
+    loaded = load_dataset(data)
+    expected = monitor_metrics(bundle, loaded, evaluation_rows(bundle, loaded)[0])
+    assert report == json.loads(json.dumps(expected))
+    assert report["false_alarm_rate"] <= _false_alarm_bound(
+        0.1, entry["band_calibration_successes"], report["successes"]
+    )
     assert report["failures_caught"] > 0.8 and 0.0 <= report["detection_time"] <= 1.0
     assert len(report["roc_auc_by_time"]["alarm"]) == 10 and report["roc_auc_by_time"]["alarm"][-1] > 0.9
     assert set(report["probe_baseline"]) >= {"false_alarm_rate", "failures_caught"}
