@@ -160,6 +160,8 @@ class Backbone:
         self._lock = threading.RLock()
         self._features: OrderedDict[tuple[str, str], list[torch.Tensor]] = OrderedDict()
         self._pending: list[torch.Tensor] | None = None
+        # While a chunk is predicted: the vision features the policy used, per camera (pooled into its z_vis).
+        self._captured: list[torch.Tensor] | None = None
         self.vision_forward_count = 0
         self.policy.eval()
         self.image_keys = [
@@ -222,6 +224,12 @@ class Backbone:
         return self._vision_hidden(pixel_values)
 
     def _policy_vision(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        hidden = self._cached_or_own_vision(pixel_values)
+        if self._captured is not None:
+            self._captured.append(hidden)
+        return hidden
+
+    def _cached_or_own_vision(self, pixel_values: torch.Tensor) -> torch.Tensor:
         if self._pending:
             cached = self._pending.pop(0)
             if cached.shape[0] == pixel_values.shape[0]:
@@ -351,6 +359,15 @@ class Backbone:
     @torch.no_grad()
     def predict_chunk(self, episode_id: str, observation: DecodedObservation) -> tuple[np.ndarray, bool]:
         """(actions float32 (chunk_size, action_dim), whether the vision features came from an Embed pass)."""
+        actions, reused, _ = self.predict_chunk_with_vision(episode_id, observation)
+        return actions, reused
+
+    @torch.no_grad()
+    def predict_chunk_with_vision(
+        self, episode_id: str, observation: DecodedObservation
+    ) -> tuple[np.ndarray, bool, np.ndarray | None]:
+        """``predict_chunk`` and the observation's z_vis (1, D_v), pooled from the vision features the chunk used
+        (Embed's, when shared): the run-time monitor's input at no second vision pass. None if none was seen."""
         batch = self.to_batch(observation)
         with self._lock:
             cached = (
@@ -360,6 +377,7 @@ class Backbone:
             )
             self.policy.reset()  # one observation step per call; the service keeps episodes apart
             self._pending = list(cached) if cached is not None else None
+            self._captured = []
             try:
                 noise = self._noise()
                 kwargs = {"noise": noise} if noise is not None else {}
@@ -367,9 +385,18 @@ class Backbone:
             finally:
                 reused = cached is not None and not self._pending
                 self._pending = None
+                captured, self._captured = self._captured, None
             actions = self.postprocessor(actions)
         out = actions[0].detach().float().cpu().numpy()
-        return out, reused
+        # The real cameras come first (lerobot appends its empty padding cameras after them); every real camera
+        # is present (to_batch requires it), so each counts in the mean as in Embed.
+        n = len(self.image_keys)
+        z_vis = None
+        if len(captured) >= n:
+            per_camera = captured[:n]
+            masks = [torch.ones(h.shape[0], dtype=torch.bool) for h in per_camera]
+            z_vis = vision_embedding(per_camera, masks).float().cpu().numpy().astype(np.float32)
+        return out, reused, z_vis
 
     def reset_episode(self, episode_id: str) -> None:
         with self._lock:

@@ -54,6 +54,21 @@ class SyntheticBackbone:
     embeddings: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     # instruction -> (enriched instruction, z_text of it (Dt,)); other instructions: Think does not parse.
     thoughts: dict[str, tuple[str, np.ndarray]] = field(default_factory=dict)
+    # scene_key(observation) -> offset (Dv,) added to its z_vis: a scene that changed mid-episode (an object
+    # moved), seen alike by Embed and by the policy's z_vis (one vision pass, as the real backbone).
+    scene_offsets: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @staticmethod
+    def scene_key(images: Mapping[str, np.ndarray]) -> str:
+        """Identifies an observation's frames (a digest of the first camera's pixels)."""
+        first = images[sorted(images)[0]]
+        return hashlib.sha256(np.ascontiguousarray(first).tobytes()).hexdigest()[:16]
+
+    def vision_of(self, instruction: str, images: Mapping[str, np.ndarray]) -> np.ndarray:
+        """z_vis (Dv,) of an observation: the instruction's table entry plus its scene's offset, if any."""
+        z_vis = self.embedding_of(instruction)[0]
+        offset = self.scene_offsets.get(self.scene_key(images)) if self.scene_offsets else None
+        return z_vis if offset is None else (z_vis + np.asarray(offset, np.float32)).astype(np.float32)
 
     @property
     def spec(self) -> ObservationSpec:
@@ -143,7 +158,8 @@ class SyntheticEmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
             rows = []
             for i, obs in enumerate(request.observations):
                 decoded = observation_from_proto(obs, self.backbone.spec, field=f"observations[{i}]")
-                rows.append(self.backbone.embedding_of(decoded.instruction))
+                z_text = self.backbone.embedding_of(decoded.instruction)[1]
+                rows.append((self.backbone.vision_of(decoded.instruction, decoded.images), z_text))
             z_vis = np.stack([r[0] for r in rows])
             z_text = np.stack([r[1] for r in rows])
             from detector import fuse
@@ -224,8 +240,9 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
             n = request.chunk_length or self.backbone.chunk_length
             actions = np.zeros((n, self.backbone.action_dim), np.float32)
             actions[:, -1] = -1.0  # gripper open
+            z_vis = self.backbone.vision_of(decoded.instruction, decoded.images)
             self.controls.finish("PredictChunk")
-            return policy_pb2.PredictChunkResponse(actions=to_proto(actions))
+            return policy_pb2.PredictChunkResponse(actions=to_proto(actions), z_vis=to_proto(z_vis[None, :]))
 
     def GetBackboneInfo(
         self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext

@@ -215,3 +215,16 @@ def test_config_validation():
         BackboneConfig(checkpoint="x", vlm_dtype="float16")
     with pytest.raises(ValueError, match="checkpoint"):
         load_backbone(BackboneConfig())
+
+
+def test_the_chunks_z_vis_for_the_monitor_comes_from_the_shared_vision_pass(tiny_backbone):
+    obs = make_observation(11)
+    tiny_backbone.embed([obs], ["ep-monitor"])
+    z_embed = tiny_backbone.embed([obs])[0]
+    before = tiny_backbone.vision_forward_count
+    _, reused, z_vis = tiny_backbone.predict_chunk_with_vision("ep-monitor", obs)
+    assert reused and tiny_backbone.vision_forward_count == before  # no second vision pass for the monitor
+    np.testing.assert_allclose(z_vis, z_embed, rtol=1e-5, atol=1e-6)
+    _, reused, own = tiny_backbone.predict_chunk_with_vision("ep-other", obs)
+    assert not reused and tiny_backbone.vision_forward_count == before + 2
+    np.testing.assert_allclose(own, z_embed, rtol=1e-4, atol=1e-5)

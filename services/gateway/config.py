@@ -37,6 +37,13 @@ class GatewayServiceConfig:
             "empty: $ATT_CACHE_DIR/bundles"
         },
     )
+    monitor_bundle: str = field(
+        default="",
+        metadata={
+            "help": "a calibration bundle with a run-time monitor (att calibrate --monitor): every Step of an "
+            "acting episode is scored and an alarm acts by settings.on_alarm; empty: no monitor"
+        },
+    )
     think_timeout_s: float = field(
         default=120.0, metadata={"help": "deadline of a Think call with route_in_process, seconds"}
     )

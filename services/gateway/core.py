@@ -9,7 +9,9 @@ instruction; on Abstain it is dropped and the policy's episode Reset, and after 
 instruction the episode is Reset and asked again.
 Fail-safe: if embedding, scoring or router is unreachable or past its deadline, the episode Abstains with the
 reason (or, configured so, the call fails); the first chunk failing also Abstains. Act needs the router's Act.
-Step: only for acting episodes; a policy failure ends that episode, others go on.
+Step: only for acting episodes; a policy failure ends that episode, others go on. With a run-time monitor
+(services/gateway/monitoring.py), each Step's observation is scored from the z_vis the policy's chunk came with
+and an alarm stops, Thinks or is logged (``on_alarm``).
 EndEpisode: records the first-timestep embeddings and the outcome of acted episodes in the episode store,
 and Resets the policy's state of the episode (expiry too).
 Episodes not touched for ``episode_ttl_s`` expire; ended ones are remembered for a while to answer precisely.
@@ -32,6 +34,7 @@ from att_wire.observation import DecodedObservation, ObservationSpec, observatio
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError, PeerFailure
 from services.common.think import ThinkTrace
+from services.gateway.monitoring import MONITOR_REASON, ON_ALARM, EpisodeWatch, MonitorVerdict, verdict
 from services.gateway.store import EpisodeRecord, EpisodeStore, StoreWriteError
 
 logger = logging.getLogger(__name__)
@@ -75,6 +78,7 @@ class EpisodeState(enum.Enum):
     ACTING = "acting"
     ABSTAINED = "abstained"
     POLICY_FAILED = "policy_failed"
+    MONITOR_STOPPED = "monitor_stopped"  # the run-time monitor's alarm ended it (on_alarm stop or think)
     ENDED = "ended"
 
 
@@ -128,6 +132,10 @@ class EmbeddingPeer(Protocol):
         self, observation: WireObservation, episode_id: str, timeout_s: float
     ) -> tuple[np.ndarray, np.ndarray, str]:
         """(z_vis (1, Dv), z_text (1, Dt), backbone_id)."""
+        ...
+
+    def think(self, observation: WireObservation, timeout_s: float) -> tuple[str, np.ndarray | None]:
+        """Embedding.Think on an observation: (enriched instruction, its z_text (1, Dt)); None when unparsed."""
         ...
 
     def start_embed(
@@ -184,6 +192,17 @@ class PolicyPeer(Protocol):
         """A chunk for ``observation`` with ``instruction`` in place of its own (the same, or Think's)."""
         ...
 
+    def predict_chunk_with_vision(
+        self,
+        episode_id: str,
+        observation: WireObservation,
+        instruction: str,
+        chunk_length: int,
+        timeout_s: float,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``predict_chunk`` and the z_vis (1, Dv) pooled from the chunk's own vision pass (None if not sent)."""
+        ...
+
     def start_predict_chunk(
         self, episode_id: str, observation: WireObservation, chunk_length: int, timeout_s: float
     ) -> PendingChunk:
@@ -230,6 +249,20 @@ class GatewaySettings:
         default=0.1,
         metadata={"help": "seconds kept from the caller's deadline to answer Abstain if a peer hangs"},
     )
+    on_alarm: str = field(
+        default="stop",
+        metadata={
+            "help": "what a run-time monitor alarm does (a bundle with a monitor given): 'stop' (end the episode "
+            "with Abstain, reason monitor), 'think' (the episode's one Think, re-score, go on or stop), 'log'"
+        },
+    )
+    monitor_actions_per_chunk: int = field(
+        default=0,
+        metadata={
+            "help": "actions the robot executes of each chunk, for the monitor's env-step count and chunk "
+            "disagreement; 0 = the whole chunk"
+        },
+    )
     speculative_first_chunk: bool = field(
         default=False,
         metadata={
@@ -262,6 +295,10 @@ class GatewaySettings:
             )
         if self.chunk_length < 0:
             raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
+        if self.on_alarm not in ON_ALARM:
+            raise ValueError(f"on_alarm: must be one of {', '.join(ON_ALARM)}, got {self.on_alarm!r}")
+        if self.monitor_actions_per_chunk < 0:
+            raise ValueError(f"monitor_actions_per_chunk: must be >= 0, got {self.monitor_actions_per_chunk}")
         if not 0 <= self.answer_margin_s < self.embed_timeout_s:
             raise ValueError(f"answer_margin_s: must be in [0, embed_timeout_s), got {self.answer_margin_s}")
 
@@ -293,6 +330,7 @@ class Episode:
     policy_failure: str = ""  # what the policy's failure said, once it ended the episode at a Step
     outcome: str = ""
     owner: str = ""  # who started it, for the per-owner quota (the caller's token name or host)
+    watch: EpisodeWatch | None = None  # the run-time monitor's state, when one watches this episode
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
 
@@ -308,13 +346,15 @@ class StartResult:
     failure: PeerFailure | None = None  # embedding unavailable, policy deadline, ... when a failure decided
     # The speculative first chunk: "" (none started), "used" (it is first_chunk), "discarded".
     speculation: str = ""
+    monitored: bool = False  # the run-time monitor watches its Steps
 
 
 @dataclass
 class StepResult:
-    actions: np.ndarray
+    actions: np.ndarray | None  # None when the monitor stopped the episode at this Step
     step_index: int
     timings: StageTimings
+    monitor: MonitorVerdict | None = None
 
 
 @dataclass
@@ -392,6 +432,7 @@ class Gateway:
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
         on_episode_closed: Callable[[str], None] | None = None,
+        monitor: Any = None,
     ):
         self.embedding = embedding
         self.router = router
@@ -403,6 +444,7 @@ class Gateway:
         self.clock = clock
         self.wall_clock = wall_clock
         self.on_episode_closed = on_episode_closed or (lambda outcome: None)
+        self.monitor = monitor  # detector.monitor.StepMonitor of the monitor bundle, or None
         self._episodes: dict[str, Episode] = {}
         self._open = 0  # episodes in the table that have not ended (kept, not counted, per StartEpisode)
         # Per owner: open episodes plus StartEpisodes under way (counted when admitted, so parallel starts of one
@@ -707,6 +749,7 @@ class Gateway:
             enriched_instruction=verdict.think.enriched_instruction if verdict is not None else "",
             owner=start.owner,
         )
+        monitored = self._watch(episode, start.first_chunk)
         with self._lock:
             self._episodes[start.episode_id] = episode
             self._open += 1
@@ -721,6 +764,7 @@ class Gateway:
             start.timings,
             start.failure,
             start.speculation,
+            monitored,
         )
 
     # ---- Step ----------------------------------------------------------------------------------------------
@@ -738,17 +782,25 @@ class Gateway:
                     "observation.instruction: differs from the episode's instruction (its routing decision covers only that one)"
                 )
             t = time.perf_counter()
+            z_vis = None
             try:
-                actions = check_chunk(
-                    self.policy.predict_chunk(
+                if ep.watch is None:
+                    chunk = self.policy.predict_chunk(
                         episode_id,
                         observation,
                         ep.policy_instruction,
                         self.settings.chunk_length,
                         self._timeout(deadline, self.settings.policy_timeout_s),
-                    ),
-                    self.action_dim,
-                )
+                    )
+                else:  # the chunk's own vision pass gives the monitor its z_vis
+                    chunk, z_vis = self.policy.predict_chunk_with_vision(
+                        episode_id,
+                        observation,
+                        ep.policy_instruction,
+                        self.settings.chunk_length,
+                        self._timeout(deadline, self.settings.policy_timeout_s),
+                    )
+                actions = check_chunk(chunk, self.action_dim)
             except PeerError as exc:
                 if exc.kind == "invalid":
                     raise ValueError(exc.remote_detail) from None
@@ -761,9 +813,89 @@ class Gateway:
             ep.steps += 1
             ep.last_seen = self.clock()
             step_index = ep.steps
+            monitored = None
+            if ep.watch is not None:
+                monitored = self._monitor_step(ep, observation, z_vis, actions, deadline)
         return StepResult(
-            actions, step_index, StageTimings(policy=policy_s, total=time.perf_counter() - start)
+            None if monitored is not None and monitored.stopped else actions,
+            step_index,
+            StageTimings(policy=policy_s, total=time.perf_counter() - start),
+            monitored,
         )
+
+    # ---- the run-time monitor ------------------------------------------------------------------------------
+    def _watch(self, episode: Episode, first_chunk: np.ndarray | None) -> bool:
+        """Start watching an acting episode (a monitor loaded and the episode's text embedding known)."""
+        if self.monitor is None or episode.state is not EpisodeState.ACTING or episode.z_text is None:
+            return False
+        episode.watch = EpisodeWatch(self.monitor, episode.z_text, self.settings.monitor_actions_per_chunk)
+        if episode.z_text_think is not None:
+            episode.watch.think_ran = True  # the episode's one Think ran at the start
+        if first_chunk is not None:
+            episode.watch.handed_out(first_chunk)
+        return True
+
+    def _monitor_step(
+        self,
+        ep: Episode,
+        observation: WireObservation,
+        z_vis: np.ndarray | None,
+        actions: np.ndarray,
+        deadline: Deadline,
+    ) -> MonitorVerdict:
+        """Score the Step's observation and act on an alarm (on_alarm); called with the episode's lock held."""
+        watch = ep.watch
+        if watch is None:  # only called for watched episodes
+            raise RuntimeError("episode is not watched")
+        try:
+            step = watch.score(z_vis, actions)
+        except ValueError as exc:  # a z_vis of the wrong size from the policy: no score, say so
+            step, reason = None, f"monitor could not score this step: {exc}"
+        else:
+            reason = (
+                "" if step is not None else "the policy sent no z_vis: the monitor could not score this step"
+            )
+        if step is None or not step.fired:
+            watch.handed_out(actions)
+            return verdict(self.monitor, step, "continue", reason)
+        watch.alarms += 1
+        fired = ", ".join(step.fired_signals)
+        action = self.settings.on_alarm
+        if action == "log":
+            watch.handed_out(actions)
+            return verdict(self.monitor, step, "log", f"monitor alarm ({fired}), logged only")
+        if action == "think" and not watch.think_ran and z_vis is not None:
+            watch.think_ran = True
+            try:
+                enriched, z_text = self.embedding.think(
+                    observation, self._timeout(deadline, self.settings.route_timeout_s)
+                )
+            except PeerError as exc:
+                return self._monitor_stop(ep, step, f"monitor alarm ({fired}); Think failed: {exc}")
+            if z_text is None:
+                return self._monitor_stop(ep, step, f"monitor alarm ({fired}); Think did not parse")
+            again = watch.rescore_with_text(np.asarray(z_text).reshape(-1), z_vis, actions)
+            ep.z_text_think = np.asarray(z_text, dtype=np.float32).reshape(-1)
+            ep.enriched_instruction = enriched
+            if not again.fired:
+                watch.handed_out(actions)
+                # The scores are the re-scored step's; fired says the alarm went off at this step (and why).
+                passed = verdict(
+                    self.monitor, again, "think", f"monitor alarm ({fired}); after Think the step passes"
+                )
+                return replace(passed, fired=True, fired_signals=step.fired_signals)
+            return self._monitor_stop(
+                ep, again, f"monitor alarm ({fired}); after Think still ({', '.join(again.fired_signals)})"
+            )
+        why = "the episode's one Think already ran" if action == "think" else "on_alarm stop"
+        return self._monitor_stop(ep, step, f"monitor alarm ({fired}); {why}")
+
+    def _monitor_stop(self, ep: Episode, step: Any, detail: str) -> MonitorVerdict:
+        ep.state = EpisodeState.MONITOR_STOPPED
+        ep.decision = Decision.ABSTAIN
+        ep.reason = f"{MONITOR_REASON}: {detail}"
+        logger.info("episode %s stopped by the monitor at step %d: %s", ep.episode_id, ep.steps, detail)
+        return verdict(self.monitor, step, "stop", ep.reason)
 
     @staticmethod
     def _check_can_step(ep: Episode) -> None:
@@ -776,6 +908,10 @@ class Gateway:
         if ep.state is EpisodeState.POLICY_FAILED:
             raise EpisodeStateError(
                 f"episode_id: episode {ep.episode_id} ended after a policy failure: {ep.policy_failure}"
+            )
+        if ep.state is EpisodeState.MONITOR_STOPPED:
+            raise EpisodeStateError(
+                f"episode_id: episode {ep.episode_id} was stopped by the monitor at step {ep.steps} ({ep.reason})"
             )
         raise EpisodeStateError(f"episode_id: episode {ep.episode_id} has ended ({ep.outcome})")
 
@@ -835,6 +971,9 @@ class Gateway:
                             ended_at=self.wall_clock(),
                         )
                     )
+            elif ep.state is EpisodeState.MONITOR_STOPPED:
+                outcome = "monitor_stopped"
+                reason = f"stopped by the monitor at step {ep.steps}: {ep.reason}"
             elif ep.state is EpisodeState.ABSTAINED:
                 outcome = "abstained"
                 reason = "the episode abstained: the policy never ran, so its outcome says nothing about the policy"

@@ -52,6 +52,19 @@ class GrpcEmbeddingPeer:
             )
         )
 
+    def think(self, observation: tensor_pb2.Observation, timeout_s: float) -> tuple[str, np.ndarray | None]:
+        """Embedding.Think on ``observation``: (enriched instruction, its z_text (1, Dt)), z_text None unparsed."""
+        request = embedding_pb2.ThinkRequest(observation=observation)
+        response = call_reconnecting(
+            self.channel, "think", timeout_s, lambda t: self.stub.Think(request, timeout=t)
+        )
+        if not response.parsed or not response.HasField("z_text"):
+            return "", None
+        try:
+            return response.enriched_instruction, from_proto(response.z_text, "z_text", ndim=2)
+        except ValueError as exc:
+            raise PeerError("think", "failed", f"malformed response: {exc}") from None
+
     def start_embed(
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
     ) -> GrpcPendingEmbed:
@@ -293,15 +306,41 @@ class GrpcPolicyPeer:
         chunk_length: int,
         timeout_s: float,
     ) -> np.ndarray:
+        return _actions(self._predict(episode_id, observation, instruction, chunk_length, timeout_s))
+
+    def _predict(
+        self,
+        episode_id: str,
+        observation: tensor_pb2.Observation,
+        instruction: str,
+        chunk_length: int,
+        timeout_s: float,
+    ) -> policy_pb2.PredictChunkResponse:
         request = policy_pb2.PredictChunkRequest(
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
         request.observation.instruction = instruction  # the robot's own, or the enriched one after Think
-        return _actions(
-            call_reconnecting(
-                self.channel, "policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t)
-            )
+        return call_reconnecting(
+            self.channel, "policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t)
         )
+
+    def predict_chunk_with_vision(
+        self,
+        episode_id: str,
+        observation: tensor_pb2.Observation,
+        instruction: str,
+        chunk_length: int,
+        timeout_s: float,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The chunk and the z_vis (1, Dv) the policy pooled from its own vision pass (None if it sent none)."""
+        response = self._predict(episode_id, observation, instruction, chunk_length, timeout_s)
+        if not response.HasField("z_vis"):
+            return _actions(response), None
+        try:
+            z_vis = from_proto(response.z_vis, "z_vis", ndim=2)
+        except ValueError as exc:
+            raise PeerError("policy", "failed", f"malformed response: {exc}") from None
+        return _actions(response), z_vis
 
     def start_predict_chunk(
         self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float

@@ -25,6 +25,7 @@ from services.common.security import peer_channel_security
 from services.common.server import ServerHandle, build_server, serve_forever
 from services.gateway.config import GatewayServiceConfig
 from services.gateway.core import Gateway
+from services.gateway.monitoring import load_monitor
 from services.gateway.peers import (
     GrpcEmbeddingPeer,
     GrpcPolicyPeer,
@@ -130,6 +131,12 @@ def build_gateway_server(
         info.state_dim = spec.state_dim or 0
         info.action_dim = policy_info.action_dim
         metrics = GatewayMetrics(registry)
+        monitor = None
+        if config.monitor_bundle:
+            monitor = load_monitor(
+                config.monitor_bundle, info.vision_dim, info.text_dim, embedding_info.backbone_id
+            )
+            logger.info("run-time monitor on (alpha %s, on_alarm %s)", monitor.alpha, settings.on_alarm)
         router: InProcessRouterPeer | GrpcRouterPeer = (
             GrpcRouterPeer(channels["router"]) if local_router is None else InProcessRouterPeer(local_router)
         )
@@ -143,6 +150,7 @@ def build_gateway_server(
             store=EpisodeStore(config.episode_store) if config.episode_store else None,
             clock=clock,
             on_episode_closed=lambda outcome: metrics.episodes_of(outcome).inc(),
+            monitor=monitor,
         )
         servicer = GatewayServicer(gateway, metrics, info)
 

@@ -4,6 +4,7 @@ its metrics and the conversions of the core's results to their answers."""
 from __future__ import annotations
 
 import functools
+import math
 
 import grpc
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
@@ -26,6 +27,7 @@ from services.gateway.core import (
     StartResult,
     TooManyEpisodes,
 )
+from services.gateway.monitoring import MonitorVerdict
 
 STAGES = ("embed", "score", "route", "think", "policy", "total")
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
@@ -37,7 +39,11 @@ ERRORS = {
 OUTCOMES = {gateway_pb2.EPISODE_OUTCOME_SUCCESS: True, gateway_pb2.EPISODE_OUTCOME_FAILURE: False}
 # The label values the gateway's metrics can take, each series exported at zero from startup (rate() and the
 # dashboard work before the first episode). Failures: the gateway's peers, and those the router relays.
-EPISODE_OUTCOMES = ("success", "failure", "abstained", "policy_failed", "expired")
+EPISODE_OUTCOMES = ("success", "failure", "abstained", "policy_failed", "monitor_stopped", "expired")
+MONITOR_SIGNALS = ("gmm_fused", "knn_vision", "action_disagreement")
+MONITOR_ACTIONS = ("log", "think", "stop")
+# The monitor's standardised score (s - c) / sigma of its band: q (the alarm level) sits near 2 to 4.
+MONITOR_SCORE_BUCKETS = (-2.0, -1.0, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0, 10.0)
 THINK_RESOLUTIONS = (Decision.ACT, Decision.ABSTAIN)
 SPECULATION_RESULTS = ("used", "discarded")
 FAILSAFE_PEERS = ("embedding", "router", "policy", "scoring", "think")
@@ -73,7 +79,23 @@ def start_result_to_proto(result: StartResult) -> gateway_pb2.StartEpisodeRespon
         response.bundle_id = verdict.bundle_id
     if result.first_chunk is not None:
         to_proto(result.first_chunk, out=response.first_chunk)
+    response.monitored = result.monitored
     return response
+
+
+def monitor_verdict_to_proto(verdict: MonitorVerdict) -> gateway_pb2.MonitorVerdict:
+    stopped = verdict.stopped
+    return gateway_pb2.MonitorVerdict(
+        signal_names=verdict.signal_names,
+        scores=verdict.scores,
+        thresholds=verdict.thresholds,
+        fired=verdict.fired,
+        fired_signals=verdict.fired_signals,
+        action=verdict.action,
+        decision=decision_to_proto(Decision.ABSTAIN if stopped else Decision.ACT),
+        reason=verdict.reason,
+        progress=verdict.progress,
+    )
 
 
 class GatewayMetrics:
@@ -123,6 +145,19 @@ class GatewayMetrics:
             registry=registry,
         )
         self.open = Gauge("att_open_episodes", "Episodes currently open.", registry=registry)
+        self.monitor_alarms = Counter(
+            "att_monitor_alarms_total",
+            "Run-time monitor alarms, by the signal that fired (one per fired signal) and what the gateway did.",
+            ["signal", "action"],
+            registry=registry,
+        )
+        self.monitor_score = Histogram(
+            "att_monitor_score",
+            "The run-time monitor's standardised score per Step, by signal ((s - c) / sigma of its band).",
+            ["signal"],
+            buckets=MONITOR_SCORE_BUCKETS,
+            registry=registry,
+        )
 
         # labels() takes a lock and builds a key per call; every request asks for the same few children.
         self.stage_of = functools.cache(self.stage.labels)
@@ -142,6 +177,19 @@ class GatewayMetrics:
             self.episodes_of(outcome)
         for speculation in SPECULATION_RESULTS:
             self.speculative.labels(speculation)
+        for signal in MONITOR_SIGNALS:
+            self.monitor_score.labels(signal)
+            for action in MONITOR_ACTIONS:
+                self.monitor_alarms.labels(signal, action)
+
+    def observe_monitor(self, verdict: MonitorVerdict) -> None:
+        """One Step's monitor verdict: the standardised score of each signal, and an alarm's signals."""
+        for name, value in zip(verdict.signal_names, verdict.standardised, strict=True):
+            if math.isfinite(value):
+                self.monitor_score.labels(name).observe(value)
+        if verdict.fired:
+            for name in verdict.fired_signals:
+                self.monitor_alarms.labels(name, verdict.action).inc()
 
     def observe_stages(self, timings: StageTimings, stages: tuple[str, ...]) -> None:
         for stage in stages:
@@ -212,11 +260,15 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.INTERNAL), f"policy failed: {exc}")
         self.metrics.steps.inc()
         self.metrics.observe_stages(result.timings, ("policy",))
-        return gateway_pb2.StepResponse(
-            actions=to_proto(result.actions),
-            timings=timings_to_proto(result.timings),
-            step_index=result.step_index,
+        response = gateway_pb2.StepResponse(
+            timings=timings_to_proto(result.timings), step_index=result.step_index
         )
+        if result.actions is not None:
+            to_proto(result.actions, out=response.actions)
+        if result.monitor is not None:
+            self.metrics.observe_monitor(result.monitor)
+            response.monitor.CopyFrom(monitor_verdict_to_proto(result.monitor))
+        return response
 
     @handle_errors(extra=ERRORS)
     def EndEpisode(

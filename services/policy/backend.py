@@ -95,7 +95,14 @@ class LerobotPolicyBackend:
         self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
     ) -> tuple[np.ndarray, bool]:
         """The chunk, and whether its vision features were reused from an Embed pass (no vision forward)."""
+        actions, reused, _ = self.predict_chunk_with_vision(episode_id, observation, chunk_length)
+        return actions, reused
+
+    def predict_chunk_with_vision(
+        self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
+    ) -> tuple[np.ndarray, bool, np.ndarray | None]:
+        """``predict_chunk_traced`` and the observation's z_vis (1, D_v) from the same vision features."""
         n = resolve_chunk_length(chunk_length, self.chunk_length)
-        actions, reused = self.backbone.predict_chunk(episode_id, observation)
+        actions, reused, z_vis = self.backbone.predict_chunk_with_vision(episode_id, observation)
         self.last_reused_vision = reused
-        return np.ascontiguousarray(actions[:n], dtype=np.float32), reused
+        return np.ascontiguousarray(actions[:n], dtype=np.float32), reused, z_vis

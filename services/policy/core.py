@@ -33,10 +33,22 @@ class PolicyCore:
         self, episode_id: str, observation: DecodedObservation, chunk_length: int = 0
     ) -> tuple[np.ndarray, bool]:
         """(actions float32 (T, action_dim), whether vision features were reused from an Embed pass)."""
+        actions, reused, _ = self.predict_chunk_with_vision(episode_id, observation, chunk_length)
+        return actions, reused
+
+    def predict_chunk_with_vision(
+        self, episode_id: str, observation: DecodedObservation, chunk_length: int = 0
+    ) -> tuple[np.ndarray, bool, np.ndarray | None]:
+        """``predict_chunk`` and the observation's z_vis (1, D_v) from the chunk's own vision features (None
+        when the backend has no VLM): what the gateway's run-time monitor scores."""
         check_episode_id(episode_id)
         n = resolve_chunk_length(chunk_length, self.backend.info.chunk_length)
+        z_vis = None
+        with_vision = getattr(self.backend, "predict_chunk_with_vision", None)
         traced = getattr(self.backend, "predict_chunk_traced", None)
-        if traced is not None:
+        if with_vision is not None:
+            actions, reused, z_vis = with_vision(episode_id, observation, n)
+        elif traced is not None:
             actions, reused = traced(episode_id, observation, n)
         else:
             actions, reused = self.backend.predict_chunk(episode_id, observation, n), False
@@ -47,4 +59,4 @@ class PolicyCore:
             or not np.isfinite(actions).all()
         ):
             raise RuntimeError(f"backend returned actions of shape {actions.shape} (or non-finite values)")
-        return actions, reused
+        return actions, reused, z_vis

@@ -6,6 +6,7 @@ import logging
 from dataclasses import dataclass, field
 
 import grpc
+import numpy as np
 from prometheus_client import CollectorRegistry, Counter
 
 from att_wire.observation import ObservationSpec, observation_from_proto
@@ -86,9 +87,14 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         if not request.HasField("observation"):
             raise ValueError("observation: is required")
         observation = observation_from_proto(request.observation, self.spec, field="observation")
-        actions, reused = self.core.predict_chunk(request.episode_id, observation, int(request.chunk_length))
+        actions, reused, z_vis = self.core.predict_chunk_with_vision(
+            request.episode_id, observation, int(request.chunk_length)
+        )
         self.chunks.labels("shared" if reused else "own").inc()
-        return policy_pb2.PredictChunkResponse(actions=to_proto(actions), reused_vision_features=reused)
+        response = policy_pb2.PredictChunkResponse(actions=to_proto(actions), reused_vision_features=reused)
+        if z_vis is not None:
+            response.z_vis.CopyFrom(to_proto(np.asarray(z_vis, dtype=np.float32).reshape(1, -1)))
+        return response
 
     @handle_errors()
     def GetBackboneInfo(

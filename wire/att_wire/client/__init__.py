@@ -14,7 +14,14 @@ token=os.environ["ATT_TOKEN"])`` (add ``tls_cert`` / ``tls_key`` where the serve
 """
 
 from att_wire.client.embedding import EmbeddingClient
-from att_wire.client.gateway import EpisodeEnd, EpisodeNotActing, EpisodeStart, GatewayClient, RoutedPolicy
+from att_wire.client.gateway import (
+    EpisodeEnd,
+    EpisodeNotActing,
+    EpisodeStart,
+    GatewayClient,
+    MonitorStopped,
+    RoutedPolicy,
+)
 from att_wire.client.policy import PolicyClient
 from att_wire.client.router import RouteDecision, RouterClient
 from att_wire.client.scoring import BundleInfo, Scores, ScoringClient
@@ -26,6 +33,7 @@ __all__ = [
     "EpisodeNotActing",
     "EpisodeStart",
     "GatewayClient",
+    "MonitorStopped",
     "PolicyClient",
     "RouteDecision",
     "RouterClient",

@@ -74,6 +74,34 @@ def episode_start_from_proto(r: gateway_pb2.StartEpisodeResponse) -> EpisodeStar
     )
 
 
+class MonitorStopped(RuntimeError):
+    """The gateway's run-time monitor stopped the episode at this Step: no actions; hold position and end it.
+
+    ``step_index`` is the Step it stopped at, ``monitor`` the verdict (signal names, scores, thresholds, ...)."""
+
+    def __init__(self, episode_id: str, step_index: int, monitor: dict[str, Any]):
+        self.episode_id = episode_id
+        self.step_index = step_index
+        self.monitor = monitor
+        super().__init__(
+            f"episode {episode_id} stopped by the monitor at step {step_index}: {monitor['reason']}"
+        )
+
+
+def monitor_dict(m: gateway_pb2.MonitorVerdict) -> dict[str, Any]:
+    return {
+        "signal_names": tuple(m.signal_names),
+        "scores": np.array(m.scores, np.float32),
+        "thresholds": np.array(m.thresholds, np.float32),
+        "fired": m.fired,
+        "fired_signals": tuple(m.fired_signals),
+        "action": m.action,
+        "decision": decision_name(m.decision),
+        "reason": m.reason,
+        "progress": m.progress,
+    }
+
+
 class GatewayClient(ServiceClient):
     """The episode API. ``jpeg_quality`` sends camera frames as JPEG (needs Pillow) instead of raw bytes.
     ``tls_ca``, ``tls_cert``, ``tls_key`` and ``token`` (ChannelSecurity) as for every client."""
@@ -101,12 +129,14 @@ class GatewayClient(ServiceClient):
         return episode_start_from_proto(self.stub.StartEpisode(request, timeout=self.timeout_s))
 
     def step(self, episode_id: str, observation: Mapping[str, Any]) -> np.ndarray:
-        """The next action chunk, float32 (T, action_dim)."""
+        """The next action chunk, float32 (T, action_dim); MonitorStopped when the gateway's monitor stopped it."""
         request = gateway_pb2.StepRequest(
             episode_id=episode_id,
             observation=observation_dict_to_proto(observation, jpeg_quality=self.jpeg_quality),
         )
         response = self.stub.Step(request, timeout=self.timeout_s)
+        if response.HasField("monitor") and response.monitor.action == "stop":
+            raise MonitorStopped(episode_id, response.step_index, monitor_dict(response.monitor))
         return np.array(from_proto(response.actions, "actions", dtype="float32", ndim=2, finite=True))
 
     def end_episode(self, episode_id: str, success: bool) -> EpisodeEnd:

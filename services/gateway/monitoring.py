@@ -1,0 +1,132 @@
+"""The gateway's run-time monitor (issue #16): one :class:`EpisodeWatch` per acting episode (no grpc).
+
+At every Step the policy's chunk comes with the observation's z_vis, pooled from the vision features the chunk
+used (``PredictChunkResponse.z_vis``: no second vision pass). The watch scores it with the bundle's
+:class:`~detector.monitor.StepMonitor` (fused GMM and 1-NN at the episode's progress, the chunk disagreement)
+against the conformal band, and the gateway's ``on_alarm`` says what an alarm does: ``stop`` (the episode ends
+with Abstain, reason "monitor"), ``think`` (the episode's one Think on this frame, then the step re-scored with
+the enriched instruction's text embedding: on if it passes, stop if not) or ``log`` (reported only).
+
+Time: the env step of a Step's observation is the number of actions executed so far, counted as
+``actions_per_chunk`` per chunk handed out (0: the whole chunk); the same count tells which part of the previous
+chunk is still unexecuted for the chunk disagreement (NaN when it all ran).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from detector.monitor import MonitorEpisode, MonitorStep, StepMonitor, chunk_disagreement
+
+ON_ALARM = ("stop", "think", "log")
+MONITOR_REASON = "monitor"
+
+
+@dataclass(frozen=True)
+class MonitorVerdict:
+    """What the monitor made of one Step, and what the gateway did about it (``action``)."""
+
+    signal_names: tuple[str, ...]
+    scores: tuple[float, ...]
+    thresholds: tuple[float, ...]
+    fired: bool
+    fired_signals: tuple[str, ...]
+    action: str  # continue | log | think | stop
+    reason: str
+    progress: float
+    standardised: tuple[
+        float, ...
+    ] = ()  # (s - c) / sigma of the band per signal (NaN unknown): the histogram's
+    step: MonitorStep | None = field(default=None, repr=False)
+
+    @property
+    def stopped(self) -> bool:
+        return self.action == "stop"
+
+
+def load_monitor(path: str | Path, vision_dim: int, text_dim: int, backbone_id: str | None) -> StepMonitor:
+    """The run-time monitor of the bundle at ``path``; ValueError when it has none or does not fit the backbone."""
+    from detector.bundle import CalibrationBundle
+
+    bundle = CalibrationBundle.load(
+        path, backbone_id=backbone_id or None, vision_dim=vision_dim or None, text_dim=text_dim or None
+    )
+    if bundle.monitor is None:
+        raise ValueError(
+            f"monitor_bundle: bundle {bundle.bundle_id} has no monitor (att calibrate --monitor)"
+        )
+    return bundle.monitor
+
+
+class EpisodeWatch:
+    """One acting episode's monitor state: its text embedding, the last chunk and the env steps executed."""
+
+    def __init__(self, monitor: StepMonitor, z_text: np.ndarray, actions_per_chunk: int = 0) -> None:
+        self.monitor = monitor
+        self.episode: MonitorEpisode = monitor.start_episode(z_text)
+        self.actions_per_chunk = int(actions_per_chunk)
+        self.previous: np.ndarray | None = None
+        self.executed_before = 0  # env steps executed before the previous chunk
+        self.think_ran = False
+        self.alarms = 0
+
+    def _executed(self, chunk: np.ndarray) -> int:
+        n = len(chunk)
+        return n if self.actions_per_chunk <= 0 else min(n, self.actions_per_chunk)
+
+    def handed_out(self, chunk: np.ndarray) -> None:
+        """A chunk went to the robot (StartEpisode's or a Step's): its actions will run before the next Step."""
+        if self.previous is not None:
+            self.executed_before += self._executed(self.previous)
+        self.previous = np.asarray(chunk, dtype=np.float32)
+
+    @property
+    def env_step(self) -> int:
+        """The env step of the next Step's observation."""
+        if self.previous is None:
+            return self.executed_before
+        return self.executed_before + self._executed(self.previous)
+
+    def disagreement(self, new_chunk: np.ndarray) -> float:
+        if self.previous is None:
+            return math.nan
+        return chunk_disagreement(self.previous, self._executed(self.previous), new_chunk)
+
+    def score(self, z_vis: np.ndarray | None, new_chunk: np.ndarray) -> MonitorStep | None:
+        """The monitor's verdict on a Step's observation (None when the policy sent no z_vis)."""
+        if z_vis is None:
+            return None
+        return self.episode.step(np.asarray(z_vis).reshape(-1), self.env_step, self.disagreement(new_chunk))
+
+    def rescore_with_text(self, z_text: np.ndarray, z_vis: np.ndarray, new_chunk: np.ndarray) -> MonitorStep:
+        """After Think: the same step scored with the enriched instruction's text embedding, which the
+        episode's monitor uses from then on."""
+        enriched = self.monitor.start_episode(z_text)
+        enriched.steps = self.episode.steps - 1
+        self.episode = enriched
+        return self.score(z_vis, new_chunk)  # type: ignore[return-value]  # z_vis is given
+
+
+def verdict(monitor: StepMonitor, step: MonitorStep | None, action: str, reason: str) -> MonitorVerdict:
+    names = monitor.alarm_signals_
+    if step is None:
+        nan = tuple(math.nan for _ in names)
+        return MonitorVerdict(names, nan, nan, False, (), action, reason, math.nan, nan)
+    scores = np.array([step.scores[n] for n in names], dtype=np.float64)
+    standardised = monitor.band_.standardised(scores, np.array(step.progress))
+    return MonitorVerdict(
+        signal_names=names,
+        scores=tuple(step.scores[n] for n in names),
+        thresholds=tuple(step.thresholds[n] for n in names),
+        fired=step.fired,
+        fired_signals=step.fired_signals,
+        action=action,
+        reason=reason,
+        progress=step.progress,
+        standardised=tuple(float(v) for v in standardised),
+        step=step,
+    )
