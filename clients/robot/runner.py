@@ -26,6 +26,7 @@ import grpc
 import numpy as np
 from lerobot.robots.robot import Robot
 
+from att_wire.client import MonitorStopped
 from clients.robot.config import ControlLoopConfig
 from clients.robot.mapping import (
     MappingError,
@@ -110,6 +111,9 @@ ABSTAINED = "abstained"
 GATEWAY_ERROR = "gateway_error"
 DEADLINE_MISSED = "deadline_missed"
 ROBOT_ERROR = "robot_error"
+MONITOR_STOPPED = (
+    "monitor_stopped"  # the gateway's run-time monitor ended it (the arm holds; decision abstain)
+)
 FAILED_STATUSES = (GATEWAY_ERROR, DEADLINE_MISSED, ROBOT_ERROR)
 
 
@@ -355,6 +359,9 @@ class RobotRunner:
                 asked = self.clock()
                 try:
                     chunk = self.gateway.step(result.episode_id, observation)
+                except MonitorStopped as stopped:
+                    self._monitor_stop(result, stopped)
+                    return
                 except grpc.RpcError as exc:
                     raise _rpc_abort(exc, f"Step at step {result.steps}") from None
                 finally:
@@ -459,6 +466,16 @@ class RobotRunner:
         think = getattr(start, "think", None)
         if think and think.get("ran"):
             self.say(f"  Think: {think.get('enriched_instruction') or think.get('raw_text') or '(no text)'}")
+
+    def _monitor_stop(self, result: EpisodeResult, stopped: MonitorStopped) -> None:
+        """The monitor ended the episode: hold where the arm is, close it; no operator outcome (it abstained)."""
+        result.status = MONITOR_STOPPED
+        result.decision = "abstain"
+        result.message = f"stopped by the monitor at step {result.steps} (Step {stopped.step_index})"
+        result.reason = str(stopped.monitor.get("reason", ""))
+        self.say(f"MONITOR STOP: {result.reason or 'alarm'}.")
+        self._hold(result.message)
+        self._close_abstained(result)
 
     def _close_abstained(self, result: EpisodeResult) -> None:
         # The gateway records acted episodes only; EndEpisode here just closes the episode.

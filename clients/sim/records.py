@@ -106,6 +106,11 @@ class EpisodeRecord:
     backbone_id: str = ""  # of the Embedding service that gave the collected embeddings
     finished_at: float = 0.0
     worker_pid: int = 0
+    # Routed with the gateway's run-time monitor: the Step it stopped the episode at (0: it did not), the env
+    # steps run by then, and why.
+    monitor_stop_step: int = 0
+    monitor_stop_env_step: int = 0
+    monitor_reason: str = ""
 
     @property
     def key(self) -> str:

@@ -76,6 +76,12 @@ class RoutedStats(ModeStats):
     time_saved_s: float | None = None  # vs the baseline run of the same episodes
     # steps_saved x the run's mean time per executed step: an estimate where no baseline was run
     time_saved_est_s: float | None = None
+    # The gateway's run-time monitor (issue #16): acted episodes it stopped, of those the ones whose baseline
+    # run failed (caught) or succeeded (stopped needlessly), and the env steps the stops saved.
+    monitor_stopped: int = 0
+    monitor_failures_caught: int | None = None
+    monitor_successes_stopped: int | None = None
+    monitor_steps_saved: int = 0
 
 
 @dataclass
@@ -174,6 +180,7 @@ def _row(
                 if r.inference_s is not None and b.inference_s is not None
             ]
             rs.time_saved_s = float(np.sum(saved)) if saved else None
+        _fill_monitor(rs, ok, paired)
         row.routed = rs
     if row.baseline is not None and row.routed is not None and row.baseline.ttfa_mean_s is not None:
         if row.routed.ttfa_act_mean_s is not None:
@@ -181,6 +188,49 @@ def _row(
         if row.routed.ttfa_think_mean_s is not None:
             row.ttfa_overhead_think_s = row.routed.ttfa_think_mean_s - row.baseline.ttfa_mean_s
     return row
+
+
+def _fill_monitor(
+    rs: RoutedStats, ok: Sequence[EpisodeRecord], paired: Sequence[tuple[EpisodeRecord, EpisodeRecord]]
+) -> None:
+    stopped = [r for r in ok if r.monitor_stop_step > 0]
+    rs.monitor_stopped = len(stopped)
+    rs.monitor_steps_saved = sum(r.saved_steps for r in stopped)
+    if paired:
+        rs.monitor_failures_caught = sum(r.monitor_stop_step > 0 and not b.success for r, b in paired)
+        rs.monitor_successes_stopped = sum(r.monitor_stop_step > 0 and b.success for r, b in paired)
+
+
+def monitor_markdown(rows: Sequence[ReportRow]) -> str:
+    """Table III's monitor columns (a section of its own, when the monitor stopped any episode)."""
+    watched = [r for r in rows if r.routed is not None and r.routed.monitor_stopped]
+    if not watched:
+        return ""
+
+    def count(value: int | None) -> str:
+        return "–" if value is None else str(value)
+
+    lines = [
+        "",
+        "### Run-time monitor",
+        "",
+        "| Suite | Variant | Stopped by the monitor | Failures caught | Successes stopped | Steps saved |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in watched:
+        m = r.routed
+        assert m is not None  # noqa: S101  (narrowing: filtered above)
+        lines.append(
+            f"| {SUITE_NAMES.get(r.suite, r.suite)} | {VARIANT_NAMES.get(r.variant, r.variant)} | "
+            f"{m.monitor_stopped} | {count(m.monitor_failures_caught)} | {count(m.monitor_successes_stopped)} "
+            f"| {m.monitor_steps_saved} |"
+        )
+    lines += [
+        "",
+        "Failures caught / successes stopped: monitor-stopped episodes whose baseline run of the same episode "
+        "failed / succeeded (– without baseline runs); steps saved: the env steps left when it stopped.",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 def build_report(records: Iterable[EpisodeRecord]) -> list[ReportRow]:
@@ -301,7 +351,7 @@ def to_markdown(
         "straight away (Act) and through Think (Think). All suites: the episodes pooled over suites, per "
         "variant and over every variant (`all`).",
     ]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + monitor_markdown([*rows, *pooled])
 
 
 CSV_COLUMNS = (
@@ -331,6 +381,10 @@ CSV_COLUMNS = (
     "steps_saved",
     "time_saved_s",
     "time_saved_est_s",
+    "monitor_stopped",
+    "monitor_failures_caught",
+    "monitor_successes_stopped",
+    "monitor_steps_saved",
 )
 
 
@@ -366,6 +420,10 @@ def to_csv_rows(rows: Sequence[ReportRow]) -> list[dict[str, Any]]:
                 "steps_saved": o.steps_saved if o else "",
                 "time_saved_est_s": o.time_saved_est_s if o and o.time_saved_est_s is not None else "",
                 "time_saved_s": o.time_saved_s if o and o.time_saved_s is not None else "",
+                "monitor_stopped": o.monitor_stopped if o else "",
+                "monitor_failures_caught": o.monitor_failures_caught if o else "",
+                "monitor_successes_stopped": o.monitor_successes_stopped if o else "",
+                "monitor_steps_saved": o.monitor_steps_saved if o else "",
             }
         )
         for k, v in out[-1].items():

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from att_wire.client import MonitorStopped
 from clients.sim.libero_env import ACTION_DIM, LiberoEpisodeEnv, list_tasks
 from clients.sim.planning import RunConfig
 from clients.sim.records import (
@@ -40,6 +41,15 @@ from clients.sim.records import (
 from clients.sim.video import EpisodeVideo
 
 logger = logging.getLogger(__name__)
+
+
+def monitor_stopped(record: EpisodeRecord, stopped: MonitorStopped, max_steps: int) -> None:
+    """The gateway's monitor ended the episode at a Step: not a success, and the steps left are saved."""
+    record.monitor_stop_step = int(stopped.step_index)
+    record.monitor_stop_env_step = record.steps
+    record.monitor_reason = str(stopped.monitor.get("reason", ""))
+    record.success = False
+    record.saved_steps = max(max_steps - record.steps, 0)
 
 
 class ChunkError(ValueError):
@@ -387,7 +397,12 @@ class EpisodeWorker:
                     break
                 stage = "gateway"
                 t_call = time.perf_counter()
-                raw = self.gateway.step(record.episode_id, observation_for_wire(obs))
+                try:
+                    raw = self.gateway.step(record.episode_id, observation_for_wire(obs))
+                except MonitorStopped as stopped:
+                    record.policy_s += time.perf_counter() - t_call
+                    monitor_stopped(record, stopped, env.max_steps)
+                    break
                 record.policy_s += time.perf_counter() - t_call
                 stage = "chunk"
                 chunk = check_chunk(raw, "Step.actions")
