@@ -559,6 +559,45 @@ def start_chain(
     return SyntheticChain(embedding, policy, scoring, router, gateway)
 
 
+def monitor_around(z_vis: np.ndarray, z_text: np.ndarray, seed: int = 0, alpha: float = 0.1) -> Any:
+    """A run-time monitor (detector.monitor.StepMonitor) whose successful rollouts stay near (z_vis, z_text):
+    6 chunk boundaries 10 env steps apart, small noise; 40 reference and 60 calibration episodes."""
+    from detector.monitor import Rollouts, StepMonitor
+
+    rng = np.random.default_rng(seed)
+    vis, text = np.asarray(z_vis, np.float32).reshape(-1), np.asarray(z_text, np.float32).reshape(-1)
+
+    def rollouts(n: int) -> Rollouts:
+        steps = 6
+        return Rollouts(
+            z_vis=(vis + 0.05 * rng.standard_normal((n, steps, vis.size))).astype(np.float32),
+            z_text=(text + 0.01 * rng.standard_normal((n, text.size))).astype(np.float32),
+            t=(np.arange(steps, dtype=np.int32)[None, :] * 10).repeat(n, axis=0),
+            valid=np.ones((n, steps), dtype=bool),
+            outcome=np.ones(n, dtype=np.int8),
+        )
+
+    monitor = StepMonitor(alpha=alpha, n_progress_bins=2, probe=False, random_state=seed)
+    return monitor.fit(rollouts(40), rollouts(60))
+
+
+def bundle_with_monitor(bundle: str | Path, monitor: Any, out: str | Path) -> Path:
+    """``bundle``'s detectors and router with ``monitor`` folded in, saved to ``out``."""
+    from detector import CalibrationBundle
+
+    base = CalibrationBundle.load(bundle)
+    return CalibrationBundle(
+        config=base.config,
+        detectors=base.detectors,
+        router=base.router,
+        think_router=base.think_router,
+        backbone_id=base.backbone_id,
+        manifest={k: v for k, v in base.manifest.items() if k not in ("bundle_id", "files")},
+        baseline=base.baseline,
+        monitor=monitor,
+    ).save(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     """`python -m testing.synthetic embedding|policy --port N [--bundle DIR]` (for benchmarks)."""
     import argparse

@@ -13,44 +13,18 @@ from test_gateway import _start_stack, _stop_stack, world  # noqa: F401
 from att_wire.client import MonitorStopped
 from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import gateway_pb2, tensor_pb2
-from detector import CalibrationBundle
-from detector.monitor import Rollouts, StepMonitor
+from detector.monitor import StepMonitor
+from testing.synthetic import bundle_with_monitor, monitor_around
 
 ENRICHED = "act task. Objects: red bowl. Target: red bowl. Plan: 1. grasp 2. place."
 
 
-def _monitor_around(z_vis: np.ndarray, z_text: np.ndarray, seed: int = 0) -> StepMonitor:
-    """A monitor whose successful rollouts stay near (z_vis, z_text): 6 chunk boundaries, 10 env steps apart."""
-    rng = np.random.default_rng(seed)
-
-    def rollouts(n: int) -> Rollouts:
-        steps = 6
-        return Rollouts(
-            z_vis=(z_vis + 0.05 * rng.standard_normal((n, steps, z_vis.size))).astype(np.float32),
-            z_text=(z_text + 0.01 * rng.standard_normal((n, z_text.size))).astype(np.float32),
-            t=(np.arange(steps, dtype=np.int32)[None, :] * 10).repeat(n, axis=0),
-            valid=np.ones((n, steps), dtype=bool),
-            outcome=np.ones(n, dtype=np.int8),
-        )
-
-    return StepMonitor(alpha=0.1, n_progress_bins=2, probe=False, random_state=seed).fit(
-        rollouts(40), rollouts(60)
-    )
+def _monitor_around(z_vis: np.ndarray, z_text: np.ndarray) -> StepMonitor:
+    return monitor_around(z_vis, z_text)
 
 
 def _bundle_with(world, monitor: StepMonitor, path) -> str:
-    base = CalibrationBundle.load(world["bundle_path"])
-    bundle = CalibrationBundle(
-        config=base.config,
-        detectors=base.detectors,
-        router=base.router,
-        think_router=base.think_router,
-        backbone_id=base.backbone_id,
-        manifest={k: v for k, v in base.manifest.items() if k not in ("bundle_id", "files")},
-        baseline=base.baseline,
-        monitor=monitor,
-    )
-    return str(bundle.save(path))
+    return str(bundle_with_monitor(world["bundle_path"], monitor, path))
 
 
 @pytest.fixture(scope="module")
