@@ -22,6 +22,16 @@ from clients.connection import add_connection_arguments, connection_from_args
 logger = logging.getLogger(__name__)
 
 
+def _perturbation(text: str) -> str:
+    """--perturb, checked when parsed (the object names are checked against each task's scene)."""
+    from clients.sim.libero_env import LiberoEnvError, parse_perturbations
+
+    try:
+        return ";".join(p.spec for p in parse_perturbations(text))
+    except LiberoEnvError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -50,6 +60,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default="routed", help="baseline | routed | baseline,routed")
     p.add_argument("--report", required=True, type=Path, help="output directory (report.md/json/csv, cache)")
     p.add_argument("--collect", type=Path, default=None, help="write the rollout dataset D (.npz) here")
+    p.add_argument(
+        "--perturb",
+        type=_perturbation,
+        default="",
+        help="change the scene mid-episode through the simulator's state: move:NAME:DX,DY@STEP or "
+        "remove:NAME@STEP, several separated by ';' (e.g. move:akita_black_bowl_1:0.1,0.0@60); use a fresh "
+        "--report directory (its cache does not tell perturbed episodes apart)",
+    )
     p.add_argument(
         "--think-offline",
         action="store_true",
@@ -129,6 +147,7 @@ def main(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             video_dir=None if args.video_dir is None else str(args.video_dir),
             render_every_step=args.render_every_step,
+            perturb=args.perturb,
             **dataclasses.asdict(connection_from_args(args)),
         )
         infos = preflight(config, check_image_size=args.image_size is not None)

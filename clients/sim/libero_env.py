@@ -30,7 +30,9 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import math
 import os
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,6 +59,60 @@ STATE_DIM = 8
 ACTION_DIM = 7
 # No-op used for the settle steps: zero motion, gripper open (lerobot's get_libero_dummy_action).
 NOOP_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0], dtype=np.float64)
+
+
+# --perturb (issue #16): a scene change at a given env step, through the simulator's state.
+PERTURB_KINDS = ("move", "remove")
+MAX_MOVE_M = 0.5  # a move larger than this is a typo, not a perturbation of the scene
+REMOVE_OFFSET_M = 20.0  # "remove" puts the object this far off along x (off the table, out of every camera)
+_OBJECT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
+_PERTURBATION = re.compile(r"(move|remove):([^:@]+)(?::([^@]+))?@(\d+)")
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """Move an object by (dx, dy) metres on the table, or remove it, before env step ``step`` runs."""
+
+    kind: str
+    object_name: str
+    step: int
+    offset: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def spec(self) -> str:
+        move = f":{self.offset[0]:g},{self.offset[1]:g}" if self.kind == "move" else ""
+        return f"{self.kind}:{self.object_name}{move}@{self.step}"
+
+
+def parse_perturbations(text: str) -> tuple[Perturbation, ...]:
+    """``move:NAME:DX,DY@STEP`` and ``remove:NAME@STEP``, several separated by ``;`` (LiberoEnvError if bad)."""
+    out = []
+    for part in (p.strip() for p in text.split(";")):
+        if not part:
+            continue
+        match = _PERTURBATION.fullmatch(part)
+        if match is None:
+            raise LiberoEnvError(
+                f"perturb: {part!r} is not move:NAME:DX,DY@STEP or remove:NAME@STEP (e.g. move:akita_black_bowl_1:0.1,0.0@60)"
+            )
+        kind, name, offset_text, step = match.groups()
+        if not _OBJECT_NAME.fullmatch(name):
+            raise LiberoEnvError(f"perturb: object name {name!r} must be letters, digits and _")
+        offset = (0.0, 0.0)
+        if kind == "move":
+            try:
+                dx, dy = (float(v) for v in (offset_text or "").split(","))
+            except ValueError:
+                raise LiberoEnvError(f"perturb: {part!r}: the move needs DX,DY in metres") from None
+            if not all(math.isfinite(v) and abs(v) <= MAX_MOVE_M for v in (dx, dy)):
+                raise LiberoEnvError(f"perturb: {part!r}: DX and DY must be finite, at most {MAX_MOVE_M} m")
+            offset = (dx, dy)
+        elif offset_text is not None:
+            raise LiberoEnvError(f"perturb: {part!r}: remove takes no offset")
+        out.append(Perturbation(kind, name, int(step), offset))
+    if not out:
+        raise LiberoEnvError("perturb: no perturbation given")
+    return tuple(out)
 
 
 class LiberoEnvError(ValueError):
@@ -321,6 +377,33 @@ class LiberoEpisodeEnv:
         self.last_raw_obs: dict[str, Any] | None = None
         self.gate = CameraGate()
         self.raw_env = self._build(hard_reset)
+        self.perturbations: tuple[Perturbation, ...] = ()
+        self.applied: list[Perturbation] = []
+
+    def set_perturbations(self, perturbations: tuple[Perturbation, ...]) -> None:
+        """Scene changes for every following episode, each applied before its env step runs."""
+        objects = sorted(self.raw_env.env.objects_dict)
+        for p in perturbations:
+            if p.object_name not in objects:
+                raise LiberoEnvError(
+                    f"perturb: task {self.task.name} has no object {p.object_name!r} (has: {', '.join(objects)})"
+                )
+        self.perturbations = tuple(perturbations)
+
+    def perturb(self, p: Perturbation) -> None:
+        """Move or remove an object through the simulator's state (its free joint's position, velocity zeroed)."""
+        env = self.raw_env.env
+        joint = env.objects_dict[p.object_name].joints[0]
+        qpos = np.array(env.sim.data.get_joint_qpos(joint), dtype=np.float64)
+        if p.kind == "move":
+            qpos[:2] += p.offset
+        else:
+            qpos[0] += REMOVE_OFFSET_M
+        env.sim.data.set_joint_qpos(joint, qpos)
+        env.sim.data.set_joint_qvel(joint, np.zeros(6))
+        env.sim.forward()
+        self.applied.append(p)
+        logger.info("%s: %s at env step %d", self.task.name, p.spec, self.steps)
 
     def _build(self, hard_reset: bool) -> Any:
         from libero.libero.envs.env_wrapper import ControlEnv, OffScreenRenderEnv
@@ -411,6 +494,7 @@ class LiberoEpisodeEnv:
         self.steps = 0
         self.done = False
         self.success = False
+        self.applied = []
         self.last_raw_obs = raw
         return self.observation_from_raw(raw, want)
 
@@ -424,6 +508,9 @@ class LiberoEpisodeEnv:
         if not np.all(np.isfinite(a)):
             raise LiberoEnvError("action: contains NaN or Inf")
         want = self._wants(render)
+        for p in self.perturbations:
+            if p.step == self.steps:
+                self.perturb(p)
         raw = self._raw_step(a, want)
         self.steps += 1
         self.success = bool(self.raw_env.check_success())

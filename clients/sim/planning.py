@@ -42,6 +42,13 @@ class RunConfig:
     )
     timeout_s: float = field(default=60.0, metadata={"help": "deadline of each policy / gateway call"})
     cache_path: str = field(default="sim_cache/episodes.jsonl", metadata={"help": "resumable JSONL cache"})
+    perturb: str = field(
+        default="",
+        metadata={
+            "help": "scene changes at env steps through the simulator's state, e.g. "
+            "'move:akita_black_bowl_1:0.1,0.0@60;remove:plate_1@80' (clients.sim.libero_env.parse_perturbations)"
+        },
+    )
     collect: bool = field(default=False, metadata={"help": "store first-timestep embeddings per episode"})
     think_offline: bool = field(
         default=False,

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from att_wire.client import MonitorStopped
-from clients.sim.libero_env import ACTION_DIM, LiberoEpisodeEnv, list_tasks
+from clients.sim.libero_env import ACTION_DIM, LiberoEpisodeEnv, list_tasks, parse_perturbations
 from clients.sim.planning import RunConfig
 from clients.sim.records import (
     STATUS_ERRORED,
@@ -163,6 +163,8 @@ class EpisodeWorker:
             self._env = self.env_factory(
                 task, self.config.image_size, spec.seed, self.config.settle_steps, max_steps
             )
+            if self.config.perturb:
+                self._env.set_perturbations(parse_perturbations(self.config.perturb))
             self._env_task = wanted
         # the env reseeds itself from this attribute at every reset
         self._env.seed = spec.seed
