@@ -153,3 +153,39 @@ def test_a_gateway_without_a_monitor_answers_as_before(world, tmp_path):
 def test_a_monitor_bundle_without_a_monitor_is_refused(world, tmp_path):
     with pytest.raises(ValueError, match="has no monitor"):
         _start_stack(world, tmp_path, monitor_bundle=str(world["bundle_path"]))
+
+
+def test_end_episode_stores_the_monitor_trace_and_export_makes_the_step_arrays(world, monitors, tmp_path):
+    from detector import load_dataset
+    from services.gateway.store import EpisodeRecord, EpisodeStore
+
+    stack, client = _start_stack(world, tmp_path, monitor_bundle=monitors["plain"], on_alarm="log")
+    try:
+        backbone = world["backbone"]
+        obs = backbone.observation("act task")
+        start = client.start_episode(obs)
+        client.step(start.episode_id, obs)
+        client.step(start.episode_id, _moved(backbone, obs))
+        assert client.end_episode(start.episode_id, success=True).recorded
+    finally:
+        _stop_stack(stack, client)
+    store = EpisodeStore(tmp_path / "episodes")
+    (row,) = list(store.records())
+    z_vis = backbone.embedding_of("act task")[0]
+    assert row["steps_t"].tolist() == [0, 10, 20]  # the first frame, then one entry per Step
+    np.testing.assert_allclose(row["steps_z_vis"][:2], [z_vis, z_vis], rtol=1e-6)
+    np.testing.assert_allclose(row["steps_z_vis"][2], z_vis + 5.0, rtol=1e-6)
+    assert np.isnan(row["steps_action_disagreement"]).all()  # whole chunks ran: no overlap to compare
+    # An episode without a monitor trace exports with no valid step.
+    store.append(
+        EpisodeRecord(
+            "plain", z_vis, backbone.embedding_of("act task")[1], False, backbone_id=row["backbone_id"]
+        )
+    )
+    dataset = load_dataset(store.export(tmp_path / "d.npz"))
+    assert dataset.steps_valid.tolist() == [[True, True, True], [False, False, False]]
+    assert dataset.steps_z_vis.shape == (2, 3, backbone.vision_dim) and dataset.steps_t[0].tolist() == [
+        0,
+        10,
+        20,
+    ]

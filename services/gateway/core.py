@@ -829,6 +829,8 @@ class Gateway:
         if self.monitor is None or episode.state is not EpisodeState.ACTING or episode.z_text is None:
             return False
         episode.watch = EpisodeWatch(self.monitor, episode.z_text, self.settings.monitor_actions_per_chunk)
+        if episode.z_vis is not None:  # the first frame is the trace's first chunk boundary
+            episode.watch.record(episode.z_vis, 0, float("nan"))
         if episode.z_text_think is not None:
             episode.watch.think_ran = True  # the episode's one Think ran at the start
         if first_chunk is not None:
@@ -969,6 +971,7 @@ class Gateway:
                             tags=ep.tags,
                             started_at=ep.started_at,
                             ended_at=self.wall_clock(),
+                            **((ep.watch.trace() or {}) if ep.watch is not None else {}),
                         )
                     )
             elif ep.state is EpisodeState.MONITOR_STOPPED:

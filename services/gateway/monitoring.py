@@ -73,6 +73,25 @@ class EpisodeWatch:
         self.executed_before = 0  # env steps executed before the previous chunk
         self.think_ran = False
         self.alarms = 0
+        # The trace EndEpisode stores (the dataset's steps_* arrays): one entry per chunk boundary scored.
+        self.trace_z_vis: list[np.ndarray] = []
+        self.trace_t: list[int] = []
+        self.trace_disagreement: list[float] = []
+
+    def record(self, z_vis: np.ndarray, t: int, disagreement: float) -> None:
+        self.trace_z_vis.append(np.asarray(z_vis, dtype=np.float32).reshape(-1))
+        self.trace_t.append(int(t))
+        self.trace_disagreement.append(float(disagreement))
+
+    def trace(self) -> dict[str, np.ndarray] | None:
+        """steps_z_vis (T, Dv), steps_t (T,), steps_action_disagreement (T,) for the episode store."""
+        if not self.trace_z_vis:
+            return None
+        return {
+            "steps_z_vis": np.stack(self.trace_z_vis),
+            "steps_t": np.asarray(self.trace_t, dtype=np.int32),
+            "steps_action_disagreement": np.asarray(self.trace_disagreement, dtype=np.float32),
+        }
 
     def _executed(self, chunk: np.ndarray) -> int:
         n = len(chunk)
@@ -100,7 +119,11 @@ class EpisodeWatch:
         """The monitor's verdict on a Step's observation (None when the policy sent no z_vis)."""
         if z_vis is None:
             return None
-        return self.episode.step(np.asarray(z_vis).reshape(-1), self.env_step, self.disagreement(new_chunk))
+        disagreement = self.disagreement(new_chunk)
+        step = self.episode.step(np.asarray(z_vis).reshape(-1), self.env_step, disagreement)
+        if not self.trace_t or self.trace_t[-1] != self.env_step:  # a re-score after Think is the same entry
+            self.record(z_vis, self.env_step, disagreement)
+        return step
 
     def rescore_with_text(self, z_text: np.ndarray, z_vis: np.ndarray, new_chunk: np.ndarray) -> MonitorStep:
         """After Think: the same step scored with the enriched instruction's text embedding, which the

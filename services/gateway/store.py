@@ -28,6 +28,7 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 SHARD_SUFFIX = ".npz"
+STEP_KEYS = ("steps_z_vis", "steps_t", "steps_action_disagreement")
 TMP_PREFIX = ".tmp-"
 _SAFE = re.compile(r"[^A-Za-z0-9_.-]")
 
@@ -51,6 +52,11 @@ class EpisodeRecord:
     tags: Mapping[str, str] = field(default_factory=dict)
     started_at: float = 0.0
     ended_at: float = 0.0
+    # The run-time monitor's trace, when one watched the episode: z_vis (T, Dv) at each chunk boundary (the
+    # first frame's included), the env step of each (T,) and the chunk disagreement (T,), NaN where unknown.
+    steps_z_vis: np.ndarray | None = None
+    steps_t: np.ndarray | None = None
+    steps_action_disagreement: np.ndarray | None = None
 
 
 class StoreWriteError(OSError):
@@ -97,6 +103,17 @@ class EpisodeStore:
             "outcome": np.array(1 if record.success else 0, dtype=np.int8),
             "info_json": np.array(json.dumps(info, sort_keys=True)),
         }
+        if record.steps_z_vis is not None:
+            steps_z_vis = np.asarray(record.steps_z_vis, dtype=np.float32).reshape(-1, z_vis.size)
+            n = steps_z_vis.shape[0]
+            arrays["steps_z_vis"] = steps_z_vis
+            arrays["steps_t"] = np.asarray(record.steps_t, dtype=np.int32).reshape(n)
+            disagreement = record.steps_action_disagreement
+            arrays["steps_action_disagreement"] = (
+                np.full(n, np.nan, np.float32)
+                if disagreement is None
+                else np.asarray(disagreement, dtype=np.float32).reshape(n)
+            )
         name = f"{time.time_ns():020d}-{_SAFE.sub('_', record.episode_id)}{SHARD_SUFFIX}"
         try:
             return self._write(name, arrays)
@@ -140,6 +157,7 @@ class EpisodeStore:
                 "z_text": row["z_text"],
                 "z_text_think": row["z_text_think"],
                 "outcome": int(row["outcome"]),
+                **{key: row[key] for key in STEP_KEYS if key in row},
                 **info,
             }
 
@@ -169,6 +187,7 @@ class EpisodeStore:
         tags = [r.get("tags", {}) for r in rows]
         return save_dataset(
             path,
+            steps=_step_arrays(rows),
             z_vis=np.stack([r["z_vis"] for r in rows]).astype(np.float32),
             z_text=np.stack([r["z_text"] for r in rows]).astype(np.float32),
             z_text_think=np.stack([r["z_text_think"] for r in rows]).astype(np.float32),
@@ -184,6 +203,31 @@ class EpisodeStore:
                 "bundle_ids": sorted({r["bundle_id"] for r in rows}),
             },
         )
+
+
+def _step_arrays(rows: list[dict[str, Any]]) -> dict[str, np.ndarray] | None:
+    """The dataset's per-step arrays from the shards that have a monitor trace (others: no valid entry)."""
+    traced = [r for r in rows if "steps_z_vis" in r]
+    if not traced:
+        return None
+    length = max(int(r["steps_z_vis"].shape[0]) for r in traced)
+    dim = int(traced[0]["steps_z_vis"].shape[1])
+    z_vis = np.zeros((len(rows), length, dim), np.float32)
+    valid = np.zeros((len(rows), length), bool)
+    steps_t = np.zeros((len(rows), length), np.int32)
+    disagreement = np.full((len(rows), length), np.nan, np.float32)
+    for i, r in enumerate(rows):
+        if "steps_z_vis" not in r:
+            continue
+        n = int(r["steps_z_vis"].shape[0])
+        z_vis[i, :n], valid[i, :n], steps_t[i, :n] = r["steps_z_vis"], True, r["steps_t"]
+        disagreement[i, :n] = r["steps_action_disagreement"]
+    return {
+        "steps_z_vis": z_vis,
+        "steps_valid": valid,
+        "steps_t": steps_t,
+        "steps_action_disagreement": disagreement,
+    }
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
