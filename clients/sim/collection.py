@@ -28,6 +28,61 @@ class CollectionSummary:
     think_unparsed: int = 0  # rows whose offline Think ran and did not parse (no z_text_think)
 
 
+STEP_FILES = ("steps_z_vis", "steps_t", "steps_action_disagreement")
+
+
+class StepTrace:
+    """One episode's per-step arrays for D (the monitor's, detector/dataset.py): z_vis at each chunk boundary,
+    its env step and the chunk disagreement (detector.monitor.chunk_disagreement), NaN where unknown.
+
+    The first boundary is the first frame (its z_vis from the first-timestep Embed); later ones are Embed
+    calls on the frame each new chunk was asked for: a vision pass per chunk, in collection only (a serving
+    gateway's monitor takes z_vis from the policy's own pass). ``seconds`` is their time, kept out of T_inf.
+    """
+
+    def __init__(self, first_z_vis: np.ndarray) -> None:
+        self.z_vis = [np.asarray(first_z_vis, np.float32).reshape(-1)]
+        self.t = [0]
+        self.disagreement = [float("nan")]
+        self.seconds = 0.0
+
+    def add(self, z_vis: np.ndarray, t: int, previous: np.ndarray, executed: int, new: np.ndarray) -> None:
+        from detector.monitor import chunk_disagreement
+
+        self.z_vis.append(np.asarray(z_vis, np.float32).reshape(-1))
+        self.t.append(int(t))
+        self.disagreement.append(chunk_disagreement(previous, executed, new))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "steps_z_vis": np.stack(self.z_vis).astype(np.float32),
+            "steps_t": np.asarray(self.t, np.int32),
+            "steps_action_disagreement": np.asarray(self.disagreement, np.float32),
+        }
+
+
+def _step_arrays(traces: list[dict[str, np.ndarray] | None], dim: int) -> dict[str, np.ndarray] | None:
+    """The dataset's steps_* arrays, padded to the longest trace (rows without one: no valid entry)."""
+    if not any(t is not None for t in traces):
+        return None
+    length = max(int(t["steps_t"].shape[0]) for t in traces if t is not None)
+    out = {
+        "steps_z_vis": np.zeros((len(traces), length, dim), np.float32),
+        "steps_valid": np.zeros((len(traces), length), bool),
+        "steps_t": np.zeros((len(traces), length), np.int32),
+        "steps_action_disagreement": np.full((len(traces), length), np.nan, np.float32),
+    }
+    for i, trace in enumerate(traces):
+        if trace is None:
+            continue
+        n = int(trace["steps_t"].shape[0])
+        out["steps_z_vis"][i, :n] = trace["steps_z_vis"]
+        out["steps_valid"][i, :n] = True
+        out["steps_t"][i, :n] = trace["steps_t"]
+        out["steps_action_disagreement"][i, :n] = trace["steps_action_disagreement"]
+    return out
+
+
 def write_collection(
     records: Iterable[EpisodeRecord],
     cache_path: str | Path,
@@ -45,7 +100,8 @@ def write_collection(
 
     base = Path(cache_path).parent
     rows: dict[str, list[Any]] = {
-        k: [] for k in ("z_vis", "z_text", "z_text_think", "outcome", "episode_id", "suite", "variant")
+        k: []
+        for k in ("z_vis", "z_text", "z_text_think", "outcome", "episode_id", "suite", "variant", "steps")
     }
     skipped = {"errored": 0, "abstained": 0, "missing": 0}
     think_unparsed = 0
@@ -67,6 +123,8 @@ def write_collection(
             z_think = (
                 np.asarray(npz["z_text_think"], np.float32).reshape(-1) if "z_text_think" in npz else None
             )
+            steps = {k: np.asarray(npz[k]) for k in STEP_FILES} if "steps_z_vis" in npz else None
+        rows["steps"].append(steps)
         any_think |= z_think is not None
         think_unparsed += int(z_think is None and bool(rec.think_offline))
         backbones.add(rec.backbone_id)
@@ -119,5 +177,6 @@ def write_collection(
         suite=np.asarray(rows["suite"], dtype=np.str_),
         variant=np.asarray(rows["variant"], dtype=np.str_),
         meta=full_meta,
+        steps=_step_arrays(rows["steps"], rows["z_vis"][0].shape[0]),
     )
     return summary

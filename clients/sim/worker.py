@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from att_wire.client import MonitorStopped
+from clients.sim.collection import StepTrace
 from clients.sim.libero_env import ACTION_DIM, LiberoEpisodeEnv, list_tasks, parse_perturbations
 from clients.sim.planning import RunConfig
 from clients.sim.records import (
@@ -106,6 +107,7 @@ class EpisodeWorker:
         self.config = config
         self.env_factory = env_factory or _default_env_factory
         self._env: Any = None
+        self._trace: StepTrace | None = None  # collect: the running episode's per-step arrays
         self._env_task: tuple[str, str, int] | None = None
         self._tasks: dict[tuple[str, str], list[Any]] = {}
         self._policy: Any = None
@@ -223,6 +225,7 @@ class EpisodeWorker:
                     instruction=env.instruction,
                     finished_at=time.time(),
                 )
+        self._trace = StepTrace(embeddings["z_vis"]) if embeddings else None
         think_offline: dict[str, Any] = {}
         if self.config.think_offline and embeddings:
             try:
@@ -257,6 +260,13 @@ class EpisodeWorker:
         record.finished_at = time.time()
         record.worker_pid = os.getpid()
         record.think_offline = think_offline
+        trace, self._trace = self._trace, None
+        if (
+            trace is not None and record.inference_s is not None
+        ):  # its Embed calls are collection, not inference
+            record.inference_s = max(record.inference_s - trace.seconds, 0.0)
+        if trace is not None:
+            embeddings.update(trace.arrays())
         if self.config.collect and embeddings and not record.errored:
             record.embedding_file = self._save_embeddings(record, embeddings)
             record.backbone_id = str(self._embedding_backbone().get("backbone_id", ""))
@@ -322,6 +332,7 @@ class EpisodeWorker:
         record = record_for(spec, max_steps=env.max_steps, instruction=env.instruction, episode_id=spec.key)
         t0 = time.perf_counter()
         stage = "policy"
+        previous: np.ndarray | None = None
         try:
             self.policy.reset(spec.key)
             record.policy_s += time.perf_counter() - t0
@@ -333,6 +344,10 @@ class EpisodeWorker:
                 stage = "chunk"
                 chunk = check_chunk(raw, "PredictChunk.actions")
                 record.n_chunks += 1
+                if previous is not None:
+                    stage = "embedding"
+                    self._trace_boundary(obs, record.steps, previous, chunk)
+                previous = chunk
                 if record.ttfa_s is None:
                     record.ttfa_s = time.perf_counter() - t0
                 stage = "env"
@@ -407,8 +422,10 @@ class EpisodeWorker:
                     break
                 record.policy_s += time.perf_counter() - t_call
                 stage = "chunk"
-                chunk = check_chunk(raw, "Step.actions")
+                previous, chunk = chunk, check_chunk(raw, "Step.actions")
                 record.n_chunks += 1
+                stage = "embedding"
+                self._trace_boundary(obs, record.steps, previous, chunk)
         except Exception as exc:
             errored = self._errored(record, stage, exc, t0)
             if record.episode_id:
@@ -437,6 +454,20 @@ class EpisodeWorker:
         record.error_stage = stage
         record.inference_s = time.perf_counter() - t0
         return record
+
+    def _trace_boundary(self, obs: dict[str, Any], t: int, previous: np.ndarray, chunk: np.ndarray) -> None:
+        """collect: the per-step arrays at a chunk boundary (the frame the new chunk was asked for)."""
+        if self._trace is None:
+            return
+        t0 = time.perf_counter()
+        z_vis, _ = self.embedding.embed([observation_for_wire(obs)])
+        executed = (
+            len(previous)
+            if self.config.actions_per_chunk is None
+            else min(len(previous), self.config.actions_per_chunk)
+        )
+        self._trace.add(z_vis, t, previous, executed, chunk)
+        self._trace.seconds += time.perf_counter() - t0
 
     def _save_embeddings(self, record: EpisodeRecord, embeddings: dict[str, np.ndarray]) -> str:
         out_dir = self.config.embedding_dir
