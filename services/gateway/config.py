@@ -41,7 +41,7 @@ class GatewayServiceConfig:
         default="",
         metadata={
             "help": "a calibration bundle with a run-time monitor (att calibrate --monitor): every Step of an "
-            "acting episode is scored and an alarm acts by settings.on_alarm; empty: no monitor"
+            "acting episode is scored and an alarm acts by --on-alarm; empty: no monitor"
         },
     )
     think_timeout_s: float = field(
