@@ -664,9 +664,10 @@ class MonitorEpisode:
         self.steps = 0
 
     def scores(
-        self, z_vis: npt.ArrayLike, t: int, disagreement: float = math.nan
+        self, z_vis: npt.ArrayLike, t: int, disagreement: float = math.nan, probe: bool = False
     ) -> tuple[float, dict[str, float]]:
-        """(progress, every signal's score) for one step's z_vis (Dv,) at env step ``t``."""
+        """(progress, every signal's score) for one step's z_vis (Dv,) at env step ``t``; the probe (a baseline
+        the alarm does not use) only with ``probe``, else NaN."""
         monitor = self.monitor
         vis = np.asarray(z_vis, dtype=np.float32).reshape(-1)
         if vis.shape != (monitor.vision_dim_,):
@@ -691,14 +692,16 @@ class MonitorEpisode:
             DISAGREEMENT: float(disagreement),
             PROBE: math.nan,
         }
-        if monitor.probe_ is not None:
+        if probe and monitor.probe_ is not None:
             features = np.concatenate([fused_pca, np.array([[progress]], dtype=np.float32)], axis=1)
             scores[PROBE] = float(monitor.probe_.scores(features)[0])
         return progress, scores
 
-    def step(self, z_vis: npt.ArrayLike, t: int, disagreement: float = math.nan) -> MonitorStep:
+    def step(
+        self, z_vis: npt.ArrayLike, t: int, disagreement: float = math.nan, probe: bool = False
+    ) -> MonitorStep:
         """Score one chunk boundary and test it against the band; ``alarmed`` stays True once it fired."""
-        progress, scores = self.scores(z_vis, t, disagreement)
+        progress, scores = self.scores(z_vis, t, disagreement, probe)
         names = self.monitor.alarm_signals_
         band = self.monitor.band_.threshold(np.array(progress))
         thresholds = {name: float(band[k]) for k, name in enumerate(names)}

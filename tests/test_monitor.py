@@ -163,7 +163,7 @@ def test_monitor_online_steps_match_the_batch_scores(fitted) -> None:
         first = None
         for j in np.flatnonzero(held_out.valid[row]):
             disagreement = float(held_out.disagreement[row, j])
-            step = episode.step(held_out.z_vis[row, j], int(held_out.t[row, j]), disagreement)
+            step = episode.step(held_out.z_vis[row, j], int(held_out.t[row, j]), disagreement, probe=True)
             for name in ("gmm_fused", "knn_vision", PROBE):
                 assert step.scores[name] == pytest.approx(batch[name][row, j], rel=1e-4, abs=1e-4)
             if step.fired and first is None:
