@@ -63,7 +63,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--perturb",
         type=_perturbation,
-        default="",
+        default=None,
         help="change the scene mid-episode through the simulator's state: move:NAME:DX,DY@STEP or "
         "remove:NAME@STEP, several separated by ';' (e.g. move:akita_black_bowl_1:0.1,0.0@60); use a fresh "
         "--report directory (its cache does not tell perturbed episodes apart)",
@@ -147,7 +147,7 @@ def main(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             video_dir=None if args.video_dir is None else str(args.video_dir),
             render_every_step=args.render_every_step,
-            perturb=args.perturb,
+            perturb=args.perturb or "",
             **dataclasses.asdict(connection_from_args(args)),
         )
         infos = preflight(config, check_image_size=args.image_size is not None)
