@@ -54,6 +54,21 @@ class SyntheticBackbone:
     embeddings: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     # instruction -> (enriched instruction, z_text of it (Dt,)); other instructions: Think does not parse.
     thoughts: dict[str, tuple[str, np.ndarray]] = field(default_factory=dict)
+    # scene_key(observation) -> offset (Dv,) added to its z_vis: a scene that changed mid-episode (an object
+    # moved), seen alike by Embed and by the policy's z_vis (one vision pass, as the real backbone).
+    scene_offsets: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @staticmethod
+    def scene_key(images: Mapping[str, np.ndarray]) -> str:
+        """Identifies an observation's frames (a digest of the first camera's pixels)."""
+        first = images[sorted(images)[0]]
+        return hashlib.sha256(np.ascontiguousarray(first).tobytes()).hexdigest()[:16]
+
+    def vision_of(self, instruction: str, images: Mapping[str, np.ndarray]) -> np.ndarray:
+        """z_vis (Dv,) of an observation: the instruction's table entry plus its scene's offset, if any."""
+        z_vis = self.embedding_of(instruction)[0]
+        offset = self.scene_offsets.get(self.scene_key(images)) if self.scene_offsets else None
+        return z_vis if offset is None else (z_vis + np.asarray(offset, np.float32)).astype(np.float32)
 
     @property
     def spec(self) -> ObservationSpec:
@@ -149,7 +164,8 @@ class SyntheticEmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
             rows = []
             for i, obs in enumerate(request.observations):
                 decoded = observation_from_proto(obs, self.backbone.spec, field=f"observations[{i}]")
-                rows.append(self.backbone.embedding_of(decoded.instruction))
+                z_text = self.backbone.embedding_of(decoded.instruction)[1]
+                rows.append((self.backbone.vision_of(decoded.instruction, decoded.images), z_text))
             z_vis = np.stack([r[0] for r in rows])
             z_text = np.stack([r[1] for r in rows])
             from detector import fuse
@@ -235,8 +251,9 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
             actions[:, -1] = -1.0  # gripper open
             if self.echo_state:
                 actions[:, 0] = decoded.state[0]
+            z_vis = self.backbone.vision_of(decoded.instruction, decoded.images)
             self.controls.finish("PredictChunk")
-            return policy_pb2.PredictChunkResponse(actions=to_proto(actions))
+            return policy_pb2.PredictChunkResponse(actions=to_proto(actions), z_vis=to_proto(z_vis[None, :]))
 
     def GetBackboneInfo(
         self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
@@ -551,6 +568,45 @@ def start_chain(
             stop()
         raise
     return SyntheticChain(embedding, policy, scoring, router, gateway)
+
+
+def monitor_around(z_vis: np.ndarray, z_text: np.ndarray, seed: int = 0, alpha: float = 0.1) -> Any:
+    """A run-time monitor (detector.monitor.StepMonitor) whose successful rollouts stay near (z_vis, z_text):
+    6 chunk boundaries 10 env steps apart, small noise; 40 reference and 60 calibration episodes."""
+    from detector.monitor import Rollouts, StepMonitor
+
+    rng = np.random.default_rng(seed)
+    vis, text = np.asarray(z_vis, np.float32).reshape(-1), np.asarray(z_text, np.float32).reshape(-1)
+
+    def rollouts(n: int) -> Rollouts:
+        steps = 6
+        return Rollouts(
+            z_vis=(vis + 0.05 * rng.standard_normal((n, steps, vis.size))).astype(np.float32),
+            z_text=(text + 0.01 * rng.standard_normal((n, text.size))).astype(np.float32),
+            t=(np.arange(steps, dtype=np.int32)[None, :] * 10).repeat(n, axis=0),
+            valid=np.ones((n, steps), dtype=bool),
+            outcome=np.ones(n, dtype=np.int8),
+        )
+
+    monitor = StepMonitor(alpha=alpha, n_progress_bins=2, probe=False, random_state=seed)
+    return monitor.fit(rollouts(40), rollouts(60))
+
+
+def bundle_with_monitor(bundle: str | Path, monitor: Any, out: str | Path) -> Path:
+    """``bundle``'s detectors and router with ``monitor`` folded in, saved to ``out``."""
+    from detector import CalibrationBundle
+
+    base = CalibrationBundle.load(bundle)
+    return CalibrationBundle(
+        config=base.config,
+        detectors=base.detectors,
+        router=base.router,
+        think_router=base.think_router,
+        backbone_id=base.backbone_id,
+        manifest={k: v for k, v in base.manifest.items() if k not in ("bundle_id", "files")},
+        baseline=base.baseline,
+        monitor=monitor,
+    ).save(out)
 
 
 def main(argv: list[str] | None = None) -> int:

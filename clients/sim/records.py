@@ -109,6 +109,11 @@ class EpisodeRecord:
     # Pipelined routed episodes (sync False or control_fps): clients.pipelining's stats, seam jerk and
     # wall time of the control loop; {} for the synchronous loop.
     pipeline: dict[str, Any] = field(default_factory=dict)
+    # Routed with the gateway's run-time monitor: the Step it stopped the episode at (0: it did not), the env
+    # steps run by then, and why.
+    monitor_stop_step: int = 0
+    monitor_stop_env_step: int = 0
+    monitor_reason: str = ""
 
     @property
     def key(self) -> str:

@@ -27,8 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from att_wire.client import MonitorStopped
 from clients.pipelining import ChunkPipeline, seam_jerk
-from clients.sim.libero_env import ACTION_DIM, LiberoEpisodeEnv, list_tasks
+from clients.sim.collection import StepTrace
+from clients.sim.libero_env import ACTION_DIM, LiberoEpisodeEnv, list_tasks, parse_perturbations
 from clients.sim.planning import RunConfig
 from clients.sim.records import (
     STATUS_ERRORED,
@@ -41,6 +43,15 @@ from clients.sim.records import (
 from clients.sim.video import EpisodeVideo
 
 logger = logging.getLogger(__name__)
+
+
+def monitor_stopped(record: EpisodeRecord, stopped: MonitorStopped, max_steps: int) -> None:
+    """The gateway's monitor ended the episode at a Step: not a success, and the steps left are saved."""
+    record.monitor_stop_step = int(stopped.step_index)
+    record.monitor_stop_env_step = record.steps
+    record.monitor_reason = str(stopped.monitor.get("reason", ""))
+    record.success = False
+    record.saved_steps = max(max_steps - record.steps, 0)
 
 
 class ChunkError(ValueError):
@@ -97,6 +108,7 @@ class EpisodeWorker:
         self.config = config
         self.env_factory = env_factory or _default_env_factory
         self._env: Any = None
+        self._trace: StepTrace | None = None  # collect: the running episode's per-step arrays
         self._env_task: tuple[str, str, int] | None = None
         self._tasks: dict[tuple[str, str], list[Any]] = {}
         self._policy: Any = None
@@ -154,6 +166,8 @@ class EpisodeWorker:
             self._env = self.env_factory(
                 task, self.config.image_size, spec.seed, self.config.settle_steps, max_steps
             )
+            if self.config.perturb:
+                self._env.set_perturbations(parse_perturbations(self.config.perturb))
             self._env_task = wanted
         # the env reseeds itself from this attribute at every reset
         self._env.seed = spec.seed
@@ -212,6 +226,7 @@ class EpisodeWorker:
                     instruction=env.instruction,
                     finished_at=time.time(),
                 )
+        self._trace = StepTrace(embeddings["z_vis"]) if embeddings else None
         think_offline: dict[str, Any] = {}
         if self.config.think_offline and embeddings:
             try:
@@ -246,6 +261,13 @@ class EpisodeWorker:
         record.finished_at = time.time()
         record.worker_pid = os.getpid()
         record.think_offline = think_offline
+        trace, self._trace = self._trace, None
+        if (
+            trace is not None and record.inference_s is not None
+        ):  # its Embed calls are collection, not inference
+            record.inference_s = max(record.inference_s - trace.seconds, 0.0)
+        if trace is not None:
+            embeddings.update(trace.arrays())
         if self.config.collect and embeddings and not record.errored:
             record.embedding_file = self._save_embeddings(record, embeddings)
             record.backbone_id = str(self._embedding_backbone().get("backbone_id", ""))
@@ -311,6 +333,7 @@ class EpisodeWorker:
         record = record_for(spec, max_steps=env.max_steps, instruction=env.instruction, episode_id=spec.key)
         t0 = time.perf_counter()
         stage = "policy"
+        previous: np.ndarray | None = None
         try:
             self.policy.reset(spec.key)
             record.policy_s += time.perf_counter() - t0
@@ -322,6 +345,10 @@ class EpisodeWorker:
                 stage = "chunk"
                 chunk = check_chunk(raw, "PredictChunk.actions")
                 record.n_chunks += 1
+                if previous is not None:
+                    stage = "embedding"
+                    self._trace_boundary(obs, record.steps, previous, chunk)
+                previous = chunk
                 if record.ttfa_s is None:
                     record.ttfa_s = time.perf_counter() - t0
                 stage = "env"
@@ -391,11 +418,18 @@ class EpisodeWorker:
                     break
                 stage = "gateway"
                 t_call = time.perf_counter()
-                raw = self.gateway.step(record.episode_id, observation_for_wire(obs))
+                try:
+                    raw = self.gateway.step(record.episode_id, observation_for_wire(obs))
+                except MonitorStopped as stopped:
+                    record.policy_s += time.perf_counter() - t_call
+                    monitor_stopped(record, stopped, env.max_steps)
+                    break
                 record.policy_s += time.perf_counter() - t_call
                 stage = "chunk"
-                chunk = check_chunk(raw, "Step.actions")
+                previous, chunk = chunk, check_chunk(raw, "Step.actions")
                 record.n_chunks += 1
+                stage = "embedding"
+                self._trace_boundary(obs, record.steps, previous, chunk)
         except Exception as exc:
             errored = self._errored(record, stage, exc, t0)
             if record.episode_id:
@@ -434,9 +468,13 @@ class EpisodeWorker:
         try:
             while True:
                 # A frame not rendered (a chunk that arrived left the queue low meanwhile) is asked with next tick.
-                action = pipe.tick(
-                    lambda: observation_for_wire(latest["obs"]) if latest["obs"].get("images") else None
-                )
+                try:
+                    action = pipe.tick(
+                        lambda: observation_for_wire(latest["obs"]) if latest["obs"].get("images") else None
+                    )
+                except MonitorStopped as stopped:
+                    monitor_stopped(record, stopped, env.max_steps)
+                    break
                 if action is None:
                     if not period:
                         pipe.wait(config.timeout_s)  # unpaced: nothing to hold against, wait for the chunk
@@ -495,6 +533,20 @@ class EpisodeWorker:
         record.error_stage = stage
         record.inference_s = time.perf_counter() - t0
         return record
+
+    def _trace_boundary(self, obs: dict[str, Any], t: int, previous: np.ndarray, chunk: np.ndarray) -> None:
+        """collect: the per-step arrays at a chunk boundary (the frame the new chunk was asked for)."""
+        if self._trace is None:
+            return
+        t0 = time.perf_counter()
+        z_vis, _ = self.embedding.embed([observation_for_wire(obs)])
+        executed = (
+            len(previous)
+            if self.config.actions_per_chunk is None
+            else min(len(previous), self.config.actions_per_chunk)
+        )
+        self._trace.add(z_vis, t, previous, executed, chunk)
+        self._trace.seconds += time.perf_counter() - t0
 
     def _save_embeddings(self, record: EpisodeRecord, embeddings: dict[str, np.ndarray]) -> str:
         out_dir = self.config.embedding_dir

@@ -19,6 +19,7 @@ from att_wire.client.gateway import (
     EpisodeNotActing,
     EpisodeStart,
     GatewayClient,
+    MonitorStopped,
     RoutedPolicy,
     TimedChunk,
 )
@@ -33,6 +34,7 @@ __all__ = [
     "EpisodeNotActing",
     "EpisodeStart",
     "GatewayClient",
+    "MonitorStopped",
     "PolicyClient",
     "RouteDecision",
     "RouterClient",
