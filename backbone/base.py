@@ -132,6 +132,26 @@ def observation_digest(observation: DecodedObservation) -> str:
     return h.hexdigest()
 
 
+def collate(batches: Sequence[dict]) -> dict:
+    """One lerobot batch from single-observation batches (``to_batch``): tensors stacked along the batch axis,
+    token rows right-padded (mask False) to the longest, lists joined; other values are the first batch's."""
+    if len(batches) == 1:
+        return batches[0]
+    out: dict[str, Any] = {}
+    for key, first in batches[0].items():
+        values = [b[key] for b in batches]
+        if isinstance(first, torch.Tensor):
+            if first.ndim == 2 and len({v.shape[1] for v in values}) > 1:  # tokens / their mask
+                width = max(v.shape[1] for v in values)
+                values = [torch.nn.functional.pad(v, (0, width - v.shape[1])) for v in values]
+            out[key] = torch.cat(values, dim=0)
+        elif isinstance(first, list):
+            out[key] = [x for v in values for x in v]
+        else:
+            out[key] = first
+    return out
+
+
 def _is_local(checkpoint: str) -> bool:
     return os.path.isdir(checkpoint)
 
@@ -341,35 +361,64 @@ class Backbone:
                 result.z_text = self._embed_text_locked([result.enriched_instruction])
         return result
 
-    def _noise(self) -> torch.Tensor | None:
+    def _noise(self, rows: int = 1) -> torch.Tensor | None:
         if self.config.noise_seed is None:
             return None
         gen = torch.Generator().manual_seed(self.config.noise_seed)
         shape = (1, self.chunk_size, int(self.policy.config.max_action_dim))
-        return torch.randn(shape, generator=gen, dtype=torch.float32).to(self.device)
+        noise = torch.randn(shape, generator=gen, dtype=torch.float32).to(self.device)
+        return noise.expand(rows, -1, -1).contiguous()
 
-    @torch.no_grad()
     def predict_chunk(self, episode_id: str, observation: DecodedObservation) -> tuple[np.ndarray, bool]:
         """(actions float32 (chunk_size, action_dim), whether the vision features came from an Embed pass)."""
-        batch = self.to_batch(observation)
-        with self._lock:
-            cached = (
-                self._features.pop((episode_id, observation_digest(observation)), None)
-                if episode_id
-                else None
+        return self.predict_chunks([episode_id], [observation])[0]
+
+    @torch.no_grad()
+    def predict_chunks(
+        self, episode_ids: Sequence[str], observations: Sequence[DecodedObservation]
+    ) -> list[tuple[np.ndarray, bool]]:
+        """``predict_chunk`` for several episodes in one forward pass (the dynamic batcher's path): one
+        (actions, reused) per observation, the same rows as one call each (the seeded noise is every row's).
+
+        Vision features an Embed pass kept are reused per row; when only some rows have them, the others get
+        theirs from one vision pass over just those rows, so the policy still runs once on cached features.
+        """
+        if not observations or len(episode_ids) != len(observations):
+            raise ValueError(
+                f"episode_ids: one per observation ({len(observations)}) is required, got {len(episode_ids)}"
             )
+        batch = collate([self.to_batch(o) for o in observations])
+        with self._lock:
+            cached = [
+                self._features.pop((eid, observation_digest(obs)), None) if eid else None
+                for eid, obs in zip(episode_ids, observations, strict=True)
+            ]
+            reused = [c is not None for c in cached]
+            if any(reused):
+                missing = [i for i, c in enumerate(cached) if c is None]
+                if missing:
+                    hidden, _ = self._vision_pass([observations[i] for i in missing])
+                    for j, i in enumerate(missing):
+                        cached[i] = [h[j : j + 1] for h in hidden]
+                n_cams = len(cached[0])  # type: ignore[arg-type]
+                pending: list[torch.Tensor] | None = [
+                    torch.cat([c[cam] for c in cached], dim=0)  # type: ignore[index]
+                    for cam in range(n_cams)
+                ]
+            else:
+                pending = None
             self.policy.reset()  # one observation step per call; the service keeps episodes apart
-            self._pending = list(cached) if cached is not None else None
+            self._pending = pending
             try:
-                noise = self._noise()
+                noise = self._noise(len(observations))
                 kwargs = {"noise": noise} if noise is not None else {}
                 actions = self.policy.predict_action_chunk(batch, **kwargs)
             finally:
-                reused = cached is not None and not self._pending
+                took_cached = pending is not None and not self._pending
                 self._pending = None
             actions = self.postprocessor(actions)
-        out = actions[0].detach().float().cpu().numpy()
-        return out, reused
+        out = actions.detach().float().cpu().numpy()
+        return [(out[i], took_cached and reused[i]) for i in range(len(observations))]
 
     def reset_episode(self, episode_id: str) -> None:
         with self._lock:

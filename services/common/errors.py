@@ -1,7 +1,8 @@
 """Ending a gRPC call with the right status and a message that names the field; never a traceback.
 
 Servicer methods wrap their body in ``with rpc_errors(context):`` (or use ``@handle_errors()``): TensorError and
-ValueError become INVALID_ARGUMENT with their "field: problem" message; other exceptions listed in ``extra`` get
+ValueError become INVALID_ARGUMENT with their "field: problem" message; a request whose deadline passed while it
+waited for a batch (QueueDeadlineExceeded) DEADLINE_EXCEEDED; other exceptions listed in ``extra`` get
 their mapped code; anything unexpected is logged here and answered INTERNAL with a one-line message.
 """
 
@@ -14,6 +15,8 @@ from collections.abc import Callable, Iterator, Mapping
 from typing import Any, TypeVar
 
 import grpc
+
+from services.common.batching import QueueDeadlineExceeded
 
 logger = logging.getLogger(__name__)
 
@@ -40,6 +43,8 @@ def rpc_errors(
         for exc_type, code in (extra or {}).items():
             if isinstance(exc, exc_type):
                 context.abort(code, _message(exc))
+        if isinstance(exc, QueueDeadlineExceeded):  # the caller's deadline passed while it waited for a batch
+            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, _message(exc))
         if isinstance(exc, ValueError):  # TensorError is a ValueError with "field: problem"
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, _message(exc))
         if isinstance(exc, grpc.RpcError) and isinstance(exc, grpc.Call):

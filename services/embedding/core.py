@@ -6,7 +6,7 @@ with a policy service in the same process (one vision pass, see backbone/base.py
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING
 
@@ -14,6 +14,7 @@ import numpy as np
 
 from backbone.think import ThinkResult
 from detector import fuse
+from services.common.batching import BatchingConfig, DynamicBatcher
 
 if TYPE_CHECKING:
     from att_wire.observation import DecodedObservation
@@ -48,13 +49,30 @@ class EmbedResult:
     z_fused: np.ndarray
 
 
-class EmbeddingCore:
-    """``default_new_tokens``: the Think cap of a request that asks for none."""
+# One Embed request as the batcher holds it: its observations and their episode ids (none, or one each).
+_EmbedItem = tuple[list["DecodedObservation"], list[str]]
 
-    def __init__(self, backbone: Backbone, limits: EmbeddingLimits, default_new_tokens: int):
+
+class EmbeddingCore:
+    """``default_new_tokens``: the Think cap of a request that asks for none. With ``batching`` on, concurrent
+    Embed requests run as one backbone pass (services/common/batching.py); ``on_batch(rows)`` sees each batch."""
+
+    def __init__(
+        self,
+        backbone: Backbone,
+        limits: EmbeddingLimits,
+        default_new_tokens: int,
+        batching: BatchingConfig | None = None,
+        on_batch: Callable[[int], None] | None = None,
+    ):
         self.backbone = backbone
         self.limits = limits
         self.default_new_tokens = default_new_tokens
+        self.batcher: DynamicBatcher[_EmbedItem, EmbedResult] | None = None
+        if batching is not None and batching.enabled:
+            self.batcher = DynamicBatcher(
+                self._embed_batch, batching, name="embed", size=lambda item: len(item[0]), on_batch=on_batch
+            )
 
     def check_batch(self, field: str, n: int) -> None:
         if n == 0:
@@ -63,15 +81,35 @@ class EmbeddingCore:
             raise LimitExceeded(f"{field}: {n} items, more than the limit of {self.limits.max_batch}")
 
     def embed(
-        self, observations: Sequence[DecodedObservation], episode_ids: Sequence[str] = ()
+        self,
+        observations: Sequence[DecodedObservation],
+        episode_ids: Sequence[str] = (),
+        timeout_s: float | None = None,
     ) -> EmbedResult:
+        """``timeout_s``: the caller's time left; past it, a request still queued for a batch is dropped
+        (QueueDeadlineExceeded)."""
         self.check_batch("observations", len(observations))
         if episode_ids and len(episode_ids) != len(observations):
             raise ValueError(
                 f"episode_ids: give none or one per observation ({len(observations)}), got {len(episode_ids)}"
             )
-        z_vis, z_text = self.backbone.embed(observations, list(episode_ids) or None)
-        return EmbedResult(z_vis, z_text, fuse(z_vis, z_text))
+        item = (list(observations), list(episode_ids))
+        if self.batcher is not None:
+            return self.batcher.submit(item, timeout_s)
+        return self._embed_batch([item])[0]
+
+    def _embed_batch(self, items: list[_EmbedItem]) -> list[EmbedResult]:
+        """One backbone pass over every request's observations; each request gets its own rows back."""
+        observations = [o for obs, _ in items for o in obs]
+        episode_ids = [e for obs, eids in items for e in (eids or [""] * len(obs))]
+        z_vis, z_text = self.backbone.embed(observations, episode_ids if any(episode_ids) else None)
+        z_fused = fuse(z_vis, z_text)
+        results, start = [], 0
+        for obs, _ in items:
+            rows = slice(start, start + len(obs))
+            results.append(EmbedResult(z_vis[rows], z_text[rows], z_fused[rows]))
+            start += len(obs)
+        return results
 
     def embed_text(self, texts: Sequence[str]) -> np.ndarray:
         self.check_batch("texts", len(texts))

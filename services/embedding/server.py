@@ -17,6 +17,7 @@ from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb
 from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
 from backbone import Backbone, BackboneConfig, BackboneInfo, load_backbone
+from services.common.batching import BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
 from services.common.messages import backbone_info_to_proto
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
@@ -40,6 +41,12 @@ class EmbeddingServiceConfig:
     )
     policy_chunk_length: int = field(
         default=0, metadata={"help": "actions per chunk when serving Policy; 0: all"}
+    )
+    batching: BatchingConfig = field(
+        default_factory=BatchingConfig,
+        metadata={
+            "help": "dynamic batching of concurrent Embed (and, with serve_policy, PredictChunk) calls"
+        },
     )
     server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
 
@@ -81,7 +88,7 @@ class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
             observation_from_proto(msg, self.spec, field=f"observations[{i}]")
             for i, msg in enumerate(request.observations)
         ]
-        result = self.core.embed(observations, list(request.episode_ids))
+        result = self.core.embed(observations, list(request.episode_ids), context.time_remaining())
         self.embedded.inc(len(observations))
         return embedding_pb2.EmbedResponse(
             z_vis=to_proto(result.z_vis),
@@ -150,13 +157,18 @@ def build_embedding_server(
     limits = config.limits
     default_new_tokens = min(config.backbone.think_max_new_tokens, limits.max_new_tokens)
     registry = CollectorRegistry()
-    core = EmbeddingCore(backbone, limits, default_new_tokens)
+    rows = batch_rows_histogram("att_embed_batch_rows", "Embed", registry)
+    core = EmbeddingCore(backbone, limits, default_new_tokens, config.batching, rows.observe)
     servicer = EmbeddingServicer(core, limits.max_instruction_chars, registry)
     policy = None
     names = [SERVICE_NAME]
     if config.serve_policy:
         policy = embedded_policy(
-            backbone, config.policy_chunk_length or None, limits.max_instruction_chars, registry
+            backbone,
+            config.policy_chunk_length or None,
+            limits.max_instruction_chars,
+            registry,
+            config.batching,
         )
         names.append(POLICY_SERVICE_NAME)
 

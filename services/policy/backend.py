@@ -8,6 +8,7 @@ process, the vision features the embedding pass computed for the same observatio
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
@@ -99,3 +100,11 @@ class LerobotPolicyBackend:
         actions, reused = self.backbone.predict_chunk(episode_id, observation)
         self.last_reused_vision = reused
         return np.ascontiguousarray(actions[:n], dtype=np.float32), reused
+
+    def predict_chunks_traced(
+        self, episode_ids: Sequence[str], observations: Sequence[DecodedObservation]
+    ) -> list[tuple[np.ndarray, bool]]:
+        """Full chunks (the caller cuts each to its length) of several episodes in one forward pass."""
+        chunks = self.backbone.predict_chunks(episode_ids, observations)
+        self.last_reused_vision = chunks[-1][1]
+        return [(np.ascontiguousarray(a, dtype=np.float32), reused) for a, reused in chunks]

@@ -14,9 +14,9 @@ from prometheus_client import CollectorRegistry
 
 from att_wire.pb import policy_pb2_grpc
 from backbone import Backbone
+from services.common.batching import BatchingConfig
 from services.policy.backend import LerobotPolicyBackend
-from services.policy.core import PolicyCore
-from services.policy.server import PolicyServicer
+from services.policy.server import PolicyServicer, policy_core
 
 
 @dataclass(frozen=True)
@@ -28,8 +28,14 @@ class EmbeddedPolicy:
 
 
 def embedded_policy(
-    backbone: Backbone, chunk_length: int | None, max_instruction_chars: int, registry: CollectorRegistry
+    backbone: Backbone,
+    chunk_length: int | None,
+    max_instruction_chars: int,
+    registry: CollectorRegistry,
+    batching: BatchingConfig | None = None,
 ) -> EmbeddedPolicy:
-    """The lerobot policy of ``backbone`` (``chunk_length`` actions per chunk; None = the checkpoint's own)."""
+    """The lerobot policy of ``backbone`` (``chunk_length`` actions per chunk; None = the checkpoint's own),
+    batching concurrent chunks as ``batching`` says (off when None)."""
     backend = LerobotPolicyBackend(backbone, chunk_length)
-    return EmbeddedPolicy(PolicyServicer(PolicyCore(backend), max_instruction_chars, registry))
+    core = policy_core(backend, batching, registry)
+    return EmbeddedPolicy(PolicyServicer(core, max_instruction_chars, registry))

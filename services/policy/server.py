@@ -13,6 +13,7 @@ from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
 from backbone import BackboneConfig
+from services.common.batching import BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
 from services.common.messages import backbone_info_to_proto
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
@@ -39,6 +40,10 @@ class PolicyServiceConfig:
         metadata={"help": "demonstration library of the retrieval backend (services/policy/retrieval.py)"},
     )
     max_instruction_chars: int = field(default=1024, metadata={"help": "longest observation instruction"})
+    batching: BatchingConfig = field(
+        default_factory=BatchingConfig,
+        metadata={"help": "dynamic batching of concurrent PredictChunk calls (the lerobot backend)"},
+    )
     server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
 
     def __post_init__(self) -> None:
@@ -86,7 +91,9 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         if not request.HasField("observation"):
             raise ValueError("observation: is required")
         observation = observation_from_proto(request.observation, self.spec, field="observation")
-        actions, reused = self.core.predict_chunk(request.episode_id, observation, int(request.chunk_length))
+        actions, reused = self.core.predict_chunk(
+            request.episode_id, observation, int(request.chunk_length), context.time_remaining()
+        )
         self.chunks.labels("shared" if reused else "own").inc()
         return policy_pb2.PredictChunkResponse(actions=to_proto(actions), reused_vision_features=reused)
 
@@ -95,6 +102,14 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
     ) -> tensor_pb2.BackboneInfo:
         return backbone_info_to_proto(self.core.backend.info)
+
+
+def policy_core(
+    backend: PolicyBackend, batching: BatchingConfig | None, registry: CollectorRegistry
+) -> PolicyCore:
+    """The core over ``backend``, batching as ``batching`` says, with its batch-size histogram in ``registry``."""
+    rows = batch_rows_histogram("att_policy_batch_rows", "PredictChunk", registry)
+    return PolicyCore(backend, batching, rows.observe)
 
 
 def make_backend(config: PolicyServiceConfig) -> PolicyBackend:
@@ -124,7 +139,9 @@ def build_policy_server(config: PolicyServiceConfig, backend: PolicyBackend | No
     """Builds the backend (unless one is given, e.g. sharing an embedding service's backbone), starts, SERVING."""
     backend = backend if backend is not None else make_backend(config)
     registry = CollectorRegistry()
-    servicer = PolicyServicer(PolicyCore(backend), config.max_instruction_chars, registry)
+    servicer = PolicyServicer(
+        policy_core(backend, config.batching, registry), config.max_instruction_chars, registry
+    )
     server, port, handle = build_server(
         config.server,
         lambda s: policy_pb2_grpc.add_PolicyServicer_to_server(servicer, s),
