@@ -343,6 +343,7 @@ def start_campaign(run_dir: Path, *, progress: bool = False, mount: bool = True)
         startup_timeout_s=600,
         stop_grace_s=10,
         extra_args=extra,
+        topology="separate",  # the campaign kills the policy on its own (kill-policy, stop-policy)
     )
     try:
         stack = supervisor.stack_up(config, progress=progress)

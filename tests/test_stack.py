@@ -1,4 +1,5 @@
-"""The local stack (`att stack up|down|status`): five real service processes on free ports in a temp run dir."""
+"""The local stack (`att stack up|down|status`): real service processes (four in the default shared topology, five
+separate) on free ports in a temp run dir."""
 
 from __future__ import annotations
 
@@ -87,7 +88,9 @@ def parse_service_flags(name: str, argv: list[str]) -> object:
 
 
 def test_every_service_accepts_the_flags_the_stack_passes(tmp_path: Path) -> None:
-    config = StackConfig(run_dir=str(tmp_path), extra_args={"gateway": ["--episode-ttl-s", "30"]})
+    config = StackConfig(
+        run_dir=str(tmp_path), extra_args={"gateway": ["--episode-ttl-s", "30"]}, topology="separate"
+    )
     ports = {n: 7000 + i for i, n in enumerate(SERVICE_NAMES)}
     metrics = {n: 8000 + i for i, n in enumerate(SERVICE_NAMES)}
     artifacts = Artifacts(
@@ -117,6 +120,33 @@ def test_every_service_accepts_the_flags_the_stack_passes(tmp_path: Path) -> Non
         assert parsed[name].backbone.checkpoint == artifacts.checkpoint  # type: ignore[attr-defined]
         assert parsed[name].backbone.num_threads == 1  # type: ignore[attr-defined]
     assert parsed["policy"].backend == "lerobot"  # type: ignore[attr-defined]
+    assert not parsed["embedding"].serve_policy  # type: ignore[attr-defined]
+
+
+def test_the_shared_topology_serves_policy_from_the_embedding_process(tmp_path: Path) -> None:
+    config = StackConfig(run_dir=str(tmp_path))
+    assert config.topology == "shared"
+    assert config.processes == ("gateway", "embedding", "scoring", "router")
+    ports = {n: 7000 + i for i, n in enumerate(SERVICE_NAMES)}
+    artifacts = Artifacts(checkpoint="ckpt", bundle=str(tmp_path / "bundle"), bundle_kind="configured")
+
+    def built(name: str) -> Any:
+        cfg = service_config(name, config, ports, ports, artifacts, parse_service_options(name, []))
+        assert parse_service_flags(name, service_argv(config.python, name, cfg)[3:]) == cfg
+        return cfg
+
+    assert built("embedding").serve_policy
+    assert built("gateway").policy_target == f"127.0.0.1:{ports['embedding']}"
+    with pytest.raises(ValueError, match="topology: must be one of shared, separate"):
+        StackConfig(topology="both")
+    # A policy option has no process to go to: refused before anything starts, saying what to do.
+    with pytest.raises(StackError, match="policy: .*shared topology.*--topology separate"):
+        supervisor.stack_up(all_free(tmp_path, extra_args={"policy": ["--chunk-length=4"]}), progress=False)
+    assert not (tmp_path / "stack.json").exists()
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["stack", "up", "--run-dir", str(tmp_path), "--topology", "separate"])
+    assert config_from_args(args).processes == SERVICE_NAMES
 
 
 def test_service_options_override_the_wiring_and_a_bad_one_is_refused(tmp_path: Path) -> None:
@@ -166,7 +196,7 @@ def test_serve_fills_in_stack_defaults_but_keeps_given_flags(
     assert parse_service_flags("gateway", to_argv(cfg)) == cfg  # what `att serve` runs the service with
     assert cfg.server.port == 6061 and cfg.server.metrics_port == DEFAULT_METRICS_PORTS["gateway"]
     assert cfg.server.host == "0.0.0.0" and cfg.router_target == "router:1"
-    assert cfg.policy_target == f"127.0.0.1:{DEFAULT_PORTS['policy']}"
+    assert cfg.policy_target == f"127.0.0.1:{DEFAULT_PORTS['embedding']}"  # the shared topology
     assert cfg.bundle == ""  # routing through the router: no bundle to build
     # A given bundle is used as is: nothing is built.
     bundle = tmp_path / "given-bundle"
@@ -309,13 +339,17 @@ def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: supervisor.St
 
     run_dir = up.run_dir
     state = json.loads((run_dir / "stack.json").read_text())
-    assert [s["name"] for s in state["services"]] == list(SERVICE_NAMES)
+    # The shared topology: four processes, Policy served by the embedding process.
+    assert [s["name"] for s in state["services"]] == ["gateway", "embedding", "scoring", "router"]
+    assert state["topology"] == "shared" and up.target("policy") == up.target("embedding")
     for proc in up.services:
         assert (run_dir / f"{proc.name}.pid").read_text().strip() == str(proc.pid)
         assert Path(proc.log).is_file() and proc.port != DEFAULT_PORTS[proc.name]
         assert supervisor.health_status(f"127.0.0.1:{proc.port}") == "SERVING"
     rows = supervisor.stack_status(run_dir)
-    assert [r["health"] for r in rows] == ["SERVING"] * 5
+    assert [r["health"] for r in rows] == ["SERVING"] * 4
+    with pytest.raises(StackError, match="policy is served by the embedding process.*restart embedding"):
+        supervisor.restart_service("policy", run_dir)
     # The run dir's scrape config for this stack passes promtool and points at the chosen metrics ports.
     import subprocess
 
@@ -326,7 +360,7 @@ def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: supervisor.St
     scrape = (run_dir / "prometheus.yml").read_text()
     assert all(f"127.0.0.1:{p.metrics_port}" in scrape for p in up.services)
     text = supervisor.describe(up)
-    assert "bootstrap bundle" in text and up.target("gateway") in text
+    assert "bootstrap bundle" in text and up.target("gateway") in text and "served by embedding" in text
 
     # Metrics endpoints answer on the chosen ports.
     import urllib.request
@@ -362,7 +396,7 @@ def test_stack_up_serves_an_episode_and_down_leaves_no_process(up: supervisor.St
 
     pids = [p.pid for p in up.services]
     stopped = supervisor.stack_down(run_dir, grace_s=20)
-    assert sorted(p.name for p in stopped) == sorted(SERVICE_NAMES)
+    assert sorted(p.name for p in stopped) == sorted(p.name for p in up.services)
     assert pids_alive(pids) == []
     assert not (run_dir / "stack.json").exists()
     assert not any(run_dir.glob("*.pid"))
@@ -387,7 +421,7 @@ def test_a_service_that_dies_is_named_with_its_log_and_nothing_is_left(
     assert message.startswith("scoring exited with code")
     assert str(tmp_path / "logs" / "scoring.log") in message and "no-such-bundle" in message
     assert time.monotonic() - started < 300
-    assert len(started_pids) == 5 and pids_alive(started_pids) == []
+    assert len(started_pids) == len(config.processes) and pids_alive(started_pids) == []
     assert not (tmp_path / "stack.json").exists()
 
 
@@ -401,8 +435,8 @@ def test_a_service_past_the_deadline_is_named_and_everything_is_stopped(
     named = str(err.value).split(" ", 1)[0]
     assert named in SERVICE_NAMES and str(tmp_path / "logs" / f"{named}.log") in str(err.value)
     logged = {p.name for p in (tmp_path / "logs").iterdir()}
-    assert logged == {f"{n}.log" for n in SERVICE_NAMES}
-    assert len(started_pids) == 5 and pids_alive(started_pids) == []
+    assert logged == {f"{n}.log" for n in config.processes}
+    assert len(started_pids) == len(config.processes) and pids_alive(started_pids) == []
 
 
 # ---- TLS and tokens (`att stack up --tls-dir DIR --auth-tokens FILE`) -----------------------------------------
@@ -539,11 +573,11 @@ def test_a_stack_with_tls_and_tokens_serves_a_robot_and_refuses_the_rest(
         assert token not in (run_dir / "stack.json").read_bytes()
 
         # Health and `att stack status` speak TLS (with no token); plaintext reaches nothing.
-        assert [r["health"] for r in supervisor.stack_status(run_dir)] == ["SERVING"] * 5
+        assert [r["health"] for r in supervisor.stack_status(run_dir)] == ["SERVING"] * len(up.services)
         parser = argparse.ArgumentParser()
         register(parser.add_subparsers(dest="command"))
         args = parser.parse_args(["stack", "status", "--run-dir", str(run_dir)])
-        assert args.func(args) == 0 and capsys.readouterr().out.count("SERVING") == 5
+        assert args.func(args) == 0 and capsys.readouterr().out.count("SERVING") == len(up.services)
         assert supervisor.health_status(up.target("gateway"), timeout_s=2) != "SERVING"
 
         robot = Connection(

@@ -1,8 +1,10 @@
 """The local stack: the five services as local processes (`att stack up|down|status`, `att serve NAME`).
 
 ``att stack restart NAME`` stops one service and starts it again with the same flags and ports.
-``att stack up`` starts ``python -m services.<name>`` for gateway, embedding, scoring, router and policy, each
-with its gRPC and metrics ports, waits until every one answers SERVING on grpc.health.v1 and prints where they
+``att stack up`` starts ``python -m services.<name>`` for gateway, embedding, scoring and router, each with its
+gRPC and metrics ports; the embedding process also serves Policy on the same model (``--topology shared``, the
+default: one backbone per GPU, one vision pass per observation), and ``--topology separate`` starts policy as a
+fifth process instead (as a fleet runs it), waits until every one answers SERVING on grpc.health.v1 and prints where they
 are. Pid files, logs and a ``stack.json`` describing the running stack live in the run dir
 (``$ATT_CACHE_DIR/stack``, default ``./.cache/stack``); ``att stack down`` stops what that file names
 (SIGTERM, then SIGKILL after a grace).
@@ -39,6 +41,7 @@ from tools.stack.config import (
     DEFAULT_PORTS,
     ENV_PREFIX,
     SERVICE_NAMES,
+    TOPOLOGIES,
     Artifacts,
     StackConfig,
     StackError,
@@ -101,6 +104,7 @@ def config_from_args(args: argparse.Namespace) -> StackConfig:
         startup_timeout_s=args.timeout,
         stop_grace_s=args.grace,
         extra_args=extra,
+        topology=args.topology,
         tls_dir=args.tls_dir or "",
         auth_tokens=args.auth_tokens or "",
     )
@@ -233,6 +237,14 @@ def register(subparsers: Any) -> None:
             help="calibration bundle (env ATT_BUNDLE; default: demo's, else the bootstrap)",
         )
         stack.add_argument("--device", default="cpu", help="torch device for embedding and policy")
+        stack.add_argument(
+            "--topology",
+            choices=TOPOLOGIES,
+            default=os.environ.get(f"{ENV_PREFIX}STACK_TOPOLOGY", "shared"),
+            help="shared (default): the embedding process also serves Policy on its one backbone (one vision "
+            "pass, four processes); separate: a policy process of its own, as fleets run it (env "
+            "ATT_STACK_TOPOLOGY)",
+        )
         stack.add_argument(
             "--cpu-threads", type=int, default=1, help="torch threads of embedding / policy on CPU"
         )

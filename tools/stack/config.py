@@ -37,6 +37,9 @@ DEFAULT_METRICS_PORTS: dict[str, int] = {
     "policy": 9105,
 }
 ENV_PREFIX = "ATT_"
+# shared: one process on one backbone serves Embedding and Policy (one vision pass per observation, one model per
+# GPU); the gateway's policy target is the embedding service. separate: Policy runs as a process of its own.
+TOPOLOGIES = ("shared", "separate")
 # Where each service's configuration class lives; imported only when a stack is built (the models pull in torch).
 CONFIG_CLASSES: dict[str, tuple[str, str]] = {
     "gateway": ("services.gateway.config", "GatewayServiceConfig"),
@@ -117,6 +120,13 @@ class StackConfig:
             "help": "options of each service's own command line, over the stack's wiring (the last one wins)"
         },
     )
+    topology: str = field(
+        default="shared",
+        metadata={
+            "help": "shared: the embedding process also serves Policy on its model (one backbone, one vision "
+            "pass; four processes); separate: a policy process of its own (five; for fleets)"
+        },
+    )
     python: str = field(default=sys.executable, metadata={"help": "interpreter that runs the services"})
     tls_dir: str = field(
         default="",
@@ -148,6 +158,8 @@ class StackConfig:
                 raise ValueError(
                     f"extra_args: unknown service {name!r}; expected one of {', '.join(SERVICE_NAMES)}"
                 )
+        if self.topology not in TOPOLOGIES:
+            raise ValueError(f"topology: must be one of {', '.join(TOPOLOGIES)}, got {self.topology!r}")
         if self.startup_timeout_s <= 0:
             raise ValueError(f"startup_timeout_s: must be > 0, got {self.startup_timeout_s}")
         if self.cpu_threads < 1:
@@ -164,6 +176,15 @@ class StackConfig:
             raise ValueError(
                 f"auth_tokens: {self.auth_tokens} is not a file (make one with `att tokens add`)"
             )
+
+    @property
+    def processes(self) -> tuple[str, ...]:
+        """The services started as processes of their own (shared: Policy lives in the embedding process)."""
+        return tuple(n for n in SERVICE_NAMES if n != "policy" or self.topology == "separate")
+
+    def serves(self, service: str) -> str:
+        """The process that serves ``service`` (shared: embedding serves policy)."""
+        return "embedding" if service == "policy" and self.topology == "shared" else service
 
     @property
     def run_path(self) -> Path:
@@ -295,7 +316,7 @@ def service_config(
             "embedding_target": target["embedding"],
             "scoring_target": target["scoring"],
             "router_target": target["router"],
-            "policy_target": target["policy"],
+            "policy_target": target[config.serves("policy")],
             "episode_store": str(config.run_path / "episodes"),
             "bundle": artifacts.bundle,
         }
@@ -315,6 +336,8 @@ def service_config(
             # Embedding and policy share the machine's cores with each other and the robot client.
             backbone = dataclasses.replace(backbone, num_threads=config.cpu_threads)
         values["backbone"] = backbone
+        if name == "embedding" and config.topology == "shared":
+            values["serve_policy"] = True
         if name == "policy":
             values["backend"] = "lerobot"
     try:

@@ -1,6 +1,7 @@
 """Starting and stopping the stack's processes: start, wait for SERVING, stop; pid files, logs and stack.json.
 
-``stack_up`` starts ``python -m services.<name>`` for the five services at once, each with its gRPC and metrics
+``stack_up`` starts ``python -m services.<name>`` for the services at once (four in the default shared topology,
+where the embedding process also serves Policy; five with ``topology="separate"``), each with its gRPC and metrics
 ports, and waits until every one answers SERVING on grpc.health.v1. Pid files, logs and a ``stack.json``
 describing the running stack live in the run dir; ``stack_down`` stops what that file names (SIGTERM, then
 SIGKILL after a grace); ``restart_service`` stops and starts one service with its argv and ports as before.
@@ -70,8 +71,12 @@ class Stack:
     artifacts: Artifacts
     tls_dir: str | None = None  # the certificates folder every service serves TLS with
     auth: bool = False  # whether every service requires tokens
+    topology: str = "shared"  # shared: the embedding process serves Policy too (tools/stack/config.py)
 
     def target(self, name: str) -> str:
+        """Where ``name``'s API is reached (shared topology: Policy at the embedding process)."""
+        if name == "policy" and self.topology == "shared":
+            name = "embedding"
         return f"{self.host}:{self.by_name(name).port}"
 
     def by_name(self, name: str) -> ServiceProcess:
@@ -302,7 +307,8 @@ def wait_serving(
 
 
 def write_prometheus_config(run_dir: Path, host: str, metrics: Mapping[str, int]) -> Path:
-    """A scrape config for this stack's metrics ports, with deploy/prometheus/rules.yml when it is found."""
+    """A scrape config for this stack's metrics ports (``metrics``: the processes started), with
+    deploy/prometheus/rules.yml when it is found."""
     rules = Path(__file__).resolve().parents[2] / "deploy" / "prometheus" / "rules.yml"
     lines = [
         "# Written by `att stack up`: scrapes this local stack.",
@@ -313,7 +319,7 @@ def write_prometheus_config(run_dir: Path, host: str, metrics: Mapping[str, int]
     if rules.exists():
         lines += ["rule_files:", f"  - {json.dumps(str(rules))}"]
     lines.append("scrape_configs:")
-    for name in SERVICE_NAMES:
+    for name in metrics:
         lines += [
             f"  - job_name: att-{name}",
             "    static_configs:",
@@ -330,7 +336,7 @@ def running_services(run_dir: Path) -> list[ServiceProcess]:
 
 
 def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
-    """Starts the five services, waits until all are SERVING; on any failure stops what it started."""
+    """Starts the services (``config.processes``), waits until all are SERVING; on failure stops what it started."""
     run_dir = config.run_path
     run_dir.mkdir(parents=True, exist_ok=True)
     already = running_services(run_dir)
@@ -338,7 +344,7 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
         names = ", ".join(f"{p.name} (pid {p.pid})" for p in already)
         raise StackError(f"a stack already runs from {run_dir}: {names}; run `att stack down` first")
     ports, metrics = resolve_ports(config)
-    for name in SERVICE_NAMES:
+    for name in config.processes:
         for label, port in (("port", ports[name]), ("metrics port", metrics[name])):
             if port_in_use(config.host, port):
                 raise StackError(
@@ -348,18 +354,23 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
                 )
     # The user's options and the security files are checked before the artifacts, which may take minutes to build.
     options = {name: parse_service_options(name, config.extra_args.get(name, ())) for name in SERVICE_NAMES}
+    if config.topology == "shared" and config.extra_args.get("policy"):
+        raise StackError(
+            "policy: --service-arg policy=... has no process to go to in the shared topology (the embedding "
+            "process serves Policy); pass embedding=... or use --topology separate"
+        )
     security = check_tls_dir(config.tls_dir)
     artifacts = resolve_artifacts(config, progress=progress)
     argvs = {
         name: service_argv(
             config.python, name, service_config(name, config, ports, metrics, artifacts, options[name])
         )
-        for name in SERVICE_NAMES
+        for name in config.processes
     }
     procs: list[ServiceProcess] = []
     try:
         service_env = write_stack_tokens(config)
-        for name in SERVICE_NAMES:
+        for name in config.processes:
             procs.append(_start_process(name, argvs[name], run_dir, ports[name], metrics[name], service_env))
             logger.info("started %s (pid %d), log %s", name, procs[-1].pid, procs[-1].log)
         tls_dir = str(Path(config.tls_dir).resolve()) if config.tls_dir else None
@@ -372,6 +383,7 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
                 "artifacts": dataclasses.asdict(artifacts),
                 "tls_dir": tls_dir,
                 "auth": bool(config.auth_tokens),
+                "topology": config.topology,
             },
         )
         wait_serving(procs, config.host, config.startup_timeout_s, security=security)
@@ -379,8 +391,8 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
         stop_processes(procs, config.stop_grace_s)
         clear_state(run_dir, procs)
         raise
-    write_prometheus_config(run_dir, config.host, metrics)
-    return Stack(run_dir, config.host, procs, artifacts, tls_dir, bool(config.auth_tokens))
+    write_prometheus_config(run_dir, config.host, {name: metrics[name] for name in config.processes})
+    return Stack(run_dir, config.host, procs, artifacts, tls_dir, bool(config.auth_tokens), config.topology)
 
 
 def stack_down(run_dir: Path | None = None, grace_s: float = 20.0) -> list[ServiceProcess]:
@@ -406,6 +418,11 @@ def restart_service(
     try:
         old = next(p for p in procs if p.name == name)
     except StopIteration:
+        if name == "policy" and any(p.name == "embedding" for p in procs):
+            raise StackError(
+                "name: policy is served by the embedding process in this stack (shared topology); "
+                "restart embedding"
+            ) from None
         raise StackError(
             f"name: {name!r} is not a service of the stack in {run_dir} ({', '.join(p.name for p in procs)})"
         ) from None
@@ -459,6 +476,10 @@ def describe(stack: Stack) -> str:
         lines.append(
             f"  {proc.name:<10} {stack.host}:{proc.port:<6} metrics http://{stack.host}:{proc.metrics_port}/metrics"
             f"  pid {proc.pid}  log {proc.log}"
+        )
+    if stack.topology == "shared":
+        lines.append(
+            f"  policy     served by embedding at {stack.target('policy')} (one backbone, one vision pass)"
         )
     lines.append(f"  checkpoint {stack.artifacts.checkpoint}")
     lines.append(f"  bundle     {stack.artifacts.bundle} ({stack.artifacts.bundle_kind})")
