@@ -38,6 +38,9 @@ services:
       - --server-tls-dir=/run/att/tls
       - --server-auth-tokens=/run/secrets/att_tokens
       - --backbone-device=cuda
+      - --serve-policy=${ATT_EMBEDDING_SERVE_POLICY:-true}
+      - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-8}
+      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
     healthcheck:
       test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50052", "-connect-timeout=2s", "-rpc-timeout=2s",
              "-tls", "-tls-ca-cert=/run/att/tls/ca.pem", "-tls-client-cert=/run/att/tls/client.pem",
@@ -53,6 +56,8 @@ services:
       - --server-auth-tokens=/run/secrets/att_tokens
       - --backend=lerobot
       - --backbone-device=cuda
+      - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-8}
+      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
     healthcheck:
       test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50055", "-connect-timeout=2s", "-rpc-timeout=2s",
              "-tls", "-tls-ca-cert=/run/att/tls/ca.pem", "-tls-client-cert=/run/att/tls/client.pem",
@@ -98,7 +103,7 @@ services:
       - --embedding-target=embedding:50052
       - --scoring-target=scoring:50053
       - --router-target=router:50054
-      - --policy-target=policy:50055
+      - --policy-target=${ATT_POLICY_TARGET:-embedding:50052}
       - --episode-store=/var/cache/att/episodes
       - --route-in-process=${ATT_GATEWAY_ROUTE_IN_PROCESS:-false}
       - --speculative-first-chunk=${ATT_GATEWAY_SPECULATIVE_FIRST_CHUNK:-false}

@@ -1,9 +1,16 @@
-# The five att services, Prometheus and Grafana. Same ports as `make up` (gateway 50051, embedding 50052,
+# The att services, Prometheus and Grafana. Same ports as `make up` (gateway 50051, embedding 50052,
 # scoring 50053, router 50054, policy 50055; metrics 9101-9105), Prometheus 9090, Grafana 3000.
 #
-#   docker compose up -d          # or docker-compose (1.29+) up -d
+#   docker compose up -d          # or docker-compose (1.29+) up -d: one GPU, the shared topology
 #
-# Embedding and policy reserve one NVIDIA GPU each (NVIDIA Container Toolkit). With no ATT_CHECKPOINT /
+# One backbone per GPU by default: the embedding container also serves att.v1.Policy on its model (one vision pass
+# per observation; --serve-policy) and the gateway's policy target is the embedding service, so four containers
+# run and one NVIDIA GPU is reserved (NVIDIA Container Toolkit). For a fleet, the `fleet` profile adds a policy
+# container on a second GPU of its own:
+#   ATT_EMBEDDING_SERVE_POLICY=false ATT_POLICY_TARGET=policy:50055 ATT_PROMETHEUS_CONFIG=prometheus-fleet.yml \
+#     docker compose --profile fleet up -d
+# Embedding and policy batch concurrent requests into one forward pass (ATT_BATCHING_MAX_BATCH rows, waiting at
+# most ATT_BATCHING_MAX_QUEUE_DELAY_MS for batch-mates; a max batch of 1 turns it off). With no ATT_CHECKPOINT /
 # ATT_BUNDLE set, the one-shot `bootstrap` service builds the offline tiny SmolVLA and the bootstrap bundle
 # (labelled by source, not by outcome: see tools/bootstrap.py) into the shared att-cache volume;
 # set both to paths inside that volume (or a mounted one) to serve a real checkpoint and calibration.
@@ -62,6 +69,10 @@ services:
       - --server-metrics-port=9102
       - --server-allow-insecure-network=true
       - --backbone-device=cuda
+      # true: Policy on this model too (the shared topology); false with the fleet profile's policy container
+      - --serve-policy=${ATT_EMBEDDING_SERVE_POLICY:-true}
+      - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-8}
+      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
     ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50052:50052", "127.0.0.1:9102:9102"]
     deploy: *gpu
     depends_on:
@@ -76,6 +87,7 @@ services:
 
   policy:
     <<: *att-service
+    profiles: [fleet]  # a policy process of its own, on a second GPU (see the top of this file)
     image: att-policy:latest
     build:
       context: .
@@ -87,6 +99,8 @@ services:
       - --server-allow-insecure-network=true
       - --backend=lerobot
       - --backbone-device=cuda
+      - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-8}
+      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
     ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50055:50055", "127.0.0.1:9105:9105"]
     deploy: *gpu
     depends_on:
@@ -163,7 +177,8 @@ services:
       - --embedding-target=embedding:50052
       - --scoring-target=scoring:50053
       - --router-target=router:50054
-      - --policy-target=policy:50055
+      # the shared topology's Policy is the embedding service; policy:50055 with the fleet profile
+      - --policy-target=${ATT_POLICY_TARGET:-embedding:50052}
       - --episode-store=/var/cache/att/episodes
       # true: the gateway routes with its own copy of the bundle (ATT_BUNDLE or the bootstrap), without the
       # router and scoring hops; ReloadBundle then goes to the gateway's port (docs/deployment.md)
@@ -178,8 +193,6 @@ services:
         condition: service_healthy
       router:
         condition: service_healthy
-      policy:
-        condition: service_healthy
     healthcheck:
       test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50051", "-connect-timeout=2s", "-rpc-timeout=2s"]
       interval: 10s
@@ -191,14 +204,15 @@ services:
     image: prom/prometheus:v2.53.0
     restart: unless-stopped
     command:
-      - --config.file=/etc/prometheus/prometheus.yml
+      # prometheus-fleet.yml also scrapes the fleet profile's policy container
+      - --config.file=/etc/prometheus/${ATT_PROMETHEUS_CONFIG:-prometheus.yml}
       - --storage.tsdb.path=/prometheus
       - --web.enable-lifecycle
     volumes:
       - ./deploy/prometheus:/etc/prometheus:ro
       - prometheus-data:/prometheus
     ports: ["127.0.0.1:9090:9090"]
-    depends_on: [gateway, embedding, scoring, router, policy]
+    depends_on: [gateway, embedding, scoring, router]
 
   grafana:
     image: grafana/grafana:11.1.0

@@ -69,13 +69,23 @@ def test_promtool_rejects_a_broken_rule(tmp_path: Path) -> None:
     assert run(PROMTOOL, "check", "rules", str(bad)).returncode != 0
 
 
-def test_scrape_config_covers_the_five_metrics_ports() -> None:
-    config = yaml.safe_load((PROM_DIR / "prometheus.yml").read_text())
-    targets = {
+def _scrape_targets(name: str) -> dict[str, list[str]]:
+    config = yaml.safe_load((PROM_DIR / name).read_text())
+    return {
         job["job_name"]: [t for sc in job["static_configs"] for t in sc["targets"]]
         for job in config["scrape_configs"]
     }
-    assert targets == {f"att-{n}": [f"{n}:{DEFAULT_METRICS_PORTS[n]}"] for n in SERVICE_NAMES}
+
+
+def test_scrape_configs_cover_the_metrics_ports_of_both_topologies() -> None:
+    # Default (shared): four processes, the policy in the embedding one; the fleet profile adds the policy's.
+    shared = [n for n in SERVICE_NAMES if n != "policy"]
+    assert _scrape_targets("prometheus.yml") == {
+        f"att-{n}": [f"{n}:{DEFAULT_METRICS_PORTS[n]}"] for n in shared
+    }
+    fleet = _scrape_targets("prometheus-fleet.yml")
+    assert fleet == {f"att-{n}": [f"{n}:{DEFAULT_METRICS_PORTS[n]}"] for n in SERVICE_NAMES}
+    assert run(PROMTOOL, "check", "config", str(PROM_DIR / "prometheus-fleet.yml")).returncode == 0
 
 
 def test_recording_rules_compute_rates_ratios_and_ttfa_percentiles(tmp_path: Path) -> None:
@@ -214,9 +224,13 @@ def test_compose_service_ports_health_check_and_gpu(compose: dict[str, Any], nam
 
 def test_compose_gateway_reaches_its_peers_by_service_name(compose: dict[str, Any]) -> None:
     command = compose["services"]["gateway"]["command"]
-    for peer in ("embedding", "scoring", "router", "policy"):
+    for peer in ("embedding", "scoring", "router"):
         assert f"--{peer}-target={peer}:{DEFAULT_PORTS[peer]}" in command
-    assert set(compose["services"]["gateway"]["depends_on"]) == {"embedding", "scoring", "router", "policy"}
+    # One backbone on one GPU: the embedding container serves Policy, batching on, and is the policy target.
+    assert f"--policy-target=embedding:{DEFAULT_PORTS['embedding']}" in command
+    embedding = compose["services"]["embedding"]["command"]
+    assert {"--serve-policy=true", "--batching-max-batch=8"} <= set(embedding)
+    assert set(compose["services"]["gateway"]["depends_on"]) == {"embedding", "scoring", "router"}
     # The hop-saving settings are off unless the deployment turns them on (ATT_GATEWAY_* in the environment).
     assert {"--route-in-process=false", "--speculative-first-chunk=false"} <= set(command)
     mounts = " ".join(str(v) for v in compose["services"]["prometheus"]["volumes"])

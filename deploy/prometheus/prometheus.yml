@@ -1,5 +1,6 @@
-# Scrape config for the five att services as docker-compose runs them (service names resolve on the
-# compose network). For the local stack (`att stack up`), the run dir gets an equivalent file pointing at
+# Scrape config for the att services as docker-compose runs them by default (service names resolve on the
+# compose network): four processes, the policy served by the embedding process (the shared topology; its Policy
+# metrics are on embedding:9102). The `fleet` profile's own policy container: prometheus-fleet.yml. For the local stack (`att stack up`), the run dir gets an equivalent file pointing at
 # 127.0.0.1 and the chosen metrics ports: $ATT_CACHE_DIR/stack/prometheus.yml.
 global:
   scrape_interval: 5s
@@ -27,7 +28,3 @@ scrape_configs:
     static_configs:
       - targets: ["router:9104"]
         labels: {service: router}
-  - job_name: att-policy
-    static_configs:
-      - targets: ["policy:9105"]
-        labels: {service: policy}
