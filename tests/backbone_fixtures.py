@@ -45,3 +45,25 @@ def tiny_backbone(tiny_checkpoint: Path) -> Backbone:
     return load_backbone(
         BackboneConfig(checkpoint=str(tiny_checkpoint), noise_seed=0, think_max_new_tokens=16)
     )
+
+
+def check_batched_chunks_equal_one_by_one(backbone: Backbone) -> None:
+    """``predict_chunks`` (the dynamic batcher's path) gives each row what ``predict_chunk`` gives it alone: rows of
+    different instructions (token lengths), none / all / some with an Embed pass's cached vision features."""
+    texts = ["pick up the bowl", "open the top drawer of the wooden cabinet and put the bowl inside", "push"]
+    obs = [make_observation(70 + i, instruction=t) for i, t in enumerate(texts)]
+    alone = [backbone.predict_chunk("", o)[0] for o in obs]
+    ids = ["b0", "b1", "b2"]
+    for cached in ([], ids, ["b0", "b2"]):
+        if cached:
+            backbone.embed([obs[ids.index(e)] for e in cached], cached)
+        count = backbone.vision_forward_count
+        rows = backbone.predict_chunks(ids, obs)
+        assert [reused for _, reused in rows] == [e in cached for e in ids]
+        for (actions, _), want in zip(rows, alone, strict=True):
+            np.testing.assert_allclose(actions, want, rtol=1e-5, atol=1e-5)
+        cams = len(backbone.cameras)
+        # One batched vision pass per camera over the rows that had none cached (none when all had).
+        assert backbone.vision_forward_count - count == (0 if cached == ids else cams)
+    with pytest.raises(ValueError, match="episode_ids: one per observation"):
+        backbone.predict_chunks(["a"], obs)

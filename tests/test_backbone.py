@@ -6,7 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
+from backbone_fixtures import (  # noqa: F401
+    check_batched_chunks_equal_one_by_one,
+    make_observation,
+    tiny_backbone,
+    tiny_checkpoint,
+)
 
 from backbone import BackboneConfig, load_backbone, observation_digest
 from backbone.pooling import masked_mean, vision_embedding
@@ -130,6 +135,10 @@ def test_shared_vision_pass_reuses_features_and_gives_the_same_actions(tiny_back
     # Features are used once: the next chunk of that episode runs the vision encoder itself.
     _, reused = tiny_backbone.predict_chunk("ep-shared", obs)
     assert not reused and tiny_backbone.vision_forward_count == after_embed + 2
+
+
+def test_batched_chunks_equal_one_by_one(tiny_backbone):
+    check_batched_chunks_equal_one_by_one(tiny_backbone)
 
 
 def test_features_are_not_reused_across_episodes_or_observations_or_after_reset(tiny_backbone):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from backbone_fixtures import checkpoint_cache_dir, make_observation
+from backbone_fixtures import check_batched_chunks_equal_one_by_one, checkpoint_cache_dir, make_observation
 
 from backbone import BackboneConfig, load_backbone
 from backbone.pi0 import Pi0Backbone
@@ -63,6 +63,10 @@ def test_shared_vision_pass_gives_the_same_actions(pi0):
     assert reused and pi0.vision_forward_count == count
     np.testing.assert_allclose(shared, own, rtol=1e-5, atol=1e-6)
     assert LerobotPolicyBackend(pi0, chunk_length=4).predict_chunk("x", obs).shape == (4, 7)
+
+
+def test_batched_chunks_equal_one_by_one(pi0):
+    check_batched_chunks_equal_one_by_one(pi0)
 
 
 def test_think_never_raises_on_random_weights(pi0):

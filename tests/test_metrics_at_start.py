@@ -145,9 +145,13 @@ def expected(name: str) -> list[Series]:
             *(series("att_bundle_reloads_total", result=r) for r in ("loaded", "refused")),
         ]
     if name == "policy":
-        return [series("att_policy_chunks_total", vision=v) for v in ("shared", "own")]
+        return [
+            *(series("att_policy_chunks_total", vision=v) for v in ("shared", "own")),
+            series("att_policy_batch_rows_count"),
+        ]
     return [
         series("att_embedded_observations_total"),
+        series("att_embed_batch_rows_count"),
         *(series("att_think_total", result=r) for r in ("parsed", "unparsed")),
     ]
 
