@@ -51,7 +51,7 @@ test-fast: install  ## tests without the `slow` marker
 demo: install  ## the main job: collect rollouts, calibrate, route vs baseline, write the report
 	$(VENV)/bin/att demo $(DEMO_ARGS)
 
-up: install  ## start the local stack (five services) and wait until all are SERVING
+up: install  ## start the local stack (shared topology: four processes, five services) and wait until all are SERVING
 	$(VENV)/bin/att stack up $(STACK_ARGS)
 
 down:  ## stop the local stack

@@ -211,7 +211,7 @@ def register(subparsers: Any) -> None:
     if "stack" not in existing:
         stack = subparsers.add_parser(
             "stack",
-            help="start / stop the local five-service stack",
+            help="start / stop the local stack (the five services; four processes in the shared topology)",
             description=__doc__,
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
