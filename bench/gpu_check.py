@@ -208,6 +208,7 @@ def stack_section(
             bundle=str(bundle),
             device=device,
             startup_timeout_s=240.0,
+            topology="separate",  # its figures compare against separate vision passes (section 3)
         )
         t0 = time.perf_counter()
         stack = supervisor.stack_up(config, progress=False)

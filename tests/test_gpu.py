@@ -239,6 +239,7 @@ def test_the_stack_serves_with_device_cuda(tiny_checkpoint: Path, tmp_path: Path
     finally:
         client.close()
         supervisor.stack_down(config.run_path, grace_s=20.0)
-    for name in ("embedding", "policy"):  # the log says where the model went
+    # the log says where the model went (the shared topology: one process holds it for Embedding and Policy)
+    for name in [p.name for p in stack.services if p.name in ("embedding", "policy")]:
         log = Path(stack.by_name(name).log).read_text()
         assert "on cuda" in log, log[-2000:]
