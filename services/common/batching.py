@@ -1,8 +1,8 @@
 """Dynamic batching (Triton's dynamic batcher is the model): concurrent calls become one model call per batch.
 
 A :class:`DynamicBatcher` owns one worker thread. A caller hands it one *item* (an already validated request) and
-blocks; the worker takes the oldest waiting item, waits up to ``max_queue_delay_ms`` for more to arrive (never
-past the moment ``max_batch`` rows are waiting), and runs ``run_batch`` once on all of them. Each caller gets its
+blocks; the worker takes the oldest waiting item, waits until it has waited ``max_queue_delay_ms`` for more to
+arrive (no longer once ``max_batch`` rows are waiting), and runs ``run_batch`` once on all of them. Each caller gets its
 own result back, or its own exception:
 
 - ``run_batch`` returns one result per item, in order; a result that is an exception is raised to that caller only.
@@ -75,10 +75,11 @@ def batch_rows_histogram(name: str, what: str, registry: CollectorRegistry) -> H
 
 
 class _Pending[T, R]:
-    __slots__ = ("deadline", "done", "error", "item", "result", "taken")
+    __slots__ = ("arrived", "deadline", "done", "error", "item", "result", "taken")
 
     def __init__(self, item: T, deadline: float | None):
         self.item = item
+        self.arrived = time.monotonic()
         self.deadline = deadline  # time.monotonic() seconds, or None
         self.done = threading.Event()
         self.result: R | None = None
@@ -156,8 +157,9 @@ class DynamicBatcher[T, R]:
                 self._cond.wait()
             if self._closed:
                 return None
-            # Wait for batch-mates, counted from the oldest item's arrival (here: from when the worker saw it).
-            until = time.monotonic() + self._delay_s
+            # Wait for batch-mates, counted from the oldest item's arrival: items that queued while the previous
+            # batch ran have waited long enough already.
+            until = self._queue[0].arrived + self._delay_s
             while (
                 self._rows(self._queue) < self._max_batch
                 and (left := until - time.monotonic()) > 0

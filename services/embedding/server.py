@@ -145,6 +145,9 @@ class EmbeddingServer:
 
     def stop(self, grace_s: float | None = 0.0) -> None:
         self.handle.stop(grace_s)
+        for core in (self.servicer.core, getattr(self.policy_servicer, "core", None)):
+            if core is not None and core.batcher is not None:
+                core.batcher.close()
 
 
 def build_embedding_server(

@@ -133,6 +133,8 @@ class PolicyServer:
 
     def stop(self, grace_s: float | None = 0.0) -> None:
         self.handle.stop(grace_s)
+        if self.servicer.core.batcher is not None:
+            self.servicer.core.batcher.close()
 
 
 def build_policy_server(config: PolicyServiceConfig, backend: PolicyBackend | None = None) -> PolicyServer:
