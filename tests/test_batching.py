@@ -76,12 +76,16 @@ def test_concurrent_calls_share_one_batch_each_with_its_own_result_or_error() ->
 
 
 def test_an_item_larger_than_max_batch_runs_alone_and_rows_count() -> None:
-    model = GatedModel()
-    model.gate.set()
+    rows: list[int] = []
     batcher = DynamicBatcher(
-        lambda items: [sum(i) for i in items], BatchingConfig(max_batch=3), name="t", size=len
+        lambda items: [sum(i) for i in items],
+        BatchingConfig(max_batch=3),
+        name="t",
+        size=len,
+        on_batch=rows.append,
     )
     assert batcher.submit([1, 2, 3, 4]) == 10
+    assert rows == [4]  # four rows, over max_batch: alone, counted as four
     batcher.close()
     with pytest.raises(RuntimeError, match="closed"):
         batcher.submit([1])
