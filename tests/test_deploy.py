@@ -237,6 +237,23 @@ def test_compose_gateway_reaches_its_peers_by_service_name(compose: dict[str, An
     assert "deploy/prometheus" in mounts
 
 
+def test_the_fleet_profile_runs_a_policy_container_of_its_own() -> None:
+    env = {
+        "ATT_EMBEDDING_SERVE_POLICY": "false",
+        "ATT_POLICY_TARGET": "policy:50055",
+        "ATT_PROMETHEUS_CONFIG": "prometheus-fleet.yml",
+    }
+    result = run(
+        DOCKER_COMPOSE, "-f", str(COMPOSE), "--profile", "fleet", "config", env=dict(os.environ) | env
+    )
+    assert result.returncode == 0, result.stderr
+    fleet = yaml.safe_load(result.stdout)["services"]
+    assert fleet["policy"]["profiles"] == ["fleet"]
+    assert "--serve-policy=false" in fleet["embedding"]["command"]
+    assert f"--policy-target=policy:{DEFAULT_PORTS['policy']}" in fleet["gateway"]["command"]
+    assert "--config.file=/etc/prometheus/prometheus-fleet.yml" in fleet["prometheus"]["command"]
+
+
 def test_compose_prometheus_and_grafana_stay_on_this_host(compose: dict[str, Any]) -> None:
     assert published_ports(compose["services"]["prometheus"]) == {("127.0.0.1", 9090, 9090)}
     assert published_ports(compose["services"]["grafana"]) == {("127.0.0.1", 3000, 3000)}
