@@ -39,7 +39,7 @@ services:
       - --server-auth-tokens=/run/secrets/att_tokens
       - --backbone-device=cuda
       - --serve-policy=${ATT_EMBEDDING_SERVE_POLICY:-true}
-      - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-8}
+      - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-16}
       - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
     healthcheck:
       test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50052", "-connect-timeout=2s", "-rpc-timeout=2s",
@@ -56,7 +56,7 @@ services:
       - --server-auth-tokens=/run/secrets/att_tokens
       - --backend=lerobot
       - --backbone-device=cuda
-      - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-8}
+      - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-16}
       - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
     healthcheck:
       test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50055", "-connect-timeout=2s", "-rpc-timeout=2s",

@@ -229,7 +229,7 @@ def test_compose_gateway_reaches_its_peers_by_service_name(compose: dict[str, An
     # One backbone on one GPU: the embedding container serves Policy, batching on, and is the policy target.
     assert f"--policy-target=embedding:{DEFAULT_PORTS['embedding']}" in command
     embedding = compose["services"]["embedding"]["command"]
-    assert {"--serve-policy=true", "--batching-max-batch=8"} <= set(embedding)
+    assert {"--serve-policy=true", "--batching-max-batch=16"} <= set(embedding)
     assert set(compose["services"]["gateway"]["depends_on"]) == {"embedding", "scoring", "router"}
     # The hop-saving settings are off unless the deployment turns them on (ATT_GATEWAY_* in the environment).
     assert {"--route-in-process=false", "--speculative-first-chunk=false"} <= set(command)

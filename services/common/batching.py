@@ -40,7 +40,7 @@ class BatchingConfig:
     """Dynamic batching of concurrent requests (``--batching-max-batch``, ``--batching-max-queue-delay-ms``)."""
 
     max_batch: int = field(
-        default=8,
+        default=16,
         metadata={"help": "most rows (observations) in one batched forward pass; 1 turns batching off"},
     )
     max_queue_delay_ms: float = field(
@@ -60,6 +60,11 @@ class BatchingConfig:
     def enabled(self) -> bool:
         return self.max_batch > 1
 
+
+# gRPC threads of a batching server (embedding, policy): each caller waiting for its batch holds one, and the
+# shared topology's Embed and PredictChunk draw on the same pool (bench/bench_batching.py: 32 threads and 16 rows
+# gave 1.3-1.4x the StartEpisode throughput of 8 and 8 at 16-64 robots on the CPU).
+BATCHING_SERVER_WORKERS = 32
 
 # Rows per batched forward pass (1 .. max_batch): how full the batches are.
 BATCH_ROWS_BUCKETS = (1, 2, 4, 8, 16, 32, 64)

@@ -17,7 +17,7 @@ from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb
 from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
 from backbone import Backbone, BackboneConfig, BackboneInfo, load_backbone
-from services.common.batching import BatchingConfig, batch_rows_histogram
+from services.common.batching import BATCHING_SERVER_WORKERS, BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
 from services.common.messages import backbone_info_to_proto
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
@@ -48,7 +48,11 @@ class EmbeddingServiceConfig:
             "help": "dynamic batching of concurrent Embed (and, with serve_policy, PredictChunk) calls"
         },
     )
-    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
+    # A waiting caller holds a server thread: enough threads that concurrent calls can fill a batch.
+    server: ServerConfig = field(
+        default_factory=lambda: ServerConfig(max_workers=BATCHING_SERVER_WORKERS),
+        metadata={"help": "gRPC server"},
+    )
 
     def __post_init__(self) -> None:
         if self.policy_chunk_length < 0:

@@ -13,7 +13,7 @@ from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
 from backbone import BackboneConfig
-from services.common.batching import BatchingConfig, batch_rows_histogram
+from services.common.batching import BATCHING_SERVER_WORKERS, BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
 from services.common.messages import backbone_info_to_proto
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
@@ -44,7 +44,11 @@ class PolicyServiceConfig:
         default_factory=BatchingConfig,
         metadata={"help": "dynamic batching of concurrent PredictChunk calls (the lerobot backend)"},
     )
-    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
+    # A waiting caller holds a server thread: enough threads that concurrent calls can fill a batch.
+    server: ServerConfig = field(
+        default_factory=lambda: ServerConfig(max_workers=BATCHING_SERVER_WORKERS),
+        metadata={"help": "gRPC server"},
+    )
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
