@@ -40,7 +40,7 @@ services:
       - --backbone-device=cuda
       - --serve-policy=${ATT_EMBEDDING_SERVE_POLICY:-true}
       - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-16}
-      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
+      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-0}
     healthcheck:
       test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50052", "-connect-timeout=2s", "-rpc-timeout=2s",
              "-tls", "-tls-ca-cert=/run/att/tls/ca.pem", "-tls-client-cert=/run/att/tls/client.pem",
@@ -57,7 +57,7 @@ services:
       - --backend=lerobot
       - --backbone-device=cuda
       - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-16}
-      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
+      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-0}
     healthcheck:
       test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50055", "-connect-timeout=2s", "-rpc-timeout=2s",
              "-tls", "-tls-ca-cert=/run/att/tls/ca.pem", "-tls-client-cert=/run/att/tls/client.pem",

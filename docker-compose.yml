@@ -72,7 +72,7 @@ services:
       # true: Policy on this model too (the shared topology); false with the fleet profile's policy container
       - --serve-policy=${ATT_EMBEDDING_SERVE_POLICY:-true}
       - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-16}
-      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
+      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-0}
     ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50052:50052", "127.0.0.1:9102:9102"]
     deploy: *gpu
     depends_on:
@@ -100,7 +100,7 @@ services:
       - --backend=lerobot
       - --backbone-device=cuda
       - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-16}
-      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-2}
+      - --batching-max-queue-delay-ms=${ATT_BATCHING_MAX_QUEUE_DELAY_MS:-0}
     ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50055:50055", "127.0.0.1:9105:9105"]
     deploy: *gpu
     depends_on:

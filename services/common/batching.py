@@ -43,9 +43,14 @@ class BatchingConfig:
         default=16,
         metadata={"help": "most rows (observations) in one batched forward pass; 1 turns batching off"},
     )
+    # 0, as Triton's default: a batch is what queued while the previous one ran. A wait costs a lone caller more
+    # than the delay on a busy CPU (a 2 ms wait added ~7 ms to Embed + PredictChunk of one robot here).
     max_queue_delay_ms: float = field(
-        default=2.0,
-        metadata={"help": "longest a request waits for batch-mates before its batch runs, in milliseconds"},
+        default=0.0,
+        metadata={
+            "help": "longest a request waits for batch-mates before its batch runs, in milliseconds; 0: none "
+            "(a batch is what queued while the previous one ran)"
+        },
     )
 
     def __post_init__(self) -> None:
