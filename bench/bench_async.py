@@ -60,9 +60,14 @@ class SlowedBackend(LerobotPolicyBackend):
 
     latency_s = 0.0
 
-    def predict_chunk_traced(self, episode_id, observation, chunk_length=None):  # type: ignore[no-untyped-def]
+    # Both paths the policy core takes: one call at a time, and the dynamic batcher's.
+    def predict_chunk_with_vision(self, episode_id, observation, chunk_length=None):  # type: ignore[no-untyped-def]
         time.sleep(self.latency_s)
-        return super().predict_chunk_traced(episode_id, observation, chunk_length)
+        return super().predict_chunk_with_vision(episode_id, observation, chunk_length)
+
+    def predict_chunks_with_vision(self, episode_ids, observations):  # type: ignore[no-untyped-def]
+        time.sleep(self.latency_s)
+        return super().predict_chunks_with_vision(episode_ids, observations)
 
 
 class SharedEnv:

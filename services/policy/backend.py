@@ -8,6 +8,7 @@ process, the vision features the embedding pass computed for the same observatio
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
@@ -106,3 +107,12 @@ class LerobotPolicyBackend:
         actions, reused, z_vis = self.backbone.predict_chunk_with_vision(episode_id, observation)
         self.last_reused_vision = reused
         return np.ascontiguousarray(actions[:n], dtype=np.float32), reused, z_vis
+
+    def predict_chunks_with_vision(
+        self, episode_ids: Sequence[str], observations: Sequence[DecodedObservation]
+    ) -> list[tuple[np.ndarray, bool, np.ndarray | None]]:
+        """Full chunks (the caller cuts each to its length) of several episodes in one forward pass, each with its
+        observation's z_vis."""
+        chunks = self.backbone.predict_chunks_with_vision(episode_ids, observations)
+        self.last_reused_vision = chunks[-1][1]
+        return [(np.ascontiguousarray(a, dtype=np.float32), reused, z_vis) for a, reused, z_vis in chunks]

@@ -14,6 +14,7 @@ from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
 from backbone import BackboneConfig
+from services.common.batching import BATCHING_SERVER_WORKERS, BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
 from services.common.messages import backbone_info_to_proto
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
@@ -40,7 +41,15 @@ class PolicyServiceConfig:
         metadata={"help": "demonstration library of the retrieval backend (services/policy/retrieval.py)"},
     )
     max_instruction_chars: int = field(default=1024, metadata={"help": "longest observation instruction"})
-    server: ServerConfig = field(default_factory=ServerConfig, metadata={"help": "gRPC server"})
+    batching: BatchingConfig = field(
+        default_factory=BatchingConfig,
+        metadata={"help": "dynamic batching of concurrent PredictChunk calls (the lerobot backend)"},
+    )
+    # A waiting caller holds a server thread: enough threads that concurrent calls can fill a batch.
+    server: ServerConfig = field(
+        default_factory=lambda: ServerConfig(max_workers=BATCHING_SERVER_WORKERS),
+        metadata={"help": "gRPC server"},
+    )
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -88,7 +97,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             raise ValueError("observation: is required")
         observation = observation_from_proto(request.observation, self.spec, field="observation")
         actions, reused, z_vis = self.core.predict_chunk_with_vision(
-            request.episode_id, observation, int(request.chunk_length)
+            request.episode_id, observation, int(request.chunk_length), context.time_remaining()
         )
         self.chunks.labels("shared" if reused else "own").inc()
         response = policy_pb2.PredictChunkResponse(actions=to_proto(actions), reused_vision_features=reused)
@@ -101,6 +110,14 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         self, request: tensor_pb2.GetBackboneInfoRequest, context: grpc.ServicerContext
     ) -> tensor_pb2.BackboneInfo:
         return backbone_info_to_proto(self.core.backend.info)
+
+
+def policy_core(
+    backend: PolicyBackend, batching: BatchingConfig | None, registry: CollectorRegistry
+) -> PolicyCore:
+    """The core over ``backend``, batching as ``batching`` says, with its batch-size histogram in ``registry``."""
+    rows = batch_rows_histogram("att_policy_batch_rows", "PredictChunk", registry)
+    return PolicyCore(backend, batching, rows.observe)
 
 
 def make_backend(config: PolicyServiceConfig) -> PolicyBackend:
@@ -124,13 +141,17 @@ class PolicyServer:
 
     def stop(self, grace_s: float | None = 0.0) -> None:
         self.handle.stop(grace_s)
+        if self.servicer.core.batcher is not None:
+            self.servicer.core.batcher.close()
 
 
 def build_policy_server(config: PolicyServiceConfig, backend: PolicyBackend | None = None) -> PolicyServer:
     """Builds the backend (unless one is given, e.g. sharing an embedding service's backbone), starts, SERVING."""
     backend = backend if backend is not None else make_backend(config)
     registry = CollectorRegistry()
-    servicer = PolicyServicer(PolicyCore(backend), config.max_instruction_chars, registry)
+    servicer = PolicyServicer(
+        policy_core(backend, config.batching, registry), config.max_instruction_chars, registry
+    )
     server, port, handle = build_server(
         config.server,
         lambda s: policy_pb2_grpc.add_PolicyServicer_to_server(servicer, s),
