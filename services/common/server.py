@@ -98,6 +98,24 @@ class ServerConfig:
             "calls are refused with RESOURCE_EXHAUSTED; unset = no cap"
         },
     )
+    max_connection_age_s: float | None = field(
+        default=300.0,
+        metadata={
+            "help": "seconds after which the server asks a client to reconnect (GOAWAY; calls in flight get "
+            "max_connection_age_grace_s), so clients re-resolve a dns:/// name and spread over new replicas; "
+            "unset = connections live forever"
+        },
+    )
+    max_connection_age_grace_s: float = field(
+        default=30.0, metadata={"help": "seconds calls in flight get to finish on a connection past its age"}
+    )
+    health_port: int | None = field(
+        default=None,
+        metadata={
+            "help": "a second, plaintext port that serves grpc.health.v1 only (no API, no reflection), for "
+            "probes that speak no TLS (the kubelet's gRPC probes); unset = none, 0 = any free port"
+        },
+    )
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -115,6 +133,14 @@ class ServerConfig:
         for name in ("tls_dir", "auth_tokens"):
             if getattr(self, name) == "":
                 raise ValueError(f"server.{name}: must be a path or unset, not empty")
+        if self.max_connection_age_s is not None and self.max_connection_age_s <= 0:
+            raise ValueError(f"server.max_connection_age_s: must be > 0 or unset, got {self.max_connection_age_s}")
+        if self.max_connection_age_grace_s < 0:
+            raise ValueError(
+                f"server.max_connection_age_grace_s: must be >= 0, got {self.max_connection_age_grace_s}"
+            )
+        if self.health_port is not None and not 0 <= self.health_port <= 65535:
+            raise ValueError(f"server.health_port: must be in [0, 65535] or unset, got {self.health_port}")
         if self.max_concurrent_calls_per_client is not None and self.max_concurrent_calls_per_client < 1:
             raise ValueError(
                 "server.max_concurrent_calls_per_client: must be >= 1 or unset, got "
@@ -236,6 +262,8 @@ class ServerHandle:
         self.registry = registry
         self.metrics_port: int | None = None
         self._metrics_http: Any = None
+        self.health_server: grpc.Server | None = None
+        self.health_port: int | None = None
         self._stopped = threading.Event()
         self._set_all(health_pb2.HealthCheckResponse.NOT_SERVING)
 
@@ -259,6 +287,8 @@ class ServerHandle:
         self.mark_not_serving()
         self.health.enter_graceful_shutdown()
         self.server.stop(grace_s).wait()
+        if self.health_server is not None:
+            self.health_server.stop(None).wait()
         if self._metrics_http is not None:
             self._metrics_http.shutdown()
             self._metrics_http.server_close()
@@ -299,6 +329,11 @@ def build_server(
         # Without this, a second server could bind the same port on Linux and steal half the connections.
         ("grpc.so_reuseport", 0),
     ]
+    if config.max_connection_age_s is not None:
+        options += [
+            ("grpc.max_connection_age_ms", int(config.max_connection_age_s * 1000)),
+            ("grpc.max_connection_age_grace_ms", int(config.max_connection_age_grace_s * 1000)),
+        ]
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.max_workers, thread_name_prefix="grpc-worker"),
         interceptors=[MetricsInterceptor(registry), *interceptors],
@@ -320,6 +355,12 @@ def build_server(
         raise OSError(f"server.port: could not bind {address}")
     handle = ServerHandle(server, health_servicer, service_names, registry)
     server.start()
+    if config.health_port is not None:
+        try:
+            handle.health_server, handle.health_port = _health_only_server(config, health_servicer)
+        except OSError:
+            server.stop(None)
+            raise
     if config.metrics_port is not None:
         try:
             http_server, _thread = start_http_server(config.metrics_port, addr=config.host, registry=registry)
@@ -338,6 +379,18 @@ def build_server(
         f"{config.host}:{handle.metrics_port}" if handle.metrics_port is not None else "off",
     )
     return server, port, handle
+
+
+def _health_only_server(config: ServerConfig, health_servicer: health.HealthServicer) -> tuple[grpc.Server, int]:
+    """The plaintext health port: the same health state as the API port (one servicer), nothing else, so a probe
+    that cannot speak TLS learns SERVING / NOT_SERVING and no more (health needs no token on the API port either)."""
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="grpc-health"))
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    port = server.add_insecure_port(f"{config.host}:{config.health_port}")
+    if port == 0:
+        raise OSError(f"server.health_port: could not bind {config.host}:{config.health_port}")
+    server.start()
+    return server, port
 
 
 def serve_forever(server: grpc.Server, handle: ServerHandle, grace_s: float) -> None:
