@@ -205,6 +205,9 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
         self.controls = controls
         self.resets: list[str] = []
         self.instructions: list[str] = []
+        self.chunk_episodes: list[
+            str
+        ] = []  # the episode of every PredictChunk, in order (which replica served it)
 
     def Reset(
         self, request: policy_pb2.ResetRequest, context: grpc.ServicerContext
@@ -221,6 +224,7 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
         with rpc_errors(context):
             decoded = observation_from_proto(request.observation, self.backbone.spec)
             self.instructions.append(decoded.instruction)
+            self.chunk_episodes.append(request.episode_id)
             n = request.chunk_length or self.backbone.chunk_length
             actions = np.zeros((n, self.backbone.action_dim), np.float32)
             actions[:, -1] = -1.0  # gripper open

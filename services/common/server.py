@@ -134,7 +134,9 @@ class ServerConfig:
             if getattr(self, name) == "":
                 raise ValueError(f"server.{name}: must be a path or unset, not empty")
         if self.max_connection_age_s is not None and self.max_connection_age_s <= 0:
-            raise ValueError(f"server.max_connection_age_s: must be > 0 or unset, got {self.max_connection_age_s}")
+            raise ValueError(
+                f"server.max_connection_age_s: must be > 0 or unset, got {self.max_connection_age_s}"
+            )
         if self.max_connection_age_grace_s < 0:
             raise ValueError(
                 f"server.max_connection_age_grace_s: must be >= 0, got {self.max_connection_age_grace_s}"
@@ -381,7 +383,9 @@ def build_server(
     return server, port, handle
 
 
-def _health_only_server(config: ServerConfig, health_servicer: health.HealthServicer) -> tuple[grpc.Server, int]:
+def _health_only_server(
+    config: ServerConfig, health_servicer: health.HealthServicer
+) -> tuple[grpc.Server, int]:
     """The plaintext health port: the same health state as the API port (one servicer), nothing else, so a probe
     that cannot speak TLS learns SERVING / NOT_SERVING and no more (health needs no token on the API port either)."""
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="grpc-health"))

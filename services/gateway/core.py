@@ -238,6 +238,13 @@ class GatewaySettings:
             "the embedding service (its first chunk reuses Embed's vision pass, so it must come after Embed)"
         },
     )
+    replica_name: str = field(
+        default="",
+        metadata={
+            "help": "this gateway's name among replicas (the pod name on Kubernetes): named in NOT_FOUND for an "
+            "episode this replica does not hold, which tells the client to retry against the same address"
+        },
+    )
 
     def __post_init__(self) -> None:
         for name in (
@@ -482,6 +489,12 @@ class Gateway:
         with self._lock:
             ep = self._episodes.get(episode_id)
         if ep is None or (owner is not None and ep.owner != owner):
+            if self.settings.replica_name:  # one of several gateways: the episode may well be open on another
+                raise EpisodeNotFound(
+                    f"episode_id: no episode {episode_id!r} on gateway replica {self.settings.replica_name!r} "
+                    "(never started, expired, or started on another replica): retry against the same address "
+                    "over the channel that started it, which the gateway Service keeps on one replica"
+                )
             raise EpisodeNotFound(f"episode_id: no episode {episode_id!r} (never started, or expired)")
         return ep
 

@@ -30,6 +30,7 @@ from att_wire.tensors import from_proto, to_proto
 from services.common.grpc_peers import call_reconnecting, peer_error
 from services.common.messages import decision_from_proto, float_vector, think_trace_from_proto
 from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
+from services.common.replicas import ReplicaPool
 from services.gateway.core import RouteVerdict, StageTimings
 from services.router.core import AlreadyRouted, NoThinkPending, RouteResult
 from services.router.embedded import EmbeddedRouter
@@ -38,17 +39,28 @@ logger = logging.getLogger(__name__)
 
 
 class GrpcEmbeddingPeer:
-    def __init__(self, channel: grpc.Channel):
-        self.channel = channel
-        self.stub = embedding_pb2_grpc.EmbeddingStub(channel)
+    """Embed on one of the pool's replicas: in turn, or, when the pool is the policy's too (``serve_policy``
+    replicas), on the episode's replica, so its first chunk there reuses this vision pass."""
+
+    def __init__(self, pool: ReplicaPool, *, bind_episodes: bool = False):
+        self.pool = pool
+        self.bind_episodes = bind_episodes
+        self.stubs = [embedding_pb2_grpc.EmbeddingStub(c) for c in pool.channels]
+
+    def _replica(self, episode_id: str) -> int:
+        return self.pool.for_episode(episode_id) if self.bind_episodes else self.pool.pick()
 
     def embed(
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
     ) -> tuple[np.ndarray, np.ndarray, str]:
         request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
+        i = self._replica(episode_id)
         return _embedded(
             call_reconnecting(
-                self.channel, "embedding", timeout_s, lambda t: self.stub.Embed(request, timeout=t)
+                self.pool.channels[i],
+                "embedding",
+                timeout_s,
+                lambda t: self.stubs[i].Embed(request, timeout=t),
             )
         )
 
@@ -59,7 +71,8 @@ class GrpcEmbeddingPeer:
         if timeout_s <= 0:
             return GrpcPendingEmbed(started, None, no_time_left("embedding"))
         request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
-        return GrpcPendingEmbed(started, self.stub.Embed.future(request, timeout=timeout_s), None)
+        stub = self.stubs[self._replica(episode_id)]
+        return GrpcPendingEmbed(started, stub.Embed.future(request, timeout=timeout_s), None)
 
 
 class GrpcPendingEmbed:
@@ -268,16 +281,24 @@ class GrpcPendingChunk:
 
 
 class GrpcPolicyPeer:
-    def __init__(self, channel: grpc.Channel):
-        self.channel = channel
-        self.stub = policy_pb2_grpc.PolicyStub(channel)
+    """The policy's replicas (services.common.replicas): an episode's calls go to the replica that served its
+    first chunk while it is alive; one that is down moves the episode to a live one (its next chunk starts
+    afresh there), also when a PredictChunk finds it unavailable."""
+
+    def __init__(self, pool: ReplicaPool):
+        self.pool = pool
+        self.stubs = [policy_pb2_grpc.PolicyStub(c) for c in pool.channels]
 
     def reset(self, episode_id: str, timeout_s: float) -> None:
         request = policy_pb2.ResetRequest(episode_id=episode_id)
-        call_reconnecting(self.channel, "policy", timeout_s, lambda t: self.stub.Reset(request, timeout=t))
+        i = self.pool.release(episode_id)
+        call_reconnecting(
+            self.pool.channels[i], "policy", timeout_s, lambda t: self.stubs[i].Reset(request, timeout=t)
+        )
 
     def reset_in_background(self, episode_id: str, timeout_s: float) -> None:
-        future = self.stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
+        stub = self.stubs[self.pool.release(episode_id)]
+        future = stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
 
         def done(f: grpc.Future) -> None:
             if f.exception() is not None:
@@ -297,10 +318,27 @@ class GrpcPolicyPeer:
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
         request.observation.instruction = instruction  # the robot's own, or the enriched one after Think
-        return _actions(
-            call_reconnecting(
-                self.channel, "policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t)
+        started = time.monotonic()
+        i = self.pool.for_episode(episode_id)
+        try:
+            return _actions(self._predict(i, request, timeout_s))
+        except PeerError as exc:
+            moved = (
+                self.pool.move(episode_id, i) if exc.kind == "unavailable" and len(self.pool) > 1 else None
             )
+            if moved is None:
+                raise
+        # Sent again on another replica: that one has no state of this episode, so the chunk cannot run twice there.
+        return _actions(self._predict(moved, request, timeout_s - (time.monotonic() - started)))
+
+    def _predict(
+        self, i: int, request: policy_pb2.PredictChunkRequest, timeout_s: float
+    ) -> policy_pb2.PredictChunkResponse:
+        return call_reconnecting(
+            self.pool.channels[i],
+            "policy",
+            timeout_s,
+            lambda t: self.stubs[i].PredictChunk(request, timeout=t),
         )
 
     def start_predict_chunk(
@@ -312,7 +350,7 @@ class GrpcPolicyPeer:
         request = policy_pb2.PredictChunkRequest(
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
-        future = self.stub.PredictChunk.future(request, timeout=timeout_s)
+        future = self.stubs[self.pool.for_episode(episode_id)].PredictChunk.future(request, timeout=timeout_s)
         return GrpcPendingChunk(self, episode_id, started, future, None)
 
 

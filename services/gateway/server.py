@@ -21,6 +21,7 @@ from att_wire.pb import (
 )
 from att_wire.services import GATEWAY_SERVICE, IDEMPOTENT, ROUTER_SERVICE, SERVICE_BY_ROLE
 from services.common.paths import bundle_root
+from services.common.replicas import ReplicaPool, split_targets
 from services.common.security import peer_channel_security
 from services.common.server import ServerHandle, build_server, serve_forever
 from services.gateway.config import GatewayServiceConfig
@@ -50,6 +51,7 @@ class GatewayServer:
     handle: ServerHandle
     servicer: GatewayServicer
     channels: tuple[grpc.Channel, ...] = ()
+    pools: tuple[ReplicaPool, ...] = ()
 
     @property
     def gateway(self) -> Gateway:
@@ -59,6 +61,8 @@ class GatewayServer:
         self.handle.stop(grace_s)
         for channel in self.channels:
             channel.close()
+        for pool in self.pools:
+            pool.close()
 
 
 def build_gateway_server(
@@ -68,19 +72,31 @@ def build_gateway_server(
     max_bytes = config.server.max_message_bytes
     router_target = "" if config.route_in_process else config.router_target
     security = peer_channel_security(config.server.tls_dir)
+
+    def make_channel(target: str) -> grpc.Channel:
+        return create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes, **security)
+
+    # Embedding and policy may be replicas (a target list): a pool of channels each, one pool when they are the
+    # same servers (serve_policy), so an episode's first chunk runs where its Embed cached the vision features.
+    embedding_pool = ReplicaPool("embedding", split_targets(config.embedding_target), make_channel)
+    shared = split_targets(config.policy_target) == embedding_pool.targets
+    policy_pool = (
+        embedding_pool if shared else ReplicaPool("policy", split_targets(config.policy_target), make_channel)
+    )
+    pools = (embedding_pool,) if shared else (embedding_pool, policy_pool)
     channels = {
-        name: create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes, **security)
-        for name, target in (
-            ("embedding", config.embedding_target),
-            ("router", router_target),
-            ("policy", config.policy_target),
-            ("scoring", config.scoring_target),
-        )
+        name: make_channel(target)
+        for name, target in (("router", router_target), ("scoring", config.scoring_target))
         if target
     }
     try:
+        for name, pool in (("embedding", embedding_pool), ("policy", policy_pool)):
+            for channel in pool.channels:
+                wait_until_serving(channel, SERVICE_BY_ROLE[name], config.startup_timeout_s)
         for name, channel in channels.items():
             wait_until_serving(channel, SERVICE_BY_ROLE[name], config.startup_timeout_s)
+        channels["embedding"] = embedding_pool.channels[0]
+        channels["policy"] = policy_pool.channels[0]
         request = tensor_pb2.GetBackboneInfoRequest()
         embedding_info = embedding_pb2_grpc.EmbeddingStub(channels["embedding"]).GetBackboneInfo(
             request, timeout=30
@@ -134,9 +150,9 @@ def build_gateway_server(
             GrpcRouterPeer(channels["router"]) if local_router is None else InProcessRouterPeer(local_router)
         )
         gateway = Gateway(
-            GrpcEmbeddingPeer(channels["embedding"]),
+            GrpcEmbeddingPeer(embedding_pool, bind_episodes=shared),
             router,
-            GrpcPolicyPeer(channels["policy"]),
+            GrpcPolicyPeer(policy_pool),
             spec,
             settings,
             action_dim=policy_info.action_dim or None,
@@ -158,14 +174,18 @@ def build_gateway_server(
             registry=registry,
         )
     except BaseException:
-        for channel in channels.values():
-            channel.close()
+        for name, channel in channels.items():
+            if name not in ("embedding", "policy"):
+                channel.close()
+        for pool in pools:
+            pool.close()
         raise
     handle.mark_serving()
     logger.info(
         "gateway accepts cameras %s, image %s, state %s", spec.cameras, spec.image_shape, spec.state_dim
     )
-    return GatewayServer(server, port, handle, servicer, tuple(channels.values()))
+    others = tuple(c for name, c in channels.items() if name not in ("embedding", "policy"))
+    return GatewayServer(server, port, handle, servicer, others, pools)
 
 
 def _bundle_expectation(embedding_info: tensor_pb2.BackboneInfo) -> BundleExpectation:

@@ -39,7 +39,9 @@ def retry_service_config(
     if max_attempts < 1:
         raise ValueError(f"max_attempts: must be >= 1, got {max_attempts}")
     names = [{"service": svc, **({"method": m} if m else {})} for svc, m in idempotent]
-    config: dict = {"methodConfig": []}
+    # round_robin: a target naming several addresses (a dns:/// name of a headless Service, an address list) gets
+    # every call spread over all of them; gRPC's default, pick_first, would pin one HTTP/2 connection to one
+    config: dict = {"loadBalancingConfig": [{"round_robin": {}}], "methodConfig": []}
     if names and max_attempts > 1:
         config["methodConfig"].append(
             {
@@ -120,7 +122,34 @@ def _read_pem(name: str, path: str | Path) -> bytes:
         raise ValueError(f"{name}: cannot read {path}: {exc.strerror or exc}") from None
 
 
+def balanced_target(target: str) -> str:
+    """``target`` as gRPC resolves it: a comma-separated list of IP:port becomes the ``ipv4:`` / ``ipv6:`` address
+    list the round_robin policy spreads calls over; anything else (host:port, ``dns:///name:port``) is unchanged.
+    A list of names is refused: a name that stands for several replicas is a ``dns:///`` name."""
+    parts = [p.strip() for p in target.split(",")]
+    if len(parts) == 1:
+        return target
+    families = set()
+    for part in parts:
+        host, sep, port = part.rpartition(":")
+        if not sep or not port.isdigit() or host.endswith(":") and not host.startswith("["):
+            raise ValueError(f"target {target!r}: {part!r} has no port")
+        try:
+            address = ipaddress.ip_address(host.strip("[]"))
+        except ValueError:
+            raise ValueError(
+                f"target {target!r}: a list takes IP:port entries only, got {part!r} (for a name that resolves to "
+                "several replicas use dns:///name:port)"
+            ) from None
+        families.add(address.version)
+    if len(families) > 1:
+        raise ValueError(f"target {target!r}: mixes IPv4 and IPv6 addresses")
+    return ("ipv4:" if families == {4} else "ipv6:") + ",".join(parts)
+
+
 def _is_loopback_target(target: str) -> bool:
+    if target.startswith(("ipv4:", "ipv6:")) and "," in target:
+        return all(_is_loopback_target(part) for part in target.split(":", 1)[1].split(","))
     host = target.rpartition(":")[0] if ":" in target else target
     host = host.removeprefix("dns:///").removeprefix("ipv4:").removeprefix("ipv6:").strip("[]")
     if host.lower() == "localhost" or target.startswith("unix:"):
@@ -157,7 +186,9 @@ def create_channel(
     token: str | None = None,
 ) -> grpc.Channel:
     """A channel to ``target`` with message limits and the retry policy of ``retry_service_config``: TLS when
-    any of ``tls_ca`` / ``tls_cert`` / ``tls_key`` is given, plaintext otherwise; ``token`` on every call."""
+    any of ``tls_ca`` / ``tls_cert`` / ``tls_key`` is given, plaintext otherwise; ``token`` on every call.
+    ``target`` may be an IP:port list or a ``dns:///`` name: calls are spread round-robin (``balanced_target``)."""
+    target = balanced_target(target)
     options = [
         ("grpc.max_receive_message_length", max_message_bytes),
         ("grpc.max_send_message_length", max_message_bytes),
