@@ -43,6 +43,7 @@ from tools.stack.config import (
     StackConfig,
     StackError,
     default_run_dir,
+    parse_replicas,
     parse_service_options,
     service_config,
 )
@@ -103,6 +104,7 @@ def config_from_args(args: argparse.Namespace) -> StackConfig:
         extra_args=extra,
         tls_dir=args.tls_dir or "",
         auth_tokens=args.auth_tokens or "",
+        replicas=parse_replicas(args.replicas or ""),
     )
 
 
@@ -213,7 +215,9 @@ def register(subparsers: Any) -> None:
         )
         stack.add_argument("action", choices=("up", "down", "status", "restart"))
         stack.add_argument(
-            "name", nargs="?", choices=SERVICE_NAMES, help="restart: the one service to stop and start again"
+            "name",
+            nargs="?",
+            help="restart: the one service (or replica, e.g. policy-2) to stop and start again",
         )
         stack.add_argument(
             "--run-dir", default=None, help="pid files, logs, stack.json (default $ATT_CACHE_DIR/stack)"
@@ -252,6 +256,13 @@ def register(subparsers: Any) -> None:
             metavar="FILE",
             help="token file (`att tokens add`): all five require a token of a role allowed the call; the stack "
             "makes its own service token for the internal hops",
+        )
+        stack.add_argument(
+            "--replicas",
+            default=None,
+            metavar="NAME=N[,NAME=N]",
+            help="processes of embedding / policy (e.g. embedding=2,policy=2): replicas after the first take "
+            "the ports after the stack's highest, in order; the gateway gets the target lists",
         )
         stack.add_argument(
             "--service-arg",

@@ -47,6 +47,34 @@ CONFIG_CLASSES: dict[str, tuple[str, str]] = {
 }
 
 
+# Services the stack can run several of (`--replicas embedding=2,policy=2`): the gateway holds their replicas as
+# target lists (services.common.replicas); the router's Think hop balances over the embedding replicas.
+REPLICABLE: tuple[str, ...] = ("embedding", "policy")
+
+
+def replica_name(service: str, index: int) -> str:
+    """The first replica keeps the service's name (and ports); the others are ``policy-2``, ``policy-3``, ..."""
+    return service if index == 0 else f"{service}-{index + 1}"
+
+
+def service_of(name: str) -> str:
+    """``policy-2`` -> ``policy``."""
+    return name.partition("-")[0]
+
+
+def parse_replicas(text: str) -> dict[str, int]:
+    """``embedding=2,policy=2`` as {service: count}."""
+    counts: dict[str, int] = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, sep, count = item.partition("=")
+        if not sep or name not in REPLICABLE or not count.isdigit():
+            raise ValueError(
+                f"replicas: expected NAME=COUNT[,NAME=COUNT] with NAME in {', '.join(REPLICABLE)}, got {item!r}"
+            )
+        counts[name] = int(count)
+    return counts
+
+
 # In the run dir: the user's tokens plus the stack's service token (hashes only, 0600), while a stack runs.
 STACK_TOKENS_FILE = "auth_tokens.json"
 
@@ -132,6 +160,13 @@ class StackConfig:
             "own for the internal hops; empty = no tokens"
         },
     )
+    replicas: dict[str, int] = field(
+        default_factory=dict,
+        metadata={
+            "help": "processes per replicable service (embedding, policy); missing = 1. Replicas after the "
+            "first take the ports after the stack's highest (gRPC and metrics alike), in order"
+        },
+    )
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -148,6 +183,11 @@ class StackConfig:
                 raise ValueError(
                     f"extra_args: unknown service {name!r}; expected one of {', '.join(SERVICE_NAMES)}"
                 )
+        for name, count in self.replicas.items():
+            if name not in REPLICABLE:
+                raise ValueError(f"replicas: {name!r} cannot be replicated; only {', '.join(REPLICABLE)}")
+            if not 1 <= int(count) <= 16:
+                raise ValueError(f"replicas[{name!r}]: must be in [1, 16], got {count}")
         if self.startup_timeout_s <= 0:
             raise ValueError(f"startup_timeout_s: must be > 0, got {self.startup_timeout_s}")
         if self.cpu_threads < 1:
@@ -228,6 +268,41 @@ def resolve_ports(config: StackConfig) -> tuple[dict[str, int], dict[str, int]]:
     return ports, metrics
 
 
+def replica_ports(
+    config: StackConfig, ports: Mapping[str, int], metrics: Mapping[str, int]
+) -> dict[str, tuple[int, int]]:
+    """(gRPC, metrics) ports of each extra replica (``policy-2``: ...), consecutive after the stack's highest
+    ports; free ports when the services' own are chosen freely (0)."""
+    names = [replica_name(s, i) for s in REPLICABLE for i in range(1, config.replicas.get(s, 1))]
+    grpc_next, metrics_next = max(ports.values()) + 1, max(metrics.values()) + 1
+    taken = set(ports.values()) | set(metrics.values())
+    out: dict[str, tuple[int, int]] = {}
+    for name in names:
+        if any(config.port(s) == 0 for s in SERVICE_NAMES):
+            pair = []
+            while len(pair) < 2:
+                candidate = free_port(config.host)
+                if candidate not in taken:
+                    taken.add(candidate)
+                    pair.append(candidate)
+            out[name] = (pair[0], pair[1])
+        else:
+            out[name] = (grpc_next, metrics_next)
+            grpc_next, metrics_next = grpc_next + 1, metrics_next + 1
+    clash = {p for pair in out.values() for p in pair} & (set(ports.values()) | set(metrics.values()))
+    if clash:
+        raise StackError(f"replica ports {sorted(clash)} are the services' own; move the services' ports")
+    return out
+
+
+def replica_targets(
+    config: StackConfig, service: str, ports: Mapping[str, int], extra: Mapping[str, tuple[int, int]]
+) -> str:
+    """``service``'s target for its callers: one host:port, or the comma list of all its replicas."""
+    names = [replica_name(service, i) for i in range(config.replicas.get(service, 1))]
+    return ",".join(f"{config.host}:{ports[service] if n == service else extra[n][0]}" for n in names)
+
+
 def port_in_use(host: str, port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.settimeout(0.2)
@@ -272,13 +347,14 @@ def service_config(
     options: argparse.Namespace,
     *,
     stack_threads: bool = True,
+    targets: Mapping[str, str] | None = None,
 ) -> Any:
     """``name``'s configuration: the stack's wiring, then ``options`` (the user's, which win).
 
     ``stack_threads``: on the CPU, embedding and policy get ``config.cpu_threads`` torch threads.
     """
     cls = config_class(name)
-    target = {peer: f"{config.host}:{ports[peer]}" for peer in SERVICE_NAMES}
+    target = {peer: f"{config.host}:{ports[peer]}" for peer in SERVICE_NAMES} | dict(targets or {})
     tokens = config.stack_tokens_path
     server = dataclasses.replace(
         field_default(cls, "server"),

@@ -26,6 +26,7 @@ from services.common.config import to_argv
 from tools.stack.artifacts import bundle_is_bootstrap, resolve_artifacts
 from tools.stack.config import (
     ENV_PREFIX,
+    REPLICABLE,
     SERVICE_NAMES,
     STACK_TOKENS_FILE,
     Artifacts,
@@ -34,8 +35,11 @@ from tools.stack.config import (
     default_run_dir,
     parse_service_options,
     port_in_use,
+    replica_ports,
+    replica_targets,
     resolve_ports,
     service_config,
+    service_of,
 )
 from tools.stack.security import check_tls_dir, inherited_service_env, probe_security, write_stack_tokens
 
@@ -57,7 +61,7 @@ class ServiceProcess:
 
     @property
     def module(self) -> str:
-        return f"services.{self.name}"
+        return f"services.{service_of(self.name)}"
 
 
 @dataclass
@@ -301,7 +305,9 @@ def wait_serving(
 # up / down / status
 
 
-def write_prometheus_config(run_dir: Path, host: str, metrics: Mapping[str, int]) -> Path:
+def write_prometheus_config(
+    run_dir: Path, host: str, metrics: Mapping[str, int], replicas: Mapping[str, int] | None = None
+) -> Path:
     """A scrape config for this stack's metrics ports, with deploy/prometheus/rules.yml when it is found."""
     rules = Path(__file__).resolve().parents[2] / "deploy" / "prometheus" / "rules.yml"
     lines = [
@@ -318,8 +324,14 @@ def write_prometheus_config(run_dir: Path, host: str, metrics: Mapping[str, int]
             f"  - job_name: att-{name}",
             "    static_configs:",
             f"      - targets: [{json.dumps(f'{host}:{metrics[name]}')}]",
-            f"        labels: {{service: {name}}}",
+            f"        labels: {{service: {name}, replica: {name}}}",
         ]
+        for replica, port in (replicas or {}).items():  # one job per service: its replicas are its targets
+            if service_of(replica) == name:
+                lines += [
+                    f"      - targets: [{json.dumps(f'{host}:{port}')}]",
+                    f"        labels: {{service: {name}, replica: {replica}}}",
+                ]
     path = run_dir / "prometheus.yml"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -338,6 +350,11 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
         names = ", ".join(f"{p.name} (pid {p.pid})" for p in already)
         raise StackError(f"a stack already runs from {run_dir}: {names}; run `att stack down` first")
     ports, metrics = resolve_ports(config)
+    extra = replica_ports(config, ports, metrics)
+    for name, (port, metrics_port) in extra.items():
+        for label, taken in (("port", port), ("metrics port", metrics_port)):
+            if port_in_use(config.host, taken):
+                raise StackError(f"{name} {label} {config.host}:{taken} is already in use; free it")
     for name in SERVICE_NAMES:
         for label, port in (("port", ports[name]), ("metrics port", metrics[name])):
             if port_in_use(config.host, port):
@@ -350,17 +367,37 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
     options = {name: parse_service_options(name, config.extra_args.get(name, ())) for name in SERVICE_NAMES}
     security = check_tls_dir(config.tls_dir)
     artifacts = resolve_artifacts(config, progress=progress)
+    # Replicated services are reached by the list of their replicas' targets (the gateway keeps a channel each)
+    targets = {s: replica_targets(config, s, ports, extra) for s in REPLICABLE}
     argvs = {
         name: service_argv(
-            config.python, name, service_config(name, config, ports, metrics, artifacts, options[name])
+            config.python,
+            name,
+            service_config(name, config, ports, metrics, artifacts, options[name], targets=targets),
         )
         for name in SERVICE_NAMES
     }
+    for name, (port, metrics_port) in extra.items():
+        service = service_of(name)
+        argvs[name] = service_argv(
+            config.python,
+            service,
+            service_config(
+                service,
+                config,
+                dict(ports) | {service: port},
+                dict(metrics) | {service: metrics_port},
+                artifacts,
+                options[service],
+                targets=targets,
+            ),
+        )
+    all_ports = {n: (ports[n], metrics[n]) for n in SERVICE_NAMES} | extra
     procs: list[ServiceProcess] = []
     try:
         service_env = write_stack_tokens(config)
-        for name in SERVICE_NAMES:
-            procs.append(_start_process(name, argvs[name], run_dir, ports[name], metrics[name], service_env))
+        for name, (port, metrics_port) in all_ports.items():
+            procs.append(_start_process(name, argvs[name], run_dir, port, metrics_port, service_env))
             logger.info("started %s (pid %d), log %s", name, procs[-1].pid, procs[-1].log)
         tls_dir = str(Path(config.tls_dir).resolve()) if config.tls_dir else None
         # Where clients find the TLS folder and whether they need a token (never the token itself).
@@ -379,7 +416,7 @@ def stack_up(config: StackConfig, *, progress: bool = True) -> Stack:
         stop_processes(procs, config.stop_grace_s)
         clear_state(run_dir, procs)
         raise
-    write_prometheus_config(run_dir, config.host, metrics)
+    write_prometheus_config(run_dir, config.host, metrics, {n: m for n, (_p, m) in extra.items()})
     return Stack(run_dir, config.host, procs, artifacts, tls_dir, bool(config.auth_tokens))
 
 
