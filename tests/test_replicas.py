@@ -14,7 +14,7 @@ from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import policy_pb2, policy_pb2_grpc
 from detector import CalibrationBundle
 from services.common.config import cache_dir
-from services.common.replicas import ReplicaPool, split_targets
+from services.common.replicas import ReplicaPool, resolve_addresses, split_targets
 from services.common.server import ServerConfig
 from services.gateway.config import GatewayServiceConfig
 from services.gateway.core import GatewaySettings
@@ -158,21 +158,82 @@ def test_an_episode_stays_on_its_policy_replica_and_moves_when_it_dies(world):
             r.stop()
 
 
+def _channel(target: str, tls_server_name: str | None = None) -> grpc.Channel:
+    return create_channel(target, tls_server_name=tls_server_name)
+
+
 def test_pool_moves_only_to_a_live_replica(world):
     backbone, _ = world
     replicas = [start_synthetic_policy(backbone) for _ in range(2)]
-    pool = ReplicaPool("policy", [r.target for r in replicas], create_channel)
+    pool = ReplicaPool("policy", ",".join(r.target for r in replicas), _channel)
+    single = ReplicaPool("policy", replicas[0].target, _channel)
     try:
         first = pool.for_episode("e")
-        assert pool.for_episode("e") == first
-        assert pool.release("e") == first
-        single = ReplicaPool("policy", [replicas[0].target], create_channel)
-        assert single.move("e", 0) is None  # nowhere to go: the caller's error stands
-        single.close()
+        assert pool.for_episode("e") is first
+        assert pool.release("e") is first
+        assert single.move("e", single.replicas[0]) is None  # nowhere to go: the caller's error stands
     finally:
         pool.close()
+        single.close()
         for r in replicas:
             r.stop()
+
+
+def test_a_dns_name_is_resolved_to_one_replica_per_address_and_followed(world):
+    """A headless Service's name: a replica per resolved address; a new address takes new episodes, a vanished
+    one's episodes move (the resolver is the test's, so the changes need no DNS server and no waiting)."""
+    backbone, _ = world
+    servers = [start_synthetic_policy(backbone) for _ in range(2)]
+    answer = [servers[0].target]
+    pool = ReplicaPool("policy", "dns:///policy.att.svc:50055", _channel, resolve=lambda: list(answer))
+    try:
+        assert [r.target for r in pool.replicas] == [servers[0].target]
+        old = pool.for_episode("old")
+        answer.append(servers[1].target)  # scaled up
+        assert pool.refresh()
+        new = {pool.for_episode(f"new-{i}").target for i in range(4)}
+        assert new == {s.target for s in servers}  # the new pod takes its share of new episodes
+        assert pool.for_episode("old") is old  # bound episodes stay
+        answer.remove(servers[0].target)  # scaled down: the old pod is no longer resolved
+        pool.refresh()
+        assert pool.for_episode("old").target == servers[1].target  # moved
+        answer.clear()  # a failed or empty answer keeps what is known
+        assert pool.refresh() and [r.target for r in pool.replicas] == [servers[1].target]
+    finally:
+        pool.close()
+        for s in servers:
+            s.stop()
+    with pytest.raises(ValueError, match="resolved to no address"):
+        ReplicaPool("policy", "dns:///policy:50055", _channel, resolve=list)
+    with pytest.raises(ValueError, match="dns:///host:port"):
+        ReplicaPool("policy", "dns:///policy", _channel)
+
+
+def test_the_system_resolver_gives_addresses_as_targets():
+    assert "127.0.0.1:50055" in resolve_addresses("localhost", 50055)
+
+
+def test_a_resolved_address_is_checked_against_the_service_name_over_tls(world, tmp_path):
+    """A pod's address is not in the certificate (the Service's name is): the channel checks that name instead."""
+    from tools.certs import make_certificates
+
+    backbone, _ = world
+    make_certificates(tmp_path, hosts=["policy"])
+    peer = start_synthetic_policy(backbone, ServerConfig(tls_dir=str(tmp_path)))
+    tls = {
+        "tls_ca": tmp_path / "ca.pem",
+        "tls_cert": tmp_path / "client.pem",
+        "tls_key": tmp_path / "client.key",
+    }
+    request = policy_pb2.ResetRequest(episode_id="e")
+    try:
+        with create_channel(peer.target, tls_server_name="policy", **tls) as channel:
+            policy_pb2_grpc.PolicyStub(channel).Reset(request, timeout=5)
+        with create_channel(peer.target, **tls) as channel, pytest.raises(grpc.RpcError) as err:
+            policy_pb2_grpc.PolicyStub(channel).Reset(request, timeout=5)
+        assert err.value.code() == grpc.StatusCode.UNAVAILABLE  # 127.0.0.1 is not in the certificate
+    finally:
+        peer.stop()
 
 
 def test_a_step_on_a_gateway_replica_that_lacks_the_episode_says_where_to_retry(world):

@@ -30,7 +30,7 @@ from att_wire.tensors import from_proto, to_proto
 from services.common.grpc_peers import call_reconnecting, peer_error
 from services.common.messages import decision_from_proto, float_vector, think_trace_from_proto
 from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
-from services.common.replicas import ReplicaPool
+from services.common.replicas import Replica, ReplicaPool
 from services.gateway.core import RouteVerdict, StageTimings
 from services.router.core import AlreadyRouted, NoThinkPending, RouteResult
 from services.router.embedded import EmbeddedRouter
@@ -45,24 +45,25 @@ class GrpcEmbeddingPeer:
     def __init__(self, pool: ReplicaPool, *, bind_episodes: bool = False):
         self.pool = pool
         self.bind_episodes = bind_episodes
-        self.stubs = [embedding_pb2_grpc.EmbeddingStub(c) for c in pool.channels]
 
-    def _replica(self, episode_id: str) -> int:
+    def _replica(self, episode_id: str) -> Replica:
         return self.pool.for_episode(episode_id) if self.bind_episodes else self.pool.pick()
 
     def embed(
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
     ) -> tuple[np.ndarray, np.ndarray, str]:
         request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
-        i = self._replica(episode_id)
-        return _embedded(
-            call_reconnecting(
-                self.pool.channels[i],
-                "embedding",
-                timeout_s,
-                lambda t: self.stubs[i].Embed(request, timeout=t),
+        replica = self._replica(episode_id)
+        stub = replica.stub(embedding_pb2_grpc.EmbeddingStub)
+        try:
+            response = call_reconnecting(
+                replica.channel, "embedding", timeout_s, lambda t: stub.Embed(request, timeout=t)
             )
-        )
+        except PeerError as exc:
+            if exc.kind == "unavailable":  # the next StartEpisode tries another replica
+                replica.mark_down()
+            raise
+        return _embedded(response)
 
     def start_embed(
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
@@ -71,7 +72,7 @@ class GrpcEmbeddingPeer:
         if timeout_s <= 0:
             return GrpcPendingEmbed(started, None, no_time_left("embedding"))
         request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
-        stub = self.stubs[self._replica(episode_id)]
+        stub = self._replica(episode_id).stub(embedding_pb2_grpc.EmbeddingStub)
         return GrpcPendingEmbed(started, stub.Embed.future(request, timeout=timeout_s), None)
 
 
@@ -287,17 +288,15 @@ class GrpcPolicyPeer:
 
     def __init__(self, pool: ReplicaPool):
         self.pool = pool
-        self.stubs = [policy_pb2_grpc.PolicyStub(c) for c in pool.channels]
 
     def reset(self, episode_id: str, timeout_s: float) -> None:
         request = policy_pb2.ResetRequest(episode_id=episode_id)
-        i = self.pool.release(episode_id)
-        call_reconnecting(
-            self.pool.channels[i], "policy", timeout_s, lambda t: self.stubs[i].Reset(request, timeout=t)
-        )
+        replica = self.pool.release(episode_id)
+        stub = replica.stub(policy_pb2_grpc.PolicyStub)
+        call_reconnecting(replica.channel, "policy", timeout_s, lambda t: stub.Reset(request, timeout=t))
 
     def reset_in_background(self, episode_id: str, timeout_s: float) -> None:
-        stub = self.stubs[self.pool.release(episode_id)]
+        stub = self.pool.release(episode_id).stub(policy_pb2_grpc.PolicyStub)
         future = stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
 
         def done(f: grpc.Future) -> None:
@@ -319,26 +318,24 @@ class GrpcPolicyPeer:
         )
         request.observation.instruction = instruction  # the robot's own, or the enriched one after Think
         started = time.monotonic()
-        i = self.pool.for_episode(episode_id)
+        replica = self.pool.for_episode(episode_id)
         try:
-            return _actions(self._predict(i, request, timeout_s))
+            return _actions(self._predict(replica, request, timeout_s))
         except PeerError as exc:
-            moved = (
-                self.pool.move(episode_id, i) if exc.kind == "unavailable" and len(self.pool) > 1 else None
-            )
+            retry = exc.kind == "unavailable" and len(self.pool) > 1
+            moved = self.pool.move(episode_id, replica) if retry else None
             if moved is None:
                 raise
         # Sent again on another replica: that one has no state of this episode, so the chunk cannot run twice there.
         return _actions(self._predict(moved, request, timeout_s - (time.monotonic() - started)))
 
+    @staticmethod
     def _predict(
-        self, i: int, request: policy_pb2.PredictChunkRequest, timeout_s: float
+        replica: Replica, request: policy_pb2.PredictChunkRequest, timeout_s: float
     ) -> policy_pb2.PredictChunkResponse:
+        stub = replica.stub(policy_pb2_grpc.PolicyStub)
         return call_reconnecting(
-            self.pool.channels[i],
-            "policy",
-            timeout_s,
-            lambda t: self.stubs[i].PredictChunk(request, timeout=t),
+            replica.channel, "policy", timeout_s, lambda t: stub.PredictChunk(request, timeout=t)
         )
 
     def start_predict_chunk(
@@ -350,7 +347,8 @@ class GrpcPolicyPeer:
         request = policy_pb2.PredictChunkRequest(
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
-        future = self.stubs[self.pool.for_episode(episode_id)].PredictChunk.future(request, timeout=timeout_s)
+        stub = self.pool.for_episode(episode_id).stub(policy_pb2_grpc.PolicyStub)
+        future = stub.PredictChunk.future(request, timeout=timeout_s)
         return GrpcPendingChunk(self, episode_id, started, future, None)
 
 

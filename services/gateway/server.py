@@ -73,16 +73,24 @@ def build_gateway_server(
     router_target = "" if config.route_in_process else config.router_target
     security = peer_channel_security(config.server.tls_dir)
 
-    def make_channel(target: str) -> grpc.Channel:
-        return create_channel(target, idempotent=IDEMPOTENT, max_message_bytes=max_bytes, **security)
+    def make_channel(target: str, tls_server_name: str | None = None) -> grpc.Channel:
+        return create_channel(
+            target,
+            idempotent=IDEMPOTENT,
+            max_message_bytes=max_bytes,
+            tls_server_name=tls_server_name,
+            **security,
+        )
 
     # Embedding and policy may be replicas (a target list): a pool of channels each, one pool when they are the
     # same servers (serve_policy), so an episode's first chunk runs where its Embed cached the vision features.
-    embedding_pool = ReplicaPool("embedding", split_targets(config.embedding_target), make_channel)
-    shared = split_targets(config.policy_target) == embedding_pool.targets
-    policy_pool = (
-        embedding_pool if shared else ReplicaPool("policy", split_targets(config.policy_target), make_channel)
-    )
+    embedding_pool = ReplicaPool("embedding", config.embedding_target, make_channel)
+    shared = split_targets(config.policy_target) == split_targets(config.embedding_target)
+    try:
+        policy_pool = embedding_pool if shared else ReplicaPool("policy", config.policy_target, make_channel)
+    except BaseException:
+        embedding_pool.close()
+        raise
     pools = (embedding_pool,) if shared else (embedding_pool, policy_pool)
     channels = {
         name: make_channel(target)
@@ -91,12 +99,12 @@ def build_gateway_server(
     }
     try:
         for name, pool in (("embedding", embedding_pool), ("policy", policy_pool)):
-            for channel in pool.channels:
-                wait_until_serving(channel, SERVICE_BY_ROLE[name], config.startup_timeout_s)
+            for replica in pool.replicas:
+                wait_until_serving(replica.channel, SERVICE_BY_ROLE[name], config.startup_timeout_s)
         for name, channel in channels.items():
             wait_until_serving(channel, SERVICE_BY_ROLE[name], config.startup_timeout_s)
-        channels["embedding"] = embedding_pool.channels[0]
-        channels["policy"] = policy_pool.channels[0]
+        channels["embedding"] = embedding_pool.replicas[0].channel
+        channels["policy"] = policy_pool.replicas[0].channel
         request = tensor_pb2.GetBackboneInfoRequest()
         embedding_info = embedding_pb2_grpc.EmbeddingStub(channels["embedding"]).GetBackboneInfo(
             request, timeout=30

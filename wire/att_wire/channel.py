@@ -184,10 +184,13 @@ def create_channel(
     tls_cert: str | Path | None = None,
     tls_key: str | Path | None = None,
     token: str | None = None,
+    tls_server_name: str | None = None,
 ) -> grpc.Channel:
     """A channel to ``target`` with message limits and the retry policy of ``retry_service_config``: TLS when
     any of ``tls_ca`` / ``tls_cert`` / ``tls_key`` is given, plaintext otherwise; ``token`` on every call.
-    ``target`` may be an IP:port list or a ``dns:///`` name: calls are spread round-robin (``balanced_target``)."""
+    ``target`` may be an IP:port list or a ``dns:///`` name: calls are spread round-robin (``balanced_target``).
+    ``tls_server_name``: the name the server's certificate must carry when ``target`` is an address that is not
+    in it (one replica's resolved address: the certificate names the Service)."""
     target = balanced_target(target)
     options = [
         ("grpc.max_receive_message_length", max_message_bytes),
@@ -198,6 +201,8 @@ def create_channel(
         ("grpc.initial_reconnect_backoff_ms", 100),
         ("grpc.max_reconnect_backoff_ms", 1000),
     ]
+    if tls_server_name is not None:
+        options.append(("grpc.ssl_target_name_override", tls_server_name))
     if token is not None:
         check_token(token)
     if tls_ca is None and tls_cert is None and tls_key is None:
