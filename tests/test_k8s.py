@@ -197,8 +197,11 @@ def test_single_gpu_serves_policy_from_the_embedding_pods():
     embedding = _containers(deployments["embedding"])[0]
     assert "--serve-policy=true" in embedding["args"]
     assert embedding["resources"]["limits"]["nvidia.com/gpu"] == 1
+    gateway = _containers(deployments["gateway"])[0]["args"]
+    assert "--policy-target=dns:///embedding:50052" in gateway  # one pool: first chunks where Embed ran
     policy = of_kind(docs, "Service")["policy"]
     assert policy["spec"]["selector"] == {"app.kubernetes.io/name": "embedding"}
+    assert "clusterIP" not in policy["spec"]  # a headless Service would not map 50055 to the pods' 50052
     assert [p["targetPort"] for p in policy["spec"]["ports"]] == ["grpc"]
 
 

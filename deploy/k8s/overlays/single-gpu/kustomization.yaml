@@ -29,9 +29,20 @@ patches:
       kind: PodDisruptionBudget
       metadata:
         name: policy
-  # the policy Service answers from the embedding pods; no metrics port (they are scraped as embedding)
+  - target: {kind: Deployment, name: gateway}
+    patch: |-
+      - op: test
+        path: /spec/template/spec/containers/0/args/9
+        value: --policy-target=dns:///policy:50055
+      - op: replace
+        path: /spec/template/spec/containers/0/args/9
+        value: --policy-target=dns:///embedding:50052
+  # the policy Service answers from the embedding pods (not headless: a headless Service maps no ports); no metrics
+  # port (they are scraped as embedding)
   - target: {kind: Service, name: policy}
     patch: |-
+      - op: remove
+        path: /spec/clusterIP
       - op: replace
         path: /spec/selector
         value: {app.kubernetes.io/name: embedding}
