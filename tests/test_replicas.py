@@ -251,3 +251,31 @@ def test_a_step_on_a_gateway_replica_that_lacks_the_episode_says_where_to_retry(
         gateway.stop()
         embedding.stop()
         policy.stop()
+
+
+def test_a_server_past_its_max_connection_age_sends_its_clients_away(world):
+    """GOAWAY after max_connection_age: the client's channel leaves READY (then reconnects and re-resolves)."""
+    import threading
+
+    backbone, _ = world
+    peer = start_synthetic_policy(
+        backbone, ServerConfig(max_connection_age_s=0.5, max_connection_age_grace_s=0)
+    )
+    channel = create_channel(peer.target)
+    left_ready = threading.Event()
+    seen: list[grpc.ChannelConnectivity] = []
+
+    def on_state(state: grpc.ChannelConnectivity) -> None:
+        seen.append(state)
+        if grpc.ChannelConnectivity.READY in seen and state is not grpc.ChannelConnectivity.READY:
+            left_ready.set()
+
+    try:
+        policy_pb2_grpc.PolicyStub(channel).Reset(policy_pb2.ResetRequest(episode_id="e"), timeout=5)
+        channel.subscribe(on_state)
+        assert left_ready.wait(timeout=20), seen  # an event with a deadline, not a sleep
+        policy_pb2_grpc.PolicyStub(channel).Reset(policy_pb2.ResetRequest(episode_id="e"), timeout=5)
+    finally:
+        channel.unsubscribe(on_state)
+        channel.close()
+        peer.stop()

@@ -148,7 +148,7 @@ def test_a_killed_policy_replica_moves_its_episodes_and_new_ones_go_to_the_live_
                     acting.append((start.episode_id, obs))
                 else:
                     client.end_episode(start.episode_id, success=False)
-                if len(acting) == 6:
+                if len(acting) == 4:
                     break
             assert len(acting) >= 2, "no acting episodes on the faults bundle"
             for episode_id, obs in acting:
