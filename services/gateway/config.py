@@ -13,7 +13,13 @@ from services.gateway.core import GatewaySettings
 class GatewayServiceConfig:
     """The gateway: its four peers, their deadlines, the episode table, the episode store, where to listen."""
 
-    embedding_target: str = field(default="127.0.0.1:50052", metadata={"help": "embedding service host:port"})
+    embedding_target: str = field(
+        default="127.0.0.1:50052",
+        metadata={
+            "help": "embedding service host:port, or its replicas: host:port,host:port or dns:///name:port "
+            "(resolved every 10 s, a replica per address); Embed goes to each in turn"
+        },
+    )
     router_target: str = field(
         default="127.0.0.1:50054",
         metadata={"help": "router service host:port (unused with route_in_process)"},
@@ -43,7 +49,13 @@ class GatewayServiceConfig:
     think_max_new_tokens: int = field(
         default=0, metadata={"help": "Think generation cap with route_in_process; 0 = the server's default"}
     )
-    policy_target: str = field(default="127.0.0.1:50055", metadata={"help": "policy service host:port"})
+    policy_target: str = field(
+        default="127.0.0.1:50055",
+        metadata={
+            "help": "policy service host:port, or its replicas as for embedding_target: an episode stays on the "
+            "replica of its first chunk while it is alive and moves to a live one otherwise"
+        },
+    )
     scoring_target: str = field(
         default="", metadata={"help": "scoring service host:port; only to wait for it at startup (optional)"}
     )
