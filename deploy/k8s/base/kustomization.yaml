@@ -1,5 +1,5 @@
 # The five att services for Kubernetes: deploy/k8s/README.md says how to use the overlays (single-gpu, fleet).
-# The base is what both share: plaintext-free (TLS and tokens from Secrets on every hop), non-root, read-only root
+# The base is what both share: TLS and tokens from Secrets on every hop, non-root, read-only root
 # filesystems, gRPC probes on each server's plaintext health-only port, the bundle/checkpoint and the episode store
 # on PersistentVolumeClaims, a ServiceMonitor and the Grafana dashboard.
 apiVersion: kustomize.config.k8s.io/v1beta1
