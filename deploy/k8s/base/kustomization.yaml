@@ -1,4 +1,4 @@
-# The five att services for Kubernetes: deploy/k8s/README.md says how to use the overlays (single-gpu, fleet).
+# The five att services for Kubernetes: docs/deployment.md ("Kubernetes") says how to use the overlays.
 # The base is what both share: TLS and tokens from Secrets on every hop, non-root, read-only root
 # filesystems, gRPC probes on each server's plaintext health-only port, the bundle/checkpoint and the episode store
 # on PersistentVolumeClaims, a ServiceMonitor and the Grafana dashboard.
