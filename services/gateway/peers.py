@@ -31,6 +31,7 @@ from services.common.bundles import NoBundle
 from services.common.grpc_peers import call_reconnecting, peer_error
 from services.common.messages import decision_from_proto, float_vector, think_trace_from_proto
 from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
+from services.common.replicas import Replica, ReplicaPool
 from services.gateway.core import RouteVerdict, StageTimings
 from services.router.core import AlreadyRouted, NoThinkPending, RouteResult
 from services.router.embedded import EmbeddedRouter
@@ -39,25 +40,39 @@ logger = logging.getLogger(__name__)
 
 
 class GrpcEmbeddingPeer:
-    def __init__(self, channel: grpc.Channel):
-        self.channel = channel
-        self.stub = embedding_pb2_grpc.EmbeddingStub(channel)
+    """Embed on one of the pool's replicas: in turn, or, when the pool is the policy's too (``serve_policy``
+    replicas), on the episode's replica, so its first chunk there reuses this vision pass."""
+
+    def __init__(self, pool: ReplicaPool, *, bind_episodes: bool = False):
+        self.pool = pool
+        self.bind_episodes = bind_episodes
+
+    def _replica(self, episode_id: str) -> Replica:
+        return self.pool.for_episode(episode_id) if self.bind_episodes else self.pool.pick()
 
     def embed(
         self, observation: tensor_pb2.Observation, episode_id: str, timeout_s: float
     ) -> tuple[np.ndarray, np.ndarray, str]:
         request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
-        return _embedded(
-            call_reconnecting(
-                self.channel, "embedding", timeout_s, lambda t: self.stub.Embed(request, timeout=t)
+        replica = self._replica(episode_id)
+        stub = replica.stub(embedding_pb2_grpc.EmbeddingStub)
+        try:
+            response = call_reconnecting(
+                replica.channel, "embedding", timeout_s, lambda t: stub.Embed(request, timeout=t)
             )
-        )
+        except PeerError as exc:
+            if exc.kind == "unavailable":  # the next StartEpisode tries another replica
+                replica.mark_down()
+            raise
+        return _embedded(response)
 
     def think(self, observation: tensor_pb2.Observation, timeout_s: float) -> tuple[str, np.ndarray | None]:
         """Embedding.Think on ``observation``: (enriched instruction, its z_text (1, Dt)), z_text None unparsed."""
         request = embedding_pb2.ThinkRequest(observation=observation)
+        replica = self.pool.pick()
+        stub = replica.stub(embedding_pb2_grpc.EmbeddingStub)
         response = call_reconnecting(
-            self.channel, "think", timeout_s, lambda t: self.stub.Think(request, timeout=t)
+            replica.channel, "think", timeout_s, lambda t: stub.Think(request, timeout=t)
         )
         if not response.parsed or not response.HasField("z_text"):
             return "", None
@@ -73,7 +88,8 @@ class GrpcEmbeddingPeer:
         if timeout_s <= 0:
             return GrpcPendingEmbed(started, None, no_time_left("embedding"))
         request = embedding_pb2.EmbedRequest(observations=[observation], episode_ids=[episode_id])
-        return GrpcPendingEmbed(started, self.stub.Embed.future(request, timeout=timeout_s), None)
+        stub = self._replica(episode_id).stub(embedding_pb2_grpc.EmbeddingStub)
+        return GrpcPendingEmbed(started, stub.Embed.future(request, timeout=timeout_s), None)
 
 
 class GrpcPendingEmbed:
@@ -282,16 +298,22 @@ class GrpcPendingChunk:
 
 
 class GrpcPolicyPeer:
-    def __init__(self, channel: grpc.Channel):
-        self.channel = channel
-        self.stub = policy_pb2_grpc.PolicyStub(channel)
+    """The policy's replicas (services.common.replicas): an episode's calls go to the replica that served its
+    first chunk while it is alive; one that is down moves the episode to a live one (its next chunk starts
+    afresh there), also when a PredictChunk finds it unavailable."""
+
+    def __init__(self, pool: ReplicaPool):
+        self.pool = pool
 
     def reset(self, episode_id: str, timeout_s: float) -> None:
         request = policy_pb2.ResetRequest(episode_id=episode_id)
-        call_reconnecting(self.channel, "policy", timeout_s, lambda t: self.stub.Reset(request, timeout=t))
+        replica = self.pool.release(episode_id)
+        stub = replica.stub(policy_pb2_grpc.PolicyStub)
+        call_reconnecting(replica.channel, "policy", timeout_s, lambda t: stub.Reset(request, timeout=t))
 
     def reset_in_background(self, episode_id: str, timeout_s: float) -> None:
-        future = self.stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
+        stub = self.pool.release(episode_id).stub(policy_pb2_grpc.PolicyStub)
+        future = stub.Reset.future(policy_pb2.ResetRequest(episode_id=episode_id), timeout=timeout_s)
 
         def done(f: grpc.Future) -> None:
             if f.exception() is not None:
@@ -321,8 +343,25 @@ class GrpcPolicyPeer:
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
         request.observation.instruction = instruction  # the robot's own, or the enriched one after Think
+        started = time.monotonic()
+        replica = self.pool.for_episode(episode_id)
+        try:
+            return self._predict_on(replica, request, timeout_s)
+        except PeerError as exc:
+            retry = exc.kind == "unavailable" and len(self.pool) > 1
+            moved = self.pool.move(episode_id, replica) if retry else None
+            if moved is None:
+                raise
+        # Sent again on another replica: that one has no state of this episode, so the chunk cannot run twice there.
+        return self._predict_on(moved, request, timeout_s - (time.monotonic() - started))
+
+    @staticmethod
+    def _predict_on(
+        replica: Replica, request: policy_pb2.PredictChunkRequest, timeout_s: float
+    ) -> policy_pb2.PredictChunkResponse:
+        stub = replica.stub(policy_pb2_grpc.PolicyStub)
         return call_reconnecting(
-            self.channel, "policy", timeout_s, lambda t: self.stub.PredictChunk(request, timeout=t)
+            replica.channel, "policy", timeout_s, lambda t: stub.PredictChunk(request, timeout=t)
         )
 
     def predict_chunk_with_vision(
@@ -352,7 +391,8 @@ class GrpcPolicyPeer:
         request = policy_pb2.PredictChunkRequest(
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
-        future = self.stub.PredictChunk.future(request, timeout=timeout_s)
+        stub = self.pool.for_episode(episode_id).stub(policy_pb2_grpc.PolicyStub)
+        future = stub.PredictChunk.future(request, timeout=timeout_s)
         return GrpcPendingChunk(self, episode_id, started, future, None)
 
 
