@@ -1,6 +1,6 @@
 """StartEpisode+Step throughput with one and with two policy replicas, on loopback, CPU, tiny backbone.
 
-One real stack (`att stack up --replicas policy=2`: embedding, scoring, router, gateway and two policy processes,
+One real stack (`att stack up --topology separate --replicas policy=2`: embedding, scoring, router, gateway and two policy processes,
 the offline tiny SmolVLA, the fault campaign's bundle so that episodes Act) plus a second gateway, in this
 process, whose policy target is the first replica alone. The two gateways share every other service, so the only
 difference is the number of policy replicas; they are measured in turns, round by round (interleaved). Each robot
@@ -135,6 +135,7 @@ def main() -> int:
         metrics_ports=dict.fromkeys(SERVICE_NAMES, 0),
         checkpoint=checkpoint,
         bundle=str(bundle),
+        topology="separate",  # policy processes of their own (the shared topology has none to replicate)
         replicas={"policy": 2},
         startup_timeout_s=600,
         stop_grace_s=10,

@@ -40,19 +40,24 @@ def _stack_args(argv: list[str]) -> Any:
 
 
 def test_replicas_flag_parses_and_bad_ones_are_refused():
-    config = config_from_args(_stack_args(["up", "--replicas", "embedding=2,policy=3"]))
+    config = config_from_args(
+        _stack_args(["up", "--topology", "separate", "--replicas", "embedding=2,policy=3"])
+    )
     assert config.replicas == {"embedding": 2, "policy": 3}
     for bad in ("gateway=2", "policy", "policy=two"):
         with pytest.raises(ValueError, match="replicas"):
             parse_replicas(bad)
     with pytest.raises(ValueError, match=r"replicas\['policy'\]"):
-        StackConfig(replicas={"policy": 0})
+        StackConfig(topology="separate", replicas={"policy": 0})
+    # the shared topology (the default) has no policy process: its policy replicas are embedding replicas
+    with pytest.raises(ValueError, match="policy has no process of its own in the shared topology"):
+        StackConfig(replicas={"policy": 2})
     with pytest.raises(ValueError, match="cannot be replicated"):
         StackConfig(replicas={"scoring": 2})
 
 
 def test_replicas_take_consecutive_ports_and_the_gateway_gets_the_lists():
-    config = StackConfig(replicas={"embedding": 2, "policy": 2})
+    config = StackConfig(topology="separate", replicas={"embedding": 2, "policy": 2})
     ports, metrics = resolve_ports(config)
     extra = replica_ports(config, ports, metrics)
     assert extra == {"embedding-2": (50056, 9106), "policy-2": (50057, 9107)}
@@ -78,8 +83,21 @@ def test_replicas_take_consecutive_ports_and_the_gateway_gets_the_lists():
     assert (replica.server.port, replica.server.metrics_port) == (50057, 9107)
 
 
+def test_in_the_shared_topology_embedding_replicas_serve_policy_as_one_pool():
+    config = StackConfig(replicas={"embedding": 2})
+    ports, metrics = resolve_ports(config)
+    extra = replica_ports(config, ports, metrics)
+    assert list(extra) == ["embedding-2"]
+    targets = {s: replica_targets(config, s, ports, extra) for s in ("embedding", "policy")}
+    gateway = service_config(
+        "gateway", config, ports, metrics, ARTIFACTS, parse_service_options("gateway", []), targets=targets
+    )
+    # equal lists: the gateway keeps one pool, so an episode's chunks run where it was embedded
+    assert gateway.policy_target == gateway.embedding_target == "127.0.0.1:50052,127.0.0.1:50056"
+
+
 def test_a_busy_replica_port_is_reported_before_anything_starts(tmp_path, monkeypatch):
-    config = StackConfig(run_dir=str(tmp_path), replicas={"policy": 2})
+    config = StackConfig(run_dir=str(tmp_path), topology="separate", replicas={"policy": 2})
     monkeypatch.setattr(supervisor, "port_in_use", lambda host, port: port == 50056)
     with pytest.raises(StackError, match="policy-2 port 127.0.0.1:50056 is already in use"):
         supervisor.stack_up(config, progress=False)
@@ -129,6 +147,7 @@ def test_a_killed_policy_replica_moves_its_episodes_and_new_ones_go_to_the_live_
         metrics_ports=dict.fromkeys(SERVICE_NAMES, 0),
         checkpoint=checkpoint,
         bundle=str(faults.fault_bundle(checkpoint)),
+        topology="separate",
         replicas={"embedding": 2, "policy": 2},
         startup_timeout_s=600,
         stop_grace_s=10,

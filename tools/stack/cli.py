@@ -299,8 +299,9 @@ def register(subparsers: Any) -> None:
             "--replicas",
             default=None,
             metavar="NAME=N[,NAME=N]",
-            help="processes of embedding / policy (e.g. embedding=2,policy=2): replicas after the first take "
-            "the ports after the stack's highest, in order; the gateway gets the target lists",
+            help="processes of embedding / policy (e.g. embedding=2; policy=N needs --topology separate, in the "
+            "shared topology each embedding replica serves Policy): replicas after the first take the ports after "
+            "the stack's highest, in order; the gateway gets the target lists",
         )
         stack.add_argument(
             "--service-arg",
