@@ -109,5 +109,7 @@ def stack_targets(run_dir: Path | None = None) -> tuple[dict[str, str], str | No
         targets = {str(s["name"]): f"{host}:{int(s['port'])}" for s in state["services"]}
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"stack: {path} cannot be read ({exc})") from None
+    if state.get("topology", "shared") == "shared" and "policy" not in targets and "embedding" in targets:
+        targets["policy"] = targets["embedding"]  # the shared topology: the embedding process serves Policy
     tls_dir = state.get("tls_dir")
     return {n: t for n, t in targets.items() if n in STACK_NAMES}, str(tls_dir) if tls_dir else None

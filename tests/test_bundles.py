@@ -386,6 +386,11 @@ def test_att_sim_takes_the_services_from_the_stack_json_unless_flags_say_otherwi
     targets = resolve_targets(parser.parse_args(base))  # routed (gateway) and baseline / collect alike
     assert targets == {"gateway": "127.0.0.2:7001", "policy": "127.0.0.2:7005", "embedding": "127.0.0.2:7002"}
     assert resolve_targets(parser.parse_args([*base, "--policy", "h:1"]))["policy"] == "h:1"
+    # the shared topology (att stack up's default) has no policy process: the embedding process serves Policy
+    shared = [s for s in services if s["name"] != "policy"]
+    state = {"services": shared, "host": "127.0.0.2", "tls_dir": None, "topology": "shared"}
+    (run / "stack.json").write_text(json.dumps(state))
+    assert resolve_targets(parser.parse_args(base))["policy"] == "127.0.0.2:7002"
     with pytest.raises(ValueError, match="no stack recorded"):
         resolve_targets(parser.parse_args([*base[:-1], str(tmp_path / "nothing")]))
     (run / "stack.json").write_text("{not json")

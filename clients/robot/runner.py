@@ -385,25 +385,7 @@ class RobotRunner:
                 if self._stop:  # Ctrl-C while waiting for the chunk
                     result.status = STOPPED
                     return
-            target = queue.pop(0)
-            current = joint_positions(raw, self.layout)
-            safe, clamped = clamp_joint_step(target, current, self.loop.max_joint_step_deg)
-            action = to_robot_action(safe, self.layout)
-            if clamped.any():
-                result.clamped_steps += 1
-                logger.info(
-                    "step %d: joint-motion limit clamped %s",
-                    result.steps,
-                    [k for k, c in zip(self.layout.action_keys, clamped, strict=True) if c],
-                )
-            if self.loop.dry_run:
-                self.say(f"[dry run] step {result.steps:4d}: {_format_action(action)}")
-            else:
-                self._send(action)
-            result.actions.append(action)
-            if result.ttfa_s is None:
-                result.ttfa_s = self.clock() - begun
-            result.steps += 1
+            self._execute_target(queue.pop(0), raw, result, begun)
             next_tick += period
             delay = next_tick - self.clock()
             if delay > 0:
@@ -483,6 +465,11 @@ class RobotRunner:
         action = to_robot_action(safe, self.layout)
         if clamped.any():
             result.clamped_steps += 1
+            logger.info(
+                "step %d: joint-motion limit clamped %s",
+                result.steps,
+                [k for k, c in zip(self.layout.action_keys, clamped, strict=True) if c],
+            )
         if self.loop.dry_run:
             self.say(f"[dry run] step {result.steps:4d}: {_format_action(action)}")
         else:
