@@ -121,6 +121,20 @@ class BackboneInfo:
     vlm_dtype: str
 
 
+@dataclass(frozen=True)
+class RTCConditioning:
+    """One row's real-time chunking input: the actions already committed to the robot but not yet executed when
+    the observation was taken (float32 (H, action_dim), in the policy's output space, as chunks are handed out),
+    and how many of them the robot will execute while this chunk is computed (``inference_delay``)."""
+
+    prefix: np.ndarray
+    inference_delay: int
+
+
+class RTCUnsupported(RuntimeError):
+    """The backbone cannot condition a chunk on committed actions (no real-time chunking in its lerobot policy)."""
+
+
 def observation_digest(observation: DecodedObservation) -> str:
     """A digest of what the vision encoder sees (camera names, shapes and pixels)."""
     h = hashlib.sha256()
@@ -401,20 +415,82 @@ class Backbone:
         """``predict_chunk`` for several episodes in one forward pass (the dynamic batcher's path)."""
         return [(a, reused) for a, reused, _ in self.predict_chunks_with_vision(episode_ids, observations)]
 
+    def rtc_refusal(self) -> str:
+        """Why this backbone cannot do real-time chunking ("" when it can)."""
+        return f"backbone {self.kind!r} has no real-time chunking here (it is wired for SmolVLA only)"
+
+    def _rtc_kwargs(self, rtc: Sequence[RTCConditioning]) -> dict[str, Any]:
+        """predict_action_chunk's keyword arguments for rows of one delay and prefix length."""
+        raise RTCUnsupported(self.rtc_refusal())
+
+    def _check_rtc(self, rtc: RTCConditioning, i: int) -> None:
+        prefix = np.asarray(rtc.prefix)
+        if prefix.ndim != 2 or prefix.shape[1] != self.action_dim or prefix.shape[0] < 1:
+            raise ValueError(
+                f"rtc[{i}].prefix: must be float (H >= 1, {self.action_dim}), got shape {prefix.shape}"
+            )
+        if prefix.shape[0] > self.chunk_size:
+            raise ValueError(f"rtc[{i}].prefix: at most {self.chunk_size} actions, got {prefix.shape[0]}")
+        if not np.isfinite(prefix).all():
+            raise ValueError(f"rtc[{i}].prefix: must be finite")
+        if not 0 <= rtc.inference_delay <= prefix.shape[0]:
+            raise ValueError(
+                f"rtc[{i}].inference_delay: must be in [0, {prefix.shape[0]}] (the prefix's length), "
+                f"got {rtc.inference_delay}"
+            )
+
     @torch.no_grad()
     def predict_chunks_with_vision(
-        self, episode_ids: Sequence[str], observations: Sequence[DecodedObservation]
+        self,
+        episode_ids: Sequence[str],
+        observations: Sequence[DecodedObservation],
+        rtc: Sequence[RTCConditioning | None] | None = None,
     ) -> list[tuple[np.ndarray, bool, np.ndarray | None]]:
         """One (actions, reused, z_vis (1, D_v) or None) per observation, in one forward pass: the same rows as one
         call each (the seeded noise is every row's).
 
         Vision features an Embed pass kept are reused per row; when only some rows have them, the others get
         theirs from one vision pass over just those rows, so the policy still runs once on cached features.
+
+        ``rtc``: per row, real-time chunking conditioning or None. lerobot's RTC takes one delay and one horizon
+        per forward pass, so rows run in one pass per distinct (delay, prefix length), plain rows in another.
         """
         if not observations or len(episode_ids) != len(observations):
             raise ValueError(
                 f"episode_ids: one per observation ({len(observations)}) is required, got {len(episode_ids)}"
             )
+        if rtc is None or all(r is None for r in rtc):
+            return self._predict_rows(episode_ids, observations, None)
+        if len(rtc) != len(observations):
+            raise ValueError(f"rtc: one per observation ({len(observations)}) or none, got {len(rtc)}")
+        refusal = self.rtc_refusal()
+        if refusal:
+            raise RTCUnsupported(refusal)
+        groups: dict[tuple[int, int] | None, list[int]] = {}
+        for i, r in enumerate(rtc):
+            if r is not None:
+                self._check_rtc(r, i)
+            key = None if r is None else (int(r.inference_delay), int(np.asarray(r.prefix).shape[0]))
+            groups.setdefault(key, []).append(i)
+        out: list[tuple[np.ndarray, bool, np.ndarray | None]] = [None] * len(observations)  # type: ignore[list-item]
+        for key, rows in groups.items():
+            prefixes = None if key is None else [rtc[i] for i in rows]
+            results = self._predict_rows(
+                [episode_ids[i] for i in rows],
+                [observations[i] for i in rows],
+                prefixes,  # type: ignore[arg-type]
+            )
+            for i, result in zip(rows, results, strict=True):
+                out[i] = result
+        return out
+
+    def _predict_rows(
+        self,
+        episode_ids: Sequence[str],
+        observations: Sequence[DecodedObservation],
+        rtc: Sequence[RTCConditioning] | None,
+    ) -> list[tuple[np.ndarray, bool, np.ndarray | None]]:
+        """One forward pass; ``rtc`` (one per row, the same delay and prefix length) conditions every row."""
         batch = collate([self.to_batch(o) for o in observations])
         with self._lock:
             cached = [
@@ -442,7 +518,9 @@ class Backbone:
             self._captured = []
             try:
                 noise = self._noise(len(observations))
-                kwargs = {"noise": noise} if noise is not None else {}
+                kwargs: dict[str, Any] = {"noise": noise} if noise is not None else {}
+                if rtc:
+                    kwargs.update(self._rtc_kwargs(rtc))
                 actions = self.policy.predict_action_chunk(batch, **kwargs)
             finally:
                 took_cached = pending is not None and not self._pending

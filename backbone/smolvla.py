@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from backbone.base import Backbone, BackboneConfig
+from backbone.base import Backbone, BackboneConfig, RTCConditioning
 
 if TYPE_CHECKING:
     from att_wire.observation import DecodedObservation
@@ -40,6 +41,33 @@ class SmolVLABackbone(Backbone):
     """SmolVLA: SmolVLM2 (SigLIP-style ViT + Llama decoder, first num_vlm_layers layers) and an action expert."""
 
     kind = "smolvla"
+
+    def __init__(self, policy: Any, preprocessor: Any, postprocessor: Any, config: BackboneConfig):
+        super().__init__(policy, preprocessor, postprocessor, config)
+        from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+        # RTC on: a chunk without a leftover takes lerobot's plain path (RTCProcessor.denoise_step returns the
+        # velocity unguided), so only rows that bring one are conditioned. The horizon is each request's prefix.
+        policy.config.rtc_config = RTCConfig(enabled=True, execution_horizon=self.chunk_size)
+        policy.init_rtc_processor()
+        self._unnormalizer = next(
+            (s for s in postprocessor.steps if type(s).__name__ == "UnnormalizerProcessorStep"), None
+        )
+
+    def rtc_refusal(self) -> str:
+        return ""
+
+    def _rtc_kwargs(self, rtc: Sequence[RTCConditioning]) -> dict[str, Any]:
+        # lerobot's RTC compares the leftover with the model's own (normalised) actions, before the
+        # postprocessor; the wire carries them as handed out (un-normalised): normalise them back.
+        prefix = torch.from_numpy(np.stack([np.asarray(r.prefix, dtype=np.float32) for r in rtc]))
+        if self._unnormalizer is not None:
+            prefix = self._unnormalizer._normalize_action(prefix, inverse=False)
+        return {
+            "inference_delay": int(rtc[0].inference_delay),
+            "prev_chunk_left_over": prefix.to(self.device, dtype=torch.float32),
+            "execution_horizon": int(prefix.shape[1]),
+        }
 
     @property
     def _vlm(self) -> Any:

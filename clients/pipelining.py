@@ -35,6 +35,22 @@ DEFAULT_CHUNK_THRESHOLD = 0.5
 ChunkRequest = Callable[[Any, int], tuple[np.ndarray, int]]
 
 
+def check_rtc(rtc: bool, sync: bool, aggregate: str) -> None:
+    """ValueError with the reason when real-time chunking (--rtc) cannot go with the other options."""
+    if not rtc:
+        return
+    if sync:
+        raise ValueError(
+            "rtc: needs pipelining (--pipelined): a synchronous client asks only when its chunk is used up, so "
+            "no committed actions are left to condition the next chunk on"
+        )
+    if aggregate != "latest":
+        raise ValueError(
+            f"rtc: the new chunk already continues the committed actions; merging it with them ({aggregate!r}) "
+            "would blend twice: use --aggregate latest"
+        )
+
+
 def check_pipelining(chunk_threshold: float, aggregate: str) -> None:
     """ValueError naming the option (the CLIs' --chunk-threshold and --aggregate)."""
     if not 0.0 <= chunk_threshold <= 1.0:
@@ -133,6 +149,9 @@ class ChunkPipeline:
         self._asked_at = 0.0
         self._arrived_at: float | None = None
         self._lock = threading.Lock()
+        # Real-time chunking: the most actions executed while a chunk was in flight (lerobot takes its
+        # delay from the largest latency seen); the next request tells the gateway this many are committed.
+        self.inference_delay_steps = 0
 
     @property
     def timestep(self) -> int:
@@ -224,6 +243,7 @@ class ChunkPipeline:
 
     def _merge(self, actions: np.ndarray, from_timestep: int, arrived_at: float) -> None:
         self.stats.chunk_ages_s.append(max(arrived_at - self._asked_at, 0.0))
+        self.inference_delay_steps = max(self.inference_delay_steps, self.queue.timestep - from_timestep)
         self.stats.stale_actions_dropped += self.queue.merge(actions, from_timestep)
         self.stats.seams.append(self.queue.timestep)
         self.chunk_size = max(self.chunk_size, len(np.asarray(actions)))

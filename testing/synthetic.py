@@ -30,7 +30,7 @@ from att_wire.pb import (
     tensor_pb2,
 )
 from att_wire.services import service_full_name
-from att_wire.tensors import to_proto
+from att_wire.tensors import from_proto, to_proto
 from services.common.errors import rpc_errors
 from services.common.server import ServerConfig, ServerHandle, build_server
 
@@ -233,6 +233,11 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
         self.chunk_episodes: list[
             str
         ] = []  # the episode of every PredictChunk, in order (which replica served it)
+        # Real-time chunking: (rtc_prefix or None, rtc_inference_delay) of every PredictChunk, in order. The
+        # synthetic policy only records them (its chunks are not conditioned); rtc_supported False refuses them
+        # as a backbone without RTC does (FAILED_PRECONDITION).
+        self.rtc_requests: list[tuple[np.ndarray | None, int]] = []
+        self.rtc_supported = True
 
     def Reset(
         self, request: policy_pb2.ResetRequest, context: grpc.ServicerContext
@@ -250,11 +255,24 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
             decoded = observation_from_proto(request.observation, self.backbone.spec)
             self.instructions.append(decoded.instruction)
             self.chunk_episodes.append(request.episode_id)
+            prefix = (
+                from_proto(request.rtc_prefix, "rtc_prefix", ndim=2)
+                if request.HasField("rtc_prefix")
+                else None
+            )
+            if prefix is not None and not self.rtc_supported:
+                context.abort(
+                    grpc.StatusCode.FAILED_PRECONDITION, "synthetic backbone has no real-time chunking"
+                )
+            self.rtc_requests.append(
+                (None if prefix is None else np.array(prefix), request.rtc_inference_delay)
+            )
             n = request.chunk_length or self.backbone.chunk_length
             actions = np.zeros((n, self.backbone.action_dim), np.float32)
             actions[:, -1] = -1.0  # gripper open
-            if self.echo_state:
+            if self.echo_state:  # and actions[i, 1] = i: a chunk's slices tell apart
                 actions[:, 0] = decoded.state[0]
+                actions[:, 1] = np.arange(n)
             z_vis = self.backbone.vision_of(decoded.instruction, decoded.images)
             self.controls.finish("PredictChunk")
             return policy_pb2.PredictChunkResponse(actions=to_proto(actions), z_vis=to_proto(z_vis[None, :]))

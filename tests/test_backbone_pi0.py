@@ -3,14 +3,20 @@
 
 from __future__ import annotations
 
+import grpc
 import numpy as np
 import pytest
 import torch
 from backbone_fixtures import check_batched_chunks_equal_one_by_one, checkpoint_cache_dir, make_observation
 
-from backbone import BackboneConfig, load_backbone
+from att_wire.observation import observation_to_proto
+from att_wire.pb import policy_pb2, policy_pb2_grpc
+from att_wire.tensors import to_proto
+from backbone import BackboneConfig, RTCConditioning, RTCUnsupported, load_backbone
 from backbone.pi0 import Pi0Backbone
+from services.common.server import ServerConfig
 from services.policy.backend import LerobotPolicyBackend
+from services.policy.server import PolicyServiceConfig, build_policy_server
 from testing.checkpoints import tiny_pi0_checkpoint
 
 
@@ -82,3 +88,32 @@ def test_bf16_through_lerobot_pi0_dtype(pi0_checkpoint):
     z_vis, z_text = bb.embed([obs], ["e"])
     actions, reused = bb.predict_chunk("e", obs)
     assert reused and np.isfinite(actions).all() and np.isfinite(z_text).all() and np.isfinite(z_vis).all()
+
+
+def test_pi0_refuses_real_time_chunking_with_the_reason(pi0, pi0_checkpoint):
+    """lerobot's pi0 has RTC too, but this project wires it for SmolVLA only: pi0 refuses, on the wire as
+    FAILED_PRECONDITION, and a plain chunk still comes."""
+    obs = make_observation(40)
+    prefix = np.zeros((4, pi0.action_dim), np.float32)
+    with pytest.raises(RTCUnsupported, match="backbone 'pi0' has no real-time chunking here"):
+        pi0.predict_chunks_with_vision([""], [obs], [RTCConditioning(prefix, 1)])
+    config = PolicyServiceConfig(
+        backbone=BackboneConfig(checkpoint=str(pi0_checkpoint)), server=ServerConfig(port=0)
+    )
+    built = build_policy_server(config, backend=LerobotPolicyBackend(pi0))
+    channel = grpc.insecure_channel(f"127.0.0.1:{built.port}")
+    try:
+        stub = policy_pb2_grpc.PolicyStub(channel)
+        request = policy_pb2.PredictChunkRequest(
+            episode_id="e", observation=observation_to_proto(obs.images, obs.state, obs.instruction)
+        )
+        to_proto(prefix, out=request.rtc_prefix)
+        with pytest.raises(grpc.RpcError) as err:
+            stub.PredictChunk(request, timeout=60)
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "backbone 'pi0' has no real-time chunking here" in err.value.details()
+        request.ClearField("rtc_prefix")
+        assert stub.PredictChunk(request, timeout=60).actions.shape
+    finally:
+        channel.close()
+        built.stop()

@@ -13,6 +13,7 @@ from test_gateway import _start_stack, _stop_stack, world  # noqa: F401  (world 
 
 from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc
+from services.gateway.core import committed_leftover
 
 
 @pytest.fixture
@@ -107,3 +108,73 @@ def test_chunks_of_concurrent_episodes_never_mix(stack, world):
     for t in threads:
         t.join(timeout=60)
     assert not errors, errors[:2]
+
+
+def test_rtc_forwards_the_committed_leftover_of_the_chunk_handed_out(stack, world):
+    """A hand-made timeline: the gateway sends the policy the actions of the chunk it handed out last that the
+    robot has not executed at the Step's timestep, with the delay cut to their number."""
+    stack, client = stack
+    policy = stack["policy"].servicer
+    policy.echo_state = True  # actions[:, 0] = the observation's state[0], actions[i, 1] = i
+    backbone = world["backbone"]
+    first_obs = backbone.observation("act task", seed=1)
+    started = client.start_episode(first_obs)
+    episode, first = started.episode_id, np.asarray(started.first_chunk)
+
+    def sent() -> tuple[np.ndarray | None, int]:
+        return policy.rtc_requests[-1]
+
+    obs = backbone.observation("act task", seed=2)
+    chunk4 = client.step_at(episode, obs, 4, rtc=True, inference_delay_steps=2).actions  # 4 of 10 executed
+    prefix, delay = sent()
+    np.testing.assert_array_equal(prefix, first[4:])
+    assert delay == 2
+    client.step_at(episode, backbone.observation("act task", seed=3), 7, rtc=True, inference_delay_steps=9)
+    prefix, delay = sent()
+    np.testing.assert_array_equal(prefix, chunk4[3:])  # the Step at 4's chunk, 3 of it executed
+    assert delay == 7  # at most the 7 left
+    client.step_at(episode, backbone.observation("act task", seed=3), 7, rtc=True)  # a retry of the Step at 7
+    np.testing.assert_array_equal(sent()[0], chunk4[3:])  # still the chunk before its first try
+    client.step_at(episode, obs, 30, rtc=True)  # the chunk ran out: nothing committed, a plain chunk
+    assert sent() == (None, 0)
+    client.step_at(episode, obs, 31)  # without rtc nothing is sent
+    assert sent() == (None, 0)
+
+    stub = gateway_pb2_grpc.GatewayStub(client.channel)
+    bad = [
+        (_step_request(episode, obs, None), {"rtc": True}, "timestep: is required with rtc"),
+        (
+            _step_request(episode, obs, 32),
+            {"rtc": True, "inference_delay_steps": -1},
+            "inference_delay_steps: must be >= 0, got -1",
+        ),
+        (
+            _step_request(episode, obs, 32),
+            {"inference_delay_steps": 2},
+            "inference_delay_steps: only with rtc",
+        ),
+    ]
+    for request, fields, message in bad:
+        for name, value in fields.items():
+            setattr(request, name, value)
+        with pytest.raises(grpc.RpcError) as err:
+            stub.Step(request, timeout=5)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert err.value.details().startswith(message)
+
+    policy.rtc_supported = False  # a backbone without RTC: refused with the reason, the episode goes on
+    with pytest.raises(grpc.RpcError) as err:
+        client.step_at(episode, obs, 33, rtc=True)
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+    assert err.value.details() == "rtc: the policy cannot: synthetic backbone has no real-time chunking"
+    assert client.step_at(episode, obs, 34).from_timestep == 34
+    assert client.end_episode(episode, success=True).steps == 6
+
+
+def test_committed_leftover():
+    chunk = np.arange(10, dtype=np.float32).reshape(5, 2)
+    np.testing.assert_array_equal(committed_leftover((chunk, 3), 5), chunk[2:])
+    np.testing.assert_array_equal(committed_leftover((chunk, 3), 3), chunk)
+    assert committed_leftover((chunk, 3), 8) is None  # all executed
+    assert committed_leftover((chunk, 3), 2) is None  # the chunk starts later
+    assert committed_leftover(None, 2) is None

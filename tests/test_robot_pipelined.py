@@ -31,7 +31,7 @@ from att_wire.tensors import to_proto
 from clients.robot import cli as robot_cli
 from clients.robot.config import ControlLoopConfig
 from clients.robot.metrics import PipelineMetrics
-from clients.robot.runner import COMPLETED, DEADLINE_MISSED
+from clients.robot.runner import COMPLETED, DEADLINE_MISSED, GATEWAY_ERROR
 
 CHUNK = 8
 STEP_DEG = 0.5  # joint 1 moves this much per timestep: the sent targets say which timestep they were for
@@ -55,8 +55,15 @@ class TimedGateway(ScriptedGateway):
         self.stall = threading.Event()
         self.stall.set()
         self.stalled = threading.Event()
+        self.rtc_seen: list[tuple[bool, int]] = []  # (rtc, inference_delay_steps) of every Step
+        self.refuse_rtc = False
 
     def Step(self, request: Any, context: grpc.ServicerContext) -> Any:
+        self.rtc_seen.append((request.rtc, request.inference_delay_steps))
+        if request.rtc and self.refuse_rtc:
+            context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION, "rtc: the policy cannot: no real-time chunking"
+            )
         self.timesteps.append(request.timestep)
         if len(self.timesteps) == 1 and not self.stall.is_set():
             self.stalled.set()
@@ -199,3 +206,49 @@ def test_cli_flags_reach_the_loop_and_the_metrics_port():
     assert not plain.loop.pipelined and plain.metrics_port is None
     with pytest.raises(ValueError, match="chunk_threshold: must be in"):
         robot_cli.config_from_args(parse_robot_args([*base, "--pipelined", "--chunk-threshold", "3"]))
+
+
+def test_rtc_steps_tell_the_gateway_the_delay_measured_and_a_refusal_ends_with_the_reason(
+    tmp_path: Path, gateway
+):
+    servicer, client = gateway
+    arm = make_arm(tmp_path)
+    runner = make_runner(
+        arm, client, Operator(""), [], max_steps=16, pipelined=True, rtc=True, max_joint_step_deg=30
+    )
+    sleep = runner.sleep
+
+    def tick_done(seconds: float) -> None:  # each chunk arrives one tick after it was asked
+        sleep(seconds)
+        if runner.pipeline.in_flight:
+            assert runner.pipeline.wait(timeout_s=10)
+
+    runner.sleep = tick_done
+    (result,) = runner.run("stack the cubes")
+    assert result.status == COMPLETED and result.steps == 16, result.message
+    # No chunk measured before the first Step; then one action ran while each was in flight.
+    assert servicer.rtc_seen[0] == (True, 0) and set(servicer.rtc_seen[1:]) == {(True, 1)}
+    assert sent_timesteps(arm) == list(range(16))
+
+    servicer.refuse_rtc = True
+    arm = make_arm(tmp_path / "again")
+    runner = make_runner(
+        arm, client, Operator(""), [], max_steps=16, pipelined=True, rtc=True, max_joint_step_deg=30
+    )
+    runner.sleep = tick_done
+    (result,) = runner.run("stack the cubes")
+    assert result.status == GATEWAY_ERROR
+    assert "FAILED_PRECONDITION: rtc: the policy cannot: no real-time chunking" in result.message
+
+
+def test_rtc_options_are_checked():
+    with pytest.raises(ValueError, match="rtc: needs pipelining"):
+        ControlLoopConfig(rtc=True)
+    with pytest.raises(ValueError, match="rtc: the new chunk already continues the committed actions"):
+        ControlLoopConfig(pipelined=True, rtc=True, aggregate="weighted")
+    base = ["--port", "/dev/ttyACM0", "--robot-id", "arm", "--instruction", "pick up the cube"]
+    assert robot_cli.config_from_args(parse_robot_args([*base, "--pipelined", "--rtc"])).loop.rtc
+    with pytest.raises(ValueError, match="rtc: needs the gateway"):
+        robot_cli.config_from_args(
+            parse_robot_args([*base, "--pipelined", "--rtc", "--mode", "baseline", "--policy", "127.0.0.1:1"])
+        )

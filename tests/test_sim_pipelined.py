@@ -88,3 +88,7 @@ def test_pipelining_options_are_checked(stack, tmp_path: Path) -> None:  # noqa:
         _config(stack, tmp_path, sync=False, aggregate="median")
     with pytest.raises(RunnerError, match="control_fps: must be >= 0"):
         _config(stack, tmp_path, control_fps=-1.0)
+    with pytest.raises(RunnerError, match="rtc: needs pipelining"):
+        _config(stack, tmp_path, rtc=True)
+    with pytest.raises(RunnerError, match="rtc: the new chunk already continues"):
+        _config(stack, tmp_path, sync=False, rtc=True, aggregate="average")

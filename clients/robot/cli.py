@@ -107,6 +107,10 @@ class RobotClientConfig:
             raise ValueError(f"regime must be one of {', '.join(REGIMES)}, got {self.regime!r}")
         if self.mode == "baseline" and ":" not in self.policy:
             raise ValueError(f"policy must be HOST:PORT, got {self.policy!r}")
+        if self.mode == "baseline" and self.loop.rtc:
+            raise ValueError(
+                "rtc: needs the gateway (--mode routed): it keeps the chunks handed out that RTC is conditioned on"
+            )
         if not self.instruction.strip():
             raise ValueError("instruction must not be empty")
         if self.episodes <= 0:
@@ -145,8 +149,8 @@ class DeadlineGateway:
     def step(self, episode_id: str, observation: dict) -> np.ndarray:
         return self._step.step(episode_id, observation)
 
-    def step_at(self, episode_id: str, observation: dict, timestep: int) -> Any:
-        return self._step.step_at(episode_id, observation, timestep)
+    def step_at(self, episode_id: str, observation: dict, timestep: int, **rtc: Any) -> Any:
+        return self._step.step_at(episode_id, observation, timestep, **rtc)
 
     def end_episode(self, episode_id: str, success: bool) -> Any:
         return self._start.end_episode(episode_id, success)
@@ -221,6 +225,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--chunk-steps", type=int, default=None, help=_help(loop, "chunk_steps"))
     p.add_argument("--dry-run", action="store_true", help=_help(loop, "dry_run"))
     p.add_argument("--pipelined", action="store_true", help=_help(loop, "pipelined"))
+    p.add_argument("--rtc", action="store_true", help=_help(loop, "rtc"))
     p.add_argument(
         "--chunk-threshold", type=float, default=loop.chunk_threshold, help=_help(loop, "chunk_threshold")
     )
@@ -344,6 +349,7 @@ def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
         chunk_steps=args.chunk_steps,
         dry_run=args.dry_run,
         pipelined=args.pipelined,
+        rtc=args.rtc,
         chunk_threshold=args.chunk_threshold,
         aggregate=args.aggregate,
         disable_torque_on_stop=args.disable_torque_on_stop,

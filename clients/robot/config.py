@@ -14,7 +14,7 @@ from lerobot.cameras.opencv import OpenCVCameraConfig
 from lerobot.robots.robot import Robot
 from lerobot.robots.so_follower import SO101Follower, SO101FollowerConfig
 
-from clients.pipelining import check_pipelining
+from clients.pipelining import check_pipelining, check_rtc
 
 DEFAULT_CAMERA_WIDTH = 640
 DEFAULT_CAMERA_HEIGHT = 480
@@ -213,8 +213,17 @@ class ControlLoopConfig:
         },
     )
 
+    rtc: bool = field(
+        default=False,
+        metadata={
+            "help": "pipelined: real-time chunking, each chunk conditioned on the actions committed before it "
+            "(through the gateway; refused by a policy whose backbone has none)"
+        },
+    )
+
     def __post_init__(self) -> None:
         check_pipelining(self.chunk_threshold, self.aggregate)
+        check_rtc(self.rtc, not self.pipelined, self.aggregate)
         if not self.fps > 0:
             raise ValueError(f"fps must be positive, got {self.fps}")
         if self.max_steps <= 0:

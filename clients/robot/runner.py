@@ -425,7 +425,12 @@ class RobotRunner:
         def request(observation: dict, timestep: int) -> tuple[np.ndarray, int]:
             asked = self.clock()
             try:
-                timed = self.gateway.step_at(episode_id, observation, timestep)  # type: ignore[attr-defined]
+                rtc = (
+                    {"rtc": True, "inference_delay_steps": pipe.inference_delay_steps}
+                    if self.loop.rtc
+                    else {}
+                )
+                timed = self.gateway.step_at(episode_id, observation, timestep, **rtc)  # type: ignore[attr-defined]
             finally:
                 result.model_s += self.clock() - asked
             return np.stack(

@@ -177,6 +177,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="--pipelined: how the overlap of a new chunk with the queue is merged (lerobot's aggregate functions)",
     )
     p.add_argument(
+        "--rtc",
+        action="store_true",
+        help="--pipelined: real-time chunking, each chunk conditioned on the actions committed before it "
+        "(lerobot's RTC; refused by a policy whose backbone has none)",
+    )
+    p.add_argument(
         "--control-fps",
         type=float,
         default=0.0,
@@ -226,6 +232,7 @@ def main(args: argparse.Namespace) -> int:
             sync=args.sync,
             chunk_threshold=args.chunk_threshold,
             aggregate=args.aggregate,
+            rtc=args.rtc,
             control_fps=args.control_fps,
             perturb=args.perturb or "",
             **dataclasses.asdict(connection_from_args(args)),

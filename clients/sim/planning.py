@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.connection import Connection
-from clients.pipelining import check_pipelining
+from clients.pipelining import check_pipelining, check_rtc
 from clients.sim.libero_env import ACTION_DIM, CAMERAS, STATE_DIM, list_tasks
 from clients.sim.records import MODES, EpisodeSpec, RunnerError, describe_error
 
@@ -84,6 +84,13 @@ class RunConfig:
         default="latest",
         metadata={"help": "pipelined: merge of overlapping actions, latest|average|weighted"},
     )
+    rtc: bool = field(
+        default=False,
+        metadata={
+            "help": "pipelined: real-time chunking, each chunk conditioned on the actions committed before it "
+            "(refused with sync, and by a policy whose backbone has none)"
+        },
+    )
     control_fps: float = field(
         default=0.0,
         metadata={
@@ -134,6 +141,7 @@ class RunConfig:
             raise RunnerError(str(exc)) from None
         try:
             check_pipelining(self.chunk_threshold, self.aggregate)
+            check_rtc(self.rtc, self.sync, self.aggregate)
         except ValueError as exc:
             raise RunnerError(str(exc)) from None
         if self.control_fps < 0:

@@ -451,7 +451,8 @@ class EpisodeWorker:
 
         def request(observation: dict[str, Any], timestep: int) -> tuple[np.ndarray, int]:
             t_call = time.perf_counter()
-            timed = self.gateway.step_at(record.episode_id, observation, timestep)
+            rtc = {"rtc": True, "inference_delay_steps": pipe.inference_delay_steps} if config.rtc else {}
+            timed = self.gateway.step_at(record.episode_id, observation, timestep, **rtc)
             record.policy_s += time.perf_counter() - t_call
             return check_chunk(timed.actions, "Step.actions"), timed.from_timestep
 
@@ -503,6 +504,7 @@ class EpisodeWorker:
             record.pipeline = {
                 "sync": config.sync,
                 "aggregate": config.aggregate,
+                "rtc": config.rtc,
                 "chunk_threshold": config.chunk_threshold,
                 "control_fps": config.control_fps,
                 "wall_s": time.perf_counter() - started,

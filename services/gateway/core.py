@@ -59,6 +59,10 @@ class StepInFlight(EpisodeStateError):
     policy's per-episode state is sequential."""
 
 
+class RTCUnavailable(EpisodeStateError):
+    """A Step asked for real-time chunking and the policy cannot do it (its backbone has none)."""
+
+
 class TimestepOutOfOrder(RuntimeError):
     """A Step's observation timestep lies before the episode's previous one (a stale or replayed request)."""
 
@@ -184,6 +188,27 @@ class PendingChunk(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class RTCPrefix:
+    """What a Step with real-time chunking sends the policy: the actions handed out before that the robot had not
+    executed at the observation's timestep (float32 (H, action_dim)), and how many it executes meanwhile."""
+
+    actions: np.ndarray
+    inference_delay: int
+
+
+def committed_leftover(handed_out: tuple[np.ndarray, int] | None, timestep: int) -> np.ndarray | None:
+    """The actions of the chunk handed out (actions, from timestep) not yet executed at ``timestep``; None when
+    none are left (the robot ran the chunk out) or the chunk starts after ``timestep``."""
+    if handed_out is None:
+        return None
+    actions, from_timestep = handed_out
+    executed = timestep - from_timestep
+    if executed < 0 or executed >= len(actions):
+        return None
+    return actions[executed:]
+
+
 class PolicyPeer(Protocol):
     def reset(self, episode_id: str, timeout_s: float) -> None: ...
 
@@ -198,8 +223,10 @@ class PolicyPeer(Protocol):
         instruction: str,
         chunk_length: int,
         timeout_s: float,
+        rtc: RTCPrefix | None = None,
     ) -> np.ndarray:
-        """A chunk for ``observation`` with ``instruction`` in place of its own (the same, or Think's)."""
+        """A chunk for ``observation`` with ``instruction`` in place of its own (the same, or Think's); ``rtc``:
+        conditioned on the committed actions (real-time chunking)."""
         ...
 
     def predict_chunk_with_vision(
@@ -209,6 +236,7 @@ class PolicyPeer(Protocol):
         instruction: str,
         chunk_length: int,
         timeout_s: float,
+        rtc: RTCPrefix | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """``predict_chunk`` and the z_vis (1, Dv) pooled from the chunk's own vision pass (None if not sent)."""
         ...
@@ -352,6 +380,10 @@ class Episode:
     # Pipelining: held by the one Step in flight (a second is refused, not queued); the last Step's timestep.
     stepping: threading.Lock = field(default_factory=threading.Lock, repr=False)
     last_timestep: int | None = None
+    # Real-time chunking: the last chunk handed out with its first timestep, and the one before it (the basis
+    # of a retried Step, whose first try already replaced the last).
+    handed_out: tuple[np.ndarray, int] | None = None
+    handed_out_before: tuple[np.ndarray, int] | None = None
 
 
 @dataclass
@@ -811,6 +843,8 @@ class Gateway:
             owner=start.owner,
         )
         monitored = self._watch(episode, start.first_chunk)
+        if start.first_chunk is not None:
+            episode.handed_out = (start.first_chunk, 0)  # StartEpisode's observation is timestep 0
         with self._lock:
             self._episodes[start.episode_id] = episode
             self._open += 1
@@ -836,12 +870,22 @@ class Gateway:
         deadline: Deadline,
         owner: str | None = None,
         timestep: int | None = None,
+        rtc: bool = False,
+        inference_delay_steps: int = 0,
     ) -> StepResult:
         """One chunk of an acting episode; ``owner`` set = only the caller that started it may step it.
-        ``timestep``: when the observation was taken (pipelined clients), see :meth:`_take_timestep`."""
+        ``timestep``: when the observation was taken (pipelined clients), see :meth:`_take_timestep`.
+        ``rtc``: condition the chunk on the actions handed out before and not executed at ``timestep``, of which
+        the robot executes ``inference_delay_steps`` while the chunk is computed (real-time chunking)."""
         start = time.perf_counter()
         if timestep is not None and timestep < 0:
             raise ValueError(f"timestep: must be >= 0, got {timestep}")
+        if inference_delay_steps < 0:
+            raise ValueError(f"inference_delay_steps: must be >= 0, got {inference_delay_steps}")
+        if inference_delay_steps and not rtc:
+            raise ValueError("inference_delay_steps: only with rtc")
+        if rtc and timestep is None:
+            raise ValueError("timestep: is required with rtc (the committed actions are counted from it)")
         ep = self._lookup(episode_id, owner)
         decoded = observation_from_proto(observation, self.spec, field="observation")
         if not ep.stepping.acquire(blocking=False):
@@ -850,7 +894,7 @@ class Gateway:
                 "episode (send the next when its chunk has arrived)"
             )
         try:
-            return self._step(ep, observation, decoded, deadline, timestep, start)
+            return self._step(ep, observation, decoded, deadline, timestep, start, rtc, inference_delay_steps)
         finally:
             ep.stepping.release()
 
@@ -862,11 +906,15 @@ class Gateway:
         deadline: Deadline,
         timestep: int | None,
         start: float,
+        rtc: bool = False,
+        inference_delay_steps: int = 0,
     ) -> StepResult:
         episode_id = ep.episode_id
         with ep.lock:  # one Step at a time per episode: the policy's per-episode state is sequential
             self._check_can_step(ep)
+            retry = timestep is not None and timestep == ep.last_timestep
             self._take_timestep(ep, timestep)
+            prefix = self._rtc_prefix(ep, timestep, retry, inference_delay_steps) if rtc else None
             if decoded.instruction != ep.instruction:
                 raise ValueError(
                     "observation.instruction: differs from the episode's instruction (its routing decision covers only that one)"
@@ -881,6 +929,7 @@ class Gateway:
                         ep.policy_instruction,
                         self.settings.chunk_length,
                         self._timeout(deadline, self.settings.policy_timeout_s),
+                        **({"rtc": prefix} if prefix is not None else {}),
                     )
                 else:  # the chunk's own vision pass gives the monitor its z_vis
                     chunk, z_vis = self.policy.predict_chunk_with_vision(
@@ -889,11 +938,16 @@ class Gateway:
                         ep.policy_instruction,
                         self.settings.chunk_length,
                         self._timeout(deadline, self.settings.policy_timeout_s),
+                        **({"rtc": prefix} if prefix is not None else {}),
                     )
                 actions = check_chunk(chunk, self.action_dim)
             except PeerError as exc:
                 if exc.kind == "invalid":
                     raise ValueError(exc.remote_detail) from None
+                if (
+                    prefix is not None and exc.code == "FAILED_PRECONDITION"
+                ):  # the episode goes on without RTC
+                    raise RTCUnavailable(f"rtc: the policy cannot: {exc.remote_detail}") from None
                 ep.state = EpisodeState.POLICY_FAILED
                 ep.policy_failure = str(exc)
                 ep.last_seen = self.clock()
@@ -906,6 +960,10 @@ class Gateway:
             monitored = None
             if ep.watch is not None:
                 monitored = self._monitor_step(ep, observation, z_vis, actions, deadline)
+            if timestep is not None and (monitored is None or not monitored.stopped):
+                if not retry:
+                    ep.handed_out_before = ep.handed_out
+                ep.handed_out = (actions, timestep)
         return StepResult(
             None if monitored is not None and monitored.stopped else actions,
             step_index,
@@ -989,6 +1047,22 @@ class Gateway:
         ep.reason = f"{MONITOR_REASON}: {detail}"
         logger.info("episode %s stopped by the monitor at step %d: %s", ep.episode_id, ep.steps, detail)
         return verdict(self.monitor, step, "stop", ep.reason)
+
+    @staticmethod
+    def _rtc_prefix(
+        ep: Episode, timestep: int | None, retry: bool, inference_delay_steps: int
+    ) -> RTCPrefix | None:
+        """The committed actions of the chunk the robot is executing at ``timestep`` (None when it has none
+        left: the chunk is then unconditioned). A retry of a Step counts from the chunk before its first try's."""
+        if timestep is None:
+            return None
+        basis = ep.handed_out_before if retry and ep.steps > 0 else ep.handed_out
+        leftover = committed_leftover(basis, timestep)
+        if leftover is None:
+            return None
+        return RTCPrefix(
+            np.ascontiguousarray(leftover, dtype=np.float32), min(inference_delay_steps, len(leftover))
+        )
 
     @staticmethod
     def _take_timestep(ep: Episode, timestep: int | None) -> None:

@@ -32,7 +32,7 @@ from services.common.grpc_peers import call_reconnecting, peer_error
 from services.common.messages import decision_from_proto, float_vector, think_trace_from_proto
 from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
 from services.common.replicas import Replica, ReplicaPool
-from services.gateway.core import RouteVerdict, StageTimings
+from services.gateway.core import RouteVerdict, RTCPrefix, StageTimings
 from services.router.core import AlreadyRouted, NoThinkPending, RouteResult
 from services.router.embedded import EmbeddedRouter
 
@@ -328,8 +328,9 @@ class GrpcPolicyPeer:
         instruction: str,
         chunk_length: int,
         timeout_s: float,
+        rtc: RTCPrefix | None = None,
     ) -> np.ndarray:
-        return _actions(self._predict(episode_id, observation, instruction, chunk_length, timeout_s))
+        return _actions(self._predict(episode_id, observation, instruction, chunk_length, timeout_s, rtc))
 
     def _predict(
         self,
@@ -338,10 +339,14 @@ class GrpcPolicyPeer:
         instruction: str,
         chunk_length: int,
         timeout_s: float,
+        rtc: RTCPrefix | None = None,
     ) -> policy_pb2.PredictChunkResponse:
         request = policy_pb2.PredictChunkRequest(
             episode_id=episode_id, observation=observation, chunk_length=chunk_length
         )
+        if rtc is not None:
+            to_proto(rtc.actions, out=request.rtc_prefix)
+            request.rtc_inference_delay = rtc.inference_delay
         request.observation.instruction = instruction  # the robot's own, or the enriched one after Think
         started = time.monotonic()
         replica = self.pool.for_episode(episode_id)
@@ -371,9 +376,10 @@ class GrpcPolicyPeer:
         instruction: str,
         chunk_length: int,
         timeout_s: float,
+        rtc: RTCPrefix | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """The chunk and the z_vis (1, Dv) the policy pooled from its own vision pass (None if it sent none)."""
-        response = self._predict(episode_id, observation, instruction, chunk_length, timeout_s)
+        response = self._predict(episode_id, observation, instruction, chunk_length, timeout_s, rtc)
         if not response.HasField("z_vis"):
             return _actions(response), None
         try:

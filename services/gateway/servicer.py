@@ -288,6 +288,8 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
                 Deadline(context.time_remaining()),
                 _token_owner(),
                 timestep=request.timestep if request.HasField("timestep") else None,
+                rtc=request.rtc,
+                inference_delay_steps=int(request.inference_delay_steps),
             )
         except PolicyFailure as exc:
             context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.INTERNAL), f"policy failed: {exc}")

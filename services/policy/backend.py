@@ -16,7 +16,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from att_wire.observation import DecodedObservation
-    from backbone import Backbone
+    from backbone import Backbone, RTCConditioning
 
 
 @dataclass(frozen=True)
@@ -99,20 +99,34 @@ class LerobotPolicyBackend:
         actions, reused, _ = self.predict_chunk_with_vision(episode_id, observation, chunk_length)
         return actions, reused
 
+    def rtc_refusal(self) -> str:
+        """Why the backbone cannot do real-time chunking ("" when it can)."""
+        return self.backbone.rtc_refusal()
+
     def predict_chunk_with_vision(
-        self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
+        self,
+        episode_id: str,
+        observation: DecodedObservation,
+        chunk_length: int | None = None,
+        rtc: RTCConditioning | None = None,
     ) -> tuple[np.ndarray, bool, np.ndarray | None]:
-        """``predict_chunk_traced`` and the observation's z_vis (1, D_v) from the same vision features."""
+        """``predict_chunk_traced`` and the observation's z_vis (1, D_v) from the same vision features; ``rtc``
+        conditions the chunk on committed actions (real-time chunking)."""
         n = resolve_chunk_length(chunk_length, self.chunk_length)
-        actions, reused, z_vis = self.backbone.predict_chunk_with_vision(episode_id, observation)
+        actions, reused, z_vis = self.backbone.predict_chunks_with_vision([episode_id], [observation], [rtc])[
+            0
+        ]
         self.last_reused_vision = reused
         return np.ascontiguousarray(actions[:n], dtype=np.float32), reused, z_vis
 
     def predict_chunks_with_vision(
-        self, episode_ids: Sequence[str], observations: Sequence[DecodedObservation]
+        self,
+        episode_ids: Sequence[str],
+        observations: Sequence[DecodedObservation],
+        rtc: Sequence[RTCConditioning | None] | None = None,
     ) -> list[tuple[np.ndarray, bool, np.ndarray | None]]:
         """Full chunks (the caller cuts each to its length) of several episodes in one forward pass, each with its
-        observation's z_vis."""
-        chunks = self.backbone.predict_chunks_with_vision(episode_ids, observations)
+        observation's z_vis (and its row's RTC conditioning, if any)."""
+        chunks = self.backbone.predict_chunks_with_vision(episode_ids, observations, rtc)
         self.last_reused_vision = chunks[-1][1]
         return [(np.ascontiguousarray(a, dtype=np.float32), reused, z_vis) for a, reused, z_vis in chunks]

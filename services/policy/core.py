@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from backbone import RTCConditioning, RTCUnsupported
 from services.common.batching import BatchingConfig, DynamicBatcher
 from services.policy.backend import PolicyBackend, resolve_chunk_length
 
@@ -24,8 +25,8 @@ def check_episode_id(episode_id: str, field: str = "episode_id") -> str:
     return episode_id
 
 
-# One PredictChunk as the batcher holds it: episode id, observation, actions wanted.
-_ChunkItem = tuple[str, "DecodedObservation", int]
+# One PredictChunk as the batcher holds it: episode id, observation, actions wanted, RTC conditioning or None.
+_ChunkItem = tuple[str, "DecodedObservation", int, "RTCConditioning | None"]
 # What it gives each caller: actions (T, action_dim), vision features reused, z_vis (1, D_v) or None.
 _ChunkResult = tuple[np.ndarray, bool, "np.ndarray | None"]
 
@@ -68,17 +69,25 @@ class PolicyCore:
         observation: DecodedObservation,
         chunk_length: int = 0,
         timeout_s: float | None = None,
+        rtc: RTCConditioning | None = None,
     ) -> _ChunkResult:
         """``predict_chunk`` and the observation's z_vis (1, D_v) from the chunk's own vision features (None
-        when the backend has no VLM): what the gateway's run-time monitor scores."""
+        when the backend has no VLM): what the gateway's run-time monitor scores. ``rtc``: condition the chunk
+        on the committed actions (RTCUnsupported when the backend cannot)."""
         check_episode_id(episode_id)
         n = resolve_chunk_length(chunk_length, self.backend.info.chunk_length)
+        if rtc is not None:
+            refusal = self.rtc_refusal()
+            if refusal:
+                raise RTCUnsupported(refusal)
         if self.batcher is not None:
-            return self.batcher.submit((episode_id, observation, n), timeout_s)
+            return self.batcher.submit((episode_id, observation, n, rtc), timeout_s)
         z_vis = None
         with_vision = getattr(self.backend, "predict_chunk_with_vision", None)
         traced = getattr(self.backend, "predict_chunk_traced", None)
-        if with_vision is not None:
+        if rtc is not None and with_vision is not None:
+            actions, reused, z_vis = with_vision(episode_id, observation, n, rtc=rtc)
+        elif with_vision is not None:
             actions, reused, z_vis = with_vision(episode_id, observation, n)
         elif traced is not None:
             actions, reused = traced(episode_id, observation, n)
@@ -86,12 +95,22 @@ class PolicyCore:
             actions, reused = self.backend.predict_chunk(episode_id, observation, n), False
         return self._checked(actions), reused, z_vis
 
+    def rtc_refusal(self) -> str:
+        """Why this policy cannot do real-time chunking ("" when it can)."""
+        refusal = getattr(self.backend, "rtc_refusal", None)
+        if refusal is None:
+            return f"policy backend {self.backend.info.backbone_id!r} has no real-time chunking"
+        return str(refusal())
+
     def _predict_batch(self, items: list[_ChunkItem]) -> list[_ChunkResult | BaseException]:
+        rtc = [r for _, _, _, r in items]
         chunks = self.backend.predict_chunks_with_vision(  # type: ignore[attr-defined]
-            [eid for eid, _, _ in items], [obs for _, obs, _ in items]
+            [eid for eid, _, _, _ in items],
+            [obs for _, obs, _, _ in items],
+            **({"rtc": rtc} if any(r is not None for r in rtc) else {}),
         )
         results: list[_ChunkResult | BaseException] = []
-        for (_, _, n), (actions, reused, z_vis) in zip(items, chunks, strict=True):
+        for (_, _, n, _), (actions, reused, z_vis) in zip(items, chunks, strict=True):
             try:
                 results.append((self._checked(np.asarray(actions)[:n]), reused, z_vis))
             except RuntimeError as exc:

@@ -12,8 +12,8 @@ from prometheus_client import CollectorRegistry, Counter
 from att_wire.observation import ObservationSpec, observation_from_proto
 from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
-from att_wire.tensors import to_proto
-from backbone import BackboneConfig
+from att_wire.tensors import from_proto, to_proto
+from backbone import BackboneConfig, RTCConditioning, RTCUnsupported
 from services.common.batching import BATCHING_SERVER_WORKERS, BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
 from services.common.messages import backbone_info_to_proto
@@ -87,7 +87,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         self.core.reset(request.episode_id)
         return policy_pb2.ResetResponse()
 
-    @handle_errors()
+    @handle_errors({RTCUnsupported: grpc.StatusCode.FAILED_PRECONDITION})
     def PredictChunk(
         self, request: policy_pb2.PredictChunkRequest, context: grpc.ServicerContext
     ) -> policy_pb2.PredictChunkResponse:
@@ -96,14 +96,35 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
         if not request.HasField("observation"):
             raise ValueError("observation: is required")
         observation = observation_from_proto(request.observation, self.spec, field="observation")
+        rtc = self._rtc(request)
         actions, reused, z_vis = self.core.predict_chunk_with_vision(
-            request.episode_id, observation, int(request.chunk_length), context.time_remaining()
+            request.episode_id, observation, int(request.chunk_length), context.time_remaining(), rtc
         )
         self.chunks.labels("shared" if reused else "own").inc()
         response = policy_pb2.PredictChunkResponse(actions=to_proto(actions), reused_vision_features=reused)
         if z_vis is not None:
             response.z_vis.CopyFrom(to_proto(np.asarray(z_vis, dtype=np.float32).reshape(1, -1)))
         return response
+
+    def _rtc(self, request: policy_pb2.PredictChunkRequest) -> RTCConditioning | None:
+        """The request's real-time chunking conditioning, checked (INVALID_ARGUMENT naming the field)."""
+        delay = int(request.rtc_inference_delay)
+        if not request.HasField("rtc_prefix"):
+            if delay:
+                raise ValueError("rtc_inference_delay: only with rtc_prefix")
+            return None
+        info = self.core.backend.info
+        prefix = from_proto(request.rtc_prefix, "rtc_prefix", dtype="float32", ndim=2, finite=True)
+        if prefix.shape[1] != info.action_dim or not 1 <= prefix.shape[0] <= info.chunk_length:
+            raise ValueError(
+                f"rtc_prefix: must be (H, {info.action_dim}) with 1 <= H <= {info.chunk_length}, "
+                f"got {tuple(prefix.shape)}"
+            )
+        if not 0 <= delay <= prefix.shape[0]:
+            raise ValueError(
+                f"rtc_inference_delay: must be in [0, {prefix.shape[0]}] (rtc_prefix's H), got {delay}"
+            )
+        return RTCConditioning(np.asarray(prefix, dtype=np.float32), delay)
 
     @handle_errors()
     def GetBackboneInfo(

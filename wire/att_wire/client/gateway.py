@@ -152,13 +152,25 @@ class GatewayClient(ServiceClient):
         )
         return _step_actions(episode_id, self.stub.Step(request, timeout=self.timeout_s))
 
-    def step_at(self, episode_id: str, observation: Mapping[str, Any], timestep: int) -> TimedChunk:
+    def step_at(
+        self,
+        episode_id: str,
+        observation: Mapping[str, Any],
+        timestep: int,
+        rtc: bool = False,
+        inference_delay_steps: int = 0,
+    ) -> TimedChunk:
         """The next chunk for an observation taken at ``timestep`` (actions executed since the episode began),
-        for pipelined clients: the answer says from which timestep its actions apply. MonitorStopped as step."""
+        for pipelined clients: the answer says from which timestep its actions apply. MonitorStopped as step.
+        ``rtc``: the chunk continues the actions handed out before that are not executed at ``timestep``, of
+        which ``inference_delay_steps`` run while it is computed (real-time chunking; FAILED_PRECONDITION when
+        the policy cannot)."""
         request = gateway_pb2.StepRequest(
             episode_id=episode_id,
             observation=observation_dict_to_proto(observation, jpeg_quality=self.jpeg_quality),
             timestep=timestep,
+            rtc=rtc,
+            inference_delay_steps=inference_delay_steps,
         )
         response = self.stub.Step(request, timeout=self.timeout_s)
         actions = _step_actions(episode_id, response)
