@@ -14,6 +14,11 @@ A pipelined request hides a latency up to the time the queue lasts at the thresh
 0.8 s with the tiny SmolVLA's 8-action chunks at 5 Hz); beyond it the queue runs dry anyway, and each late chunk
 brings only its actions after the timesteps executed meanwhile.
 
+"async RTC" is pipelined with real-time chunking (--rtc): the policy conditions each chunk on the actions handed
+out before that the robot had not executed when its observation was taken (lerobot's RTC), so its seams follow
+the committed trajectory. The seam gap is the median, over seams, of |new - queued| for the seam's action: how far
+each new chunk jumps from the one it replaces (sync has none: its queue is empty when a chunk arrives).
+
 What random weights cannot show: the tiny SmolVLA's chunks are noise, so the jerk compares how each mode
 stitches chunks together, not how smooth a trained policy's seams would be.
 """
@@ -52,7 +57,13 @@ from testing.synthetic import (  # noqa: E402
     start_chain,
 )
 
-MODES = (("sync", True, "latest"), ("async latest", False, "latest"), ("async weighted", False, "weighted"))
+# (name, sync, aggregate, rtc): RTC conditions each chunk on the committed leftover, so it merges with latest.
+MODES = (
+    ("sync", True, "latest", False),
+    ("async latest", False, "latest", False),
+    ("async weighted", False, "weighted", False),
+    ("async RTC", False, "latest", True),
+)
 
 
 class SlowedBackend(LerobotPolicyBackend):
@@ -61,13 +72,13 @@ class SlowedBackend(LerobotPolicyBackend):
     latency_s = 0.0
 
     # Both paths the policy core takes: one call at a time, and the dynamic batcher's.
-    def predict_chunk_with_vision(self, episode_id, observation, chunk_length=None):  # type: ignore[no-untyped-def]
+    def predict_chunk_with_vision(self, episode_id, observation, chunk_length=None, **rtc):  # type: ignore[no-untyped-def]
         time.sleep(self.latency_s)
-        return super().predict_chunk_with_vision(episode_id, observation, chunk_length)
+        return super().predict_chunk_with_vision(episode_id, observation, chunk_length, **rtc)
 
-    def predict_chunks_with_vision(self, episode_ids, observations):  # type: ignore[no-untyped-def]
+    def predict_chunks_with_vision(self, episode_ids, observations, **rtc):  # type: ignore[no-untyped-def]
         time.sleep(self.latency_s)
-        return super().predict_chunks_with_vision(episode_ids, observations)
+        return super().predict_chunks_with_vision(episode_ids, observations, **rtc)
 
 
 class SharedEnv:
@@ -142,14 +153,14 @@ def main() -> int:
     )
     print(
         "| added latency per chunk | mode | control steps/s | ticks with no action | episode wall time (s) "
-        "| chunk age on arrival (s) | seam jerk |"
+        "| chunk age on arrival (s) | seam jerk | seam gap |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     try:
         with tempfile.TemporaryDirectory() as tmp:
             for latency in latencies:
                 backend.latency_s = latency
-                for name, sync, aggregate in MODES:
+                for name, sync, aggregate, rtc in MODES:
                     config = RunConfig(
                         suites="libero_object",
                         tasks=(0,),
@@ -164,13 +175,14 @@ def main() -> int:
                         progress=False,
                         sync=sync,
                         aggregate=aggregate,
+                        rtc=rtc,
                         chunk_threshold=args.chunk_threshold,
                         control_fps=args.fps,
                     )
                     records = run_episodes(config, specs, env_factory=lambda *a: env).records
                     bad = [r for r in records if r.errored or not r.pipeline]
                     if bad:
-                        print(f"| {latency:g} s | {name} | errored: {bad[0].error} | | | | |")
+                        print(f"| {latency:g} s | {name} | errored: {bad[0].error} | | | | | |")
                         continue
                     walls = [r.pipeline["wall_s"] for r in records]
                     steps = [r.steps for r in records]
@@ -188,13 +200,14 @@ def main() -> int:
                         r.pipeline["seam_jerk"] for r in records if not math.isnan(r.pipeline["seam_jerk"])
                     ]
                     jerk = f"{statistics.median(jerks):.3f}" if jerks else "n/a"
+                    gaps = [g for r in records for g in r.pipeline["seam_gaps"]]
+                    gap = f"{statistics.median(gaps):.3f}" if gaps else "n/a"
                     ages = [a for r in records for a in r.pipeline["chunk_ages_s"]]
                     age = f"{statistics.median(ages):.2f}" if ages else "n/a"
                     print(
                         f"| {latency:g} s | {name} | {rate:.1f} | {idle:.0%} | "
-                        f"{statistics.median(walls):.2f} | {age} | {jerk} |"
+                        f"{statistics.median(walls):.2f} | {age} | {jerk} | {gap} |"
                     )
-            print("| any | RTC | not run: not wired through the policy service yet (see README) | | | | |")
     finally:
         env.env.close()
         chain.stop()

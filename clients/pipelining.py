@@ -94,6 +94,10 @@ class ActionQueue:
         self._actions = merged
         return stale
 
+    def peek(self) -> np.ndarray | None:
+        """The action for the current timestep, left in the queue (None when there is none)."""
+        return self._actions.get(self.timestep)
+
     def pop(self) -> np.ndarray | None:
         """The action for the current timestep (the timestep moves on), or None when there is none: the robot
         holds and the timestep stays, so no later action is ever taken for an earlier one."""
@@ -113,6 +117,9 @@ class PipelineStats:
     ticks_without_action: int = 0  # the queue was dry: the robot held
     stale_actions_dropped: int = 0
     seams: list[int] = field(default_factory=list)  # the timestep from which each later chunk took effect
+    # At each seam, |new - queued| of the action for the seam's timestep: how far the new chunk jumps from the
+    # one it replaces (what real-time chunking makes small). Only where the old chunk still had that action.
+    seam_gaps: list[float] = field(default_factory=list)
 
 
 class ChunkPipeline:
@@ -244,6 +251,12 @@ class ChunkPipeline:
     def _merge(self, actions: np.ndarray, from_timestep: int, arrived_at: float) -> None:
         self.stats.chunk_ages_s.append(max(arrived_at - self._asked_at, 0.0))
         self.inference_delay_steps = max(self.inference_delay_steps, self.queue.timestep - from_timestep)
+        first = self.queue.timestep - from_timestep  # the new chunk's first action still to execute
+        queued = self.queue.peek()
+        if queued is not None and 0 <= first < len(actions):
+            self.stats.seam_gaps.append(
+                float(np.linalg.norm(np.asarray(actions[first], np.float64) - queued))
+            )
         self.stats.stale_actions_dropped += self.queue.merge(actions, from_timestep)
         self.stats.seams.append(self.queue.timestep)
         self.chunk_size = max(self.chunk_size, len(np.asarray(actions)))

@@ -8,7 +8,7 @@ from concurrent.futures import Future
 import numpy as np
 import pytest
 
-from clients.pipelining import ActionQueue, ChunkPipeline, check_pipelining, seam_jerk
+from clients.pipelining import ActionQueue, ChunkPipeline, check_pipelining, check_rtc, seam_jerk
 
 
 def chunk(values, dim: int = 2) -> np.ndarray:
@@ -148,3 +148,25 @@ def test_seam_jerk_is_zero_on_a_straight_line_and_large_at_a_jump():
     jump = line.copy()
     jump[5:] += 3.0
     assert seam_jerk(jump, [5]) > 5.0 and np.isnan(seam_jerk(line, []))
+
+
+def test_rtc_delay_is_the_most_actions_run_while_a_chunk_was_in_flight_and_seam_gaps_are_kept():
+    requests = ManualRequests()
+    pipe = ChunkPipeline(requests, chunk_threshold=0.5, submit=requests.submit)
+    pipe.begin(chunk([0, 1, 2, 3]))
+    assert pipe.inference_delay_steps == 0  # nothing measured yet
+    for expected in (0, 1, 2):  # the third tick asks at timestep 2, and executes 2 meanwhile
+        assert pipe.tick(lambda: "obs")[0] == expected
+    requests.futures[0].set_result((chunk([12, 13, 14, 15]), 2))
+    assert pipe.tick(lambda: "obs")[0] == 13  # merged at timestep 3: one action ran while it was in flight
+    assert pipe.inference_delay_steps == 1
+    assert pipe.stats.seam_gaps == [pytest.approx(np.hypot(10, 10))]  # 13 replaced the queued 3
+
+
+def test_rtc_needs_pipelining_and_the_latest_merge():
+    check_rtc(False, True, "weighted")  # off: nothing to check
+    check_rtc(True, False, "latest")
+    with pytest.raises(ValueError, match="rtc: needs pipelining"):
+        check_rtc(True, True, "latest")
+    with pytest.raises(ValueError, match="use --aggregate latest"):
+        check_rtc(True, False, "average")

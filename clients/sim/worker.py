@@ -514,6 +514,7 @@ class EpisodeWorker:
                 "queue_at_request": stats.queue_at_request,
                 "chunk_ages_s": stats.chunk_ages_s,
                 "seams": stats.seams,
+                "seam_gaps": stats.seam_gaps,
                 "seam_jerk": seam_jerk(np.asarray(executed), stats.seams) if executed else float("nan"),
             }
 
