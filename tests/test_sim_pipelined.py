@@ -92,3 +92,30 @@ def test_pipelining_options_are_checked(stack, tmp_path: Path) -> None:  # noqa:
         _config(stack, tmp_path, rtc=True)
     with pytest.raises(RunnerError, match="rtc: the new chunk already continues"):
         _config(stack, tmp_path, sync=False, rtc=True, aggregate="average")
+
+
+def test_an_rtc_episode_sends_the_leftover_and_a_policy_without_rtc_refuses_it(
+    stack,  # noqa: F811
+    env,
+    tmp_path: Path,
+) -> None:
+    """--pipelined --rtc end to end: the gateway forwards the committed leftover of each Step to the policy; the
+    synthetic policy only records it (its chunks are constant), so what this shows is the wiring."""
+    policy = stack["policy"].servicer
+    config = _config(stack, tmp_path, sync=False, chunk_threshold=0.5, rtc=True)
+    spec = [EpisodeSpec("libero_object", "base", 0, 0, 0, "routed")]
+    seen = len(policy.rtc_requests)
+    (ok,) = run_episodes(config, spec, env_factory=lambda task, *a: env).records
+    assert (ok.status, ok.steps) == ("ok", STEPS) and ok.pipeline["rtc"], ok.error
+    sent = policy.rtc_requests[seen + 1 :]  # after StartEpisode's chunk: the Steps'
+    assert sent and all(
+        prefix is not None and 1 <= len(prefix) <= 2 for prefix, _ in sent
+    )  # asked at <= 2 left
+    policy.rtc_supported = False
+    try:
+        (refused,) = run_episodes(
+            _config(stack, tmp_path / "refused", sync=False, rtc=True), spec, env_factory=lambda task, *a: env
+        ).records
+    finally:
+        policy.rtc_supported = True
+    assert refused.status == "errored" and "rtc: the policy cannot" in refused.error
