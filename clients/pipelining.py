@@ -35,6 +35,22 @@ DEFAULT_CHUNK_THRESHOLD = 0.5
 ChunkRequest = Callable[[Any, int], tuple[np.ndarray, int]]
 
 
+def check_rtc(rtc: bool, sync: bool, aggregate: str) -> None:
+    """ValueError with the reason when real-time chunking (--rtc) cannot go with the other options."""
+    if not rtc:
+        return
+    if sync:
+        raise ValueError(
+            "rtc: needs pipelining (--pipelined): a synchronous client asks only when its chunk is used up, so "
+            "no committed actions are left to condition the next chunk on"
+        )
+    if aggregate != "latest":
+        raise ValueError(
+            f"rtc: the new chunk already continues the committed actions; merging it with them ({aggregate!r}) "
+            "would blend twice: use --aggregate latest"
+        )
+
+
 def check_pipelining(chunk_threshold: float, aggregate: str) -> None:
     """ValueError naming the option (the CLIs' --chunk-threshold and --aggregate)."""
     if not 0.0 <= chunk_threshold <= 1.0:
@@ -78,6 +94,10 @@ class ActionQueue:
         self._actions = merged
         return stale
 
+    def peek(self) -> np.ndarray | None:
+        """The action for the current timestep, left in the queue (None when there is none)."""
+        return self._actions.get(self.timestep)
+
     def pop(self) -> np.ndarray | None:
         """The action for the current timestep (the timestep moves on), or None when there is none: the robot
         holds and the timestep stays, so no later action is ever taken for an earlier one."""
@@ -97,6 +117,9 @@ class PipelineStats:
     ticks_without_action: int = 0  # the queue was dry: the robot held
     stale_actions_dropped: int = 0
     seams: list[int] = field(default_factory=list)  # the timestep from which each later chunk took effect
+    # At each seam, |new - queued| of the action for the seam's timestep: how far the new chunk jumps from the
+    # one it replaces (what real-time chunking makes small). Only where the old chunk still had that action.
+    seam_gaps: list[float] = field(default_factory=list)
 
 
 class ChunkPipeline:
@@ -133,6 +156,9 @@ class ChunkPipeline:
         self._asked_at = 0.0
         self._arrived_at: float | None = None
         self._lock = threading.Lock()
+        # Real-time chunking: the most actions executed while a chunk was in flight (lerobot takes its
+        # delay from the largest latency seen); the next request tells the gateway this many are committed.
+        self.inference_delay_steps = 0
 
     @property
     def timestep(self) -> int:
@@ -224,6 +250,13 @@ class ChunkPipeline:
 
     def _merge(self, actions: np.ndarray, from_timestep: int, arrived_at: float) -> None:
         self.stats.chunk_ages_s.append(max(arrived_at - self._asked_at, 0.0))
+        self.inference_delay_steps = max(self.inference_delay_steps, self.queue.timestep - from_timestep)
+        first = self.queue.timestep - from_timestep  # the new chunk's first action still to execute
+        queued = self.queue.peek()
+        if queued is not None and 0 <= first < len(actions):
+            self.stats.seam_gaps.append(
+                float(np.linalg.norm(np.asarray(actions[first], np.float64) - queued))
+            )
         self.stats.stale_actions_dropped += self.queue.merge(actions, from_timestep)
         self.stats.seams.append(self.queue.timestep)
         self.chunk_size = max(self.chunk_size, len(np.asarray(actions)))
