@@ -58,7 +58,7 @@ class Demo(StageRunner):
 
     @contextlib.contextmanager
     def stack(self, result: StageResult, bundle: str) -> Iterator[Any]:
-        """The five services with the retrieval policy on free ports; always stopped on exit."""
+        """The five services, the retrieval policy in a process of its own, on free ports; always stopped on exit."""
         from tools.stack.config import StackConfig, StackError
         from tools.stack.supervisor import describe, stack_up
 
@@ -68,6 +68,8 @@ class Demo(StageRunner):
             ports=dict(ports),
             metrics_ports=dict(ports),
             bundle=bundle,
+            # The retrieval policy is a backend of its own, not the embedding process's backbone: its own process.
+            topology="separate",
             extra_args={"policy": ["--backend", "retrieval", "--retrieval-library", str(self.path("demos"))]},
         )
         try:
