@@ -392,7 +392,13 @@ def evaluate_main(args: argparse.Namespace) -> int:
     """report.json (one column per --dataset; detector.evaluation.evaluation_report) and report.md (Table II)."""
     from detector.bundle import BundleError
     from detector.dataset import DatasetError
-    from detector.evaluation import evaluate_dataset, evaluation_report, monitor_plot, table2_markdown
+    from detector.evaluation import (
+        evaluate_dataset,
+        evaluation_report,
+        monitor_plot,
+        routing_markdown,
+        table2_markdown,
+    )
 
     names = [name for name, _ in args.dataset]
     repeated = sorted({n for n in names if names.count(n) > 1})
@@ -407,10 +413,12 @@ def evaluate_main(args: argparse.Namespace) -> int:
     report = evaluation_report(columns)
     args.report.mkdir(parents=True, exist_ok=True)
     (args.report / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    (args.report / "report.md").write_text(table2_markdown(report))
+    markdown = table2_markdown(report) + ("\n" + routing_markdown(report) if args.monitor else "")
+    (args.report / "report.md").write_text(markdown)
     for column in columns if args.monitor else []:
         suffix = "" if len(columns) == 1 else f"_{column['name']}"
-        monitor_plot(column["monitor"], args.report / f"monitor_auc{suffix}.png")
+        title = f"{column['name']}: {column['monitor']['successes']} successes, {column['monitor']['failures']} failures"
+        monitor_plot(column["monitor"], args.report / f"monitor_auc{suffix}.png", title)
     print(json.dumps(report, indent=2))
     return 0
 

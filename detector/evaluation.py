@@ -77,18 +77,7 @@ def evaluate_rows(
 
     real = slice(0, idx.size)
     real_prob = probabilities[real]
-    decisions = predictions[real].copy()
-    think_rows = np.flatnonzero(decisions == int(Decision.THINK))
-    has_think = dataset.has_think[idx]
-    resolvable = think_rows[has_think[think_rows]]
-    if resolvable.size and dataset.z_text_think is not None:
-        u_think = bundle.think_score_vector(
-            dataset.z_vis[idx[resolvable]], dataset.z_text_think[idx[resolvable]]
-        )
-        decisions[resolvable] = resolve_decisions(
-            bundle.decide_think(u_think, bundle.classify_think(u_think), rule)
-        )
-    decisions[np.setdiff1d(think_rows, resolvable)] = int(Decision.ABSTAIN)
+    decisions, resolvable = resolve_think_rows(bundle, dataset, idx, predictions[real], rule)
     failed = dataset.outcome[idx] == 0
     if (rule or bundle.decision_rule) == "conformal":
         ranking = u[real, bundle.score_vector_names.index(CONFORMAL_SCORE)]
@@ -103,6 +92,30 @@ def evaluate_rows(
         "think_resolved_with_embedding": int(resolvable.size),
     }
     return {"three_class": three, "binary": binary, "counts": counts, "rule": rule or bundle.decision_rule}
+
+
+def resolve_think_rows(
+    bundle: CalibrationBundle,
+    dataset: Dataset,
+    idx: npt.NDArray[np.int64],
+    predictions: npt.ArrayLike,
+    rule: str | None = None,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """Each row's final decision from its first one: a Think row is re-scored with its ``z_text_think`` (the
+    enriched instruction) and resolved to Act or Abstain; without one it is Abstain (no evidence, no Act).
+    Returns the decisions and the positions of the Think rows resolved with an embedding."""
+    decisions = np.asarray(predictions, dtype=np.int64).copy()
+    think_rows = np.flatnonzero(decisions == int(Decision.THINK))
+    resolvable = think_rows[dataset.has_think[idx][think_rows]]
+    if resolvable.size and dataset.z_text_think is not None:
+        u_think = bundle.think_score_vector(
+            dataset.z_vis[idx[resolvable]], dataset.z_text_think[idx[resolvable]]
+        )
+        decisions[resolvable] = resolve_decisions(
+            bundle.decide_think(u_think, bundle.classify_think(u_think), rule)
+        )
+    decisions[np.setdiff1d(think_rows, resolvable)] = int(Decision.ABSTAIN)
+    return decisions, resolvable
 
 
 def evaluation_rows(bundle: CalibrationBundle, dataset: Dataset) -> tuple[npt.NDArray[np.int64], str]:
@@ -199,7 +212,145 @@ def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Array
     return report
 
 
-def monitor_plot(report: dict[str, Any], path: Path) -> Path:
+# The three ways of routing one episode that issue #16's comparison puts side by side, in its table's order.
+ROUTINGS = {
+    "start_only": "start-only (the paper: Act / Think / Abstain on the first frame)",
+    "monitor_only": "monitor-only (always Act, stop at the first alarm)",
+    "both": "both (start routing, then the monitor on acted episodes)",
+}
+
+
+def routing_comparison(bundle: CalibrationBundle, dataset: Dataset, rows: npt.ArrayLike) -> dict[str, Any]:
+    """Start-only routing, the run-time monitor alone and both, on the same recorded episodes (issue #16).
+
+    Replayed on each episode's recording, never re-run: a start decision is the bundle's on the first frame (a
+    Think resolved as in Table II, on the row's ``z_text_think``), and a stop at the monitor's first alarm
+    ends the episode at that chunk boundary; the policy and the simulator are deterministic, so the episode
+    up to there is the recorded one, and what the stop saves is the rest of the recording. Per routing:
+    ``failures_averted`` (share of failures abstained at the start or stopped), ``successes_kept`` (share of
+    successes run to their end), their mean ``balanced_accuracy``, ``success_rate_completed`` (successes among
+    the episodes run to their end), ``failure_steps_executed`` (share of the failures' recorded env steps that
+    still run) and ``steps_saved`` (env steps not run, of all episodes), with the counts behind them.
+    Lengths are counted to an episode's last chunk boundary (``Rollouts.lengths``).
+    """
+    from detector.monitor import Rollouts
+
+    monitor = bundle.monitor
+    if monitor is None:
+        raise ValueError(f"monitor: bundle {bundle.bundle_id} has none (calibrate with --monitor)")
+    idx = np.asarray(rows, dtype=np.int64)
+    rollouts = Rollouts.from_dataset(dataset, idx)
+    keep = rollouts.valid.any(axis=1)  # an episode with no recorded step cannot be watched: left out
+    idx, rollouts = idx[keep], rollouts.subset(np.flatnonzero(keep))
+    failed = rollouts.outcome == 0
+    lengths = rollouts.lengths()
+
+    u = bundle.score_vector(dataset.z_vis[idx], dataset.z_text[idx])
+    first = bundle.decide(u, bundle.classify(u))
+    start_act = resolve_think_rows(bundle, dataset, idx, first)[0] == int(Decision.ACT)
+
+    fired = np.asarray(monitor.alarm_statistic(rollouts) > monitor.band_.quantile_, dtype=bool)
+    alarmed = fired.any(axis=1)
+    alarm_t = np.where(alarmed, rollouts.t[np.arange(len(idx)), np.argmax(fired, axis=1)], lengths)
+
+    def outcome(acted: npt.NDArray[np.bool_], watched: bool) -> dict[str, Any]:
+        stopped = acted & alarmed if watched else np.zeros_like(acted)
+        completed = acted & ~stopped
+        executed = np.where(acted, np.where(stopped, alarm_t, lengths), 0.0)
+        n_fail, n_ok = int(failed.sum()), int((~failed).sum())
+        averted = float((failed & ~completed).sum() / n_fail) if n_fail else None
+        kept = float((~failed & completed).sum() / n_ok) if n_ok else None
+        failure_steps = float(lengths[failed].sum())
+        stopped_failures = np.flatnonzero(stopped & failed)
+        return {
+            "episodes": int(idx.size),
+            "acted": int(acted.sum()),
+            "abstained_at_start": int((~acted).sum()),
+            "stopped": int(stopped.sum()),
+            "failures_stopped": int(stopped_failures.size),
+            "successes_stopped": int((stopped & ~failed).sum()),
+            "failures_averted": averted,
+            "successes_kept": kept,
+            "balanced_accuracy": None if averted is None or kept is None else (averted + kept) / 2,
+            "success_rate_completed": float((completed & ~failed).sum() / completed.sum())
+            if completed.any()
+            else None,
+            "failure_steps_executed": float(executed[failed].sum() / failure_steps)
+            if failure_steps
+            else None,
+            "steps_saved": int(round(float((lengths - executed).sum()))),
+            "detection_time": float(
+                np.median(alarm_t[stopped_failures] / np.maximum(lengths[stopped_failures], 1))
+            )
+            if stopped_failures.size
+            else None,
+        }
+
+    everyone = np.ones(idx.size, dtype=bool)
+    return {
+        "episodes": int(idx.size),
+        "successes": int((~failed).sum()),
+        "failures": int(failed.sum()),
+        "routings": {
+            "start_only": outcome(start_act, watched=False),
+            "monitor_only": outcome(everyone, watched=True),
+            "both": outcome(start_act, watched=True),
+        },
+    }
+
+
+def routing_markdown(report: dict[str, Any]) -> str:
+    """report.md's section for `att evaluate --monitor`: the monitor's coverage check, then start-only,
+    monitor-only and both on each dataset's episodes (:func:`routing_comparison`)."""
+    columns = [c for c in report_columns(report) if isinstance(c.get("monitor"), dict)]
+    if not columns:
+        return ""
+
+    def pct(value: Any) -> str:
+        return "–" if value is None else f"{100.0 * float(value):.1f}"
+
+    lines = [
+        "## Run-time monitor",
+        "",
+        "| Dataset | alpha | false alarms on successes (%) | failures caught (%) | detection time (median) |",
+        "|---|---|---|---|---|",
+    ]
+    for c in columns:
+        m = c["monitor"]
+        time = "–" if m.get("detection_time") is None else f"{float(m['detection_time']):.2f}"
+        lines.append(
+            f"| {c['name']} | {float(m['alpha']):g} | {pct(m.get('false_alarm_rate'))} "
+            f"| {pct(m.get('failures_caught'))} | {time} |"
+        )
+    lines += [
+        "",
+        "## Start-only vs monitor-only vs both",
+        "",
+        "| Dataset | routing | failures averted (%) | successes kept (%) | Bal-Acc (%) | SR of completed (%) "
+        "| failure steps run (%) | stopped (failures / successes) | abstained at start |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in columns:
+        comparison = c["monitor"].get("routing") or {}
+        for name, r in (comparison.get("routings") or {}).items():
+            stopped = f"{r['failures_stopped']} / {r['successes_stopped']}" if name != "start_only" else "–"
+            lines.append(
+                f"| {c['name']} ({comparison['successes']} S / {comparison['failures']} F) | {name.replace('_', '-')} "
+                f"| {pct(r['failures_averted'])} | {pct(r['successes_kept'])} | {pct(r['balanced_accuracy'])} "
+                f"| {pct(r['success_rate_completed'])} | {pct(r['failure_steps_executed'])} | {stopped} "
+                f"| {r['abstained_at_start']} |"
+            )
+    lines += [
+        "",
+        "Replayed on each episode's recording (detector.evaluation.routing_comparison): a stop ends the episode at "
+        "the monitor's first alarm; a start decision is the bundle's on the first frame, a Think resolved on its "
+        "enriched instruction as in Table II. Failures averted: abstained at the start or stopped; successes "
+        "kept: run to their end.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def monitor_plot(report: dict[str, Any], path: Path, title: str = "") -> Path:
     """ROC-AUC of each signal's running max against normalised time (SAFE's accuracy-vs-time figure)."""
     import matplotlib
 
@@ -215,6 +366,8 @@ def monitor_plot(report: dict[str, Any], path: Path) -> Path:
     axis.set_ylabel("ROC-AUC of the running max")
     axis.set_ylim(0.0, 1.02)
     axis.legend(fontsize=8)
+    if title:
+        axis.set_title(title, fontsize=9)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
@@ -249,6 +402,7 @@ def evaluate_dataset(
         if not dataset.has_steps:
             raise DatasetError("steps_z_vis", f"{name}: --monitor needs the dataset's per-step arrays")
         result["monitor"] = monitor_metrics(bundle, dataset, rows)
+        result["monitor"]["routing"] = routing_comparison(bundle, dataset, rows)
     return {
         "name": name,
         "bundle_id": bundle.bundle_id,

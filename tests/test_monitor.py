@@ -255,6 +255,88 @@ def _att(*argv: str) -> int:
     return main(list(argv))
 
 
+def _check_routing_comparison(routing, bundle, dataset, rows) -> None:
+    """The offline comparison equals the serving path replayed one episode and one chunk boundary at a time: the
+    bundle's first-frame decision (a Think resolved on the row's z_text_think), then MonitorEpisode.step until
+    the first alarm."""
+    from detector.constants import Decision
+    from detector.think import resolve_decisions
+
+    expected = {
+        name: {
+            "acted": 0,
+            "stopped": 0,
+            "failures_stopped": 0,
+            "successes_stopped": 0,
+            "kept": 0,
+            "averted": 0,
+            "saved": 0.0,
+        }
+        for name in ("start_only", "monitor_only", "both")
+    }
+    n_ok = n_fail = 0
+    for row in rows:
+        valid = dataset.steps_valid[row]
+        if not valid.any():
+            continue
+        ok = bool(dataset.outcome[row] == 1)
+        n_ok, n_fail = n_ok + ok, n_fail + (not ok)
+        u = bundle.score_vector(dataset.z_vis[row : row + 1], dataset.z_text[row : row + 1])
+        decision = int(bundle.decide(u, bundle.classify(u))[0])
+        if decision == int(Decision.THINK):
+            if dataset.has_think[row]:
+                u = bundle.think_score_vector(
+                    dataset.z_vis[row : row + 1], dataset.z_text_think[row : row + 1]
+                )
+                decision = int(resolve_decisions(bundle.decide_think(u, bundle.classify_think(u)))[0])
+            else:
+                decision = int(Decision.ABSTAIN)
+        steps = np.flatnonzero(valid)
+        length = float(dataset.steps_t[row, steps[-1]] + 1)
+        episode = bundle.monitor.start_episode(dataset.z_text[row])
+        stop_at = None
+        for j in steps:
+            disagreement = float(dataset.steps_action_disagreement[row, j])
+            if episode.step(dataset.steps_z_vis[row, j], int(dataset.steps_t[row, j]), disagreement).fired:
+                stop_at = float(dataset.steps_t[row, j])
+                break
+        for name, acts, watched in (
+            ("start_only", decision == int(Decision.ACT), False),
+            ("monitor_only", True, True),
+            ("both", decision == int(Decision.ACT), True),
+        ):
+            e = expected[name]
+            stopped = acts and watched and stop_at is not None
+            completed = acts and not stopped
+            e["acted"] += acts
+            e["stopped"] += stopped
+            e["failures_stopped"] += stopped and not ok
+            e["successes_stopped"] += stopped and ok
+            e["kept"] += completed and ok
+            e["averted"] += (not completed) and not ok
+            e["saved"] += length - (stop_at if stopped else length) if acts else length
+    assert (routing["successes"], routing["failures"]) == (n_ok, n_fail) and n_ok and n_fail
+    for name, e in expected.items():
+        got = routing["routings"][name]
+        assert {k: got[k] for k in ("acted", "stopped", "failures_stopped", "successes_stopped")} == {
+            k: e[k] for k in ("acted", "stopped", "failures_stopped", "successes_stopped")
+        }, name
+        assert got["successes_kept"] == pytest.approx(e["kept"] / n_ok)
+        assert got["failures_averted"] == pytest.approx(e["averted"] / n_fail)
+        assert got["steps_saved"] == round(e["saved"])
+    r = routing["routings"]
+    assert r["start_only"]["stopped"] == 0 and r["monitor_only"]["abstained_at_start"] == 0
+    # Both averts every failure either one averts, and keeps only the successes both keep.
+    assert r["both"]["failures_averted"] >= max(
+        r["start_only"]["failures_averted"], r["monitor_only"]["failures_averted"]
+    )
+    assert r["both"]["successes_kept"] <= min(
+        r["start_only"]["successes_kept"], r["monitor_only"]["successes_kept"]
+    )
+    # The synthetic failures leave the successes' path: the monitor stops some that the start let act.
+    assert r["monitor_only"]["failures_stopped"] > 0
+
+
 def test_calibrate_monitor_into_the_bundle_and_evaluate_it(tmp_path, rollouts_dataset, capsys) -> None:
     import json
 
@@ -300,8 +382,13 @@ def test_calibrate_monitor_into_the_bundle_and_evaluate_it(tmp_path, rollouts_da
     from detector.evaluation import evaluation_rows, monitor_metrics
 
     loaded = load_dataset(data)
-    expected = monitor_metrics(bundle, loaded, evaluation_rows(bundle, loaded)[0])
+    rows = evaluation_rows(bundle, loaded)[0]
+    routing = report.pop("routing")
+    expected = monitor_metrics(bundle, loaded, rows)
     assert report == json.loads(json.dumps(expected))
+    _check_routing_comparison(routing, bundle, loaded, rows)
+    markdown = (report_dir / "report.md").read_text()
+    assert "## Start-only vs monitor-only vs both" in markdown and "| monitor-only |" in markdown
     assert report["false_alarm_rate"] <= _false_alarm_bound(
         0.1, entry["band_calibration_successes"], report["successes"]
     )
