@@ -97,6 +97,35 @@ def test_open_loop_ignores_later_observations_and_reset_restarts() -> None:
         backend.predict_chunk("b", obs_of(lib[2]), chunk_length=6)
 
 
+def test_vision_fn_sends_each_chunks_z_vis_through_the_policy_core() -> None:
+    """--retrieval-vision: every chunk comes with its observation's z_vis (the gateway's monitor scores it); the
+    same actions as without; without a vision_fn none is sent."""
+    from services.policy.core import PolicyCore
+
+    lib = make_library()
+    seen = []
+
+    def vision(observations):
+        seen.append(len(observations))
+        return pixel_embed(observations)[:, :48]
+
+    plain = PolicyCore(RetrievalPolicyBackend(lib, pixel_embed, chunk_length=5))
+    watched = PolicyCore(RetrievalPolicyBackend(lib, pixel_embed, chunk_length=5, vision_fn=vision))
+    for step, later in enumerate((lib[2], lib[0], lib[1])):
+        actions, reused, z_vis = watched.predict_chunk_with_vision("ep", obs_of(later))
+        expected, _ = plain.predict_chunk("ep", obs_of(later))
+        np.testing.assert_array_equal(actions, expected)
+        assert not reused and z_vis.shape == (1, 48)
+        np.testing.assert_allclose(z_vis, pixel_embed([obs_of(later)])[:, :48])
+        assert len(seen) == step + 1  # one vision pass per chunk
+    assert plain.predict_chunk_with_vision("other", obs_of(lib[0]))[2] is None
+    broken = PolicyCore(
+        RetrievalPolicyBackend(lib, pixel_embed, vision_fn=lambda obs: np.full((1, 4), np.nan, np.float32))
+    )
+    with pytest.raises(ValueError, match="vision_fn"):
+        broken.predict_chunk_with_vision("ep", obs_of(lib[0]))
+
+
 def test_shifted_scene_still_follows_the_nearest_memory() -> None:
     lib = make_library()
     backend = RetrievalPolicyBackend(lib, pixel_embed, chunk_length=8)

@@ -91,6 +91,8 @@ class RetrievalPolicyBackend:
         backbone_id: identity of the embedding model the keys come from.
         max_episodes: episodes whose match is kept (LRU).
         batch_size: observations per embed_fn call while keying the library.
+        vision_fn: maps DecodedObservations to (B, Dv) z_vis (the service passes the backbone's); with it,
+            :meth:`predict_chunk_with_vision` sends each chunk's observation's z_vis for the run-time monitor.
     """
 
     def __init__(
@@ -102,6 +104,7 @@ class RetrievalPolicyBackend:
         backbone_id: str = "retrieval",
         max_episodes: int = 1024,
         batch_size: int = 8,
+        vision_fn: EmbedFn | None = None,
     ) -> None:
         from att_wire.observation import DecodedObservation
 
@@ -127,6 +130,7 @@ class RetrievalPolicyBackend:
         first = self.demonstrations[0].first_images[CAMERAS[0]]
         self.image_height, self.image_width = int(first.shape[0]), int(first.shape[1])
         self.embed_fn = embed_fn
+        self.vision_fn = vision_fn
         self._lock = threading.Lock()
         self._episodes: OrderedDict[str, _Episode] = OrderedDict()
         self.max_episodes = max_episodes
@@ -226,6 +230,19 @@ class RetrievalPolicyBackend:
             chunk = np.concatenate([chunk, hold])
         return np.ascontiguousarray(chunk, dtype=np.float32)
 
+    def predict_chunk_with_vision(
+        self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
+    ) -> tuple[np.ndarray, bool, np.ndarray | None]:
+        """``predict_chunk``, nothing reused, and the observation's z_vis (1, Dv) from ``vision_fn`` (None
+        without one). Open-loop replay needs no vision after the first chunk: this pass is the monitor's."""
+        chunk = self.predict_chunk(episode_id, observation, chunk_length)
+        if self.vision_fn is None:
+            return chunk, False, None
+        z_vis = np.asarray(self.vision_fn([observation]), dtype=np.float32)
+        if z_vis.ndim != 2 or z_vis.shape[0] != 1 or not np.isfinite(z_vis).all():
+            raise ValueError(f"vision_fn: must return one finite row (1, Dv), got shape {z_vis.shape}")
+        return chunk, False, z_vis
+
 
 def fused_embed_fn(backbone: Any) -> EmbedFn:
     """embed_fn over a backbone Backbone: z_fused of (first observation, instruction)."""
@@ -254,4 +271,5 @@ def create_backend(config: Any) -> RetrievalPolicyBackend:
         fused_embed_fn(backbone),
         chunk_length=int(config.chunk_length) or DEFAULT_CHUNK_LENGTH,
         backbone_id=backbone.info.backbone_id,
+        vision_fn=(lambda obs: backbone.embed(list(obs))[0]) if config.retrieval_vision else None,
     )

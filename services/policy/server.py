@@ -40,6 +40,13 @@ class PolicyServiceConfig:
         default="",
         metadata={"help": "demonstration library of the retrieval backend (services/policy/retrieval.py)"},
     )
+    retrieval_vision: bool = field(
+        default=False,
+        metadata={
+            "help": "the retrieval backend also sends each chunk's z_vis (one vision pass of the backbone per "
+            "chunk; a VLA policy has it from its own pass) for the gateway's run-time monitor"
+        },
+    )
     max_instruction_chars: int = field(default=1024, metadata={"help": "longest observation instruction"})
     batching: BatchingConfig = field(
         default_factory=BatchingConfig,
