@@ -193,6 +193,16 @@ def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Array
         }
 
     statistic = monitor.alarm_statistic(rollouts)
+    fired = np.asarray(statistic > monitor.band_.quantile_, dtype=bool)
+    first_alarm = np.where(
+        fired.any(axis=1), rollouts.t[np.arange(len(rollouts)), np.argmax(fired, axis=1)] / lengths, np.inf
+    )
+
+    def share_by_time(rows: npt.NDArray[np.bool_]) -> list[float | None]:
+        return [
+            float((first_alarm[rows] <= tau + 1e-9).mean()) if rows.any() else None for tau in MONITOR_TIMES
+        ]
+
     curves = {"alarm": _running_max_auc(np.where(np.isfinite(statistic), statistic, np.nan), elapsed, failed)}
     for name, values in scores.items():
         if np.isfinite(values).any():
@@ -205,6 +215,11 @@ def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Array
         "failures": int((failed & has_steps).sum()),
         "roc_auc_times": list(MONITOR_TIMES),
         "roc_auc_by_time": curves,
+        # Share of failures (successes) that alarmed by each normalised time: detection (false alarms) over time.
+        "alarmed_by_time": {
+            "failures": share_by_time(failed & has_steps),
+            "successes": share_by_time(~failed & has_steps),
+        },
     }
     if monitor.probe_band_ is not None:
         probe = monitor._running(monitor.probe_band_, scores[PROBE][..., None], rollouts)
@@ -357,17 +372,34 @@ def monitor_plot(report: dict[str, Any], path: Path, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axis = plt.subplots(figsize=(5, 3.5))
+    times = report["roc_auc_times"]
+    figure, (auc_axis, alarm_axis) = plt.subplots(1, 2, figsize=(9, 3.5))
+    plotted = False
     for name, curve in report["roc_auc_by_time"].items():
-        points = [(t, v) for t, v in zip(report["roc_auc_times"], curve, strict=True) if v is not None]
+        points = [(t, v) for t, v in zip(times, curve, strict=True) if v is not None]
         if points:
-            axis.plot(*zip(*points, strict=True), marker="o", label=name)
-    axis.set_xlabel("normalised time (env step / episode length)")
-    axis.set_ylabel("ROC-AUC of the running max")
-    axis.set_ylim(0.0, 1.02)
-    axis.legend(fontsize=8)
+            auc_axis.plot(*zip(*points, strict=True), marker="o", label=name)
+            plotted = True
+    if plotted:
+        auc_axis.legend(fontsize=8)
+    else:  # one class only: nothing to rank
+        auc_axis.text(
+            0.5, 0.5, "ROC-AUC needs successes and failures", ha="center", transform=auc_axis.transAxes
+        )
+    auc_axis.set_ylabel("ROC-AUC of the running max")
+    for name, share in (report.get("alarmed_by_time") or {}).items():
+        points = [(t, v) for t, v in zip(times, share, strict=True) if v is not None]
+        if points:
+            alarm_axis.plot(*zip(*points, strict=True), marker="o", label=f"{name} alarmed")
+    alarm_axis.axhline(float(report["alpha"]), color="grey", linestyle="--", linewidth=1, label="alpha")
+    alarm_axis.set_ylabel("share of episodes alarmed by then")
+    alarm_axis.legend(fontsize=8)
+    for axis in (auc_axis, alarm_axis):
+        axis.set_xlabel("normalised time (env step / episode length)")
+        axis.set_ylim(0.0, 1.02)
+        axis.set_xlim(0.0, 1.02)
     if title:
-        axis.set_title(title, fontsize=9)
+        figure.suptitle(title, fontsize=9)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)

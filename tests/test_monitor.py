@@ -394,6 +394,11 @@ def test_calibrate_monitor_into_the_bundle_and_evaluate_it(tmp_path, rollouts_da
     )
     assert report["failures_caught"] > 0.8 and 0.0 <= report["detection_time"] <= 1.0
     assert len(report["roc_auc_by_time"]["alarm"]) == 10 and report["roc_auc_by_time"]["alarm"][-1] > 0.9
+    # By the episode's end, the shares alarmed are the false-alarm rate and the failures caught; never falling.
+    by_time = report["alarmed_by_time"]
+    assert by_time["failures"][-1] == pytest.approx(report["failures_caught"])
+    assert by_time["successes"][-1] == pytest.approx(report["false_alarm_rate"])
+    assert all(np.diff(by_time["failures"]) >= 0) and all(np.diff(by_time["successes"]) >= 0)
     assert set(report["probe_baseline"]) >= {"false_alarm_rate", "failures_caught"}
     assert (report_dir / "monitor_auc.png").stat().st_size > 0
     # A bundle without a monitor: --monitor is a clear error; a tampered monitor file fails the checksum.
