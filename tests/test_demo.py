@@ -49,6 +49,9 @@ TINY = [
     # 2 held-out successes in the tiny D: conformal thresholds need alpha >= 1/3 (so both rules are compared)
     "--alpha",
     "0.34",
+    # the monitor's band calibrates on half of them: 1, which allows alpha >= 1/2
+    "--monitor-alpha",
+    "0.5",
 ]
 
 
@@ -465,6 +468,47 @@ def test_index_page_shows_the_reports_as_tables_and_escapes(tmp_path: Path) -> N
     assert routing_rows(None) == [] and expert_summary(Path("/nonexistent")) == []
 
 
+def _check_monitor_stages(out: Path, manifest: dict) -> None:
+    """The run-time monitor's stages: the perturbed test set, the offline comparison on the three test sets, and
+    the routed episodes through the gateway's monitor, whose stops are the replay's on the same episodes."""
+    perturbed = load_dataset(out / "perturbed_test.npz")
+    assert len(perturbed) == 6 and set(perturbed.variant.tolist()) == {"base"} and perturbed.has_steps
+    assert (perturbed.steps_valid.sum(axis=1) > 1).all(), "chunk boundaries past the first frame"
+    monitor_manifest = json.loads((out / "bundle-monitor" / "manifest.json").read_text())
+    assert monitor_manifest["monitor"]["params"]["alpha"] == 0.5
+    # Its start routing is fitted as the served bundle's: the same D, split and seed.
+    assert monitor_manifest["validation_episode_ids"] == manifest["validation_episode_ids"]
+    report = json.loads((out / "monitor" / "report.json").read_text())
+    columns = {c["name"]: c for c in report["datasets"]}
+    assert list(columns) == ["LIBERO", "LIBERO-PRO", "LIBERO-perturbed"]
+    for name, rows in (
+        ("LIBERO", len(manifest["validation_episode_ids"])),
+        ("LIBERO-PRO", 6),
+        ("LIBERO-perturbed", 6),
+    ):
+        routing = columns[name]["monitor"]["routing"]
+        assert routing["episodes"] == rows, name
+        assert list(routing["routings"]) == ["start_only", "monitor_only", "both"]
+        assert routing["routings"]["monitor_only"]["acted"] == rows
+        assert routing["routings"]["start_only"]["stopped"] == 0
+    assert "## Start-only vs monitor-only vs both" in (out / "monitor" / "report.md").read_text()
+    # Through the gateway: the same episodes as the offline columns, stopped exactly where the replay stops them.
+    for stage, column, variant in (
+        ("sim_monitor", "LIBERO-PRO", "swap"),
+        ("sim_monitor_perturbed", "LIBERO-perturbed", "base"),
+    ):
+        sim = json.loads((out / stage / "report.json").read_text())
+        row = next(r for r in sim["rows"] if r["variant"] == variant)
+        routed = row["routed"]
+        assert routed["episodes"] == 6 and routed["errored"] == 0, stage
+        both = columns[column]["monitor"]["routing"]["routings"]["both"]
+        assert routed["act"] == both["acted"], stage
+        assert routed["monitor_stopped"] == both["stopped"], stage
+    index = (out / "index.md").read_text()
+    assert "## Run-time monitor: start-only vs monitor-only vs both" in index
+    assert "](sim_monitor_perturbed/report.md)" in index
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
 def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
@@ -483,8 +527,12 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
             "collect_pro",
             "calibrate",
             "sim",
+            "collect_perturbed",
             "sim_rule",
             "evaluate",
+            "monitor",
+            "sim_monitor",
+            "sim_monitor_perturbed",
             "ablate",
         ),
         "done",
@@ -563,6 +611,7 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
         else:
             assert "exited with code" in json.loads((folder / "skipped.json").read_text())["reason"]
             assert "not fitted on this D: " in summary["stages"]["evaluate"]["message"]
+    _check_monitor_stages(out, manifest)
     pooled = report["suite_totals"]
     assert [(r["suite"], r["variant"]) for r in pooled] == [("all", "all")]
     assert pooled[0]["routed"]["episodes"] == 12
@@ -599,11 +648,17 @@ def test_make_demo_tiny_end_to_end_then_cached(tmp_path: Path) -> None:
     broken = _demo([*TINY, "--detector-config", "no_such_config", "--out", str(out)])
     # `att demo` exits 1; run through make, make reports a failed recipe with its own status 2.
     assert broken.returncode == (2 if broken.args[0] == "make" else 1), broken.stderr[-3000:]
-    assert "FAILED stages: calibrate, sim, sim_rule, evaluate" in broken.stdout + broken.stderr
+    assert (
+        "FAILED stages: calibrate, sim, sim_rule, evaluate, monitor, sim_monitor, sim_monitor_perturbed"
+        in broken.stdout + broken.stderr
+    )
     stages = json.loads((out / "summary.json").read_text())["stages"]
     assert stages["calibrate"]["status"] == "failed"
     assert (
         stages["sim"]["status"] == stages["sim_rule"]["status"] == stages["evaluate"]["status"] == "not run"
     )
     assert stages["ablate"]["status"] == "cached"
-    assert "**Status: FAILED (calibrate, sim, sim_rule, evaluate)**" in (out / "index.md").read_text()
+    assert (
+        "**Status: FAILED (calibrate, sim, sim_rule, evaluate, monitor, sim_monitor, sim_monitor_perturbed)**"
+        in (out / "index.md").read_text()
+    )

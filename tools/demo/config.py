@@ -96,6 +96,31 @@ class DemoConfig:
             "(evaluate/NAME/); 'none': no baselines"
         },
     )
+    monitor: bool = field(
+        default=True,
+        metadata={
+            "help": "the run-time monitor (issue #16): fit it into bundle-monitor/ (att calibrate --monitor), "
+            "compare start-only routing, monitor-only and both on LIBERO, LIBERO-PRO and the perturbed episodes "
+            "(monitor/), and run the routed episodes through the gateway's monitor (sim_monitor/): true or false"
+        },
+    )
+    monitor_alpha: float = field(
+        # The band calibrates on half of the MLP split's successes (the other half fits its shape): the default
+        # size's 5 give 2, and 2 calibration successes allow alpha >= 1/3 only.
+        default=0.34,
+        metadata={
+            "help": "att calibrate --monitor-alpha: the monitor's false-alarm rate on successes (its band "
+            "calibrates on half of the held-out successes: at least 1/alpha - 1 of them)"
+        },
+    )
+    perturb: str = field(
+        default="move:basket_1:0.0,0.2@60",
+        metadata={
+            "help": "the scene change of the perturbed test set (att sim --perturb, on the evaluated base tasks; "
+            "it must name an object of each of their scenes): what a first-frame decision cannot see; "
+            "'none': no perturbed set"
+        },
+    )
     ablate_seeds: int = field(default=3, metadata={"help": "att ablate --seeds"})
     ablate_fractions: tuple[float, ...] = field(
         default=(0.25, 0.5, 0.75),
@@ -151,8 +176,18 @@ class DemoConfig:
             raise ValueError(
                 f"baselines: some of {', '.join(DETECTOR_BASELINES)} (or 'none'), each once; got {self.baselines}"
             )
-        if not 0.0 < self.alpha < 1.0:
-            raise ValueError(f"alpha: must be in (0, 1), got {self.alpha}")
+        for name in ("alpha", "monitor_alpha"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ValueError(f"{name}: must be in (0, 1), got {getattr(self, name)}")
+        if self.perturb.strip().lower() in ("", "none"):
+            self.perturb = ""
+        else:
+            from clients.sim.libero_env import LiberoEnvError, parse_perturbations
+
+            try:
+                self.perturb = ";".join(p.spec for p in parse_perturbations(self.perturb))
+            except LiberoEnvError as exc:
+                raise ValueError(str(exc)) from None
         if self.timeout_s <= 0:
             raise ValueError(f"timeout_s: must be > 0, got {self.timeout_s}")
 

@@ -438,6 +438,138 @@ def _sim(demo: Demo) -> dict[str, Any] | None:
     }
 
 
+# The monitor's online runs (stage, folder) and the offline column replaying the same episodes.
+MONITOR_RUNS = (("sim_monitor", "LIBERO-PRO"), ("sim_monitor_perturbed", "LIBERO-perturbed"))
+
+
+def _monitor(demo: Demo) -> dict[str, Any] | None:
+    """The run-time monitor (issue #16): its coverage check and start-only vs monitor-only vs both per test set
+    (monitor/report.json), then the routed episodes through the gateway's monitor (sim_monitor*/report.json)."""
+    from clients.sim.report import SUITE_NAMES, VARIANT_NAMES
+    from detector.evaluation import ROUTINGS, report_columns
+
+    report = read_json(demo.path("monitor", "report.json"))
+    if not isinstance(report, dict):
+        return None
+    columns = [c for c in report_columns(report) if isinstance(c.get("monitor"), dict)]
+    coverage = Table(
+        [
+            "test set",
+            "episodes (S / F)",
+            "alpha",
+            "false alarms on successes (%)",
+            "failures caught (%)",
+            "detection time (median)",
+            "SAFE probe: false alarms / caught (%)",
+        ],
+        [
+            [
+                c["name"],
+                f"{c['monitor'].get('successes')} / {c['monitor'].get('failures')}",
+                f"{float(c['monitor']['alpha']):g}",
+                _pct(c["monitor"].get("false_alarm_rate")),
+                _pct(c["monitor"].get("failures_caught")),
+                _f(c["monitor"].get("detection_time"), 2),
+                " / ".join(
+                    _pct((c["monitor"].get("probe_baseline") or {}).get(k))
+                    for k in ("false_alarm_rate", "failures_caught")
+                ),
+            ]
+            for c in columns
+        ],
+    )
+    rows: list[list[Cell]] = []
+    replayed_stops: dict[str, int] = {}
+    for c in columns:
+        comparison = c["monitor"].get("routing") or {}
+        for name, r in (comparison.get("routings") or {}).items():
+            rows.append(
+                [
+                    f"{c['name']} ({comparison.get('successes')} S / {comparison.get('failures')} F)",
+                    ROUTINGS.get(name, name),
+                    _pct(r.get("failures_averted")),
+                    _pct(r.get("successes_kept")),
+                    _pct(r.get("balanced_accuracy")),
+                    _pct(r.get("success_rate_completed")),
+                    _pct(r.get("failure_steps_executed")),
+                    "–" if name == "start_only" else f"{r['failures_stopped']} / {r['successes_stopped']}",
+                    str(r.get("abstained_at_start")),
+                ]
+            )
+            if name == "both":
+                replayed_stops[c["name"]] = int(r["stopped"])
+    comparison_table = Table(
+        [
+            "test set",
+            "routing",
+            "failures averted (%)",
+            "successes kept (%)",
+            "Bal-Acc (%)",
+            "SR of completed (%)",
+            "failure steps run (%)",
+            "stopped: failures / successes",
+            "abstained at start",
+        ],
+        rows,
+    )
+    online: list[list[Cell]] = []
+    for stage, column in MONITOR_RUNS:
+        sim = read_json(demo.path(stage, "report.json"))
+        for row in (sim or {}).get("rows") or []:
+            r = row.get("routed") or {}
+            variant = VARIANT_NAMES.get(row["variant"], row["variant"])
+            # The offline column holds exactly this row's episodes only with one suite and one shifted variant.
+            shifted = [v for v in demo.config.variants if v != "base"]
+            same = len(demo.config.suites) == 1 and (
+                stage == "sim_monitor_perturbed" or (shifted == [row["variant"]])
+            )
+            online.append(
+                [
+                    SUITE_NAMES.get(row["suite"], row["suite"]),
+                    f"{variant}{', perturbed' if stage == 'sim_monitor_perturbed' else ''}",
+                    _sr(
+                        (row.get("baseline") or {}).get("sr_mean"), (row.get("baseline") or {}).get("sr_std")
+                    ),
+                    _sr(r.get("sr_mean"), r.get("sr_std")),
+                    f"{_f(r.get('act'))} / {_f(r.get('abstain'))}",
+                    _f(r.get("monitor_stopped")),
+                    f"{_f(r.get('monitor_failures_caught'))} / {_f(r.get('monitor_successes_stopped'))}",
+                    _f(r.get("monitor_steps_saved")),
+                    str(replayed_stops.get(column, "–")) if same else "–",
+                    [Link("report", f"{stage}/report.md")],
+                ]
+            )
+    online_table = Table(
+        [
+            "suite",
+            "variant",
+            "SR without routing (%)",
+            "SR routed + monitor (%)",
+            "Act / Abstain at start",
+            "stopped by the monitor",
+            "failures caught / successes stopped",
+            "steps saved",
+            "stopped, replayed offline",
+            "",
+        ],
+        online,
+    )
+    bundle = read_json(demo.path("bundle-monitor", "manifest.json")) or {}
+    return {
+        "coverage": coverage,
+        "comparison": comparison_table,
+        "online": online_table if online else None,
+        "figures": [
+            f"monitor/{name}"
+            for name in [f"monitor_auc_{c['name']}.png" for c in columns] + ["monitor_auc.png"]
+            if demo.path("monitor", name).is_file()
+        ],
+        "perturb": demo.config.perturb,
+        "alpha": ((bundle.get("monitor") or {}).get("params") or {}).get("alpha"),
+        "calibration_successes": (bundle.get("monitor") or {}).get("band_calibration_successes"),
+    }
+
+
 def _table4() -> Table:
     header = [
         "regime",
@@ -568,6 +700,7 @@ def index_context(demo: Demo) -> dict[str, Any]:
         "table1": _table1(demo),
         "table2": _table2(demo),
         "table4": _table4(),
+        "monitor": _monitor(demo),
         "paper_backbones": paper.CHECKPOINTS,
     }
     context["standing"] = _standing(context, sim_report)

@@ -1,5 +1,5 @@
-"""The demo's stages: checkpoint, demonstrations, collection (D and the LIBERO-PRO test set), calibration,
-evaluation runs, evaluate, ablate.
+"""The demo's stages: checkpoint, demonstrations, collection (D, the LIBERO-PRO and the perturbed test sets),
+calibration, evaluation runs, evaluate, the run-time monitor (offline comparison, then through the gateway), ablate.
 
 Each one skips itself when its key and outputs are unchanged (StageRunner.cached), runs `att` / the expert as a
 child process, and raises StageFailed with the reason and its log when its output is missing.
@@ -21,8 +21,8 @@ from tools.demo.runner import RECIPE_VERSION, Stage, StageFailed, StageResult, S
 
 # The recipe of the evaluation episodes only (2: LIBERO-PRO lan/task episodes carry their BDDL instruction).
 SIM_RECIPE_VERSION = 2
-# The test datasets of `att evaluate`, as Table II's column names.
-LIBERO_TEST, LIBERO_PRO_TEST = "LIBERO", "LIBERO-PRO"
+# The test datasets of `att evaluate`, as Table II's column names (the perturbed one: the monitor's comparison).
+LIBERO_TEST, LIBERO_PRO_TEST, PERTURBED_TEST = "LIBERO", "LIBERO-PRO", "LIBERO-perturbed"
 
 
 class Demo(StageRunner):
@@ -36,10 +36,14 @@ class Demo(StageRunner):
                 Stage("demos", self.stage_demos, ("checkpoint",)),
                 Stage("collect", self.stage_collect, ("demos",)),
                 Stage("collect_pro", self.stage_collect_pro, ("demos",)),
+                Stage("collect_perturbed", self.stage_collect_perturbed, ("demos",)),
                 Stage("calibrate", self.stage_calibrate, ("collect",)),
                 Stage("sim", self.stage_sim, ("calibrate",)),
                 Stage("sim_rule", self.stage_sim_rule, ("sim",)),
                 Stage("evaluate", self.stage_evaluate, ("calibrate", "collect_pro")),
+                Stage("monitor", self.stage_monitor, ("calibrate", "collect_pro", "collect_perturbed")),
+                Stage("sim_monitor", self.stage_sim_monitor, ("monitor",)),
+                Stage("sim_monitor_perturbed", self.stage_sim_monitor_perturbed, ("monitor",)),
                 Stage("ablate", self.stage_ablate, ("collect",)),
             ],
         )
@@ -57,8 +61,9 @@ class Demo(StageRunner):
         self._stop_stack()
 
     @contextlib.contextmanager
-    def stack(self, result: StageResult, bundle: str) -> Iterator[Any]:
-        """The five services, the retrieval policy in a process of its own, on free ports; always stopped on exit."""
+    def stack(self, result: StageResult, bundle: str, monitor_bundle: str = "") -> Iterator[Any]:
+        """The five services, the retrieval policy in a process of its own, on free ports; always stopped on exit.
+        With ``monitor_bundle`` the gateway watches every Step of an acting episode (--on-alarm stop)."""
         from tools.stack.config import StackConfig, StackError
         from tools.stack.supervisor import describe, stack_up
 
@@ -70,7 +75,17 @@ class Demo(StageRunner):
             bundle=bundle,
             # The retrieval policy is a backend of its own, not the embedding process's backbone: its own process.
             topology="separate",
-            extra_args={"policy": ["--backend", "retrieval", "--retrieval-library", str(self.path("demos"))]},
+            extra_args={
+                "policy": [
+                    "--backend",
+                    "retrieval",
+                    "--retrieval-library",
+                    str(self.path("demos")),
+                    # The monitor scores each chunk's z_vis: the retrieval policy then sends it (a vision pass).
+                    *(["--retrieval-vision", "true"] if monitor_bundle else []),
+                ],
+                **({"gateway": ["--monitor-bundle", monitor_bundle]} if monitor_bundle else {}),
+            },
         )
         try:
             self._stack = stack_up(config)
@@ -252,6 +267,27 @@ class Demo(StageRunner):
         self._collect(result, report, dataset, c.suites, shifted, c.task_ids)
         result.message = f"LIBERO-PRO test set ({', '.join(shifted)}): {self._collected(report)}"
 
+    def stage_collect_perturbed(self, result: StageResult) -> None:
+        """The perturbed test set: the baseline runs of the evaluated base tasks with --perturb (a scene change
+        mid-episode, unseen by the first frame), with their per-step arrays; never part of D."""
+        c = self.config
+        report = self.path("collect_perturbed")
+        dataset = self.path("perturbed_test.npz")
+        if not (c.monitor and c.perturb):
+            result.key = self.key("collect_perturbed", [c.monitor, c.perturb])
+            result.message = "not asked (--monitor false or --perturb none)"
+            _remove(report)
+            _remove(dataset)
+            return
+        key = self.key(
+            "collect_perturbed",
+            [c.suites, c.perturb, c.task_ids, c.init_states, c.seeds, self.image_size, self.max_steps],
+        )
+        if self.cached(result, key, {"dataset": str(dataset), "report": str(report / "report.json")}):
+            return
+        self._collect(result, report, dataset, c.suites, ["base"], c.task_ids, "--perturb", c.perturb)
+        result.message = f"perturbed test set ({c.perturb}): {self._collected(report)}"
+
     def _collect(
         self,
         result: StageResult,
@@ -260,6 +296,7 @@ class Demo(StageRunner):
         suites: Sequence[str],
         variants: Sequence[str],
         tasks: str,
+        *flags: str,
     ) -> None:
         """Baseline episodes into ``dataset``, Think run offline on each first frame (z_text_think)."""
         from tools.stack.artifacts import demo_bundle_path
@@ -275,6 +312,7 @@ class Demo(StageRunner):
                 "--collect",
                 str(dataset),
                 "--think-offline",
+                *flags,
             )
         if not dataset.is_file():
             raise StageFailed(f"att sim wrote no {dataset}; log {result.log}")
@@ -368,13 +406,27 @@ class Demo(StageRunner):
         self._routed_runs(result, self.path("sim", rule), variant, "sim_rule")
         result.message = f"{rule} rule: {result.message}"
 
-    def _routed_runs(self, result: StageResult, report: Path, bundle: Path, recipe: str) -> None:
-        """att sim baseline + routed on the evaluated suites and variants into ``report``, with ``bundle``."""
+    def _routed_runs(
+        self,
+        result: StageResult,
+        report: Path,
+        bundle: Path,
+        recipe: str,
+        *,
+        variants: Sequence[str] | None = None,
+        baselines: Sequence[str] = ("collect", "collect_pro"),
+        monitor: bool = False,
+        flags: Sequence[str] = (),
+    ) -> None:
+        """att sim baseline + routed on the evaluated suites and ``variants`` (default: the evaluated ones) into
+        ``report``, with ``bundle``; the baseline episodes come from the ``baselines`` stages' collections.
+        ``monitor``: the gateway watches the routed episodes with the bundle's run-time monitor."""
         c = self.config
+        variants = tuple(variants or c.variants)
         # The episode cache of att sim stays valid while policy, bundle and rendering are unchanged; the plan
         # (variants, seeds, ...) may grow, and att sim runs only what its cache lacks.
-        cache_key = self.key(recipe, [self.image_size, self.max_steps, SIM_RECIPE_VERSION])
-        key = config_key([cache_key, c.suites, c.variants, c.task_ids, c.init_states, c.seeds])
+        cache_key = self.key(recipe, [self.image_size, self.max_steps, SIM_RECIPE_VERSION, *flags])
+        key = config_key([cache_key, c.suites, variants, c.task_ids, c.init_states, c.seeds])
         if self.cached(
             result, key, {"report": str(report / "report.json"), "markdown": str(report / "report.md")}
         ):
@@ -387,13 +439,15 @@ class Demo(StageRunner):
             # The collected base and LIBERO-PRO episodes are this evaluation's baseline episodes (same policy,
             # same initial states, deterministic): reuse them instead of running them again.
             with open(report / "episodes.jsonl", "wb") as cache:
-                for name in ("collect", "collect_pro"):
+                for name in baselines:
                     collected = self.path(name, "episodes.jsonl")
                     if collected.is_file():
                         cache.write(collected.read_bytes())
-        with self.stack(result, str(bundle)) as stack:
+        with self.stack(result, str(bundle), str(bundle) if monitor else "") as stack:
             self.att(
-                result, *self._sim_args(stack, c.suites, c.variants, "baseline,routed", report, c.task_ids)
+                result,
+                *self._sim_args(stack, c.suites, variants, "baseline,routed", report, c.task_ids),
+                *flags,
             )
         sim = read_json(report / "report.json")
         if not sim:
@@ -451,6 +505,93 @@ class Demo(StageRunner):
                 json.dumps({"baseline": name, "reason": str(exc)}) + "\n"
             )
             return False
+        return True
+
+    def _monitor_columns(self) -> list[tuple[str, Path]]:
+        """The monitor's test sets: D's validation episodes, the LIBERO-PRO and the perturbed test sets."""
+        columns = [(LIBERO_TEST, self.path("D.npz"))]
+        for name, file in ((LIBERO_PRO_TEST, "pro_test.npz"), (PERTURBED_TEST, "perturbed_test.npz")):
+            if self.path(file).is_file():
+                columns.append((name, self.path(file)))
+        return columns
+
+    def stage_monitor(self, result: StageResult) -> None:
+        """The run-time monitor fitted into a bundle of its own (bundle-monitor/: the served bundle's detector,
+        router and decision rule, the same D, split and seed, plus the monitor), then `att evaluate --monitor`:
+        its coverage check and start-only vs monitor-only vs both on every test set (monitor/report.md)."""
+        c = self.config
+        bundle, report = self.path("bundle-monitor"), self.path("monitor")
+        if not c.monitor:
+            result.key = self.key("monitor", [c.monitor])
+            result.message = "not asked (--monitor false)"
+            _remove(bundle)
+            _remove(report)
+            return
+        columns = self._monitor_columns()
+        key = self.key(
+            "monitor",
+            [
+                c.detector_config,
+                c.calibration_seed,
+                c.decision,
+                c.alpha,
+                c.monitor_alpha,
+                [name for name, _ in columns],
+            ],
+        )
+        outputs = {
+            "bundle": str(bundle / "manifest.json"),
+            "report": str(report / "report.json"),
+            "table": str(report / "report.md"),
+        }
+        if self.cached(result, key, outputs):
+            return
+        flags = ("--decision", c.decision, "--alpha", f"{c.alpha:g}", "--monitor")
+        flags += ("--monitor-alpha", f"{c.monitor_alpha:g}")
+        self._calibrate(result, bundle, c.detector_config, *flags)
+        _remove(report)
+        datasets = [arg for name, path in columns for arg in ("--dataset", f"{name}={path}")]
+        self.att(result, "evaluate", "--bundle", str(bundle), *datasets, "--report", str(report), "--monitor")
+        if not (report / "report.json").is_file():
+            raise StageFailed(f"att evaluate wrote no {report / 'report.json'}; log {result.log}")
+        result.message = f"start-only vs monitor-only vs both on {', '.join(name for name, _ in columns)}"
+
+    def stage_sim_monitor(self, result: StageResult) -> None:
+        """The routed episodes of the evaluated variants again (sim_monitor/), the gateway watching every Step with
+        bundle-monitor's monitor (--on-alarm stop); their baseline runs are the collected ones."""
+        if self._monitor_skipped(result, "sim_monitor", self.path("sim_monitor")):
+            return
+        self._routed_runs(
+            result, self.path("sim_monitor"), self.path("bundle-monitor"), "sim_monitor", monitor=True
+        )
+
+    def stage_sim_monitor_perturbed(self, result: StageResult) -> None:
+        """The same with --perturb on the evaluated base tasks (sim_monitor_perturbed/): a scene change the first
+        frame cannot show; the baseline runs are the perturbed test set's."""
+        c = self.config
+        report = self.path("sim_monitor_perturbed")
+        if self._monitor_skipped(result, "sim_monitor_perturbed", report):
+            return
+        self._routed_runs(
+            result,
+            report,
+            self.path("bundle-monitor"),
+            "sim_monitor_perturbed",
+            variants=("base",),
+            baselines=("collect_perturbed",),
+            monitor=True,
+            flags=("--perturb", c.perturb),
+        )
+        result.message = f"{c.perturb}: {result.message}"
+
+    def _monitor_skipped(self, result: StageResult, name: str, report: Path) -> bool:
+        c = self.config
+        asked = c.monitor and (bool(c.perturb) or name != "sim_monitor_perturbed")
+        if asked:
+            return False
+        result.key = self.key(name, [c.monitor, c.perturb])
+        result.message = "not asked (--monitor false or --perturb none)"
+        _remove(report)
         return True
 
     def stage_ablate(self, result: StageResult) -> None:
