@@ -504,6 +504,8 @@ def _check_monitor_stages(out: Path, manifest: dict) -> None:
         both = columns[column]["monitor"]["routing"]["routings"]["both"]
         assert routed["act"] == both["acted"], stage
         assert routed["monitor_stopped"] == both["stopped"], stage
+    summary = json.loads((out / "summary.json").read_text())["monitor"]
+    assert summary == {name: c["monitor"]["routing"] for name, c in columns.items()}
     index = (out / "index.md").read_text()
     assert "## Run-time monitor: start-only vs monitor-only vs both" in index
     assert "](sim_monitor_perturbed/report.md)" in index

@@ -738,6 +738,8 @@ def render_index(context: dict[str, Any]) -> tuple[str, str]:
 
 
 def write_index(demo: Demo) -> Path:
+    from detector.evaluation import report_columns
+
     markdown, page = render_index(index_context(demo))
     index = demo.path("index.md")
     index.write_text(markdown, encoding="utf-8")
@@ -751,6 +753,12 @@ def write_index(demo: Demo) -> Path:
         "dataset": dataset_summary(demo.path("D.npz")),
         "routing": routing_rows(read_json(demo.path("sim", "report.json"))),
         "routing_pooled": routing_rows(read_json(demo.path("sim", "report.json")), "suite_totals"),
+        # Start-only vs monitor-only vs both per test set (att evaluate --monitor's monitor.routing).
+        "monitor": {
+            c["name"]: c["monitor"].get("routing")
+            for c in report_columns(read_json(demo.path("monitor", "report.json")) or {})
+            if isinstance(c.get("monitor"), dict)
+        },
     }
     demo.path("summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return index
