@@ -185,6 +185,10 @@ services:
       - --route-in-process=${ATT_GATEWAY_ROUTE_IN_PROCESS:-false}
       # true: the first PredictChunk runs alongside Embed and Route (docs/deployment.md)
       - --speculative-first-chunk=${ATT_GATEWAY_SPECULATIVE_FIRST_CHUNK:-false}
+      # the run-time monitor: a bundle from `att calibrate --monitor` (a path in the att-cache volume); empty: none.
+      # ATT_ON_ALARM: what an alarm does, stop (end the episode with Abstain), think or log (README)
+      - --monitor-bundle=${ATT_MONITOR_BUNDLE:-}
+      - --on-alarm=${ATT_ON_ALARM:-stop}
     ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50051:50051", "127.0.0.1:9101:9101"]
     depends_on:
       embedding:

@@ -237,6 +237,37 @@ def test_compose_gateway_reaches_its_peers_by_service_name(compose: dict[str, An
     assert "deploy/prometheus" in mounts
 
 
+def test_compose_service_commands_parse_with_the_services_own_configs() -> None:
+    """Every att container's command is accepted by its service's own parser (a misspelt flag fails here), with
+    the run-time monitor off by default and on through ATT_MONITOR_BUNDLE / ATT_ON_ALARM."""
+    import importlib
+
+    from services.common.config import parse_config
+
+    configs = {
+        "embedding": ("services.embedding.server", "EmbeddingServiceConfig"),
+        "policy": ("services.policy.server", "PolicyServiceConfig"),
+        "scoring": ("services.scoring.server", "ScoringServiceConfig"),
+        "router": ("services.router.server", "RouterServiceConfig"),
+        "gateway": ("services.gateway.config", "GatewayServiceConfig"),
+    }
+    env = {"ATT_MONITOR_BUNDLE": "/var/cache/att/demo/bundle-monitor", "ATT_ON_ALARM": "think"}
+    for extra in ({}, env):
+        result = run(
+            DOCKER_COMPOSE, "-f", str(COMPOSE), "--profile", "fleet", "config", env=dict(os.environ) | extra
+        )
+        assert result.returncode == 0, result.stderr
+        services = yaml.safe_load(result.stdout)["services"]
+        for name, (module, cls) in configs.items():
+            command = list(services[name]["command"])
+            if "--backbone-device=cuda" in command:  # checked against this machine's torch: no GPU here
+                command.append("--backbone-device=cpu")
+            config = parse_config(getattr(importlib.import_module(module), cls), command)
+            if name == "gateway":
+                assert config.monitor_bundle == extra.get("ATT_MONITOR_BUNDLE", "")
+                assert config.settings.on_alarm == extra.get("ATT_ON_ALARM", "stop")
+
+
 def test_the_fleet_profile_runs_a_policy_container_of_its_own() -> None:
     env = {
         "ATT_EMBEDDING_SERVE_POLICY": "false",
