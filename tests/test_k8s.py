@@ -206,6 +206,32 @@ def test_single_gpu_serves_policy_from_the_embedding_pods():
 
 
 @pytest.mark.parametrize("name", OVERLAYS)
+def test_gateway_args_parse_with_its_config_and_the_monitor_is_a_configmap_setting(name):
+    """The gateway's args, with $(VAR) expanded from the att-config ConfigMap as the kubelet does, parse with its
+    own config: the run-time monitor is off until ATT_MONITOR_BUNDLE names a bundle."""
+    import re
+
+    from services.common.config import parse_config
+    from services.gateway.config import GatewayServiceConfig
+
+    docs = overlay(name)
+    config_map = next(
+        d for d in of_kind(docs, "ConfigMap").values() if d["metadata"]["name"].startswith("att-config")
+    )
+    args = _containers(of_kind(docs, "Deployment")["gateway"])[0]["args"]
+
+    def expanded(env: dict) -> list[str]:
+        return [re.sub(r"\$\((\w+)\)", lambda m: env[m.group(1)], a) for a in args]
+
+    env = {**config_map["data"], "POD_NAME": "gateway-0"}
+    config = parse_config(GatewayServiceConfig, expanded(env))
+    assert config.monitor_bundle == "" and config.settings.on_alarm == "stop"
+    env |= {"ATT_MONITOR_BUNDLE": "/var/cache/att/bundles/b1", "ATT_ON_ALARM": "log"}
+    config = parse_config(GatewayServiceConfig, expanded(env))
+    assert config.monitor_bundle == "/var/cache/att/bundles/b1" and config.settings.on_alarm == "log"
+
+
+@pytest.mark.parametrize("name", OVERLAYS)
 def test_grafana_dashboard_is_the_compose_file(name):
     (config_map,) = [d for d in overlay(name) if d["kind"] == "ConfigMap" and "att.json" in d.get("data", {})]
     assert config_map["data"]["att.json"] == (ROOT / "deploy" / "grafana" / "dashboard.json").read_text()

@@ -10,6 +10,10 @@ data:
   ATT_CACHE_DIR: /var/cache/att
   ATT_CHECKPOINT: ""
   ATT_BUNDLE: ""
+  # the gateway's run-time monitor: a bundle from `att calibrate --monitor` (a path in the att-cache volume); empty:
+  # none. ATT_ON_ALARM: what an alarm does, stop (the episode ends with Abstain), think or log
+  ATT_MONITOR_BUNDLE: ""
+  ATT_ON_ALARM: stop
   # the libraries' own caches (torch, Hugging Face) go to the writable /tmp, not the read-only root filesystem
   HOME: /tmp
   MUJOCO_GL: egl

@@ -47,6 +47,9 @@ spec:
             - --policy-target=dns:///policy:50055
             - --episode-store=/var/lib/att/episodes
             - --replica-name=$(POD_NAME)
+            # from the att-config ConfigMap (envFrom): the run-time monitor, off while ATT_MONITOR_BUNDLE is empty
+            - --monitor-bundle=$(ATT_MONITOR_BUNDLE)
+            - --on-alarm=$(ATT_ON_ALARM)
           envFrom:
             - configMapRef:
                 name: att-config
