@@ -107,6 +107,8 @@ services:
       - --episode-store=/var/cache/att/episodes
       - --route-in-process=${ATT_GATEWAY_ROUTE_IN_PROCESS:-false}
       - --speculative-first-chunk=${ATT_GATEWAY_SPECULATIVE_FIRST_CHUNK:-false}
+      - --monitor-bundle=${ATT_MONITOR_BUNDLE:-}
+      - --on-alarm=${ATT_ON_ALARM:-stop}
     healthcheck:
       test: ["CMD", "grpc_health_probe", "-addr=127.0.0.1:50051", "-connect-timeout=2s", "-rpc-timeout=2s",
              "-tls", "-tls-ca-cert=/run/att/tls/ca.pem", "-tls-client-cert=/run/att/tls/client.pem",
