@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -17,6 +17,9 @@ from detector.dataset import Dataset
 from detector.decision import CONFORMAL_SCORE
 from detector.router import labelled_samples
 from detector.think import resolve_decisions
+
+if TYPE_CHECKING:
+    from detector.monitor import Rollouts
 
 logger = logging.getLogger(__name__)
 
@@ -164,7 +167,8 @@ def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Array
     failures_caught: share of failed episodes that alarm before they end; detection_time: median over caught
     failures of the first alarm's env step over the episode's length. ``roc_auc_by_time``: for every signal,
     the alarm's standardised statistic and the probe, the ROC-AUC of the running maximum at MONITOR_TIMES.
-    ``probe_baseline``: the same three rates for SAFE's probe alone under its own band.
+    ``probe_baseline``: the same three rates for SAFE's probe alone under its own band. ``routing``: start-only
+    vs monitor-only vs both on the episodes with a recorded step (:func:`routing_comparison`).
     """
     from detector.monitor import PROBE, Rollouts
 
@@ -179,11 +183,9 @@ def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Array
     scores = monitor.score_trajectories(rollouts)
 
     def rates(statistic: npt.NDArray[np.floating], quantile: float) -> dict[str, Any]:
-        fired = np.asarray(statistic > quantile, dtype=bool)
-        alarmed: npt.NDArray[np.bool_] = np.asarray(fired.any(axis=1))
-        first = np.argmax(fired, axis=1)
+        alarmed, first_t = first_alarms(statistic, quantile, rollouts.t)
         caught = alarmed & failed & has_steps
-        detection = rollouts.t[np.flatnonzero(caught), first[caught]] / lengths[caught]
+        detection = first_t[caught] / lengths[caught]
         ok, bad = ~failed & has_steps, failed & has_steps
         return {
             "false_alarm_rate": float(alarmed[ok].mean()) if ok.any() else None,
@@ -192,11 +194,9 @@ def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Array
             "episodes_alarmed": int(alarmed.sum()),
         }
 
-    statistic = monitor.alarm_statistic(rollouts)
-    fired = np.asarray(statistic > monitor.band_.quantile_, dtype=bool)
-    first_alarm = np.where(
-        fired.any(axis=1), rollouts.t[np.arange(len(rollouts)), np.argmax(fired, axis=1)] / lengths, np.inf
-    )
+    statistic = monitor.alarm_statistic(rollouts, scores)
+    alarmed, first_t = first_alarms(statistic, monitor.band_.quantile_, rollouts.t)
+    first_alarm = first_t / lengths
 
     def share_by_time(rows: npt.NDArray[np.bool_]) -> list[float | None]:
         return [
@@ -224,7 +224,27 @@ def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Array
     if monitor.probe_band_ is not None:
         probe = monitor._running(monitor.probe_band_, scores[PROBE][..., None], rollouts)
         report["probe_baseline"] = rates(probe, monitor.probe_band_.quantile_)
+    keep = np.flatnonzero(has_steps)  # an episode with no recorded step cannot be watched: left out
+    report["routing"] = routing_comparison(
+        bundle,
+        dataset,
+        np.asarray(rows, dtype=np.int64)[keep],
+        rollouts.subset(keep),
+        alarmed[keep],
+        first_t[keep],
+    )
     return report
+
+
+def first_alarms(
+    statistic: npt.NDArray[np.floating], quantile: float, t: npt.NDArray[np.integer]
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+    """Per episode: whether the alarm statistic (N, T) ever exceeds ``quantile``, and the env step of the first
+    step that does (inf where none)."""
+    fired = np.asarray(statistic > quantile, dtype=bool)
+    alarmed = np.asarray(fired.any(axis=1), dtype=bool)
+    first = t[np.arange(t.shape[0]), np.argmax(fired, axis=1)].astype(np.float64)
+    return alarmed, np.where(alarmed, first, np.inf)
 
 
 # The three ways of routing one episode that issue #16's comparison puts side by side, in its table's order.
@@ -235,8 +255,17 @@ ROUTINGS = {
 }
 
 
-def routing_comparison(bundle: CalibrationBundle, dataset: Dataset, rows: npt.ArrayLike) -> dict[str, Any]:
-    """Start-only routing, the run-time monitor alone and both, on the same recorded episodes (issue #16).
+def routing_comparison(
+    bundle: CalibrationBundle,
+    dataset: Dataset,
+    idx: npt.NDArray[np.int64],
+    rollouts: Rollouts,
+    alarmed: npt.NDArray[np.bool_],
+    first_alarm_t: npt.NDArray[np.float64],
+) -> dict[str, Any]:
+    """Start-only routing, the run-time monitor alone and both, on the same recorded episodes (issue #16): rows
+    ``idx`` of ``dataset``, their ``rollouts`` (each with a recorded step) and the monitor's first alarms on
+    them (:func:`first_alarms`).
 
     Replayed on each episode's recording, never re-run: a start decision is the bundle's on the first frame (a
     Think resolved as in Table II, on the row's ``z_text_think``), and a stop at the monitor's first alarm
@@ -248,25 +277,13 @@ def routing_comparison(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Ar
     still run) and ``steps_saved`` (env steps not run, of all episodes), with the counts behind them.
     Lengths are counted to an episode's last chunk boundary (``Rollouts.lengths``).
     """
-    from detector.monitor import Rollouts
-
-    monitor = bundle.monitor
-    if monitor is None:
-        raise ValueError(f"monitor: bundle {bundle.bundle_id} has none (calibrate with --monitor)")
-    idx = np.asarray(rows, dtype=np.int64)
-    rollouts = Rollouts.from_dataset(dataset, idx)
-    keep = rollouts.valid.any(axis=1)  # an episode with no recorded step cannot be watched: left out
-    idx, rollouts = idx[keep], rollouts.subset(np.flatnonzero(keep))
     failed = rollouts.outcome == 0
     lengths = rollouts.lengths()
 
     u = bundle.score_vector(dataset.z_vis[idx], dataset.z_text[idx])
     first = bundle.decide(u, bundle.classify(u))
     start_act = resolve_think_rows(bundle, dataset, idx, first)[0] == int(Decision.ACT)
-
-    fired = np.asarray(monitor.alarm_statistic(rollouts) > monitor.band_.quantile_, dtype=bool)
-    alarmed = fired.any(axis=1)
-    alarm_t = np.where(alarmed, rollouts.t[np.arange(len(idx)), np.argmax(fired, axis=1)], lengths)
+    alarm_t = np.where(alarmed, first_alarm_t, lengths)
 
     def outcome(acted: npt.NDArray[np.bool_], watched: bool) -> dict[str, Any]:
         stopped = acted & alarmed if watched else np.zeros_like(acted)
@@ -434,7 +451,6 @@ def evaluate_dataset(
         if not dataset.has_steps:
             raise DatasetError("steps_z_vis", f"{name}: --monitor needs the dataset's per-step arrays")
         result["monitor"] = monitor_metrics(bundle, dataset, rows)
-        result["monitor"]["routing"] = routing_comparison(bundle, dataset, rows)
     return {
         "name": name,
         "bundle_id": bundle.bundle_id,

@@ -506,12 +506,13 @@ class StepMonitor(BaseEstimator):
             out[PROBE][rollouts.valid] = probe.scores(self._probe_features(rollouts))
         return out
 
-    def alarm_statistic(self, rollouts: Rollouts) -> Array:
-        """The alarm's standardised score per step (N, T): max over alarm signals of (s - c) / sigma; -inf invalid."""
+    def alarm_statistic(self, rollouts: Rollouts, scores: Mapping[str, Array] | None = None) -> Array:
+        """The alarm's standardised score per step (N, T): max over alarm signals of (s - c) / sigma; -inf invalid.
+        ``scores``: :meth:`score_trajectories` of the same rollouts, when the caller has them already."""
         check_is_fitted(self, "band_")
-        return self._running(
-            self.band_, self._stack(self.score_trajectories(rollouts), self.alarm_signals_), rollouts
-        )
+        if scores is None:
+            scores = self.score_trajectories(rollouts)
+        return self._running(self.band_, self._stack(scores, self.alarm_signals_), rollouts)
 
     def _running(self, band: FunctionalConformalBand, stacked: Array, rollouts: Rollouts) -> Array:
         z = band.standardised(stacked, rollouts.t / self.horizon_)

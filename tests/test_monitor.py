@@ -383,10 +383,9 @@ def test_calibrate_monitor_into_the_bundle_and_evaluate_it(tmp_path, rollouts_da
 
     loaded = load_dataset(data)
     rows = evaluation_rows(bundle, loaded)[0]
-    routing = report.pop("routing")
     expected = monitor_metrics(bundle, loaded, rows)
     assert report == json.loads(json.dumps(expected))
-    _check_routing_comparison(routing, bundle, loaded, rows)
+    _check_routing_comparison(report["routing"], bundle, loaded, rows)
     markdown = (report_dir / "report.md").read_text()
     assert "## Start-only vs monitor-only vs both" in markdown and "| monitor-only |" in markdown
     assert report["false_alarm_rate"] <= _false_alarm_bound(
