@@ -438,20 +438,26 @@ def _sim(demo: Demo) -> dict[str, Any] | None:
     }
 
 
-# The monitor's online runs (stage, folder) and the offline column replaying the same episodes.
-MONITOR_RUNS = (("sim_monitor", "LIBERO-PRO"), ("sim_monitor_perturbed", "LIBERO-perturbed"))
+def _monitor_columns(demo: Demo) -> list[dict[str, Any]] | None:
+    """monitor/report.json's columns that hold a ``monitor`` object (None without the report)."""
+    from detector.evaluation import report_columns
+
+    report = read_json(demo.path("monitor", "report.json"))
+    if not isinstance(report, dict):
+        return None
+    return [c for c in report_columns(report) if isinstance(c.get("monitor"), dict)]
 
 
 def _monitor(demo: Demo) -> dict[str, Any] | None:
     """The run-time monitor (issue #16): its coverage check and start-only vs monitor-only vs both per test set
     (monitor/report.json), then the routed episodes through the gateway's monitor (sim_monitor*/report.json)."""
     from clients.sim.report import SUITE_NAMES, VARIANT_NAMES
-    from detector.evaluation import ROUTINGS, report_columns
+    from detector.evaluation import ROUTINGS
+    from tools.demo.stages import LIBERO_PRO_TEST, PERTURBED_TEST
 
-    report = read_json(demo.path("monitor", "report.json"))
-    if not isinstance(report, dict):
+    columns = _monitor_columns(demo)
+    if columns is None:
         return None
-    columns = [c for c in report_columns(report) if isinstance(c.get("monitor"), dict)]
     coverage = Table(
         [
             "test set",
@@ -513,13 +519,14 @@ def _monitor(demo: Demo) -> dict[str, Any] | None:
         rows,
     )
     online: list[list[Cell]] = []
-    for stage, column in MONITOR_RUNS:
+    # The online runs, and the offline column that replays the same episodes: exactly this row's episodes only
+    # with one suite and one shifted variant.
+    shifted = [v for v in demo.config.variants if v != "base"]
+    for stage, column in (("sim_monitor", LIBERO_PRO_TEST), ("sim_monitor_perturbed", PERTURBED_TEST)):
         sim = read_json(demo.path(stage, "report.json"))
         for row in (sim or {}).get("rows") or []:
             r = row.get("routed") or {}
             variant = VARIANT_NAMES.get(row["variant"], row["variant"])
-            # The offline column holds exactly this row's episodes only with one suite and one shifted variant.
-            shifted = [v for v in demo.config.variants if v != "base"]
             same = len(demo.config.suites) == 1 and (
                 stage == "sim_monitor_perturbed" or (shifted == [row["variant"]])
             )
@@ -738,8 +745,6 @@ def render_index(context: dict[str, Any]) -> tuple[str, str]:
 
 
 def write_index(demo: Demo) -> Path:
-    from detector.evaluation import report_columns
-
     markdown, page = render_index(index_context(demo))
     index = demo.path("index.md")
     index.write_text(markdown, encoding="utf-8")
@@ -754,11 +759,7 @@ def write_index(demo: Demo) -> Path:
         "routing": routing_rows(read_json(demo.path("sim", "report.json"))),
         "routing_pooled": routing_rows(read_json(demo.path("sim", "report.json")), "suite_totals"),
         # Start-only vs monitor-only vs both per test set (att evaluate --monitor's monitor.routing).
-        "monitor": {
-            c["name"]: c["monitor"].get("routing")
-            for c in report_columns(read_json(demo.path("monitor", "report.json")) or {})
-            if isinstance(c.get("monitor"), dict)
-        },
+        "monitor": {c["name"]: c["monitor"].get("routing") for c in _monitor_columns(demo) or []},
     }
     demo.path("summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return index

@@ -273,11 +273,7 @@ class Demo(StageRunner):
         c = self.config
         report = self.path("collect_perturbed")
         dataset = self.path("perturbed_test.npz")
-        if not (c.monitor and c.perturb):
-            result.key = self.key("collect_perturbed", [c.monitor, c.perturb])
-            result.message = "not asked (--monitor false or --perturb none)"
-            _remove(report)
-            _remove(dataset)
+        if self._monitor_not_asked(result, True, report, dataset):
             return
         key = self.key(
             "collect_perturbed",
@@ -521,11 +517,7 @@ class Demo(StageRunner):
         its coverage check and start-only vs monitor-only vs both on every test set (monitor/report.md)."""
         c = self.config
         bundle, report = self.path("bundle-monitor"), self.path("monitor")
-        if not c.monitor:
-            result.key = self.key("monitor", [c.monitor])
-            result.message = "not asked (--monitor false)"
-            _remove(bundle)
-            _remove(report)
+        if self._monitor_not_asked(result, False, bundle, report):
             return
         columns = self._monitor_columns()
         key = self.key(
@@ -559,7 +551,7 @@ class Demo(StageRunner):
     def stage_sim_monitor(self, result: StageResult) -> None:
         """The routed episodes of the evaluated variants again (sim_monitor/), the gateway watching every Step with
         bundle-monitor's monitor (--on-alarm stop); their baseline runs are the collected ones."""
-        if self._monitor_skipped(result, "sim_monitor", self.path("sim_monitor")):
+        if self._monitor_not_asked(result, False, self.path("sim_monitor")):
             return
         self._routed_runs(
             result, self.path("sim_monitor"), self.path("bundle-monitor"), "sim_monitor", monitor=True
@@ -570,7 +562,7 @@ class Demo(StageRunner):
         frame cannot show; the baseline runs are the perturbed test set's."""
         c = self.config
         report = self.path("sim_monitor_perturbed")
-        if self._monitor_skipped(result, "sim_monitor_perturbed", report):
+        if self._monitor_not_asked(result, True, report):
             return
         self._routed_runs(
             result,
@@ -584,14 +576,16 @@ class Demo(StageRunner):
         )
         result.message = f"{c.perturb}: {result.message}"
 
-    def _monitor_skipped(self, result: StageResult, name: str, report: Path) -> bool:
+    def _monitor_not_asked(self, result: StageResult, needs_perturb: bool, *outputs: Path) -> bool:
+        """True (the stage done, its old ``outputs`` removed) when --monitor false, or, for a stage of the perturbed
+        set (``needs_perturb``), --perturb none."""
         c = self.config
-        asked = c.monitor and (bool(c.perturb) or name != "sim_monitor_perturbed")
-        if asked:
+        if c.monitor and not (needs_perturb and not c.perturb):
             return False
-        result.key = self.key(name, [c.monitor, c.perturb])
+        result.key = self.key(result.name, [c.monitor, c.perturb])
         result.message = "not asked (--monitor false or --perturb none)"
-        _remove(report)
+        for path in outputs:
+            _remove(path)
         return True
 
     def stage_ablate(self, result: StageResult) -> None:
