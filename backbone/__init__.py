@@ -7,10 +7,17 @@ from backbone.base import (
     Backbone,
     BackboneConfig,
     BackboneInfo,
-    RTCConditioning,
-    RTCUnsupported,
     check_device,
     observation_digest,
+)
+from backbone.chunks import (
+    ChunkCapabilities,
+    ChunkPredictor,
+    ChunkRequest,
+    ChunkResult,
+    RTCConditioning,
+    RTCUnsupported,
+    resolve_chunk_length,
 )
 from backbone.loader import load_backbone
 
@@ -18,9 +25,14 @@ __all__ = [
     "Backbone",
     "BackboneConfig",
     "BackboneInfo",
+    "ChunkCapabilities",
+    "ChunkPredictor",
+    "ChunkRequest",
+    "ChunkResult",
     "RTCConditioning",
     "RTCUnsupported",
     "check_device",
     "load_backbone",
     "observation_digest",
+    "resolve_chunk_length",
 ]

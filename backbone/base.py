@@ -26,6 +26,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from backbone.chunks import (
+    ChunkCapabilities,
+    ChunkRequest,
+    ChunkResult,
+    RTCConditioning,
+    RTCUnsupported,
+    resolve_chunk_length,
+)
 from backbone.pooling import masked_mean, vision_embedding
 from backbone.think import ThinkResult, parse_think_output, think_prompt
 
@@ -121,20 +129,6 @@ class BackboneInfo:
     vlm_dtype: str
 
 
-@dataclass(frozen=True)
-class RTCConditioning:
-    """One row's real-time chunking input: the actions already committed to the robot but not yet executed when
-    the observation was taken (float32 (H, action_dim), in the policy's output space, as chunks are handed out),
-    and how many of them the robot will execute while this chunk is computed (``inference_delay``)."""
-
-    prefix: np.ndarray
-    inference_delay: int
-
-
-class RTCUnsupported(RuntimeError):
-    """The backbone cannot condition a chunk on committed actions (no real-time chunking in its lerobot policy)."""
-
-
 def observation_digest(observation: DecodedObservation) -> str:
     """A digest of what the vision encoder sees (camera names, shapes and pixels)."""
     h = hashlib.sha256()
@@ -209,6 +203,12 @@ class Backbone:
         )
         self.action_dim = int(policy.config.action_feature.shape[0])
         self.chunk_size = int(policy.config.chunk_size)
+        # An architecture whose lerobot policy is wired for real-time chunking here says so (backbone/smolvla.py).
+        self.capabilities = ChunkCapabilities(
+            batches=True,
+            z_vis=True,
+            rtc_refusal=f"backbone {self.kind!r} has no real-time chunking here (it is wired for SmolVLA only)",
+        )
         self._install_vision_hook()
         self.info = BackboneInfo(
             backbone_id=_backbone_id(self.kind, config.checkpoint),
@@ -397,31 +397,9 @@ class Backbone:
         noise = torch.randn(shape, generator=gen, dtype=torch.float32).to(self.device)
         return noise.expand(rows, -1, -1).contiguous()
 
-    def predict_chunk(self, episode_id: str, observation: DecodedObservation) -> tuple[np.ndarray, bool]:
-        """(actions float32 (chunk_size, action_dim), whether the vision features came from an Embed pass)."""
-        actions, reused, _ = self.predict_chunks_with_vision([episode_id], [observation])[0]
-        return actions, reused
-
-    def predict_chunk_with_vision(
-        self, episode_id: str, observation: DecodedObservation
-    ) -> tuple[np.ndarray, bool, np.ndarray | None]:
-        """``predict_chunk`` and the observation's z_vis (1, D_v), pooled from the vision features the chunk used
-        (Embed's, when shared): the run-time monitor's input at no second vision pass. None if none was seen."""
-        return self.predict_chunks_with_vision([episode_id], [observation])[0]
-
-    def predict_chunks(
-        self, episode_ids: Sequence[str], observations: Sequence[DecodedObservation]
-    ) -> list[tuple[np.ndarray, bool]]:
-        """``predict_chunk`` for several episodes in one forward pass (the dynamic batcher's path)."""
-        return [(a, reused) for a, reused, _ in self.predict_chunks_with_vision(episode_ids, observations)]
-
-    def rtc_refusal(self) -> str:
-        """Why this backbone cannot do real-time chunking ("" when it can)."""
-        return f"backbone {self.kind!r} has no real-time chunking here (it is wired for SmolVLA only)"
-
     def _rtc_kwargs(self, rtc: Sequence[RTCConditioning]) -> dict[str, Any]:
         """predict_action_chunk's keyword arguments for rows of one delay and prefix length."""
-        raise RTCUnsupported(self.rtc_refusal())
+        raise RTCUnsupported(self.capabilities.rtc_refusal)
 
     def _check_rtc(self, rtc: RTCConditioning, i: int) -> None:
         prefix = np.asarray(rtc.prefix)
@@ -440,64 +418,50 @@ class Backbone:
             )
 
     @torch.no_grad()
-    def predict_chunks_with_vision(
-        self,
-        episode_ids: Sequence[str],
-        observations: Sequence[DecodedObservation],
-        rtc: Sequence[RTCConditioning | None] | None = None,
-    ) -> list[tuple[np.ndarray, bool, np.ndarray | None]]:
-        """One (actions, reused, z_vis (1, D_v) or None) per observation, in one forward pass: the same rows as one
-        call each (the seeded noise is every row's).
+    def predict_chunks(self, requests: Sequence[ChunkRequest]) -> list[ChunkResult]:
+        """One chunk per request (the first ``chunk_length`` of ``chunk_size`` actions), in one forward pass: the
+        same rows as one call each (the seeded noise is every row's). Each result's z_vis, when wanted, is pooled
+        from the vision features its chunk used (Embed's, when shared): the run-time monitor's input at no second
+        vision pass.
 
         Vision features an Embed pass kept are reused per row; when only some rows have them, the others get
         theirs from one vision pass over just those rows, so the policy still runs once on cached features.
 
-        ``rtc``: per row, real-time chunking conditioning or None. lerobot's RTC takes one delay and one horizon
-        per forward pass, so rows run in one pass per distinct (delay, prefix length), plain rows in another.
+        A request's ``rtc`` (``rtc[i]`` in errors, i its row) conditions its chunk on committed actions. lerobot's
+        RTC takes one delay and one horizon per forward pass, so rows run in one pass per distinct (delay, prefix
+        length), plain rows in another.
         """
-        if not observations or len(episode_ids) != len(observations):
-            raise ValueError(
-                f"episode_ids: one per observation ({len(observations)}) is required, got {len(episode_ids)}"
-            )
-        if rtc is None or all(r is None for r in rtc):
-            return self._predict_rows(episode_ids, observations, None)
-        if len(rtc) != len(observations):
-            raise ValueError(f"rtc: one per observation ({len(observations)}) or none, got {len(rtc)}")
-        refusal = self.rtc_refusal()
-        if refusal:
-            raise RTCUnsupported(refusal)
+        if not requests:
+            raise ValueError("requests: at least one is required")
+        for r in requests:
+            resolve_chunk_length(r.chunk_length, self.chunk_size)
+        if all(r.rtc is None for r in requests):
+            return self._predict_rows(requests)
+        if not self.capabilities.rtc:
+            raise RTCUnsupported(self.capabilities.rtc_refusal)
         groups: dict[tuple[int, int] | None, list[int]] = {}
-        for i, r in enumerate(rtc):
-            if r is not None:
-                self._check_rtc(r, i)
-            key = None if r is None else (int(r.inference_delay), int(np.asarray(r.prefix).shape[0]))
+        for i, r in enumerate(requests):
+            rtc = r.rtc
+            if rtc is not None:
+                self._check_rtc(rtc, i)
+            key = None if rtc is None else (int(rtc.inference_delay), int(np.asarray(rtc.prefix).shape[0]))
             groups.setdefault(key, []).append(i)
-        out: list[tuple[np.ndarray, bool, np.ndarray | None]] = [None] * len(observations)  # type: ignore[list-item]
-        for key, rows in groups.items():
-            prefixes = None if key is None else [rtc[i] for i in rows]
-            results = self._predict_rows(
-                [episode_ids[i] for i in rows],
-                [observations[i] for i in rows],
-                prefixes,  # type: ignore[arg-type]
-            )
-            for i, result in zip(rows, results, strict=True):
+        out: list[ChunkResult] = [None] * len(requests)  # type: ignore[list-item]
+        for rows in groups.values():
+            for i, result in zip(rows, self._predict_rows([requests[i] for i in rows]), strict=True):
                 out[i] = result
         return out
 
-    def _predict_rows(
-        self,
-        episode_ids: Sequence[str],
-        observations: Sequence[DecodedObservation],
-        rtc: Sequence[RTCConditioning] | None,
-    ) -> list[tuple[np.ndarray, bool, np.ndarray | None]]:
-        """One forward pass; ``rtc`` (one per row, the same delay and prefix length) conditions every row."""
+    def _predict_rows(self, requests: Sequence[ChunkRequest]) -> list[ChunkResult]:
+        """One forward pass; the rows' RTC conditioning (all or none, one delay and prefix length) conditions it."""
+        observations = [r.observation for r in requests]
         batch = collate([self.to_batch(o) for o in observations])
         with self._lock:
             cached = [
-                self._features.pop((eid, observation_digest(obs)), None)
-                if eid and self._holds_features_of(eid)
+                self._features.pop((r.episode_id, observation_digest(r.observation)), None)
+                if r.episode_id and self._holds_features_of(r.episode_id)
                 else None
-                for eid, obs in zip(episode_ids, observations, strict=True)
+                for r in requests
             ]
             reused = [c is not None for c in cached]
             if any(reused):
@@ -517,10 +481,11 @@ class Backbone:
             self._pending = pending
             self._captured = []
             try:
-                noise = self._noise(len(observations))
+                noise = self._noise(len(requests))
                 kwargs: dict[str, Any] = {"noise": noise} if noise is not None else {}
-                if rtc:
-                    kwargs.update(self._rtc_kwargs(rtc))
+                conditioning = [r.rtc for r in requests if r.rtc is not None]
+                if conditioning:
+                    kwargs.update(self._rtc_kwargs(conditioning))
                 actions = self.policy.predict_action_chunk(batch, **kwargs)
             finally:
                 took_cached = pending is not None and not self._pending
@@ -532,13 +497,17 @@ class Backbone:
         # is present (to_batch requires it), so each counts in the mean as in Embed.
         n = len(self.image_keys)
         z_vis: np.ndarray | None = None
-        if len(captured) >= n:
+        if len(captured) >= n and any(r.want_z_vis for r in requests):
             per_camera = captured[:n]
             masks = [torch.ones(h.shape[0], dtype=torch.bool) for h in per_camera]
             z_vis = vision_embedding(per_camera, masks).float().cpu().numpy().astype(np.float32)
         return [
-            (out[i], took_cached and reused[i], None if z_vis is None else z_vis[i : i + 1])
-            for i in range(len(observations))
+            ChunkResult(
+                out[i][: resolve_chunk_length(r.chunk_length, self.chunk_size)],
+                took_cached and reused[i],
+                z_vis[i : i + 1] if z_vis is not None and r.want_z_vis else None,
+            )
+            for i, r in enumerate(requests)
         ]
 
     def reset_episode(self, episode_id: str) -> None:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from backbone.base import Backbone, BackboneConfig, RTCConditioning
+from backbone.base import Backbone, BackboneConfig
+from backbone.chunks import RTCConditioning
 
 if TYPE_CHECKING:
     from att_wire.observation import DecodedObservation
@@ -50,12 +52,10 @@ class SmolVLABackbone(Backbone):
         # velocity unguided), so only rows that bring one are conditioned. The horizon is each request's prefix.
         policy.config.rtc_config = RTCConfig(enabled=True, execution_horizon=self.chunk_size)
         policy.init_rtc_processor()
+        self.capabilities = dataclasses.replace(self.capabilities, rtc_refusal="")
         self._unnormalizer = next(
             (s for s in postprocessor.steps if type(s).__name__ == "UnnormalizerProcessorStep"), None
         )
-
-    def rtc_refusal(self) -> str:
-        return ""
 
     def _rtc_kwargs(self, rtc: Sequence[RTCConditioning]) -> dict[str, Any]:
         # lerobot's RTC compares the leftover with the model's own (normalised) actions, before the

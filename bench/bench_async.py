@@ -71,14 +71,9 @@ class SlowedBackend(LerobotPolicyBackend):
 
     latency_s = 0.0
 
-    # Both paths the policy core takes: one call at a time, and the dynamic batcher's.
-    def predict_chunk_with_vision(self, episode_id, observation, chunk_length=None, **rtc):  # type: ignore[no-untyped-def]
+    def predict_chunks(self, requests):  # type: ignore[no-untyped-def]
         time.sleep(self.latency_s)
-        return super().predict_chunk_with_vision(episode_id, observation, chunk_length, **rtc)
-
-    def predict_chunks_with_vision(self, episode_ids, observations, **rtc):  # type: ignore[no-untyped-def]
-        time.sleep(self.latency_s)
-        return super().predict_chunks_with_vision(episode_ids, observations, **rtc)
+        return super().predict_chunks(requests)
 
 
 class SharedEnv:

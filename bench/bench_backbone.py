@@ -63,14 +63,14 @@ def _median_s(fn, repeats: int, device: str = "cpu") -> float:
 def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int, device: str = "cpu") -> dict:
     import torch
 
-    from backbone import BackboneConfig, load_backbone
+    from backbone import BackboneConfig, ChunkRequest, load_backbone
 
     t0 = time.perf_counter()
     bb = load_backbone(BackboneConfig(checkpoint=checkpoint, vlm_dtype=dtype, noise_seed=0, device=device))
     load_s = time.perf_counter() - t0
     obs = _observation(size=bb.info.image_height)
     with torch.no_grad():
-        bb.predict_chunk("warmup", obs)  # first-call allocations out of the figures
+        bb.predict_chunks([ChunkRequest("warmup", obs)])  # first-call allocations out of the figures
         vision = _median_s(lambda: bb._vision_pass([obs]), repeats, device)
         text = _median_s(lambda: bb.embed_text([obs.instruction]), repeats, device)
         counter = iter(range(10**6))
@@ -78,18 +78,18 @@ def latency(checkpoint: str, dtype: str, repeats: int, think_tokens: int, device
         def routed_shared() -> None:
             eid = f"shared-{next(counter)}"
             bb.embed([obs], [eid])
-            _, reused = bb.predict_chunk(eid, obs)
-            assert reused, "the shared vision pass was not used"
+            [chunk] = bb.predict_chunks([ChunkRequest(eid, obs)])
+            assert chunk.reused_vision_features, "the shared vision pass was not used"
 
         def routed_separate() -> None:
             bb.embed([obs])
-            bb.predict_chunk("separate", obs)
+            bb.predict_chunks([ChunkRequest("separate", obs)])
 
         # Interleaved, so that a change in the machine's load hits the three variants alike.
         runs: dict[str, list[float]] = {"own": [], "shared": [], "separate": []}
         for _ in range(repeats):
             for name, fn in (
-                ("own", lambda: bb.predict_chunk("own", obs)),
+                ("own", lambda: bb.predict_chunks([ChunkRequest("own", obs)])),
                 ("shared", routed_shared),
                 ("separate", routed_separate),
             ):

@@ -168,14 +168,14 @@ if args["exercise"]:
     try:
         import torch
         torch.set_num_threads(1)
-        from backbone import BackboneConfig, load_backbone
+        from backbone import BackboneConfig, ChunkRequest, load_backbone
         from backbone_fixtures import make_observation
         from testing.checkpoints import cached_checkpoint
         with tempfile.TemporaryDirectory(prefix="gpu-wheels-") as tmp:
             bb = load_backbone(BackboneConfig(checkpoint=str(cached_checkpoint("tiny_smolvla", tmp)), device="cpu"))
             obs = make_observation(0)
             bb.embed([obs], ["e"])
-            bb.predict_chunk("e", obs)
+            bb.predict_chunks([ChunkRequest("e", obs)])
             bb.think(obs, max_new_tokens=2)
         exercise = "ok: tiny SmolVLA built, Embed + PredictChunk + Think on the CPU"
     except BaseException as exc:

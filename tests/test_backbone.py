@@ -8,6 +8,7 @@ import pytest
 import torch
 from backbone_fixtures import (  # noqa: F401
     check_batched_chunks_equal_one_by_one,
+    chunk,
     make_observation,
     tiny_backbone,
     tiny_checkpoint,
@@ -122,19 +123,20 @@ def test_batched_embed_equals_one_by_one_and_fused_is_normalised_concat(tiny_bac
 def test_shared_vision_pass_reuses_features_and_gives_the_same_actions(tiny_backbone):
     obs = make_observation(7)
     start = tiny_backbone.vision_forward_count
-    own, reused = tiny_backbone.predict_chunk("ep-own", obs)
-    assert not reused and tiny_backbone.vision_forward_count == start + 2  # one per camera
+    own = chunk(tiny_backbone, "ep-own", obs)
+    assert not own.reused_vision_features
+    assert tiny_backbone.vision_forward_count == start + 2  # one per camera
     tiny_backbone.embed([obs], ["ep-shared"])
     after_embed = tiny_backbone.vision_forward_count
     assert after_embed == start + 4
-    shared, reused = tiny_backbone.predict_chunk("ep-shared", obs)
-    assert reused
+    shared = chunk(tiny_backbone, "ep-shared", obs)
+    assert shared.reused_vision_features
     assert tiny_backbone.vision_forward_count == after_embed  # no second vision forward
-    assert shared.shape == (8, 7) and shared.dtype == np.float32
-    np.testing.assert_allclose(shared, own, rtol=1e-5, atol=1e-6)
+    assert shared.actions.shape == (8, 7) and shared.actions.dtype == np.float32
+    np.testing.assert_allclose(shared.actions, own.actions, rtol=1e-5, atol=1e-6)
     # Features are used once: the next chunk of that episode runs the vision encoder itself.
-    _, reused = tiny_backbone.predict_chunk("ep-shared", obs)
-    assert not reused and tiny_backbone.vision_forward_count == after_embed + 2
+    assert not chunk(tiny_backbone, "ep-shared", obs).reused_vision_features
+    assert tiny_backbone.vision_forward_count == after_embed + 2
 
 
 def test_batched_chunks_equal_one_by_one(tiny_backbone):
@@ -145,15 +147,15 @@ def test_features_are_not_reused_across_episodes_or_observations_or_after_reset(
     obs, other = make_observation(8), make_observation(9)
     assert observation_digest(obs) != observation_digest(other)
     tiny_backbone.embed([obs], ["ep-a"])
-    assert not tiny_backbone.predict_chunk("ep-b", obs)[1]
-    assert not tiny_backbone.predict_chunk("ep-a", other)[1]
+    assert not chunk(tiny_backbone, "ep-b", obs).reused_vision_features
+    assert not chunk(tiny_backbone, "ep-a", other).reused_vision_features
     tiny_backbone.reset_episode("ep-a")
-    assert not tiny_backbone.predict_chunk("ep-a", obs)[1]
+    assert not chunk(tiny_backbone, "ep-a", obs).reused_vision_features
 
 
 def test_chunks_depend_on_the_observation(tiny_backbone):
-    a, _ = tiny_backbone.predict_chunk("e", make_observation(10))
-    b, _ = tiny_backbone.predict_chunk("e", make_observation(11))
+    a = chunk(tiny_backbone, "e", make_observation(10)).actions
+    b = chunk(tiny_backbone, "e", make_observation(11)).actions
     assert np.isfinite(a).all() and not np.allclose(a, b)
 
 
@@ -162,10 +164,10 @@ def test_lerobot_backend_chunk_length(tiny_backbone):
     assert isinstance(backend, PolicyBackend)
     assert isinstance(backend.info, BackendInfo) and backend.info.chunk_length == 5
     obs = make_observation(12)
-    assert backend.predict_chunk("e", obs).shape == (5, 7)
-    assert backend.predict_chunk("e", obs, chunk_length=2).shape == (2, 7)
+    assert chunk(backend, "e", obs).actions.shape == (5, 7)
+    assert chunk(backend, "e", obs, chunk_length=2).actions.shape == (2, 7)
     with pytest.raises(ValueError, match="chunk_length"):
-        backend.predict_chunk("e", obs, chunk_length=6)
+        chunk(backend, "e", obs, chunk_length=6)
     with pytest.raises(ValueError, match="chunk_length"):
         LerobotPolicyBackend(tiny_backbone, chunk_length=9)
     backend.reset("e")
@@ -176,7 +178,7 @@ def test_missing_state_is_refused_by_the_policy_but_not_by_embed(tiny_backbone):
     obs.state = None
     assert tiny_backbone.embed([obs])[0].shape == (1, 32)
     with pytest.raises(ValueError, match="observation.state"):
-        tiny_backbone.predict_chunk("e", obs)
+        chunk(tiny_backbone, "e", obs)
 
 
 def test_think_on_random_weights_reports_a_parse_failure_with_raw_text(tiny_backbone):
@@ -215,8 +217,9 @@ def test_bf16_vlm_loads_and_serves(tiny_checkpoint):
     obs = make_observation(16)
     z_vis, z_text = bb.embed([obs], ["e"])
     assert z_vis.dtype == np.float32 and np.isfinite(z_vis).all() and np.isfinite(z_text).all()
-    actions, reused = bb.predict_chunk("e", obs)
-    assert reused and actions.shape == (8, 7) and np.isfinite(actions).all()
+    result = chunk(bb, "e", obs)
+    actions = result.actions
+    assert result.reused_vision_features and actions.shape == (8, 7) and np.isfinite(actions).all()
 
 
 def test_config_validation():
@@ -231,9 +234,10 @@ def test_the_chunks_z_vis_for_the_monitor_comes_from_the_shared_vision_pass(tiny
     tiny_backbone.embed([obs], ["ep-monitor"])
     z_embed = tiny_backbone.embed([obs])[0]
     before = tiny_backbone.vision_forward_count
-    _, reused, z_vis = tiny_backbone.predict_chunk_with_vision("ep-monitor", obs)
-    assert reused and tiny_backbone.vision_forward_count == before  # no second vision pass for the monitor
-    np.testing.assert_allclose(z_vis, z_embed, rtol=1e-5, atol=1e-6)
-    _, reused, own = tiny_backbone.predict_chunk_with_vision("ep-other", obs)
-    assert not reused and tiny_backbone.vision_forward_count == before + 2
-    np.testing.assert_allclose(own, z_embed, rtol=1e-4, atol=1e-5)
+    shared = chunk(tiny_backbone, "ep-monitor", obs, want_z_vis=True)
+    assert shared.reused_vision_features
+    assert tiny_backbone.vision_forward_count == before  # no second vision pass for the monitor
+    np.testing.assert_allclose(shared.z_vis, z_embed, rtol=1e-5, atol=1e-6)
+    own = chunk(tiny_backbone, "ep-other", obs, want_z_vis=True)
+    assert not own.reused_vision_features and tiny_backbone.vision_forward_count == before + 2
+    np.testing.assert_allclose(own.z_vis, z_embed, rtol=1e-4, atol=1e-5)

@@ -7,12 +7,17 @@ import grpc
 import numpy as np
 import pytest
 import torch
-from backbone_fixtures import check_batched_chunks_equal_one_by_one, checkpoint_cache_dir, make_observation
+from backbone_fixtures import (
+    check_batched_chunks_equal_one_by_one,
+    checkpoint_cache_dir,
+    chunk,
+    make_observation,
+)
 
 from att_wire.observation import observation_to_proto
 from att_wire.pb import policy_pb2, policy_pb2_grpc
 from att_wire.tensors import to_proto
-from backbone import BackboneConfig, RTCConditioning, RTCUnsupported, load_backbone
+from backbone import BackboneConfig, ChunkPredictor, RTCConditioning, RTCUnsupported, load_backbone
 from backbone.pi0 import Pi0Backbone
 from services.common.server import ServerConfig
 from services.policy.backend import LerobotPolicyBackend
@@ -31,7 +36,8 @@ def pi0(pi0_checkpoint):
 
 
 def test_info(pi0):
-    assert isinstance(pi0, Pi0Backbone)
+    assert isinstance(pi0, Pi0Backbone) and isinstance(pi0, ChunkPredictor)
+    assert pi0.capabilities.batches and pi0.capabilities.z_vis and not pi0.capabilities.rtc
     assert pi0.info.backbone_id == "pi0:fixture/tiny_pi0-v1"
     assert (pi0.info.vision_dim, pi0.info.text_dim, pi0.info.action_dim, pi0.info.state_dim) == (32, 64, 7, 8)
 
@@ -61,14 +67,14 @@ def test_z_vis_from_siglip_and_z_text_from_gemma(pi0):
 
 def test_shared_vision_pass_gives_the_same_actions(pi0):
     obs = make_observation(32)
-    own, reused = pi0.predict_chunk("own", obs)
-    assert not reused
+    own = chunk(pi0, "own", obs)
+    assert not own.reused_vision_features
     pi0.embed([obs], ["shared"])
     count = pi0.vision_forward_count
-    shared, reused = pi0.predict_chunk("shared", obs)
-    assert reused and pi0.vision_forward_count == count
-    np.testing.assert_allclose(shared, own, rtol=1e-5, atol=1e-6)
-    assert LerobotPolicyBackend(pi0, chunk_length=4).predict_chunk("x", obs).shape == (4, 7)
+    shared = chunk(pi0, "shared", obs)
+    assert shared.reused_vision_features and pi0.vision_forward_count == count
+    np.testing.assert_allclose(shared.actions, own.actions, rtol=1e-5, atol=1e-6)
+    assert chunk(LerobotPolicyBackend(pi0, chunk_length=4), "x", obs).actions.shape == (4, 7)
 
 
 def test_batched_chunks_equal_one_by_one(pi0):
@@ -86,7 +92,8 @@ def test_bf16_through_lerobot_pi0_dtype(pi0_checkpoint):
     assert paligemma.model.language_model.layers[0].mlp.gate_proj.weight.dtype == torch.bfloat16
     obs = make_observation(34)
     z_vis, z_text = bb.embed([obs], ["e"])
-    actions, reused = bb.predict_chunk("e", obs)
+    result = chunk(bb, "e", obs)
+    actions, reused = result.actions, result.reused_vision_features
     assert reused and np.isfinite(actions).all() and np.isfinite(z_text).all() and np.isfinite(z_vis).all()
 
 
@@ -96,7 +103,7 @@ def test_pi0_refuses_real_time_chunking_with_the_reason(pi0, pi0_checkpoint):
     obs = make_observation(40)
     prefix = np.zeros((4, pi0.action_dim), np.float32)
     with pytest.raises(RTCUnsupported, match="backbone 'pi0' has no real-time chunking here"):
-        pi0.predict_chunks_with_vision([""], [obs], [RTCConditioning(prefix, 1)])
+        chunk(pi0, "", obs, rtc=RTCConditioning(prefix, 1))
     config = PolicyServiceConfig(
         backbone=BackboneConfig(checkpoint=str(pi0_checkpoint)), server=ServerConfig(port=0)
     )

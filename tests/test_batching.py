@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 import grpc
 import numpy as np
 import pytest
-from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
+from backbone_fixtures import chunk, make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 
 from att_wire.observation import observation_to_proto
 from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc
@@ -180,7 +180,7 @@ def test_concurrent_embeds_run_as_one_pass_with_each_callers_rows(batched, tiny_
 def test_batched_chunks_reuse_the_shared_vision_pass_and_match_one_by_one(batched, tiny_backbone):
     _, embed, policy = batched
     obs = [make_observation(50 + i) for i in range(3)]
-    alone = [tiny_backbone.predict_chunk("", o)[0] for o in obs]
+    alone = [chunk(tiny_backbone, "", o).actions for o in obs]
     eids = [f"shared-{i}" for i in range(3)]
     for eid in eids:
         policy.Reset(policy_pb2.ResetRequest(episode_id=eid), timeout=10)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from backbone_fixtures import make_observation, tiny_checkpoint  # noqa: F401
+from backbone_fixtures import chunk, make_observation, tiny_checkpoint  # noqa: F401
 
 from backbone import BackboneConfig, check_device, load_backbone
 from services.common.config import parse_config
@@ -180,7 +180,7 @@ def test_cuda_embeddings_and_chunks_match_the_cpu(tiny_checkpoint: Path, exact_f
     for got, want in zip(cuda.embed(observations), cpu.embed(observations), strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(
-        cuda.predict_chunk("e", observations[0])[0], cpu.predict_chunk("e", observations[0])[0], atol=1e-3
+        chunk(cuda, "e", observations[0]).actions, chunk(cpu, "e", observations[0]).actions, atol=1e-3
     )
 
 
@@ -189,7 +189,7 @@ def test_bf16_runs_on_cuda(tiny_checkpoint: Path) -> None:
     bb = _load(tiny_checkpoint, "cuda", "bfloat16")
     assert bb.policy.model.vlm_with_expert.vlm.dtype == torch.bfloat16
     z_vis, z_text = bb.embed([make_observation(3)])
-    actions, _ = bb.predict_chunk("e", make_observation(3))
+    actions = chunk(bb, "e", make_observation(3)).actions
     assert z_vis.shape == (1, 32) and z_text.shape == (1, 64) and actions.shape == (8, 7)
     assert all(np.isfinite(a).all() for a in (z_vis, z_text, actions))
 
@@ -198,13 +198,14 @@ def test_bf16_runs_on_cuda(tiny_checkpoint: Path) -> None:
 def test_the_shared_vision_pass_holds_on_cuda(tiny_checkpoint: Path) -> None:
     bb = _load(tiny_checkpoint, "cuda")
     obs = make_observation(7)
-    own, reused = bb.predict_chunk("own", obs)
-    assert not reused
+    own = chunk(bb, "own", obs)
+    assert not own.reused_vision_features
     bb.embed([obs], ["shared"])
     after_embed = bb.vision_forward_count
-    shared, reused = bb.predict_chunk("shared", obs)
-    assert reused and bb.vision_forward_count == after_embed  # no second vision forward
-    np.testing.assert_allclose(shared, own, rtol=1e-4, atol=1e-5)
+    shared = chunk(bb, "shared", obs)
+    assert shared.reused_vision_features
+    assert bb.vision_forward_count == after_embed  # no second vision forward
+    np.testing.assert_allclose(shared.actions, own.actions, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.gpu

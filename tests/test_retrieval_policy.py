@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from att_wire.observation import DecodedObservation
+from backbone import ChunkRequest
 from services.policy.backend import PolicyBackend
 from services.policy.retrieval import RetrievalPolicyBackend
 
@@ -56,6 +57,14 @@ def obs_of(demo: Demo) -> DecodedObservation:
     )
 
 
+def next_actions(
+    backend: RetrievalPolicyBackend, episode_id: str, observation: DecodedObservation, chunk_length: int = 0
+) -> np.ndarray:
+    """One chunk: ``predict_chunks`` with a batch of one."""
+    [result] = backend.predict_chunks([ChunkRequest(episode_id, observation, chunk_length)])
+    return result.actions
+
+
 def test_seen_scene_returns_the_demonstrations_actions_in_chunks() -> None:
     lib = make_library()
     backend = RetrievalPolicyBackend(lib, pixel_embed, chunk_length=10)
@@ -63,7 +72,7 @@ def test_seen_scene_returns_the_demonstrations_actions_in_chunks() -> None:
     assert backend.info.action_dim == 7 and backend.info.chunk_length == 10
     target = lib[1]  # 28 actions
     backend.reset("ep")
-    chunks = [backend.predict_chunk("ep", obs_of(target)) for _ in range(4)]
+    chunks = [next_actions(backend, "ep", obs_of(target)) for _ in range(4)]
     assert all(c.shape == (10, 7) and c.dtype == np.float32 for c in chunks)
     played = np.concatenate(chunks)
     np.testing.assert_array_equal(played[:28], target.actions)
@@ -83,18 +92,18 @@ def test_open_loop_ignores_later_observations_and_reset_restarts() -> None:
 
     backend = RetrievalPolicyBackend(lib, counting, chunk_length=5)
     n_library_calls = len(calls)
-    first = backend.predict_chunk("a", obs_of(lib[2]))
+    first = next_actions(backend, "a", obs_of(lib[2]))
     # Later observations look like another demonstration: still the first match, next actions.
-    second = backend.predict_chunk("a", obs_of(lib[0]), chunk_length=3)
+    second = next_actions(backend, "a", obs_of(lib[0]), chunk_length=3)
     np.testing.assert_array_equal(first, lib[2].actions[:5])
     np.testing.assert_array_equal(second, lib[2].actions[5:8])
     assert len(calls) == n_library_calls + 1  # one lookup per episode
     backend.reset("a")
-    np.testing.assert_array_equal(backend.predict_chunk("a", obs_of(lib[0])), lib[0].actions[:5])
+    np.testing.assert_array_equal(next_actions(backend, "a", obs_of(lib[0])), lib[0].actions[:5])
     # Episodes are independent.
-    np.testing.assert_array_equal(backend.predict_chunk("b", obs_of(lib[2])), lib[2].actions[:5])
+    np.testing.assert_array_equal(next_actions(backend, "b", obs_of(lib[2])), lib[2].actions[:5])
     with pytest.raises(ValueError, match="chunk_length"):
-        backend.predict_chunk("b", obs_of(lib[2]), chunk_length=6)
+        next_actions(backend, "b", obs_of(lib[2]), chunk_length=6)
 
 
 def test_vision_fn_sends_each_chunks_z_vis_through_the_policy_core() -> None:
@@ -112,18 +121,18 @@ def test_vision_fn_sends_each_chunks_z_vis_through_the_policy_core() -> None:
     plain = PolicyCore(RetrievalPolicyBackend(lib, pixel_embed, chunk_length=5))
     watched = PolicyCore(RetrievalPolicyBackend(lib, pixel_embed, chunk_length=5, vision_fn=vision))
     for step, later in enumerate((lib[2], lib[0], lib[1])):
-        actions, reused, z_vis = watched.predict_chunk_with_vision("ep", obs_of(later))
-        expected, _ = plain.predict_chunk("ep", obs_of(later))
-        np.testing.assert_array_equal(actions, expected)
-        assert not reused and z_vis.shape == (1, 48)
-        np.testing.assert_allclose(z_vis, pixel_embed([obs_of(later)])[:, :48])
+        got = watched.predict_chunk(ChunkRequest("ep", obs_of(later), want_z_vis=True))
+        expected = plain.predict_chunk(ChunkRequest("ep", obs_of(later))).actions
+        np.testing.assert_array_equal(got.actions, expected)
+        assert not got.reused_vision_features and got.z_vis.shape == (1, 48)
+        np.testing.assert_allclose(got.z_vis, pixel_embed([obs_of(later)])[:, :48])
         assert len(seen) == step + 1  # one vision pass per chunk
-    assert plain.predict_chunk_with_vision("other", obs_of(lib[0]))[2] is None
+    assert plain.predict_chunk(ChunkRequest("other", obs_of(lib[0]), want_z_vis=True)).z_vis is None
     broken = PolicyCore(
         RetrievalPolicyBackend(lib, pixel_embed, vision_fn=lambda obs: np.full((1, 4), np.nan, np.float32))
     )
     with pytest.raises(ValueError, match="vision_fn"):
-        broken.predict_chunk_with_vision("ep", obs_of(lib[0]))
+        broken.predict_chunk(ChunkRequest("ep", obs_of(lib[0]), want_z_vis=True))
 
 
 def test_shifted_scene_still_follows_the_nearest_memory() -> None:
@@ -131,7 +140,7 @@ def test_shifted_scene_still_follows_the_nearest_memory() -> None:
     backend = RetrievalPolicyBackend(lib, pixel_embed, chunk_length=8)
     shifted = obs_of(lib[0])
     shifted.images["image"] = np.roll(shifted.images["image"], 9, axis=1)  # objects moved
-    chunk = backend.predict_chunk("s", shifted)
+    chunk = next_actions(backend, "s", shifted)
     m = backend.match("s")
     assert m is not None and m.demo_index == 0 and m.similarity < 0.999
     np.testing.assert_array_equal(chunk, lib[0].actions[:8])
@@ -142,7 +151,7 @@ def test_query_at_another_resolution_maps_onto_the_library_size() -> None:
     backend = RetrievalPolicyBackend(lib, pixel_embed, chunk_length=4)
     big = obs_of(lib[2])
     big.images = {k: np.repeat(np.repeat(v, 2, axis=0), 2, axis=1) for k, v in big.images.items()}  # 64x64
-    backend.predict_chunk("r", big)
+    next_actions(backend, "r", big)
     m = backend.match("r")
     assert m is not None and m.demo_index == 2 and m.similarity > 0.99
 
@@ -159,7 +168,7 @@ def test_bad_library_and_observation_name_the_field() -> None:
         RetrievalPolicyBackend(lib, lambda obs: np.full((len(obs), 4), np.nan, np.float32))
     backend = RetrievalPolicyBackend(lib, pixel_embed)
     with pytest.raises(ValueError, match="observation.images"):
-        backend.predict_chunk("x", DecodedObservation({"image": lib[0].first_images["image"]}, None, "hi"))
+        next_actions(backend, "x", DecodedObservation({"image": lib[0].first_images["image"]}, None, "hi"))
 
 
 @pytest.mark.slow
@@ -201,7 +210,7 @@ def test_recorded_demonstration_replays_to_success_in_libero(tmp_path) -> None:
         env.reset(0)
         done = success = False
         while not done:
-            for a in backend.predict_chunk("e", query):  # open loop: later observations are not looked at
+            for a in next_actions(backend, "e", query):  # open loop: later observations are not looked at
                 _, success, done = env.step(a)
                 if done:
                     break

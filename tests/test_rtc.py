@@ -11,12 +11,12 @@ from __future__ import annotations
 import grpc
 import numpy as np
 import pytest
-from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
+from backbone_fixtures import chunk, make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 
 from att_wire.observation import observation_to_proto
 from att_wire.pb import policy_pb2, policy_pb2_grpc
 from att_wire.tensors import from_proto, to_proto
-from backbone import BackboneConfig, RTCConditioning
+from backbone import BackboneConfig, ChunkRequest, RTCConditioning
 from services.common.server import ServerConfig
 from services.policy.backend import LerobotPolicyBackend
 from services.policy.server import PolicyServiceConfig, build_policy_server
@@ -28,11 +28,11 @@ def _seam(chunk: np.ndarray, leftover: np.ndarray, n: int) -> float:
 
 
 def test_rtc_chunk_follows_the_leftover_more_closely_than_without(tiny_backbone):
-    previous = tiny_backbone.predict_chunk("", make_observation(90))[0]
+    previous = chunk(tiny_backbone, "", make_observation(90)).actions
     leftover, delay = previous[3:], 2  # 3 executed when the next observation was taken, 2 more meanwhile
     obs = make_observation(91)
-    plain = tiny_backbone.predict_chunk("", obs)[0]
-    rtc = tiny_backbone.predict_chunks_with_vision([""], [obs], [RTCConditioning(leftover, delay)])[0][0]
+    plain = chunk(tiny_backbone, "", obs).actions
+    rtc = chunk(tiny_backbone, "", obs, rtc=RTCConditioning(leftover, delay)).actions
     assert rtc.shape == plain.shape
     h = len(leftover)
     # Measured (noise_seed 0): committed seam ~1e-7 with RTC vs ~0.6 without; whole leftover ~0.16 vs ~0.5.
@@ -44,17 +44,19 @@ def test_rtc_chunk_follows_the_leftover_more_closely_than_without(tiny_backbone)
 
 
 def test_batched_rows_with_mixed_conditioning_equal_each_row_alone(tiny_backbone):
-    previous = tiny_backbone.predict_chunk("", make_observation(92))[0]
+    previous = chunk(tiny_backbone, "", make_observation(92)).actions
     obs = [make_observation(93 + i) for i in range(3)]
     rtc = [RTCConditioning(previous[2:], 1), None, RTCConditioning(previous[4:], 3)]
-    together = tiny_backbone.predict_chunks_with_vision(["a", "b", "c"], obs, rtc)
+    together = tiny_backbone.predict_chunks(
+        [ChunkRequest(e, o, rtc=r) for e, o, r in zip(["a", "b", "c"], obs, rtc, strict=True)]
+    )
     for i in range(3):
-        alone = tiny_backbone.predict_chunks_with_vision([""], [obs[i]], [rtc[i]])[0][0]
-        np.testing.assert_allclose(together[i][0], alone, rtol=1e-4, atol=1e-5)
+        alone = chunk(tiny_backbone, "", obs[i], rtc=rtc[i]).actions
+        np.testing.assert_allclose(together[i].actions, alone, rtol=1e-4, atol=1e-5)
 
 
 def test_bad_conditioning_names_the_field(tiny_backbone):
-    obs = [make_observation(96)]
+    obs = make_observation(96)
     a = tiny_backbone.action_dim
     cases = [
         (RTCConditioning(np.zeros((3, a + 1), np.float32), 0), "rtc[0].prefix: must be float (H >= 1, 7)"),
@@ -64,7 +66,7 @@ def test_bad_conditioning_names_the_field(tiny_backbone):
     ]
     for rtc, message in cases:
         with pytest.raises(ValueError) as err:
-            tiny_backbone.predict_chunks_with_vision([""], obs, [rtc])
+            chunk(tiny_backbone, "", obs, rtc=rtc)
         assert str(err.value).startswith(message)
 
 
@@ -95,7 +97,7 @@ def test_policy_service_conditions_on_the_wire_prefix(policy, tiny_backbone):
     obs = make_observation(98)
     leftover = np.array(previous[3:])
     got = from_proto(policy.PredictChunk(_request(obs, leftover, 2), timeout=60).actions, "a")
-    want = tiny_backbone.predict_chunks_with_vision([""], [obs], [RTCConditioning(leftover, 2)])[0][0]
+    want = chunk(tiny_backbone, "", obs, rtc=RTCConditioning(leftover, 2)).actions
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
     a = tiny_backbone.action_dim
     bad = [

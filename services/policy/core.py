@@ -1,18 +1,15 @@
-"""Policy service logic (no grpc): request checks around a PolicyBackend, and the backend factory."""
+"""Policy service logic (no grpc): request checks around a PolicyBackend, and dynamic batching of its chunks."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from backbone import RTCConditioning, RTCUnsupported
+from backbone import ChunkRequest, ChunkResult, RTCUnsupported, resolve_chunk_length
 from services.common.batching import BatchingConfig, DynamicBatcher
-from services.policy.backend import PolicyBackend, resolve_chunk_length
-
-if TYPE_CHECKING:
-    from att_wire.observation import DecodedObservation
+from services.policy.backend import PolicyBackend
 
 MAX_EPISODE_ID_CHARS = 256
 
@@ -25,15 +22,9 @@ def check_episode_id(episode_id: str, field: str = "episode_id") -> str:
     return episode_id
 
 
-# One PredictChunk as the batcher holds it: episode id, observation, actions wanted, RTC conditioning or None.
-_ChunkItem = tuple[str, "DecodedObservation", int, "RTCConditioning | None"]
-# What it gives each caller: actions (T, action_dim), vision features reused, z_vis (1, D_v) or None.
-_ChunkResult = tuple[np.ndarray, bool, "np.ndarray | None"]
-
-
 class PolicyCore:
-    """With ``batching`` on and a backend that predicts several chunks in one pass (``predict_chunks_with_vision``),
-    concurrent PredictChunk calls run as one forward pass (services/common/batching.py)."""
+    """With ``batching`` on and a backend that batches (``capabilities.batches``), concurrent PredictChunk calls
+    run as one forward pass (services/common/batching.py)."""
 
     def __init__(
         self,
@@ -42,79 +33,46 @@ class PolicyCore:
         on_batch: Callable[[int], None] | None = None,
     ):
         self.backend = backend
-        self.batcher: DynamicBatcher[_ChunkItem, _ChunkResult] | None = None
-        batched = getattr(backend, "predict_chunks_with_vision", None)
-        if batching is not None and batching.enabled and batched is not None:
+        self.batcher: DynamicBatcher[ChunkRequest, ChunkResult] | None = None
+        if batching is not None and batching.enabled and backend.capabilities.batches:
             self.batcher = DynamicBatcher(self._predict_batch, batching, name="policy", on_batch=on_batch)
 
     def reset(self, episode_id: str) -> None:
         self.backend.reset(check_episode_id(episode_id))
 
-    def predict_chunk(
-        self,
-        episode_id: str,
-        observation: DecodedObservation,
-        chunk_length: int = 0,
-        timeout_s: float | None = None,
-    ) -> tuple[np.ndarray, bool]:
-        """(actions float32 (T, action_dim), whether vision features were reused from an Embed pass).
+    def predict_chunk(self, request: ChunkRequest, timeout_s: float | None = None) -> ChunkResult:
+        """The request's chunk (float32 (T, action_dim), T its chunk length or the backend's), checked, with
+        whether its vision features were reused from an Embed pass and, when wanted, the observation's z_vis
+        (1, D_v) from the chunk's own vision features (None when the backend has no VLM): what the gateway's
+        run-time monitor scores. RTCUnsupported, with the backend's reason, for ``rtc`` it cannot do.
 
         ``timeout_s``: the caller's time left; past it, a call still queued for a batch is dropped."""
-        actions, reused, _ = self.predict_chunk_with_vision(episode_id, observation, chunk_length, timeout_s)
-        return actions, reused
-
-    def predict_chunk_with_vision(
-        self,
-        episode_id: str,
-        observation: DecodedObservation,
-        chunk_length: int = 0,
-        timeout_s: float | None = None,
-        rtc: RTCConditioning | None = None,
-    ) -> _ChunkResult:
-        """``predict_chunk`` and the observation's z_vis (1, D_v) from the chunk's own vision features (None
-        when the backend has no VLM): what the gateway's run-time monitor scores. ``rtc``: condition the chunk
-        on the committed actions (RTCUnsupported when the backend cannot)."""
-        check_episode_id(episode_id)
-        n = resolve_chunk_length(chunk_length, self.backend.info.chunk_length)
-        if rtc is not None:
-            refusal = self.rtc_refusal()
-            if refusal:
-                raise RTCUnsupported(refusal)
+        check_episode_id(request.episode_id)
+        resolve_chunk_length(request.chunk_length, self.backend.info.chunk_length)
+        capabilities = self.backend.capabilities
+        if request.rtc is not None and not capabilities.rtc:
+            raise RTCUnsupported(capabilities.rtc_refusal)
         if self.batcher is not None:
-            return self.batcher.submit((episode_id, observation, n, rtc), timeout_s)
-        z_vis = None
-        with_vision = getattr(self.backend, "predict_chunk_with_vision", None)
-        traced = getattr(self.backend, "predict_chunk_traced", None)
-        if rtc is not None and with_vision is not None:
-            actions, reused, z_vis = with_vision(episode_id, observation, n, rtc=rtc)
-        elif with_vision is not None:
-            actions, reused, z_vis = with_vision(episode_id, observation, n)
-        elif traced is not None:
-            actions, reused = traced(episode_id, observation, n)
-        else:
-            actions, reused = self.backend.predict_chunk(episode_id, observation, n), False
-        return self._checked(actions), reused, z_vis
+            return self.batcher.submit(request, timeout_s)
+        result = self._predict_batch([request])[0]
+        if isinstance(result, BaseException):
+            raise result
+        return result
 
-    def rtc_refusal(self) -> str:
-        """Why this policy cannot do real-time chunking ("" when it can)."""
-        refusal = getattr(self.backend, "rtc_refusal", None)
-        if refusal is None:
-            return f"policy backend {self.backend.info.backbone_id!r} has no real-time chunking"
-        return str(refusal())
-
-    def _predict_batch(self, items: list[_ChunkItem]) -> list[_ChunkResult | BaseException]:
-        rtc = [r for _, _, _, r in items]
-        chunks = self.backend.predict_chunks_with_vision(  # type: ignore[attr-defined]
-            [eid for eid, _, _, _ in items],
-            [obs for _, obs, _, _ in items],
-            **({"rtc": rtc} if any(r is not None for r in rtc) else {}),
-        )
-        results: list[_ChunkResult | BaseException] = []
-        for (_, _, n, _), (actions, reused, z_vis) in zip(items, chunks, strict=True):
+    def _predict_batch(self, requests: list[ChunkRequest]) -> list[ChunkResult | BaseException]:
+        chunks = self.backend.predict_chunks(requests)
+        if len(chunks) != len(requests):
+            raise RuntimeError(f"backend returned {len(chunks)} chunks for {len(requests)} requests")
+        results: list[ChunkResult | BaseException] = []
+        for result in chunks:
             try:
-                results.append((self._checked(np.asarray(actions)[:n]), reused, z_vis))
+                actions = self._checked(result.actions)
             except RuntimeError as exc:
                 results.append(exc)
+                continue
+            results.append(
+                result if actions is result.actions else dataclasses.replace(result, actions=actions)
+            )
         return results
 
     def _checked(self, actions: np.ndarray) -> np.ndarray:

@@ -32,7 +32,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from services.policy.backend import BackendInfo, resolve_chunk_length
+from backbone import ChunkCapabilities, ChunkRequest, ChunkResult, RTCUnsupported, resolve_chunk_length
+from services.policy.backend import BackendInfo
 
 if TYPE_CHECKING:
     from att_wire.observation import DecodedObservation
@@ -91,8 +92,8 @@ class RetrievalPolicyBackend:
         backbone_id: identity of the embedding model the keys come from.
         max_episodes: episodes whose match is kept (LRU).
         batch_size: observations per embed_fn call while keying the library.
-        vision_fn: maps DecodedObservations to (B, Dv) z_vis (the service passes the backbone's); with it,
-            :meth:`predict_chunk_with_vision` sends each chunk's observation's z_vis for the run-time monitor.
+        vision_fn: maps DecodedObservations to (B, Dv) z_vis (the service passes the backbone's); with it, a
+            request that wants z_vis gets its observation's, for the run-time monitor.
     """
 
     def __init__(
@@ -158,6 +159,12 @@ class RetrievalPolicyBackend:
             action_dim=ACTION_DIM,
             chunk_length=int(chunk_length),
         )
+        # One lookup or replay per request: nothing to gain from batching them.
+        self.capabilities = ChunkCapabilities(
+            batches=False,
+            z_vis=vision_fn is not None,
+            rtc_refusal=f"policy backend {backbone_id!r} has no real-time chunking",
+        )
         logger.info(
             "retrieval library: %d demonstrations, keys %s", len(self.demonstrations), self.keys_.shape
         )
@@ -203,10 +210,17 @@ class RetrievalPolicyBackend:
         with self._lock:
             self._episodes.pop(episode_id, None)
 
-    def predict_chunk(
-        self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
-    ) -> np.ndarray:
-        n = resolve_chunk_length(chunk_length, self.info.chunk_length)
+    def predict_chunks(self, requests: Sequence[ChunkRequest]) -> list[ChunkResult]:
+        """Each request's next actions of its episode's demonstration, nothing reused, and when wanted (and a
+        ``vision_fn`` is given) the observation's z_vis (1, Dv). Open-loop replay needs no vision after the first
+        chunk: that pass is the monitor's."""
+        return [self._predict(r) for r in requests]
+
+    def _predict(self, request: ChunkRequest) -> ChunkResult:
+        if request.rtc is not None:
+            raise RTCUnsupported(self.capabilities.rtc_refusal)
+        episode_id, observation = request.episode_id, request.observation
+        n = resolve_chunk_length(request.chunk_length, self.info.chunk_length)
         with self._lock:
             ep = self._episodes.get(episode_id)
         if ep is None:
@@ -228,20 +242,13 @@ class RetrievalPolicyBackend:
             # Past the demonstration: no motion, gripper 0 keeps LIBERO's gripper command where it was.
             hold = np.zeros((n - len(chunk), ACTION_DIM), dtype=np.float32)
             chunk = np.concatenate([chunk, hold])
-        return np.ascontiguousarray(chunk, dtype=np.float32)
-
-    def predict_chunk_with_vision(
-        self, episode_id: str, observation: DecodedObservation, chunk_length: int | None = None
-    ) -> tuple[np.ndarray, bool, np.ndarray | None]:
-        """``predict_chunk``, nothing reused, and the observation's z_vis (1, Dv) from ``vision_fn`` (None
-        without one). Open-loop replay needs no vision after the first chunk: this pass is the monitor's."""
-        chunk = self.predict_chunk(episode_id, observation, chunk_length)
-        if self.vision_fn is None:
-            return chunk, False, None
+        chunk = np.ascontiguousarray(chunk, dtype=np.float32)
+        if not request.want_z_vis or self.vision_fn is None:
+            return ChunkResult(chunk)
         z_vis = np.asarray(self.vision_fn([observation]), dtype=np.float32)
         if z_vis.ndim != 2 or z_vis.shape[0] != 1 or not np.isfinite(z_vis).all():
             raise ValueError(f"vision_fn: must return one finite row (1, Dv), got shape {z_vis.shape}")
-        return chunk, False, z_vis
+        return ChunkResult(chunk, z_vis=z_vis)
 
 
 def fused_embed_fn(backbone: Any) -> EmbedFn:

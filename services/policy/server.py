@@ -13,7 +13,7 @@ from att_wire.observation import ObservationSpec, observation_from_proto
 from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
 from att_wire.tensors import from_proto, to_proto
-from backbone import BackboneConfig, RTCConditioning, RTCUnsupported
+from backbone import BackboneConfig, ChunkRequest, RTCConditioning, RTCUnsupported
 from services.common.batching import BATCHING_SERVER_WORKERS, BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
 from services.common.messages import backbone_info_to_proto
@@ -104,13 +104,17 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             raise ValueError("observation: is required")
         observation = observation_from_proto(request.observation, self.spec, field="observation")
         rtc = self._rtc(request)
-        actions, reused, z_vis = self.core.predict_chunk_with_vision(
-            request.episode_id, observation, int(request.chunk_length), context.time_remaining(), rtc
-        )
+        # z_vis whenever the backend can give it: the gateway's run-time monitor scores it.
+        want_z_vis = self.core.backend.capabilities.z_vis
+        chunk = ChunkRequest(request.episode_id, observation, int(request.chunk_length), rtc, want_z_vis)
+        result = self.core.predict_chunk(chunk, context.time_remaining())
+        reused = result.reused_vision_features
         self.chunks.labels("shared" if reused else "own").inc()
-        response = policy_pb2.PredictChunkResponse(actions=to_proto(actions), reused_vision_features=reused)
-        if z_vis is not None:
-            response.z_vis.CopyFrom(to_proto(np.asarray(z_vis, dtype=np.float32).reshape(1, -1)))
+        response = policy_pb2.PredictChunkResponse(
+            actions=to_proto(result.actions), reused_vision_features=reused
+        )
+        if result.z_vis is not None:
+            response.z_vis.CopyFrom(to_proto(np.asarray(result.z_vis, dtype=np.float32).reshape(1, -1)))
         return response
 
     def _rtc(self, request: policy_pb2.PredictChunkRequest) -> RTCConditioning | None:
