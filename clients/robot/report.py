@@ -19,7 +19,6 @@ OOD) and mode, as in the paper:
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -27,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from clients import report
 
 STORE_FILE = "episodes.jsonl"
 STORE_VERSION = 1
@@ -120,27 +121,14 @@ class RobotEpisodeStore:
 
 
 @dataclass
-class ModeStats:
-    episodes: int = 0
-    errored: int = 0
-    successes: int = 0
+class ModeStats(report.ModeStats):
     trials: int = 0
-    sr_mean: float | None = None  # %
-    sr_std: float | None = None  # %
-    t_inf_mean_s: float | None = None
-    ttfa_mean_s: float | None = None
     model_mean_s: float | None = None
 
 
 @dataclass
-class RoutedStats(ModeStats):
-    act: int = 0
-    act_through_think: int = 0
-    abstain: int = 0
-    abstain_through_think: int = 0
-    prevented_failures: int | None = None
-    abstain_on_baseline_success: int | None = None
-    paired_with_baseline: int = 0
+class RoutedStats(ModeStats, report.RoutedCounts):
+    pass
 
 
 @dataclass
@@ -152,26 +140,14 @@ class RegimeRow:
     paper: Mapping[str, float] = field(default_factory=dict)
 
 
-def _mean(values: Sequence[float]) -> float | None:
-    return float(np.mean(values)) if len(values) else None
-
-
 def _fill(stats: ModeStats, episodes: list[RobotEpisode]) -> None:
     counted = [e for e in episodes if e.errored or e.decision != "act" or e.success is not None]
-    stats.episodes = len(counted)
-    stats.errored = sum(e.errored for e in counted)
-    stats.successes = sum(bool(e.success) and not e.errored for e in counted)
-    by_trial: dict[int, list[RobotEpisode]] = {}
-    for e in counted:
-        by_trial.setdefault(e.trial, []).append(e)
-    rates = [100.0 * sum(bool(e.success) and not e.errored for e in es) / len(es) for es in by_trial.values()]
+    rates = list(report.count_outcomes(stats, counted, lambda e: e.trial).values())
     stats.trials = len(rates)
     stats.sr_mean = float(np.mean(rates)) if rates else None
     stats.sr_std = float(np.std(rates, ddof=1)) if len(rates) > 1 else None
-    ok = [e for e in episodes if not e.errored]
-    stats.t_inf_mean_s = _mean([e.inference_s for e in ok if e.inference_s is not None])
-    stats.ttfa_mean_s = _mean([e.ttfa_s for e in ok if e.ttfa_s is not None])
-    stats.model_mean_s = _mean([e.model_s for e in ok])
+    report.fill_times(stats, episodes)
+    stats.model_mean_s = report.mean([e.model_s for e in episodes if not e.errored])
 
 
 def build_report(episodes: Iterable[RobotEpisode]) -> list[RegimeRow]:
@@ -195,21 +171,9 @@ def build_report(episodes: Iterable[RobotEpisode]) -> list[RegimeRow]:
             rs = RoutedStats()
             _fill(rs, of["routed"])
             ok = [e for e in of["routed"] if not e.errored]
-            for e in ok:
-                if e.decision == "act":
-                    rs.act += 1
-                    rs.act_through_think += int(e.through_think)
-                elif e.decision == "abstain":
-                    rs.abstain += 1
-                    rs.abstain_through_think += int(e.through_think)
+            report.count_decisions(rs, ok)
             paired = [(e, baseline_by_pair[e.pair_key]) for e in ok if e.pair_key in baseline_by_pair]
-            paired = [(e, b) for e, b in paired if b.success is not None]
-            rs.paired_with_baseline = len(paired)
-            if paired:
-                rs.prevented_failures = sum(e.decision == "abstain" and not b.success for e, b in paired)
-                rs.abstain_on_baseline_success = sum(
-                    e.decision == "abstain" and bool(b.success) for e, b in paired
-                )
+            report.count_against_baseline(rs, [(e, b) for e, b in paired if b.success is not None])
             row.routed = rs
         if row.baseline and row.routed and row.baseline.ttfa_mean_s is not None:
             if row.routed.ttfa_mean_s is not None:
@@ -218,11 +182,8 @@ def build_report(episodes: Iterable[RobotEpisode]) -> list[RegimeRow]:
     return rows
 
 
-def _fmt(value: float | None, digits: int = 1) -> str:
-    return "–" if value is None or math.isnan(value) else f"{value:.{digits}f}"
-
-
 def _sr(stats: ModeStats | None) -> str:
+    """SR mean ± std (no std from one trial), with the episodes counted and the errored ones among them."""
     if stats is None or stats.sr_mean is None:
         return "–"
     std = f" ± {stats.sr_std:.1f}" if stats.sr_std is not None else ""
@@ -246,10 +207,10 @@ def to_markdown(rows: Sequence[RegimeRow], title: str = "Real-robot evaluation (
         )
         pf = "–" if o is None or o.prevented_failures is None else f"{o.prevented_failures} of {o.abstain}"
         lines.append(
-            f"| {REGIME_NAMES[r.regime]} | {_sr(b)} | {_fmt(b.t_inf_mean_s if b else None)} "
-            f"| {_fmt(b.ttfa_mean_s if b else None, 3)} | {_sr(o)} | {pf} | {decisions} "
-            f"| {_fmt(o.t_inf_mean_s if o else None)} | {_fmt(o.ttfa_mean_s if o else None, 3)} "
-            f"| {_fmt(r.ttfa_overhead_s, 3)} |"
+            f"| {REGIME_NAMES[r.regime]} | {_sr(b)} | {report.fmt(b.t_inf_mean_s if b else None, 1)} "
+            f"| {report.fmt(b.ttfa_mean_s if b else None, 3)} | {_sr(o)} | {pf} | {decisions} "
+            f"| {report.fmt(o.t_inf_mean_s if o else None, 1)} | {report.fmt(o.ttfa_mean_s if o else None, 3)} "
+            f"| {report.fmt(r.ttfa_overhead_s, 3)} |"
         )
     lines += [
         "",
@@ -280,9 +241,6 @@ def write_report(store: RobotEpisodeStore, out_dir: str | Path | None = None) ->
     rows = build_report(store.episodes())
     if not rows:
         raise ValueError(f"store: {store.path} holds no episodes")
-    out = Path(out_dir) if out_dir is not None else store.directory
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"markdown": out / "report.md", "json": out / "report.json"}
-    paths["markdown"].write_text(to_markdown(rows), encoding="utf-8")
-    paths["json"].write_text(json.dumps(to_json_dict(rows), indent=2, sort_keys=True), encoding="utf-8")
-    return paths
+    return report.write_report_files(
+        out_dir if out_dir is not None else store.directory, to_markdown(rows), to_json_dict(rows)
+    )

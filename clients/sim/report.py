@@ -20,9 +20,7 @@ when more than one suite ran, and one row over everything (suite and variant ``a
 
 from __future__ import annotations
 
-import csv
 import json
-import math
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from clients import report
 from clients.sim.records import EpisodeRecord
 
 SUITE_NAMES = {
@@ -48,35 +47,21 @@ VARIANT_ORDER = ("base", "object", "swap", "lan", "task")
 
 
 @dataclass
-class ModeStats:
-    episodes: int = 0
-    errored: int = 0
-    successes: int = 0
+class ModeStats(report.ModeStats):
     seeds: int = 0
-    sr_mean: float | None = None  # %
-    sr_std: float | None = None  # %
     sr_per_seed: dict[str, float] = field(default_factory=dict)
-    t_inf_mean_s: float | None = None
-    ttfa_mean_s: float | None = None
     steps_mean: float | None = None
 
 
 @dataclass
-class RoutedStats(ModeStats):
-    act: int = 0
-    act_through_think: int = 0
-    abstain: int = 0
-    abstain_through_think: int = 0
-    prevented_failures: int | None = None
-    abstain_on_baseline_success: int | None = None  # unnecessary abstentions
-    paired_with_baseline: int = 0
+class RoutedStats(ModeStats, report.RoutedCounts):
     ttfa_act_mean_s: float | None = None  # Act straight away
     ttfa_think_mean_s: float | None = None  # Act reached through Think
     steps_saved: int = 0
     time_saved_s: float | None = None  # vs the baseline run of the same episodes
     # steps_saved x the run's mean time per executed step: an estimate where no baseline was run
     time_saved_est_s: float | None = None
-    # The gateway's run-time monitor (issue #16): acted episodes it stopped, of those the ones whose baseline
+    # The gateway's run-time monitor: acted episodes it stopped, of those the ones whose baseline
     # run failed (caught) or succeeded (stopped needlessly), and the env steps the stops saved.
     monitor_stopped: int = 0
     monitor_failures_caught: int | None = None
@@ -94,30 +79,15 @@ class ReportRow:
     ttfa_overhead_think_s: float | None = None  # routed TTFA (Act through Think) - baseline TTFA
 
 
-def _mean(values: Sequence[float]) -> float | None:
-    return float(np.mean(values)) if len(values) else None
-
-
 def _fill_common(stats: ModeStats, recs: list[EpisodeRecord]) -> None:
-    stats.episodes = len(recs)
-    stats.errored = sum(r.errored for r in recs)
-    stats.successes = sum(bool(r.success) and not r.errored for r in recs)
-    by_seed: dict[int, list[EpisodeRecord]] = {}
-    for r in recs:
-        by_seed.setdefault(r.seed, []).append(r)
-    rates = {
-        s: 100.0 * sum(bool(r.success) and not r.errored for r in rs) / len(rs)
-        for s, rs in sorted(by_seed.items())
-    }
+    rates = dict(sorted(report.count_outcomes(stats, recs, lambda r: r.seed).items()))
     stats.seeds = len(rates)
     stats.sr_per_seed = {str(s): v for s, v in rates.items()}
     vals = list(rates.values())
     stats.sr_mean = float(np.mean(vals)) if vals else None
     stats.sr_std = float(np.std(vals, ddof=1)) if len(vals) > 1 else (0.0 if vals else None)
-    ok = [r for r in recs if not r.errored]
-    stats.t_inf_mean_s = _mean([r.inference_s for r in ok if r.inference_s is not None])
-    stats.ttfa_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None])
-    stats.steps_mean = _mean([float(r.steps) for r in ok])
+    report.fill_times(stats, recs)
+    stats.steps_mean = report.mean([float(r.steps) for r in recs if not r.errored])
 
 
 def _order(key: tuple[str, str]) -> tuple[int, str, int, str]:
@@ -153,27 +123,21 @@ def _row(
         rs = RoutedStats()
         _fill_common(rs, routed)
         ok = [r for r in routed if not r.errored]
-        for r in ok:
-            if r.decision == "act":
-                rs.act += 1
-                rs.act_through_think += int(r.through_think)
-            elif r.decision == "abstain":
-                rs.abstain += 1
-                rs.abstain_through_think += int(r.through_think)
+        report.count_decisions(rs, ok)
         rs.steps_saved = sum(r.saved_steps for r in ok if r.decision == "abstain")
         rs.time_saved_est_s = rs.steps_saved * s_per_step if s_per_step is not None else None
-        rs.ttfa_act_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and not r.through_think])
-        rs.ttfa_think_mean_s = _mean([r.ttfa_s for r in ok if r.ttfa_s is not None and r.through_think])
+        rs.ttfa_act_mean_s = report.mean(
+            [r.ttfa_s for r in ok if r.ttfa_s is not None and not r.through_think]
+        )
+        rs.ttfa_think_mean_s = report.mean([r.ttfa_s for r in ok if r.ttfa_s is not None and r.through_think])
         # PF and time saved need the baseline of the same episode, and a baseline that did not error.
         paired = [
             (r, baseline_by_pair[r.pair_key])
             for r in ok
             if r.pair_key in baseline_by_pair and not baseline_by_pair[r.pair_key].errored
         ]
-        rs.paired_with_baseline = len(paired)
+        report.count_against_baseline(rs, paired)
         if paired:
-            rs.prevented_failures = sum(r.decision == "abstain" and not b.success for r, b in paired)
-            rs.abstain_on_baseline_success = sum(r.decision == "abstain" and b.success for r, b in paired)
             saved = [
                 b.inference_s - r.inference_s
                 for r, b in paired
@@ -288,14 +252,8 @@ def totals(rows: Sequence[ReportRow]) -> dict[str, Any]:
 # Output
 
 
-def _fmt(value: float | None, digits: int = 2) -> str:
-    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
-
-
 def _sr(stats: ModeStats | None) -> str:
-    if stats is None or stats.sr_mean is None:
-        return "–"
-    return f"{stats.sr_mean:.2f} ± {_fmt(stats.sr_std)}"
+    return "–" if stats is None else report.sr_text(stats.sr_mean, stats.sr_std, 2)
 
 
 def _decisions(rs: RoutedStats | None) -> str:
@@ -310,15 +268,15 @@ def _markdown_row(r: ReportRow, suite: str) -> str:
         variant = f"{variant} (`{r.variant}`)"
     b, o = r.baseline, r.routed
     pf = "–" if o is None or o.prevented_failures is None else str(o.prevented_failures)
-    ttfa = f"{_fmt(b.ttfa_mean_s if b else None, 3)} / {_fmt(o.ttfa_mean_s if o else None, 3)}"
-    overhead = f"{_fmt(r.ttfa_overhead_act_s, 3)} / {_fmt(r.ttfa_overhead_think_s, 3)}"
+    ttfa = f"{report.fmt(b.ttfa_mean_s if b else None, 3)} / {report.fmt(o.ttfa_mean_s if o else None, 3)}"
+    overhead = f"{report.fmt(r.ttfa_overhead_act_s, 3)} / {report.fmt(r.ttfa_overhead_think_s, 3)}"
     eps = (
         f"{b.episodes if b else 0} ({b.errored if b else 0}) / {o.episodes if o else 0} "
         f"({o.errored if o else 0})"
     )
     return (
-        f"| {suite} | {variant} | {_sr(b)} | {_fmt(b.t_inf_mean_s if b else None)} | {_sr(o)} | {pf} | "
-        f"{_decisions(o)} | {_fmt(o.t_inf_mean_s if o else None)} | {ttfa} | {overhead} | {eps} |"
+        f"| {suite} | {variant} | {_sr(b)} | {report.fmt(b.t_inf_mean_s if b else None, 2)} | {_sr(o)} | {pf} | "
+        f"{_decisions(o)} | {report.fmt(o.t_inf_mean_s if o else None, 2)} | {ttfa} | {overhead} | {eps} |"
     )
 
 
@@ -453,15 +411,10 @@ def write_report(
     """Writes report.md, report.json and report.csv into ``out_dir``; returns their paths."""
     records = list(records)
     rows, pooled = build_report(records), suite_totals(records)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"markdown": out / "report.md", "json": out / "report.json", "csv": out / "report.csv"}
-    paths["markdown"].write_text(to_markdown(rows, title, pooled), encoding="utf-8")
-    paths["json"].write_text(
-        json.dumps(to_json_dict(rows, extra, pooled), indent=2, sort_keys=True), encoding="utf-8"
+    return report.write_report_files(
+        out_dir,
+        to_markdown(rows, title, pooled),
+        to_json_dict(rows, extra, pooled),
+        CSV_COLUMNS,
+        to_csv_rows([*rows, *pooled]),
     )
-    with paths["csv"].open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(CSV_COLUMNS))
-        writer.writeheader()
-        writer.writerows(to_csv_rows([*rows, *pooled]))
-    return paths

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import jinja2
 from markupsafe import Markup, escape
 
+from clients.report import sr_text
 from tools.demo import paper
 from tools.demo.config import HOLD_MARGIN_STEPS
 from tools.demo.results import dataset_summary, evaluation_reports, expert_summary, read_json, routing_rows
@@ -57,10 +58,6 @@ def _f(value: Any, digits: int = 1) -> str:
     if isinstance(value, float):
         return f"{value:.{digits}f}"
     return str(value)
-
-
-def _sr(mean: Any, std: Any) -> str:
-    return "–" if mean is None else f"{mean:.1f} ± {_f(std)}"
 
 
 def _pm(value: Any) -> str:
@@ -346,8 +343,8 @@ def _served_rule(demo: Demo) -> str:
 
 def _sim_cells(r: dict[str, Any]) -> list[Cell]:
     return [
-        _sr(r["baseline_sr"], r["baseline_sr_std"]),
-        _sr(r["routed_sr"], r["routed_sr_std"]),
+        sr_text(r["baseline_sr"], r["baseline_sr_std"], 1),
+        sr_text(r["routed_sr"], r["routed_sr_std"], 1),
         _f(r["pf"]),
         _f(r["unnecessary"]),
         f"{_f(r['act'])} ({_f(r['act_t'])}) / {_f(r['abstain'])} ({_f(r['abstain_t'])})",
@@ -362,8 +359,8 @@ def _paper_sim_cells(ref: paper.Table3Ref, ttfa: str = "– / –") -> list[Cell
     a, at, ab, abt = ref.decisions
     n = paper.TABLE3_EPISODES
     return [
-        _sr(ref.baseline_sr, ref.baseline_sr_std),
-        _sr(ref.routed_sr, ref.routed_sr_std),
+        sr_text(ref.baseline_sr, ref.baseline_sr_std, 1),
+        sr_text(ref.routed_sr, ref.routed_sr_std, 1),
         str(ref.pf),
         str(ab - ref.pf),  # the paper: abstentions beyond PF are the unnecessary ones
         f"{a} ({at}) / {ab} ({abt})",
@@ -534,10 +531,12 @@ def _monitor(demo: Demo) -> dict[str, Any] | None:
                 [
                     SUITE_NAMES.get(row["suite"], row["suite"]),
                     f"{variant}{', perturbed' if stage == 'sim_monitor_perturbed' else ''}",
-                    _sr(
-                        (row.get("baseline") or {}).get("sr_mean"), (row.get("baseline") or {}).get("sr_std")
+                    sr_text(
+                        (row.get("baseline") or {}).get("sr_mean"),
+                        (row.get("baseline") or {}).get("sr_std"),
+                        1,
                     ),
-                    _sr(r.get("sr_mean"), r.get("sr_std")),
+                    sr_text(r.get("sr_mean"), r.get("sr_std"), 1),
                     f"{_f(r.get('act'))} / {_f(r.get('abstain'))}",
                     _f(r.get("monitor_stopped")),
                     f"{_f(r.get('monitor_failures_caught'))} / {_f(r.get('monitor_successes_stopped'))}",
@@ -595,9 +594,9 @@ def _table4() -> Table:
             [
                 ref.regime,
                 f"paper: {paper.TABLE4_SETUP}",
-                _sr(*ref.baseline_sr),
+                sr_text(*ref.baseline_sr, 1),
                 f"{ref.baseline_t_inf:.1f}",
-                _sr(*ref.routed_sr),
+                sr_text(*ref.routed_sr, 1),
                 str(ref.pf),
                 f"{a} ({at}) / {ab} ({abt})",
                 f"{ref.routed_t_inf:.1f}",
