@@ -132,12 +132,6 @@ def benchmark_name(suite: str, variant: str = "base") -> str:
     return f"{suite}_{variant}"
 
 
-def suite_max_steps(suite: str) -> int:
-    if suite not in SUITE_MAX_STEPS:
-        raise LiberoEnvError(f"suite: unknown suite {suite!r}; expected one of {', '.join(SUITES)}")
-    return SUITE_MAX_STEPS[suite]
-
-
 @dataclass(frozen=True)
 class TaskSpec:
     """One LIBERO task of one benchmark (suite + variant)."""

@@ -60,12 +60,6 @@ def _f(value: Any, digits: int = 1) -> str:
     return str(value)
 
 
-def _pm(value: Any) -> str:
-    if not isinstance(value, dict) or value.get("mean") is None:
-        return "–"
-    return f"{value['mean']:.2f} ± {_f(value.get('std'), 2)}"
-
-
 def _pct(value: Any) -> str:
     """A fraction in [0, 1] as % with two decimals, as the paper prints it."""
     return "–" if value is None else f"{100.0 * float(value):.2f}"
