@@ -77,7 +77,7 @@ lint: install  ## ruff, the import-linter contracts of the layers (pyproject.tom
 	$(VENV)/bin/mypy wire/att_wire detector
 
 bench: install  ## run the benchmarks under bench/ and print their figures
-	@set -e; for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b; done
+	@set -e; for b in bench/bench_*.py; do echo "== $$b"; $(PY) -m bench.$$(basename $$b .py); done
 
 lock:  ## refresh constraints.txt from the current venv (after changing dependencies)
 	$(PY) -m pip freeze --exclude-editable | grep -v '^-e ' > constraints.txt

@@ -8,7 +8,7 @@ the queue dry), the episode's wall time, the median chunk age on arrival (observ
 (the mean norm of the third difference of the executed actions at each chunk's first action). Routing is the
 synthetic embedding peer's table (the episode Acts) with the real scoring, router and gateway services.
 
-    .venv/bin/python bench/bench_async.py [--latencies 0.1,0.5,2] [--steps 24] [--fps 5] [--episodes 1]
+    .venv/bin/python -m bench.bench_async [--latencies 0.1,0.5,2] [--steps 24] [--fps 5] [--episodes 1]
 
 A pipelined request hides a latency up to the time the queue lasts at the threshold (threshold x chunk / fps:
 0.8 s with the tiny SmolVLA's 8-action chunks at 5 Hz); beyond it the queue runs dry anyway, and each late chunk
@@ -30,7 +30,6 @@ import dataclasses
 import math
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -38,7 +37,6 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from backbone import BackboneConfig, load_backbone  # noqa: E402
 from clients.sim.libero_env import LiberoEpisodeEnv, list_tasks  # noqa: E402

@@ -7,7 +7,7 @@ time to first action (TTFA) without routing (the policy's own first chunk) and w
 peak RSS of one process hosting Embedding + Policy on one model vs two processes with one model each
 (each measured in a fresh subprocess, through real gRPC calls on loopback).
 
-    HF_HUB_OFFLINE=1 .venv/bin/python bench/bench_backbone.py [--repeats 3] [--threads 2] [--dtypes float32 bfloat16]
+    HF_HUB_OFFLINE=1 .venv/bin/python -m bench.bench_backbone [--repeats 3] [--threads 2] [--dtypes float32 bfloat16]
 """
 
 from __future__ import annotations
@@ -19,14 +19,11 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import numpy as np
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
-
-import numpy as np  # noqa: E402
 
 
 def _observation(seed: int = 0, size: int = 256):
@@ -167,7 +164,8 @@ def peak_rss(checkpoint: str, dtype: str, threads: int, device: str = "cpu") -> 
     for role in ("both", "embedding", "policy"):
         cmd = [
             sys.executable,
-            __file__,
+            "-m",
+            "bench.bench_backbone",
             "--rss-child",
             role,
             "--checkpoint",

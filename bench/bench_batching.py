@@ -13,7 +13,7 @@ throughput (StartEpisode/s) and p50 / p99, shared/off and shared/on interleaved 
 Part 2, topology: one robot, sequential StartEpisodes, shared/on and separate/on interleaved: the time to first
 action and the gateway's embed / policy stages (the separate policy pays its own vision pass).
 
-    .venv/bin/python bench/bench_batching.py [--robots 1,16,64] [--rounds 3] [--calls 4] [--episodes 30]
+    .venv/bin/python -m bench.bench_batching [--robots 1,16,64] [--rounds 3] [--calls 4] [--episodes 30]
 
 ``--calls``: StartEpisodes per robot per round (at least 16 per round in all). A CPU with two cores gains less
 than a GPU would (a batched forward costs nearly as much per row here); the GPU's gain is not measured by this.
@@ -22,7 +22,6 @@ than a GPU would (a batched forward costs nearly as much per row here); the GPU'
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import threading
 import time
@@ -31,9 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bench.bench_backbone import _observation  # noqa: E402
+from bench.bench_backbone import _observation
+from bench.common import percentile_ms, start_stack
 
 STACKS = {
     "shared/off": ("shared", ["--batching-max-batch=1"]),
@@ -44,27 +42,20 @@ STACKS = {
 
 def start_stacks(root: Path, checkpoint: str, bundle: str) -> dict:
     """The three stacks, started at once (each waits for its own SERVING); all stopped if one fails."""
-    from tools.stack import supervisor
-    from tools.stack.config import SERVICE_NAMES, StackConfig
-
-    free = dict.fromkeys(SERVICE_NAMES, 0)
 
     def up(label: str) -> object:
         topology, batching = STACKS[label]
         extra = {"embedding": list(batching)}
         if topology == "separate":
             extra["policy"] = list(batching)
-        config = StackConfig(
-            run_dir=str(root / label.replace("/", "-")),
-            ports=dict(free),
-            metrics_ports=dict(free),
-            checkpoint=checkpoint,
-            bundle=bundle,
+        stack = start_stack(
+            root / label.replace("/", "-"),
+            checkpoint,
+            bundle,
             topology=topology,
             extra_args=extra,
             startup_timeout_s=600,
         )
-        stack = supervisor.stack_up(config, progress=False)
         print(f"  {label:<12} up: {len(stack.services)} processes", flush=True)
         return stack
 
@@ -108,10 +99,6 @@ def burst(client, obs: dict, robots: int, calls: int) -> tuple[float, list[float
     with ThreadPoolExecutor(robots) as pool:
         list(pool.map(robot, range(robots)))
     return time.perf_counter() - t0, latencies
-
-
-def ms(samples: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(samples) * 1e3, q))
 
 
 def main() -> int:
@@ -167,7 +154,7 @@ def main() -> int:
                     rate = len(lats[label]) / walls[label]
                     print(
                         f"{robots:>6}  {label.split('/')[1]:<8} {rate:>14.1f} "
-                        f"{ms(lats[label], 50):>9.1f} {ms(lats[label], 99):>9.1f}",
+                        f"{percentile_ms(lats[label], 50):>9.1f} {percentile_ms(lats[label], 99):>9.1f}",
                         flush=True,
                     )
                 ratio = (len(lats["shared/on"]) / walls["shared/on"]) / (
@@ -194,10 +181,10 @@ def main() -> int:
                 embed = float(np.median(stages[label]["embed"])) * 1e3
                 policy = float(np.median(stages[label]["policy"])) * 1e3
                 print(
-                    f"{label.split('/')[0]:<10} {len(stacks[label].services):>9} {ms(ttfa[label], 50):>12.1f} "
-                    f"{ms(ttfa[label], 99):>8.1f} {embed:>7.1f} {policy:>7.1f}"
+                    f"{label.split('/')[0]:<10} {len(stacks[label].services):>9} {percentile_ms(ttfa[label], 50):>12.1f} "
+                    f"{percentile_ms(ttfa[label], 99):>8.1f} {embed:>7.1f} {policy:>7.1f}"
                 )
-            sep, shared = ms(ttfa["separate/on"], 50), ms(ttfa["shared/on"], 50)
+            sep, shared = percentile_ms(ttfa["separate/on"], 50), percentile_ms(ttfa["shared/on"], 50)
             print(f"separate / shared TTFA p50: {sep / shared:.2f}x (one vision pass and one model fewer)")
         finally:
             for client in clients.values():

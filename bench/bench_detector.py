@@ -18,7 +18,7 @@ II's baselines logpzo and safe_mlp, fitted here on the same rows) on the same ba
 times every configuration once, in turn): the score vector the configuration needs plus its rule (router MLP or
 conformal threshold), per sample in the batch and for one sample at a time.
 
-    .venv/bin/python bench/bench_detector.py [--structure scenes|none] [--unseen-share 0.5] [--batch 10000]
+    .venv/bin/python -m bench.bench_detector [--structure scenes|none] [--unseen-share 0.5] [--batch 10000]
 """
 
 from __future__ import annotations
@@ -37,7 +37,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402

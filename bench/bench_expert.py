@@ -1,6 +1,6 @@
 """Scripted-expert success on LIBERO official initial states, per suite and per task (camera-less envs).
 
-    .venv/bin/python bench/bench_expert.py --suites libero_spatial,libero_object --init-states 0-4 --workers 2
+    .venv/bin/python -m bench.bench_expert --suites libero_spatial,libero_object --init-states 0-4 --workers 2
 
 Success is the environment's own predicate within the suite's step limit. Tasks whose goal is not a single
 pick-and-place predicate are listed as unsupported with the reason (they are not counted).
@@ -12,15 +12,13 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from tools.expert.record import int_ranges  # noqa: E402  (after the path setup above)
+from tools.expert.record import int_ranges  # noqa: E402  (after MUJOCO_GL above)
 
 
 def run_task(job: tuple[str, str, int, list[int], bool]) -> dict[str, Any]:

@@ -13,20 +13,18 @@ With ``--route-in-process true`` the gateway routes with its own copy: the gatew
 Prints: StartEpisode p50 / p99 (target p99 <= 5 ms), the gateway's own stage timings, Step over a direct
 policy call, and N concurrent episodes (errors must be 0).
 
-    .venv/bin/python bench/bench_gateway.py [--episodes 300] [--steps 200] [--concurrency 64] [--in-process]
+    .venv/bin/python -m bench.bench_gateway [--episodes 300] [--steps 200] [--concurrency 64] [--in-process]
         [--speculative-first-chunk true|false] [--score-in-process true|false] [--route-in-process true|false]
         [--idle-ms 0]
-    .venv/bin/python bench/bench_gateway.py --compare plain,route-in-process+speculative,...
+    .venv/bin/python -m bench.bench_gateway --compare plain,route-in-process+speculative,...
         [--rounds 3] [--idle-ms 0]   # StartEpisode only, the variants interleaved round by round
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,34 +34,22 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from att_wire.client import GatewayClient, PolicyClient  # noqa: E402
-from att_wire.services import SERVICE_BY_ROLE  # noqa: E402
-from services.common.config import cache_dir  # noqa: E402
-from services.common.server import ServerConfig  # noqa: E402
-from services.gateway.core import GatewaySettings  # noqa: E402
-from services.gateway.peers import wait_until_serving  # noqa: E402
-from testing.synthetic import (  # noqa: E402
+from att_wire.client import GatewayClient, PolicyClient
+from att_wire.services import SERVICE_BY_ROLE
+from bench.common import latency_line, percentile_ms
+from services.common.config import cache_dir
+from services.common.server import ServerConfig
+from services.gateway.core import GatewaySettings
+from services.gateway.peers import wait_until_serving
+from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
     start_chain,
 )
-
-
-def percentiles(samples: list[float]) -> str:
-    ms = np.asarray(samples) * 1e3
-    return f"p50 {np.percentile(ms, 50):6.2f} ms  p90 {np.percentile(ms, 90):6.2f} ms  p99 {np.percentile(ms, 99):6.2f} ms  (n={len(ms)})"
-
+from tools.stack.config import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with contextlib.closing(socket.socket()) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class ProcessStack:
@@ -275,8 +261,7 @@ def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: 
                 finally:
                     client.close()
                     stack.stop()
-            ms = np.asarray(latencies) * 1e3
-            runs[variant].append((float(np.percentile(ms, 50)), float(np.percentile(ms, 99))))
+            runs[variant].append((percentile_ms(latencies, 50), percentile_ms(latencies, 99)))
             print(
                 f"  round {round_index + 1}  {variant:32s} p50 {runs[variant][-1][0]:6.2f} ms  "
                 f"p99 {runs[variant][-1][1]:6.2f} ms  (load {os.getloadavg()[0]:.1f})",
@@ -422,21 +407,21 @@ def main() -> int:
                     if args.idle_ms:
                         time.sleep(args.idle_ms / 1e3)
             print(
-                f"bare gRPC round trip (health Check, {args.idle_ms:g} ms idle before each): {percentiles(hops)}"
+                f"bare gRPC round trip (health Check, {args.idle_ms:g} ms idle before each): {latency_line(hops)}"
             )
 
             # 1. StartEpisode overhead.
             latencies, stages = start_episode_latencies(
                 client, obs, args.episodes, args.warmup, args.idle_ms / 1e3
             )
-            p99 = float(np.percentile(latencies, 99)) * 1e3
+            p99 = percentile_ms(latencies, 99)
             print(
                 f"StartEpisode (client round trip, Act with first chunk, {args.idle_ms:g} ms idle before each): "
-                f"{percentiles(latencies)}"
+                f"{latency_line(latencies)}"
                 f"  -> target p99 <= 5 ms: {'met' if p99 <= 5.0 else 'NOT met'}"
             )
             for k, v in stages.items():
-                print(f"  gateway stage {k:7s}: {percentiles(v)}")
+                print(f"  gateway stage {k:7s}: {latency_line(v)}")
 
             # 2. Step over a direct policy call.
             episode = client.start_episode(obs)
@@ -453,8 +438,8 @@ def main() -> int:
                 direct.predict_chunk("direct", obs)
                 direct_lat.append(time.perf_counter() - t)
             client.end_episode(episode.episode_id, True)
-            print(f"Step via gateway:        {percentiles(step_lat)}")
-            print(f"PredictChunk direct:     {percentiles(direct_lat)}")
+            print(f"Step via gateway:        {latency_line(step_lat)}")
+            print(f"PredictChunk direct:     {latency_line(direct_lat)}")
             print(f"Step overhead (p50 diff): {(np.median(step_lat) - np.median(direct_lat)) * 1e3:.2f} ms")
 
             # 3. Concurrent episodes.
@@ -496,7 +481,7 @@ def main() -> int:
             print(
                 f"{args.concurrency} concurrent episodes x (Start + {args.concurrent_steps} Steps + End): "
                 f"{len(errors)} errors, {wall:.2f} s wall, {calls / wall:.0f} calls/s; "
-                f"Start/Step latency {percentiles(per_call)}"
+                f"Start/Step latency {latency_line(per_call)}"
             )
             for e in errors[:5]:
                 print("  error:", e)

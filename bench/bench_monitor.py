@@ -7,7 +7,7 @@ first-frame scoring of a bundle's four detectors on one row (``DetectorBank.scor
 scoring does), interleaved, ``--repeats`` of each. This is the monitor's own compute; the gateway Step with and
 without it on loopback is not measured here (the serving layer of issue #16 is not built yet).
 
-    .venv/bin/python bench/bench_monitor.py [--episodes 200] [--steps 25] [--repeats 2000]
+    .venv/bin/python -m bench.bench_monitor [--episodes 200] [--steps 25] [--repeats 2000]
 """
 
 from __future__ import annotations
@@ -15,14 +15,9 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def _rollouts(rng: np.random.Generator, n: int, steps: int, dv: int, dt: int, failures: int = 0):

@@ -6,28 +6,24 @@ front of it: one plain, one with ``--monitor-bundle`` (the same bundle with a mo
 so that no episode ends early). Each round starts an episode on both and then interleaves their Steps, A then
 B, so both see the same machine state; the Steps' client-side latencies are compared by p50 and p99.
 
-    .venv/bin/python bench/bench_monitor_step.py [--episodes 20] [--steps 50]
+    .venv/bin/python -m bench.bench_monitor_step [--episodes 20] [--steps 50]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from att_wire.client import GatewayClient  # noqa: E402
-from services.common.config import cache_dir  # noqa: E402
-from services.gateway.config import GatewayServiceConfig  # noqa: E402
-from services.gateway.core import GatewaySettings  # noqa: E402
-from services.gateway.server import build_gateway_server  # noqa: E402
-from testing.synthetic import (  # noqa: E402
+from att_wire.client import GatewayClient
+from bench.common import percentile_ms
+from services.common.config import cache_dir
+from services.gateway.config import GatewayServiceConfig
+from services.gateway.core import GatewaySettings
+from services.gateway.server import build_gateway_server
+from testing.synthetic import (
     SyntheticBackbone,
     bundle_with_monitor,
     cached_synthetic_bundle,
@@ -88,7 +84,7 @@ def main() -> int:
             chain.stop()
 
     def ms(name: str, q: float) -> float:
-        return round(1e3 * float(np.percentile(latencies[name], q)), 3)
+        return round(percentile_ms(latencies[name], q), 3)
 
     print(
         json.dumps(

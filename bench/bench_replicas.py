@@ -11,14 +11,13 @@ calls each policy replica handled during the two-replica rounds, read from its o
 On the shared 2-core machine the replicas compete for the same cores as everything else, so the throughput gain
 is bounded by the CPU; on hosts with a core (or a GPU) per replica it is what replicas buy.
 
-    .venv/bin/python bench/bench_replicas.py [--robots 4] [--episodes 3] [--steps 3] [--rounds 3]
+    .venv/bin/python -m bench.bench_replicas [--robots 4] [--episodes 3] [--steps 3] [--rounds 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import statistics
 import sys
 import tempfile
@@ -28,27 +27,15 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from att_wire.client import GatewayClient  # noqa: E402
-from services.common.server import ServerConfig  # noqa: E402
-from services.gateway.config import GatewayServiceConfig  # noqa: E402
-from services.gateway.server import build_gateway_server  # noqa: E402
-from tools.stack import supervisor  # noqa: E402
-from tools.stack.artifacts import resolve_checkpoint  # noqa: E402
-from tools.stack.config import SERVICE_NAMES, StackConfig  # noqa: E402
-
-
-def _faults() -> Any:
-    path = Path(__file__).resolve().parent / "faults.py"
-    spec = importlib.util.spec_from_file_location("bench_faults", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_faults"] = module
-    spec.loader.exec_module(module)
-    return module
+from att_wire.client import GatewayClient
+from bench import faults
+from bench.common import percentile_ms, start_stack
+from services.common.server import ServerConfig
+from services.gateway.config import GatewayServiceConfig
+from services.gateway.server import build_gateway_server
+from tools.stack import supervisor
+from tools.stack.artifacts import resolve_checkpoint
+from tools.stack.config import StackConfig
 
 
 def predict_chunks(metrics_port: int) -> float:
@@ -125,23 +112,19 @@ def main() -> int:
     parser.add_argument("--rounds", type=int, default=3, help="rounds; each measures both variants in turn")
     args = parser.parse_args()
 
-    faults = _faults()
     checkpoint = resolve_checkpoint(StackConfig())
     bundle = faults.fault_bundle(checkpoint)
     run_dir = Path(tempfile.mkdtemp(prefix="bench-replicas-"))
-    config = StackConfig(
-        run_dir=str(run_dir),
-        ports=dict.fromkeys(SERVICE_NAMES, 0),
-        metrics_ports=dict.fromkeys(SERVICE_NAMES, 0),
-        checkpoint=checkpoint,
-        bundle=str(bundle),
+    print("starting the stack (policy=2) ...", flush=True)
+    stack = start_stack(
+        run_dir,
+        checkpoint,
+        bundle,
         topology="separate",  # policy processes of their own (the shared topology has none to replicate)
         replicas={"policy": 2},
         startup_timeout_s=600,
         stop_grace_s=10,
     )
-    print("starting the stack (policy=2) ...", flush=True)
-    stack = supervisor.stack_up(config, progress=False)
     single = None
     try:
         policies = [stack.by_name("policy"), stack.by_name("policy-2")]
@@ -184,11 +167,11 @@ def main() -> int:
         f"{'variant':<20} {'episodes/s':>11} {'Steps/s':>9} {'Step p50':>10} {'Step p99':>10} {'errors':>7}"
     )
     for name, rounds in results.items():
-        steps = np.array([s for r in rounds for s in r["step_s"]]) * 1000
+        steps = [s for r in rounds for s in r["step_s"]]
         print(
             f"{name:<20} {statistics.median(r['episodes_per_s'] for r in rounds):>11.2f} "
             f"{statistics.median(r['steps_per_s'] for r in rounds):>9.2f} "
-            f"{np.percentile(steps, 50):>8.1f}ms {np.percentile(steps, 99):>8.1f}ms "
+            f"{percentile_ms(steps, 50):>8.1f}ms {percentile_ms(steps, 99):>8.1f}ms "
             f"{sum(r['errors'] for r in rounds):>7}"
         )
     total = sum(spread) or 1.0

@@ -5,7 +5,7 @@ mutual TLS + tokens (what `att certs` folders give a stack: ca.pem beside the se
 Prints, per variant, the median and p90 of StartEpisode and of Step (an acting episode: one PredictChunk hop) and
 their difference to plaintext; the variants run interleaved round by round, so load on the machine hits all alike.
 
-    .venv/bin/python bench/bench_security.py [--rounds 5] [--episodes 40]
+    .venv/bin/python -m bench.bench_security [--rounds 5] [--episodes 40]
 """
 
 from __future__ import annotations
@@ -19,21 +19,20 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from att_wire.client import GatewayClient  # noqa: E402
-from detector import CalibrationBundle  # noqa: E402
-from services.common.config import cache_dir  # noqa: E402
-from services.common.security import SERVICE_TOKEN_ENV  # noqa: E402
-from services.common.server import ServerConfig  # noqa: E402
-from testing.synthetic import (  # noqa: E402
+from att_wire.client import GatewayClient
+from bench.common import percentile_ms
+from detector import CalibrationBundle
+from services.common.config import cache_dir
+from services.common.security import SERVICE_TOKEN_ENV
+from services.common.server import ServerConfig
+from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,
     embeddings_by_decision,
     start_chain,
 )
-from tools.certs import make_certificates  # noqa: E402
-from tools.tokens import add_token  # noqa: E402
+from tools.certs import make_certificates
+from tools.tokens import add_token
 
 VARIANTS = ("plaintext", "tokens", "mtls+tokens")
 TLS_FILES = {"tls_ca": "ca.pem", "tls_cert": "client.pem", "tls_key": "client.key"}
@@ -104,8 +103,8 @@ def run(args: argparse.Namespace, backbone: SyntheticBackbone, bundle: Path, obs
     for variant in VARIANTS:
         s, p = np.asarray(starts[variant]) * 1e3, np.asarray(steps[variant]) * 1e3
         print(
-            f"{variant:<14} {np.median(s):14.2f} ms {np.percentile(s, 90):6.2f} ms "
-            f"{np.median(s) - base_start * 1e3:+6.2f} ms {np.median(p):7.2f} ms {np.percentile(p, 90):6.2f} ms "
+            f"{variant:<14} {np.median(s):14.2f} ms {percentile_ms(starts[variant], 90):6.2f} ms "
+            f"{np.median(s) - base_start * 1e3:+6.2f} ms {np.median(p):7.2f} ms {percentile_ms(steps[variant], 90):6.2f} ms "
             f"{np.median(p) - base_step * 1e3:+6.2f} ms"
         )
     print(

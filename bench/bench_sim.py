@@ -7,7 +7,7 @@ PredictChunk with a zero-motion chunk of --chunk actions, so the figures measure
 stepping, rendering, observation transport), not a model. Episodes are capped with --max-steps. Env
 construction is included in the episode rate (each worker builds its own env).
 
-    .venv/bin/python bench/bench_sim.py [--steps 20] [--image-size 64] [--episodes 4] [--max-steps 150] \
+    .venv/bin/python -m bench.bench_sim [--steps 20] [--image-size 64] [--episodes 4] [--max-steps 150] \
         [--chunk 50] [--workers 2]
 """
 
@@ -24,7 +24,6 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import grpc  # noqa: E402
 import numpy as np  # noqa: E402

@@ -10,7 +10,7 @@ each server's own policy object). Then, for our path in this process without gRP
 observation's protobuf encoding and parse, validation to numpy views, the image digest behind the shared vision
 pass, numpy -> torch and the policy's preprocessor, and the chunk's way back.
 
-    .venv/bin/python bench/bench_vs_lerobot.py [--sizes 256x256,480x640] [--requests 20]
+    .venv/bin/python -m bench.bench_vs_lerobot [--sizes 256x256,480x640] [--requests 20]
 
 What random weights cannot show: nothing here depends on them; the model's compute is excluded by design.
 """
@@ -23,9 +23,7 @@ import json
 import os
 import pickle  # noqa: S403  lerobot's own protocol, spoken only to its server in this process
 import shutil
-import socket
 import statistics
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -34,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import grpc  # noqa: E402
 import numpy as np  # noqa: E402
@@ -58,6 +55,7 @@ from testing.synthetic import (  # noqa: E402
     embeddings_by_decision,
     start_chain,
 )
+from tools.stack.config import free_port  # noqa: E402
 
 INSTRUCTION = "pick up the black bowl and place it on the plate"
 CAMERAS = ("image", "wrist_image")
@@ -105,12 +103,6 @@ def observations(size: tuple[int, int], n: int) -> list[DecodedObservation]:
         )
         for _ in range(n)
     ]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class LerobotSide:

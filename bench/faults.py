@@ -30,7 +30,7 @@ Processes are signalled by the pids the supervisor recorded in stack.json, never
 Prints a table (fault, what the clients saw, what was lost, ok) and, last, one JSON line
 ``{"faults": [{"name": ..., "ok": true|false, "lost": N}, ...]}``. Exit code 1 if any fault is not ok.
 
-    .venv/bin/python bench/faults.py [--only kill-policy,store-full,...] [--keep-run-dir]
+    .venv/bin/python -m bench.faults [--only kill-policy,store-full,...] [--keep-run-dir]
 """
 
 from __future__ import annotations
@@ -57,14 +57,13 @@ from typing import Any
 import grpc
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from att_wire.client import GatewayClient, RouterClient, ScoringClient  # noqa: E402
-from services.common.config import cache_dir  # noqa: E402
-from services.gateway.store import TMP_PREFIX, EpisodeStore  # noqa: E402
-from tools.stack import supervisor  # noqa: E402
-from tools.stack.artifacts import resolve_checkpoint  # noqa: E402
-from tools.stack.config import SERVICE_NAMES, StackConfig  # noqa: E402
+from att_wire.client import GatewayClient, RouterClient, ScoringClient
+from bench.common import start_stack
+from services.common.config import cache_dir
+from services.gateway.store import TMP_PREFIX, EpisodeStore
+from tools.stack import supervisor
+from tools.stack.artifacts import resolve_checkpoint
+from tools.stack.config import StackConfig
 
 ACT_INSTRUCTION = "pick up the black bowl and place it on the plate"
 ABSTAIN_INSTRUCTION = "zq vex the lorn blicket under the far plinth"
@@ -334,19 +333,17 @@ def start_campaign(run_dir: Path, *, progress: bool = False, mount: bool = True)
     if bundle_root_supported():
         for name in ("scoring", "router"):
             extra.setdefault(name, []).append(f"--bundle-root={bundle_root}")
-    config = StackConfig(
-        run_dir=str(run_dir / "stack"),
-        ports={n: 0 for n in SERVICE_NAMES},
-        metrics_ports={n: 0 for n in SERVICE_NAMES},
-        checkpoint=checkpoint,
-        bundle=str(bundle_root / "good"),
-        startup_timeout_s=600,
-        stop_grace_s=10,
-        extra_args=extra,
-        topology="separate",  # the campaign kills the policy on its own (kill-policy, stop-policy)
-    )
     try:
-        stack = supervisor.stack_up(config, progress=progress)
+        stack = start_stack(
+            run_dir / "stack",
+            checkpoint,
+            bundle_root / "good",
+            progress=progress,
+            startup_timeout_s=600,
+            stop_grace_s=10,
+            extra_args=extra,
+            topology="separate",  # the campaign kills the policy on its own (kill-policy, stop-policy)
+        )
     except BaseException:
         fs.close()
         raise

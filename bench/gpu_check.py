@@ -17,7 +17,7 @@ Sections, each written to the JSON file as soon as it is done (a run cut short k
 ``--device cpu --dry-run`` runs the same code on the tiny SmolVLA with few repeats (tests/test_gpu.py runs it
 on the CPU): only the figures differ.
 
-    .venv/bin/python bench/gpu_check.py --out gpu_check.json [--budget-s 420] [--device cuda] [--dry-run]
+    .venv/bin/python -m bench.gpu_check --out gpu_check.json [--budget-s 420] [--device cuda] [--dry-run]
 """
 
 from __future__ import annotations
@@ -36,15 +36,14 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
-import bench_backbone  # noqa: E402
-import bench_gateway  # noqa: E402
 import numpy as np  # noqa: E402
+
+from bench import bench_backbone, bench_gateway  # noqa: E402
+from bench.common import latency_summary, start_stack  # noqa: E402
 
 PAPER_ACT_TTFA_OVERHEAD_MS = 523.0  # Section IV-C, SmolVLA and pi0 on an RTX Quadro 6000
 DTYPES = ("float32", "bfloat16")
@@ -175,11 +174,6 @@ def _free(device: str) -> None:
         torch.cuda.empty_cache()
 
 
-def _percentiles(samples: list[float]) -> dict[str, float]:
-    ms = np.asarray(samples) * 1e3
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "n": len(ms)}
-
-
 def stack_section(
     checkpoint: str, device: str, episodes: int, steps: int, warmup: int, model_ttfa_s: float | None
 ) -> dict[str, Any]:
@@ -189,7 +183,7 @@ def stack_section(
     from backbone import BackboneConfig, load_backbone
     from testing.synthetic import bundle_around
     from tools.stack import supervisor
-    from tools.stack.config import SERVICE_NAMES, StackConfig
+    from tools.stack.config import SERVICE_NAMES
 
     with tempfile.TemporaryDirectory(prefix="gpu-check-stack-") as tmp:
         backbone = load_backbone(BackboneConfig(checkpoint=checkpoint, device=device))
@@ -199,19 +193,15 @@ def stack_section(
         bundle = bundle_around(Path(tmp) / "bundle", backbone.info.backbone_id, z_vis, z_text)
         del backbone
         _free(device)
-        free = dict.fromkeys(SERVICE_NAMES, 0)
-        config = StackConfig(
-            run_dir=str(Path(tmp) / "run"),
-            ports=dict(free),
-            metrics_ports=dict(free),
-            checkpoint=checkpoint,
-            bundle=str(bundle),
+        t0 = time.perf_counter()
+        stack = start_stack(
+            Path(tmp) / "run",
+            checkpoint,
+            bundle,
             device=device,
             startup_timeout_s=240.0,
             topology="separate",  # its figures compare against separate vision passes (section 3)
         )
-        t0 = time.perf_counter()
-        stack = supervisor.stack_up(config, progress=False)
         up_s = time.perf_counter() - t0
         target = {name: stack.target(name) for name in SERVICE_NAMES}
         observation = {"images": decoded.images, "state": decoded.state, "instruction": decoded.instruction}
@@ -235,16 +225,16 @@ def stack_section(
         finally:
             gateway.close()
             policy.close()
-            supervisor.stack_down(config.run_path, grace_s=20.0)
-    start = _percentiles(starts)
+            supervisor.stack_down(stack.run_dir, grace_s=20.0)
+    start = latency_summary(starts)
     out: dict[str, Any] = {
         "up_s": up_s,
         "episodes": episodes,
         "steps": steps,
         "start_episode": start,
         "gateway_stages_p50_ms": {k: float(np.median(v)) * 1e3 for k, v in stages.items()},
-        "step": _percentiles(step_s),
-        "predict_chunk_direct": _percentiles(direct_s),
+        "step": latency_summary(step_s),
+        "predict_chunk_direct": latency_summary(direct_s),
         "step_overhead_p50_ms": (float(np.median(step_s)) - float(np.median(direct_s))) * 1e3,
     }
     if model_ttfa_s is not None:  # in-process Embed + PredictChunk on separate vision passes, float32

@@ -21,4 +21,4 @@ if ! command -v "$PYTHON" >/dev/null 2>&1; then
 fi
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 TOKENIZERS_PARALLELISM=false
 export PYTHONPATH="$PWD:$PWD/wire${PYTHONPATH:+:$PYTHONPATH}"
-exec timeout --signal=TERM --kill-after=25 "${GPU_CHECK_TIMEOUT_S:-450}" "$PYTHON" bench/gpu_check.py "$@"
+exec timeout --signal=TERM --kill-after=25 "${GPU_CHECK_TIMEOUT_S:-450}" "$PYTHON" -m bench.gpu_check "$@"

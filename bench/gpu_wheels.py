@@ -24,7 +24,7 @@ the project's venv. This script finds what gpu_check needs and that machine lack
 The project's own packages (act-think-abstain, att-wire) never travel as wheels: on the device they are used
 from the working tree (bench/gpu_check.sh puts the repository root and wire/ on PYTHONPATH).
 
-    python bench/gpu_wheels.py [--out .whl] [--budget-mib 48] [--dry-run] [--also grpcio,protobuf]
+    python -m bench.gpu_wheels [--out .whl] [--budget-mib 48] [--dry-run] [--also grpcio,protobuf]
                                [--skip grpcio-tools] [--stub av]
 
 Needs only the standard library (any python >= 3.10 runs it); the child runs in .venv/bin/python and uses its
@@ -83,13 +83,15 @@ PLATFORMS = [
 ]
 FALLBACK_PLATFORMS = [f"manylinux_2_{n}_x86_64" for n in range(39, 4, -1) if n not in (17, 27, 28)]
 
-# What gpu_check runs, module by module (bench/ and tests/ are on the child's path, as pytest and the scripts
-# put them). Function-level imports are named here; the exercise loads what the libraries import lazily.
+# What gpu_check runs, module by module (the repository root and tests/ are on the child's path, as
+# bench/gpu_check.sh and pytest put them). Function-level imports are named here; the exercise loads what the
+# libraries import lazily.
 PROBE_MODULES = [
     # bench/gpu_check.py and the benchmarks it drives
-    "gpu_check",
-    "bench_backbone",
-    "bench_gateway",
+    "bench.gpu_check",
+    "bench.bench_backbone",
+    "bench.bench_gateway",
+    "bench.common",
     # `pytest -m gpu tests/test_gpu.py` (section "tests"): conftest, fixtures, the test module
     "pytest",
     "conftest",
@@ -150,7 +152,7 @@ from pathlib import Path
 
 args = json.loads(sys.argv[1])
 root = Path(args["root"])
-for p in (root / "tests", root / "bench", root / "wire", root):
+for p in (root / "tests", root / "wire", root):
     sys.path.insert(0, str(p))
 failed = {}
 for name in args["modules"]:

@@ -14,7 +14,7 @@ open descriptors after the warm-up and at the end (RSS growth must stay under 10
 ``rss_growth`` (by service, a fraction) and the rest. Exit code 1 when errors > 0, acknowledged != stored, or a
 service's RSS grew 10% or more.
 
-    .venv/bin/python bench/soak.py [--robots 64] [--minutes 10] [--steps 4] [--warmup-s 30] [--progress-s 10]
+    .venv/bin/python -m bench.soak [--robots 64] [--minutes 10] [--steps 4] [--warmup-s 30] [--progress-s 10]
 """
 
 from __future__ import annotations
@@ -33,12 +33,10 @@ from pathlib import Path
 from typing import Any
 
 import grpc
-import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from faults import (  # noqa: E402
+from att_wire.client import GatewayClient
+from bench.common import percentile_ms
+from bench.faults import (
     ABSTAIN_INSTRUCTION,
     observation,
     proc_counts,
@@ -46,11 +44,9 @@ from faults import (  # noqa: E402
     start_campaign,
     stop_campaign,
 )
-
-from att_wire.client import GatewayClient  # noqa: E402
-from services.gateway.store import EpisodeStore  # noqa: E402
-from tools.stack import supervisor  # noqa: E402
-from tools.stack.config import default_run_dir  # noqa: E402
+from services.gateway.store import EpisodeStore
+from tools.stack import supervisor
+from tools.stack.config import default_run_dir
 
 RPCS = ("StartEpisode", "Step", "EndEpisode")
 RSS_GROWTH_LIMIT = 0.10
@@ -117,10 +113,6 @@ def snapshot(pids: dict[str, int]) -> dict[str, dict[str, int]]:
         threads, fds = proc_counts(pid)
         out[name] = {"rss_bytes": proc_rss_bytes(pid), "threads": threads, "fds": fds}
     return out
-
-
-def percentile_ms(values: Sequence[float], q: float) -> float:
-    return float(np.percentile(np.asarray(values) * 1e3, q)) if values else float("nan")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

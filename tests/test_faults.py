@@ -11,10 +11,8 @@ can be mounted: as root) and read-only, and the broken reloads.
 from __future__ import annotations
 
 import errno
-import importlib.util
 import os
 import shutil
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,22 +22,10 @@ import numpy as np
 import pytest
 
 from att_wire.channel import create_channel
+from bench import faults
 from services.common.grpc_peers import call_peer, call_reconnecting
 from services.common.peers import PeerError
 from services.gateway.store import TMP_PREFIX, EpisodeRecord, EpisodeStore, StoreWriteError
-
-
-def _load_faults() -> Any:
-    path = Path(__file__).resolve().parents[1] / "bench" / "faults.py"
-    spec = importlib.util.spec_from_file_location("bench_faults", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_faults"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-faults = _load_faults()
 
 
 def _record(episode_id: str = "ep-1") -> EpisodeRecord:

@@ -86,8 +86,7 @@ def test_stack_and_bootstrap_refuse_cuda_without_it(
 
 
 def test_gpu_check_stops_first_when_torch_sees_no_gpu(no_cuda: None, tmp_path: Path) -> None:
-    sys.path.insert(0, str(ROOT / "bench"))
-    import gpu_check
+    from bench import gpu_check
 
     out = tmp_path / "check.json"
     assert gpu_check.main(["--device", "cuda", "--out", str(out)]) == 2
@@ -98,10 +97,9 @@ def test_gpu_check_stops_first_when_torch_sees_no_gpu(no_cuda: None, tmp_path: P
 
 
 def test_gpu_check_after_the_hard_timeout_starts_nothing_more_and_writes_the_table(tmp_path: Path) -> None:
-    sys.path.insert(0, str(ROOT / "bench"))
     import argparse
 
-    import gpu_check
+    from bench import gpu_check
 
     out = tmp_path / "check.json"
     check = gpu_check.Check(out, 1000.0, argparse.Namespace(device="cuda", dry_run=False))

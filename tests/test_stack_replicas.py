@@ -3,12 +3,9 @@ lists, status / down / restart over replicas; and, on real processes, one policy
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
-import sys
 import urllib.request
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -112,17 +109,6 @@ def test_the_scrape_config_lists_every_replica(tmp_path):
 # ---- on real processes -------------------------------------------------------------------------------------------
 
 
-def _faults() -> Any:
-    path = Path(__file__).resolve().parents[1] / "bench" / "faults.py"
-    if "bench_faults" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("bench_faults", path)
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["bench_faults"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["bench_faults"]
-
-
 def predict_chunks(metrics_port: int) -> float:
     """PredictChunk calls a policy replica handled, from its metrics endpoint."""
     with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5) as page:  # noqa: S310
@@ -137,9 +123,9 @@ def predict_chunks(metrics_port: int) -> float:
 @pytest.mark.slow
 def test_a_killed_policy_replica_moves_its_episodes_and_new_ones_go_to_the_live_one(tmp_path):
     from att_wire.client import GatewayClient
+    from bench import faults
     from tools.stack.artifacts import resolve_checkpoint
 
-    faults = _faults()
     checkpoint = resolve_checkpoint(StackConfig())
     config = StackConfig(
         run_dir=str(tmp_path / "run"),
