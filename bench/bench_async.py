@@ -1,4 +1,4 @@
-"""Pipelined chunk execution (issue #18), side by side: the sim client through the real gateway with the real
+"""Pipelined chunk execution, side by side: the sim client through the real gateway with the real
 policy service (the tiny random-weight SmolVLA, plus an added per-chunk latency that stands for a GPU's or a
 CPU's inference time), synchronous and pipelined, on the same LIBERO episode, paced at a robot's control rate.
 

@@ -4,8 +4,9 @@ Fits a StepMonitor on synthetic rollouts (Dv = 768, Dt = 960, D' = 64, K = 3, 4 
 successful episodes of ``--steps`` chunk boundaries each as the reference, as many again to calibrate), then
 times ``MonitorEpisode.step`` (two projections, one GMM, one 1-NN search, the probe, the band) against the
 first-frame scoring of a bundle's four detectors on one row (``DetectorBank.scores``, what StartEpisode's
-scoring does), interleaved, ``--repeats`` of each. This is the monitor's own compute; the gateway Step with and
-without it on loopback is not measured here (the serving layer of issue #16 is not built yet).
+scoring does), interleaved, ``--repeats`` of each. This is the monitor's own compute, in process; what it adds to
+the gateway's Step once served (services/gateway/monitoring.py), through real gateways on loopback, is
+bench/bench_monitor_step.py's figure.
 
     .venv/bin/python -m bench.bench_monitor [--episodes 200] [--steps 25] [--repeats 2000]
 """

@@ -1,4 +1,4 @@
-"""Step with and without the run-time monitor, through the real gateway on loopback (issue #16's +1 ms target).
+"""Step with and without the run-time monitor, through the real gateway on loopback (its +1 ms target).
 
 One synthetic chain (synthetic embedding and policy services that answer in microseconds, the real scoring and
 router services on a synthetic bundle, all threads of this process on 127.0.0.1), and two real gateways in

@@ -1,5 +1,5 @@
 """Per-observation overhead of a policy call beyond the model's own compute, side by side with lerobot's
-async-inference PolicyServer (issue #18): the same tiny random-weight SmolVLA checkpoint (a copy whose camera
+async-inference PolicyServer: the same tiny random-weight SmolVLA checkpoint (a copy whose camera
 features say the frame size, so that both servers take the frames as they are), the same observations (two
 cameras), requests alternating between our policy service (PredictChunk), the gateway's Step (one hop more,
 synthetic routing peers) and lerobot's server (SendObservations + GetActions, its pickle protocol, in this

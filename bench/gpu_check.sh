@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check in one command (issue #20): on a machine with one CUDA GPU, the repository and the venv that
+# The GPU check in one command: on a machine with one CUDA GPU, the repository and the venv that
 # `make install` builds; no network (every checkpoint is built here from the offline fixtures).
 #
 #   bench/gpu_check.sh [--out FILE.json] [more bench/gpu_check.py flags]

@@ -440,7 +440,7 @@ def _monitor_columns(demo: Demo) -> list[dict[str, Any]] | None:
 
 
 def _monitor(demo: Demo) -> dict[str, Any] | None:
-    """The run-time monitor (issue #16): its coverage check and start-only vs monitor-only vs both per test set
+    """The run-time monitor: its coverage check and start-only vs monitor-only vs both per test set
     (monitor/report.json), then the routed episodes through the gateway's monitor (sim_monitor*/report.json)."""
     from clients.sim.report import SUITE_NAMES, VARIANT_NAMES
     from detector.evaluation import ROUTINGS
