@@ -489,6 +489,19 @@ def test_act_runs_at_fps_and_stops_at_the_step_limit(tmp_path: Path, stack: Stac
     assert len(operator.prompts) == 3 and "succeed" in operator.prompts[-1]
 
 
+def test_a_late_control_tick_is_caught_up_and_a_far_late_one_restarts_the_schedule(
+    tmp_path: Path, stack: Stack
+) -> None:
+    runner = make_runner(make_arm(tmp_path), stack.client(), Operator("", ""), [], fps=20)
+    clock = runner.fake_clock  # type: ignore[attr-defined]
+    clock.now = 10.0
+    assert runner._wait_for_tick(10.02, 0.05) == 10.02  # early: sleeps until the tick
+    assert clock.sleeps == [pytest.approx(0.02)]
+    assert runner._wait_for_tick(10.0, 0.05) == 10.0  # late by less than a period: the next tick comes sooner
+    assert runner._wait_for_tick(9.9, 0.05) == clock.now  # later than a period: the schedule starts again now
+    assert len(clock.sleeps) == 1
+
+
 def test_abstain_never_sends_an_action(tmp_path: Path, stack: Stack) -> None:
     stack.servicer.decision = "abstain"
     stack.servicer.reason = "fully OOD: unseen object"

@@ -386,14 +386,18 @@ class RobotRunner:
                     result.status = STOPPED
                     return
             self._execute_target(queue.pop(0), raw, result, begun)
-            next_tick += period
-            delay = next_tick - self.clock()
-            if delay > 0:
-                self.sleep(delay)
-            elif -delay > period:
-                # Far behind (a slow Step): restart the schedule rather than rushing to catch up.
-                next_tick = self.clock()
+            next_tick = self._wait_for_tick(next_tick + period, period)
         result.status = COMPLETED
+
+    def _wait_for_tick(self, tick: float, period: float) -> float:
+        """Sleeps until the control tick at ``tick`` and returns it; far behind (a slow Step), the schedule
+        restarts from now rather than rushing to catch up."""
+        delay = tick - self.clock()
+        if delay > 0:
+            self.sleep(delay)
+        elif -delay > period:
+            tick = self.clock()
+        return tick
 
     def _run_pipelined(
         self, instruction: str, result: EpisodeResult, begun: float, first: list[np.ndarray]
@@ -451,12 +455,7 @@ class RobotRunner:
                         self.metrics.observe(pipe.stats)
                 if target is not None:
                     self._execute_target(target, raw, result, begun)
-                next_tick += period
-                delay = next_tick - self.clock()
-                if delay > 0:
-                    self.sleep(delay)
-                elif -delay > period:
-                    next_tick = self.clock()
+                next_tick = self._wait_for_tick(next_tick + period, period)
             result.status = COMPLETED
         finally:
             pipe.close(timeout_s=0)  # a Step still in flight ends on its own deadline; nobody waits for it
