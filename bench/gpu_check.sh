@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check in one command (issue #20): on a machine with one CUDA GPU, the repository and the venv that
+# The GPU check in one command: on a machine with one CUDA GPU, the repository and the venv that
 # `make install` builds; no network (every checkpoint is built here from the offline fixtures).
 #
 #   bench/gpu_check.sh [--out FILE.json] [more bench/gpu_check.py flags]
@@ -21,4 +21,4 @@ if ! command -v "$PYTHON" >/dev/null 2>&1; then
 fi
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 TOKENIZERS_PARALLELISM=false
 export PYTHONPATH="$PWD:$PWD/wire${PYTHONPATH:+:$PYTHONPATH}"
-exec timeout --signal=TERM --kill-after=25 "${GPU_CHECK_TIMEOUT_S:-450}" "$PYTHON" bench/gpu_check.py "$@"
+exec timeout --signal=TERM --kill-after=25 "${GPU_CHECK_TIMEOUT_S:-450}" "$PYTHON" -m bench.gpu_check "$@"
