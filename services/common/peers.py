@@ -78,6 +78,3 @@ class Deadline:
         if self._end is None:
             return configured_s
         return min(configured_s, self._end - self._clock() - margin_s)
-
-    def remaining(self) -> float | None:
-        return None if self._end is None else self._end - self._clock()

@@ -214,10 +214,6 @@ class Router:
                 self._pending.popitem(last=False)
             self._pending[episode_id] = pending
 
-    def pending_thinks(self) -> int:
-        with self._lock:
-            return len(self._pending)
-
     def _log(self, episode_id: str, result: RouteResult) -> RouteResult:
         what = "think (observation needed)" if result.observation_needed else result.decision.label
         logger.info("episode %s: %s (%s)", episode_id, what, result.reason)
