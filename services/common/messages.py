@@ -1,6 +1,6 @@
-"""The cores' types <-> att.v1 messages that more than one service sends: decisions and the Think trace (the
-router's and the gateway's edges), and the backbone's description (the embedding's and the policy's), one
-conversion each.
+"""The cores' types <-> att.v1 messages that more than one service sends: decisions, the Think trace and the route
+verdict (the router's and the gateway's edges), and the backbone's description (the embedding's and the
+policy's), one conversion each.
 
 detector.Decision <-> att.v1.Decision:
 The wire enum keeps 0 for "unspecified" (ACT=1, THINK=2, ABSTAIN=3); here that is None: no decision was made,
@@ -17,7 +17,9 @@ import numpy as np
 from att_wire.pb import router_pb2, tensor_pb2
 from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
+from services.common.peers import PeerFailure
 from services.common.think import ThinkTrace
+from services.common.verdict import RouteTimings, RouteVerdict
 
 _TO_PROTO = {
     Decision.ACT: tensor_pb2.DECISION_ACT,
@@ -85,6 +87,57 @@ def think_trace_from_proto(message: router_pb2.ThinkTrace, field: str = "think")
         probabilities_after=float_vector(message.probabilities_after),
         decision_after=decision_from_proto(message.decision_after),
         z_text_think=z_text_think,
+    )
+
+
+def route_verdict_to_proto(verdict: RouteVerdict) -> router_pb2.RouteResponse:
+    t = verdict.timings
+    return router_pb2.RouteResponse(
+        decision=decision_to_proto(verdict.decision),
+        initial_decision=decision_to_proto(verdict.initial_decision),
+        score_vector=floats(verdict.score_vector),
+        score_vector_names=list(verdict.score_vector_names),
+        probabilities=floats(verdict.probabilities),
+        detector_scores=floats(verdict.detector_scores),
+        detector_names=list(verdict.detector_names),
+        think=think_trace_to_proto(verdict.think),
+        reason=verdict.reason,
+        timings=tensor_pb2.StageTimings(
+            score_seconds=t.score, route_seconds=t.route, think_seconds=t.think, total_seconds=t.total
+        ),
+        bundle_id=verdict.bundle_id,
+        failure=verdict.failure.label if verdict.failure is not None else "",
+        observation_needed=verdict.observation_needed,
+    )
+
+
+def _failure_from_proto(text: str) -> PeerFailure | None:
+    """The ``failure`` text, "<peer> <kind>" (e.g. "scoring unavailable"), as the failure it names."""
+    if not text:
+        return None
+    peer, _, kind = text.rpartition(" ")
+    return PeerFailure(peer or "router", kind)
+
+
+def route_verdict_from_proto(response: router_pb2.RouteResponse) -> RouteVerdict:
+    """Raises TensorError (a ValueError naming the field) for a malformed Think trace."""
+    t = response.timings
+    return RouteVerdict(
+        decision=decision_from_proto(response.decision),
+        initial_decision=decision_from_proto(response.initial_decision),
+        reason=response.reason,
+        bundle_id=response.bundle_id,
+        score_vector=float_vector(response.score_vector),
+        score_vector_names=tuple(response.score_vector_names),
+        probabilities=float_vector(response.probabilities),
+        detector_scores=float_vector(response.detector_scores),
+        detector_names=tuple(response.detector_names),
+        think=think_trace_from_proto(response.think),
+        timings=RouteTimings(
+            score=t.score_seconds, route=t.route_seconds, think=t.think_seconds, total=t.total_seconds
+        ),
+        failure=_failure_from_proto(response.failure),
+        observation_needed=response.observation_needed,
     )
 
 

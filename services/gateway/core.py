@@ -34,7 +34,7 @@ from att_wire.observation import DecodedObservation, ObservationSpec, observatio
 from detector.constants import Decision
 from services.common.bundles import NoBundle, is_no_bundle
 from services.common.peers import Deadline, PeerError, PeerFailure
-from services.common.think import ThinkTrace
+from services.common.verdict import RouteVerdict
 from services.gateway.monitoring import MONITOR_REASON, ON_ALARM, EpisodeWatch, MonitorVerdict, verdict
 from services.gateway.store import EpisodeRecord, EpisodeStore, StoreWriteError
 
@@ -106,29 +106,6 @@ class StageTimings:
     think: float = 0.0
     policy: float = 0.0
     total: float = 0.0
-
-
-@dataclass(frozen=True)
-class RouteVerdict:
-    """The router's answer for an episode's first timestep."""
-
-    decision: (
-        Decision | None
-    )  # ACT or ABSTAIN; THINK with observation_needed; None if the router said neither
-    initial_decision: Decision | None  # the MLP's, before Think; None when nothing was classified
-    reason: str
-    bundle_id: str = ""
-    score_vector: np.ndarray | None = None
-    score_vector_names: tuple[str, ...] = ()
-    probabilities: np.ndarray | None = None
-    detector_scores: np.ndarray | None = None
-    detector_names: tuple[str, ...] = ()
-    think: ThinkTrace = field(default_factory=ThinkTrace)
-    timings: StageTimings = field(default_factory=StageTimings)  # score, route, think, total
-    # Set when a failure of one of the router's peers decided (e.g. scoring unavailable), not the detectors.
-    failure: PeerFailure | None = None
-    # Phase 1 said Think: the router needs the observation (continue_route) to decide.
-    observation_needed: bool = False
 
 
 class PendingEmbed(Protocol):

@@ -1,8 +1,8 @@
 """The gateway's peers: the adapters of the core's ports over gRPC (embedding, router, policy) and in process
 (the router core of ``route_in_process``), and what the wiring asks of the peers at startup.
 
-Wire messages in, the core's own types out (a RouteResponse or the router core's RouteResult becomes a
-RouteVerdict), RpcErrors as PeerErrors.
+Wire messages in, the core's own types out (a RouteResponse becomes the RouteVerdict the router core answers in
+process), RpcErrors as PeerErrors.
 """
 
 from __future__ import annotations
@@ -29,11 +29,12 @@ from att_wire.services import EMBEDDING_SERVICE
 from att_wire.tensors import from_proto, to_proto
 from services.common.bundles import NoBundle
 from services.common.grpc_peers import call_reconnecting, peer_error
-from services.common.messages import decision_from_proto, float_vector, think_trace_from_proto
-from services.common.peers import Deadline, PeerError, PeerFailure, no_time_left
+from services.common.messages import route_verdict_from_proto
+from services.common.peers import Deadline, PeerError, no_time_left
 from services.common.replicas import Replica, ReplicaPool
-from services.gateway.core import RouteVerdict, RTCPrefix, StageTimings
-from services.router.core import AlreadyRouted, NoThinkPending, RouteResult
+from services.common.verdict import RouteVerdict
+from services.gateway.core import RTCPrefix
+from services.router.core import AlreadyRouted, NoThinkPending
 from services.router.embedded import EmbeddedRouter
 
 logger = logging.getLogger(__name__)
@@ -127,7 +128,7 @@ class GrpcRouterPeer:
         request = router_pb2.RouteRequest(
             episode_id=episode_id, z_vis=to_proto(z_vis), z_text=to_proto(z_text)
         )
-        return verdict_from_proto(
+        return route_verdict_from_proto(
             call_reconnecting(
                 self.channel, "router", timeout_s, lambda t: self.stub.Route(request, timeout=t)
             )
@@ -137,40 +138,11 @@ class GrpcRouterPeer:
         self, episode_id: str, observation: tensor_pb2.Observation, timeout_s: float
     ) -> RouteVerdict:
         request = router_pb2.ContinueRouteRequest(episode_id=episode_id, observation=observation)
-        return verdict_from_proto(
+        return route_verdict_from_proto(
             call_reconnecting(
                 self.channel, "router", timeout_s, lambda t: self.stub.ContinueRoute(request, timeout=t)
             )
         )
-
-
-def _failure_from_proto(text: str) -> PeerFailure | None:
-    """The router's ``failure`` text, "<peer> <kind>" (e.g. "scoring unavailable"), as the failure it names."""
-    if not text:
-        return None
-    peer, _, kind = text.rpartition(" ")
-    return PeerFailure(peer or "router", kind)
-
-
-def verdict_from_proto(response: router_pb2.RouteResponse) -> RouteVerdict:
-    t = response.timings
-    return RouteVerdict(
-        decision=decision_from_proto(response.decision),
-        initial_decision=decision_from_proto(response.initial_decision),
-        reason=response.reason,
-        bundle_id=response.bundle_id,
-        score_vector=float_vector(response.score_vector),
-        score_vector_names=tuple(response.score_vector_names),
-        probabilities=float_vector(response.probabilities),
-        detector_scores=float_vector(response.detector_scores),
-        detector_names=tuple(response.detector_names),
-        think=think_trace_from_proto(response.think),
-        timings=StageTimings(
-            score=t.score_seconds, route=t.route_seconds, think=t.think_seconds, total=t.total_seconds
-        ),
-        failure=_failure_from_proto(response.failure),
-        observation_needed=response.observation_needed,
-    )
 
 
 class InProcessRouterPeer:
@@ -182,7 +154,9 @@ class InProcessRouterPeer:
         self.servicer = embedded.servicer
         self.router = embedded.router
 
-    def _answer(self, first_phase: bool, timeout_s: float, decide: Callable[[], RouteResult]) -> RouteVerdict:
+    def _answer(
+        self, first_phase: bool, timeout_s: float, decide: Callable[[], RouteVerdict]
+    ) -> RouteVerdict:
         if timeout_s <= 0:  # as call_peer: the caller's time is up, so nothing is decided for it
             raise no_time_left("router")
         try:
@@ -197,7 +171,7 @@ class InProcessRouterPeer:
             logger.exception("in-process routing failed")
             raise PeerError("router", "failed", f"{type(exc).__name__}: {exc}", code="INTERNAL") from None
         self.servicer.observe_route(result, first_phase)
-        return verdict_from_route_result(result)
+        return result
 
     def route(self, episode_id: str, z_vis: np.ndarray, z_text: np.ndarray, timeout_s: float) -> RouteVerdict:
         return self._answer(
@@ -210,34 +184,6 @@ class InProcessRouterPeer:
         return self._answer(
             False, timeout_s, lambda: self.router.continue_think(episode_id, observation, Deadline(timeout_s))
         )
-
-
-def _vector(array: np.ndarray | None) -> np.ndarray | None:
-    return None if array is None else np.asarray(array, dtype=np.float32).reshape(-1)
-
-
-def verdict_from_route_result(result: RouteResult) -> RouteVerdict:
-    t = result.timings
-    return RouteVerdict(
-        decision=result.decision,
-        initial_decision=result.initial_decision,
-        reason=result.reason,
-        bundle_id=result.bundle_id,
-        score_vector=_vector(result.score_vector),
-        score_vector_names=tuple(result.score_vector_names),
-        probabilities=_vector(result.probabilities),
-        detector_scores=_vector(result.detector_scores),
-        detector_names=tuple(result.detector_names),
-        think=result.think,
-        timings=StageTimings(
-            score=t.get("score", 0.0),
-            route=t.get("route", 0.0),
-            think=t.get("think", 0.0),
-            total=t.get("total", 0.0),
-        ),
-        failure=result.failure,
-        observation_needed=result.observation_needed,
-    )
 
 
 def _actions(response: policy_pb2.PredictChunkResponse) -> np.ndarray:

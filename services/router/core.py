@@ -14,7 +14,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -22,6 +22,7 @@ import numpy as np
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError, PeerFailure
 from services.common.think import ThinkTrace
+from services.common.verdict import RouteTimings, RouteVerdict
 from services.scoring.core import BundleHolder, Scorer, ScoreResult
 
 logger = logging.getLogger(__name__)
@@ -76,25 +77,6 @@ class ThinkOutput:
 
 class ThinkingPeer(Protocol):
     def think(self, observation: Any, timeout_s: float) -> ThinkOutput: ...
-
-
-@dataclass
-class RouteResult:
-    decision: Decision  # ACT or ABSTAIN (THINK only with observation_needed)
-    initial_decision: Decision | None  # None when no classification happened (e.g. scoring unavailable)
-    reason: str
-    bundle_id: str
-    score_vector: np.ndarray | None = None
-    score_vector_names: tuple[str, ...] = ()
-    probabilities: np.ndarray | None = None
-    detector_scores: np.ndarray | None = None
-    detector_names: tuple[str, ...] = ()
-    think: ThinkTrace = field(default_factory=ThinkTrace)
-    timings: dict[str, float] = field(default_factory=dict)
-    # Set when the decision came from a failure rather than from the detectors, e.g. scoring unavailable.
-    failure: PeerFailure | None = None
-    # Phase 1 of a two-phase Route said Think: decision is THINK (not final) until continue_think.
-    observation_needed: bool = False
 
 
 @dataclass(frozen=True)
@@ -214,7 +196,7 @@ class Router:
                 self._pending.popitem(last=False)
             self._pending[episode_id] = pending
 
-    def _log(self, episode_id: str, result: RouteResult) -> RouteResult:
+    def _log(self, episode_id: str, result: RouteVerdict) -> RouteVerdict:
         what = "think (observation needed)" if result.observation_needed else result.decision.label
         logger.info("episode %s: %s (%s)", episode_id, what, result.reason)
         return result
@@ -226,7 +208,7 @@ class Router:
         z_vis: np.ndarray,
         z_text: np.ndarray,
         deadline: Deadline,
-    ) -> RouteResult:
+    ) -> RouteVerdict:
         if not episode_id:
             raise ValueError("episode_id: must not be empty")
         if z_vis.shape[0] != 1 or z_text.shape[0] != 1:
@@ -245,12 +227,11 @@ class Router:
         start = time.perf_counter()
         bundle = loaded.bundle
         bundle_id = str(bundle.bundle_id)
-        timings = {"score": 0.0, "route": 0.0, "think": 0.0}
+        timings = RouteTimings()
 
-        def done(result: RouteResult) -> RouteResult:
-            timings["total"] = time.perf_counter() - start
-            result.timings = timings
-            return self._log(episode_id, result)
+        def done(result: RouteVerdict) -> RouteVerdict:
+            timings.total = time.perf_counter() - start
+            return self._log(episode_id, replace(result, timings=timings))
 
         t = time.perf_counter()
         try:
@@ -260,11 +241,11 @@ class Router:
         except PeerError as exc:
             if self.settings.fail_with_error:
                 raise
-            timings["score"] = time.perf_counter() - t
+            timings.score = time.perf_counter() - t
             return done(
-                RouteResult(Decision.ABSTAIN, None, f"no evidence: {exc}", bundle_id, failure=exc.failure)
+                RouteVerdict(Decision.ABSTAIN, None, f"no evidence: {exc}", bundle_id, failure=exc.failure)
             )
-        timings["score"] = time.perf_counter() - t
+        timings.score = time.perf_counter() - t
         base = {
             "bundle_id": bundle_id,
             "score_vector": scored.score_vector[0],
@@ -275,21 +256,23 @@ class Router:
         if scored.bundle_id != bundle_id:
             reason = f"no evidence: scoring uses bundle {scored.bundle_id!r} but the router has {bundle_id!r}"
             return done(
-                RouteResult(Decision.ABSTAIN, None, reason, failure=PeerFailure("bundle", "mismatch"), **base)
+                RouteVerdict(
+                    Decision.ABSTAIN, None, reason, failure=PeerFailure("bundle", "mismatch"), **base
+                )
             )
 
         t = time.perf_counter()
         probabilities, decisions = classify(bundle, scored.score_vector)
-        timings["route"] += time.perf_counter() - t
+        timings.route += time.perf_counter() - t
         initial = Decision(int(decisions[0]))
         p = probabilities[0]
         base["probabilities"] = p
         if initial == Decision.ACT:
             why = _evidence(bundle, initial, p, scored.score_vector[0])
-            return done(RouteResult(Decision.ACT, Decision.ACT, f"in distribution: Act ({why})", **base))
+            return done(RouteVerdict(Decision.ACT, Decision.ACT, f"in distribution: Act ({why})", **base))
         if initial == Decision.ABSTAIN:
             return done(
-                RouteResult(
+                RouteVerdict(
                     Decision.ABSTAIN,
                     Decision.ABSTAIN,
                     f"out of distribution: Abstain ({_evidence(bundle, initial, p, scored.score_vector[0])})",
@@ -300,10 +283,10 @@ class Router:
             self._park(episode_id, PendingThink(bundle, z_vis, z_text, base, p, self.clock()))
             why = _evidence(bundle, initial, p, scored.score_vector[0])
             reason = f"partially out of distribution: Think ({why}); send the observation"
-            return done(RouteResult(Decision.THINK, Decision.THINK, reason, observation_needed=True, **base))
+            return done(RouteVerdict(Decision.THINK, Decision.THINK, reason, observation_needed=True, **base))
         return done(self._think(episode_id, observation, bundle, z_vis, z_text, base, p, deadline, timings))
 
-    def continue_think(self, episode_id: str, observation: Any, deadline: Deadline) -> RouteResult:
+    def continue_think(self, episode_id: str, observation: Any, deadline: Deadline) -> RouteVerdict:
         """Phase 2: Think on ``observation`` for an episode that ``route`` left waiting, then resolve."""
         if not episode_id:
             raise ValueError("episode_id: must not be empty")
@@ -312,7 +295,7 @@ class Router:
         if pending is None:
             raise NoThinkPending(f"episode_id: no Think is waiting for episode {episode_id!r}")
         start = time.perf_counter()
-        timings = {"score": 0.0, "route": 0.0, "think": 0.0}
+        timings = RouteTimings()
         result = self._think(
             episode_id,
             observation,
@@ -324,9 +307,8 @@ class Router:
             deadline,
             timings,
         )
-        timings["total"] = time.perf_counter() - start
-        result.timings = timings
-        return self._log(episode_id, result)
+        timings.total = time.perf_counter() - start
+        return self._log(episode_id, replace(result, timings=timings))
 
     def _think(
         self,
@@ -338,8 +320,8 @@ class Router:
         base: dict[str, Any],
         p: np.ndarray,
         deadline: Deadline,
-        timings: dict[str, float],
-    ) -> RouteResult:
+        timings: RouteTimings,
+    ) -> RouteVerdict:
         """Think (paper Sec. III-C): a transitional state, resolved here, once."""
         trace = ThinkTrace(ran=True, score_vector_before=base["score_vector"], probabilities_before=p)
         t = time.perf_counter()
@@ -348,8 +330,8 @@ class Router:
                 observation, deadline.timeout(self.settings.think_timeout_s, ANSWER_MARGIN_S)
             )
         except PeerError as exc:
-            timings["think"] = time.perf_counter() - t
-            return RouteResult(
+            timings.think = time.perf_counter() - t
+            return RouteVerdict(
                 Decision.ABSTAIN,
                 Decision.THINK,
                 f"Think failed, abstaining: {exc}",
@@ -357,14 +339,14 @@ class Router:
                 failure=exc.failure,
                 **base,
             )
-        timings["think"] = time.perf_counter() - t
+        timings.think = time.perf_counter() - t
         trace.parsed = thought.parsed
         trace.raw_text = thought.raw_text
         trace.enriched_instruction = thought.enriched_instruction
         trace.parse_error = thought.parse_error
         if not thought.parsed or thought.z_text is None:
             why = thought.parse_error or "the output did not follow the Objects/Target/Steps format"
-            return RouteResult(
+            return RouteVerdict(
                 Decision.ABSTAIN,
                 Decision.THINK,
                 f"Think output not usable, abstaining: {why}",
@@ -374,7 +356,7 @@ class Router:
         z_think = np.asarray(thought.z_text, dtype=np.float32)
         if z_think.shape != z_text.shape or not np.isfinite(z_think).all():
             why = f"Think embedding has shape {list(z_think.shape)} (want {list(z_text.shape)}) or non-finite values"
-            return RouteResult(
+            return RouteVerdict(
                 Decision.ABSTAIN,
                 Decision.THINK,
                 f"Think output not usable, abstaining: {why}",
@@ -387,7 +369,7 @@ class Router:
 
         t = time.perf_counter()
         resolution = resolve_think(bundle, z_vis, z_think)
-        timings["route"] += time.perf_counter() - t
+        timings.route += time.perf_counter() - t
         after = np.asarray(resolution.probabilities, dtype=np.float32).reshape(-1)
         trace.probabilities_after = after
         trace.score_vector_after = np.asarray(resolution.score_vector, dtype=np.float32).reshape(-1)
@@ -403,4 +385,4 @@ class Router:
             reason = f"Think resolved to Act (post-Think {why})"
         else:
             reason = f"Think resolved to Abstain (post-Think classification {post.label})"
-        return RouteResult(final, Decision.THINK, reason, think=trace, **base)
+        return RouteVerdict(final, Decision.THINK, reason, think=trace, **base)

@@ -14,14 +14,13 @@ from att_wire.pb import (
     router_pb2,
     router_pb2_grpc,
     scoring_pb2,
-    tensor_pb2,
 )
 from att_wire.services import IDEMPOTENT, ROUTER_SERVICE
 from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
 from services.common.bundles import NoBundle
 from services.common.errors import handle_errors
-from services.common.messages import decision_to_proto, floats, think_trace_to_proto
+from services.common.messages import decision_to_proto, route_verdict_to_proto
 from services.common.paths import bundle_root
 from services.common.peers import Deadline, PeerError, failure_labels
 from services.common.security import peer_channel_security
@@ -32,12 +31,12 @@ from services.common.server import (
     build_server,
     serve_forever,
 )
+from services.common.verdict import RouteVerdict
 from services.router.core import (
     AlreadyRouted,
     InProcessScoring,
     NoThinkPending,
     Router,
-    RouteResult,
     RouterSettings,
     classify,
 )
@@ -106,31 +105,6 @@ class RouterServiceConfig:
                 raise ValueError(f"{name}: must not be empty")
 
 
-def route_result_to_proto(result: RouteResult) -> router_pb2.RouteResponse:
-    think = think_trace_to_proto(result.think)
-    t = result.timings
-    return router_pb2.RouteResponse(
-        decision=decision_to_proto(result.decision),
-        initial_decision=decision_to_proto(result.initial_decision),
-        score_vector=floats(result.score_vector),
-        score_vector_names=list(result.score_vector_names),
-        probabilities=floats(result.probabilities),
-        detector_scores=floats(result.detector_scores),
-        detector_names=list(result.detector_names),
-        think=think,
-        reason=result.reason,
-        timings=tensor_pb2.StageTimings(
-            score_seconds=t.get("score", 0.0),
-            route_seconds=t.get("route", 0.0),
-            think_seconds=t.get("think", 0.0),
-            total_seconds=t.get("total", 0.0),
-        ),
-        bundle_id=result.bundle_id,
-        failure=result.failure.label if result.failure is not None else "",
-        observation_needed=result.observation_needed,
-    )
-
-
 ROUTE_STAGES = ("score", "route", "think", "total")
 
 
@@ -187,7 +161,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             decisions=[decision_to_proto(Decision(int(d))) for d in decisions],
         )
 
-    def observe_route(self, result: RouteResult, first_phase: bool) -> None:
+    def observe_route(self, result: RouteVerdict, first_phase: bool) -> None:
         """Counts and times a routing result (also for a gateway that routes with this servicer's router in its
         own process)."""
         if first_phase and result.initial_decision is not None:
@@ -200,8 +174,9 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         if result.failure is not None:
             self.failures.labels(result.failure.label).inc()
         for stage in ROUTE_STAGES:
-            if result.timings.get(stage):
-                self.stage_of(stage).observe(result.timings[stage])
+            seconds = getattr(result.timings, stage)
+            if seconds:
+                self.stage_of(stage).observe(seconds)
 
     @handle_errors(extra={AlreadyRouted: grpc.StatusCode.FAILED_PRECONDITION, **NO_BUNDLE})
     def Route(
@@ -217,7 +192,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         except PeerError as exc:  # only in on_scoring_failure="error" mode
             context.abort(PEER_STATUS.get(exc.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
         self.observe_route(result, first_phase=True)
-        return route_result_to_proto(result)
+        return route_verdict_to_proto(result)
 
     @handle_errors(extra={NoThinkPending: grpc.StatusCode.FAILED_PRECONDITION})
     def ContinueRoute(
@@ -229,7 +204,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             request.episode_id, request.observation, Deadline(context.time_remaining())
         )
         self.observe_route(result, first_phase=False)
-        return route_result_to_proto(result)
+        return route_verdict_to_proto(result)
 
     @handle_errors(
         extra={BundleMissing: grpc.StatusCode.NOT_FOUND, BundleMismatch: grpc.StatusCode.FAILED_PRECONDITION}
