@@ -22,8 +22,8 @@ from detector import CalibrationBundle, load_dataset
 from services.common.config import cache_dir
 from services.common.server import ServerConfig
 from services.gateway.config import GatewayServiceConfig
-from services.gateway.core import GatewaySettings
 from services.gateway.server import build_gateway_server
+from services.gateway.settings import GatewaySettings
 from services.gateway.store import EpisodeStore
 from services.router.core import RouterSettings
 from services.router.server import RouterServiceConfig, build_router_server

@@ -69,7 +69,7 @@ def test_unchanged_scene_passes_and_a_moved_object_alarms(watched, world):
     start = client.start_episode(obs)
     assert start.acts
     raw = stack["gateway"].gateway  # the core, for the episode's watch state
-    assert raw._episodes[start.episode_id].watch is not None
+    assert raw.table.get(start.episode_id).watch is not None
     calls_before = dict(stack["policy"].controls.calls), dict(stack["embedding"].controls.calls)
     first = _step(client.stub, start.episode_id, obs)
     assert first.monitor.action == "continue" and not first.monitor.fired

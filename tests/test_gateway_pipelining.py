@@ -13,7 +13,7 @@ from test_gateway import _start_stack, _stop_stack, world  # noqa: F401  (world 
 
 from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc
-from services.gateway.core import committed_leftover
+from services.gateway.timesteps import committed_leftover
 
 
 @pytest.fixture

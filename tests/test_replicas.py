@@ -17,8 +17,8 @@ from services.common.config import cache_dir
 from services.common.replicas import ReplicaPool, resolve_addresses, split_targets
 from services.common.server import ServerConfig
 from services.gateway.config import GatewayServiceConfig
-from services.gateway.core import GatewaySettings
 from services.gateway.server import build_gateway_server
+from services.gateway.settings import GatewaySettings
 from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,

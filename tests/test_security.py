@@ -32,7 +32,7 @@ from services.common.security import (
     read_token_file,
 )
 from services.common.server import ServerConfig, build_server
-from services.gateway.core import GatewaySettings
+from services.gateway.settings import GatewaySettings
 from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,

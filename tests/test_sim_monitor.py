@@ -60,7 +60,7 @@ def chain(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
 
 
 def _log_settings() -> Any:
-    from services.gateway.core import GatewaySettings
+    from services.gateway.settings import GatewaySettings
 
     return GatewaySettings(on_alarm="log")
 
@@ -97,7 +97,7 @@ def test_a_perturbed_episode_runs_watched_and_collects_its_step_arrays(chain, tm
         assert record.monitor_stop_step == 0  # logged only (and the synthetic z_vis does not see the move)
     finally:
         env.close()
-    watched = [ep for ep in running.gateway.gateway._episodes.values() if ep.watch is not None]
+    watched = [ep for ep in running.gateway.gateway.table.episodes() if ep.watch is not None]
     assert len(watched) == 1 and watched[0].watch.trace_t == [0, 4, 8]  # the gateway scored both Steps
     coll = write_collection(summary.records, config.cache_path, tmp_path / "D.npz")
     assert coll.rows == 1

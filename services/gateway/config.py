@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from att_wire.observation import DEFAULT_MAX_INSTRUCTION_CHARS
 from services.common.server import ServerConfig
-from services.gateway.core import GatewaySettings
+from services.gateway.settings import GatewaySettings
 
 
 @dataclass

@@ -33,7 +33,7 @@ from services.common.messages import route_verdict_from_proto
 from services.common.peers import Deadline, PeerError, no_time_left
 from services.common.replicas import Replica, ReplicaPool
 from services.common.verdict import RouteVerdict
-from services.gateway.core import RTCPrefix
+from services.gateway.ports import ChunkRequest, PredictedChunk
 from services.router.core import AlreadyRouted, NoThinkPending
 from services.router.embedded import EmbeddedRouter
 
@@ -94,7 +94,7 @@ class GrpcEmbeddingPeer:
 
 
 class GrpcPendingEmbed:
-    """An Embed future (services.gateway.core.PendingEmbed)."""
+    """An Embed future (services.gateway.ports.PendingEmbed)."""
 
     def __init__(self, started: float, future: grpc.Future | None, failure: PeerError | None):
         self.started = started
@@ -186,26 +186,42 @@ class InProcessRouterPeer:
         )
 
 
-def _actions(response: policy_pb2.PredictChunkResponse) -> np.ndarray:
+def _predicted(response: policy_pb2.PredictChunkResponse, with_z_vis: bool) -> PredictedChunk:
+    """The chunk, and its z_vis when asked for and sent."""
+    z_vis = None
     try:
-        return from_proto(response.actions, "actions", ndim=2)
+        if with_z_vis and response.HasField("z_vis"):
+            z_vis = from_proto(response.z_vis, "z_vis", ndim=2)
+        actions = from_proto(response.actions, "actions", ndim=2)
     except ValueError as exc:
         raise PeerError("policy", "failed", f"malformed response: {exc}") from None
+    return PredictedChunk(actions, z_vis)
+
+
+def _predict_request(request: ChunkRequest) -> policy_pb2.PredictChunkRequest:
+    message = policy_pb2.PredictChunkRequest(
+        episode_id=request.episode_id, observation=request.observation, chunk_length=request.chunk_length
+    )
+    if request.rtc is not None:
+        to_proto(request.rtc.actions, out=message.rtc_prefix)
+        message.rtc_inference_delay = request.rtc.inference_delay
+    message.observation.instruction = request.instruction  # the robot's own, or the enriched one after Think
+    return message
 
 
 class GrpcPendingChunk:
-    """A PredictChunk future (services.gateway.core.PendingChunk)."""
+    """A PredictChunk future (services.gateway.ports.PendingChunk)."""
 
     def __init__(
         self,
         peer: GrpcPolicyPeer,
-        episode_id: str,
+        request: ChunkRequest,
         started: float,
         future: grpc.Future | None,
         failure: PeerError | None,
     ):
         self.peer = peer
-        self.episode_id = episode_id
+        self.request = request
         self.future = future
         self.failure = failure
         self.started = started  # taken before the call, which may well have ended by the time this is built
@@ -216,11 +232,11 @@ class GrpcPendingChunk:
     def _on_done(self, _future: grpc.Future) -> None:
         self.ended = time.perf_counter()
 
-    def result(self) -> np.ndarray:
+    def result(self) -> PredictedChunk:
         if self.future is None:
             raise self.failure or PeerError("policy", "failed", "no call was made")
         try:
-            return _actions(self.future.result())
+            return _predicted(self.future.result(), self.request.with_z_vis)
         except grpc.FutureCancelledError:
             raise PeerError("policy", "failed", "the call was cancelled") from None
         except grpc.RpcError as exc:
@@ -238,9 +254,8 @@ class GrpcPendingChunk:
             return
         self.future.cancel()
         # The call may have reached the policy before the cancel: Reset once it has ended, whatever its outcome.
-        self.future.add_done_callback(
-            lambda _f: self.peer.reset_in_background(self.episode_id, reset_timeout_s)
-        )
+        episode_id = self.request.episode_id
+        self.future.add_done_callback(lambda _f: self.peer.reset_in_background(episode_id, reset_timeout_s))
 
 
 class GrpcPolicyPeer:
@@ -267,44 +282,21 @@ class GrpcPolicyPeer:
 
         future.add_done_callback(done)
 
-    def predict_chunk(
-        self,
-        episode_id: str,
-        observation: tensor_pb2.Observation,
-        instruction: str,
-        chunk_length: int,
-        timeout_s: float,
-        rtc: RTCPrefix | None = None,
-    ) -> np.ndarray:
-        return _actions(self._predict(episode_id, observation, instruction, chunk_length, timeout_s, rtc))
-
-    def _predict(
-        self,
-        episode_id: str,
-        observation: tensor_pb2.Observation,
-        instruction: str,
-        chunk_length: int,
-        timeout_s: float,
-        rtc: RTCPrefix | None = None,
-    ) -> policy_pb2.PredictChunkResponse:
-        request = policy_pb2.PredictChunkRequest(
-            episode_id=episode_id, observation=observation, chunk_length=chunk_length
-        )
-        if rtc is not None:
-            to_proto(rtc.actions, out=request.rtc_prefix)
-            request.rtc_inference_delay = rtc.inference_delay
-        request.observation.instruction = instruction  # the robot's own, or the enriched one after Think
+    def predict_chunk(self, request: ChunkRequest, timeout_s: float) -> PredictedChunk:
+        """On the episode's replica; sent once more on another if that one is unavailable."""
+        message = _predict_request(request)
         started = time.monotonic()
-        replica = self.pool.for_episode(episode_id)
+        replica = self.pool.for_episode(request.episode_id)
         try:
-            return self._predict_on(replica, request, timeout_s)
+            return _predicted(self._predict_on(replica, message, timeout_s), request.with_z_vis)
         except PeerError as exc:
             retry = exc.kind == "unavailable" and len(self.pool) > 1
-            moved = self.pool.move(episode_id, replica) if retry else None
+            moved = self.pool.move(request.episode_id, replica) if retry else None
             if moved is None:
                 raise
         # Sent again on another replica: that one has no state of this episode, so the chunk cannot run twice there.
-        return self._predict_on(moved, request, timeout_s - (time.monotonic() - started))
+        response = self._predict_on(moved, message, timeout_s - (time.monotonic() - started))
+        return _predicted(response, request.with_z_vis)
 
     @staticmethod
     def _predict_on(
@@ -315,37 +307,14 @@ class GrpcPolicyPeer:
             replica.channel, "policy", timeout_s, lambda t: stub.PredictChunk(request, timeout=t)
         )
 
-    def predict_chunk_with_vision(
-        self,
-        episode_id: str,
-        observation: tensor_pb2.Observation,
-        instruction: str,
-        chunk_length: int,
-        timeout_s: float,
-        rtc: RTCPrefix | None = None,
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        """The chunk and the z_vis (1, Dv) the policy pooled from its own vision pass (None if it sent none)."""
-        response = self._predict(episode_id, observation, instruction, chunk_length, timeout_s, rtc)
-        if not response.HasField("z_vis"):
-            return _actions(response), None
-        try:
-            z_vis = from_proto(response.z_vis, "z_vis", ndim=2)
-        except ValueError as exc:
-            raise PeerError("policy", "failed", f"malformed response: {exc}") from None
-        return _actions(response), z_vis
-
-    def start_predict_chunk(
-        self, episode_id: str, observation: tensor_pb2.Observation, chunk_length: int, timeout_s: float
-    ) -> GrpcPendingChunk:
+    def start_predict_chunk(self, request: ChunkRequest, timeout_s: float) -> GrpcPendingChunk:
+        """On the episode's replica, not retried elsewhere (a speculative chunk is dropped on any failure)."""
         started = time.perf_counter()
         if timeout_s <= 0:
-            return GrpcPendingChunk(self, episode_id, started, None, no_time_left("policy"))
-        request = policy_pb2.PredictChunkRequest(
-            episode_id=episode_id, observation=observation, chunk_length=chunk_length
-        )
-        stub = self.pool.for_episode(episode_id).stub(policy_pb2_grpc.PolicyStub)
-        future = stub.PredictChunk.future(request, timeout=timeout_s)
-        return GrpcPendingChunk(self, episode_id, started, future, None)
+            return GrpcPendingChunk(self, request, started, None, no_time_left("policy"))
+        stub = self.pool.for_episode(request.episode_id).stub(policy_pb2_grpc.PolicyStub)
+        future = stub.PredictChunk.future(_predict_request(request), timeout=timeout_s)
+        return GrpcPendingChunk(self, request, started, future, None)
 
 
 def wait_until_serving(channel: grpc.Channel, service: str, timeout_s: float) -> None:

@@ -18,18 +18,17 @@ from services.common.messages import decision_to_proto, floats, think_trace_to_p
 from services.common.peers import Deadline, failure_labels
 from services.common.security import client_of, current_caller
 from services.common.server import LATENCY_BUCKETS_S
-from services.gateway.core import (
+from services.gateway.core import Gateway
+from services.gateway.errors import (
     DownstreamFailure,
     EpisodeNotFound,
     EpisodeStateError,
-    Gateway,
     PolicyFailure,
-    StageTimings,
-    StartResult,
     TimestepOutOfOrder,
     TooManyEpisodes,
 )
 from services.gateway.monitoring import MonitorVerdict
+from services.gateway.results import StageTimings, StartResult
 
 STAGES = ("embed", "score", "route", "think", "policy", "total")
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}

@@ -197,7 +197,8 @@ class Router:
             self._pending[episode_id] = pending
 
     def _log(self, episode_id: str, result: RouteVerdict) -> RouteVerdict:
-        what = "think (observation needed)" if result.observation_needed else result.decision.label
+        decision = "unspecified" if result.decision is None else result.decision.label
+        what = "think (observation needed)" if result.observation_needed else decision
         logger.info("episode %s: %s (%s)", episode_id, what, result.reason)
         return result
 

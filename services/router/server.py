@@ -166,7 +166,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         own process)."""
         if first_phase and result.initial_decision is not None:
             self.decision_of("initial", result.initial_decision.label).inc()
-        if not result.observation_needed:
+        if not result.observation_needed and result.decision is not None:
             self.decision_of("final", result.decision.label).inc()
         if result.think.ran:
             after = result.think.decision_after
