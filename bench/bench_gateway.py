@@ -42,8 +42,8 @@ from att_wire.client import GatewayClient, PolicyClient  # noqa: E402
 from att_wire.services import SERVICE_BY_ROLE  # noqa: E402
 from services.common.config import cache_dir  # noqa: E402
 from services.common.server import ServerConfig  # noqa: E402
-from services.gateway.core import GatewaySettings  # noqa: E402
 from services.gateway.peers import wait_until_serving  # noqa: E402
+from services.gateway.settings import GatewaySettings  # noqa: E402
 from testing.synthetic import (  # noqa: E402
     SyntheticBackbone,
     cached_synthetic_bundle,

@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from att_wire.client import GatewayClient  # noqa: E402
 from services.common.config import cache_dir  # noqa: E402
 from services.gateway.config import GatewayServiceConfig  # noqa: E402
-from services.gateway.core import GatewaySettings  # noqa: E402
 from services.gateway.server import build_gateway_server  # noqa: E402
+from services.gateway.settings import GatewaySettings  # noqa: E402
 from testing.synthetic import (  # noqa: E402
     SyntheticBackbone,
     bundle_with_monitor,
