@@ -43,10 +43,16 @@ def _table(**settings) -> tuple[EpisodeTable, Clock, list[Episode]]:
 
 
 def _open(table: EpisodeTable, episode_id: str, owner: str = "") -> Episode:
-    table.admit(owner)
+    table.admit(owner)  # the tests name their episodes instead of taking the fresh id
     episode = _episode(episode_id, owner)
     table.add(episode)
     return episode
+
+
+def test_every_admitted_start_gets_a_fresh_id():
+    table, _, _ = _table()
+    ids = {table.admit("") for _ in range(100)}
+    assert len(ids) == 100 and all(len(i) == 32 and int(i, 16) >= 0 for i in ids)
 
 
 def test_the_table_is_full_at_max_episodes():

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import time
-import uuid
 from collections.abc import Callable, Mapping
 
 from att_wire.observation import ObservationSpec, observation_from_proto
@@ -119,11 +118,10 @@ class Gateway:
         """Opens an episode for ``owner`` (the caller, for --max-open-episodes-per-token)."""
         started = time.perf_counter()
         decoded = observation_from_proto(observation, self.spec, field="observation")
-        request = StartRequest(
-            uuid.uuid4().hex, observation, decoded, check_tags(tags), deadline, started, owner
-        )
-        self.table.admit(owner)
+        tags = check_tags(tags)
+        episode_id = self.table.admit(owner)
         try:
+            request = StartRequest(episode_id, observation, decoded, tags, deadline, started, owner)
             return self._open(request, self.starting.run(request))
         except BaseException:
             self.table.withdraw(owner)
@@ -188,10 +186,10 @@ class Gateway:
             self.table.end(ep)
             ep.outcome = closing.outcome
             ep.last_seen = self.clock()
-        # Episode ids are fresh UUIDs, so a new episode has no policy state to clear and StartEpisode needs no
-        # Reset (which would also drop the vision features Embed cached for the first chunk). Reset here frees
-        # what the episode left in the policy (feature cache, retrieval state); failing to is not the caller's
-        # problem.
+        # Episode ids are fresh UUIDs (EpisodeTable.admit), so a new episode has no policy state to clear and
+        # StartEpisode needs no Reset (which would also drop the vision features Embed cached for the first
+        # chunk). Reset here frees what the episode left in the policy (feature cache, retrieval state); failing
+        # to is not the caller's problem.
         try:
             self.policy.reset(
                 episode_id,

@@ -1,4 +1,4 @@
-"""The gateway's episode table (no gRPC): open episodes by id, per-owner quotas, expiry of idle episodes, and
+"""The gateway's episode table (no gRPC): episode ids, open episodes by id, per-owner quotas, expiry of idle episodes, and
 ended episodes remembered a while so that a late call is answered precisely."""
 
 from __future__ import annotations
@@ -6,6 +6,7 @@ from __future__ import annotations
 import enum
 import logging
 import threading
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -99,22 +100,23 @@ class EpisodeTable:
             return list(self._episodes.values())
 
     # ---- opening and closing -------------------------------------------------------------------------------
-    def admit(self, owner: str) -> None:
-        """Room for one more episode of ``owner``, taken until ``add`` or ``withdraw``; TooManyEpisodes if not."""
+    def admit(self, owner: str) -> str:
+        """Room for one more episode of ``owner``, taken until ``add`` or ``withdraw``, and its id (a fresh UUID,
+        so that no peer holds state of it yet); TooManyEpisodes if there is none."""
         self.sweep()
         if self.open_episodes() >= self.settings.max_episodes:
             raise TooManyEpisodes(f"episodes: {self.settings.max_episodes} episodes are open; end some first")
         limit = self.settings.max_open_episodes_per_token
-        if limit is None:
-            return
-        with self._lock:
-            n = self._open_by_owner.get(owner, 0)
-            if n >= limit:
-                raise TooManyEpisodes(
-                    f"episodes: at most {limit} open episodes per token (--max-open-episodes-per-token); "
-                    f"{owner} has {n}: end one first"
-                )
-            self._open_by_owner[owner] = n + 1
+        if limit is not None:
+            with self._lock:
+                n = self._open_by_owner.get(owner, 0)
+                if n >= limit:
+                    raise TooManyEpisodes(
+                        f"episodes: at most {limit} open episodes per token (--max-open-episodes-per-token); "
+                        f"{owner} has {n}: end one first"
+                    )
+                self._open_by_owner[owner] = n + 1
+        return uuid.uuid4().hex
 
     def withdraw(self, owner: str) -> None:
         """An admitted StartEpisode that opened nothing."""
