@@ -33,7 +33,7 @@ class Policy:
         self.requests.append(request)
         if isinstance(self.answer, PeerError):
             raise self.answer
-        return PredictedChunk(self.answer, Z_VIS if request.with_z_vis else None)
+        return PredictedChunk(self.answer, Z_VIS if request.want_z_vis else None)
 
 
 class Alarms:
@@ -185,7 +185,7 @@ def test_a_watched_step_asks_for_z_vis_and_a_stop_ends_the_episode_without_actio
     alarms, policy = Alarms(JudgedStep(stop)), Policy()
     episode = _episode(watch=WATCH)
     result = _step(_runner(policy, alarms), episode, timestep=4)
-    assert policy.requests[0].with_z_vis and alarms.seen == [(Z_VIS, "ep-1", 1)]
+    assert policy.requests[0].want_z_vis and alarms.seen == [(Z_VIS, "ep-1", 1)]
     assert result.actions is None and result.monitor is stop and result.step_index == 1
     assert episode.state is EpisodeState.MONITOR_STOPPED and episode.decision is Decision.ABSTAIN
     assert episode.reason == stop.reason and episode.timeline.last_chunk == (FIRST, 0)

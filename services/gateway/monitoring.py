@@ -45,9 +45,8 @@ class MonitorVerdict:
     action: str  # continue | log | think | stop
     reason: str
     progress: float
-    standardised: tuple[
-        float, ...
-    ] = ()  # (s - c) / sigma of the band per signal (NaN unknown): the histogram's
+    # (s - c) / sigma of the band per signal (NaN unknown): what the score histogram counts.
+    standardised: tuple[float, ...] = ()
     step: MonitorStep | None = field(default=None, repr=False)
 
     @property

@@ -186,11 +186,11 @@ class InProcessRouterPeer:
         )
 
 
-def _predicted(response: policy_pb2.PredictChunkResponse, with_z_vis: bool) -> PredictedChunk:
+def _predicted(response: policy_pb2.PredictChunkResponse, want_z_vis: bool) -> PredictedChunk:
     """The chunk, and its z_vis when asked for and sent."""
     z_vis = None
     try:
-        if with_z_vis and response.HasField("z_vis"):
+        if want_z_vis and response.HasField("z_vis"):
             z_vis = from_proto(response.z_vis, "z_vis", ndim=2)
         actions = from_proto(response.actions, "actions", ndim=2)
     except ValueError as exc:
@@ -236,7 +236,7 @@ class GrpcPendingChunk:
         if self.future is None:
             raise self.failure or PeerError("policy", "failed", "no call was made")
         try:
-            return _predicted(self.future.result(), self.request.with_z_vis)
+            return _predicted(self.future.result(), self.request.want_z_vis)
         except grpc.FutureCancelledError:
             raise PeerError("policy", "failed", "the call was cancelled") from None
         except grpc.RpcError as exc:
@@ -288,7 +288,7 @@ class GrpcPolicyPeer:
         started = time.monotonic()
         replica = self.pool.for_episode(request.episode_id)
         try:
-            return _predicted(self._predict_on(replica, message, timeout_s), request.with_z_vis)
+            return _predicted(self._predict_on(replica, message, timeout_s), request.want_z_vis)
         except PeerError as exc:
             retry = exc.kind == "unavailable" and len(self.pool) > 1
             moved = self.pool.move(request.episode_id, replica) if retry else None
@@ -296,7 +296,7 @@ class GrpcPolicyPeer:
                 raise
         # Sent again on another replica: that one has no state of this episode, so the chunk cannot run twice there.
         response = self._predict_on(moved, message, timeout_s - (time.monotonic() - started))
-        return _predicted(response, request.with_z_vis)
+        return _predicted(response, request.want_z_vis)
 
     @staticmethod
     def _predict_on(

@@ -72,9 +72,8 @@ class ChunkRequest:
     instruction: str  # sent in place of the observation's own: the same, or Think's enriched one
     chunk_length: int = 0  # actions wanted; 0 = the policy's own
     rtc: RTCPrefix | None = None  # conditioned on the committed actions (real-time chunking)
-    with_z_vis: bool = (
-        False  # also the z_vis pooled from the chunk's own vision pass (the run-time monitor's)
-    )
+    # Also the z_vis pooled from the chunk's own vision pass (the run-time monitor scores it).
+    want_z_vis: bool = False
 
 
 @dataclass(frozen=True)

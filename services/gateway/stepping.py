@@ -104,7 +104,7 @@ class StepRunner:
             ep.policy_instruction,
             self.settings.chunk_length,
             rtc=prefix,
-            with_z_vis=ep.watch is not None,  # the chunk's own vision pass gives the monitor its z_vis
+            want_z_vis=ep.watch is not None,  # the chunk's own vision pass gives the monitor its z_vis
         )
         try:
             chunk = self.policy.predict_chunk(
