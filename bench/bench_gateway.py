@@ -39,8 +39,8 @@ from att_wire.services import SERVICE_BY_ROLE
 from bench.common import latency_line, percentile_ms
 from services.common.config import cache_dir
 from services.common.server import ServerConfig
-from services.gateway.core import GatewaySettings
 from services.gateway.peers import wait_until_serving
+from services.gateway.settings import GatewaySettings
 from testing.synthetic import (
     SyntheticBackbone,
     cached_synthetic_bundle,

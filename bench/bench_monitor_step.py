@@ -21,8 +21,8 @@ from att_wire.client import GatewayClient
 from bench.common import percentile_ms
 from services.common.config import cache_dir
 from services.gateway.config import GatewayServiceConfig
-from services.gateway.core import GatewaySettings
 from services.gateway.server import build_gateway_server
+from services.gateway.settings import GatewaySettings
 from testing.synthetic import (
     SyntheticBackbone,
     bundle_with_monitor,
@@ -76,7 +76,7 @@ def main() -> int:
                         latencies[name].append(time.perf_counter() - t0)
                 plain.end_episode(a.episode_id, success=True)
                 with_monitor.end_episode(b.episode_id, success=True)
-            alarms = int(sum(ep.watch.alarms for ep in watched.gateway._episodes.values() if ep.watch))
+            alarms = int(sum(ep.watch.alarms for ep in watched.gateway.table.episodes() if ep.watch))
         finally:
             plain.close()
             with_monitor.close()
