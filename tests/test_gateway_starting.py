@@ -17,7 +17,7 @@ from services.common.think import ThinkTrace
 from services.common.verdict import RouteTimings, RouteVerdict
 from services.gateway.episodes import EpisodeState
 from services.gateway.errors import DownstreamFailure
-from services.gateway.ports import ChunkRequest, PredictedChunk
+from services.gateway.ports import PolicyChunkRequest, PredictedChunk
 from services.gateway.settings import GatewaySettings
 from services.gateway.starting import (
     StartPipeline,
@@ -96,7 +96,7 @@ class Router:
 class Pending:
     """A speculative PredictChunk, answered (or failed) at once."""
 
-    def __init__(self, request: ChunkRequest, answer: np.ndarray | PeerError):
+    def __init__(self, request: PolicyChunkRequest, answer: np.ndarray | PeerError):
         self.request, self.answer = request, answer
         self.cancelled = self.discarded = False
 
@@ -118,18 +118,18 @@ class Pending:
 class Policy:
     def __init__(self, answer: np.ndarray | PeerError = CHUNK, speculative: np.ndarray | PeerError = CHUNK):
         self.answer, self.speculative_answer = answer, speculative
-        self.requests: list[ChunkRequest] = []
+        self.requests: list[PolicyChunkRequest] = []
         self.pending: list[Pending] = []
         self.resets: list[str] = []
         self.background_resets: list[str] = []
 
-    def predict_chunk(self, request: ChunkRequest, timeout_s: float) -> PredictedChunk:
+    def predict_chunk(self, request: PolicyChunkRequest, timeout_s: float) -> PredictedChunk:
         self.requests.append(request)
         if isinstance(self.answer, PeerError):
             raise self.answer
         return PredictedChunk(self.answer)
 
-    def start_predict_chunk(self, request: ChunkRequest, timeout_s: float) -> Pending:
+    def start_predict_chunk(self, request: PolicyChunkRequest, timeout_s: float) -> Pending:
         self.pending.append(Pending(request, self.speculative_answer))
         return self.pending[-1]
 
@@ -182,7 +182,7 @@ def test_act_asks_the_first_chunk_with_the_robots_instruction():
     assert progress.decision is Decision.ACT and progress.first_chunk is CHUNK
     assert progress.reason == "in distribution: Act" and progress.speculation == ""
     (asked,) = policy.requests
-    assert asked == ChunkRequest("ep-1", OBSERVATION, "pick", 10)
+    assert asked == PolicyChunkRequest("ep-1", OBSERVATION, "pick", 10)
     assert (progress.timings.score, progress.timings.route) == (1.0, 2.0)
 
 
@@ -267,7 +267,7 @@ def test_a_first_chunk_that_fails_abstains(answer, why):
 def test_the_speculative_chunk_is_used_on_act_for_the_same_instruction():
     progress, policy = _run(Router(ACT), speculative_first_chunk=True)
     (pending,) = policy.pending
-    assert pending.request == ChunkRequest("ep-1", OBSERVATION, "pick", 10)
+    assert pending.request == PolicyChunkRequest("ep-1", OBSERVATION, "pick", 10)
     assert progress.speculation == "used" and progress.first_chunk is CHUNK and policy.requests == []
     assert progress.timings.policy == 0.25 and not pending.discarded
 

@@ -13,7 +13,7 @@ from services.common.peers import Deadline, PeerError
 from services.gateway.episodes import Episode, EpisodeState
 from services.gateway.errors import EpisodeStateError, PolicyFailure, RTCUnavailable, StepInFlight
 from services.gateway.monitoring import JudgedStep, MonitorVerdict
-from services.gateway.ports import ChunkRequest, PredictedChunk
+from services.gateway.ports import PolicyChunkRequest, PredictedChunk
 from services.gateway.settings import GatewaySettings
 from services.gateway.stepping import StepRunner, check_step_request
 
@@ -27,9 +27,9 @@ WATCH = object()  # an episode's watch: the runner only hands it to the alarm po
 class Policy:
     def __init__(self, answer: np.ndarray | PeerError = CHUNK):
         self.answer = answer
-        self.requests: list[ChunkRequest] = []
+        self.requests: list[PolicyChunkRequest] = []
 
-    def predict_chunk(self, request: ChunkRequest, timeout_s: float) -> PredictedChunk:
+    def predict_chunk(self, request: PolicyChunkRequest, timeout_s: float) -> PredictedChunk:
         self.requests.append(request)
         if isinstance(self.answer, PeerError):
             raise self.answer
@@ -84,7 +84,7 @@ def _step(runner: StepRunner, episode: Episode, instruction: str = "pick", **opt
 def test_a_step_asks_the_episodes_instruction_and_hands_the_chunk_out():
     policy, episode = Policy(), _episode()
     result = _step(_runner(policy), episode, timestep=4)
-    assert policy.requests == [ChunkRequest("ep-1", OBSERVATION, "pick. Objects: bowl", 10)]
+    assert policy.requests == [PolicyChunkRequest("ep-1", OBSERVATION, "pick. Objects: bowl", 10)]
     assert result.actions is CHUNK and result.step_index == 1 and result.actions_from_timestep == 4
     assert result.monitor is None and episode.steps == 1 and episode.last_seen == 42.0
     assert episode.timeline.last_chunk == (CHUNK, 4) and episode.timeline.chunk_before[0] is FIRST

@@ -33,7 +33,7 @@ from services.common.messages import route_verdict_from_proto
 from services.common.peers import Deadline, PeerError, no_time_left
 from services.common.replicas import Replica, ReplicaPool
 from services.common.verdict import RouteVerdict
-from services.gateway.ports import ChunkRequest, PredictedChunk
+from services.gateway.ports import PolicyChunkRequest, PredictedChunk
 from services.router.core import AlreadyRouted, NoThinkPending
 from services.router.embedded import EmbeddedRouter
 
@@ -198,7 +198,7 @@ def _predicted(response: policy_pb2.PredictChunkResponse, want_z_vis: bool) -> P
     return PredictedChunk(actions, z_vis)
 
 
-def _predict_request(request: ChunkRequest) -> policy_pb2.PredictChunkRequest:
+def _predict_request(request: PolicyChunkRequest) -> policy_pb2.PredictChunkRequest:
     message = policy_pb2.PredictChunkRequest(
         episode_id=request.episode_id, observation=request.observation, chunk_length=request.chunk_length
     )
@@ -215,7 +215,7 @@ class GrpcPendingChunk:
     def __init__(
         self,
         peer: GrpcPolicyPeer,
-        request: ChunkRequest,
+        request: PolicyChunkRequest,
         started: float,
         future: grpc.Future | None,
         failure: PeerError | None,
@@ -282,7 +282,7 @@ class GrpcPolicyPeer:
 
         future.add_done_callback(done)
 
-    def predict_chunk(self, request: ChunkRequest, timeout_s: float) -> PredictedChunk:
+    def predict_chunk(self, request: PolicyChunkRequest, timeout_s: float) -> PredictedChunk:
         """On the episode's replica; sent once more on another if that one is unavailable."""
         message = _predict_request(request)
         started = time.monotonic()
@@ -307,7 +307,7 @@ class GrpcPolicyPeer:
             replica.channel, "policy", timeout_s, lambda t: stub.PredictChunk(request, timeout=t)
         )
 
-    def start_predict_chunk(self, request: ChunkRequest, timeout_s: float) -> GrpcPendingChunk:
+    def start_predict_chunk(self, request: PolicyChunkRequest, timeout_s: float) -> GrpcPendingChunk:
         """On the episode's replica, not retried elsewhere (a speculative chunk is dropped on any failure)."""
         started = time.perf_counter()
         if timeout_s <= 0:

@@ -64,7 +64,7 @@ class RTCPrefix:
 
 
 @dataclass(frozen=True)
-class ChunkRequest:
+class PolicyChunkRequest:
     """One chunk asked of the policy."""
 
     episode_id: str
@@ -123,9 +123,9 @@ class PolicyPeer(Protocol):
         """Reset without waiting (failures are logged): for episodes that expire."""
         ...
 
-    def predict_chunk(self, request: ChunkRequest, timeout_s: float) -> PredictedChunk: ...
+    def predict_chunk(self, request: PolicyChunkRequest, timeout_s: float) -> PredictedChunk: ...
 
-    def start_predict_chunk(self, request: ChunkRequest, timeout_s: float) -> PendingChunk:
+    def start_predict_chunk(self, request: PolicyChunkRequest, timeout_s: float) -> PendingChunk:
         """PredictChunk without waiting for it."""
         ...
 

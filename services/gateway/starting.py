@@ -27,10 +27,10 @@ from services.common.verdict import RouteVerdict
 from services.gateway.episodes import Episode, EpisodeState
 from services.gateway.errors import DownstreamFailure
 from services.gateway.ports import (
-    ChunkRequest,
     EmbeddingPeer,
     PendingChunk,
     PendingEmbed,
+    PolicyChunkRequest,
     PolicyPeer,
     RouterPeer,
     ShadowPeer,
@@ -142,8 +142,10 @@ class StartPipeline:
             raise DownstreamFailure(error)
         return error.failure
 
-    def _first_chunk_request(self, request: StartRequest, instruction: str) -> ChunkRequest:
-        return ChunkRequest(request.episode_id, request.observation, instruction, self.settings.chunk_length)
+    def _first_chunk_request(self, request: StartRequest, instruction: str) -> PolicyChunkRequest:
+        return PolicyChunkRequest(
+            request.episode_id, request.observation, instruction, self.settings.chunk_length
+        )
 
     def _send_embed_and_first_chunk(self, request: StartRequest, progress: StartProgress) -> None:
         # Embed leaves first: it is on the critical path, and the chunk has Embed and Route to catch up.

@@ -16,7 +16,7 @@ from services.common.peers import Deadline, PeerError
 from services.gateway.episodes import Episode, EpisodeState
 from services.gateway.errors import EpisodeStateError, PolicyFailure, RTCUnavailable, StepInFlight
 from services.gateway.monitoring import AlarmPolicy, MonitorVerdict
-from services.gateway.ports import ChunkRequest, PolicyPeer, WireObservation, check_chunk
+from services.gateway.ports import PolicyChunkRequest, PolicyPeer, WireObservation, check_chunk
 from services.gateway.results import StageTimings, StepResult
 from services.gateway.settings import GatewaySettings
 
@@ -98,7 +98,7 @@ class StepRunner:
                 "observation.instruction: differs from the episode's instruction (its routing decision covers only that one)"
             )
         t = time.perf_counter()
-        request = ChunkRequest(
+        request = PolicyChunkRequest(
             ep.episode_id,
             observation,
             ep.policy_instruction,
