@@ -38,18 +38,20 @@ from detector.baselines import (
     SafeMLPDetector,
     binary_probabilities,
 )
+from detector.conformal import CONFORMAL_SCORE, ConformalRule
 from detector.constants import (
     BASELINE_FEATURES,
+    DEFAULT_RULE,
     DETECTOR_BASELINES,
     DETECTOR_NAMES,
     NORMALISATIONS,
+    RULES,
     Decision,
     canonical_config,
     config_scores,
     is_vision_only,
 )
 from detector.dataset import fuse
-from detector.decision import CONFORMAL_SCORE, DEFAULT_RULE, RULES, ConformalRule
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
 from detector.monitor import StepMonitor
 from detector.router import expected_shapes, forward_numpy

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 from sklearn.exceptions import ConvergenceWarning
+from sklearn.metrics import f1_score
 from tqdm.auto import tqdm
 
 from detector.baselines import BASELINE_INPUTS, BINARY_RULE, BaselineSettings, binary_rule, make_baseline
@@ -22,26 +23,24 @@ from detector.bundle import (
     input_names,
     needs_think_router,
 )
+from detector.conformal import CONFORMAL_SCORE, DEFAULT_ALPHA, fit_conformal
 from detector.constants import (
+    AUTO_RULE,
     BASELINE_FEATURES,
+    DECISION_CHOICES,
     DEFAULT_NORMALISATION,
+    DEFAULT_RULE,
     DETECTOR_BASELINES,
     NORMALISATIONS,
+    Decision,
     canonical_config,
     config_scores,
 )
 from detector.dataset import Dataset, DatasetError, Splits, fuse, split_dataset, unit_rows
-from detector.decision import (
-    AUTO_RULE,
-    CONFORMAL_SCORE,
-    DECISION_CHOICES,
-    DEFAULT_ALPHA,
-    DEFAULT_RULE,
-    choose_decision_rule,
-    fit_conformal,
-    with_decision_rule,
-)
+from detector.decision import choose_decision_rule, with_decision_rule
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
+from detector.evaluation import evaluate_rows
+from detector.monitor import Rollouts, StepMonitor
 from detector.router import TrainSettings, labelled_samples, network_arrays, train_network
 
 logger = logging.getLogger(__name__)
@@ -59,7 +58,8 @@ MIN_EXPLAINED_VARIANCE = 0.95
 
 @dataclass(frozen=True)
 class DecisionSettings:
-    """How the bundle decides (detector.decision): the MLP's argmax or split-conformal thresholds."""
+    """How the bundle decides (detector.constants.RULES): the MLP's argmax or split-conformal thresholds
+    (detector/conformal.py); 'auto' lets the validation split choose (detector/decision.py)."""
 
     rule: str = field(
         default="mlp",
@@ -218,10 +218,6 @@ def choose_gmm_components(
     would swamp the difference K makes. Returns the smallest K within GMM_COMPONENT_TOLERANCE of the best, and
     every candidate's F1. Selection uses the validation split, so the bundle's validation metrics are then
     optimistic (as the paper's are); the manifest says so."""
-    from sklearn.metrics import f1_score
-
-    from detector.constants import Decision
-
     scores = config_scores(config)
     if scores is None or not any(name.startswith("gmm_") for name in scores):
         raise ValueError(
@@ -438,8 +434,6 @@ def calibrate(
     if decision_settings.rule == AUTO_RULE:
         bundle = choose_rule(bundle, dataset, splits.validation)
     if evaluate:
-        from detector.evaluation import evaluate_rows
-
         bundle.manifest["metrics"] = evaluate_rows(bundle, dataset, splits.validation, seed)
         steps.update()
     steps.close()
@@ -539,8 +533,6 @@ def calibrate_baseline(
         baseline=estimator,
     )
     if evaluate:
-        from detector.evaluation import evaluate_rows
-
         bundle.manifest["metrics"] = evaluate_rows(bundle, dataset, splits.validation, seed)
     return bundle
 
@@ -573,8 +565,6 @@ def attach_monitor(
 ) -> CalibrationBundle:
     """Fit the run-time monitor into ``bundle``: references and probe on the detector split, the band on the MLP
     split's successes (held out from both the references and the validation rows ``att evaluate`` scores)."""
-    from detector.monitor import Rollouts, StepMonitor
-
     if not dataset.has_steps:
         raise DatasetError(
             "steps_z_vis", "the monitor needs the per-step arrays (record them with att sim --collect)"

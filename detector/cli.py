@@ -167,8 +167,7 @@ def _baseline_settings(args: argparse.Namespace) -> BaselineSettings:
 def _add_choice_arguments(cal: argparse.ArgumentParser) -> None:
     """The paper's choices (Sec. III-B, III-D) and the decision rule, recorded in the bundle's manifest."""
     from detector.calibrate import DecisionSettings, DetectorSettings
-    from detector.constants import NORMALISATIONS
-    from detector.decision import DECISION_CHOICES
+    from detector.constants import DECISION_CHOICES, NORMALISATIONS
 
     default = DetectorSettings()
     choices = cal.add_argument_group("detector choices (paper Sec. III-B, III-D)")

@@ -38,6 +38,15 @@ BASELINE_FEATURES: dict[str, str] = {"mlp_raw": "z_fused", "mlp_pca": "pca_fused
 # Table II's failure detectors (detector/baselines.py): binary, one score each, a conformal threshold, no MLP.
 DETECTOR_BASELINES: tuple[str, ...] = ("logpzo", "safe_mlp")
 
+# How a bundle turns its scores into Act / Think / Abstain: the router MLP's argmax (paper Eq. 6) or the
+# split-conformal thresholds (detector/conformal.py). A bundle without a ``decision`` entry uses DEFAULT_RULE.
+RULES: tuple[str, ...] = ("mlp", "conformal")
+DEFAULT_RULE = "mlp"
+# What `att calibrate --decision` takes: a rule, or "auto" (the one the validation split prefers,
+# detector.decision.choose_decision_rule).
+AUTO_RULE = "auto"
+DECISION_CHOICES: tuple[str, ...] = (*RULES, AUTO_RULE)
+
 
 class Decision(enum.IntEnum):
     """Router classes (paper Eq. 6), in the order of the router MLP's softmax columns."""

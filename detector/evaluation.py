@@ -5,21 +5,19 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 from sklearn.metrics import precision_recall_fscore_support, roc_auc_score
 
 from detector.bundle import CalibrationBundle
+from detector.conformal import CONFORMAL_SCORE
 from detector.constants import Decision
-from detector.dataset import Dataset
-from detector.decision import CONFORMAL_SCORE
+from detector.dataset import Dataset, DatasetError, load_dataset
+from detector.monitor import PROBE, Rollouts
 from detector.router import labelled_samples
 from detector.think import resolve_decisions
-
-if TYPE_CHECKING:
-    from detector.monitor import Rollouts
 
 logger = logging.getLogger(__name__)
 
@@ -63,8 +61,8 @@ def evaluate_rows(
     three_class: the real rows (success -> Act, failure -> Abstain) plus Think samples synthesised by mixup,
     seeded with ``seed + 1000``. binary: the real rows only; a Think decision counts as its resolution, which
     uses ``z_text_think`` where the row has it and is Abstain where it does not (no evidence, no Act).
-    ``rule`` is the decision rule (default: the bundle's; see detector.decision); ROC-AUC ranks by the MLP's
-    abstain probability under the MLP rule and by the fused GMM score under the conformal rule.
+    ``rule`` is the decision rule (default: the bundle's; see detector.constants.RULES); ROC-AUC ranks by the
+    MLP's abstain probability under the MLP rule and by the fused GMM score under the conformal rule.
     """
 
     idx = np.asarray(rows, dtype=np.int64)
@@ -95,6 +93,24 @@ def evaluate_rows(
         "think_resolved_with_embedding": int(resolvable.size),
     }
     return {"three_class": three, "binary": binary, "counts": counts, "rule": rule or bundle.decision_rule}
+
+
+def rules_side_by_side(
+    bundle: CalibrationBundle, dataset: Dataset, rows: npt.ArrayLike
+) -> dict[str, dict[str, Any]]:
+    """Every rule the bundle can apply, evaluated on the same ``rows`` (Table II's binary metrics per rule)."""
+    idx = np.asarray(rows, dtype=np.int64)
+    seed = int(bundle.manifest.get("seed", 0))
+    out: dict[str, dict[str, Any]] = {}
+    for rule in bundle.available_rules:
+        result = evaluate_rows(bundle, dataset, idx, seed, rule=rule)
+        result["description"] = (
+            "router MLP argmax (paper Eq. 6)" if rule == "mlp" else bundle.conformal.describe()  # type: ignore[union-attr]
+        )
+        out[rule] = result
+    if bundle.conformal is None:
+        out["conformal"] = {"unavailable": bundle.conformal_unavailable}
+    return out
 
 
 def resolve_think_rows(
@@ -170,8 +186,6 @@ def monitor_metrics(bundle: CalibrationBundle, dataset: Dataset, rows: npt.Array
     ``probe_baseline``: the same three rates for SAFE's probe alone under its own band. ``routing``: start-only
     vs monitor-only vs both on the episodes with a recorded step (:func:`routing_comparison`).
     """
-    from detector.monitor import PROBE, Rollouts
-
     monitor = bundle.monitor
     if monitor is None:
         raise ValueError(f"monitor: bundle {bundle.bundle_id} has none (calibrate with --monitor)")
@@ -428,8 +442,6 @@ def evaluate_dataset(
 ) -> dict[str, Any]:
     """One column of Table II: the bundle on one dataset (its validation episodes when it is the bundle's own);
     with ``monitor``, also the run-time monitor's ``monitor`` object (:func:`monitor_metrics`)."""
-    from detector.dataset import DatasetError, load_dataset
-
     dataset = load_dataset(dataset_path)
     bundle = CalibrationBundle.load(
         bundle_path,
@@ -444,8 +456,6 @@ def evaluate_dataset(
         )
     result = evaluate_rows(bundle, dataset, rows, int(bundle.manifest.get("seed", 0)))
     if bundle.baseline is None:  # a baseline has its one binary rule; ours can also apply the conformal one
-        from detector.decision import rules_side_by_side
-
         result["rules"] = rules_side_by_side(bundle, dataset, rows)
     if monitor:
         if not dataset.has_steps:

@@ -39,8 +39,8 @@ from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
 from detector.baselines import SafeMLPDetector
+from detector.conformal import conformal_quantile, minimum_rows
 from detector.dataset import Dataset, unit_rows
-from detector.decision import conformal_quantile, minimum_rows
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
 
 F32 = npt.NDArray[np.float32]

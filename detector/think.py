@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
-from detector.bundle import CalibrationBundle
 from detector.constants import Decision
+
+if TYPE_CHECKING:  # resolving calls the bundle's methods: only its type is imported
+    from detector.bundle import CalibrationBundle
 
 
 @dataclass(frozen=True)

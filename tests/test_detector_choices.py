@@ -23,14 +23,8 @@ from detector.calibrate import (
     calibrate,
     choose_gmm_components,
 )
-from detector.decision import (
-    ConformalRule,
-    choose_decision_rule,
-    conformal_quantile,
-    fit_conformal,
-    minimum_rows,
-    with_decision_rule,
-)
+from detector.conformal import ConformalRule, conformal_quantile, fit_conformal, minimum_rows
+from detector.decision import choose_decision_rule, with_decision_rule
 from detector.router import TrainSettings
 from services.common.server import ServerConfig
 from services.router.core import RouterSettings

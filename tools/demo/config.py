@@ -166,8 +166,7 @@ class DemoConfig:
             raise ValueError(f"max_steps: must be >= -1 (-1: auto, 0: suite limit), got {self.max_steps}")
         if not self.ablate_fractions or any(not 0.0 < f <= 1.0 for f in self.ablate_fractions):
             raise ValueError(f"ablate_fractions: each in (0, 1], got {self.ablate_fractions}")
-        from detector.constants import DETECTOR_BASELINES
-        from detector.decision import DECISION_CHOICES
+        from detector.constants import DECISION_CHOICES, DETECTOR_BASELINES
 
         if self.decision not in DECISION_CHOICES:
             raise ValueError(f"decision: one of {', '.join(DECISION_CHOICES)}, got {self.decision!r}")
