@@ -8,13 +8,14 @@
 
 Both are binary detectors. :func:`conformal_threshold` puts the threshold where both papers put it: split
 conformal on successful calibration rollouts (Abstain at or above the ``ceil((n + 1)(1 - alpha))``-th smallest
-score). :func:`binary_probabilities` turns a score into the router's (Act, Think, Abstain) columns: Think is
-always 0, Abstain is a logistic of the score that crosses 1/2 at the threshold (a monotone map, so ROC-AUC is
-the score's own), and a score at the threshold Abstains.
+score; detector.conformal.conformal_quantile). :func:`binary_probabilities` turns a score into the router's
+(Act, Think, Abstain) columns: Think is always 0, Abstain is a logistic of the score that crosses 1/2 at the
+threshold (a monotone map, so ROC-AUC is the score's own), and a score at the threshold Abstains.
 
 Training runs in torch on the CPU, seeded; scoring is numpy only (a loaded bundle needs no torch). Both follow
 scikit-learn's estimator contract: hyper-parameters in ``__init__``, ``fit`` returns self, fitted attributes end
 in ``_``, validated entry points (``logpzo_score``, ``failure_score``) beside unvalidated hot paths (``scores``).
+Both store their numpy network and standardisation in a bundle the same way (:class:`BaselineDetector`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar, Self
 
 import numpy as np
 import numpy.typing as npt
@@ -31,6 +32,7 @@ from sklearn.base import BaseEstimator
 from sklearn.utils import ClassifierTags
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from detector.conformal import conformal_quantile
 from detector.constants import DETECTOR_BASELINES
 
 F32 = npt.NDArray[np.float32]
@@ -108,10 +110,60 @@ def _check_arrays(
             raise ValueError(f"{where}: tensor {key!r} contains NaN or Inf")
 
 
+# ----------------------------------------------------------------------------- what both baselines share
+
+
+class BaselineDetector(BaseEstimator):
+    """A baseline's numpy network (``weights_``) behind a per-feature standardisation (``mean_``, ``scale_``),
+    stored in a bundle as flat tensors: ``weights.<layer>``, ``mean`` and ``scale`` (:meth:`arrays`,
+    :meth:`from_arrays`). Subclasses give their tensors' shapes, validate their parameters and install weights.
+    """
+
+    config: ClassVar[str]  # the baseline's configuration name, which bundle errors name
+
+    def _check_params(self) -> None:
+        raise NotImplementedError
+
+    def _install(self, weights: Mapping[str, np.ndarray]) -> None:
+        """Set ``weights_`` (and what scoring precomputes from them); ``mean_`` and ``scale_`` are set already."""
+        raise NotImplementedError
+
+    @classmethod
+    def expected_shapes(cls, params: Mapping[str, Any], dim: int) -> dict[str, tuple[int, ...]]:
+        """Every tensor of :meth:`arrays` with its shape, for hyper-parameters ``params`` and ``dim`` features."""
+        raise NotImplementedError
+
+    def scores(self, X: Array) -> npt.NDArray[np.float64]:
+        """The baseline's score (higher = more likely to fail) without input validation: the hot path."""
+        raise NotImplementedError
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        check_is_fitted(self, "weights_")
+        out = {f"weights.{key}": value for key, value in self.weights_.items()}
+        out["mean"] = np.asarray(self.mean_, dtype=np.float64)
+        out["scale"] = np.asarray(self.scale_, dtype=np.float64)
+        return out
+
+    @classmethod
+    def from_arrays(cls, params: Mapping[str, Any], arrays: Mapping[str, np.ndarray], dim: int) -> Self:
+        """The fitted detector from :meth:`arrays`' tensors; ValueError naming the tensor that does not fit."""
+        detector = cls(**params)
+        detector._check_params()
+        _check_arrays(cls.config, arrays, cls.expected_shapes(params, dim))
+        if not (arrays["scale"] > 0).all():
+            raise ValueError(f"{cls.config}: tensor 'scale' must be positive")
+        detector.mean_ = np.asarray(arrays["mean"], dtype=np.float64)
+        detector.scale_ = np.asarray(arrays["scale"], dtype=np.float64)
+        detector._install(
+            {key.removeprefix("weights."): arrays[key] for key in arrays if key.startswith("weights.")}
+        )
+        return detector
+
+
 # ----------------------------------------------------------------------------- logpZO
 
 
-class FlowMatchingDetector(BaseEstimator):
+class FlowMatchingDetector(BaselineDetector):
     """logpZO (FAIL-Detect): a flow from the reference rows to N(0, I); the score is ||Phi(x)||.
 
     Training is conditional flow matching on the straight path x_t = (1 - t) x + t eps, eps ~ N(0, I), with the
@@ -124,6 +176,8 @@ class FlowMatchingDetector(BaseEstimator):
     The velocity field is an MLP on [x, t, sin(k pi t), cos(k pi t)] with two SiLU hidden layers of
     ``hidden_dim``.
     """
+
+    config = "logpzo"
 
     def __init__(
         self,
@@ -256,14 +310,6 @@ class FlowMatchingDetector(BaseEstimator):
         """scikit-learn convention (higher = more typical): -||Phi(x)||."""
         return -self.logpzo_score(X)
 
-    # bundle I/O
-    def arrays(self) -> dict[str, np.ndarray]:
-        check_is_fitted(self, "weights_")
-        out = {f"weights.{key}": value for key, value in self.weights_.items()}
-        out["mean"] = np.asarray(self.mean_, dtype=np.float64)
-        out["scale"] = np.asarray(self.scale_, dtype=np.float64)
-        return out
-
     @classmethod
     def expected_shapes(cls, params: Mapping[str, Any], dim: int) -> dict[str, tuple[int, ...]]:
         width, time_dim = int(params["hidden_dim"]), 1 + 2 * _TIME_FREQUENCIES
@@ -278,27 +324,11 @@ class FlowMatchingDetector(BaseEstimator):
             "scale": (dim,),
         }
 
-    @classmethod
-    def from_arrays(
-        cls, params: Mapping[str, Any], arrays: Mapping[str, np.ndarray], dim: int
-    ) -> FlowMatchingDetector:
-        detector = cls(**params)
-        detector._check_params()
-        _check_arrays("logpzo", arrays, cls.expected_shapes(params, dim))
-        if not (arrays["scale"] > 0).all():
-            raise ValueError("logpzo: tensor 'scale' must be positive")
-        detector.mean_ = np.asarray(arrays["mean"], dtype=np.float64)
-        detector.scale_ = np.asarray(arrays["scale"], dtype=np.float64)
-        detector._install(
-            {key.removeprefix("weights."): arrays[key] for key in arrays if key.startswith("weights.")}
-        )
-        return detector
-
 
 # ----------------------------------------------------------------------------- SAFE-MLP
 
 
-class SafeMLPDetector(BaseEstimator):
+class SafeMLPDetector(BaselineDetector):
     """SAFE's MLP variant: s(x) = sigmoid(W2 relu(W1 x + b1) + b2), the failure score in (0, 1).
 
     SAFE's loss on one time step (its per-step scores accumulate over a rollout; here the decision is taken on
@@ -311,6 +341,8 @@ class SafeMLPDetector(BaseEstimator):
     embedding's halves are unit vectors whose entries vary by hundredths, and without it the L2 penalty wins
     and the MLP learns nothing (ROC-AUC 0.52 against 0.73 on the tests' synthetic D).
     """
+
+    config = "safe_mlp"
 
     def __init__(
         self,
@@ -421,13 +453,6 @@ class SafeMLPDetector(BaseEstimator):
         """scikit-learn convention (higher = more typical): -s(x)."""
         return -self.failure_score(X)
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        check_is_fitted(self, "weights_")
-        out = {f"weights.{key}": value for key, value in self.weights_.items()}
-        out["mean"] = np.asarray(self.mean_, dtype=np.float64)
-        out["scale"] = np.asarray(self.scale_, dtype=np.float64)
-        return out
-
     @classmethod
     def expected_shapes(cls, params: Mapping[str, Any], dim: int) -> dict[str, tuple[int, ...]]:
         width = int(params["hidden_dim"])
@@ -440,30 +465,14 @@ class SafeMLPDetector(BaseEstimator):
             "scale": (dim,),
         }
 
-    @classmethod
-    def from_arrays(
-        cls, params: Mapping[str, Any], arrays: Mapping[str, np.ndarray], dim: int
-    ) -> SafeMLPDetector:
-        detector = cls(**params)
-        detector._check_params()
-        _check_arrays("safe_mlp", arrays, cls.expected_shapes(params, dim))
-        if not (arrays["scale"] > 0).all():
-            raise ValueError("safe_mlp: tensor 'scale' must be positive")
-        detector.mean_ = np.asarray(arrays["mean"], dtype=np.float64)
-        detector.scale_ = np.asarray(arrays["scale"], dtype=np.float64)
-        detector._install(
-            {key.removeprefix("weights."): arrays[key] for key in arrays if key.startswith("weights.")}
-        )
-        return detector
 
-
-BASELINE_ESTIMATORS: dict[str, type[FlowMatchingDetector] | type[SafeMLPDetector]] = {
+BASELINE_ESTIMATORS: dict[str, type[BaselineDetector]] = {
     "logpzo": FlowMatchingDetector,
     "safe_mlp": SafeMLPDetector,
 }
 
 
-def make_baseline(name: str, settings: BaselineSettings, seed: int) -> FlowMatchingDetector | SafeMLPDetector:
+def make_baseline(name: str, settings: BaselineSettings, seed: int) -> BaselineDetector:
     """The unfitted estimator of a baseline configuration."""
     if name == "logpzo":
         return FlowMatchingDetector(
@@ -483,20 +492,13 @@ def make_baseline(name: str, settings: BaselineSettings, seed: int) -> FlowMatch
 
 
 def conformal_threshold(scores: npt.ArrayLike, alpha: float) -> float:
-    """Split conformal: the ``ceil((n + 1)(1 - alpha))``-th smallest calibration score (clipped to 1..n).
+    """Split conformal: the ``ceil((n + 1)(1 - alpha))``-th smallest calibration score, or the largest when that
+    rank exceeds n (detector.conformal.conformal_quantile with ``clip_to_largest``, as both papers do).
 
     With exchangeable successful rollouts, a new success scores at or above it with probability <= alpha
     (when (n + 1)(1 - alpha) <= n; with fewer rows it is the largest score, and the bound is weaker).
     """
-    values = np.sort(np.asarray(scores, dtype=np.float64).reshape(-1))
-    if values.size == 0:
-        raise ValueError("scores: the conformal threshold needs at least one calibration score")
-    if not np.isfinite(values).all():
-        raise ValueError("scores: calibration scores contain NaN or Inf")
-    if not 0.0 < alpha < 1.0:
-        raise ValueError(f"alpha: must be in (0, 1), got {alpha}")
-    rank = int(np.clip(math.ceil((values.size + 1) * (1.0 - alpha)), 1, values.size))
-    return float(values[rank - 1])
+    return conformal_quantile(scores, alpha, clip_to_largest=True)
 
 
 def binary_rule(calibration_scores: npt.ArrayLike, alpha: float) -> dict[str, F32]:

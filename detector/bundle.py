@@ -34,8 +34,7 @@ from detector.baselines import (
     BASELINE_INPUTS,
     BINARY_RULE,
     BINARY_RULE_SHAPES,
-    FlowMatchingDetector,
-    SafeMLPDetector,
+    BaselineDetector,
     binary_probabilities,
 )
 from detector.conformal import CONFORMAL_SCORE, ConformalRule
@@ -318,7 +317,7 @@ class CalibrationBundle:
         think_router: RouterSpec | None,
         backbone_id: str,
         manifest: dict[str, Any] | None = None,
-        baseline: FlowMatchingDetector | SafeMLPDetector | None = None,
+        baseline: BaselineDetector | None = None,
         monitor: StepMonitor | None = None,
     ) -> None:
         self.config = canonical_config(config)
@@ -739,7 +738,7 @@ class CalibrationBundle:
         arrays: dict[str, np.ndarray],
         expected: dict[str, tuple[int, ...]],
         detectors: DetectorBank,
-    ) -> FlowMatchingDetector | SafeMLPDetector | None:
+    ) -> BaselineDetector | None:
         """A detector baseline's estimator from the ``baseline.`` tensors and the manifest's params (or None)."""
         if config not in DETECTOR_BASELINES:
             return None

@@ -22,6 +22,7 @@ from att_wire.tensors import from_proto, to_proto
 from detector import BundleError, CalibrationBundle, Dataset, Decision, calibrate, save_dataset, split_dataset
 from detector.ablate import run_ablation
 from detector.baselines import (
+    BaselineDetector,
     BaselineSettings,
     FlowMatchingDetector,
     SafeMLPDetector,
@@ -230,6 +231,29 @@ def test_a_broken_baseline_bundle_is_refused(bundle_dirs: dict[str, Path], tmp_p
     manifest_path.write_text(json.dumps(manifest))
     with pytest.raises(BundleError, match="manifest baseline must name 'logpzo'"):
         CalibrationBundle.load(broken)
+
+
+@pytest.mark.parametrize(
+    "estimator",
+    [FlowMatchingDetector(hidden_dim=8, train_steps=5, ode_steps=2), SafeMLPDetector(hidden_dim=8, epochs=3)],
+    ids=["logpzo", "safe_mlp"],
+)
+def test_both_baselines_store_their_tensors_the_same_way(estimator: BaselineDetector) -> None:
+    rows = np.random.default_rng(1).standard_normal((40, 5))
+    fitted = estimator.fit(rows, np.arange(40) % 2)
+    arrays = fitted.arrays()
+    assert {"mean", "scale"} <= set(arrays) and all(
+        key in ("mean", "scale") or key.startswith("weights.") for key in arrays
+    )
+    assert {key: value.shape for key, value in arrays.items()} == type(fitted).expected_shapes(
+        fitted.get_params(), 5
+    )
+    again = type(fitted).from_arrays(fitted.get_params(), arrays, 5)
+    np.testing.assert_array_equal(again.scores(rows), fitted.scores(rows))
+    with pytest.raises(ValueError, match=f"{fitted.config}: tensor 'scale' must be positive"):
+        type(fitted).from_arrays(fitted.get_params(), {**arrays, "scale": -arrays["scale"]}, 5)
+    with pytest.raises(ValueError, match=f"{fitted.config}: lacks the tensor 'mean'"):
+        type(fitted).from_arrays(fitted.get_params(), {k: v for k, v in arrays.items() if k != "mean"}, 5)
 
 
 # ----------------------------------------------------------------------------- serving
