@@ -207,20 +207,6 @@ def network_arrays(network: nn.Sequential) -> dict[str, npt.NDArray[np.float32]]
     }
 
 
-def load_network(architecture: str, input_dim: int, arrays: Mapping[str, np.ndarray]) -> nn.Sequential:
-    """Rebuild the torch network from :func:`network_arrays` output (strict: names and shapes must match)."""
-    import torch
-
-    network = build_network(architecture, input_dim)
-    state = {name: torch.from_numpy(np.array(value)) for name, value in arrays.items()}
-    for name, tensor in network.state_dict().items():
-        if name.endswith("num_batches_tracked"):
-            state[name] = tensor
-    network.load_state_dict(state, strict=True)
-    network.eval()
-    return network
-
-
 _WIDTHS = {"router": (64, 32, 3), "baseline": (512, 128, 3)}
 
 
