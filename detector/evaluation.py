@@ -261,7 +261,7 @@ def first_alarms(
     return alarmed, np.where(alarmed, first, np.inf)
 
 
-# The three ways of routing one episode that issue #16's comparison puts side by side, in its table's order.
+# The three ways of routing one episode that routing_comparison puts side by side, in its table's order.
 ROUTINGS = {
     "start_only": "start-only (the paper: Act / Think / Abstain on the first frame)",
     "monitor_only": "monitor-only (always Act, stop at the first alarm)",
@@ -277,7 +277,7 @@ def routing_comparison(
     alarmed: npt.NDArray[np.bool_],
     first_alarm_t: npt.NDArray[np.float64],
 ) -> dict[str, Any]:
-    """Start-only routing, the run-time monitor alone and both, on the same recorded episodes (issue #16): rows
+    """Start-only routing, the run-time monitor alone and both, on the same recorded episodes: rows
     ``idx`` of ``dataset``, their ``rollouts`` (each with a recorded step) and the monitor's first alarms on
     them (:func:`first_alarms`).
 

@@ -1,4 +1,4 @@
-"""Online re-evaluation during execution (issue #16): per-step signals and a functional conformal alarm band.
+"""Online re-evaluation during execution: per-step signals and a functional conformal alarm band.
 
 The paper routes once, on the first frame. The monitor watches every chunk boundary of an acting episode:
 

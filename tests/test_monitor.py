@@ -1,4 +1,4 @@
-"""The run-time monitor (issue #16): chunk consistency, the functional conformal band, the per-step signals."""
+"""The run-time monitor: chunk consistency, the functional conformal band, the per-step signals."""
 
 from __future__ import annotations
 
