@@ -239,8 +239,8 @@ def choose_gmm_components(
             splits=splits,
             evaluate=False,
         )
-        u = bundle.score_vector(dataset.z_vis[rows], dataset.z_text[rows])
-        predicted = bundle.decide(u, bundle.classify(u))
+        score_vectors = bundle.score_vector(dataset.z_vis[rows], dataset.z_text[rows])
+        predicted = bundle.decide(score_vectors, bundle.classify(score_vectors))
         f1[k] = float(
             f1_score(
                 labels,

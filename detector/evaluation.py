@@ -71,9 +71,9 @@ def evaluate_rows(
     samples = labelled_samples(
         dataset, idx, np.random.default_rng(seed + VALIDATION_SEED_OFFSET), think_ratio
     )
-    u = bundle.score_vector(samples.z_vis, samples.z_text)
-    probabilities = bundle.classify(u)
-    predictions = bundle.decide(u, probabilities, rule)
+    score_vectors = bundle.score_vector(samples.z_vis, samples.z_text)
+    probabilities = bundle.classify(score_vectors)
+    predictions = bundle.decide(score_vectors, probabilities, rule)
     three = three_class_metrics(samples.labels, predictions)
 
     real = slice(0, idx.size)
@@ -81,7 +81,7 @@ def evaluate_rows(
     decisions, resolvable = resolve_think_rows(bundle, dataset, idx, predictions[real], rule)
     failed = dataset.outcome[idx] == 0
     if (rule or bundle.decision_rule) == "conformal":
-        ranking = u[real, bundle.score_vector_names.index(CONFORMAL_SCORE)]
+        ranking = score_vectors[real, bundle.score_vector_names.index(CONFORMAL_SCORE)]
     else:
         ranking = real_prob[:, int(Decision.ABSTAIN)]
     binary = binary_metrics(failed, decisions == int(Decision.ABSTAIN), ranking)
@@ -127,11 +127,11 @@ def resolve_think_rows(
     think_rows = np.flatnonzero(decisions == int(Decision.THINK))
     resolvable = think_rows[dataset.has_think[idx][think_rows]]
     if resolvable.size and dataset.z_text_think is not None:
-        u_think = bundle.think_score_vector(
+        think_vectors = bundle.think_score_vector(
             dataset.z_vis[idx[resolvable]], dataset.z_text_think[idx[resolvable]]
         )
         decisions[resolvable] = resolve_decisions(
-            bundle.decide_think(u_think, bundle.classify_think(u_think), rule)
+            bundle.decide_think(think_vectors, bundle.classify_think(think_vectors), rule)
         )
     decisions[np.setdiff1d(think_rows, resolvable)] = int(Decision.ABSTAIN)
     return decisions, resolvable
@@ -294,8 +294,8 @@ def routing_comparison(
     failed = rollouts.outcome == 0
     lengths = rollouts.lengths()
 
-    u = bundle.score_vector(dataset.z_vis[idx], dataset.z_text[idx])
-    first = bundle.decide(u, bundle.classify(u))
+    score_vectors = bundle.score_vector(dataset.z_vis[idx], dataset.z_text[idx])
+    first = bundle.decide(score_vectors, bundle.classify(score_vectors))
     start_act = resolve_think_rows(bundle, dataset, idx, first)[0] == int(Decision.ACT)
     alarm_t = np.where(alarmed, first_alarm_t, lengths)
 

@@ -229,10 +229,11 @@ def expected_shapes(architecture: str, input_dim: int) -> dict[str, tuple[int, .
 
 
 def forward_numpy(
-    architecture: str, arrays: Mapping[str, np.ndarray], u: npt.NDArray[np.float32]
+    architecture: str, arrays: Mapping[str, np.ndarray], inputs: npt.NDArray[np.float32]
 ) -> npt.NDArray[np.float32]:
-    """Eval-mode forward pass in numpy -> softmax probabilities (B, 3)."""
-    x = np.asarray(u, dtype=np.float32)
+    """Eval-mode forward pass in numpy -> softmax probabilities (B, 3); ``inputs`` (B, k) are the network's:
+    score vectors u for the router, features for the feature baselines."""
+    x = np.asarray(inputs, dtype=np.float32)
     for index, module in enumerate(_layer_kinds(architecture)):
         prefix = f"{index}."
         if module == "bn":

@@ -42,7 +42,7 @@ def resolve_think(
         shape = np.shape(value)
         if len(shape) == 2 and shape[0] != 1:
             raise ValueError(f"{name}: resolve_think handles one episode, got {shape[0]} rows")
-    u = bundle.think_score_vector(z_vis, z_text_think)
-    probabilities = bundle.classify_think(u)
-    decision = Decision(int(resolve_decisions(bundle.decide_think(u, probabilities))[0]))
-    return ThinkResolution(decision=decision, probabilities=probabilities[0], score_vector=u[0])
+    think_vector = bundle.think_score_vector(z_vis, z_text_think)
+    probabilities = bundle.classify_think(think_vector)
+    decision = Decision(int(resolve_decisions(bundle.decide_think(think_vector, probabilities))[0]))
+    return ThinkResolution(decision=decision, probabilities=probabilities[0], score_vector=think_vector[0])
