@@ -15,7 +15,6 @@ import torch
 from sklearn.base import clone
 from sklearn.exceptions import NotFittedError
 from sklearn.metrics import roc_auc_score
-from sklearn.utils.estimator_checks import estimator_checks_generator
 
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.tensors import from_proto, to_proto
@@ -98,21 +97,7 @@ def test_logpzo_is_seeded_and_follows_the_estimator_contract() -> None:
         flow.fit(rows[:1])
 
 
-# scikit-learn's own estimator checks, as for detector/estimators.py (check_array_api_input left out: numpy only).
-_CHECKS = [
-    pytest.param(estimator, check, id=f"{type(estimator).__name__}-{getattr(check, 'func', check).__name__}")
-    for template in (
-        FlowMatchingDetector(hidden_dim=8, train_steps=3, batch_size=16, ode_steps=1),
-        SafeMLPDetector(hidden_dim=8, epochs=2),
-    )
-    for estimator, check in estimator_checks_generator(template)
-    if getattr(check, "func", check).__name__ != "check_array_api_input"
-]
-
-
-@pytest.mark.parametrize(("estimator", "check"), _CHECKS)
-def test_sklearn_estimator_contract(estimator, check) -> None:  # type: ignore[no-untyped-def]
-    check(estimator)
+# scikit-learn's own estimator checks on both baselines: tests/test_estimator_checks.py.
 
 
 # ----------------------------------------------------------------------------- SAFE-MLP

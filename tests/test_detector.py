@@ -14,7 +14,6 @@ from sklearn.decomposition import PCA
 from sklearn.mixture import GaussianMixture
 from sklearn.neighbors import NearestNeighbors
 from sklearn.preprocessing import StandardScaler
-from sklearn.utils.estimator_checks import estimator_checks_generator
 
 from detector import (
     CONFIGS,
@@ -269,26 +268,7 @@ def test_shrinkage_keeps_covariance_invertible_with_fewer_samples_than_dims() ->
         shrink_covariance(sample_cov, 1.5)
 
 
-# scikit-learn's own estimator checks (fit returns self, fitted attributes end in _, n_features_in_, NaN/Inf
-# rejected, dtype handling, pickling of fitted estimators, subset invariance of score_samples/transform, ...).
-# All of them pass except check_array_api_input, which is left out: these estimators are numpy-only (no array-API
-# support is claimed) and scikit-learn itself only runs that check under SCIPY_ARRAY_API=1 (it would be skipped).
-_ESTIMATORS = [
-    FeatureProjector(n_components=2, random_state=0),
-    ShrunkGaussianMixture(n_components=2, n_init=1, random_state=0),
-    NearestNeighborDetector(),
-]
-_CHECKS = [
-    pytest.param(estimator, check, id=f"{type(estimator).__name__}-{getattr(check, 'func', check).__name__}")
-    for template in _ESTIMATORS
-    for estimator, check in estimator_checks_generator(template)
-    if getattr(check, "func", check).__name__ != "check_array_api_input"
-]
-
-
-@pytest.mark.parametrize(("estimator", "check"), _CHECKS)
-def test_sklearn_estimator_contract(estimator, check) -> None:  # type: ignore[no-untyped-def]
-    check(estimator)
+# scikit-learn's own estimator checks on these estimators: tests/test_estimator_checks.py.
 
 
 # ----------------------------------------------------------------------------- dataset
