@@ -1,4 +1,4 @@
-"""Online re-evaluation during execution (issue #16): per-step signals and a functional conformal alarm band.
+"""Online re-evaluation during execution: per-step signals and a functional conformal alarm band.
 
 The paper routes once, on the first frame. The monitor watches every chunk boundary of an acting episode:
 
@@ -39,8 +39,8 @@ from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
 from detector.baselines import SafeMLPDetector
+from detector.conformal import conformal_quantile, minimum_rows
 from detector.dataset import Dataset, unit_rows
-from detector.decision import conformal_quantile, minimum_rows
 from detector.estimators import FeatureProjector, NearestNeighborDetector, ShrunkGaussianMixture
 
 F32 = npt.NDArray[np.float32]

@@ -207,20 +207,6 @@ def network_arrays(network: nn.Sequential) -> dict[str, npt.NDArray[np.float32]]
     }
 
 
-def load_network(architecture: str, input_dim: int, arrays: Mapping[str, np.ndarray]) -> nn.Sequential:
-    """Rebuild the torch network from :func:`network_arrays` output (strict: names and shapes must match)."""
-    import torch
-
-    network = build_network(architecture, input_dim)
-    state = {name: torch.from_numpy(np.array(value)) for name, value in arrays.items()}
-    for name, tensor in network.state_dict().items():
-        if name.endswith("num_batches_tracked"):
-            state[name] = tensor
-    network.load_state_dict(state, strict=True)
-    network.eval()
-    return network
-
-
 _WIDTHS = {"router": (64, 32, 3), "baseline": (512, 128, 3)}
 
 
@@ -243,10 +229,11 @@ def expected_shapes(architecture: str, input_dim: int) -> dict[str, tuple[int, .
 
 
 def forward_numpy(
-    architecture: str, arrays: Mapping[str, np.ndarray], u: npt.NDArray[np.float32]
+    architecture: str, arrays: Mapping[str, np.ndarray], inputs: npt.NDArray[np.float32]
 ) -> npt.NDArray[np.float32]:
-    """Eval-mode forward pass in numpy -> softmax probabilities (B, 3)."""
-    x = np.asarray(u, dtype=np.float32)
+    """Eval-mode forward pass in numpy -> softmax probabilities (B, 3); ``inputs`` (B, k) are the network's:
+    score vectors u for the router, features for the feature baselines."""
+    x = np.asarray(inputs, dtype=np.float32)
     for index, module in enumerate(_layer_kinds(architecture)):
         prefix = f"{index}."
         if module == "bn":
