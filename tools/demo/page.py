@@ -262,7 +262,7 @@ def _table2(demo: Demo) -> dict[str, Any] | None:
         columns += [n for n in by_name if n not in columns]
         config = str(report.get("config", "?"))
         ours.append((folder, config, by_name))
-        # The other decision rule of the same bundle, on the same rows (detector.decision.rules_side_by_side).
+        # The other decision rule of the same bundle, on the same rows (detector.evaluation.rules_side_by_side).
         served = {str(c.get("rule")) for c in by_name.values()}
         other_rules = {
             rule
