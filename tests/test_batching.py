@@ -16,11 +16,11 @@ import pytest
 from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 
 from att_wire.observation import observation_to_proto
+from att_wire.options import parse_config
 from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc
 from att_wire.tensors import from_proto
 from backbone import BackboneConfig
 from services.common.batching import BatchingConfig, DynamicBatcher, QueueDeadlineExceeded
-from services.common.config import parse_config
 from services.common.server import ServerConfig
 from services.embedding.server import EmbeddingServiceConfig, build_embedding_server
 

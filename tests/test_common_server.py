@@ -18,10 +18,10 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from metrics_page import metrics_text
 
 from att_wire.channel import create_channel, retry_service_config
+from att_wire.options import ConfigError, parse_config, to_argv
 from att_wire.pb import scoring_pb2, scoring_pb2_grpc
 from att_wire.services import service_full_name
 from att_wire.tensors import from_proto, to_proto
-from services.common.config import ConfigError, parse_config, to_argv
 from services.common.errors import handle_errors
 from services.common.server import ServerConfig, build_server
 
@@ -289,8 +289,8 @@ def test_to_argv_writes_only_what_differs_and_round_trips():
     )
     argv = to_argv(changed)
     # Flattened settings keep their own names; nested ones get the field's prefix.
-    assert "--max-batch=4" in argv and "--strict=true" in argv and "--server-port=5" in argv
-    assert "--threshold=none" in argv and "--verbose=true" in argv
+    assert "--max-batch=4" in argv and "--strict" in argv and "--server-port=5" in argv
+    assert "--threshold=none" in argv and "--verbose" in argv
     assert argv[argv.index("--cameras") : argv.index("--cameras") + 3] == ["--cameras", "wrist", "top"]
     # 8 workers differ from this service's default factory (32), though they are ServerConfig's own default.
     assert "--server-max-workers=8" in argv

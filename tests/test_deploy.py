@@ -242,7 +242,7 @@ def test_compose_service_commands_parse_with_the_services_own_configs() -> None:
     the run-time monitor off by default and on through ATT_MONITOR_BUNDLE / ATT_ON_ALARM."""
     import importlib
 
-    from services.common.config import parse_config
+    from att_wire.options import parse_config
 
     configs = {
         "embedding": ("services.embedding.server", "EmbeddingServiceConfig"),

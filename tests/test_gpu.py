@@ -18,8 +18,8 @@ import pytest
 import torch
 from backbone_fixtures import make_observation, tiny_checkpoint  # noqa: F401
 
+from att_wire.options import parse_config
 from backbone import BackboneConfig, check_device, load_backbone
-from services.common.config import parse_config
 from services.embedding.server import EmbeddingServiceConfig
 from services.policy.server import PolicyServiceConfig
 

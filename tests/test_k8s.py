@@ -211,7 +211,7 @@ def test_gateway_args_parse_with_its_config_and_the_monitor_is_a_configmap_setti
     own config: the run-time monitor is off until ATT_MONITOR_BUNDLE names a bundle."""
     import re
 
-    from services.common.config import parse_config
+    from att_wire.options import parse_config
     from services.gateway.config import GatewayServiceConfig
 
     docs = overlay(name)

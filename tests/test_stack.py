@@ -17,7 +17,8 @@ import grpc
 import numpy as np
 import pytest
 
-from services.common.config import add_dataclass_arguments, cache_dir, dataclass_from_args, to_argv
+from att_wire.options import add_dataclass_arguments, dataclass_from_args, to_argv
+from services.common.config import cache_dir
 from tools.stack import supervisor
 from tools.stack.artifacts import resolve_bundle, resolve_checkpoint
 from tools.stack.cli import config_from_args, register, serve_config

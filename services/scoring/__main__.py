@@ -2,7 +2,7 @@
 
 import logging
 
-from services.common.config import parse_config
+from att_wire.options import parse_config
 from services.scoring.server import ScoringServiceConfig, serve
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from services.common.config import to_argv
+from att_wire.options import to_argv
 from tools.stack.artifacts import resolve_bundle, resolve_checkpoint
 from tools.stack.config import (
     DEFAULT_METRICS_PORTS,

@@ -3,7 +3,7 @@
 Each service's configuration object (e.g. ``GatewayServiceConfig``) is built from the stack's wiring (its peers'
 targets, its ports, the checkpoint and bundle, as keyword values) and the user's options for that service
 (``--service-arg NAME=FLAG``), parsed by the service's own config parser; the child process gets the options that
-rebuild that object (``services.common.config.to_argv``).
+rebuild that object (``att_wire.options.to_argv``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.common.config import ConfigError, cache_dir, config_parser, dataclass_from_args, field_default
+from att_wire.options import ConfigError, config_parser, dataclass_from_args, field_default
+from services.common.config import cache_dir
 from services.common.paths import bundle_root
 
 SERVICE_NAMES: tuple[str, ...] = ("gateway", "embedding", "scoring", "router", "policy")

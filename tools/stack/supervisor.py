@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from att_wire.channel import ChannelSecurity, create_channel
+from att_wire.options import to_argv
 from services.common.bundles import NEXT_STEPS
-from services.common.config import to_argv
 from tools.stack.artifacts import bundle_is_bootstrap, resolve_artifacts
 from tools.stack.config import (
     ENV_PREFIX,
