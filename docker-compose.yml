@@ -15,6 +15,8 @@
 # (labelled by source, not by outcome: see tools/bootstrap.py) into the shared att-cache volume;
 # set both to paths inside that volume (or a mounted one) to serve a real checkpoint and calibration.
 # Validated without an engine by `docker-compose -f docker-compose.yml config` (tests/test_deploy.py).
+# A switch chosen by a variable is written --x=${ATT_...:-true}: compose substitutes a value, it cannot pick
+# between --x and --no-x (the services read --x=true / --x=false as those two).
 #
 # Plaintext, no tokens: each server binds 0.0.0.0 inside its container so its peers reach it over the private
 # compose network, which the servers refuse without TLS and tokens unless --server-allow-insecure-network is
@@ -67,7 +69,7 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50052
       - --server-metrics-port=9102
-      - --server-allow-insecure-network=true
+      - --server-allow-insecure-network
       - --backbone-device=cuda
       # true: Policy on this model too (the shared topology); false with the fleet profile's policy container
       - --serve-policy=${ATT_EMBEDDING_SERVE_POLICY:-true}
@@ -96,7 +98,7 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50055
       - --server-metrics-port=9105
-      - --server-allow-insecure-network=true
+      - --server-allow-insecure-network
       - --backend=lerobot
       - --backbone-device=cuda
       - --batching-max-batch=${ATT_BATCHING_MAX_BATCH:-16}
@@ -123,7 +125,7 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50053
       - --server-metrics-port=9103
-      - --server-allow-insecure-network=true
+      - --server-allow-insecure-network
     ports: ["${ATT_PUBLISH_HOST:-127.0.0.1}:50053:50053", "127.0.0.1:9103:9103"]
     depends_on:
       bootstrap:
@@ -145,7 +147,7 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50054
       - --server-metrics-port=9104
-      - --server-allow-insecure-network=true
+      - --server-allow-insecure-network
       - --scoring-target=scoring:50053
       # true: the router scores with its own copy of the bundle, one hop fewer per StartEpisode (docs/deployment.md)
       - --score-in-process=${ATT_ROUTER_SCORE_IN_PROCESS:-false}
@@ -173,7 +175,7 @@ services:
       - --server-host=0.0.0.0
       - --server-port=50051
       - --server-metrics-port=9101
-      - --server-allow-insecure-network=true
+      - --server-allow-insecure-network
       - --embedding-target=embedding:50052
       - --scoring-target=scoring:50053
       - --router-target=router:50054

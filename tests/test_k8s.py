@@ -195,7 +195,7 @@ def test_single_gpu_serves_policy_from_the_embedding_pods():
     deployments = of_kind(docs, "Deployment")
     assert "policy" not in deployments
     embedding = _containers(deployments["embedding"])[0]
-    assert "--serve-policy=true" in embedding["args"]
+    assert "--serve-policy" in embedding["args"]
     assert embedding["resources"]["limits"]["nvidia.com/gpu"] == 1
     gateway = _containers(deployments["gateway"])[0]["args"]
     assert "--policy-target=dns:///embedding:50052" in gateway  # one pool: first chunks where Embed ran

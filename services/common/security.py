@@ -201,7 +201,7 @@ def check_exposure(host: str, tls: bool, tokens: bool, allow_insecure_network: b
         raise SecurityConfigError(
             f"server.host: {host} is not a loopback address, and without {missing} anyone who reaches it could "
             f"drive the service; give {missing} (see `att certs`, `att tokens`), bind 127.0.0.1, or pass "
-            "--server-allow-insecure-network=true on a network you trust"
+            "--server-allow-insecure-network on a network you trust"
         )
     logger.warning("listening on %s without %s (--server-allow-insecure-network)", host, missing)
 

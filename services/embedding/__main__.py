@@ -1,4 +1,4 @@
-"""`python -m services.embedding --backbone-checkpoint DIR [--backbone-vlm-dtype bfloat16] [--serve-policy true] ...`"""
+"""`python -m services.embedding --backbone-checkpoint DIR [--backbone-vlm-dtype bfloat16] [--serve-policy] ...`"""
 
 import logging
 

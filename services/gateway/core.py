@@ -294,11 +294,12 @@ class GatewaySettings:
             "with Abstain, reason monitor), 'think' (the episode's one Think, re-score, go on or stop), 'log'"
         },
     )
-    monitor_actions_per_chunk: int = field(
+    actions_per_chunk: int = field(
         default=0,
         metadata={
-            "help": "actions the robot executes of each chunk, for the monitor's env-step count and chunk "
-            "disagreement; 0 = the whole chunk"
+            "help": "actions the robot executes of each chunk before it asks for the next (att sim / att robot "
+            "--actions-per-chunk), for the monitor's env-step count and chunk disagreement; 0 = the whole chunk",
+            "aliases": ("monitor-actions-per-chunk",),
         },
     )
     speculative_first_chunk: bool = field(
@@ -342,8 +343,8 @@ class GatewaySettings:
             raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
         if self.on_alarm not in ON_ALARM:
             raise ValueError(f"on_alarm: must be one of {', '.join(ON_ALARM)}, got {self.on_alarm!r}")
-        if self.monitor_actions_per_chunk < 0:
-            raise ValueError(f"monitor_actions_per_chunk: must be >= 0, got {self.monitor_actions_per_chunk}")
+        if self.actions_per_chunk < 0:
+            raise ValueError(f"actions_per_chunk: must be >= 0, got {self.actions_per_chunk}")
         if not 0 <= self.answer_margin_s < self.embed_timeout_s:
             raise ValueError(f"answer_margin_s: must be in [0, embed_timeout_s), got {self.answer_margin_s}")
 
@@ -977,7 +978,7 @@ class Gateway:
         """Start watching an acting episode (a monitor loaded and the episode's text embedding known)."""
         if self.monitor is None or episode.state is not EpisodeState.ACTING or episode.z_text is None:
             return False
-        episode.watch = EpisodeWatch(self.monitor, episode.z_text, self.settings.monitor_actions_per_chunk)
+        episode.watch = EpisodeWatch(self.monitor, episode.z_text, self.settings.actions_per_chunk)
         if episode.z_vis is not None:  # the first frame is the trace's first chunk boundary
             episode.watch.record(episode.z_vis, 0, float("nan"))
         if episode.z_text_think is not None:

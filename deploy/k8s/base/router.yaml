@@ -42,7 +42,7 @@ spec:
             - --server-tls-dir=/run/att/tls
             - --server-auth-tokens=/run/att/tokens/tokens.json
             - --scoring-target=dns:///scoring:50053
-            - --score-in-process=false
+            - --no-score-in-process
             - --embedding-target=dns:///embedding:50052
           envFrom:
             - configMapRef:
