@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from att_wire.options import OptionParser, add_dataclass_arguments, dataclass_from_args
 from services.common.config import cache_dir
 
 logger = logging.getLogger(__name__)
@@ -375,33 +376,41 @@ def bootstrap_bundle(
     return root / BUNDLE_DIR
 
 
+@dataclass(frozen=True)
+class BootstrapOptions:
+    """`python -m tools.bootstrap`: which checkpoint, which cache, on what device."""
+
+    checkpoint: str = field(
+        default="", metadata={"help": "backbone checkpoint", "default_text": "the offline tiny SmolVLA"}
+    )
+    cache_dir: str = field(
+        default="", metadata={"help": "cache folder", "default_text": "$ATT_CACHE_DIR or ./.cache"}
+    )
+    device: str = field(default="cpu", metadata={"help": "torch device of the backbone"})
+    unless_configured: bool = field(
+        default=False,
+        metadata={
+            "help": "do nothing when ATT_BUNDLE names a bundle (docker-compose's one-shot bootstrap service)"
+        },
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "--checkpoint", default="", help="backbone checkpoint (default: the offline tiny SmolVLA)"
-    )
-    parser.add_argument("--cache-dir", default="", help="default: $ATT_CACHE_DIR or ./.cache")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument(
-        "--unless-configured",
-        action="store_true",
-        help="do nothing when ATT_BUNDLE names a bundle (docker-compose's one-shot bootstrap service)",
-    )
-    args = parser.parse_args(argv)
+    parser = OptionParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_dataclass_arguments(parser, BootstrapOptions)
+    options = dataclass_from_args(BootstrapOptions, parser.parse_args(argv))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.unless_configured and os.environ.get("ATT_BUNDLE"):
+    if options.unless_configured and os.environ.get("ATT_BUNDLE"):
         print(f"ATT_BUNDLE={os.environ['ATT_BUNDLE']}: no bootstrap needed")
         return 0
-    cache = Path(args.cache_dir) if args.cache_dir else cache_dir()
-    if args.checkpoint:
-        checkpoint = Path(args.checkpoint)
+    cache = Path(options.cache_dir) if options.cache_dir else cache_dir()
+    if options.checkpoint:
+        checkpoint = Path(options.checkpoint)
     else:
         from testing.checkpoints import tiny_smolvla_checkpoint
 
         checkpoint = tiny_smolvla_checkpoint(cache / "checkpoints")
-    print(bootstrap_bundle(checkpoint, cache, device=args.device))
+    print(bootstrap_bundle(checkpoint, cache, device=options.device))
     return 0
 
 

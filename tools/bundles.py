@@ -30,15 +30,16 @@ import contextlib
 import datetime as _dt
 import fcntl
 import json
-import os
 import shutil
 import sys
 import tempfile
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from att_wire.options import add_dataclass_arguments, dataclass_from_args
+from clients.connection import TOKEN_ENV
 from services.common.config import cache_dir
 from services.common.paths import bundle_root, check_name
 
@@ -426,16 +427,47 @@ def registry_root(root: str | None, run_dir: str | None) -> Path:
         return bundle_root("")
 
 
-def _root(args: argparse.Namespace) -> Path:
-    return registry_root(args.root, args.run_dir)
+@dataclass(frozen=True)
+class BundlesOptions:
+    """`att bundles ACTION [BUNDLE]`: what to do, to which bundle, on which stack and registry."""
+
+    action: str = field(
+        metadata={"positional": True, "choices": ("list", "show", "add", "promote", "rollback", "shadow")}
+    )
+    bundle: str = field(
+        default="",
+        metadata={
+            "positional": True,
+            "help": "show / promote / shadow: a bundle id; add / promote / shadow: a bundle folder; shadow none: "
+            "stop",
+            "default_text": None,
+        },
+    )
+    run_dir: str = field(
+        default="", metadata={"help": "the running stack's run dir", "default_text": "$ATT_CACHE_DIR/stack"}
+    )
+    root: str = field(
+        default="", metadata={"help": "the registry", "default_text": "the stack's --bundle-root"}
+    )
+    token: str | None = field(
+        default=None,
+        repr=False,
+        metadata={
+            "help": "an admin token when the stack requires tokens",
+            "env": TOKEN_ENV,
+            "default_text": f"env {TOKEN_ENV}",
+        },
+    )
 
 
 def _cmd(args: argparse.Namespace) -> int:
     try:
-        if args.action == "list":
-            rows = bundle_rows(_root(args))
+        options = dataclass_from_args(BundlesOptions, args)
+        root = registry_root(options.root, options.run_dir)
+        if options.action == "list":
+            rows = bundle_rows(root)
             if not rows:
-                print(f"no bundles registered in {_root(args)}")
+                print(f"no bundles registered in {root}")
             for r in rows:
                 mark = "*" if r["in_service"] else " "
 
@@ -447,34 +479,33 @@ def _cmd(args: argparse.Namespace) -> int:
                     f"  D {str(r['dataset_sha256'])[:12] or '-'} ({r['dataset_rows']} rows)  parent {r['parent']}"
                     f"  {r['added_at']}"
                 )
-        elif args.action == "show":
-            if not args.bundle:
+        elif options.action == "show":
+            if not options.bundle:
                 raise RegistryError("show: name the bundle id")
-            print(json.dumps(show_bundle(_root(args), args.bundle), indent=2, sort_keys=True))
-        elif args.action == "add":
-            if not args.bundle:
+            print(json.dumps(show_bundle(root, options.bundle), indent=2, sort_keys=True))
+        elif options.action == "add":
+            if not options.bundle:
                 raise RegistryError("add: name the bundle folder")
-            print(add_bundle(_root(args), args.bundle))
+            print(add_bundle(root, options.bundle))
         else:
-            token = args.token if args.token is not None else os.environ.get("ATT_TOKEN") or None
-            stack = read_stack(Path(args.run_dir) if args.run_dir else None, token)
-            if args.root:
-                stack = StackBundles(stack.holders, Path(args.root), stack.security, stack.gateway)
-            if args.action == "shadow":
-                shadowed = shadow(stack, args.bundle or "")
+            stack = read_stack(Path(options.run_dir) if options.run_dir else None, options.token)
+            if options.root:
+                stack = StackBundles(stack.holders, Path(options.root), stack.security, stack.gateway)
+            if options.action == "shadow":
+                shadowed = shadow(stack, options.bundle)
                 print(
                     f"shadow: the gateway scores with {shadowed} beside the bundle in service"
                     if shadowed
                     else "shadow: off"
                 )
                 return 0
-            if args.action == "promote":
-                if not args.bundle:
+            if options.action == "promote":
+                if not options.bundle:
                     raise RegistryError("promote: name the bundle (an id of `att bundles list`, or a folder)")
-                bundle_id, served = promote(stack, args.bundle)
+                bundle_id, served = promote(stack, options.bundle)
             else:
                 bundle_id, served = rollback(stack)
-            print(f"{args.action}: {bundle_id} now served by {', '.join(served)}")
+            print(f"{options.action}: {bundle_id} now served by {', '.join(served)}")
     except (RegistryError, ValueError) as exc:
         print(f"att bundles {args.action}: {exc}", file=sys.stderr)
         return 1
@@ -488,17 +519,5 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("action", choices=("list", "show", "add", "promote", "rollback", "shadow"))
-    p.add_argument(
-        "bundle",
-        nargs="?",
-        help="show / promote / shadow: a bundle id; add / promote / shadow: a bundle folder; shadow none: stop",
-    )
-    p.add_argument(
-        "--run-dir", default=None, help="the running stack's run dir (default $ATT_CACHE_DIR/stack)"
-    )
-    p.add_argument("--root", default=None, help="the registry (default: the stack's --bundle-root)")
-    p.add_argument(
-        "--token", default=None, help="an admin token when the stack requires tokens (default: env ATT_TOKEN)"
-    )
+    add_dataclass_arguments(p, BundlesOptions)
     p.set_defaults(func=_cmd)

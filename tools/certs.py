@@ -15,6 +15,7 @@ import ipaddress
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,8 @@ from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from att_wire.options import add_dataclass_arguments, comma_list, dataclass_from_args
 
 DEFAULT_HOSTS = ("127.0.0.1", "localhost", "gateway", "embedding", "scoring", "router", "policy")
 FILES = ("ca.pem", "ca.key", "server.pem", "server.key", "client.pem", "client.key")
@@ -167,15 +170,32 @@ def make_certificates(
     return written
 
 
+@dataclass(frozen=True)
+class CertsOptions:
+    """`att certs`: where the certificates go and whom the server certificate names."""
+
+    out: str = field(metadata={"help": "folder to write ca.pem, server.pem, client.pem and keys to"})
+    hosts: tuple[str, ...] = field(
+        default=DEFAULT_HOSTS,
+        metadata={
+            "help": "comma-separated names and IP addresses the server certificate is valid for",
+            **comma_list(),
+        },
+    )
+    days: int = field(default=365, metadata={"help": "validity in days"})
+    force: bool = field(default=False, metadata={"help": "replace certificates already in --out"})
+
+
 def main(args: argparse.Namespace) -> int:
     try:
-        written = make_certificates(args.out, args.hosts.split(","), days=args.days, force=args.force)
+        options = dataclass_from_args(CertsOptions, args)
+        written = make_certificates(options.out, options.hosts, days=options.days, force=options.force)
     except (ValueError, FileExistsError, OSError) as exc:
         print(f"att certs: {exc}", file=sys.stderr)
         return 2
     print(
-        f"wrote {', '.join(written)} to {args.out} (server names: {args.hosts}); "
-        f"serve with --server-tls-dir {args.out}",
+        f"wrote {', '.join(written)} to {options.out} (server names: {','.join(options.hosts)}); "
+        f"serve with --server-tls-dir {options.out}",
         file=sys.stderr,
     )
     return 0
@@ -189,14 +209,5 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument(
-        "--out", required=True, help="folder to write ca.pem, server.pem, client.pem and keys to"
-    )
-    parser.add_argument(
-        "--hosts",
-        default=",".join(DEFAULT_HOSTS),
-        help="comma-separated names and IP addresses the server certificate is valid for (default: %(default)s)",
-    )
-    parser.add_argument("--days", type=int, default=365, help="validity in days (default: %(default)s)")
-    parser.add_argument("--force", action="store_true", help="replace certificates already in --out")
+    add_dataclass_arguments(parser, CertsOptions)
     parser.set_defaults(func=main)

@@ -1,7 +1,8 @@
 """The `att` command line. Each command lives in its own module, imported only when it runs.
 
-A command module exposes ``register(subparsers)``, which adds its sub-parser(s) and sets ``func`` to a
-callable taking the parsed ``argparse.Namespace`` and returning an exit code.
+A command module exposes ``register(subparsers)``, which adds its sub-parser(s), their options declared by
+configuration dataclasses (att_wire.options), and sets ``func`` to a callable taking the parsed
+``argparse.Namespace`` and returning an exit code.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ import argparse
 import importlib
 import logging
 import sys
+
+from att_wire.options import OptionParser
 
 # command -> (module that registers it, one-line help). Kept static so `att --help` imports nothing heavy.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -47,7 +50,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _parser(selected: str | None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="att", description="Act / Think / Abstain for VLA policies.")
+    # OptionParser: every command's parser (a sub-parser is of its parent's class) reads the switches' old form.
+    parser = OptionParser(prog="att", description="Act / Think / Abstain for VLA policies.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     if selected is not None:

@@ -26,7 +26,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -34,6 +33,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from att_wire.options import add_dataclass_arguments, dataclass_from_args
+from clients.connection import TOKEN_ENV
 
 logger = logging.getLogger(__name__)
 
@@ -283,6 +285,46 @@ def write_report(out: Path, report: Mapping[str, Any]) -> None:
 # The command line
 
 
+@dataclass(frozen=True)
+class RecalibrateOptions:
+    """`att recalibrate`: where the candidate goes, what it is fitted on, how it is judged and promoted."""
+
+    out: str = field(metadata={"help": "folder for D', the candidate bundle and report.json / report.md"})
+    dataset: str | None = field(
+        default=None,
+        metadata={"help": "the last D", "default_text": "the served bundle's, from its manifest"},
+    )
+    store: str = field(
+        default="",
+        metadata={"help": "the gateway's episode store", "default_text": "the stack's RUN_DIR/episodes"},
+    )
+    run_dir: str = field(
+        default="", metadata={"help": "the running stack's run dir", "default_text": "$ATT_CACHE_DIR/stack"}
+    )
+    root: str = field(default="", metadata={"help": "the bundle registry", "default_text": "the stack's"})
+    promote: bool = field(
+        default=True,
+        metadata={"help": "promote a candidate that passed (--no-promote: judge and register it only)"},
+    )
+    shadow: bool = field(
+        default=False,
+        metadata={
+            "help": "a candidate that passed is not promoted but shadowed: the gateway scores with it beside the "
+            "bundle in service on live traffic and counts disagreements (`att bundles promote` it after)"
+        },
+    )
+    token: str | None = field(
+        default=None,
+        repr=False,
+        metadata={
+            "help": "admin token when the stack requires tokens",
+            "env": TOKEN_ENV,
+            "default_text": f"env {TOKEN_ENV}",
+        },
+    )
+    settings: RecalibrationSettings = field(default_factory=RecalibrationSettings, metadata={"flatten": True})
+
+
 def main(args: argparse.Namespace) -> int:
     from services.gateway.store import EpisodeStore
     from tools.bundles import (
@@ -299,25 +341,24 @@ def main(args: argparse.Namespace) -> int:
     from tools.stack.config import default_run_dir
 
     try:
-        settings = RecalibrationSettings(
-            holdout_fraction=args.holdout_fraction,
-            margin_balanced_accuracy=args.margin_balanced_accuracy,
-            margin_roc_auc=args.margin_roc_auc,
-            seed=args.seed,
-        )
-        run_dir = Path(args.run_dir) if args.run_dir else default_run_dir()
-        root = registry_root(args.root, str(run_dir))
+        options = dataclass_from_args(RecalibrateOptions, args)
+        run_dir = Path(options.run_dir) if options.run_dir else default_run_dir()
+        root = registry_root(options.root, str(run_dir))
         served_id = in_service(read_registry(root))
         if served_id is None:
             raise RegistryError(
                 f"no bundle in service in {root}: calibrate one (`att calibrate`) and `att bundles promote` it first"
             )
-        store_dir = Path(args.store) if args.store else run_dir / "episodes"
+        store_dir = Path(options.store) if options.store else run_dir / "episodes"
         if not store_dir.is_dir():
             raise ValueError(f"store: {store_dir} is not a directory (the gateway's --episode-store)")
-        out = Path(args.out)
+        out = Path(options.out)
         report = recalibrate(
-            root / served_id, EpisodeStore(store_dir).records(), out, settings, dataset_path=args.dataset
+            root / served_id,
+            EpisodeStore(store_dir).records(),
+            out,
+            options.settings,
+            dataset_path=options.dataset,
         )
         print((out / "report.md").read_text())
         add_bundle(root, report["candidate_path"], parent=served_id)
@@ -326,8 +367,8 @@ def main(args: argparse.Namespace) -> int:
                 f"kept {served_id}: the candidate {report['candidate_bundle_id']} is registered, not promoted"
             )
             return 3
-        if args.shadow:
-            stack = read_stack(run_dir, args.token or os.environ.get("ATT_TOKEN") or None)
+        if options.shadow:
+            stack = read_stack(run_dir, options.token)
             shadowed = shadow(
                 StackBundles(stack.holders, root, stack.security, stack.gateway),
                 report["candidate_bundle_id"],
@@ -337,10 +378,10 @@ def main(args: argparse.Namespace) -> int:
                 f"(att_shadow_disagreements_total); promote with `att bundles promote {shadowed}`"
             )
             return 0
-        if args.no_promote:
+        if not options.promote:
             print(f"not promoted (--no-promote): `att bundles promote {report['candidate_bundle_id']}`")
             return 0
-        stack = read_stack(run_dir, args.token or os.environ.get("ATT_TOKEN") or None)
+        stack = read_stack(run_dir, options.token)
         bundle_id, served = promote(
             StackBundles(stack.holders, root, stack.security), report["candidate_path"]
         )
@@ -358,46 +399,5 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument(
-        "--out", required=True, help="folder for D', the candidate bundle and report.json / report.md"
-    )
-    p.add_argument(
-        "--dataset", default=None, help="the last D (default: the served bundle's, from its manifest)"
-    )
-    p.add_argument(
-        "--store", default=None, help="the gateway's episode store (default: the stack's RUN_DIR/episodes)"
-    )
-    p.add_argument(
-        "--run-dir", default=None, help="the running stack's run dir (default $ATT_CACHE_DIR/stack)"
-    )
-    p.add_argument("--root", default=None, help="the bundle registry (default: the stack's)")
-    p.add_argument(
-        "--no-promote", action="store_true", help="judge and register the candidate, promote nothing"
-    )
-    p.add_argument(
-        "--shadow",
-        action="store_true",
-        help="a candidate that passed is not promoted but shadowed: the gateway scores with it beside the bundle "
-        "in service on live traffic and counts disagreements (`att bundles promote` it after)",
-    )
-    p.add_argument(
-        "--token", default=None, help="admin token when the stack requires tokens (default env ATT_TOKEN)"
-    )
-    defaults = RecalibrationSettings()
-    p.add_argument(
-        "--holdout-fraction",
-        type=float,
-        default=defaults.holdout_fraction,
-        help="share of the new episodes held out",
-    )
-    p.add_argument(
-        "--margin-balanced-accuracy",
-        type=float,
-        default=defaults.margin_balanced_accuracy,
-        help="allowed drop",
-    )
-    p.add_argument("--margin-roc-auc", type=float, default=defaults.margin_roc_auc, help="allowed drop")
-    p.add_argument(
-        "--seed", type=int, default=defaults.seed, help="seed of the held-out draw and the calibration"
-    )
+    add_dataclass_arguments(p, RecalibrateOptions)
     p.set_defaults(func=main)

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from att_wire.options import add_dataclass_arguments, dataclass_from_args
 from services.common.security import (
     ROLES,
     TokenEntry,
@@ -45,20 +47,52 @@ def remove_token(path: str | Path, name: str) -> None:
     write_token_file(path, kept)
 
 
+@dataclass(frozen=True)
+class TokenFile:
+    """`att tokens list`: the file."""
+
+    file: str = field(metadata={"help": "token file"})
+
+
+@dataclass(frozen=True)
+class TokenName:
+    """`att tokens remove`: the file and the token's name."""
+
+    file: str = field(metadata={"help": "token file"})
+    name: str = field(metadata={"help": "the token's name"})
+
+
+@dataclass(frozen=True)
+class NewToken:
+    """`att tokens add`: the file, the new token's name and its role."""
+
+    file: str = field(metadata={"help": "token file (created if missing)"})
+    name: str = field(metadata={"help": "the token's name (who holds it: arm-1, gateway, ...)"})
+    role: str = field(metadata={"help": "what it may call", "choices": ROLES})
+
+
+ACTIONS: dict[str, tuple[type, str]] = {
+    "add": (NewToken, "make a token: prints it once on stdout"),
+    "list": (TokenFile, "names and roles (never the tokens: the file has only hashes)"),
+    "remove": (TokenName, "revoke a token by name (servers read the file at startup)"),
+}
+
+
 def main(args: argparse.Namespace) -> int:
     try:
-        if args.action == "add":
-            token = add_token(args.file, args.name, args.role)
+        options = dataclass_from_args(ACTIONS[args.action][0], args)
+        if isinstance(options, NewToken):
+            token = add_token(options.file, options.name, options.role)
             print(token)
             print(
-                f"added {args.name!r} ({args.role}) to {args.file}; the token is shown only now",
+                f"added {options.name!r} ({options.role}) to {options.file}; the token is shown only now",
                 file=sys.stderr,
             )
-        elif args.action == "remove":
-            remove_token(args.file, args.name)
-            print(f"removed {args.name!r} from {args.file}", file=sys.stderr)
+        elif isinstance(options, TokenName):
+            remove_token(options.file, options.name)
+            print(f"removed {options.name!r} from {options.file}", file=sys.stderr)
         else:
-            for entry in read_token_file(args.file):
+            for entry in read_token_file(options.file):
                 print(f"{entry.name}\t{entry.role}")
     except (ValueError, OSError) as exc:  # SecurityConfigError is a ValueError
         print(f"att tokens {args.action}: {exc}", file=sys.stderr)
@@ -75,13 +109,6 @@ def register(subparsers: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-    add = actions.add_parser("add", help="make a token: prints it once on stdout")
-    add.add_argument("--file", required=True, help="token file (created if missing)")
-    add.add_argument("--name", required=True, help="the token's name (who holds it: arm-1, gateway, ...)")
-    add.add_argument("--role", required=True, choices=ROLES, help="what it may call")
-    listing = actions.add_parser("list", help="names and roles (never the tokens: the file has only hashes)")
-    listing.add_argument("--file", required=True, help="token file")
-    remove = actions.add_parser("remove", help="revoke a token by name (servers read the file at startup)")
-    remove.add_argument("--file", required=True, help="token file")
-    remove.add_argument("--name", required=True, help="the token's name")
+    for action, (cls, help_text) in ACTIONS.items():
+        add_dataclass_arguments(actions.add_parser(action, help=help_text), cls)
     parser.set_defaults(func=main)

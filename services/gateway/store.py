@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from att_wire.options import add_dataclass_arguments, dataclass_from_args
+
 logger = logging.getLogger(__name__)
 
 SHARD_SUFFIX = ".npz"
@@ -230,14 +232,24 @@ def _step_arrays(rows: list[dict[str, Any]]) -> dict[str, np.ndarray] | None:
     }
 
 
+@dataclass(frozen=True)
+class ExportOptions:
+    """`att episodes export`: which store, which file, which backbone's episodes."""
+
+    store: str = field(metadata={"help": "the gateway's --episode-store directory"})
+    out: str = field(metadata={"help": "dataset file to write"})
+    backbone_id: str | None = field(
+        default=None,
+        metadata={"help": "keep only episodes of this backbone", "default_text": "every backbone's"},
+    )
+
+
 def register(subparsers: Any) -> argparse.ArgumentParser:
     """`att episodes export --store DIR --out FILE [--backbone-id ID]` (tools/cli.py convention)."""
     parser = subparsers.add_parser("episodes", help="the gateway's recorded episodes")
     sub = parser.add_subparsers(dest="episodes_command", required=True)
     export = sub.add_parser("export", help="write the recorded episodes as a detector dataset (.npz)")
-    export.add_argument("--store", required=True, help="the gateway's --episode-store directory")
-    export.add_argument("--out", required=True, help="dataset file to write")
-    export.add_argument("--backbone-id", default=None, help="keep only episodes of this backbone")
+    add_dataclass_arguments(export, ExportOptions)
     parser.set_defaults(func=main)
     return parser
 
@@ -246,7 +258,8 @@ add_parser = register
 
 
 def main(args: argparse.Namespace) -> int:
-    store = EpisodeStore(args.store)
-    path = store.export(args.out, backbone_id=args.backbone_id)
+    options = dataclass_from_args(ExportOptions, args)
+    store = EpisodeStore(options.store)
+    path = store.export(options.out, backbone_id=options.backbone_id)
     print(f"wrote {path} from {len(store)} recorded episodes")
     return 0

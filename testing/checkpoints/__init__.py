@@ -14,8 +14,10 @@ import logging
 import os
 import shutil
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from att_wire.options import add_dataclass_arguments, dataclass_from_args
 from services.common.config import cache_dir
 from testing.checkpoints.pi0 import build_tiny_pi0
 from testing.checkpoints.smolvla import build_full_smolvla, build_tiny_smolvla
@@ -85,26 +87,33 @@ def default_cache_dir() -> Path:
     return cache_dir() / "checkpoints"
 
 
+@dataclass(frozen=True)
+class FixturesOptions:
+    """`att fixtures`: which checkpoints to build, and where."""
+
+    kinds: tuple[str, ...] = field(
+        default=("tiny_smolvla",),
+        metadata={"help": "which checkpoints to build", "positional": True, "choices": sorted(_BUILDERS)},
+    )
+    out: str = field(
+        default="", metadata={"help": "cache directory", "default_text": "$ATT_CACHE_DIR/checkpoints"}
+    )
+
+
 def main(args: argparse.Namespace) -> int:
-    out = Path(args.out) if args.out else default_cache_dir()
-    for kind in args.kinds or ["tiny_smolvla"]:
+    options = dataclass_from_args(FixturesOptions, args)
+    out = Path(options.out) if options.out else default_cache_dir()
+    for kind in options.kinds:
         policy_dir = cached_checkpoint(kind, out)
         print(f"{kind}: {policy_dir}")
     return 0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "kinds",
-        nargs="*",
-        default=None,
-        choices=sorted(_BUILDERS),
-        help="which checkpoints to build (default: tiny_smolvla)",
-    )
-    parser.add_argument("--out", default=None, help="cache directory (default: $ATT_CACHE_DIR/checkpoints)")
+    add_dataclass_arguments(parser, FixturesOptions)
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Adds `att fixtures`."""
     parser = subparsers.add_parser("fixtures", help="build offline random-weight SmolVLA / pi0 checkpoints")
     add_arguments(parser)

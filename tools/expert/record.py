@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from att_wire.options import OptionParser, add_dataclass_arguments, comma_list, dataclass_from_args
 from clients.sim.libero_env import LiberoEpisodeEnv, TaskSpec, list_tasks
 from services.policy.demonstrations import META_FILE, REPO_ID
 from tools.expert.expert import ExpertConfig, UnsupportedTask, parse_goals, run_expert
@@ -35,13 +36,53 @@ logger = logging.getLogger(__name__)
 FPS = 20  # LIBERO control frequency
 
 
+def int_ranges(text: str) -> tuple[int, ...]:
+    """Parses "0-4" / "0,3,7" / "0-2,5" into the listed integers, in order."""
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out.extend(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return tuple(out)
+
+
+def ranges_text(values: Sequence[int] | None) -> str:
+    """The inverse of :func:`int_ranges`: runs of consecutive integers as "a-b" ("0-4", "0,3,7")."""
+    runs: list[list[int]] = []
+    for v in values or ():
+        if runs and runs[-1][-1] == v - 1:
+            runs[-1].append(v)
+        else:
+            runs.append([v])
+    return ",".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else str(r[0]) for r in runs)
+
+
+_RANGES = {"parse": int_ranges, "format": ranges_text}
+
+
 @dataclass
 class RecordConfig:
     root: str = field(metadata={"help": "local directory of the LeRobotDataset (created; must not exist)"})
-    suites: tuple[str, ...] = field(default=("libero_spatial", "libero_object"), metadata={"help": "suites"})
+    suites: tuple[str, ...] = field(
+        default=("libero_spatial", "libero_object"),
+        metadata={"help": "suites, comma-separated", **comma_list()},
+    )
     variant: str = field(default="base", metadata={"help": "LIBERO-PRO variant of the recorded scenes"})
-    task_ids: tuple[int, ...] | None = field(default=None, metadata={"help": "task ids (None = all)"})
-    init_states: tuple[int, ...] = field(default=(0, 1, 2, 3, 4), metadata={"help": "official init states"})
+    task_ids: tuple[int, ...] | None = field(
+        default=None,
+        metadata={
+            "help": "task ids, e.g. 0-9 or 0,3",
+            "flag": "tasks",
+            "parse": lambda text: int_ranges(text) or None,
+            "format": ranges_text,
+            "default_text": "all",
+        },
+    )
+    init_states: tuple[int, ...] = field(
+        default=(0, 1, 2, 3, 4), metadata={"help": "official init-state indices, e.g. 0-4", **_RANGES}
+    )
     image_size: int = field(default=128, metadata={"help": "square camera resolution of the recorded frames"})
     seed: int = field(default=0, metadata={"help": "env seed"})
     use_videos: bool = field(default=False, metadata={"help": "store frames as MP4 (needs a codec)"})
@@ -218,21 +259,30 @@ def record_demonstrations(config: RecordConfig, *, progress: bool = True) -> Rec
     return summary
 
 
-def int_ranges(text: str) -> tuple[int, ...]:
-    """Parses "0-4" / "0,3,7" / "0-2,5" into the listed integers, in order."""
-    out: list[int] = []
-    for part in text.split(","):
-        if "-" in part:
-            a, b = part.split("-")
-            out.extend(range(int(a), int(b) + 1))
-        elif part:
-            out.append(int(part))
-    return tuple(out)
+@dataclass(frozen=True)
+class DemosOptions:
+    """`att demos`: what to record (RecordConfig), and whether an existing dataset may go."""
+
+    record: RecordConfig = field(
+        metadata={
+            "flatten": True,
+            "fields": {
+                "root": {"help": "dataset directory (must not exist; --overwrite removes it)"},
+                "suites": {},
+                "variant": {},
+                "task_ids": {},
+                "init_states": {},
+                "image_size": {},
+                "seed": {},
+            },
+        }
+    )
+    overwrite: bool = field(default=False, metadata={"help": "remove the dataset directory first"})
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser("demos", help="record scripted-expert LIBERO demonstrations (LeRobotDataset)")
-    _fill_parser(p)
+    add_dataclass_arguments(p, DemosOptions)
     p.set_defaults(func=main)
     return p
 
@@ -242,30 +292,11 @@ def register(subparsers: Any) -> None:
     add_parser(subparsers)
 
 
-def _fill_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--root", required=True, help="dataset directory (must not exist; --overwrite removes it)")
-    p.add_argument("--suites", default="libero_spatial,libero_object", help="comma-separated suites")
-    p.add_argument("--variant", default="base", help="LIBERO-PRO variant")
-    p.add_argument("--tasks", default="", help="task ids, e.g. 0-9 or 0,3 (default all)")
-    p.add_argument("--init-states", default="0-4", help="init-state indices, e.g. 0-4")
-    p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--overwrite", action="store_true")
-
-
 def main(args: argparse.Namespace) -> int:
-    if args.overwrite and os.path.isdir(args.root):
-        shutil.rmtree(args.root)
-    cfg = RecordConfig(
-        root=args.root,
-        suites=tuple(s for s in args.suites.split(",") if s),
-        variant=args.variant,
-        task_ids=int_ranges(args.tasks) if args.tasks else None,
-        init_states=int_ranges(args.init_states),
-        image_size=args.image_size,
-        seed=args.seed,
-    )
-    summary = record_demonstrations(cfg)
+    options = dataclass_from_args(DemosOptions, args)
+    if options.overwrite and os.path.isdir(options.record.root):
+        shutil.rmtree(options.record.root)
+    summary = record_demonstrations(options.record)
     print(
         f"recorded {len(summary.episodes)} demonstrations into {summary.root}; skipped {len(summary.skipped)}"
     )
@@ -275,8 +306,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.expert.record", description=__doc__)
-    _fill_parser(parser)
+    parser = OptionParser(prog="python -m tools.expert.record", description=__doc__)
+    add_dataclass_arguments(parser, DemosOptions)
     return main(parser.parse_args(argv))
 
 

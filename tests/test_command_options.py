@@ -1,0 +1,132 @@
+"""Every `att` command and every service declares its options through one configuration dataclass: what to_argv
+writes for a configuration, the command's own parser reads back as that configuration."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from att_wire.options import config_parser, dataclass_from_args, parse_config, to_argv
+from tools import cli
+
+
+def att_options(argv: list[str], cls: type) -> Any:
+    """``att ARGV`` parsed by the dispatcher's parser, then built into ``cls``."""
+    return dataclass_from_args(cls, cli._parser(argv[0]).parse_args(argv))
+
+
+def _commands() -> list[tuple[list[str], Any]]:
+    """(the command, a configuration of it with every kind of field changed from its default)."""
+    from clients.connection import Connection  # noqa: F401  (the clients' commands come below)
+    from services.gateway.store import ExportOptions
+    from testing.checkpoints import FixturesOptions
+    from tools.bundles import BundlesOptions
+    from tools.certs import CertsOptions
+    from tools.expert.record import DemosOptions, RecordConfig
+    from tools.recalibrate import RecalibrateOptions, RecalibrationSettings
+    from tools.tokens import NewToken, TokenFile, TokenName
+
+    return [
+        (["certs"], CertsOptions(out="tls", hosts=("10.0.0.1", "lab"), days=30, force=True)),
+        (["tokens", "add"], NewToken(file="t.json", name="arm-1", role="robot")),
+        (["tokens", "list"], TokenFile(file="t.json")),
+        (["tokens", "remove"], TokenName(file="t.json", name="arm-1")),
+        (["episodes", "export"], ExportOptions(store="s", out="d.npz", backbone_id="bb:1")),
+        (["fixtures"], FixturesOptions(kinds=("tiny_pi0", "tiny_smolvla"), out="ckpt")),
+        (
+            ["demos"],
+            DemosOptions(
+                RecordConfig(
+                    root="d",
+                    suites=("libero_goal",),
+                    variant="swap",
+                    task_ids=(0, 1, 2, 5),
+                    init_states=(3, 4),
+                    image_size=64,
+                    seed=2,
+                ),
+                overwrite=True,
+            ),
+        ),
+        (["bundles"], BundlesOptions(action="promote", bundle="b-1", run_dir="run", root="reg", token="t")),
+        (
+            ["recalibrate"],
+            RecalibrateOptions(
+                out="o",
+                dataset="D.npz",
+                store="s",
+                run_dir="r",
+                root="reg",
+                promote=False,
+                shadow=True,
+                token="t",
+                settings=RecalibrationSettings(holdout_fraction=0.5, margin_roc_auc=0.1, seed=3),
+            ),
+        ),
+    ]
+
+
+@pytest.mark.parametrize(
+    "command, config", _commands(), ids=lambda v: " ".join(v) if isinstance(v, list) else ""
+)
+def test_every_command_reads_back_what_to_argv_writes(command: list[str], config: Any) -> None:
+    argv = to_argv(config)
+    assert att_options([*command, *argv], type(config)) == config
+
+
+SERVICES = {
+    "embedding": ("services.embedding.server", "EmbeddingServiceConfig"),
+    "policy": ("services.policy.server", "PolicyServiceConfig"),
+    "scoring": ("services.scoring.server", "ScoringServiceConfig"),
+    "router": ("services.router.server", "RouterServiceConfig"),
+    "gateway": ("services.gateway.config", "GatewayServiceConfig"),
+}
+
+
+def _service_configs() -> list[tuple[str, Any]]:
+    import dataclasses
+
+    configs = []
+    for name, (module, cls_name) in SERVICES.items():
+        cls = getattr(importlib.import_module(module), cls_name)
+        default = cls()
+        server = dataclasses.replace(default.server, port=7001, allow_insecure_network=True, tls_dir="/tls")
+        configs.append((name, dataclasses.replace(default, server=server)))
+    gateway = configs[-1][1]
+    settings = dataclasses.replace(gateway.settings, actions_per_chunk=4, act_with_enriched_instruction=False)
+    configs.append(("gateway", dataclasses.replace(gateway, route_in_process=True, settings=settings)))
+    return configs
+
+
+@pytest.mark.parametrize("name, config", _service_configs(), ids=lambda v: v if isinstance(v, str) else "")
+def test_every_service_reads_back_what_to_argv_writes(name: str, config: Any) -> None:
+    argv = to_argv(config)
+    assert "--server-allow-insecure-network" in argv and not any("=true" in a or "=false" in a for a in argv)
+    assert parse_config(type(config), argv) == config
+    help_text = config_parser(type(config)).format_help()
+    assert "--server-allow-insecure-network, --no-server-allow-insecure-network" in help_text
+
+
+def test_the_gateway_reads_its_old_spellings_with_a_warning(caplog: pytest.LogCaptureFixture) -> None:
+    from services.gateway.config import GatewayServiceConfig
+
+    with caplog.at_level("WARNING", logger="att_wire.options"):
+        config = parse_config(
+            GatewayServiceConfig, ["--monitor-actions-per-chunk", "4", "--route-in-process", "true"]
+        )
+    assert config.settings.actions_per_chunk == 4 and config.route_in_process
+    assert sorted(caplog.messages) == [
+        "--monitor-actions-per-chunk is deprecated and goes in the next release: write --actions-per-chunk",
+        "--route-in-process true is deprecated and goes in the next release: write --route-in-process",
+    ]
+
+
+def test_the_demos_ranges_read_back(tmp_path: Path) -> None:
+    from tools.expert.record import int_ranges, ranges_text
+
+    for values in [(0, 1, 2, 3, 4), (0, 3, 7), (0, 1, 2, 5), (), (9,)]:
+        assert int_ranges(ranges_text(values)) == values
+    assert ranges_text((0, 1, 2, 3, 4)) == "0-4"
