@@ -7,109 +7,33 @@ import json
 import logging
 import re
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
 
-if TYPE_CHECKING:
-    from detector.baselines import BaselineSettings
+from att_wire.options import add_dataclass_arguments, comma_list, dataclass_from_args
+from detector.baselines import BaselineSettings
+from detector.calibrate import DecisionSettings, DetectorSettings, MonitorSettings
+from detector.constants import CONFIGS, DETECTOR_BASELINES, NORMALISATIONS, canonical_config
+from detector.decision import DECISION_CHOICES
 
 logger = logging.getLogger(__name__)
-
-
-def _fractions(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(part) for part in text.split(",") if part.strip())
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"--fractions: not a comma-separated list of numbers: {text!r}"
-        ) from exc
-    if not values or any(not 0.0 < v <= 1.0 for v in values):
-        raise argparse.ArgumentTypeError(f"--fractions: each value must be in (0, 1], got {text!r}")
-    return values
-
-
-def _config(text: str) -> str:
-    from detector.constants import canonical_config
-
-    try:
-        return canonical_config(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+        raise ValueError(f"must be >= 1, got {value}")
     return value
 
 
-COMMAND_NAMES = ("calibrate", "evaluate", "ablate")
-
-
-def register(subparsers: argparse._SubParsersAction, names: tuple[str, ...] | None = None) -> None:  # type: ignore[type-arg]
-    """Add the detector sub-commands ``names`` (default: all three, skipping any already registered)."""
-    from detector.constants import CONFIGS
-
-    if names is None:
-        names = tuple(n for n in COMMAND_NAMES if n not in subparsers.choices)
-    if "calibrate" in names:
-        _add_calibrate(subparsers, CONFIGS)
-    if "evaluate" in names:
-        _add_evaluate(subparsers)
-    if "ablate" in names:
-        _add_ablate(subparsers)
-
-
-def _add_calibrate(subparsers: argparse._SubParsersAction, configs: tuple[str, ...]) -> None:  # type: ignore[type-arg]
-    cal = subparsers.add_parser(
-        "calibrate", help="fit a calibration bundle (PCA + GMM/kNN + router MLP) on a dataset D"
-    )
-    cal.add_argument(
-        "--dataset", required=True, type=Path, help="rollout dataset .npz (format: docs/formats.md)"
-    )
-    cal.add_argument("--out", required=True, type=Path, help="bundle directory to write")
-    cal.add_argument(
-        "--config",
-        default="gmm_fused",
-        type=_config,
-        help=f"score configuration: one of {', '.join(configs)} (Table I), any subset of u as "
-        "'u:gmm_vision+knn_vision', or a Table II baseline: logpzo (FAIL-Detect), safe_mlp (SAFE)",
-    )
-    cal.add_argument("--seed", default=0, type=int, help="seed of the split, EM starts, mixup and MLP")
-    _add_choice_arguments(cal)
-    _add_baseline_arguments(cal)
-    _add_monitor_arguments(cal)
-    cal.set_defaults(func=calibrate_main)
-
-
-def _add_monitor_arguments(cal: argparse.ArgumentParser) -> None:
-    from detector.calibrate import MonitorSettings
-
-    default = MonitorSettings()
-    group = cal.add_argument_group(
-        "run-time monitor (detector/monitor.py; needs the dataset's per-step arrays)"
-    )
-    group.add_argument(
-        "--monitor",
-        action="store_true",
-        help="also fit the per-chunk monitor and its conformal alarm band into the bundle",
-    )
-    group.add_argument(
-        "--monitor-alpha",
-        default=None,
-        type=_unit_interval,
-        help="at most this share of successful episodes alarms, in expectation (default: --alpha)",
-    )
-    group.add_argument(
-        "--monitor-progress-bins",
-        default=default.progress_bins,
-        type=_positive,
-        help=f"reference GMM / kNN per bin of normalised progress (default {default.progress_bins})",
-    )
-    group.add_argument(
-        "--no-monitor-probe", action="store_true", help="skip SAFE's per-step MLP probe (the baseline)"
-    )
+def _unit_interval(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"not a number: {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise ValueError(f"must be in (0, 1), got {text!r}")
+    return value
 
 
 def _gmm_components(text: str) -> int | str:
@@ -117,147 +41,33 @@ def _gmm_components(text: str) -> int | str:
         return text
     try:
         return _positive(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"--gmm-components: an integer >= 1 or 'auto', got {text!r}"
-        ) from exc
+    except ValueError:
+        raise ValueError(f"an integer >= 1 or 'auto', got {text!r}") from None
 
 
-def _unit_interval(text: str) -> float:
+def _fraction(text: str) -> float:
     try:
         value = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text!r}")
+    except ValueError:
+        raise ValueError(f"not a comma-separated list of numbers: {text!r}") from None
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"each value must be in (0, 1], got {text!r}")
     return value
 
 
-def _baselines(text: str) -> tuple[str, ...]:
-    from detector.constants import DETECTOR_BASELINES
+def _distinct(choices: tuple[str, ...], *, none: str | None = None) -> dict[str, object]:
+    """A comma-separated list of distinct names from ``choices`` (``none``: the word for the empty list)."""
+    listed = comma_list(none=none)
 
-    names = tuple(n.strip() for n in text.split(",") if n.strip() and n.strip() != "none")
-    unknown = [n for n in names if n not in DETECTOR_BASELINES]
-    if unknown or len(set(names)) != len(names):
-        raise argparse.ArgumentTypeError(
-            f"--baselines: a comma-separated list of {', '.join(DETECTOR_BASELINES)} (or 'none'), got {text!r}"
-        )
-    return names
+    def parse(text: str) -> tuple[str, ...]:
+        names = listed["parse"](text)
+        bad = [n for n in names if n not in choices]
+        if bad or len(set(names)) != len(names) or (none is None and not names):
+            also = f" (or {none!r})" if none else ""
+            raise ValueError(f"distinct names from {', '.join(choices)}{also}, comma-separated; got {text!r}")
+        return names
 
-
-def _add_baseline_arguments(parser: argparse.ArgumentParser) -> None:
-    """Table II's detector baselines (--config logpzo / safe_mlp, detector/baselines.py)."""
-    from detector.baselines import BaselineSettings
-
-    group = parser.add_argument_group("Table II baselines (logpzo, safe_mlp)")
-    group.add_argument(
-        "--baseline-alpha",
-        default=BaselineSettings.alpha,
-        type=_unit_interval,
-        help=str(BaselineSettings.__dataclass_fields__["alpha"].metadata["help"]),
-    )
-
-
-def _baseline_settings(args: argparse.Namespace) -> BaselineSettings:
-    from detector.baselines import BaselineSettings
-
-    return BaselineSettings(alpha=args.baseline_alpha)
-
-
-def _add_choice_arguments(cal: argparse.ArgumentParser) -> None:
-    """The paper's choices (Sec. III-B, III-D) and the decision rule, recorded in the bundle's manifest."""
-    from detector.calibrate import DecisionSettings, DetectorSettings
-    from detector.constants import NORMALISATIONS
-    from detector.decision import DECISION_CHOICES
-
-    default = DetectorSettings()
-    choices = cal.add_argument_group("detector choices (paper Sec. III-B, III-D)")
-    choices.add_argument(
-        "--gmm-components",
-        default=default.n_components,
-        type=_gmm_components,
-        help=f"GMM components K, or 'auto': K in 1..5 by validation macro-F1 (default {default.n_components})",
-    )
-    choices.add_argument(
-        "--pca-dim",
-        default=default.pca_dim,
-        type=_positive,
-        help=f"PCA dimension D' (default {default.pca_dim})",
-    )
-    choices.add_argument(
-        "--shrinkage",
-        default=default.shrinkage,
-        type=float,
-        help=f"covariance shrinkage rho in [0, 1] (default {default.shrinkage})",
-    )
-    choices.add_argument(
-        "--normalisation",
-        default=default.normalisation,
-        choices=NORMALISATIONS,
-        help="before PCA: 'l2' (rows L2-normalised, PCA centres; the paper's) or 'standardise' (raw rows, every "
-        f"feature standardised); default {default.normalisation} (docs/calibration.md)",
-    )
-    decision = DecisionSettings()
-    rule = cal.add_argument_group("decision rule (detector/decision.py)")
-    rule.add_argument(
-        "--decision",
-        default=decision.rule,
-        choices=DECISION_CHOICES,
-        help="'mlp': the router MLP's argmax (paper Eq. 6); 'conformal': thresholds on the fused GMM score from "
-        "held-out successes, with a stated false-abstain rate; 'auto': the one the validation split prefers "
-        "(the manifest's decision.chosen says why)",
-    )
-    rule.add_argument(
-        "--alpha",
-        default=decision.alpha,
-        type=_unit_interval,
-        help=f"conformal: at most this share of successes is not sent to Act (default {decision.alpha})",
-    )
-    rule.add_argument(
-        "--abstain-alpha",
-        default=None,
-        type=_unit_interval,
-        help="conformal: at most this share of successes abstains without Think (default alpha / 2)",
-    )
-
-
-def _choice_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """calibrate()'s detector_settings and decision_settings from the flags of _add_choice_arguments."""
-    from detector.calibrate import DecisionSettings, DetectorSettings
-
-    return {
-        "detector_settings": DetectorSettings(
-            pca_dim=args.pca_dim,
-            n_components=args.gmm_components,
-            shrinkage=args.shrinkage,
-            normalisation=args.normalisation,
-        ),
-        "decision_settings": DecisionSettings(
-            rule=args.decision, alpha=args.alpha, abstain_alpha=args.abstain_alpha
-        ),
-    }
-
-
-def _add_evaluate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-
-    ev = subparsers.add_parser("evaluate", help="three-class and binary metrics of a bundle on a dataset")
-    ev.add_argument("--bundle", required=True, type=Path, help="bundle directory from `att calibrate`")
-    ev.add_argument(
-        "--dataset",
-        required=True,
-        action="append",
-        type=_named_dataset,
-        help="rollout dataset .npz, as PATH (named by its file stem) or NAME=PATH; repeat for one Table II "
-        "column per dataset, e.g. --dataset LIBERO=D.npz --dataset LIBERO-PRO=pro_test.npz",
-    )
-    ev.add_argument("--report", required=True, type=Path, help="directory for report.json and report.md")
-    ev.add_argument(
-        "--monitor",
-        action="store_true",
-        help="also evaluate the bundle's run-time monitor on the datasets' per-step arrays (report.json's "
-        "monitor object, monitor_auc[_NAME].png)",
-    )
-    ev.set_defaults(func=evaluate_main)
+    return {"parse": parse, "format": listed["format"]}
 
 
 _DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
@@ -270,59 +80,180 @@ def _named_dataset(text: str) -> tuple[str, Path]:
         return name, Path(path)
     stem = Path(text).stem
     if not _DATASET_NAME.fullmatch(stem):
-        raise argparse.ArgumentTypeError(
-            f"{stem!r} cannot name a column; write NAME=PATH (NAME: letters, digits, _ . + -)"
-        )
+        raise ValueError(f"{stem!r} cannot name a column; write NAME=PATH (NAME: letters, digits, _ . + -)")
     return stem, Path(text)
 
 
-def _add_ablate(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+_BASELINES = "Table II baselines (logpzo, safe_mlp)"
+_MONITOR = "run-time monitor (detector/monitor.py; needs the dataset's per-step arrays)"
+# The baselines' settings the commands offer: their conformal alpha.
+_BASELINE_FIELDS = {"alpha": {"parse": _unit_interval}}
 
-    ab = subparsers.add_parser(
-        "ablate", help="Table I component analysis, data-scaling sweep, score KDE plot, Table II baselines"
+
+@dataclass(frozen=True)
+class CalibrateOptions:
+    """`att calibrate`: the dataset, the bundle to write, and the choices its manifest records."""
+
+    dataset: Path = field(metadata={"help": "rollout dataset .npz (format: docs/formats.md)"})
+    out: Path = field(metadata={"help": "bundle directory to write"})
+    config: str = field(
+        default="gmm_fused",
+        metadata={
+            "help": f"score configuration: one of {', '.join(CONFIGS)} (Table I), any subset of u as "
+            "'u:gmm_vision+knn_vision', or a Table II baseline: logpzo (FAIL-Detect), safe_mlp (SAFE)",
+            "parse": canonical_config,
+        },
     )
-    ab.add_argument("--dataset", required=True, type=Path, help="rollout dataset .npz")
-    ab.add_argument("--report", required=True, type=Path, help="directory for the tables and figures")
-    ab.add_argument("--seeds", default=3, type=_positive, help="number of seeds (0..seeds-1)")
-    ab.add_argument(
-        "--fractions",
+    seed: int = field(default=0, metadata={"help": "seed of the split, EM starts, mixup and MLP"})
+    detector: DetectorSettings = field(
+        default_factory=DetectorSettings,
+        metadata={
+            "flatten": True,
+            "group": "detector choices (paper Sec. III-B, III-D)",
+            "fields": {
+                "n_components": {"flag": "gmm-components", "parse": _gmm_components},
+                "pca_dim": {"parse": _positive},
+                "shrinkage": {},
+                "normalisation": {
+                    "choices": NORMALISATIONS,
+                    "help": "before PCA: 'l2' (rows L2-normalised, PCA centres; the paper's) or 'standardise' (raw "
+                    "rows, every feature standardised; docs/calibration.md)",
+                },
+            },
+        },
+    )
+    decision: DecisionSettings = field(
+        default_factory=DecisionSettings,
+        metadata={
+            "flatten": True,
+            "group": "decision rule (detector/decision.py)",
+            "fields": {
+                "rule": {
+                    "flag": "decision",
+                    "choices": DECISION_CHOICES,
+                    "help": "'mlp': the router MLP's argmax (paper Eq. 6); 'conformal': thresholds on the fused GMM "
+                    "score from held-out successes, with a stated false-abstain rate; 'auto': the one the "
+                    "validation split prefers (the manifest's decision.chosen says why)",
+                },
+                "alpha": {"parse": _unit_interval},
+                "abstain_alpha": {"parse": _unit_interval, "default_text": None},
+            },
+        },
+    )
+    baseline: BaselineSettings = field(
+        default_factory=BaselineSettings, metadata={"group": _BASELINES, "fields": _BASELINE_FIELDS}
+    )
+    monitor: bool = field(
+        default=False,
+        metadata={
+            "help": "also fit the per-chunk monitor and its conformal alarm band into the bundle",
+            "group": _MONITOR,
+        },
+    )
+    monitor_settings: MonitorSettings = field(
+        default_factory=MonitorSettings,
+        metadata={
+            "prefix": "monitor",
+            "group": _MONITOR,
+            "fields": {
+                "alpha": {"parse": _unit_interval, "default_text": "--alpha"},
+                "progress_bins": {"parse": _positive},
+                "probe": {},
+            },
+        },
+    )
+
+
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """`att evaluate`: the bundle, the test datasets (a Table II column each), where the report goes."""
+
+    bundle: Path = field(metadata={"help": "bundle directory from `att calibrate`"})
+    dataset: tuple[tuple[str, Path], ...] = field(
+        metadata={
+            "help": "rollout dataset .npz, as PATH (named by its file stem) or NAME=PATH; repeat for one Table II "
+            "column per dataset, e.g. --dataset LIBERO=D.npz --dataset LIBERO-PRO=pro_test.npz",
+            "append": True,
+            "parse": _named_dataset,
+            "format": lambda named: f"{named[0]}={named[1]}",
+        }
+    )
+    report: Path = field(metadata={"help": "directory for report.json and report.md"})
+    monitor: bool = field(
+        default=False,
+        metadata={
+            "help": "also evaluate the bundle's run-time monitor on the datasets' per-step arrays (report.json's "
+            "monitor object, monitor_auc[_NAME].png)"
+        },
+    )
+
+
+@dataclass(frozen=True)
+class AblateOptions:
+    """`att ablate`: the dataset, where the tables and figures go, and what the sweeps cover."""
+
+    dataset: Path = field(metadata={"help": "rollout dataset .npz"})
+    report: Path = field(metadata={"help": "directory for the tables and figures"})
+    seeds: int = field(default=3, metadata={"help": "number of seeds (0..seeds-1)", "parse": _positive})
+    fractions: tuple[float, ...] = field(
         default=(0.001, 0.01, 0.05, 0.1, 0.25),
-        type=_fractions,
-        help="training-data fractions, comma-separated",
+        metadata={"help": "training-data fractions, comma-separated", **comma_list(_fraction)},
     )
-    ab.add_argument(
-        "--baselines",
+    baselines: tuple[str, ...] = field(
         default=("logpzo", "safe_mlp"),
-        type=_baselines,
-        help="Table II baselines beside ours in baseline_comparison.{json,md}: comma-separated, or 'none'",
+        metadata={
+            "help": "Table II baselines beside ours in baseline_comparison.{json,md}: comma-separated, or 'none'",
+            **_distinct(DETECTOR_BASELINES, none="none"),
+        },
     )
-    _add_baseline_arguments(ab)
-    _add_normalisation_argument(ab)
-    ab.set_defaults(func=ablate_main)
-
-
-def _normalisations(text: str) -> tuple[str, ...]:
-    from detector.constants import NORMALISATIONS
-
-    values = tuple(part.strip() for part in text.split(",") if part.strip())
-    bad = [v for v in values if v not in NORMALISATIONS]
-    if not values or bad or len(set(values)) != len(values):
-        raise argparse.ArgumentTypeError(
-            f"--normalisations: distinct names from {', '.join(NORMALISATIONS)}, comma-separated; got {text!r}"
-        )
-    return values
-
-
-def _add_normalisation_argument(ab: argparse.ArgumentParser) -> None:
-    from detector.constants import NORMALISATIONS
-
-    ab.add_argument(
-        "--normalisations",
+    baseline: BaselineSettings = field(
+        default_factory=BaselineSettings, metadata={"group": _BASELINES, "fields": _BASELINE_FIELDS}
+    )
+    normalisations: tuple[str, ...] = field(
         default=NORMALISATIONS,
-        type=_normalisations,
-        help="normalisations before PCA compared under Table I (one: no comparison); default all: "
-        + ",".join(NORMALISATIONS),
+        metadata={
+            "help": "normalisations before PCA compared under Table I (one: no comparison)",
+            **_distinct(NORMALISATIONS),
+        },
     )
+
+
+COMMAND_NAMES = ("calibrate", "evaluate", "ablate")
+
+
+def register(subparsers: argparse._SubParsersAction, names: tuple[str, ...] | None = None) -> None:  # type: ignore[type-arg]
+    """Add the detector sub-commands ``names`` (default: all three, skipping any already registered)."""
+    if names is None:
+        names = tuple(n for n in COMMAND_NAMES if n not in subparsers.choices)
+    commands = {
+        "calibrate": (
+            CalibrateOptions,
+            calibrate_main,
+            "fit a calibration bundle (PCA + GMM/kNN + router MLP) on a dataset D",
+        ),
+        "evaluate": (
+            EvaluateOptions,
+            evaluate_main,
+            "three-class and binary metrics of a bundle on a dataset",
+        ),
+        "ablate": (
+            AblateOptions,
+            ablate_main,
+            "Table I component analysis, data-scaling sweep, score KDE plot, Table II baselines",
+        ),
+    }
+    for name in names:
+        cls, main, help_text = commands[name]
+        parser = subparsers.add_parser(name, help=help_text)
+        add_dataclass_arguments(parser, cls)
+        parser.set_defaults(func=main)
+
+
+def calibrate_options(args: argparse.Namespace) -> CalibrateOptions:
+    """The options of `att calibrate`; the monitor's alpha is the decision rule's unless given."""
+    options = dataclass_from_args(CalibrateOptions, args)
+    monitor = {"alpha": options.decision.alpha}
+    return dataclass_from_args(CalibrateOptions, args, values={"monitor_settings": monitor})
 
 
 def _limit_threads() -> None:
@@ -332,43 +263,36 @@ def _limit_threads() -> None:
 
 
 def calibrate_main(args: argparse.Namespace) -> int:
-    from detector.calibrate import calibrate
-    from detector.dataset import DatasetError, load_dataset
+    from detector.calibrate import attach_monitor, calibrate
+    from detector.dataset import DatasetError, load_dataset, split_dataset
 
     _limit_threads()
     try:
-        dataset = load_dataset(args.dataset)
+        options = calibrate_options(args)
+        dataset = load_dataset(options.dataset)
         bundle = calibrate(
             dataset,
-            args.config,
-            args.seed,
-            dataset_path=str(args.dataset),
+            options.config,
+            options.seed,
+            dataset_path=str(options.dataset),
             progress=True,
-            baseline_settings=_baseline_settings(args),
-            **_choice_settings(args),
+            baseline_settings=options.baseline,
+            detector_settings=options.detector,
+            decision_settings=options.decision,
         )
-        if args.monitor:
-            from detector.calibrate import MonitorSettings, attach_monitor
-            from detector.dataset import split_dataset
-
-            settings = MonitorSettings(
-                alpha=args.alpha if args.monitor_alpha is None else args.monitor_alpha,
-                progress_bins=args.monitor_progress_bins,
-                probe=not args.no_monitor_probe,
-            )
+        if options.monitor:
             # calibrate() splits with the same seed: the monitor's band uses the MLP split's successes.
-            bundle = attach_monitor(
-                bundle, dataset, split_dataset(dataset.outcome, args.seed), args.seed, settings
-            )
+            splits = split_dataset(dataset.outcome, options.seed)
+            bundle = attach_monitor(bundle, dataset, splits, options.seed, options.monitor_settings)
     except (DatasetError, ValueError) as exc:
         logger.error("calibrate: %s", exc)
         return 2
-    bundle.save(args.out)
+    bundle.save(options.out)
     metrics = bundle.manifest.get("metrics", {})
     for warning in bundle.manifest.get("warnings", []):
         print(f"att calibrate: warning: {warning}", file=sys.stderr)
     summary = {
-        "bundle": str(args.out),
+        "bundle": str(options.out),
         "bundle_id": bundle.bundle_id,
         **{
             key: bundle.manifest[key]
@@ -400,25 +324,28 @@ def evaluate_main(args: argparse.Namespace) -> int:
         table2_markdown,
     )
 
-    names = [name for name, _ in args.dataset]
+    options = dataclass_from_args(EvaluateOptions, args)
+    names = [name for name, _ in options.dataset]
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
         logger.error("evaluate: --dataset names %s given twice; write NAME=PATH to tell them apart", repeated)
         return 2
     try:
-        columns = [evaluate_dataset(args.bundle, name, path, args.monitor) for name, path in args.dataset]
+        columns = [
+            evaluate_dataset(options.bundle, name, path, options.monitor) for name, path in options.dataset
+        ]
     except (BundleError, DatasetError, ValueError) as exc:
         logger.error("evaluate: %s", exc)
         return 2
     report = evaluation_report(columns)
-    args.report.mkdir(parents=True, exist_ok=True)
-    (args.report / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    markdown = table2_markdown(report) + ("\n" + routing_markdown(report) if args.monitor else "")
-    (args.report / "report.md").write_text(markdown)
-    for column in columns if args.monitor else []:
+    options.report.mkdir(parents=True, exist_ok=True)
+    (options.report / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    markdown = table2_markdown(report) + ("\n" + routing_markdown(report) if options.monitor else "")
+    (options.report / "report.md").write_text(markdown)
+    for column in columns if options.monitor else []:
         suffix = "" if len(columns) == 1 else f"_{column['name']}"
         title = f"{column['name']}: {column['monitor']['successes']} successes, {column['monitor']['failures']} failures"
-        monitor_plot(column["monitor"], args.report / f"monitor_auc{suffix}.png", title)
+        monitor_plot(column["monitor"], options.report / f"monitor_auc{suffix}.png", title)
     print(json.dumps(report, indent=2))
     return 0
 
@@ -429,15 +356,16 @@ def ablate_main(args: argparse.Namespace) -> int:
 
     _limit_threads()
     try:
-        dataset = load_dataset(args.dataset)
+        options = dataclass_from_args(AblateOptions, args)
+        dataset = load_dataset(options.dataset)
         paths = run_ablation(
             dataset,
-            args.report,
-            seeds=args.seeds,
-            fractions=args.fractions,
-            baselines=args.baselines,
-            baseline_settings=_baseline_settings(args),
-            normalisations=args.normalisations,
+            options.report,
+            seeds=options.seeds,
+            fractions=options.fractions,
+            baselines=options.baselines,
+            baseline_settings=options.baseline,
+            normalisations=options.normalisations,
         )
     except (DatasetError, ValueError) as exc:
         logger.error("ablate: %s", exc)

@@ -20,7 +20,9 @@ def att_options(argv: list[str], cls: type) -> Any:
 
 def _commands() -> list[tuple[list[str], Any]]:
     """(the command, a configuration of it with every kind of field changed from its default)."""
-    from clients.connection import Connection  # noqa: F401  (the clients' commands come below)
+    from detector.baselines import BaselineSettings
+    from detector.calibrate import DecisionSettings, DetectorSettings, MonitorSettings
+    from detector.cli import AblateOptions, CalibrateOptions, EvaluateOptions
     from services.gateway.store import ExportOptions
     from testing.checkpoints import FixturesOptions
     from tools.bundles import BundlesOptions
@@ -30,6 +32,41 @@ def _commands() -> list[tuple[list[str], Any]]:
     from tools.tokens import NewToken, TokenFile, TokenName
 
     return [
+        (
+            ["calibrate"],
+            CalibrateOptions(
+                dataset=Path("D.npz"),
+                out=Path("b"),
+                config="gmm_vision",
+                seed=2,
+                detector=DetectorSettings(pca_dim=8, n_components="auto", shrinkage=0.1, normalisation="l2"),
+                decision=DecisionSettings(rule="conformal", alpha=0.2, abstain_alpha=0.05),
+                baseline=BaselineSettings(alpha=0.3),
+                monitor=True,
+                monitor_settings=MonitorSettings(alpha=0.2, progress_bins=2, probe=False),
+            ),
+        ),
+        (
+            ["evaluate"],
+            EvaluateOptions(
+                bundle=Path("b"),
+                dataset=(("LIBERO", Path("D.npz")), ("LIBERO-PRO", Path("pro.npz"))),
+                report=Path("r"),
+                monitor=True,
+            ),
+        ),
+        (
+            ["ablate"],
+            AblateOptions(
+                dataset=Path("D.npz"),
+                report=Path("r"),
+                seeds=2,
+                fractions=(0.1, 0.5),
+                baselines=(),
+                baseline=BaselineSettings(alpha=0.3),
+                normalisations=("l2",),
+            ),
+        ),
         (["certs"], CertsOptions(out="tls", hosts=("10.0.0.1", "lab"), days=30, force=True)),
         (["tokens", "add"], NewToken(file="t.json", name="arm-1", role="robot")),
         (["tokens", "list"], TokenFile(file="t.json")),
@@ -130,3 +167,12 @@ def test_the_demos_ranges_read_back(tmp_path: Path) -> None:
     for values in [(0, 1, 2, 3, 4), (0, 3, 7), (0, 1, 2, 5), (), (9,)]:
         assert int_ranges(ranges_text(values)) == values
     assert ranges_text((0, 1, 2, 3, 4)) == "0-4"
+
+
+def test_calibrate_the_monitor_alpha_is_the_decision_rules_unless_given() -> None:
+    from detector.cli import calibrate_options
+
+    base = ["calibrate", "--dataset", "D.npz", "--out", "b", "--alpha", "0.3"]
+    assert calibrate_options(cli._parser("calibrate").parse_args(base)).monitor_settings.alpha == 0.3
+    given = cli._parser("calibrate").parse_args([*base, "--monitor-alpha", "0.2"])
+    assert calibrate_options(given).monitor_settings.alpha == 0.2
