@@ -29,6 +29,8 @@ def _commands() -> list[tuple[list[str], Any]]:
     from tools.certs import CertsOptions
     from tools.expert.record import DemosOptions, RecordConfig
     from tools.recalibrate import RecalibrateOptions, RecalibrationSettings
+    from tools.stack.cli import ServeCommand, StackCommand
+    from tools.stack.config import StackConfig
     from tools.tokens import NewToken, TokenFile, TokenName
 
     return [
@@ -66,6 +68,32 @@ def _commands() -> list[tuple[list[str], Any]]:
                 baseline=BaselineSettings(alpha=0.3),
                 normalisations=("l2",),
             ),
+        ),
+        (
+            ["stack"],
+            StackCommand(
+                action="restart",
+                name="policy-2",
+                stack=StackConfig(
+                    run_dir="r",
+                    host="0.0.0.0",
+                    ports={"gateway": 6001, "policy": 0},
+                    metrics_ports={"router": 0},
+                    bootstrap=True,
+                    bundle_root="reg",
+                    device="cuda",
+                    cpu_threads=2,
+                    startup_timeout_s=30.0,
+                    stop_grace_s=5.0,
+                    extra_args={"gateway": ["--episode-ttl-s=60", "--route-in-process"], "policy": ["--x"]},
+                    topology="separate",
+                    replicas={"policy": 2, "embedding": 3},
+                ),
+            ),
+        ),
+        (
+            ["serve"],
+            ServeCommand(name="gateway", defaults=False, args=("--route-in-process", "--bundle", "b")),
         ),
         (["certs"], CertsOptions(out="tls", hosts=("10.0.0.1", "lab"), days=30, force=True)),
         (["tokens", "add"], NewToken(file="t.json", name="arm-1", role="robot")),
@@ -176,3 +204,38 @@ def test_calibrate_the_monitor_alpha_is_the_decision_rules_unless_given() -> Non
     assert calibrate_options(cli._parser("calibrate").parse_args(base)).monitor_settings.alpha == 0.3
     given = cli._parser("calibrate").parse_args([*base, "--monitor-alpha", "0.2"])
     assert calibrate_options(given).monitor_settings.alpha == 0.2
+
+
+def test_att_stack_reads_its_old_spellings_with_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from tools.stack.cli import config_from_args
+
+    (tmp_path / "tls").mkdir()
+    (tmp_path / "tokens.json").write_text("[]")
+    old = ["--timeout", "9", "--grace", "2", "--tls-dir", str(tmp_path / "tls")]
+    old += ["--auth-tokens", str(tmp_path / "tokens.json")]
+    with caplog.at_level("WARNING", logger="att_wire.options"):
+        config = config_from_args(cli._parser("stack").parse_args(["stack", "up", *old]))
+    assert (config.startup_timeout_s, config.stop_grace_s) == (9.0, 2.0)
+    assert (config.tls_dir, config.auth_tokens) == (str(tmp_path / "tls"), str(tmp_path / "tokens.json"))
+    assert sorted(caplog.messages) == [
+        "--auth-tokens is deprecated and goes in the next release: write --server-auth-tokens",
+        "--grace is deprecated and goes in the next release: write --stop-grace-s",
+        "--timeout is deprecated and goes in the next release: write --startup-timeout-s",
+        "--tls-dir is deprecated and goes in the next release: write --server-tls-dir",
+    ]
+
+
+def test_att_stack_takes_what_the_environment_sets_unless_an_option_says_otherwise(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from tools.stack.cli import config_from_args
+
+    monkeypatch.setenv("ATT_STACK_HOST", "0.0.0.0")
+    monkeypatch.setenv("ATT_STACK_TOPOLOGY", "separate")
+    monkeypatch.setenv("ATT_BUNDLE_ROOT", "reg")
+    config = config_from_args(cli._parser("stack").parse_args(["stack", "up"]))
+    assert (config.host, config.topology, config.bundle_root) == ("0.0.0.0", "separate", "reg")
+    config = config_from_args(cli._parser("stack").parse_args(["stack", "up", "--host", "127.0.0.2"]))
+    assert config.host == "127.0.0.2"

@@ -446,7 +446,7 @@ def test_a_service_past_the_deadline_is_named_and_everything_is_stopped(
     assert len(started_pids) == len(config.processes) and pids_alive(started_pids) == []
 
 
-# ---- TLS and tokens (`att stack up --tls-dir DIR --auth-tokens FILE`) -----------------------------------------
+# ---- TLS and tokens (`att stack up --server-tls-dir DIR --server-auth-tokens FILE`) -----------------------
 
 
 @pytest.fixture(scope="module")
@@ -469,8 +469,8 @@ def test_stack_passes_the_tls_dir_and_its_own_token_file_to_every_service(
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(
-        ["stack", "up", "--run-dir", str(tmp_path), "--tls-dir", str(secured["tls"])]
-        + ["--auth-tokens", str(secured["tokens"])]
+        ["stack", "up", "--run-dir", str(tmp_path), "--server-tls-dir", str(secured["tls"])]
+        + ["--server-auth-tokens", str(secured["tokens"])]
     )
     config = config_from_args(args)
     assert config.tls_dir == str(secured["tls"]) and config.auth_tokens == str(secured["tokens"])

@@ -18,10 +18,10 @@ Ports: flag > environment variable (deploy wiring, e.g. ``ATT_GATEWAY_PORT``, ``
 default (gateway 50051, embedding 50052, scoring 50053, router 50054, policy 50055; metrics 9101..9105).
 Port 0 means "a free port", chosen here before the processes start so the gateway knows where its peers are.
 
-Security (docs/deployment.md): ``--tls-dir DIR`` (from ``att certs``) puts all five services and every internal hop
-on TLS, mutual when DIR holds ca.pem; ``--auth-tokens FILE`` (from ``att tokens``) makes every service require a
-token of a role allowed the call, and the stack makes a service token of its own for the internal hops (in the
-children's environment only). stack.json records the TLS folder and whether tokens are on, never a token.
+Security (docs/deployment.md): ``--server-tls-dir DIR`` (from ``att certs``) puts all five services and every
+internal hop on TLS, mutual when DIR holds ca.pem; ``--server-auth-tokens FILE`` (from ``att tokens``) makes every
+service require a token of a role allowed the call, and the stack makes a service token of its own for the
+internal hops (in the children's environment only). stack.json records the TLS folder and whether tokens are on, never a token.
 """
 
 from __future__ import annotations
@@ -31,22 +31,18 @@ import logging
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from att_wire.options import to_argv
+from att_wire.options import add_dataclass_arguments, dataclass_from_args, to_argv
 from tools.stack.artifacts import resolve_bundle, resolve_checkpoint
 from tools.stack.config import (
-    DEFAULT_METRICS_PORTS,
-    DEFAULT_PORTS,
     ENV_PREFIX,
     SERVICE_NAMES,
-    TOPOLOGIES,
     Artifacts,
     StackConfig,
     StackError,
-    default_run_dir,
-    parse_replicas,
     parse_service_options,
     service_config,
 )
@@ -57,76 +53,74 @@ logger = logging.getLogger(__name__)
 _BACKBONE_SERVICES = ("embedding", "policy")
 
 
-def _add_port_flags(parser: argparse.ArgumentParser) -> None:
-    for name in SERVICE_NAMES:
-        parser.add_argument(
-            f"--{name}-port",
-            type=int,
-            default=None,
-            help=f"{name} gRPC port (env {ENV_PREFIX}{name.upper()}_PORT, default {DEFAULT_PORTS[name]}; 0 = free)",
-        )
-        parser.add_argument(
-            f"--{name}-metrics-port",
-            type=int,
-            default=None,
-            help=f"{name} metrics port (env {ENV_PREFIX}{name.upper()}_METRICS_PORT, "
-            f"default {DEFAULT_METRICS_PORTS[name]}; 0 = free)",
-        )
+@dataclass(frozen=True)
+class StackCommand:
+    """`att stack ACTION [NAME]`: what to do, and the stack's configuration (its options are StackConfig's)."""
+
+    action: str = field(metadata={"positional": True, "choices": ("up", "down", "status", "restart")})
+    name: str = field(
+        default="",
+        metadata={
+            "positional": True,
+            "help": "restart: the one service (or replica, e.g. policy-2) to stop and start again",
+            "default_text": None,
+        },
+    )
+    stack: StackConfig = field(default_factory=StackConfig, metadata={"flatten": True})
 
 
-def _extra_arg(text: str) -> tuple[str, str]:
-    name, sep, rest = text.partition("=")
-    if not sep or name not in SERVICE_NAMES:
-        raise argparse.ArgumentTypeError(
-            f"--service-arg: expected NAME=FLAG with NAME in {', '.join(SERVICE_NAMES)}"
-        )
-    return name, rest
+@dataclass(frozen=True)
+class ServeCommand:
+    """`att serve NAME [ARGS...]`: one service in the foreground."""
+
+    name: str = field(metadata={"positional": True, "choices": SERVICE_NAMES})
+    defaults: bool = field(
+        default=True,
+        metadata={
+            "help": "give the flags not given the stack's defaults (--no-defaults: pass only the flags given)"
+        },
+    )
+    args: tuple[str, ...] = field(
+        default=(),
+        metadata={
+            "positional": True,
+            "nargs": argparse.REMAINDER,
+            "help": "the service's own flags (see `--help` after NAME)",
+            "default_text": None,
+        },
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> StackConfig:
-    ports = {n: getattr(args, f"{n}_port") for n in SERVICE_NAMES if getattr(args, f"{n}_port") is not None}
-    metrics = {
-        n: getattr(args, f"{n}_metrics_port")
-        for n in SERVICE_NAMES
-        if getattr(args, f"{n}_metrics_port") is not None
-    }
-    extra: dict[str, list[str]] = {}
-    for name, flag in args.service_arg or ():
-        extra.setdefault(name, []).append(flag)
+    """The stack `att stack up` starts: its options, then the environment (ATT_CHECKPOINT, ...), then defaults."""
+    return dataclass_from_args(StackConfig, args)
+
+
+def _stop_config(args: argparse.Namespace) -> StackConfig:
+    """What down / status / restart need (the run dir, the deadlines): nothing the environment names is checked."""
+    given = vars(args)
     return StackConfig(
-        run_dir=args.run_dir or "",
-        host=args.host,
-        ports=ports,
-        metrics_ports=metrics,
-        checkpoint=args.checkpoint or os.environ.get(f"{ENV_PREFIX}CHECKPOINT", ""),
-        bundle=args.bundle or os.environ.get(f"{ENV_PREFIX}BUNDLE", ""),
-        bootstrap=args.bootstrap,
-        bundle_root=args.bundle_root or os.environ.get(f"{ENV_PREFIX}BUNDLE_ROOT", ""),
-        device=args.device,
-        cpu_threads=args.cpu_threads,
-        startup_timeout_s=args.timeout,
-        stop_grace_s=args.grace,
-        extra_args=extra,
-        topology=args.topology,
-        tls_dir=args.tls_dir or "",
-        auth_tokens=args.auth_tokens or "",
-        replicas=parse_replicas(args.replicas or ""),
+        **{n: given[n] for n in ("run_dir", "startup_timeout_s", "stop_grace_s") if n in given}
     )
 
 
 def _cmd_stack(args: argparse.Namespace) -> int:
-    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir()
     try:
         if args.action == "up":
             stack = stack_up(config_from_args(args))
             print(describe(stack))
-        elif args.action == "restart":
+            return 0
+        config = _stop_config(args)
+        run_dir = config.run_path
+        if args.action == "restart":
             if not args.name:
                 raise StackError("restart: name the service (one of " + ", ".join(SERVICE_NAMES) + ")")
-            proc = restart_service(args.name, run_dir, grace_s=args.grace, timeout_s=args.timeout)
+            proc = restart_service(
+                args.name, run_dir, grace_s=config.stop_grace_s, timeout_s=config.startup_timeout_s
+            )
             print(f"restarted {proc.name} (pid {proc.pid}) on port {proc.port}")
         elif args.action == "down":
-            stopped = stack_down(run_dir, grace_s=args.grace)
+            stopped = stack_down(run_dir, grace_s=config.stop_grace_s)
             print(
                 f"stopped {', '.join(p.name for p in stopped)}"
                 if stopped
@@ -198,22 +192,23 @@ def serve_config(name: str, argv: Sequence[str]) -> Any:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    argv = list(args.args)
+    command = dataclass_from_args(ServeCommand, args)
+    argv = list(command.args)
     if argv[:1] == ["--"]:
         argv = argv[1:]
-    if not args.no_defaults and not {"-h", "--help"} & set(argv):
+    if command.defaults and not {"-h", "--help"} & set(argv):
         try:
-            argv = to_argv(serve_config(args.name, argv))
+            argv = to_argv(serve_config(command.name, argv))
         except (StackError, ValueError) as exc:
             print(f"att serve: {exc}", file=sys.stderr)
             return 2
-    logger.info("serving %s with %s", args.name, " ".join(argv))
+    logger.info("serving %s with %s", command.name, " ".join(argv))
     import runpy
 
     saved = sys.argv
-    sys.argv = [f"services.{args.name}", *argv]
+    sys.argv = [f"services.{command.name}", *argv]
     try:
-        runpy.run_module(f"services.{args.name}", run_name="__main__", alter_sys=True)
+        runpy.run_module(f"services.{command.name}", run_name="__main__", alter_sys=True)
     except SystemExit as exc:
         return int(exc.code or 0) if not isinstance(exc.code, str) else 1
     finally:
@@ -231,85 +226,7 @@ def register(subparsers: Any) -> None:
             description=__doc__,
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
-        stack.add_argument("action", choices=("up", "down", "status", "restart"))
-        stack.add_argument(
-            "name",
-            nargs="?",
-            help="restart: the one service (or replica, e.g. policy-2) to stop and start again",
-        )
-        stack.add_argument(
-            "--run-dir", default=None, help="pid files, logs, stack.json (default $ATT_CACHE_DIR/stack)"
-        )
-        stack.add_argument(
-            "--host",
-            default=os.environ.get(f"{ENV_PREFIX}STACK_HOST", "127.0.0.1"),
-            help="address the services bind (env ATT_STACK_HOST)",
-        )
-        _add_port_flags(stack)
-        stack.add_argument(
-            "--checkpoint", default=None, help="backbone checkpoint (env ATT_CHECKPOINT; default tiny)"
-        )
-        stack.add_argument(
-            "--bundle",
-            default=None,
-            help="calibration bundle (env ATT_BUNDLE; default: demo's, else the bootstrap; with --checkpoint: "
-            "none, collection mode, unless --bootstrap)",
-        )
-        stack.add_argument(
-            "--bootstrap",
-            action="store_true",
-            help="with --checkpoint and no --bundle: build the checkpoint's bootstrap bundle (LIBERO cameras; "
-            "labelled by source, its manifest says so) instead of starting in collection mode",
-        )
-        stack.add_argument(
-            "--bundle-root",
-            default=None,
-            help="bundle registry folder (`att bundles`; env ATT_BUNDLE_ROOT; default $ATT_CACHE_DIR/bundles)",
-        )
-        stack.add_argument("--device", default="cpu", help="torch device for embedding and policy")
-        stack.add_argument(
-            "--topology",
-            choices=TOPOLOGIES,
-            default=os.environ.get(f"{ENV_PREFIX}STACK_TOPOLOGY", "shared"),
-            help="shared (default): the embedding process also serves Policy on its one backbone (one vision "
-            "pass, four processes); separate: a policy process of its own, as fleets run it (env "
-            "ATT_STACK_TOPOLOGY)",
-        )
-        stack.add_argument(
-            "--cpu-threads", type=int, default=1, help="torch threads of embedding / policy on CPU"
-        )
-        stack.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for SERVING")
-        # Services take their own shutdown grace (5 s) plus interpreter teardown (torch): seconds on a busy CPU.
-        stack.add_argument("--grace", type=float, default=20.0, help="seconds between SIGTERM and SIGKILL")
-        stack.add_argument(
-            "--tls-dir",
-            default=None,
-            metavar="DIR",
-            help="certificates folder (`att certs --out DIR`): all five serve TLS, mutual as ca.pem is there, "
-            "and their hops, health probes and `att stack status` speak it",
-        )
-        stack.add_argument(
-            "--auth-tokens",
-            default=None,
-            metavar="FILE",
-            help="token file (`att tokens add`): all five require a token of a role allowed the call; the stack "
-            "makes its own service token for the internal hops",
-        )
-        stack.add_argument(
-            "--replicas",
-            default=None,
-            metavar="NAME=N[,NAME=N]",
-            help="processes of embedding / policy (e.g. embedding=2; policy=N needs --topology separate, in the "
-            "shared topology each embedding replica serves Policy): replicas after the first take the ports after "
-            "the stack's highest, in order; the gateway gets the target lists",
-        )
-        stack.add_argument(
-            "--service-arg",
-            action="append",
-            type=_extra_arg,
-            metavar="NAME=FLAG",
-            help="extra flag for one service, repeatable (e.g. gateway=--episode-ttl-s=60)",
-        )
+        add_dataclass_arguments(stack, StackCommand)
         stack.set_defaults(func=_cmd_stack)
     if "serve" not in existing:
         serve = subparsers.add_parser(
@@ -318,9 +235,5 @@ def register(subparsers: Any) -> None:
             description="Runs `python -m services.NAME` in this process; flags not given "
             "get the stack's defaults (ports, tiny checkpoint, bundle, peers).",
         )
-        serve.add_argument("name", choices=SERVICE_NAMES)
-        serve.add_argument("--no-defaults", action="store_true", help="pass only the flags given")
-        serve.add_argument(
-            "args", nargs=argparse.REMAINDER, help="the service's own flags (see `--help` after NAME)"
-        )
+        add_dataclass_arguments(serve, ServeCommand)
         serve.set_defaults(func=_cmd_serve)

@@ -3,7 +3,7 @@
 Each service's configuration object (e.g. ``GatewayServiceConfig``) is built from the stack's wiring (its peers'
 targets, its ports, the checkpoint and bundle, as keyword values) and the user's options for that service
 (``--service-arg NAME=FLAG``), parsed by the service's own config parser; the child process gets the options that
-rebuild that object (``att_wire.options.to_argv``).
+rebuild that object (``att_wire.options.to_argv``). The stack's own options are :class:`StackConfig`'s fields.
 """
 
 from __future__ import annotations
@@ -115,88 +115,161 @@ def _check_port(name: str, port: int) -> None:
         raise ValueError(f"{name}: must be in [0, 65535], got {port}")
 
 
+def _service_arg(text: str) -> tuple[str, str]:
+    """``NAME=FLAG`` of ``--service-arg``: an option of one service's own command line."""
+    name, sep, flag = text.partition("=")
+    if not sep or name not in SERVICE_NAMES:
+        raise ValueError(f"expected NAME=FLAG with NAME in {', '.join(SERVICE_NAMES)}, got {text!r}")
+    return name, flag
+
+
+def _replicas_text(counts: Mapping[str, int]) -> str:
+    return ",".join(f"{name}={count}" for name, count in counts.items())
+
+
+def _port_help(kind: str, defaults: Mapping[str, int], env_infix: str) -> Any:
+    return lambda name: (
+        f"{name} {kind} port (env {ENV_PREFIX}{name.upper()}_{env_infix}PORT, default {defaults[name]}; 0 = free)"
+    )
+
+
 @dataclass
 class StackConfig:
     """Where the local stack runs and what it serves. Unset ports come from ATT_<NAME>_PORT or the defaults."""
 
     run_dir: str = field(
-        default="", metadata={"help": "pid files, logs and stack.json (default: $ATT_CACHE_DIR/stack)"}
+        default="",
+        metadata={"help": "pid files, logs and stack.json", "default_text": "$ATT_CACHE_DIR/stack"},
     )
-    host: str = field(default="127.0.0.1", metadata={"help": "address every service binds and is reached at"})
+    host: str = field(
+        default="127.0.0.1",
+        metadata={
+            "help": f"address every service binds and is reached at (env {ENV_PREFIX}STACK_HOST)",
+            "env": f"{ENV_PREFIX}STACK_HOST",
+        },
+    )
     ports: dict[str, int] = field(
         default_factory=dict,
-        metadata={"help": "gRPC port per service; 0 = a free port; missing = env/default"},
+        metadata={
+            "help": "gRPC port per service; 0 = a free port; missing = env/default",
+            "keys": SERVICE_NAMES,
+            "flag": "{key}-port",
+            "key_help": _port_help("gRPC", DEFAULT_PORTS, ""),
+        },
     )
     metrics_ports: dict[str, int] = field(
         default_factory=dict,
-        metadata={"help": "Prometheus port per service; 0 = a free port; missing = env/default"},
+        metadata={
+            "help": "Prometheus port per service; 0 = a free port; missing = env/default",
+            "keys": SERVICE_NAMES,
+            "flag": "{key}-metrics-port",
+            "key_help": _port_help("metrics", DEFAULT_METRICS_PORTS, "METRICS_"),
+        },
     )
     checkpoint: str = field(
         default="",
         metadata={
-            "help": "backbone checkpoint for embedding and policy, a folder or a hub id (default: the offline "
-            "tiny SmolVLA)"
+            "help": f"backbone checkpoint for embedding and policy, a folder or a hub id (env {ENV_PREFIX}CHECKPOINT)",
+            "env": f"{ENV_PREFIX}CHECKPOINT",
+            "default_text": "the offline tiny SmolVLA",
         },
     )
     bundle: str = field(
         default="",
-        metadata={"help": "calibration bundle for scoring and router (default: demo's, else bootstrap)"},
+        metadata={
+            "help": f"calibration bundle for scoring and router (env {ENV_PREFIX}BUNDLE); with --checkpoint: none, "
+            "collection mode, unless --bootstrap",
+            "env": f"{ENV_PREFIX}BUNDLE",
+            "default_text": "demo's, else the bootstrap",
+        },
     )
     bootstrap: bool = field(
         default=False,
         metadata={
             "help": "with a checkpoint and no bundle: build that checkpoint's bootstrap bundle (LIBERO cameras; "
-            "labelled by source) instead of starting in collection mode"
+            "labelled by source, its manifest says so) instead of starting in collection mode"
         },
     )
     bundle_root: str = field(
         default="",
         metadata={
             "help": "the bundle registry: the folder scoring, router and gateway reload bundles from by name "
-            "(`att bundles`); empty: $ATT_CACHE_DIR/bundles"
+            f"(`att bundles`; env {ENV_PREFIX}BUNDLE_ROOT)",
+            "env": f"{ENV_PREFIX}BUNDLE_ROOT",
+            "default_text": "$ATT_CACHE_DIR/bundles",
         },
     )
     device: str = field(default="cpu", metadata={"help": "torch device for embedding and policy"})
     cpu_threads: int = field(default=1, metadata={"help": "torch threads of embedding and policy on the CPU"})
     startup_timeout_s: float = field(
-        default=600.0, metadata={"help": "seconds to wait for every service to report SERVING"}
+        default=600.0,
+        metadata={"help": "seconds to wait for every service to report SERVING", "aliases": ("timeout",)},
     )
+    # Services take their own shutdown grace (5 s) plus interpreter teardown (torch): seconds on a busy CPU.
     stop_grace_s: float = field(
-        default=20.0, metadata={"help": "seconds between SIGTERM and SIGKILL on stop"}
+        default=20.0, metadata={"help": "seconds between SIGTERM and SIGKILL on stop", "aliases": ("grace",)}
     )
     extra_args: dict[str, list[str]] = field(
         default_factory=dict,
         metadata={
-            "help": "options of each service's own command line, over the stack's wiring (the last one wins)"
+            "help": "an option of one service's own command line, over the stack's wiring (the last one wins); "
+            "repeatable, e.g. gateway=--episode-ttl-s=60",
+            "flag": "service-arg",
+            "append": True,
+            "parse": _service_arg,
+            "format": lambda pair: f"{pair[0]}={pair[1]}",
+            "metavar": "NAME=FLAG",
+            "default_text": None,
         },
     )
     topology: str = field(
         default="shared",
         metadata={
             "help": "shared: the embedding process also serves Policy on its model (one backbone, one vision "
-            "pass; four processes); separate: a policy process of its own (five; for fleets)"
+            "pass; four processes); separate: a policy process of its own (five; for fleets) "
+            f"(env {ENV_PREFIX}STACK_TOPOLOGY)",
+            "choices": TOPOLOGIES,
+            "env": f"{ENV_PREFIX}STACK_TOPOLOGY",
         },
     )
-    python: str = field(default=sys.executable, metadata={"help": "interpreter that runs the services"})
+    python: str = field(
+        default=sys.executable, metadata={"help": "interpreter that runs the services", "option": False}
+    )
     tls_dir: str = field(
         default="",
         metadata={
-            "help": "certificates folder (`att certs`): all five serve TLS (mutual: ca.pem is there) and speak "
-            "it on their hops; empty = plaintext"
+            "help": "certificates folder (`att certs --out DIR`), as every service's own --server-tls-dir: all "
+            "five serve TLS (mutual as ca.pem is there), and their hops, health probes and `att stack status` "
+            "speak it; unset: plaintext",
+            "flag": "server-tls-dir",
+            "aliases": ("tls-dir",),
+            "metavar": "DIR",
+            "default_text": None,
         },
     )
     auth_tokens: str = field(
         default="",
         metadata={
-            "help": "token file (`att tokens`): all five require tokens; the stack adds a service token of its "
-            "own for the internal hops; empty = no tokens"
+            "help": "token file (`att tokens add`), as every service's own --server-auth-tokens: all five require a "
+            "token of a role allowed the call; the stack makes its own service token for the internal hops; "
+            "unset: no tokens",
+            "flag": "server-auth-tokens",
+            "aliases": ("auth-tokens",),
+            "metavar": "FILE",
+            "default_text": None,
         },
     )
     replicas: dict[str, int] = field(
         default_factory=dict,
         metadata={
-            "help": "processes per replicable service (embedding, policy); missing = 1. Replicas after the "
-            "first take the ports after the stack's highest (gRPC and metrics alike), in order"
+            "help": "processes per replicable service (embedding, policy; e.g. embedding=2; policy=N needs "
+            "--topology separate, in the shared topology each embedding replica serves Policy); missing = 1. "
+            "Replicas after the first take the ports after the stack's highest (gRPC and metrics alike), in "
+            "order; the gateway gets the target lists",
+            "parse": lambda text: parse_replicas(text),
+            "format": _replicas_text,
+            "metavar": "NAME=N[,NAME=N]",
+            "default_text": None,
         },
     )
 

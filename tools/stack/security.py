@@ -1,4 +1,4 @@
-"""The stack's TLS and tokens (`att stack up --tls-dir DIR --auth-tokens FILE`).
+"""The stack's TLS and tokens (`att stack up --server-tls-dir DIR --server-auth-tokens FILE`).
 
 With a certificates folder every service serves TLS from it (mutual TLS: ca.pem is there) and its outbound hops
 speak TLS with its ca.pem and client pair; the stack's health probes do the same (health needs no token). With a
