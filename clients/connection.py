@@ -1,6 +1,6 @@
-"""How a client program reaches a secured stack: TLS files and a bearer token, as flags shared by `att sim` and
-`att robot` (``--tls-ca``, ``--tls-cert``, ``--tls-key``, ``--token``, env ``ATT_TOKEN``), and where a local
-stack's services listen (its ``stack.json``).
+"""How a client program reaches a secured stack: TLS files and a bearer token (:class:`Connection`, whose fields
+are the options ``--tls-ca``, ``--tls-cert``, ``--tls-key``, ``--token`` / env ``ATT_TOKEN`` of `att sim` and
+`att robot`), and where a local stack's services listen (its ``stack.json``).
 
 The token is a secret: it is never printed, logged or written into a report (``repr`` hides it and
 :meth:`Connection.describe` says only whether one is set).
@@ -15,8 +15,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from att_wire.channel import ChannelSecurity, check_token
+from att_wire.options import dataclass_from_args
 
 TOKEN_ENV = "ATT_TOKEN"  # noqa: S105  the variable's name, not a token
+
+
+SECURITY_GROUP = "security (a stack started with --server-tls-dir / --server-auth-tokens)"
+_PEM = {"metavar": "PEM", "default_text": None}
+
+
+def _token(text: str) -> str | None:
+    return text.strip() or None
 
 
 @dataclass(frozen=True)
@@ -26,16 +35,22 @@ class Connection:
 
     tls_ca: str | None = field(
         default=None,
-        metadata={"help": "CA certificate (PEM) that signed the servers' certificates: speak TLS"},
+        metadata={"help": "CA certificate (PEM) that signed the servers' certificates: speak TLS", **_PEM},
     )
     tls_cert: str | None = field(
-        default=None, metadata={"help": "client certificate (PEM) for mutual TLS (with --tls-key)"}
+        default=None, metadata={"help": "client certificate (PEM) for mutual TLS (with --tls-key)", **_PEM}
     )
-    tls_key: str | None = field(default=None, metadata={"help": "the client certificate's key (PEM)"})
+    tls_key: str | None = field(default=None, metadata={"help": "the client certificate's key (PEM)", **_PEM})
     token: str | None = field(
         default=None,
         repr=False,
-        metadata={"help": f"bearer token (`att tokens add`); default: env {TOKEN_ENV}; never printed"},
+        metadata={
+            "help": "bearer token (`att tokens add`), never printed. Prefer the variable: a flag is visible to "
+            "other users of this machine in the process list",
+            "env": TOKEN_ENV,
+            "parse": _token,
+            "default_text": f"env {TOKEN_ENV}",
+        },
     )
 
     def __post_init__(self) -> None:
@@ -66,27 +81,9 @@ class Connection:
         return f"{transport}, {'a token' if self.token else 'no token'}"
 
 
-def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--tls-ca``, ``--tls-cert``, ``--tls-key``, ``--token`` (default env ATT_TOKEN)."""
-    helps = {
-        f: Connection.__dataclass_fields__[f].metadata["help"] for f in ("tls_ca", "tls_cert", "tls_key")
-    }
-    group = parser.add_argument_group("security (a stack started with --tls-dir / --auth-tokens)")
-    group.add_argument("--tls-ca", default=None, metavar="PEM", help=helps["tls_ca"])
-    group.add_argument("--tls-cert", default=None, metavar="PEM", help=helps["tls_cert"])
-    group.add_argument("--tls-key", default=None, metavar="PEM", help=helps["tls_key"])
-    group.add_argument(
-        "--token",
-        default=None,
-        help=f"bearer token (`att tokens add`); default: env {TOKEN_ENV}. Prefer the variable: a flag is "
-        "visible to other users of this machine in the process list",
-    )
-
-
 def connection_from_args(args: argparse.Namespace) -> Connection:
-    """The connection the flags ask for (the token from --token, else ATT_TOKEN); ValueError naming the field."""
-    token = args.token if args.token is not None else os.environ.get(TOKEN_ENV, "")
-    return Connection(args.tls_ca, args.tls_cert, args.tls_key, token.strip() or None)
+    """The connection the options ask for (the token from --token, else ATT_TOKEN); ValueError naming the field."""
+    return dataclass_from_args(Connection, args)
 
 
 STACK_NAMES = ("gateway", "embedding", "policy")

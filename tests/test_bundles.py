@@ -240,7 +240,7 @@ def test_from_a_checkpoint_to_a_routing_stack_in_five_commands(tmp_path, capsys)
             collected = tmp_path / "D.npz"
             sim = [
                 "sim",
-                "--suite",
+                "--suites",
                 "libero_object",
                 "--variants",
                 "base,swap",
@@ -382,7 +382,7 @@ def test_att_sim_takes_the_services_from_the_stack_json_unless_flags_say_otherwi
     (run / "stack.json").write_text(json.dumps({"services": services, "host": "127.0.0.2", "tls_dir": None}))
     parser = argparse.ArgumentParser()
     register_sim(parser.add_subparsers())
-    base = ["sim", "--suite", "libero_object", "--report", str(tmp_path / "r"), "--stack", str(run)]
+    base = ["sim", "--suites", "libero_object", "--report", str(tmp_path / "r"), "--stack", str(run)]
     targets = resolve_targets(parser.parse_args(base))  # routed (gateway) and baseline / collect alike
     assert targets == {"gateway": "127.0.0.2:7001", "policy": "127.0.0.2:7005", "embedding": "127.0.0.2:7002"}
     assert resolve_targets(parser.parse_args([*base, "--policy", "h:1"]))["policy"] == "h:1"

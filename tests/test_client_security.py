@@ -67,7 +67,7 @@ def robot_args(*argv: str) -> argparse.Namespace:
 def sim_args(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="att")
     sim_cli.register(parser.add_subparsers(dest="command"))
-    return parser.parse_args(["sim", "--suite", "libero_object", "--report", "out", *argv])
+    return parser.parse_args(["sim", "--suites", "libero_object", "--report", "out", *argv])
 
 
 def tls_flags(tls: Path) -> list[str]:

@@ -20,6 +20,11 @@ def att_options(argv: list[str], cls: type) -> Any:
 
 def _commands() -> list[tuple[list[str], Any]]:
     """(the command, a configuration of it with every kind of field changed from its default)."""
+    from clients.connection import Connection
+    from clients.robot.cli import RobotClientConfig, RobotReportOptions
+    from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig
+    from clients.sim.cli import SimCommand
+    from clients.sim.planning import RunConfig
     from detector.baselines import BaselineSettings
     from detector.calibrate import DecisionSettings, DetectorSettings, MonitorSettings
     from detector.cli import AblateOptions, CalibrateOptions, EvaluateOptions
@@ -33,7 +38,78 @@ def _commands() -> list[tuple[list[str], Any]]:
     from tools.stack.config import StackConfig
     from tools.tokens import NewToken, TokenFile, TokenName
 
+    run = RunConfig(
+        suites=("libero_object", "libero_goal"),
+        variants=("base", "swap"),
+        episodes=2,
+        seeds=3,
+        tasks=(0, 4),
+        modes=("baseline", "routed"),
+        gateway="h:1",
+        policy="h:2",
+        embedding="h:3",
+        workers=0,
+        image_size=128,
+        max_steps=50,
+        settle_steps=0,
+        actions_per_chunk=5,
+        timeout_s=9.0,
+        perturb="move:basket_1:0,0.2@60",
+        retry_errored=True,
+        progress=False,
+        render_every_step=True,
+        video_dir="v",
+        sync=False,
+        chunk_threshold=0.3,
+        aggregate="latest",
+        rtc=True,
+        control_fps=10.0,
+    )
+    robot = RobotClientConfig(
+        hardware=So101HardwareConfig(
+            port="/dev/ttyACM0",
+            cameras=(CameraSpec.parse("front=0"), CameraSpec.parse("wrist=/dev/video2:320x240@15")),
+            robot_id="arm",
+            calibration=Path("calibration"),
+            run_lerobot_calibration=True,
+            disable_torque_on_disconnect=False,
+        ),
+        instruction="pick up the cube",
+        loop=ControlLoopConfig(
+            fps=15.0,
+            max_steps=100,
+            max_joint_step_deg=3.0,
+            actions_per_chunk=4,
+            dry_run=True,
+            disable_torque_on_stop=True,
+            confirm_start=False,
+            pipelined=True,
+            chunk_threshold=0.3,
+            aggregate="latest",
+            rtc=True,
+        ),
+        episodes=3,
+        gateway="10.0.0.2:50051",
+        start_timeout_s=30.0,
+        step_timeout_s=2.0,
+        image_size=(240, 320),
+        jpeg_quality=80,
+        tags={"lab": "a", "arm": "b"},
+        regime="partial",
+        policy="10.0.0.2:50055",
+        store=Path("runs/arm"),
+        connection=Connection(token="t"),
+        metrics_port=0,
+    )
     return [
+        (
+            ["sim"],
+            SimCommand(
+                report=Path("r"), collect=Path("D.npz"), collect_abstained=True, stack=Path("s"), run=run
+            ),
+        ),
+        (["robot"], robot),
+        (["robot", "report"], RobotReportOptions(store_dir=Path("runs/arm"), out=Path("o"))),
         (
             ["calibrate"],
             CalibrateOptions(
@@ -239,3 +315,37 @@ def test_att_stack_takes_what_the_environment_sets_unless_an_option_says_otherwi
     assert (config.host, config.topology, config.bundle_root) == ("0.0.0.0", "separate", "reg")
     config = config_from_args(cli._parser("stack").parse_args(["stack", "up", "--host", "127.0.0.2"]))
     assert config.host == "127.0.0.2"
+
+
+def test_the_clients_read_their_old_spellings_with_a_warning(caplog: pytest.LogCaptureFixture) -> None:
+    from clients.robot.cli import RobotClientConfig
+    from clients.sim.cli import SimCommand
+
+    with caplog.at_level("WARNING", logger="att_wire.options"):
+        sim = att_options(["sim", "--report", "r", "--suite", "a,b", "--timeout", "5", "--sync"], SimCommand)
+        robot = att_options(
+            ["robot", "--port", "p", "--robot-id", "a", "--instruction", "x", "--chunk-steps", "3"],
+            RobotClientConfig,
+        )
+    assert sim.run.suites == ("a", "b") and sim.run.timeout_s == 5.0 and sim.run.sync
+    assert robot.loop.actions_per_chunk == 3
+    assert sorted(caplog.messages) == [
+        "--chunk-steps is deprecated and goes in the next release: write --actions-per-chunk",
+        "--suite is deprecated and goes in the next release: write --suites",
+        "--sync is deprecated and goes in the next release: write --no-pipelined",
+        "--timeout is deprecated and goes in the next release: write --timeout-s",
+    ]
+    # the robot's old switches keep their names: --no-confirm, --keep-torque-on-exit
+    base = ["robot", "--port", "p", "--robot-id", "a", "--instruction", "x"]
+    robot = att_options([*base, "--no-confirm", "--keep-torque-on-exit"], RobotClientConfig)
+    assert not robot.loop.confirm_start and not robot.hardware.disable_torque_on_disconnect
+
+
+def test_att_sim_still_needs_its_suites(capsys: pytest.CaptureFixture[str]) -> None:
+    from clients.sim import cli as sim_cli
+
+    args = cli._parser("sim").parse_args(["sim", "--report", "r"])
+    assert sim_cli.main(args) == 2
+    assert "help" not in capsys.readouterr().out
+    with pytest.raises(Exception, match="the following arguments are required: --suites"):
+        sim_cli.sim_command(args)

@@ -41,7 +41,7 @@ def test_cli_checks_the_perturbation_when_parsed(capsys) -> None:
     from tools.cli import main
 
     with pytest.raises(SystemExit):
-        main(["sim", "--suite", "libero_object", "--report", "r", "--perturb", "move:bowl@3"])
+        main(["sim", "--suites", "libero_object", "--report", "r", "--perturb", "move:bowl@3"])
     assert "needs DX,DY" in capsys.readouterr().err
 
 

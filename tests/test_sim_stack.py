@@ -188,7 +188,7 @@ def test_att_sim_command_baseline_then_routed_into_one_report(stack, tmp_path: P
     out = tmp_path / "report"
     common = [
         "sim",
-        "--suite",
+        "--suites",
         "libero_object",
         "--variants",
         "base",

@@ -13,7 +13,6 @@ The paper's Table IV protocol: run each task in both modes and tag its regime, t
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import threading
 from collections.abc import Callable
@@ -26,8 +25,9 @@ import numpy as np
 from lerobot.robots.robot import Robot
 
 from att_wire.client import GatewayClient, PolicyClient
-from clients.connection import Connection, add_connection_arguments, connection_from_args
-from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig, make_so101_robot
+from att_wire.options import ConfigError, add_dataclass_arguments, dataclass_from_args
+from clients.connection import SECURITY_GROUP, Connection
+from clients.robot.config import ControlLoopConfig, So101HardwareConfig, make_so101_robot
 from clients.robot.metrics import PipelineMetrics
 from clients.robot.report import MODES, REGIMES, RobotEpisode, RobotEpisodeStore, write_report
 from clients.robot.runner import (
@@ -43,15 +43,32 @@ from clients.robot.runner import (
 logger = logging.getLogger(__name__)
 
 
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"expected HxW, e.g. 256x256, got {text!r}") from None
+    return h, w
+
+
 @dataclass
 class RobotClientConfig:
-    """Everything `att robot` needs."""
+    """Everything `att robot` needs (its fields, the arm's and the loop's are the command's options)."""
 
-    hardware: So101HardwareConfig = field(metadata={"help": "the arm, its calibration and cameras"})
-    instruction: str = field(metadata={"help": "the task, in words, as the policy was trained on"})
-    loop: ControlLoopConfig = field(default_factory=ControlLoopConfig, metadata={"help": "rate and safety"})
+    hardware: So101HardwareConfig = field(
+        metadata={"help": "the arm, its calibration and cameras", "flatten": True}
+    )
+    # not for argparse to require: `att robot report` runs no episode
+    instruction: str = field(
+        metadata={"help": "the task, in words, as the policy was trained on", "required": False}
+    )
+    loop: ControlLoopConfig = field(
+        default_factory=ControlLoopConfig, metadata={"help": "rate and safety", "flatten": True}
+    )
     episodes: int = field(default=1, metadata={"help": "episodes to run with this instruction"})
-    gateway: str = field(default="127.0.0.1:50051", metadata={"help": "HOST:PORT of the gateway"})
+    gateway: str = field(
+        default="127.0.0.1:50051", metadata={"help": "HOST:PORT of the gateway", "metavar": "HOST:PORT"}
+    )
     start_timeout_s: float = field(
         default=120.0, metadata={"help": "deadline of StartEpisode (embedding, routing and a possible Think)"}
     )
@@ -61,42 +78,68 @@ class RobotClientConfig:
     image_size: tuple[int, int] | None = field(
         default=None,
         metadata={
-            "help": "HxW to resize camera frames to before sending; default: the size the gateway asks for"
+            "help": "HxW to resize camera frames to before sending",
+            "parse": _image_size,
+            "format": lambda size: f"{size[0]}x{size[1]}",
+            "metavar": "HxW",
+            "default_text": "the size the gateway asks for",
         },
     )
     jpeg_quality: int | None = field(
-        default=None, metadata={"help": "send frames as JPEG of this quality (1-100); default: raw pixels"}
+        default=None,
+        metadata={"help": "send frames as JPEG of this quality (1-100)", "default_text": "raw pixels"},
     )
-    tags: dict[str, str] = field(default_factory=dict, metadata={"help": "extra episode tags (key=value)"})
+    tags: dict[str, str] = field(
+        default_factory=dict,
+        metadata={
+            "help": "an extra episode tag, repeatable",
+            "flag": "tag",
+            "append": True,
+            "metavar": "KEY=VALUE",
+            "default_text": None,
+        },
+    )
     # The Table IV protocol (clients/robot/report.py).
     mode: str = field(
         default="routed",
-        metadata={"help": "routed: through the gateway; baseline: the policy service alone (--policy)"},
+        metadata={
+            "help": "routed: through the gateway; baseline: the policy service alone (--policy)",
+            "choices": MODES,
+        },
     )
     regime: str = field(
         default="id",
         metadata={
-            "help": "id | partial (unseen distractors) | full (unseen objects, ambiguous instructions)"
+            "help": "id | partial (unseen distractors) | full (unseen objects, ambiguous instructions)",
+            "choices": REGIMES,
         },
     )
     policy: str = field(
-        default="127.0.0.1:50055", metadata={"help": "HOST:PORT of the policy service (--mode baseline)"}
+        default="127.0.0.1:50055",
+        metadata={"help": "HOST:PORT of the policy service (--mode baseline)", "metavar": "HOST:PORT"},
     )
     store: Path | None = field(
         default=None,
         metadata={
-            "help": "append each episode (both modes, timings) to DIR/episodes.jsonl for `att robot report`"
+            "help": "append each episode (both modes, timings) to DIR/episodes.jsonl for `att robot report`",
+            "metavar": "DIR",
+            "default_text": None,
         },
     )
     connection: Connection = field(
         default_factory=Connection,
-        metadata={"help": "TLS files and token for the gateway or the policy service (never printed)"},
+        metadata={
+            "help": "TLS files and token for the gateway or the policy service (never printed)",
+            "flatten": True,
+            "group": SECURITY_GROUP,
+        },
     )
     metrics_port: int | None = field(
         default=None,
         metadata={
             "help": "serve the pipelining metrics (queue length at each request, ticks without an action, "
-            "chunk age on arrival) for Prometheus on 127.0.0.1:PORT; unset = none"
+            "chunk age on arrival) for Prometheus on 127.0.0.1:PORT",
+            "default_text": "none",
         },
     )
 
@@ -169,26 +212,14 @@ def _serve_metrics(config: RobotClientConfig, say: Callable[[str], None]) -> Pip
     return metrics
 
 
-def _help(cls: type, name: str) -> str:
-    f = {f.name: f for f in dataclasses.fields(cls)}[name]
-    default = f.default if f.default is not dataclasses.MISSING else None
-    text = f.metadata.get("help", "")
-    return f"{text} (default: {default})" if default not in (None, False, ()) else text
+@dataclass(frozen=True)
+class RobotReportOptions:
+    """`att robot report STORE`: the episode store, and where its report goes."""
 
-
-def _image_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--image-size: expected HxW, e.g. 256x256, got {text!r}") from None
-    return h, w
-
-
-def _tag(text: str) -> tuple[str, str]:
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--tag: expected key=value, got {text!r}")
-    return key, value
+    store_dir: Path = field(
+        metadata={"help": "the directory given to --store", "positional": True, "metavar": "STORE"}
+    )
+    out: Path | None = field(default=None, metadata={"help": "output directory", "default_text": "STORE"})
 
 
 def register(subparsers: Any) -> None:
@@ -197,80 +228,8 @@ def register(subparsers: Any) -> None:
         help="drive an SO-ARM 101 through the gateway",
         description="Run routed episodes on an SO-ARM 101 follower (lerobot, Feetech bus, OpenCV cameras).",
     )
-    hw, loop, top = So101HardwareConfig, ControlLoopConfig, RobotClientConfig
-    # Required unless the command is `att robot report` (checked in main).
-    p.add_argument("--port", default=None, help=_help(hw, "port"))
-    p.add_argument("--robot-id", default=None, help=_help(hw, "robot_id"))
-    p.add_argument("--calibration", type=Path, default=None, help=_help(hw, "calibration"))
-    p.add_argument(
-        "--cameras",
-        nargs="+",
-        default=[],
-        metavar="NAME=INDEX[:WxH][@FPS]",
-        help="OpenCV cameras, e.g. front=0 wrist=/dev/video2:640x480@30; names must match the policy's",
-    )
-    p.add_argument("--instruction", default=None, help=_help(top, "instruction"))
-    p.add_argument("--episodes", type=int, default=1, help=_help(top, "episodes"))
-    p.add_argument("--gateway", default="127.0.0.1:50051", metavar="HOST:PORT", help=_help(top, "gateway"))
-    p.add_argument("--fps", type=float, default=loop.fps, help=_help(loop, "fps"))
-    p.add_argument(
-        "--max-steps", type=int, default=ControlLoopConfig.max_steps, help=_help(loop, "max_steps")
-    )
-    p.add_argument(
-        "--max-joint-step-deg",
-        type=float,
-        default=ControlLoopConfig.max_joint_step_deg,
-        help=_help(loop, "max_joint_step_deg"),
-    )
-    p.add_argument("--chunk-steps", type=int, default=None, help=_help(loop, "chunk_steps"))
-    p.add_argument("--dry-run", action="store_true", help=_help(loop, "dry_run"))
-    p.add_argument("--pipelined", action="store_true", help=_help(loop, "pipelined"))
-    p.add_argument("--rtc", action="store_true", help=_help(loop, "rtc"))
-    p.add_argument(
-        "--chunk-threshold", type=float, default=loop.chunk_threshold, help=_help(loop, "chunk_threshold")
-    )
-    p.add_argument(
-        "--aggregate",
-        choices=("latest", "average", "weighted"),
-        default="latest",
-        help=_help(loop, "aggregate"),
-    )
-    p.add_argument("--metrics-port", type=int, default=None, help=_help(top, "metrics_port"))
-    p.add_argument(
-        "--disable-torque-on-stop", action="store_true", help=_help(loop, "disable_torque_on_stop")
-    )
-    p.add_argument(
-        "--keep-torque-on-exit",
-        action="store_true",
-        help="leave the motors holding with torque on when the program ends (default: torque off, as lerobot)",
-    )
-    p.add_argument("--calibrate", action="store_true", help=_help(hw, "run_lerobot_calibration"))
-    p.add_argument("--no-confirm", action="store_true", help="start each episode without waiting for ENTER")
-    p.add_argument(
-        "--start-timeout-s", type=float, default=top.start_timeout_s, help=_help(top, "start_timeout_s")
-    )
-    p.add_argument(
-        "--step-timeout-s", type=float, default=top.step_timeout_s, help=_help(top, "step_timeout_s")
-    )
-    p.add_argument(
-        "--image-size", type=_image_size, default=None, metavar="HxW", help=_help(top, "image_size")
-    )
-    p.add_argument("--jpeg-quality", type=int, default=None, help=_help(top, "jpeg_quality"))
-    p.add_argument(
-        "--tag", type=_tag, action="append", default=[], metavar="KEY=VALUE", help=_help(top, "tags")
-    )
-    _add_protocol_arguments(p)
-    add_connection_arguments(p)
+    add_dataclass_arguments(p, RobotClientConfig)
     p.set_defaults(func=main)
-
-
-def _add_protocol_arguments(p: argparse.ArgumentParser) -> None:
-    """Table IV: --mode, --regime, --policy, --store and `att robot report STORE`."""
-    top = RobotClientConfig
-    p.add_argument("--mode", choices=MODES, default=top.mode, help=_help(top, "mode"))
-    p.add_argument("--regime", choices=REGIMES, default=top.regime, help=_help(top, "regime"))
-    p.add_argument("--policy", default=top.policy, metavar="HOST:PORT", help=_help(top, "policy"))
-    p.add_argument("--store", type=Path, default=None, metavar="DIR", help=_help(top, "store"))
     sub = p.add_subparsers(dest="robot_command", metavar="report")
     report = sub.add_parser(
         "report",
@@ -278,14 +237,14 @@ def _add_protocol_arguments(p: argparse.ArgumentParser) -> None:
         description="Success rate, decisions, inference time and TTFA per regime and mode, from the episodes "
         "`att robot --store STORE` recorded.",
     )
-    report.add_argument("store_dir", type=Path, metavar="STORE", help="the directory given to --store")
-    report.add_argument("--out", type=Path, default=None, help="output directory (default: STORE)")
+    add_dataclass_arguments(report, RobotReportOptions)
     report.set_defaults(func=report_main)
 
 
 def report_main(args: argparse.Namespace) -> int:
+    options = dataclass_from_args(RobotReportOptions, args)
     try:
-        paths = write_report(RobotEpisodeStore(args.store_dir), args.out)
+        paths = write_report(RobotEpisodeStore(options.store_dir), options.out)
     except ValueError as exc:
         logger.error("%s", exc)
         return 2
@@ -334,45 +293,8 @@ def episode_writer(config: RobotClientConfig, robot: Robot) -> Callable[[Episode
 
 
 def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
-    hardware = So101HardwareConfig(
-        port=args.port,
-        cameras=tuple(CameraSpec.parse(c) for c in args.cameras),
-        robot_id=args.robot_id,
-        calibration=args.calibration,
-        run_lerobot_calibration=args.calibrate,
-        disable_torque_on_disconnect=not args.keep_torque_on_exit,
-    )
-    loop = ControlLoopConfig(
-        fps=args.fps,
-        max_steps=args.max_steps,
-        max_joint_step_deg=args.max_joint_step_deg,
-        chunk_steps=args.chunk_steps,
-        dry_run=args.dry_run,
-        pipelined=args.pipelined,
-        rtc=args.rtc,
-        chunk_threshold=args.chunk_threshold,
-        aggregate=args.aggregate,
-        disable_torque_on_stop=args.disable_torque_on_stop,
-        confirm_start=not args.no_confirm,
-    )
-    return RobotClientConfig(
-        hardware=hardware,
-        instruction=args.instruction,
-        loop=loop,
-        episodes=args.episodes,
-        gateway=args.gateway,
-        start_timeout_s=args.start_timeout_s,
-        step_timeout_s=args.step_timeout_s,
-        image_size=args.image_size,
-        jpeg_quality=args.jpeg_quality,
-        metrics_port=args.metrics_port,
-        tags=dict(args.tag),
-        mode=args.mode,
-        regime=args.regime,
-        policy=args.policy,
-        store=args.store,
-        connection=connection_from_args(args),
-    )
+    """The configuration the options ask for; ValueError naming what is wrong or missing."""
+    return dataclass_from_args(RobotClientConfig, args)
 
 
 def _summary(results: list[EpisodeResult]) -> str:
@@ -465,14 +387,11 @@ def run(
 
 
 def main(args: argparse.Namespace) -> int:
-    missing = [
-        flag for flag, value in (("--port", args.port), ("--instruction", args.instruction)) if not value
-    ]
-    if missing:
-        logger.error("att robot: %s required (or `att robot report STORE`)", " and ".join(missing))
-        return 2
     try:
         config = config_from_args(args)
+    except ConfigError as exc:
+        logger.error("att robot: %s (or `att robot report STORE`)", exc)
+        return 2
     except ValueError as exc:
         logger.error("%s", exc)
         return 2

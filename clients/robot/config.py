@@ -65,6 +65,11 @@ class CameraSpec:
             fps=int(match["fps"]) if match["fps"] else DEFAULT_CAMERA_FPS,
         )
 
+    @property
+    def text(self) -> str:
+        """The camera as :meth:`parse` reads it: ``name=index_or_path:WIDTHxHEIGHT@FPS``."""
+        return f"{self.name}={self.index_or_path}:{self.width}x{self.height}@{self.fps}"
+
     def to_lerobot(self) -> OpenCVCameraConfig:
         return OpenCVCameraConfig(
             index_or_path=self.index_or_path, fps=self.fps, width=self.width, height=self.height
@@ -76,33 +81,52 @@ class So101HardwareConfig:
     """The follower arm (Feetech bus), its calibration and its cameras."""
 
     port: str = field(
-        metadata={"help": "serial port of the follower's Feetech bus (find it with lerobot-find-port)"}
+        metadata={
+            "help": "serial port of the follower's Feetech bus (find it with lerobot-find-port)",
+            # not for argparse to require: `att robot report` runs no arm
+            "required": False,
+        }
     )
     cameras: tuple[CameraSpec, ...] = field(
-        default=(), metadata={"help": "OpenCV cameras, see CameraSpec.parse"}
+        default=(),
+        metadata={
+            "help": "OpenCV cameras, e.g. front=0 wrist=/dev/video2:640x480@30; names must match the policy's",
+            "nargs": "+",
+            "parse": CameraSpec.parse,
+            "format": lambda camera: camera.text,
+            "metavar": "NAME=INDEX[:WxH][@FPS]",
+            "default_text": "none",
+        },
     )
     robot_id: str | None = field(
         default=None,
-        metadata={"help": "lerobot robot id: the calibration file is <calibration dir>/<id>.json"},
+        metadata={
+            "help": "lerobot robot id: the calibration file is <calibration dir>/<id>.json",
+            "default_text": None,
+        },
     )
     calibration: Path | None = field(
         default=None,
         metadata={
-            "help": "calibration JSON file written by lerobot-calibrate, or the directory holding <id>.json; "
-            "default: lerobot's calibration directory for the SO follower"
+            "help": "calibration JSON file written by lerobot-calibrate, or the directory holding <id>.json",
+            "default_text": "lerobot's calibration directory for the SO follower",
         },
     )
     run_lerobot_calibration: bool = field(
         default=False,
         metadata={
             "help": "let lerobot's interactive calibration run at connect when the motors and the file disagree "
-            "(otherwise the client refuses to move an uncalibrated arm)"
+            "(otherwise the client refuses to move an uncalibrated arm)",
+            "flag": "calibrate",
         },
     )
     disable_torque_on_disconnect: bool = field(
         default=True,
         metadata={
-            "help": "torque off when the client exits (lerobot's default; the arm goes limp: support it)"
+            "help": "leave the motors holding with torque on when the program ends (--no-keep-torque-on-exit: "
+            "torque off, as lerobot; the arm goes limp: support it)",
+            "flag": "keep-torque-on-exit",
+            "invert": True,
         },
     )
 
@@ -177,9 +201,13 @@ class ControlLoopConfig:
             "(the gripper's 0-100 range uses the same number)"
         },
     )
-    chunk_steps: int | None = field(
+    actions_per_chunk: int | None = field(
         default=None,
-        metadata={"help": "actions executed from each chunk before the next Step; default: the whole chunk"},
+        metadata={
+            "help": "actions executed of each chunk before the next Step (the gateway's --actions-per-chunk)",
+            "aliases": ("chunk-steps",),
+            "default_text": "the whole chunk",
+        },
     )
     dry_run: bool = field(
         default=False,
@@ -192,7 +220,8 @@ class ControlLoopConfig:
         },
     )
     confirm_start: bool = field(
-        default=True, metadata={"help": "wait for ENTER before each episode (time to reset the scene)"}
+        default=True,
+        metadata={"help": "wait for ENTER before each episode (time to reset the scene)", "flag": "confirm"},
     )
 
     pipelined: bool = field(
@@ -209,7 +238,8 @@ class ControlLoopConfig:
     aggregate: str = field(
         default="latest",
         metadata={
-            "help": "pipelined: merge of a new chunk's overlap with the queue: latest|average|weighted"
+            "help": "pipelined: merge of a new chunk's overlap with the queue: latest|average|weighted",
+            "choices": ("latest", "average", "weighted"),
         },
     )
 
@@ -230,5 +260,5 @@ class ControlLoopConfig:
             raise ValueError(f"max_steps must be positive, got {self.max_steps}")
         if not self.max_joint_step_deg > 0:
             raise ValueError(f"max_joint_step_deg must be positive, got {self.max_joint_step_deg}")
-        if self.chunk_steps is not None and self.chunk_steps <= 0:
-            raise ValueError(f"chunk_steps must be positive, got {self.chunk_steps}")
+        if self.actions_per_chunk is not None and self.actions_per_chunk <= 0:
+            raise ValueError(f"actions_per_chunk must be positive, got {self.actions_per_chunk}")

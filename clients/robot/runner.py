@@ -514,7 +514,7 @@ class RobotRunner:
         if not np.all(np.isfinite(arr)):
             raise _EpisodeAbort(GATEWAY_ERROR, f"{what}: actions are not finite")
         rows = [row.astype(np.float64) for row in arr]
-        return rows[: self.loop.chunk_steps] if self.loop.chunk_steps else rows
+        return rows[: self.loop.actions_per_chunk] if self.loop.actions_per_chunk else rows
 
     def _hold(self, why: str) -> None:
         """Keeps the arm where it is: torque off if asked, else its current position as the goal."""

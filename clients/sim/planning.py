@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from att_wire.options import comma_list
 from clients.connection import Connection
 from clients.pipelining import check_pipelining, check_rtc
 from clients.sim.libero_env import ACTION_DIM, CAMERAS, STATE_DIM, list_tasks
@@ -22,73 +23,177 @@ def _csv(value: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(s.strip() for s in items if s.strip())
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise ValueError(f"must be >= 1, got {value}")
+    return value
+
+
+def _perturbation(text: str) -> str:
+    """--perturb, checked when parsed (the object names are checked against each task's scene)."""
+    from clients.sim.libero_env import LiberoEnvError, parse_perturbations
+
+    try:
+        return ";".join(p.spec for p in parse_perturbations(text))
+    except LiberoEnvError as exc:
+        raise ValueError(str(exc)) from None
+
+
+def _tasks(text: str) -> tuple[int, ...] | None:
+    return comma_list(int)["parse"](text) or None
+
+
+# The command line's own word for what the run derives itself (att sim: the cache in --report, --collect PATH).
+_DERIVED = {"option": False}
+
+
 @dataclass
 class RunConfig:
-    suites: tuple[str, ...] = field(default=("libero_object",), metadata={"help": "LIBERO suites"})
-    variants: tuple[str, ...] = field(default=("base",), metadata={"help": "base, lan, object, swap, task"})
-    episodes: int = field(default=1, metadata={"help": "episodes (init states) per task and seed"})
-    seeds: int = field(default=1, metadata={"help": "number of seeds (0..S-1); init states shift by seed"})
-    tasks: tuple[int, ...] | None = field(default=None, metadata={"help": "task ids to run; None: all"})
-    modes: tuple[str, ...] = field(default=("routed",), metadata={"help": "baseline and/or routed"})
-    gateway: str = field(default="127.0.0.1:50051", metadata={"help": "gateway host:port (routed)"})
-    policy: str = field(default="127.0.0.1:50055", metadata={"help": "policy service host:port (baseline)"})
-    embedding: str = field(default="127.0.0.1:50052", metadata={"help": "embedding service (collection)"})
-    workers: int = field(default=1, metadata={"help": "env processes; 0 runs in this process"})
-    image_size: int = field(default=256, metadata={"help": "camera height = width in pixels"})
-    max_steps: int | None = field(default=None, metadata={"help": "cap on env steps below the suite limit"})
+    """One `att sim` run: the plan, the services, the env and the control loop (its fields are the options)."""
+
+    suites: tuple[str, ...] = field(
+        default=("libero_object",),
+        metadata={
+            "help": "LIBERO suites, comma-separated, e.g. libero_object,libero_goal",
+            "required": True,
+            "aliases": ("suite",),
+            **comma_list(),
+        },
+    )
+    variants: tuple[str, ...] = field(
+        default=("base",),
+        metadata={"help": "LIBERO-PRO variants, comma-separated: base,lan,object,swap,task", **comma_list()},
+    )
+    episodes: int = field(
+        default=1, metadata={"help": "episodes (init states) per task and seed", "parse": _positive}
+    )
+    seeds: int = field(
+        default=1,
+        metadata={"help": "number of seeds S (seeds 0..S-1); init states shift by seed", "parse": _positive},
+    )
+    tasks: tuple[int, ...] | None = field(
+        default=None,
+        metadata={
+            "help": "task ids, comma-separated",
+            "parse": _tasks,
+            "format": comma_list(int)["format"],
+            "default_text": "every task of the suite",
+        },
+    )
+    modes: tuple[str, ...] = field(
+        default=("routed",),
+        metadata={"help": "baseline | routed | baseline,routed", "flag": "mode", **comma_list()},
+    )
+    gateway: str = field(
+        default="127.0.0.1:50051",
+        metadata={"help": "gateway HOST:PORT (routed)", "default_text": "the stack's, else 127.0.0.1:50051"},
+    )
+    policy: str = field(
+        default="127.0.0.1:50055",
+        metadata={
+            "help": "policy service HOST:PORT (baseline)",
+            "default_text": "the stack's, else 127.0.0.1:50055",
+        },
+    )
+    embedding: str = field(
+        default="127.0.0.1:50052",
+        metadata={
+            "help": "embedding service HOST:PORT (--collect)",
+            "default_text": "the stack's, else 127.0.0.1:50052",
+        },
+    )
+    workers: int = field(default=1, metadata={"help": "parallel env processes; 0 runs in this process"})
+    image_size: int = field(
+        default=256,
+        metadata={
+            "help": "camera height = width in pixels",
+            "default_text": "what the services expect, else 256",
+        },
+    )
+    max_steps: int | None = field(
+        default=None,
+        metadata={"help": "cap on env steps below the suite limit", "default_text": "the suite limit"},
+    )
     settle_steps: int = field(default=10, metadata={"help": "no-op steps after loading the init state"})
     actions_per_chunk: int | None = field(
         default=None,
-        metadata={"help": "actions executed per chunk before asking again; None: the whole chunk"},
+        metadata={
+            "help": "actions executed of each chunk before the next is asked (the gateway's --actions-per-chunk)",
+            "default_text": "the whole chunk",
+        },
     )
-    timeout_s: float = field(default=60.0, metadata={"help": "deadline of each policy / gateway call"})
-    cache_path: str = field(default="sim_cache/episodes.jsonl", metadata={"help": "resumable JSONL cache"})
+    timeout_s: float = field(
+        default=60.0,
+        metadata={"help": "deadline of each policy / gateway call, seconds", "aliases": ("timeout",)},
+    )
+    cache_path: str = field(
+        default="sim_cache/episodes.jsonl", metadata={"help": "resumable JSONL cache", **_DERIVED}
+    )
     perturb: str = field(
         default="",
         metadata={
-            "help": "scene changes at env steps through the simulator's state, e.g. "
-            "'move:akita_black_bowl_1:0.1,0.0@60;remove:plate_1@80' (clients.sim.libero_env.parse_perturbations)"
+            "help": "change the scene mid-episode through the simulator's state: move:NAME:DX,DY@STEP or "
+            "remove:NAME@STEP, several separated by ';' (e.g. move:akita_black_bowl_1:0.1,0.0@60); use a fresh "
+            "--report directory (its cache does not tell perturbed episodes apart)",
+            "parse": _perturbation,
+            "default_text": None,
         },
     )
-    collect: bool = field(default=False, metadata={"help": "store first-timestep embeddings per episode"})
+    collect: bool = field(
+        default=False, metadata={"help": "store first-timestep embeddings per episode", **_DERIVED}
+    )
     think_offline: bool = field(
         default=False,
         metadata={
-            "help": "with collect: run Think (Embedding.Think, the Fig. 2 prompt) on each episode's first frame "
-            "before it runs, and store the enriched instruction's embedding as z_text_think when it parses"
+            "help": "with --collect: Think (Embedding.Think, the Fig. 2 prompt) on each episode's first frame "
+            "before it runs; its enriched instruction's embedding is D's z_text_think where the answer parses (the "
+            "CoT-augmented fused reference set)"
         },
     )
     retry_errored: bool = field(default=False, metadata={"help": "rerun episodes the cache holds as errored"})
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
     render_every_step: bool = field(
         default=False,
-        metadata={"help": "render the cameras on every env step, not only for the frames sent (benchmarks)"},
+        metadata={"help": "render the cameras on every env step, not only for the frames sent to a service"},
     )
     video_dir: str | None = field(
         default=None,
         metadata={
-            "help": "write mp4 clips of the first episode (seed 0, first init state) of each task and mode"
+            "help": "write mp4 clips of the first episode (seed 0, first init state) of each task and mode",
+            "default_text": None,
         },
     )
     sync: bool = field(
         default=True,
         metadata={
-            "help": "routed episodes ask for the next chunk only when the current one is used up, and wait "
-            "(False: pipelined, the next chunk is asked in the background at chunk_threshold)"
+            "help": "routed: ask for the next chunk in the background at --chunk-threshold and go on executing "
+            "(--no-pipelined: ask when the current one is used up, and wait)",
+            "flag": "pipelined",
+            "invert": True,
+            "negative_aliases": ("sync",),
         },
     )
     chunk_threshold: float = field(
-        default=0.5, metadata={"help": "pipelined: ask when the queue falls to this fraction of a chunk"}
+        default=0.5,
+        metadata={
+            "help": "pipelined: ask when the queue falls to this fraction of a chunk (lerobot's "
+            "chunk_size_threshold)"
+        },
     )
     aggregate: str = field(
         default="latest",
-        metadata={"help": "pipelined: merge of overlapping actions, latest|average|weighted"},
+        metadata={
+            "help": "pipelined: how the overlap of a new chunk with the queue is merged (lerobot's aggregate "
+            "functions)",
+            "choices": ("latest", "average", "weighted"),
+        },
     )
     rtc: bool = field(
         default=False,
         metadata={
             "help": "pipelined: real-time chunking, each chunk conditioned on the actions committed before it "
-            "(refused with sync, and by a policy whose backbone has none)"
+            "(lerobot's RTC; needs --pipelined, and is refused by a policy whose backbone has none)"
         },
     )
     control_fps: float = field(
@@ -98,15 +203,23 @@ class RunConfig:
             "robot would); 0 = unpaced (a dry queue waits for its chunk)"
         },
     )
+    # The connection of every client of the run (clients.connection.Connection: the command's --tls-* / --token).
     tls_ca: str | None = field(
-        default=None, metadata={"help": "CA certificate (PEM): speak TLS to the services"}
+        default=None, metadata={"help": "CA certificate (PEM): speak TLS to the services", **_DERIVED}
     )
-    tls_cert: str | None = field(default=None, metadata={"help": "client certificate (PEM) for mutual TLS"})
-    tls_key: str | None = field(default=None, metadata={"help": "the client certificate's key (PEM)"})
+    tls_cert: str | None = field(
+        default=None, metadata={"help": "client certificate (PEM) for mutual TLS", **_DERIVED}
+    )
+    tls_key: str | None = field(
+        default=None, metadata={"help": "the client certificate's key (PEM)", **_DERIVED}
+    )
     token: str | None = field(
         default=None,
         repr=False,
-        metadata={"help": "bearer token for the services; never written to the report, the cache or a log"},
+        metadata={
+            "help": "bearer token for the services; never written to the report, the cache or a log",
+            **_DERIVED,
+        },
     )
 
     def __post_init__(self) -> None:

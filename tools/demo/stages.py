@@ -82,7 +82,7 @@ class Demo(StageRunner):
                     "--retrieval-library",
                     str(self.path("demos")),
                     # The monitor scores each chunk's z_vis: the retrieval policy then sends it (a vision pass).
-                    *(["--retrieval-vision", "true"] if monitor_bundle else []),
+                    *(["--retrieval-vision"] if monitor_bundle else []),
                 ],
                 **({"gateway": ["--monitor-bundle", monitor_bundle]} if monitor_bundle else {}),
             },
@@ -116,7 +116,7 @@ class Demo(StageRunner):
         c = self.config
         args = [
             "sim",
-            "--suite",
+            "--suites",
             ",".join(suites),
             "--variants",
             ",".join(variants),
@@ -134,7 +134,7 @@ class Demo(StageRunner):
             str(c.workers),
             "--image-size",
             str(self.image_size),
-            "--timeout",
+            "--timeout-s",
             str(c.timeout_s),
             "--gateway",
             stack.target("gateway"),

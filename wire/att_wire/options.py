@@ -12,6 +12,7 @@ may also carry:
 - ``positional``: a positional argument; ``nargs`` (``"?"``, ``"*"``, ``argparse.REMAINDER``) when not the type's.
 - ``parse``: text -> value for one token (``NAME=PATH``, a comma-separated list), a ``ValueError`` naming what is
   wrong; ``format``: value -> that text, for :func:`to_argv` (default ``str``). :func:`comma_list` gives both.
+  With ``nargs`` a tuple's items are tokens of their own, each read by ``parse`` (``--cameras front=0 wrist=2``).
 - ``append``: the option is repeated, one item each time: a ``tuple`` of items, or for a ``dict`` field
   ``key=value`` pairs (``dict[str, list[str]]`` groups the values of a key).
 - ``keys`` and ``key_help``: a ``dict`` field written as one option per key, ``flag`` a pattern such as
@@ -324,6 +325,8 @@ def _help(spec: _Field, default: Any = dataclasses.MISSING) -> str:
     default as the option writes it."""
     text = str(spec.meta.get("help", ""))
     default = spec.default if default is dataclasses.MISSING else default
+    if spec.meta.get("required"):
+        return f"{text} (required)"
     if "default_text" in spec.meta:
         if spec.meta["default_text"] is None:
             return text
@@ -393,6 +396,10 @@ def _is_switch(spec: _Field) -> bool:
 
 
 def _required(spec: _Field, provided: bool) -> bool:
+    """Whether argparse requires the option: not where an old name may stand for it (argparse would not count
+    that one) or where the tool provides the field; :func:`dataclass_from_args` names what is still missing."""
+    if spec.meta.get("aliases") or spec.meta.get("negative_aliases"):
+        return False
     return bool(spec.meta.get("required", spec.default is dataclasses.MISSING and not provided))
 
 
@@ -481,7 +488,7 @@ def _add_option(parser: Any, spec: _Field, provided: bool) -> None:
         "choices": meta.get("choices"),
         "metavar": meta.get("metavar", None if meta.get("choices") else flag.upper().replace("-", "_")),
     }
-    if item is not None and not append and "parse" not in meta:
+    if item is not None and not append and ("parse" not in meta or "nargs" in meta):
         kwargs["nargs"] = meta.get("nargs", "*")
     parser.add_argument(
         f"--{flag}",
@@ -534,7 +541,7 @@ def dataclass_from_args(
     :class:`ConfigError` naming its option; a check of the dataclass itself raises its own ValueError.
     """
     missing: list[str] = []
-    built = _build(cls, vars(args), prefix, dict(values or {}), None, None, missing)
+    built = _build(cls, vars(args), prefix, dict(values or {}), None, missing)
     if missing:
         raise ConfigError(f"the following arguments are required: {', '.join(missing)}")
     return built  # type: ignore[no-any-return]
@@ -546,22 +553,25 @@ def _build(
     prefix: str,
     values: dict[str, Any],
     overrides: Mapping[str, Mapping[str, Any]] | None,
-    group: str | None,
     missing: list[str],
+    defaults: Mapping[str, Any] | None = None,
 ) -> Any:
-    kwargs: dict[str, Any] = {}
+    """``cls`` from the options given, else the tool's ``values``, else the fields' env, else ``defaults`` (a
+    nested field's default instance) and the fields' own defaults; None when a field is missing."""
+    kwargs: dict[str, Any] = dict(defaults or {})
     lacking = len(missing)
-    for spec in _fields(cls, prefix, overrides, group):
+    for spec in _fields(cls, prefix, overrides, None):
         name = spec.field.name
         if spec.nested and not spec.is_option:
             if name in values:
                 kwargs[name] = values[name]
             continue
         if spec.nested:
-            start = values.get(name, spec.default)
-            nested = {} if start is dataclasses.MISSING else _init_values(start)
+            wired = values.get(name, dataclasses.MISSING)
+            start = {} if wired is dataclasses.MISSING else _init_values(wired)
+            default = _init_values(spec.default) if spec.default is not dataclasses.MISSING else {}
             kwargs[name] = _build(
-                spec.tp, given, spec.nested_prefix(), nested, spec.meta.get("fields"), None, missing
+                spec.tp, given, spec.nested_prefix(), start, spec.meta.get("fields"), missing, default
             )
             continue
         value = _given(spec, given) if spec.is_option else dataclasses.MISSING
@@ -573,7 +583,10 @@ def _build(
                 value = _parse_env(spec, text)
         if value is not dataclasses.MISSING:
             kwargs[name] = value
-        elif spec.default is dataclasses.MISSING and spec.field.init:
+        elif spec.field.init and (
+            (spec.is_option and spec.meta.get("required"))
+            or (spec.default is dataclasses.MISSING and name not in kwargs)
+        ):
             missing.append(f"--{spec.flag}" if not spec.meta.get("positional") else spec.dest)
     if len(missing) > lacking:
         return None
@@ -691,7 +704,7 @@ def _write(
             _write(value, nested_default, spec.nested_prefix(), spec.meta.get("fields"), out, positionals)
             continue
         unchanged = getattr(default, spec.field.name) if default is not None else spec.default
-        changed = unchanged is dataclasses.MISSING or unchanged != value
+        changed = unchanged is dataclasses.MISSING or unchanged != value or bool(spec.meta.get("required"))
         if spec.meta.get("positional"):
             positionals.append((spec, value, changed))
         elif "keys" in spec.meta:
@@ -729,17 +742,17 @@ def _option(spec: _Field, value: Any) -> list[str]:
         for one, text in zip(items, texts, strict=True):
             _reads_back(spec, name, one, text, parse)
         return [f"--{name}={text}" for text in texts]
-    if item is None or "parse" in meta:
+    if item is None or ("parse" in meta and "nargs" not in meta):
         text = _format(spec, value)
         parse = meta.get("parse") or _parser_for(scalar, optional, name)
         _reads_back(spec, name, value, text, parse)
         return [f"--{name}={text}"]
     if value is None:
         raise ValueError(f"--{name}: None cannot be written as a list of options")
-    texts = [_text(v) for v in value]
-    if any(t.startswith("-") for t in texts) and item is str:
+    texts = [_format(spec, v) for v in value]
+    if item is str and any(t.startswith("-") for t in texts):
         raise ValueError(f"--{name}: an item of {value!r} would be read as an option")
-    parse_item = _parser_for(item, False, name)
+    parse_item = meta.get("parse") or _parser_for(item, False, name)
     _reads_back(spec, name, value, " ".join(texts), lambda _: type(value)(parse_item(t) for t in texts))
     return [f"--{name}", *texts]
 
