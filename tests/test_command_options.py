@@ -32,6 +32,7 @@ def _commands() -> list[tuple[list[str], Any]]:
     from testing.checkpoints import FixturesOptions
     from tools.bundles import BundlesOptions
     from tools.certs import CertsOptions
+    from tools.demo.config import DemoConfig
     from tools.expert.record import DemosOptions, RecordConfig
     from tools.recalibrate import RecalibrateOptions, RecalibrationSettings
     from tools.stack.cli import ServeCommand, StackCommand
@@ -109,6 +110,34 @@ def _commands() -> list[tuple[list[str], Any]]:
             ),
         ),
         (["robot"], robot),
+        (
+            ["demo"],
+            DemoConfig(
+                suites=("libero_object", "libero_goal"),
+                tasks_per_suite=2,
+                unseen_tasks=0,
+                unseen_suites=("libero_spatial",),
+                init_states=1,
+                seeds=1,
+                variants=("base",),
+                workers=0,
+                image_size=64,
+                max_steps=-1,
+                detector_config="gmm_vision",
+                calibration_seed=1,
+                decision="mlp",
+                alpha=0.3,
+                compare_rules=False,
+                baselines=(),
+                monitor=False,
+                monitor_alpha=0.4,
+                perturb="none",
+                ablate_seeds=1,
+                ablate_fractions=(0.5,),
+                timeout_s=30.0,
+                out="o",
+            ),
+        ),
         (["robot", "report"], RobotReportOptions(store_dir=Path("runs/arm"), out=Path("o"))),
         (
             ["calibrate"],
@@ -349,3 +378,17 @@ def test_att_sim_still_needs_its_suites(capsys: pytest.CaptureFixture[str]) -> N
     assert "help" not in capsys.readouterr().out
     with pytest.raises(Exception, match="the following arguments are required: --suites"):
         sim_cli.sim_command(args)
+
+
+def test_att_demo_reads_its_old_switches_with_a_warning(caplog: pytest.LogCaptureFixture) -> None:
+    from tools.demo.config import DemoConfig
+
+    with caplog.at_level("WARNING", logger="att_wire.options"):
+        config = att_options(["demo", "--compare-rules", "false", "--monitor=no"], DemoConfig)
+    assert not config.compare_rules and not config.monitor
+    assert caplog.messages == [
+        "--compare-rules false is deprecated and goes in the next release: write --no-compare-rules",
+        "--monitor no is deprecated and goes in the next release: write --no-monitor",
+    ]
+    # the rerun command of the index page: what differs from the defaults, the output folder resolved
+    assert DemoConfig(seeds=1, out="o").argv() == ["--seeds=1", "--out=o"]

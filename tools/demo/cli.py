@@ -42,15 +42,15 @@ with e.g. ``--variants base,lan,object,swap,task`` (all LIBERO-PRO variants, ~10
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
-from tools.demo.config import DemoConfig, csv_items, csv_text
+from att_wire.options import OptionParser, add_dataclass_arguments, dataclass_from_args
+from tools.demo.config import DemoConfig
 from tools.demo.page import write_index
 from tools.demo.runner import say
 from tools.demo.stages import Demo
@@ -71,22 +71,6 @@ def run(demo: Demo) -> int:
     return 1 if failed else 0
 
 
-def _arg_type(f: dataclasses.Field[Any]) -> Callable[[str], Any]:
-    default = f.default
-    if isinstance(default, tuple):
-        inner = float if default and isinstance(default[0], float) else str
-        return lambda text: tuple(inner(v) for v in csv_items(text))
-    if isinstance(default, bool):
-        return _flag
-    return type(default)
-
-
-def _flag(text: str) -> bool:
-    if text.lower() not in ("true", "false"):
-        raise argparse.ArgumentTypeError(f"true or false, got {text!r}")
-    return text.lower() == "true"
-
-
 def register(subparsers: Any) -> None:
     """Adds `att demo`."""
     p = subparsers.add_parser(
@@ -95,23 +79,13 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    for f in dataclasses.fields(DemoConfig):
-        default = f.default
-        shown = csv_text(default) if isinstance(default, tuple) else default
-        p.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            dest=f.name,
-            type=_arg_type(f),
-            default=argparse.SUPPRESS,
-            help=f"{f.metadata['help']} (default: {shown if shown != '' else 'see help'})",
-        )
+    add_dataclass_arguments(p, DemoConfig)
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(DemoConfig) if hasattr(args, f.name)}
     try:
-        config = DemoConfig(**values)
+        config = dataclass_from_args(DemoConfig, args)
     except ValueError as exc:
         print(f"att demo: {exc}", file=sys.stderr)
         return 2
@@ -128,7 +102,7 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.demo")
+    parser = OptionParser(prog="python -m tools.demo")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["demo", *(argv if argv is not None else sys.argv[1:])])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

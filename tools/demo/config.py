@@ -1,4 +1,4 @@
-"""What `att demo` runs: DemoConfig, one field per command-line flag."""
+"""What `att demo` runs: DemoConfig, whose fields are the command's options (att_wire.options)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+
+from att_wire.options import comma_list, to_argv
 
 # Steps an episode may run past the longest demonstration (max_steps=-1): objects settle, then nothing moves.
 HOLD_MARGIN_STEPS = 30
@@ -18,9 +19,7 @@ def csv_items(value: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(s.strip() for s in items if s.strip())
 
 
-def csv_text(values: Sequence[Any]) -> str:
-    """A tuple field as it is written on the command line."""
-    return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values)
+_LIST = comma_list()
 
 
 def default_out() -> Path:
@@ -35,7 +34,10 @@ class DemoConfig:
 
     suites: tuple[str, ...] = field(
         default=("libero_object",),
-        metadata={"help": "seen suites: demonstrations recorded, base + LIBERO-PRO variants evaluated"},
+        metadata={
+            "help": "seen suites: demonstrations recorded, base + LIBERO-PRO variants evaluated",
+            **_LIST,
+        },
     )
     tasks_per_suite: int = field(
         default=3, metadata={"help": "first N tasks of every seen suite: demonstrated and evaluated"}
@@ -46,13 +48,17 @@ class DemoConfig:
     )
     unseen_suites: tuple[str, ...] = field(
         default=(),
-        metadata={"help": "whole suites without demonstrations whose first N+K base tasks also go into D"},
+        metadata={
+            "help": "whole suites without demonstrations whose first N+K base tasks also go into D",
+            "default_text": "none",
+            **_LIST,
+        },
     )
     init_states: int = field(default=2, metadata={"help": "episodes (initial states) per task and seed"})
     seeds: int = field(default=3, metadata={"help": "seeds S; seed s visits init states s*N .. s*N+N-1"})
     variants: tuple[str, ...] = field(
         default=("base", "swap"),
-        metadata={"help": "evaluated variants: base and LIBERO-PRO lan, object, swap, task"},
+        metadata={"help": "evaluated variants: base and LIBERO-PRO lan, object, swap, task", **_LIST},
     )
     workers: int = field(default=2, metadata={"help": "parallel environment processes of att sim"})
     image_size: int = field(default=0, metadata={"help": "camera pixels (square); 0: the backbone's size"})
@@ -86,22 +92,23 @@ class DemoConfig:
         default=True,
         metadata={
             "help": "also run Table III's routed episodes with the bundle's other decision rule (sim/<rule>/), "
-            "when it has one: true or false"
+            "when it has one"
         },
     )
     baselines: tuple[str, ...] = field(
         default=("logpzo", "safe_mlp"),
         metadata={
             "help": "Table II baselines calibrated on D's split and evaluated on both test sets beside ours "
-            "(evaluate/NAME/); 'none': no baselines"
+            "(evaluate/NAME/); 'none': no baselines",
+            **comma_list(none="none"),
         },
     )
     monitor: bool = field(
         default=True,
         metadata={
-            "help": "the run-time monitor (issue #16): fit it into bundle-monitor/ (att calibrate --monitor), "
-            "compare start-only routing, monitor-only and both on LIBERO, LIBERO-PRO and the perturbed episodes "
-            "(monitor/), and run the routed episodes through the gateway's monitor (sim_monitor/): true or false"
+            "help": "the run-time monitor: fit it into bundle-monitor/ (att calibrate --monitor), compare "
+            "start-only routing, monitor-only and both on LIBERO, LIBERO-PRO and the perturbed episodes "
+            "(monitor/), and run the routed episodes through the gateway's monitor (sim_monitor/)"
         },
     )
     monitor_alpha: float = field(
@@ -125,11 +132,15 @@ class DemoConfig:
     ablate_fractions: tuple[float, ...] = field(
         default=(0.25, 0.5, 0.75),
         metadata={
-            "help": "att ablate --fractions (of D; D is small here, the paper's 0.1%% would be 0 rows)"
+            "help": "att ablate --fractions (of D; D is small here, the paper's 0.1%% would be 0 rows)",
+            **comma_list(float),
         },
     )
-    timeout_s: float = field(default=120.0, metadata={"help": "deadline of each policy / gateway call"})
-    out: str = field(default="", metadata={"help": "output folder (default $ATT_CACHE_DIR/demo)"})
+    timeout_s: float = field(
+        default=120.0,
+        metadata={"help": "deadline of each policy / gateway call, seconds (att sim --timeout-s)"},
+    )
+    out: str = field(default="", metadata={"help": "output folder", "default_text": "$ATT_CACHE_DIR/demo"})
 
     def __post_init__(self) -> None:
         from clients.sim.libero_env import SUITES, VARIANTS
@@ -209,12 +220,5 @@ class DemoConfig:
         return ",".join(str(i) for i in range(self.init_states * self.seeds))
 
     def argv(self) -> list[str]:
-        """The `att demo` flags that rerun this configuration (the output folder resolved)."""
-        out = []
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            text = csv_text(value) if isinstance(value, tuple) else str(value)
-            if f.name == "out":
-                text = str(self.out_path)
-            out += [f"--{f.name.replace('_', '-')}", text or "''"]
-        return out
+        """The `att demo` options that rerun this configuration (the output folder resolved)."""
+        return to_argv(dataclasses.replace(self, out=str(self.out_path)))
