@@ -236,6 +236,11 @@ def parse_variants(text: str) -> list[str]:
     return variants
 
 
+def _switch(name: str, value: str) -> str:
+    """A service's switch, ``--name`` or ``--no-name``, from this script's true|false."""
+    return f"--{name}" if value == "true" else f"--no-{name}"
+
+
 def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: Path, workers: int) -> int:
     """StartEpisode p50 / p99 of each variant, one fresh stack per variant and round, the variants interleaved
     round by round: on a shared machine the host's speed drifts, so only figures measured this close together
@@ -251,10 +256,8 @@ def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: 
         for variant in args.compare:
             flag = {s: "true" if s in variant.split("+") else "false" for s in VARIANT_SETTINGS}
             gateway_args = [
-                "--speculative-first-chunk",
-                flag["speculative"],
-                "--route-in-process",
-                flag["route-in-process"],
+                _switch("speculative-first-chunk", flag["speculative"]),
+                _switch("route-in-process", flag["route-in-process"]),
                 "--bundle",
                 str(bundle_path),
             ]
@@ -265,7 +268,7 @@ def compare(args: argparse.Namespace, backbone: SyntheticBackbone, bundle_path: 
                     store,
                     args.image_size,
                     gateway_args,
-                    ["--score-in-process", flag["score-in-process"]],
+                    [_switch("score-in-process", flag["score-in-process"])],
                 )
                 client = GatewayClient(stack.targets["gateway"], timeout_s=30)
                 try:
@@ -364,12 +367,12 @@ def main() -> int:
     if args.compare:
         return compare(args, backbone, bundle_path, workers)
     gateway_options: dict = {"route_in_process": args.route_in_process == "true"}
-    gateway_args = ["--route-in-process", args.route_in_process, "--bundle", str(bundle_path)]
+    gateway_args = [_switch("route-in-process", args.route_in_process), "--bundle", str(bundle_path)]
     if args.speculative_first_chunk is not None:
         gateway_options["settings"] = GatewaySettings(
             speculative_first_chunk=args.speculative_first_chunk == "true"
         )
-        gateway_args += ["--speculative-first-chunk", args.speculative_first_chunk]
+        gateway_args += [_switch("speculative-first-chunk", args.speculative_first_chunk)]
     score_in_process = args.score_in_process == "true"
     with tempfile.TemporaryDirectory() as store:
         t0 = time.perf_counter()
@@ -382,7 +385,7 @@ def main() -> int:
                 store,
                 args.image_size,
                 gateway_args,
-                ["--score-in-process", args.score_in_process],
+                [_switch("score-in-process", args.score_in_process)],
             )
         )
         startup = time.perf_counter() - t0
