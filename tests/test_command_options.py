@@ -294,6 +294,19 @@ def test_the_gateway_reads_its_old_spellings_with_a_warning(caplog: pytest.LogCa
     ]
 
 
+def test_the_embedding_service_reads_its_old_chunk_length_with_a_warning(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from services.embedding.server import EmbeddingServiceConfig
+
+    with caplog.at_level("WARNING", logger="att_wire.options"):
+        config = parse_config(EmbeddingServiceConfig, ["--policy-chunk-length", "4", "--serve-policy"])
+    assert config.chunk_length == 4 and config.serve_policy
+    assert caplog.messages == [
+        "--policy-chunk-length is deprecated and goes in the next release: write --chunk-length"
+    ]
+
+
 def test_the_demos_ranges_read_back(tmp_path: Path) -> None:
     from tools.expert.record import int_ranges, ranges_text
 

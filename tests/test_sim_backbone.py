@@ -36,7 +36,7 @@ def test_baseline_episode_with_the_real_smolvla_services(tmp_path: Path) -> None
     config = EmbeddingServiceConfig(
         backbone=BackboneConfig(checkpoint=str(tiny_smolvla_checkpoint(cache))),
         serve_policy=True,
-        policy_chunk_length=CHUNK,
+        chunk_length=CHUNK,
         server=ServerConfig(port=0),
     )
     server = build_embedding_server(config)

@@ -39,8 +39,12 @@ class EmbeddingServiceConfig:
     serve_policy: bool = field(
         default=False, metadata={"help": "also serve att.v1.Policy from the same model (one vision pass)"}
     )
-    policy_chunk_length: int = field(
-        default=0, metadata={"help": "actions per chunk when serving Policy; 0: all"}
+    chunk_length: int = field(
+        default=0,
+        metadata={
+            "help": "actions per chunk when serving Policy, as the policy service's --chunk-length; 0: all",
+            "aliases": ("policy-chunk-length",),
+        },
     )
     batching: BatchingConfig = field(
         default_factory=BatchingConfig,
@@ -55,8 +59,8 @@ class EmbeddingServiceConfig:
     )
 
     def __post_init__(self) -> None:
-        if self.policy_chunk_length < 0:
-            raise ValueError(f"policy_chunk_length: must be >= 0, got {self.policy_chunk_length}")
+        if self.chunk_length < 0:
+            raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
 
 
 def observation_spec(info: BackboneInfo, max_instruction_chars: int, require_state: bool) -> ObservationSpec:
@@ -172,7 +176,7 @@ def build_embedding_server(
     if config.serve_policy:
         policy = embedded_policy(
             backbone,
-            config.policy_chunk_length or None,
+            config.chunk_length or None,
             limits.max_instruction_chars,
             registry,
             config.batching,
