@@ -30,7 +30,7 @@ RULES = PROM_DIR / "rules.yml"
 DASHBOARD = ROOT / "deploy" / "grafana" / "dashboard.json"
 COMPOSE = ROOT / "docker-compose.yml"
 SECURE_COMPOSE = ROOT / "docker-compose.secure.yml"
-INSECURE_FLAG = "--server-allow-insecure-network=true"
+INSECURE_FLAG = "--server-allow-insecure-network"
 PROMTOOL = shutil.which("promtool") or "/usr/bin/promtool"
 PROMETHEUS = shutil.which("prometheus") or "/usr/bin/prometheus"
 DOCKER_COMPOSE = shutil.which("docker-compose") or "/usr/bin/docker-compose"
@@ -242,7 +242,7 @@ def test_compose_service_commands_parse_with_the_services_own_configs() -> None:
     the run-time monitor off by default and on through ATT_MONITOR_BUNDLE / ATT_ON_ALARM."""
     import importlib
 
-    from services.common.config import parse_config
+    from att_wire.options import parse_config
 
     configs = {
         "embedding": ("services.embedding.server", "EmbeddingServiceConfig"),

@@ -195,7 +195,7 @@ def test_single_gpu_serves_policy_from_the_embedding_pods():
     deployments = of_kind(docs, "Deployment")
     assert "policy" not in deployments
     embedding = _containers(deployments["embedding"])[0]
-    assert "--serve-policy=true" in embedding["args"]
+    assert "--serve-policy" in embedding["args"]
     assert embedding["resources"]["limits"]["nvidia.com/gpu"] == 1
     gateway = _containers(deployments["gateway"])[0]["args"]
     assert "--policy-target=dns:///embedding:50052" in gateway  # one pool: first chunks where Embed ran
@@ -211,7 +211,7 @@ def test_gateway_args_parse_with_its_config_and_the_monitor_is_a_configmap_setti
     own config: the run-time monitor is off until ATT_MONITOR_BUNDLE names a bundle."""
     import re
 
-    from services.common.config import parse_config
+    from att_wire.options import parse_config
     from services.gateway.config import GatewayServiceConfig
 
     docs = overlay(name)

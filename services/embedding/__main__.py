@@ -1,8 +1,8 @@
-"""`python -m services.embedding --backbone-checkpoint DIR [--backbone-vlm-dtype bfloat16] [--serve-policy true] ...`"""
+"""`python -m services.embedding --backbone-checkpoint DIR [--backbone-vlm-dtype bfloat16] [--serve-policy] ...`"""
 
 import logging
 
-from services.common.config import parse_config
+from att_wire.options import parse_config
 from services.embedding.server import EmbeddingServiceConfig, serve
 
 if __name__ == "__main__":

@@ -76,7 +76,7 @@ class Gateway:
                 monitor,
                 embedding,
                 settings.on_alarm,
-                actions_per_chunk=settings.monitor_actions_per_chunk,
+                actions_per_chunk=settings.actions_per_chunk,
                 think_timeout_s=settings.route_timeout_s,
                 answer_margin_s=settings.answer_margin_s,
             )

@@ -54,11 +54,12 @@ class GatewaySettings:
             "with Abstain, reason monitor), 'think' (the episode's one Think, re-score, go on or stop), 'log'"
         },
     )
-    monitor_actions_per_chunk: int = field(
+    actions_per_chunk: int = field(
         default=0,
         metadata={
-            "help": "actions the robot executes of each chunk, for the monitor's env-step count and chunk "
-            "disagreement; 0 = the whole chunk"
+            "help": "actions the robot executes of each chunk before it asks for the next (att sim / att robot "
+            "--actions-per-chunk), for the monitor's env-step count and chunk disagreement; 0 = the whole chunk",
+            "aliases": ("monitor-actions-per-chunk",),
         },
     )
     speculative_first_chunk: bool = field(
@@ -102,8 +103,8 @@ class GatewaySettings:
             raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
         if self.on_alarm not in ON_ALARM:
             raise ValueError(f"on_alarm: must be one of {', '.join(ON_ALARM)}, got {self.on_alarm!r}")
-        if self.monitor_actions_per_chunk < 0:
-            raise ValueError(f"monitor_actions_per_chunk: must be >= 0, got {self.monitor_actions_per_chunk}")
+        if self.actions_per_chunk < 0:
+            raise ValueError(f"actions_per_chunk: must be >= 0, got {self.actions_per_chunk}")
         if not 0 <= self.answer_margin_s < self.embed_timeout_s:
             raise ValueError(f"answer_margin_s: must be in [0, embed_timeout_s), got {self.answer_margin_s}")
 
