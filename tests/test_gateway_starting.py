@@ -14,7 +14,7 @@ from detector.constants import Decision
 from services.common.bundles import NoBundle
 from services.common.peers import Deadline, PeerError, PeerFailure
 from services.common.think import ThinkTrace
-from services.common.verdict import RouteTimings, RouteVerdict
+from services.common.verdict import RouteVerdict, StageTimings
 from services.gateway.episodes import EpisodeState
 from services.gateway.errors import DownstreamFailure
 from services.gateway.ports import PolicyChunkRequest, PredictedChunk
@@ -31,7 +31,11 @@ Z_VIS, Z_TEXT = np.ones((1, 4), np.float32), np.full((1, 3), 2.0, np.float32)
 CHUNK = np.zeros((10, 7), np.float32)
 ENRICHED = "pick. Objects: bowl"
 ACT = RouteVerdict(
-    Decision.ACT, Decision.ACT, "in distribution: Act", "b1", timings=RouteTimings(1.0, 2.0, 0.0, 3.0)
+    Decision.ACT,
+    Decision.ACT,
+    "in distribution: Act",
+    "b1",
+    timings=StageTimings(score=1.0, route=2.0, think=0.0, total=3.0),
 )
 ABSTAIN = RouteVerdict(Decision.ABSTAIN, Decision.ABSTAIN, "out of distribution: Abstain", "b1")
 THINK_FIRST = RouteVerdict(
@@ -39,7 +43,7 @@ THINK_FIRST = RouteVerdict(
     Decision.THINK,
     "Think",
     "b1",
-    timings=RouteTimings(1.0, 2.0, 0.0, 3.0),
+    timings=StageTimings(score=1.0, route=2.0, think=0.0, total=3.0),
     observation_needed=True,
 )
 THOUGHT_ACT = RouteVerdict(
@@ -48,7 +52,7 @@ THOUGHT_ACT = RouteVerdict(
     "Think resolved to Act",
     "b1",
     think=ThinkTrace(ran=True, parsed=True, enriched_instruction=ENRICHED, z_text_think=Z_TEXT + 1),
-    timings=RouteTimings(0.0, 4.0, 5.0, 6.0),
+    timings=StageTimings(score=0.0, route=4.0, think=5.0, total=6.0),
 )
 
 
@@ -193,7 +197,7 @@ def test_think_continues_with_the_observation_and_acts_on_the_enriched_instructi
     assert progress.decision is Decision.ACT and progress.initial_decision is Decision.THINK
     assert policy.requests[0].instruction == ENRICHED
     # One verdict for both phases: phase 1's score, both phases' routing and totals.
-    assert progress.verdict.timings == RouteTimings(score=1.0, route=6.0, think=5.0, total=9.0)
+    assert progress.verdict.timings == StageTimings(score=1.0, route=6.0, think=5.0, total=9.0)
     assert (progress.timings.score, progress.timings.route, progress.timings.think) == (1.0, 6.0, 5.0)
     _, policy = _run(Router(THINK_FIRST, THOUGHT_ACT), act_with_enriched_instruction=False)
     assert policy.requests[0].instruction == "pick"

@@ -11,7 +11,7 @@ from detector.constants import Decision
 from services.common.messages import route_verdict_from_proto, route_verdict_to_proto
 from services.common.peers import PeerFailure
 from services.common.think import ThinkTrace
-from services.common.verdict import RouteTimings, RouteVerdict
+from services.common.verdict import RouteVerdict, StageTimings
 
 
 def _full_verdict() -> RouteVerdict:
@@ -38,7 +38,7 @@ def _full_verdict() -> RouteVerdict:
             decision_after=Decision.ABSTAIN,
             z_text_think=np.arange(6, dtype=np.float32).reshape(1, 6),
         ),
-        timings=RouteTimings(score=0.5, route=0.25, think=2.0, total=3.0),
+        timings=StageTimings(score=0.5, route=0.25, think=2.0, total=3.0),
         failure=PeerFailure("think", "unavailable"),
         observation_needed=False,
     )
@@ -88,7 +88,7 @@ def test_an_empty_verdict_keeps_its_nones():
     back = route_verdict_from_proto(route_verdict_to_proto(verdict))
     assert back.decision is None and back.initial_decision is None and back.failure is None
     assert back.score_vector is None and back.probabilities is None and back.think.z_text_think is None
-    assert back.observation_needed and back.timings == RouteTimings()
+    assert back.observation_needed and back.timings == StageTimings()
 
 
 @pytest.mark.parametrize(

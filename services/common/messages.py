@@ -19,7 +19,7 @@ from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
 from services.common.peers import PeerFailure
 from services.common.think import ThinkTrace
-from services.common.verdict import RouteTimings, RouteVerdict
+from services.common.verdict import RouteVerdict, StageTimings
 
 _TO_PROTO = {
     Decision.ACT: tensor_pb2.DECISION_ACT,
@@ -90,8 +90,29 @@ def think_trace_from_proto(message: router_pb2.ThinkTrace, field: str = "think")
     )
 
 
+def timings_to_proto(t: StageTimings) -> tensor_pb2.StageTimings:
+    return tensor_pb2.StageTimings(
+        embed_seconds=t.embed,
+        score_seconds=t.score,
+        route_seconds=t.route,
+        think_seconds=t.think,
+        policy_seconds=t.policy,
+        total_seconds=t.total,
+    )
+
+
+def timings_from_proto(message: tensor_pb2.StageTimings) -> StageTimings:
+    return StageTimings(
+        embed=message.embed_seconds,
+        score=message.score_seconds,
+        route=message.route_seconds,
+        think=message.think_seconds,
+        policy=message.policy_seconds,
+        total=message.total_seconds,
+    )
+
+
 def route_verdict_to_proto(verdict: RouteVerdict) -> router_pb2.RouteResponse:
-    t = verdict.timings
     return router_pb2.RouteResponse(
         decision=decision_to_proto(verdict.decision),
         initial_decision=decision_to_proto(verdict.initial_decision),
@@ -102,9 +123,7 @@ def route_verdict_to_proto(verdict: RouteVerdict) -> router_pb2.RouteResponse:
         detector_names=list(verdict.detector_names),
         think=think_trace_to_proto(verdict.think),
         reason=verdict.reason,
-        timings=tensor_pb2.StageTimings(
-            score_seconds=t.score, route_seconds=t.route, think_seconds=t.think, total_seconds=t.total
-        ),
+        timings=timings_to_proto(verdict.timings),
         bundle_id=verdict.bundle_id,
         failure=verdict.failure.label if verdict.failure is not None else "",
         observation_needed=verdict.observation_needed,
@@ -121,7 +140,6 @@ def _failure_from_proto(text: str) -> PeerFailure | None:
 
 def route_verdict_from_proto(response: router_pb2.RouteResponse) -> RouteVerdict:
     """Raises TensorError (a ValueError naming the field) for a malformed Think trace."""
-    t = response.timings
     return RouteVerdict(
         decision=decision_from_proto(response.decision),
         initial_decision=decision_from_proto(response.initial_decision),
@@ -133,9 +151,7 @@ def route_verdict_from_proto(response: router_pb2.RouteResponse) -> RouteVerdict
         detector_scores=float_vector(response.detector_scores),
         detector_names=tuple(response.detector_names),
         think=think_trace_from_proto(response.think),
-        timings=RouteTimings(
-            score=t.score_seconds, route=t.route_seconds, think=t.think_seconds, total=t.total_seconds
-        ),
+        timings=timings_from_proto(response.timings),
         failure=_failure_from_proto(response.failure),
         observation_needed=response.observation_needed,
     )

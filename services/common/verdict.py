@@ -14,12 +14,15 @@ from services.common.think import ThinkTrace
 
 
 @dataclass
-class RouteTimings:
-    """Seconds per routing stage (0 for a stage that did not run)."""
+class StageTimings:
+    """Seconds per stage of one request (0 for a stage it did not run): a route fills score, route, think and
+    total; the gateway's calls add embed and policy (att.v1.StageTimings)."""
 
+    embed: float = 0.0
     score: float = 0.0
     route: float = 0.0
     think: float = 0.0
+    policy: float = 0.0
     total: float = 0.0
 
 
@@ -38,7 +41,7 @@ class RouteVerdict:
     detector_scores: np.ndarray | None = None
     detector_names: tuple[str, ...] = ()
     think: ThinkTrace = field(default_factory=ThinkTrace)
-    timings: RouteTimings = field(default_factory=RouteTimings)
+    timings: StageTimings = field(default_factory=StageTimings)
     # Set when a failure decided (e.g. scoring unavailable), not the detectors.
     failure: PeerFailure | None = None
     # Phase 1 of a two-phase Route said Think: the router needs the observation (ContinueRoute) to decide.

@@ -20,12 +20,13 @@ from collections.abc import Callable, Mapping
 from att_wire.observation import ObservationSpec, observation_from_proto
 from detector.monitor import StepMonitor
 from services.common.peers import Deadline, PeerError
+from services.common.verdict import StageTimings
 from services.gateway.episodes import Episode, EpisodeState, EpisodeTable
 from services.gateway.errors import EpisodeStateError
 from services.gateway.monitoring import AlarmPolicy
 from services.gateway.ports import EmbeddingPeer, PolicyPeer, RouterPeer, ShadowPeer, WireObservation
 from services.gateway.recording import EpisodeRecorder
-from services.gateway.results import EndResult, StageTimings, StartResult, StepResult
+from services.gateway.results import EndResult, StartResult, StepResult
 from services.gateway.settings import GatewaySettings
 from services.gateway.starting import (
     StartPipeline,

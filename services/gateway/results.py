@@ -8,20 +8,8 @@ import numpy as np
 
 from detector.constants import Decision
 from services.common.peers import PeerFailure
-from services.common.verdict import RouteVerdict
+from services.common.verdict import RouteVerdict, StageTimings
 from services.gateway.monitoring import MonitorVerdict
-
-
-@dataclass
-class StageTimings:
-    """Seconds per stage of one request (0 for a stage it did not run)."""
-
-    embed: float = 0.0
-    score: float = 0.0
-    route: float = 0.0
-    think: float = 0.0
-    policy: float = 0.0
-    total: float = 0.0
 
 
 @dataclass

@@ -14,10 +14,11 @@ from att_wire.tensors import to_proto
 from detector.constants import Decision
 from services.common.bundles import BundleMismatch, BundleMissing, NoBundle
 from services.common.errors import handle_errors
-from services.common.messages import decision_to_proto, floats, think_trace_to_proto
+from services.common.messages import decision_to_proto, floats, think_trace_to_proto, timings_to_proto
 from services.common.peers import Deadline, failure_labels
 from services.common.security import client_of, current_caller
 from services.common.server import LATENCY_BUCKETS_S
+from services.common.verdict import StageTimings
 from services.gateway.core import Gateway
 from services.gateway.errors import (
     DownstreamFailure,
@@ -28,7 +29,7 @@ from services.gateway.errors import (
     TooManyEpisodes,
 )
 from services.gateway.monitoring import MonitorVerdict
-from services.gateway.results import StageTimings, StartResult
+from services.gateway.results import StartResult
 
 STAGES = ("embed", "score", "route", "think", "policy", "total")
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
@@ -54,17 +55,6 @@ MONITOR_SCORE_BUCKETS = (-2.0, -1.0, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0
 THINK_RESOLUTIONS = (Decision.ACT, Decision.ABSTAIN)
 SPECULATION_RESULTS = ("used", "discarded")
 FAILSAFE_PEERS = ("embedding", "router", "policy", "scoring", "think")
-
-
-def timings_to_proto(t: StageTimings) -> tensor_pb2.StageTimings:
-    return tensor_pb2.StageTimings(
-        embed_seconds=t.embed,
-        score_seconds=t.score,
-        route_seconds=t.route,
-        think_seconds=t.think,
-        policy_seconds=t.policy,
-        total_seconds=t.total,
-    )
 
 
 def start_result_to_proto(result: StartResult) -> gateway_pb2.StartEpisodeResponse:

@@ -23,7 +23,7 @@ from att_wire.observation import DecodedObservation
 from detector.constants import Decision
 from services.common.bundles import NoBundle, is_no_bundle
 from services.common.peers import Deadline, PeerError, PeerFailure
-from services.common.verdict import RouteVerdict
+from services.common.verdict import RouteVerdict, StageTimings
 from services.gateway.episodes import Episode, EpisodeState
 from services.gateway.errors import DownstreamFailure
 from services.gateway.ports import (
@@ -37,7 +37,7 @@ from services.gateway.ports import (
     WireObservation,
     check_chunk,
 )
-from services.gateway.results import StageTimings, StartResult
+from services.gateway.results import StartResult
 from services.gateway.settings import GatewaySettings
 
 logger = logging.getLogger(__name__)

@@ -13,11 +13,12 @@ import numpy as np
 from att_wire.observation import DecodedObservation
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError
+from services.common.verdict import StageTimings
 from services.gateway.episodes import Episode, EpisodeState
 from services.gateway.errors import EpisodeStateError, PolicyFailure, RTCUnavailable, StepInFlight
 from services.gateway.monitoring import AlarmPolicy, MonitorVerdict
 from services.gateway.ports import PolicyChunkRequest, PolicyPeer, WireObservation, check_chunk
-from services.gateway.results import StageTimings, StepResult
+from services.gateway.results import StepResult
 from services.gateway.settings import GatewaySettings
 
 logger = logging.getLogger(__name__)

@@ -22,7 +22,7 @@ import numpy as np
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError, PeerFailure
 from services.common.think import ThinkTrace
-from services.common.verdict import RouteTimings, RouteVerdict
+from services.common.verdict import RouteVerdict, StageTimings
 from services.scoring.core import BundleHolder, Scorer, ScoreResult
 
 logger = logging.getLogger(__name__)
@@ -228,7 +228,7 @@ class Router:
         start = time.perf_counter()
         bundle = loaded.bundle
         bundle_id = str(bundle.bundle_id)
-        timings = RouteTimings()
+        timings = StageTimings()
 
         def done(result: RouteVerdict) -> RouteVerdict:
             timings.total = time.perf_counter() - start
@@ -296,7 +296,7 @@ class Router:
         if pending is None:
             raise NoThinkPending(f"episode_id: no Think is waiting for episode {episode_id!r}")
         start = time.perf_counter()
-        timings = RouteTimings()
+        timings = StageTimings()
         result = self._think(
             episode_id,
             observation,
@@ -321,7 +321,7 @@ class Router:
         base: dict[str, Any],
         p: np.ndarray,
         deadline: Deadline,
-        timings: RouteTimings,
+        timings: StageTimings,
     ) -> RouteVerdict:
         """Think (paper Sec. III-C): a transitional state, resolved here, once."""
         trace = ThinkTrace(ran=True, score_vector_before=base["score_vector"], probabilities_before=p)
