@@ -123,9 +123,8 @@ class StartPipeline:
                 self._shadow(request, progress, progress.verdict)
             if progress.decision is Decision.ACT:
                 self._first_chunk(request, progress)
-            if (
-                progress.speculative is not None
-            ):  # no Act: the chunk never leaves; release what the policy kept
+            # No Act: the chunk never leaves; release what the policy kept.
+            if progress.speculative is not None:
                 progress.speculative.discard(self.settings.reset_timeout_s)
         except BaseException:
             if speculative is not None:
