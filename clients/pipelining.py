@@ -1,4 +1,4 @@
-"""Pipelined chunk execution (issue #18): the robot never waits for the next chunk.
+"""Pipelined chunk execution: the robot never waits for the next chunk.
 
 The client keeps an :class:`ActionQueue` of actions by timestep (timestep = actions executed since the episode
 began; StartEpisode's observation is timestep 0, and a chunk asked at timestep ``t`` holds the actions for

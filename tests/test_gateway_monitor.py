@@ -1,4 +1,4 @@
-"""The gateway's run-time monitor (issue #16) through the real gateway: stop / think / log, on in-process
+"""The gateway's run-time monitor through the real gateway: stop / think / log, on in-process
 servers on port 0 with the synthetic services; and the shared vision pass that gives the monitor its z_vis."""
 
 # ruff: noqa: F811  (pytest fixtures imported from test_gateway)

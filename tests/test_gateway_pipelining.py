@@ -1,5 +1,5 @@
 # ruff: noqa: F811  (the world fixture imported from test_gateway)
-"""Pipelined Step on the gateway (issue #18): timesteps on the wire, one Step in flight per episode, chunks of
+"""Pipelined Step on the gateway: timesteps on the wire, one Step in flight per episode, chunks of
 different episodes never mixed. Real gateway, scoring and router servers on loopback, synthetic peers."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The clients on a run-time monitor stop (issue #16): the robot holds, the sim records it, Table III counts it."""
+"""The clients on a run-time monitor stop: the robot holds, the sim records it, Table III counts it."""
 
 from __future__ import annotations
 

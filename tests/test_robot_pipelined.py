@@ -1,4 +1,4 @@
-"""The robot client's pipelined loop (issue #18) against the fake SO-101 arm and a scripted gateway on a real
+"""The robot client's pipelined loop against the fake SO-101 arm and a scripted gateway on a real
 gRPC server (loopback, port 0): the next chunk is asked in the background with the observation's timestep; a
 gateway stall mid-chunk leaves the arm holding once the queue runs dry, and the late chunk's actions for
 timesteps already executed are dropped, never replayed. Control ticks run on a fake clock."""

@@ -1,5 +1,5 @@
 # ruff: noqa: F811  (pytest fixtures imported from backbone_fixtures)
-"""Real-time chunking (issue #18 item 3) on the tiny random SmolVLA: lerobot's RTC conditions a chunk on the
+"""Real-time chunking on the tiny random SmolVLA: lerobot's RTC conditions a chunk on the
 committed-but-unexecuted actions of the previous one, per row of a batched forward pass, and the policy service
 takes them on the wire (PredictChunkRequest.rtc_prefix / rtc_inference_delay).
 

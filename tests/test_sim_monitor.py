@@ -1,4 +1,4 @@
-"""A perturbed LIBERO episode end to end (issue #16), in the small CI setting: the real env with
+"""A perturbed LIBERO episode end to end, in the small CI setting: the real env with
 ``--perturb``, the real gateway with a run-time monitor, the synthetic embedding and policy peers, rollout
 collection with the per-step arrays.
 

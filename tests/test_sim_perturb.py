@@ -1,4 +1,4 @@
-"""att sim --perturb (issue #16): scene changes mid-episode through the simulator's state."""
+"""att sim --perturb: scene changes mid-episode through the simulator's state."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A pipelined LIBERO episode through the real gateway, router and scoring services (issue #18): the next chunk
+"""A pipelined LIBERO episode through the real gateway, router and scoring services: the next chunk
 is asked in the background at the chunk threshold, with the observation's timestep; the small CI setting of
 tests/test_sim_stack.py (64 px, synthetic embedding and policy peers with 4-action chunks)."""
 

@@ -61,7 +61,7 @@ ACTION_DIM = 7
 NOOP_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0], dtype=np.float64)
 
 
-# --perturb (issue #16): a scene change at a given env step, through the simulator's state.
+# --perturb: a scene change at a given env step, through the simulator's state.
 PERTURB_KINDS = ("move", "remove")
 MAX_MOVE_M = 0.5  # a move larger than this is a typo, not a perturbation of the scene
 REMOVE_OFFSET_M = 20.0  # "remove" puts the object this far off along x (off the table, out of every camera)
