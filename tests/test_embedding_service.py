@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
 
+from att_wire.frames import FrameEncoding
 from att_wire.observation import observation_to_proto
 from att_wire.pb import embedding_pb2, embedding_pb2_grpc, tensor_pb2
 from att_wire.tensors import from_proto, to_proto
@@ -65,7 +66,7 @@ def test_embed_matches_the_backbone(stub, tiny_backbone):
 
 def test_embed_accepts_jpeg_images(stub):
     obs = make_observation(3)
-    response = stub.Embed(embedding_pb2.EmbedRequest(observations=[_proto(obs, jpeg_quality=90)]), timeout=60)
+    response = stub.Embed(embedding_pb2.EmbedRequest(observations=[_proto(obs, encoding=FrameEncoding("jpeg", 90))]), timeout=60)
     assert from_proto(response.z_vis, "z_vis").shape == (1, 32)
 
 

@@ -273,7 +273,7 @@ def test_bad_inputs_each_get_their_status(routed, world):
     cases = [
         (wrong_cameras, "observation.images", "missing"),
         (extra_camera, "observation.images", "unexpected"),
-        (wrong_shape, "observation.images['wrist_image'].raw", "shape"),
+        (wrong_shape, "observation.images['wrist_image'].raw", "expected 32x32"),
         (wrong_dtype, "observation.images['image'].raw", "dtype"),
         (short_bytes, "observation.images['image'].raw", "bytes"),
         (nan_state, "observation.state", "NaN"),

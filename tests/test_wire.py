@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from att_wire.frames import FrameEncoding
 from att_wire.observation import (
     ObservationSpec,
     observation_dict_to_proto,
@@ -82,7 +83,7 @@ def test_observation_round_trip_raw_and_jpeg():
     np.testing.assert_array_equal(decoded.images["image"], np.full((8, 6, 3), 7, np.uint8))
     np.testing.assert_array_equal(decoded.state, np.arange(8, dtype=np.float32))
     assert decoded.instruction == "put the bowl on the plate"
-    jpeg = observation_from_proto(observation_dict_to_proto(_obs(), jpeg_quality=95), SPEC)
+    jpeg = observation_from_proto(observation_dict_to_proto(_obs(), encoding=FrameEncoding("jpeg", 95)), SPEC)
     assert jpeg.images["image"].shape == (8, 6, 3)
     assert np.abs(jpeg.images["image"].astype(int) - 7).max() <= 3
 
@@ -99,7 +100,7 @@ def test_observation_round_trip_raw_and_jpeg():
         (
             lambda m: to_proto(np.zeros((8, 5, 3), np.uint8), out=m.images["image"].raw),
             r"observation\.images\['image'\]\.raw",
-            "expected shape",
+            "expected 8x6, got 8x5",
         ),
         (
             lambda m: to_proto(np.zeros((8, 6, 3), np.float32), out=m.images["image"].raw),
@@ -109,12 +110,12 @@ def test_observation_round_trip_raw_and_jpeg():
         (
             lambda m: setattr(m.images["image"].raw, "data", b"\x00" * 10),
             r"observation\.images\['image'\]\.raw",
-            "needs 144 bytes, got 10",
+            "has 10 bytes, shape \\[8, 6, 3\\] needs 144",
         ),
         (
             lambda m: setattr(m.images["image"], "jpeg", b"not a jpeg"),
             r"observation\.images\['image'\]\.jpeg",
-            "not a decodable JPEG",
+            "not a JPEG",
         ),
         (
             lambda m: to_proto(np.array([np.nan] * 8, np.float32), out=m.state),

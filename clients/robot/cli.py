@@ -25,6 +25,7 @@ import numpy as np
 from lerobot.robots.robot import Robot
 
 from att_wire.client import GatewayClient, PolicyClient
+from att_wire.frames import FrameEncoding
 from att_wire.options import ConfigError, add_dataclass_arguments, dataclass_from_args
 from clients.connection import SECURITY_GROUP, Connection
 from clients.robot.config import ControlLoopConfig, So101HardwareConfig, make_so101_robot
@@ -176,12 +177,12 @@ class DeadlineGateway:
         target: str,
         start_timeout_s: float,
         step_timeout_s: float,
-        jpeg_quality: int | None = None,
+        encoding: FrameEncoding | None = None,
         connection: Connection | None = None,
     ) -> None:
         security = (connection or Connection()).security
-        self._start = GatewayClient(target, timeout_s=start_timeout_s, jpeg_quality=jpeg_quality, **security)
-        self._step = GatewayClient(target, timeout_s=step_timeout_s, jpeg_quality=jpeg_quality, **security)
+        self._start = GatewayClient(target, timeout_s=start_timeout_s, encoding=encoding, **security)
+        self._step = GatewayClient(target, timeout_s=step_timeout_s, encoding=encoding, **security)
 
     def backbone_info(self) -> dict[str, Any]:
         return self._start.backbone_info()
@@ -326,7 +327,9 @@ def run(
             config.gateway,
             config.start_timeout_s,
             config.step_timeout_s,
-            config.jpeg_quality,
+            None
+            if config.jpeg_quality is None
+            else FrameEncoding("jpeg", config.jpeg_quality, resize_at_client=False),
             config.connection,
         )
     )

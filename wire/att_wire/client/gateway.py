@@ -16,6 +16,7 @@ from att_wire.client._base import (
     think_trace_dict,
     timings_dict,
 )
+from att_wire.frames import FrameEncoding
 from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import from_proto
@@ -119,7 +120,7 @@ def monitor_dict(m: gateway_pb2.MonitorVerdict) -> dict[str, Any]:
 
 
 class GatewayClient(ServiceClient):
-    """The episode API. ``jpeg_quality`` sends camera frames as JPEG (needs Pillow) instead of raw bytes.
+    """The episode API. ``encoding`` says how camera frames travel (att_wire.frames.FrameEncoding; raw when None).
     ``tls_ca``, ``tls_cert``, ``tls_key`` and ``token`` (ChannelSecurity) as for every client."""
 
     def __init__(
@@ -127,19 +128,19 @@ class GatewayClient(ServiceClient):
         target: str,
         *,
         timeout_s: float = 30.0,
-        jpeg_quality: int | None = None,
+        encoding: FrameEncoding | None = None,
         max_message_bytes: int = 16 * MiB,
         **security: Unpack[ChannelSecurity],
     ):
         super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes, **security)
-        self.jpeg_quality = jpeg_quality
+        self.encoding = encoding
         self.stub = gateway_pb2_grpc.GatewayStub(self.channel)
 
     def start_episode(
         self, observation: Mapping[str, Any], tags: Mapping[str, str] | None = None
     ) -> EpisodeStart:
         request = gateway_pb2.StartEpisodeRequest(
-            observation=observation_dict_to_proto(observation, jpeg_quality=self.jpeg_quality),
+            observation=observation_dict_to_proto(observation, encoding=self.encoding),
             tags=dict(tags or {}),
         )
         return episode_start_from_proto(self.stub.StartEpisode(request, timeout=self.timeout_s))
@@ -148,7 +149,7 @@ class GatewayClient(ServiceClient):
         """The next action chunk, float32 (T, action_dim); MonitorStopped when the gateway's monitor stopped it."""
         request = gateway_pb2.StepRequest(
             episode_id=episode_id,
-            observation=observation_dict_to_proto(observation, jpeg_quality=self.jpeg_quality),
+            observation=observation_dict_to_proto(observation, encoding=self.encoding),
         )
         return _step_actions(episode_id, self.stub.Step(request, timeout=self.timeout_s))
 
@@ -167,7 +168,7 @@ class GatewayClient(ServiceClient):
         the policy cannot)."""
         request = gateway_pb2.StepRequest(
             episode_id=episode_id,
-            observation=observation_dict_to_proto(observation, jpeg_quality=self.jpeg_quality),
+            observation=observation_dict_to_proto(observation, encoding=self.encoding),
             timestep=timestep,
             rtc=rtc,
             inference_delay_steps=inference_delay_steps,
