@@ -66,7 +66,9 @@ def test_embed_matches_the_backbone(stub, tiny_backbone):
 
 def test_embed_accepts_jpeg_images(stub):
     obs = make_observation(3)
-    response = stub.Embed(embedding_pb2.EmbedRequest(observations=[_proto(obs, encoding=FrameEncoding("jpeg", 90))]), timeout=60)
+    response = stub.Embed(
+        embedding_pb2.EmbedRequest(observations=[_proto(obs, encoding=FrameEncoding("jpeg", 90))]), timeout=60
+    )
     assert from_proto(response.z_vis, "z_vis").shape == (1, 32)
 
 
