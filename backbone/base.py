@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from att_wire.frames import EncoderInput, resize_frame
 from backbone.chunks import (
     ChunkCapabilities,
     ChunkRequest,
@@ -127,6 +128,8 @@ class BackboneInfo:
     image_width: int
     chunk_size: int
     vlm_dtype: str
+    # Per camera, the size the policy resizes (aspect kept) and pads each frame to for its vision encoder.
+    camera_inputs: tuple[EncoderInput, ...] = ()
 
 
 def observation_digest(observation: DecodedObservation) -> str:
@@ -210,6 +213,12 @@ class Backbone:
             rtc_refusal=f"backbone {self.kind!r} has no real-time chunking here (it is wired for SmolVLA only)",
         )
         self._install_vision_hook()
+        encoder = self._encoder_input()
+        self.encoder_inputs = (
+            {}
+            if encoder is None
+            else {camera: EncoderInput(camera, encoder[0], encoder[1], encoder[2]) for camera in self.cameras}
+        )
         self.info = BackboneInfo(
             backbone_id=_backbone_id(self.kind, config.checkpoint),
             kind=self.kind,
@@ -222,9 +231,15 @@ class Backbone:
             image_width=self.image_hw[1],
             chunk_size=self.chunk_size,
             vlm_dtype=config.vlm_dtype,
+            camera_inputs=tuple(self.encoder_inputs.values()),
         )
 
     # --- per-architecture hooks -------------------------------------------------------------------
+    def _encoder_input(self) -> tuple[int, int, str] | None:
+        """(height, width, padding) every frame is resized and padded to before the vision encoder, or None
+        when the policy feeds frames as they come."""
+        raise NotImplementedError
+
     def _vision_dim(self) -> int:
         raise NotImplementedError
 
@@ -284,7 +299,14 @@ class Backbone:
                 raise ValueError(
                     f"observation.images[{camera!r}]: must be HxWx3 uint8, got {img.dtype} {img.shape}"
                 )
-            # One pass from the wire's read-only uint8 view to a float32 array torch may own (no uint8 copy first).
+            # Shrunk in uint8 to the size the policy's own resize_with_pad would give (the same resize as a
+            # client's, so a frame resized at the robot and one resized here agree); the policy's interpolate to
+            # that size is then the identity and it only pads. Floats are made of the small frame only.
+            entry = self.encoder_inputs.get(camera)
+            fitted = entry.client_size(img.shape[0], img.shape[1]) if entry is not None else None
+            if fitted is not None:
+                img = resize_frame(img, fitted)
+            # One pass from the uint8 frame (a read-only view of the wire) to a float32 array torch may own.
             frame[key] = torch.from_numpy(img.astype(np.float32)).permute(2, 0, 1).div_(255.0)
         if self.state_dim:
             if observation.state is None and require_state:

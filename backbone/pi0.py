@@ -118,6 +118,11 @@ class Pi0Backbone(Backbone):
     def _paligemma(self) -> Any:
         return self._pwe.paligemma
 
+    def _encoder_input(self) -> tuple[int, int, str] | None:
+        # resize_with_pad_torch(img, *image_resolution): (height, width), padded on both sides equally.
+        height, width = self.policy.config.image_resolution
+        return int(height), int(width), "center"
+
     def _vision_dim(self) -> int:
         return int(self._paligemma.config.vision_config.hidden_size)
 

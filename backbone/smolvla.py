@@ -73,6 +73,12 @@ class SmolVLABackbone(Backbone):
     def _vlm(self) -> Any:
         return self.policy.model.vlm_with_expert
 
+    def _encoder_input(self) -> tuple[int, int, str] | None:
+        size = self.policy.config.resize_imgs_with_padding
+        # lerobot stores it as (width, height) and calls resize_with_pad(img, size[1], size[0]): the frame ends
+        # at the bottom right, zeros padded on the top and left.
+        return None if size is None else (int(size[1]), int(size[0]), "top_left")
+
     def _vision_dim(self) -> int:
         return int(self._vlm.config.vision_config.hidden_size)
 

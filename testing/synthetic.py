@@ -21,6 +21,7 @@ from typing import Any
 import grpc
 import numpy as np
 
+from att_wire.frames import EncoderInput, encoder_input_to_proto
 from att_wire.observation import ObservationSpec, observation_from_proto
 from att_wire.pb import (
     embedding_pb2,
@@ -50,6 +51,8 @@ class SyntheticBackbone:
     action_dim: int = 7
     chunk_length: int = 10
     backbone_id: str = SYNTHETIC_BACKBONE
+    # Per camera, the encoder input a client may resize to (none by default: frames travel at image_shape).
+    camera_inputs: tuple[EncoderInput, ...] = ()
     # instruction -> (z_vis (Dv,), z_text (Dt,)); other instructions get seeded pseudo-random embeddings.
     embeddings: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     # instruction -> (enriched instruction, z_text of it (Dt,)); other instructions: Think does not parse.
@@ -73,11 +76,15 @@ class SyntheticBackbone:
     @property
     def spec(self) -> ObservationSpec:
         return ObservationSpec(
-            cameras=self.cameras, image_shape=self.image_shape, state_dim=self.state_dim, require_state=True
+            cameras=self.cameras,
+            image_shape=self.image_shape,
+            encoder_inputs=self.camera_inputs,
+            state_dim=self.state_dim,
+            require_state=True,
         )
 
     def info(self) -> tensor_pb2.BackboneInfo:
-        return tensor_pb2.BackboneInfo(
+        info = tensor_pb2.BackboneInfo(
             backbone_id=self.backbone_id,
             vision_dim=self.vision_dim,
             text_dim=self.text_dim,
@@ -87,6 +94,9 @@ class SyntheticBackbone:
             image_height=self.image_shape[0],
             image_width=self.image_shape[1],
         )
+        for entry in self.camera_inputs:
+            encoder_input_to_proto(entry, info.camera_inputs.add())
+        return info
 
     def embedding_of(self, instruction: str) -> tuple[np.ndarray, np.ndarray]:
         if instruction in self.embeddings:

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from att_wire.observation import DecodedObservation
+from att_wire.observation import CheckedObservation
 from att_wire.pb import tensor_pb2
 from detector.constants import Decision
 from services.common.bundles import NoBundle
@@ -162,8 +162,8 @@ class Shadow:
 
 
 def _request(instruction: str = "pick") -> StartRequest:
-    decoded = DecodedObservation(images={}, state=None, instruction=instruction)
-    return StartRequest("ep-1", OBSERVATION, decoded, {}, Deadline(None), started=0.0, owner="robot")
+    checked = CheckedObservation(frames={}, state=None, instruction=instruction)
+    return StartRequest("ep-1", OBSERVATION, checked, {}, Deadline(None), started=0.0, owner="robot")
 
 
 def _run(

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from att_wire.observation import DecodedObservation
+from att_wire.observation import CheckedObservation
 from att_wire.pb import tensor_pb2
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError
@@ -77,8 +77,8 @@ def _runner(policy: Policy, alarms: Alarms | None = None) -> StepRunner:
 
 
 def _step(runner: StepRunner, episode: Episode, instruction: str = "pick", **options):  # type: ignore[no-untyped-def]
-    decoded = DecodedObservation(images={}, state=None, instruction=instruction)
-    return runner.step(episode, OBSERVATION, decoded, Deadline(None), **options)
+    checked = CheckedObservation(frames={}, state=None, instruction=instruction)
+    return runner.step(episode, OBSERVATION, checked, Deadline(None), **options)
 
 
 def test_a_step_asks_the_episodes_instruction_and_hands_the_chunk_out():

@@ -14,6 +14,8 @@ from typing import Protocol
 
 import numpy as np
 
+from att_wire.frames import EncoderInput, encoder_input_to_proto
+from att_wire.observation import ObservationSpec
 from att_wire.pb import router_pb2, tensor_pb2
 from att_wire.tensors import from_proto, to_proto
 from detector.constants import Decision
@@ -184,9 +186,12 @@ class DescribesBackbone(Protocol):
     @property
     def image_width(self) -> int: ...
 
+    @property
+    def camera_inputs(self) -> Sequence[EncoderInput]: ...
+
 
 def backbone_info_to_proto(info: DescribesBackbone) -> tensor_pb2.BackboneInfo:
-    return tensor_pb2.BackboneInfo(
+    msg = tensor_pb2.BackboneInfo(
         backbone_id=info.backbone_id,
         vision_dim=info.vision_dim,
         text_dim=info.text_dim,
@@ -195,4 +200,22 @@ def backbone_info_to_proto(info: DescribesBackbone) -> tensor_pb2.BackboneInfo:
         action_dim=info.action_dim,
         image_height=info.image_height,
         image_width=info.image_width,
+    )
+    for entry in info.camera_inputs:
+        encoder_input_to_proto(entry, msg.camera_inputs.add())
+    return msg
+
+
+def observation_spec(
+    info: DescribesBackbone, max_instruction_chars: int, require_state: bool
+) -> ObservationSpec:
+    """What a service using the backbone's pixels accepts: its cameras at their size, or resized at the client to
+    their encoder input; the state where ``require_state`` and the backbone has one."""
+    return ObservationSpec(
+        cameras=tuple(info.cameras),
+        image_shape=(info.image_height, info.image_width) if info.image_height else None,
+        encoder_inputs=tuple(info.camera_inputs),
+        state_dim=info.state_dim or None,
+        require_state=require_state and info.state_dim > 0,
+        max_instruction_chars=max_instruction_chars,
     )

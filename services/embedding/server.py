@@ -12,14 +12,14 @@ from dataclasses import dataclass, field
 import grpc
 from prometheus_client import CollectorRegistry, Counter
 
-from att_wire.observation import ObservationSpec, observation_from_proto
 from att_wire.pb import embedding_pb2, embedding_pb2_grpc, policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
 from att_wire.tensors import to_proto
-from backbone import Backbone, BackboneConfig, BackboneInfo, load_backbone
+from backbone import Backbone, BackboneConfig, load_backbone
 from services.common.batching import BATCHING_SERVER_WORKERS, BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
-from services.common.messages import backbone_info_to_proto
+from services.common.messages import backbone_info_to_proto, observation_spec
+from services.common.observations import ObservationMetrics
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.embedding.core import EmbeddingCore, EmbeddingLimits, LimitExceeded
 
@@ -63,21 +63,13 @@ class EmbeddingServiceConfig:
             raise ValueError(f"chunk_length: must be >= 0, got {self.chunk_length}")
 
 
-def observation_spec(info: BackboneInfo, max_instruction_chars: int, require_state: bool) -> ObservationSpec:
-    return ObservationSpec(
-        cameras=info.cameras,
-        image_shape=(info.image_height, info.image_width) if info.image_height else None,
-        state_dim=info.state_dim or None,
-        require_state=require_state and info.state_dim > 0,
-        max_instruction_chars=max_instruction_chars,
-    )
-
-
 class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
     def __init__(self, core: EmbeddingCore, max_instruction_chars: int, registry: CollectorRegistry):
         self.core = core
         self.info = core.backbone.info
         self.spec = observation_spec(self.info, max_instruction_chars, require_state=False)
+        self.observation_metrics = ObservationMetrics(registry)  # shared with a policy served beside it
+        self.frames = self.observation_metrics.of("embedding")
         self.embedded = Counter(
             "att_embedded_observations_total", "Observations embedded.", registry=registry
         )
@@ -93,7 +85,7 @@ class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
     ) -> embedding_pb2.EmbedResponse:
         self.core.check_batch("observations", len(request.observations))
         observations = [
-            observation_from_proto(msg, self.spec, field=f"observations[{i}]")
+            self.frames.decoded(msg, self.spec, field=f"observations[{i}]")
             for i, msg in enumerate(request.observations)
         ]
         result = self.core.embed(observations, list(request.episode_ids), context.time_remaining())
@@ -118,7 +110,7 @@ class EmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
     ) -> embedding_pb2.ThinkResponse:
         if not request.HasField("observation"):
             raise ValueError("observation: is required")
-        observation = observation_from_proto(request.observation, self.spec, field="observation")
+        observation = self.frames.decoded(request.observation, self.spec, field="observation")
         result = self.core.think(observation, int(request.max_new_tokens))
         self.thinks.labels("parsed" if result.parsed else "unparsed").inc()
         response = embedding_pb2.ThinkResponse(
@@ -180,6 +172,7 @@ def build_embedding_server(
             limits.max_instruction_chars,
             registry,
             config.batching,
+            servicer.observation_metrics,
         )
         names.append(POLICY_SERVICE_NAME)
 

@@ -17,7 +17,7 @@ import logging
 import time
 from collections.abc import Callable, Mapping
 
-from att_wire.observation import ObservationSpec, observation_from_proto
+from att_wire.observation import ObservationSpec, check_observation
 from detector.monitor import StepMonitor
 from services.common.peers import Deadline, PeerError
 from services.common.verdict import StageTimings
@@ -118,11 +118,12 @@ class Gateway:
     ) -> StartResult:
         """Opens an episode for ``owner`` (the caller, for --max-open-episodes-per-token)."""
         started = time.perf_counter()
-        decoded = observation_from_proto(observation, self.spec, field="observation")
+        # Headers only: the gateway reads the instruction and forwards the frames as they came (never decoded).
+        checked = check_observation(observation, self.spec, field="observation")
         tags = check_tags(tags)
         episode_id = self.table.admit(owner)
         try:
-            request = StartRequest(episode_id, observation, decoded, tags, deadline, started, owner)
+            request = StartRequest(episode_id, observation, checked, tags, deadline, started, owner)
             return self._open(request, self.starting.run(request))
         except BaseException:
             self.table.withdraw(owner)
@@ -158,11 +159,11 @@ class Gateway:
         started = time.perf_counter()
         check_step_request(timestep, rtc, inference_delay_steps)
         ep = self.table.lookup(episode_id, owner)
-        decoded = observation_from_proto(observation, self.spec, field="observation")
+        checked = check_observation(observation, self.spec, field="observation")
         return self.steps.step(
             ep,
             observation,
-            decoded,
+            checked,
             deadline,
             timestep=timestep,
             rtc=rtc,

@@ -15,6 +15,7 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from att_wire.frames import encoder_inputs_from_proto
 from att_wire.observation import ObservationSpec
 from att_wire.pb import (
     embedding_pb2,
@@ -360,7 +361,8 @@ def policy_shares_embedding(
 def observation_spec(
     embedding: tensor_pb2.BackboneInfo, policy: tensor_pb2.BackboneInfo, max_chars: int
 ) -> ObservationSpec:
-    """What the gateway accepts: the cameras, image size and state the backbone services need."""
+    """What the gateway accepts: the cameras, image size and state the backbone services need, and frames resized
+    at the client to a camera's encoder input where every service that fixes the image size accepts that."""
     cams_e, cams_p = tuple(sorted(embedding.cameras)), tuple(sorted(policy.cameras))
     if cams_e and cams_p and cams_e != cams_p:
         raise RuntimeError(
@@ -371,9 +373,17 @@ def observation_spec(
     if len(sizes) > 1:
         raise RuntimeError(f"image size: the embedding and policy services disagree: {sorted(sizes)}")
     state_dim = policy.state_dim or embedding.state_dim or None
+    # A service that takes any image size takes a resized one too; the others must each accept it.
+    inputs = [encoder_inputs_from_proto(i) for i in (embedding, policy) if i.image_height and i.image_width]
+    encoder_inputs = tuple(
+        entry
+        for camera, entry in sorted(inputs[0].items() if inputs else ())
+        if all(other.get(camera) == entry for other in inputs[1:])
+    )
     return ObservationSpec(
         cameras=cameras,
         image_shape=next(iter(sizes)) if sizes else None,
+        encoder_inputs=encoder_inputs,
         state_dim=state_dim,
         require_state=bool(policy.state_dim),
         max_instruction_chars=max_chars,

@@ -13,8 +13,8 @@ from detector.constants import Decision
 from services.common.peers import PeerError
 from services.common.verdict import RouteVerdict
 
-# The robot's observation as it came (att.v1.Observation): the gateway reads it decoded (DecodedObservation),
-# the peers get it as is.
+# The robot's observation as it came (att.v1.Observation): the gateway checks it from its frames' headers
+# (CheckedObservation), never decodes it, and the peers get it as is.
 WireObservation = tensor_pb2.Observation
 
 

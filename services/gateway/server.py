@@ -17,6 +17,7 @@ import grpc
 from prometheus_client import CollectorRegistry
 
 from att_wire.channel import create_channel
+from att_wire.frames import encoder_input_to_proto
 from att_wire.observation import ObservationSpec
 from att_wire.pb import (
     embedding_pb2_grpc,
@@ -281,12 +282,15 @@ def first_chunk_settings(config: GatewayServiceConfig, peers: GatewayPeers) -> G
 def advertised_backbone_info(
     embedding_info: tensor_pb2.BackboneInfo, policy_info: tensor_pb2.BackboneInfo, spec: ObservationSpec
 ) -> tensor_pb2.BackboneInfo:
-    """The gateway's GetBackboneInfo: the embedding service's, with the observations it accepts and the policy's
-    action size."""
+    """The gateway's GetBackboneInfo: the embedding service's, with the observations it accepts (the encoder
+    inputs a client may resize to included) and the policy's action size."""
     info = tensor_pb2.BackboneInfo()
     info.CopyFrom(embedding_info)
     if not info.cameras:
         info.cameras.extend(spec.cameras)
+    del info.camera_inputs[:]
+    for entry in spec.encoder_inputs:
+        encoder_input_to_proto(entry, info.camera_inputs.add())
     info.state_dim = spec.state_dim or 0
     info.action_dim = policy_info.action_dim
     return info

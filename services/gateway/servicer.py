@@ -15,6 +15,7 @@ from detector.constants import Decision
 from services.common.bundles import BundleMismatch, BundleMissing, NoBundle
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto, timings_to_proto
+from services.common.observations import ObservationMetrics
 from services.common.peers import Deadline, failure_labels
 from services.common.security import client_of, current_caller
 from services.common.server import LATENCY_BUCKETS_S
@@ -141,6 +142,7 @@ class GatewayMetrics:
             ["result"],
             registry=registry,
         )
+        self.frames = ObservationMetrics(registry).of("gateway")
         self.open = Gauge("att_open_episodes", "Episodes currently open.", registry=registry)
         # Per bundle, so that a promotion's effect on the abstain rate shows (deploy/grafana); "" = no bundle
         # decided (a fail-safe abstain before routing). Few series: one per bundle ever served by this process.
@@ -240,6 +242,7 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
         except DownstreamFailure as exc:
             self.metrics.failsafe.labels(exc.error.failure.label).inc()
             context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
+        self.metrics.frames.received(request.observation)
         self._observe_start(result)
         return start_result_to_proto(result)
 
@@ -283,6 +286,7 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
         except PolicyFailure as exc:
             context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.INTERNAL), f"policy failed: {exc}")
         self.metrics.steps.inc()
+        self.metrics.frames.received(request.observation)
         self.metrics.observe_stages(result.timings, ("policy",))
         response = gateway_pb2.StepResponse(
             timings=timings_to_proto(result.timings), step_index=result.step_index

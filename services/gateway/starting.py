@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from att_wire.observation import DecodedObservation
+from att_wire.observation import CheckedObservation
 from detector.constants import Decision
 from services.common.bundles import NoBundle, is_no_bundle
 from services.common.peers import Deadline, PeerError, PeerFailure
@@ -59,11 +59,11 @@ def check_tags(tags: Mapping[str, str]) -> dict[str, str]:
 
 @dataclass(frozen=True)
 class StartRequest:
-    """One StartEpisode as it was asked (the observation decoded and checked, the tags too)."""
+    """One StartEpisode as it was asked (the observation checked from its frames' headers, the tags too)."""
 
     episode_id: str
     observation: WireObservation
-    decoded: DecodedObservation
+    checked: CheckedObservation
     tags: dict[str, str]
     deadline: Deadline
     started: float  # time.perf_counter() at the request's start
@@ -110,7 +110,7 @@ class StartPipeline:
 
     def run(self, request: StartRequest) -> StartProgress:
         """Every stage in turn; the speculative chunk, unless used, is discarded whatever happens."""
-        progress = StartProgress(policy_instruction=request.decoded.instruction)
+        progress = StartProgress(policy_instruction=request.checked.instruction)
         if self.settings.speculative_first_chunk:
             self._send_embed_and_first_chunk(request, progress)
         speculative = progress.speculative
@@ -155,7 +155,7 @@ class StartPipeline:
         # router's Act for this observation and instruction; otherwise it is discarded and the policy's state of
         # the episode Reset.
         progress.speculative = self.policy.start_predict_chunk(
-            self._first_chunk_request(request, request.decoded.instruction),
+            self._first_chunk_request(request, request.checked.instruction),
             self._timeout(request, self.settings.policy_timeout_s),
         )
         progress.speculation = "discarded"
@@ -261,7 +261,7 @@ class StartPipeline:
         t = time.perf_counter()
         pending = progress.speculative
         try:
-            if pending is not None and progress.policy_instruction == request.decoded.instruction:
+            if pending is not None and progress.policy_instruction == request.checked.instruction:
                 actions = self._use_speculative_chunk(progress, pending)
             else:
                 if pending is not None:
@@ -315,7 +315,7 @@ def opened_episode(request: StartRequest, progress: StartProgress, started_at: f
         decision=progress.decision,
         initial_decision=progress.initial_decision,
         reason=progress.reason,
-        instruction=request.decoded.instruction,
+        instruction=request.checked.instruction,
         policy_instruction=progress.policy_instruction,
         tags=request.tags,
         started_at=started_at,

@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from att_wire.observation import DecodedObservation
+from att_wire.observation import CheckedObservation
 from detector.constants import Decision
 from services.common.peers import Deadline, PeerError
 from services.common.verdict import StageTimings
@@ -55,7 +55,7 @@ class StepRunner:
         self,
         ep: Episode,
         observation: WireObservation,
-        decoded: DecodedObservation,
+        checked: CheckedObservation,
         deadline: Deadline,
         *,
         timestep: int | None = None,
@@ -74,7 +74,7 @@ class StepRunner:
         try:
             with ep.lock:
                 return self._step(
-                    ep, observation, decoded, deadline, timestep, rtc, inference_delay_steps, started
+                    ep, observation, checked, deadline, timestep, rtc, inference_delay_steps, started
                 )
         finally:
             ep.timeline.in_flight.release()
@@ -83,7 +83,7 @@ class StepRunner:
         self,
         ep: Episode,
         observation: WireObservation,
-        decoded: DecodedObservation,
+        checked: CheckedObservation,
         deadline: Deadline,
         timestep: int | None,
         rtc: bool,
@@ -94,7 +94,7 @@ class StepRunner:
         check_can_step(ep)
         retry = ep.timeline.take(timestep)
         prefix = ep.timeline.rtc_prefix(timestep, retry, ep.steps, inference_delay_steps) if rtc else None
-        if decoded.instruction != ep.instruction:
+        if checked.instruction != ep.instruction:
             raise ValueError(
                 "observation.instruction: differs from the episode's instruction (its routing decision covers only that one)"
             )

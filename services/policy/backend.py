@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
+from att_wire.frames import EncoderInput
 from backbone import ChunkCapabilities, ChunkPredictor, ChunkRequest, ChunkResult, resolve_chunk_length
 
 if TYPE_CHECKING:
@@ -34,6 +35,7 @@ class BackendInfo:
     image_width: int = 0
     vision_dim: int = 0  # 0: the backend has no VLM (e.g. retrieval)
     text_dim: int = 0
+    camera_inputs: tuple[EncoderInput, ...] = ()  # what the VLM feeds its vision encoder; (): frames as sent
 
 
 @runtime_checkable
@@ -66,6 +68,7 @@ class LerobotPolicyBackend:
             image_width=bi.image_width,
             vision_dim=bi.vision_dim,
             text_dim=bi.text_dim,
+            camera_inputs=bi.camera_inputs,
         )
 
     @property

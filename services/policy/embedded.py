@@ -15,6 +15,7 @@ from prometheus_client import CollectorRegistry
 from att_wire.pb import policy_pb2_grpc
 from backbone import Backbone
 from services.common.batching import BatchingConfig
+from services.common.observations import ObservationMetrics
 from services.policy.backend import LerobotPolicyBackend
 from services.policy.server import PolicyServicer, policy_core
 
@@ -33,9 +34,11 @@ def embedded_policy(
     max_instruction_chars: int,
     registry: CollectorRegistry,
     batching: BatchingConfig | None = None,
+    observation_metrics: ObservationMetrics | None = None,
 ) -> EmbeddedPolicy:
     """The lerobot policy of ``backbone`` (``chunk_length`` actions per chunk; None = the checkpoint's own),
-    batching concurrent chunks as ``batching`` says (off when None)."""
+    batching concurrent chunks as ``batching`` says (off when None); ``observation_metrics``: the embedding
+    servicer's, in the same ``registry``."""
     backend = LerobotPolicyBackend(backbone, chunk_length)
     core = policy_core(backend, batching, registry)
-    return EmbeddedPolicy(PolicyServicer(core, max_instruction_chars, registry))
+    return EmbeddedPolicy(PolicyServicer(core, max_instruction_chars, registry, observation_metrics))

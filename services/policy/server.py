@@ -9,14 +9,14 @@ import grpc
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter
 
-from att_wire.observation import ObservationSpec, observation_from_proto
 from att_wire.pb import policy_pb2, policy_pb2_grpc, tensor_pb2
 from att_wire.services import service_full_name
 from att_wire.tensors import from_proto, to_proto
 from backbone import BackboneConfig, ChunkRequest, RTCConditioning, RTCUnsupported
 from services.common.batching import BATCHING_SERVER_WORKERS, BatchingConfig, batch_rows_histogram
 from services.common.errors import handle_errors
-from services.common.messages import backbone_info_to_proto
+from services.common.messages import backbone_info_to_proto, observation_spec
+from services.common.observations import ObservationMetrics
 from services.common.server import ServerConfig, ServerHandle, build_server, serve_forever
 from services.policy.backend import PolicyBackend
 from services.policy.core import PolicyCore
@@ -68,16 +68,18 @@ class PolicyServiceConfig:
 
 
 class PolicyServicer(policy_pb2_grpc.PolicyServicer):
-    def __init__(self, core: PolicyCore, max_instruction_chars: int, registry: CollectorRegistry):
+    def __init__(
+        self,
+        core: PolicyCore,
+        max_instruction_chars: int,
+        registry: CollectorRegistry,
+        observation_metrics: ObservationMetrics | None = None,
+    ):
+        """``observation_metrics``: those already in ``registry`` (an embedding service's, beside it); None: its own."""
         self.core = core
         info = core.backend.info
-        self.spec = ObservationSpec(
-            cameras=tuple(info.cameras),
-            image_shape=(info.image_height, info.image_width) if info.image_height else None,
-            state_dim=info.state_dim or None,
-            require_state=info.state_dim > 0,
-            max_instruction_chars=max_instruction_chars,
-        )
+        self.spec = observation_spec(info, max_instruction_chars, require_state=True)
+        self.frames = (observation_metrics or ObservationMetrics(registry)).of("policy")
         self.chunks = Counter(
             "att_policy_chunks_total",
             "Action chunks served, by whether the vision pass was shared.",
@@ -102,7 +104,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServicer):
             raise ValueError("episode_id: must not be empty")
         if not request.HasField("observation"):
             raise ValueError("observation: is required")
-        observation = observation_from_proto(request.observation, self.spec, field="observation")
+        observation = self.frames.decoded(request.observation, self.spec, field="observation")
         rtc = self._rtc(request)
         # z_vis whenever the backend can give it: the gateway's run-time monitor scores it.
         want_z_vis = self.core.backend.capabilities.z_vis

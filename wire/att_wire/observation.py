@@ -9,7 +9,7 @@ servers can answer INVALID_ARGUMENT with that name. Frames: att_wire.frames.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -198,13 +198,18 @@ def check_observation(
 
 
 def observation_from_proto(
-    msg: tensor_pb2.Observation, spec: ObservationSpec | None = None, field: str = "observation"
+    msg: tensor_pb2.Observation,
+    spec: ObservationSpec | None = None,
+    field: str = "observation",
+    *,
+    decode: Callable[[tensor_pb2.CameraImage, str, int], np.ndarray] = decode_frame,
 ) -> DecodedObservation:
-    """Checks (check_observation), then decodes every frame to HxWx3 uint8 once."""
+    """Checks (check_observation), then decodes every frame to HxWx3 uint8 once, with ``decode`` (decode_frame's
+    signature: a service passes one that times it)."""
     spec = spec or ObservationSpec()
     checked = check_observation(msg, spec, field)
     images = {
-        name: decode_frame(msg.images[name], f"{field}.images[{name!r}]", spec.max_image_pixels)
+        name: decode(msg.images[name], f"{field}.images[{name!r}]", spec.max_image_pixels)
         for name in checked.frames
     }
     return DecodedObservation(images=images, state=checked.state, instruction=checked.instruction)
