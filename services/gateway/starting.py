@@ -57,6 +57,12 @@ def check_tags(tags: Mapping[str, str]) -> dict[str, str]:
     return dict(tags)
 
 
+def _as_the_clients_field(detail: str) -> str:
+    """Embed's refusal names the observation as the first of its batch; the client sent it as ``observation``."""
+    batch_field = "observations[0]"
+    return "observation" + detail[len(batch_field) :] if detail.startswith(batch_field) else detail
+
+
 @dataclass(frozen=True)
 class StartRequest:
     """One StartEpisode as it was asked (the observation checked from its frames' headers, the tags too)."""
@@ -174,7 +180,7 @@ class StartPipeline:
                 )
         except PeerError as exc:
             if exc.kind == "invalid":  # the embedding service refused this observation: the client's problem
-                raise ValueError(exc.remote_detail) from None
+                raise ValueError(_as_the_clients_field(exc.remote_detail)) from None
             progress.failure = self._fail_or_abstain(exc)
             progress.reason = f"no evidence, abstaining: {exc}"
         progress.timings.embed = time.perf_counter() - t
