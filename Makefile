@@ -49,13 +49,26 @@ $(STAMPS)/k8s-tools: deploy/k8s/checkov-constraints.txt
 	.tools/bin/kustomize version && .tools/checkov/bin/checkov --version
 	@touch $@
 
+# toxiproxy (a Go module, built here) shapes loopback links like a lab's for tests/test_links.py and
+# bench/bench_vs_lerobot.py --links; `make test` builds it into the ignored .tools/bin, named for what it is.
+TOXIPROXY_VERSION := v2.11.0
+
+$(STAMPS)/toxiproxy:
+	@mkdir -p $(STAMPS) .tools/bin .tools/toxiproxy
+	GOBIN=$(CURDIR)/.tools/toxiproxy $(GO) install github.com/Shopify/toxiproxy/v2/cmd/server@$(TOXIPROXY_VERSION) \
+		github.com/Shopify/toxiproxy/v2/cmd/cli@$(TOXIPROXY_VERSION)
+	mv .tools/toxiproxy/server .tools/bin/toxiproxy-server && mv .tools/toxiproxy/cli .tools/bin/toxiproxy-cli
+	rmdir .tools/toxiproxy
+	.tools/bin/toxiproxy-server -version
+	@touch $@
+
 proto: $(STAMPS)/proto  ## generate Python code and type stubs from proto/
 
 $(STAMPS)/proto: $(PROTOS) scripts/gen_proto.py $(STAMPS)/install
 	$(PY) scripts/gen_proto.py
 	@touch $@
 
-test: lint  ## lint, then run the whole test suite (slow tests in their small CI setting)
+test: lint $(STAMPS)/toxiproxy  ## lint, then run the whole test suite (slow tests in their small CI setting)
 	$(VENV)/bin/pytest
 
 test-fast: install  ## tests without the `slow` marker

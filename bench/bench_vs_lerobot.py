@@ -1,16 +1,20 @@
-"""Per-observation overhead of a policy call beyond the model's own compute, side by side with lerobot's
-async-inference PolicyServer: the same tiny random-weight SmolVLA checkpoint (a copy whose camera
-features say the frame size, so that both servers take the frames as they are), the same observations (two
-cameras), requests alternating between our policy service (PredictChunk), the gateway's Step (one hop more,
-synthetic routing peers) and lerobot's server (SendObservations + GetActions, its pickle protocol, in this
-process only) in one run.
+"""Per-observation cost of a policy call, side by side with lerobot's async-inference PolicyServer, on links like a
+lab's: the same tiny random-weight SmolVLA checkpoint (a copy whose camera features say the frame size, so that
+both servers take the frames as they are), the same observations (two cameras; camera-like frames: smooth shapes and sensor noise), requests alternating between
+lerobot's server (SendObservations + GetActions, its pickle protocol, in this process only), our policy service
+(PredictChunk) and the gateway's Step (one hop more, synthetic routing peers) in one run, each of ours in every
+frame encoding asked for. Each server sits behind a toxiproxy proxy of the link (bench/links.py; loopback: none).
 
-Overhead = the client's round trip minus the time spent inside the policy's ``predict_action_chunk`` (timed in
-each server's own policy object). Then, for our path in this process without gRPC, where the time goes: the
-observation's protobuf encoding and parse, validation to numpy views, the image digest behind the shared vision
-pass, numpy -> torch and the policy's preprocessor, and the chunk's way back.
+Per system, link, frame size and encoding (medians): the bytes of one observation on the wire (our serialized
+Observation; lerobot's pickled TimedObservation), the client's round trip (encoding and, with
+--resize-at-client, the resize to the backbone's encoder input are inside it), and the overhead beyond compute:
+the round trip minus the time inside the policy's ``predict_action_chunk`` (timed in each server's own policy
+object). The last line is JSON: {"results": [{"link", "size", "encoding", "system", "sent_size",
+"bytes_per_obs", "rtt_ms", "overhead_ms"}, ...]}. --breakdown adds, for our path in this process without gRPC,
+where the time goes.
 
-    .venv/bin/python -m bench.bench_vs_lerobot [--sizes 256x256,480x640] [--requests 20]
+    .venv/bin/python -m bench.bench_vs_lerobot [--links loopback,1gbit,100mbit] [--encodings raw,jpeg,png]
+        [--sizes 256x256,480x640] [--requests 5]
 
 What random weights cannot show: nothing here depends on them; the model's compute is excluded by design.
 """
@@ -28,6 +32,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from concurrent import futures
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +43,18 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from att_wire.client import GatewayClient, PolicyClient  # noqa: E402
-from att_wire.observation import DecodedObservation, observation_dict_to_proto, observation_from_proto  # noqa: E402
-from att_wire.pb import tensor_pb2  # noqa: E402
-from att_wire.tensors import to_proto  # noqa: E402
+from att_wire.frames import FrameEncoding, encoder_inputs_from_proto  # noqa: E402
+from att_wire.observation import (  # noqa: E402
+    DecodedObservation,
+    observation_dict_to_proto,
+    observation_from_proto,
+    observation_to_proto,
+)
+from att_wire.pb import gateway_pb2, policy_pb2, tensor_pb2  # noqa: E402
+from att_wire.tensors import from_proto, to_proto  # noqa: E402
 from backbone import BackboneConfig, load_backbone  # noqa: E402
-from backbone import base as backbone_base  # noqa: E402
 from backbone.base import observation_digest  # noqa: E402
+from bench.links import LINKS, Link, Toxiproxy, links_from  # noqa: E402
 from services.common.config import cache_dir  # noqa: E402
 from services.common.server import ServerConfig  # noqa: E402
 from services.policy.backend import LerobotPolicyBackend  # noqa: E402
@@ -93,11 +104,21 @@ class ComputeTimer:
         policy.predict_action_chunk = timed
 
 
+def camera_frame(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
+    """A frame with a camera's statistics rather than white noise (which no codec compresses): smooth shapes
+    (a coarse random grid, bilinearly enlarged) and a little sensor noise."""
+    import cv2
+
+    coarse = rng.integers(0, 256, (max(2, size[0] // 40), max(2, size[1] // 40), 3), dtype=np.uint8)
+    smooth = cv2.resize(coarse, (size[1], size[0]), interpolation=cv2.INTER_LINEAR).astype(np.int16)
+    return np.clip(smooth + rng.normal(0, 3, smooth.shape), 0, 255).astype(np.uint8)
+
+
 def observations(size: tuple[int, int], n: int) -> list[DecodedObservation]:
     rng = np.random.default_rng(0)
     return [
         DecodedObservation(
-            images={c: rng.integers(0, 256, (*size, 3), dtype=np.uint8) for c in CAMERAS},
+            images={c: camera_frame(rng, size) for c in CAMERAS},
             state=rng.normal(size=8).astype(np.float32),
             instruction=INSTRUCTION,
         )
@@ -106,7 +127,10 @@ def observations(size: tuple[int, int], n: int) -> list[DecodedObservation]:
 
 
 class LerobotSide:
-    """lerobot's async-inference PolicyServer on loopback and a minimal client of it."""
+    """lerobot's async-inference PolicyServer on loopback and a minimal client of it, dialling ``connect``'s
+    target (the server itself, or a shaped link's proxy of it)."""
+
+    encoding = "pickle-raw"  # its own wire: the TimedObservation pickled, frames as raw arrays
 
     def __init__(self, checkpoint: Path, size: tuple[int, int]) -> None:
         from lerobot.async_inference.configs import PolicyServerConfig
@@ -116,6 +140,7 @@ class LerobotSide:
         from lerobot.utils.feature_utils import hw_to_dataset_features
 
         self.pb = services_pb2
+        self.grpc_stub = services_pb2_grpc.AsyncInferenceStub
         port = free_port()
         # inference_latency 0: the server would otherwise pad each answer to 1/fps.
         self.servicer = PolicyServer(
@@ -125,19 +150,26 @@ class LerobotSide:
         services_pb2_grpc.add_AsyncInferenceServicer_to_server(self.servicer, self.server)
         self.server.add_insecure_port(f"127.0.0.1:{port}")
         self.server.start()
-        self.channel = grpc.insecure_channel(f"127.0.0.1:{port}")
-        self.stub = services_pb2_grpc.AsyncInferenceStub(self.channel)
+        self.target = f"127.0.0.1:{port}"
+        self.channel: grpc.Channel | None = None
+        self.connect(self.target)
         hw = {f"s{i}": float for i in range(8)} | {c: (*size, 3) for c in CAMERAS}
-        self.features = hw_to_dataset_features(hw, "observation", use_video=False)
-        config = RemotePolicyConfig(
-            "smolvla", str(checkpoint), self.features, actions_per_chunk=8, device="cpu"
-        )
-        self.stub.Ready(services_pb2.Empty(), timeout=30)
+        features = hw_to_dataset_features(hw, "observation", use_video=False)
+        config = RemotePolicyConfig("smolvla", str(checkpoint), features, actions_per_chunk=8, device="cpu")
         self.stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(config)), timeout=300)
         self.compute = ComputeTimer(self.servicer.policy)
         self.timestep = 0
 
-    def call(self, obs: DecodedObservation) -> np.ndarray:
+    def connect(self, target: str) -> None:
+        """A new channel to ``target``; Ready flushes the server's queues as for any new client."""
+        if self.channel is not None:
+            self.channel.close()
+        self.channel = grpc.insecure_channel(target)
+        self.stub = self.grpc_stub(self.channel)
+        self.stub.Ready(self.pb.Empty(), timeout=30)
+
+    def call(self, obs: DecodedObservation) -> int:
+        """One observation in, its chunk back; the bytes of the observation on the wire."""
         from lerobot.async_inference.helpers import TimedObservation
         from lerobot.transport.utils import send_bytes_in_chunks
 
@@ -151,10 +183,13 @@ class LerobotSide:
         )
         answer = self.stub.GetActions(self.pb.Empty(), timeout=60)
         actions = pickle.loads(answer.data)  # noqa: S301  (its own server's answer, in this process)
-        return torch.stack([a.get_action() for a in actions]).numpy()
+        assert actions, "lerobot's server answered no actions"
+        torch.stack([a.get_action() for a in actions]).numpy()
+        return len(payload)
 
     def close(self) -> None:
-        self.channel.close()
+        if self.channel is not None:
+            self.channel.close()
         self.server.stop(None)
 
 
@@ -169,25 +204,6 @@ def digest_with_a_copy(observation: DecodedObservation) -> str:
         h.update(str(img.shape).encode())
         h.update(img.tobytes())
     return h.hexdigest()
-
-
-@contextlib.contextmanager
-def before_the_changes(backbone: Any) -> Iterator[None]:
-    """Our policy service as it was: the digest (with its copies) on every PredictChunk, cached features or not."""
-    digest, holds = backbone_base.observation_digest, backbone._holds_features_of
-    backbone_base.observation_digest = digest_with_a_copy
-    backbone._holds_features_of = lambda episode_id: True
-    try:
-        yield
-    finally:
-        backbone_base.observation_digest, backbone._holds_features_of = digest, holds
-
-
-def measure(call: Callable[[], Any], compute: ComputeTimer) -> tuple[float, float]:
-    t = time.perf_counter()
-    call()
-    total = time.perf_counter() - t
-    return total, total - compute.last
 
 
 def breakdown(backbone: Any, obs: DecodedObservation, repeats: int) -> dict[str, float]:
@@ -239,8 +255,40 @@ def breakdown(backbone: Any, obs: DecodedObservation, repeats: int) -> dict[str,
     return out
 
 
+SYSTEMS = ("lerobot PolicyServer", "policy service", "gateway Step")
+
+
+def encoding_from(name: str, resize_at_client: bool) -> FrameEncoding:
+    """``raw``, ``png``, ``jpeg`` (quality 90) or ``jpegNN``."""
+    if name.startswith("jpeg") and name[4:].isdigit():
+        return FrameEncoding("jpeg", jpeg_quality=int(name[4:]), resize_at_client=resize_at_client)
+    return FrameEncoding(name, resize_at_client=resize_at_client)
+
+
+def client_sizes(
+    info: tensor_pb2.BackboneInfo, size: tuple[int, int], encoding: FrameEncoding
+) -> dict[str, tuple[int, int]]:
+    """Per camera, the size the client resizes its frames to: the backbone's encoder input fitted to ``size``
+    where it shrinks the frame and ``encoding.resize_at_client`` (none where the backbone names no encoder
+    input)."""
+    if not encoding.resize_at_client:
+        return {}
+    fitted = {cam: e.client_size(*size) for cam, e in encoder_inputs_from_proto(info).items()}
+    return {cam: s for cam, s in fitted.items() if s is not None}
+
+
+@dataclass
+class OurServers:
+    backbone: Any
+    compute: ComputeTimer
+    policy_target: str
+    gateway_target: str
+    info: tensor_pb2.BackboneInfo
+
+
 @contextlib.contextmanager
-def our_side(checkpoint: Path, size: tuple[int, int]) -> Iterator[tuple[Any, Any, Any]]:
+def our_servers(checkpoint: Path, size: tuple[int, int]) -> Iterator[OurServers]:
+    """Our policy service on the checkpoint, and a gateway (synthetic embedding, real scoring and router) on it."""
     backbone = load_backbone(BackboneConfig(checkpoint=str(checkpoint), noise_seed=0))
     server = build_policy_server(
         PolicyServiceConfig(backbone=BackboneConfig(checkpoint=str(checkpoint)), server=ServerConfig(port=0)),
@@ -253,85 +301,216 @@ def our_side(checkpoint: Path, size: tuple[int, int]) -> Iterator[tuple[Any, Any
     from detector import CalibrationBundle
 
     synthetic.embeddings[INSTRUCTION] = embeddings_by_decision(CalibrationBundle.load(bundle), synthetic)[0]
-    chain = start_chain(synthetic, bundle, policy_target=f"127.0.0.1:{server.port}")
-    policy = PolicyClient(f"127.0.0.1:{server.port}", timeout_s=60)
-    gateway = GatewayClient(chain.target, timeout_s=60)
+    target = f"127.0.0.1:{server.port}"
+    chain = start_chain(synthetic, bundle, policy_target=target)
     try:
-        yield backbone, policy, gateway
+        with PolicyClient(target) as probe:
+            info = probe.stub.GetBackboneInfo(tensor_pb2.GetBackboneInfoRequest(), timeout=30)
+        yield OurServers(backbone, ComputeTimer(backbone.policy), target, chain.target, info)
     finally:
-        policy.close()
-        gateway.close()
         chain.stop()
         server.stop()
 
 
-def run_size(source: Path, size: tuple[int, int], requests: int, tmp: Path) -> None:
+class OurClients:
+    """A policy client and a gateway client over one link, with an episode open on the gateway. Each call builds
+    its request from the plain observation (resize and encoding inside the timed call) and returns the bytes of
+    the observation on the wire."""
+
+    def __init__(
+        self, servers: OurServers, policy_target: str, gateway_target: str, first: DecodedObservation
+    ):
+        self.servers = servers
+        self.policy = PolicyClient(policy_target, timeout_s=60)
+        self.gateway = GatewayClient(gateway_target, timeout_s=60)
+        start = self.gateway.start_episode(first.as_dict())
+        assert start.acts, start.reason  # the synthetic table routes this instruction to Act
+        self.episode_id = start.episode_id
+
+    def _observation(
+        self, obs: DecodedObservation, encoding: FrameEncoding, out: tensor_pb2.Observation
+    ) -> int:
+        size = next(iter(obs.images.values())).shape[:2]
+        sizes = client_sizes(self.servers.info, (size[0], size[1]), encoding)
+        observation_to_proto(obs.images, obs.state, obs.instruction, encoding=encoding, sizes=sizes, out=out)
+        return out.ByteSize()
+
+    def predict(self, obs: DecodedObservation, encoding: FrameEncoding) -> int:
+        request = policy_pb2.PredictChunkRequest(episode_id="bench")
+        nbytes = self._observation(obs, encoding, request.observation)
+        response = self.policy.stub.PredictChunk(request, timeout=self.policy.timeout_s)
+        from_proto(response.actions, "actions", dtype="float32", ndim=2, finite=True)
+        return nbytes
+
+    def step(self, obs: DecodedObservation, encoding: FrameEncoding) -> int:
+        request = gateway_pb2.StepRequest(episode_id=self.episode_id)
+        nbytes = self._observation(obs, encoding, request.observation)
+        response = self.gateway.stub.Step(request, timeout=self.gateway.timeout_s)
+        from_proto(response.actions, "actions", dtype="float32", ndim=2, finite=True)
+        return nbytes
+
+    def close(self) -> None:
+        self.gateway.end_episode(self.episode_id, success=False)
+        self.policy.close()
+        self.gateway.close()
+
+
+def measure(call: Callable[[], int], compute: ComputeTimer) -> tuple[float, float, int]:
+    """(round trip s, round trip minus the model's compute s, bytes of the observation on the wire)."""
+    t = time.perf_counter()
+    nbytes = call()
+    total = time.perf_counter() - t
+    return total, total - compute.last, nbytes
+
+
+def run_link(
+    link: Link,
+    size: tuple[int, int],
+    encodings: list[FrameEncoding],
+    obs: list[DecodedObservation],
+    lerobot: LerobotSide,
+    ours: OurServers,
+    proxy: Toxiproxy | None,
+) -> list[dict[str, Any]]:
+    """Every system and encoding over ``link``, the requests alternating; one row of medians per pair."""
+
+    def route(target: str) -> str:
+        return target if proxy is None else proxy.route(target, link)
+
+    lerobot.connect(route(lerobot.target))
+    clients = OurClients(ours, route(ours.policy_target), route(ours.gateway_target), obs[0])
+    try:
+        calls: dict[tuple[str, str], tuple[Callable[[DecodedObservation], int], ComputeTimer]] = {
+            (SYSTEMS[0], lerobot.encoding): (lerobot.call, lerobot.compute)
+        }
+        for enc in encodings:
+            calls[(SYSTEMS[1], enc.label())] = (lambda o, enc=enc: clients.predict(o, enc), ours.compute)
+            calls[(SYSTEMS[2], enc.label())] = (lambda o, enc=enc: clients.step(o, enc), ours.compute)
+        for fn, timer in calls.values():  # warm-up, not counted
+            measure(lambda fn=fn: fn(obs[0]), timer)
+        samples: dict[tuple[str, str], list[tuple[float, float, int]]] = {key: [] for key in calls}
+        keys = list(calls)
+        for i, o in enumerate(obs):
+            k = i % len(keys)
+            for key in keys[k:] + keys[:k]:  # the order rotates: none always goes first
+                fn, timer = calls[key]
+                samples[key].append(measure(lambda fn=fn, o=o: fn(o), timer))
+        sent = client_sizes(ours.info, size, encodings[0]) if encodings else {}
+    finally:
+        clients.close()
+    rows = []
+    for (system, encoding), values in samples.items():
+        sent_size = size if system == SYSTEMS[0] or not sent else next(iter(sent.values()))
+        rows.append(
+            {
+                "link": link.name,
+                "size": f"{size[0]}x{size[1]}",
+                "encoding": encoding,
+                "system": system,
+                "sent_size": f"{sent_size[0]}x{sent_size[1]}",
+                "bytes_per_obs": int(statistics.median(v[2] for v in values)),
+                "rtt_ms": round(1e3 * statistics.median(v[0] for v in values), 2),
+                "overhead_ms": round(1e3 * statistics.median(v[1] for v in values), 2),
+            }
+        )
+    return rows
+
+
+def run_size(
+    source: Path,
+    size: tuple[int, int],
+    links: list[Link],
+    encodings: list[FrameEncoding],
+    requests: int,
+    tmp: Path,
+    proxy: Toxiproxy | None,
+    show_breakdown: bool,
+) -> list[dict[str, Any]]:
     checkpoint = checkpoint_for(source, size, tmp)
     obs = observations(size, requests)
     lerobot = LerobotSide(checkpoint, size)
+    rows: list[dict[str, Any]] = []
     try:
-        with our_side(checkpoint, size) as (backbone, policy, gateway):
-            ours_compute = ComputeTimer(backbone.policy)
-            start = gateway.start_episode(obs[0].as_dict())
-            assert start.acts, start.reason  # noqa: S101  the synthetic table routes this instruction to Act
-            before = "policy service, before (digest with copies on every call)"
-
-            def predict_before(o: DecodedObservation) -> Any:
-                with before_the_changes(backbone):
-                    return policy.predict_chunk("bench", o.as_dict())
-
-            calls = {
-                before: (predict_before, ours_compute),
-                "policy service": (lambda o: policy.predict_chunk("bench", o.as_dict()), ours_compute),
-                "gateway Step": (lambda o: gateway.step(start.episode_id, o.as_dict()), ours_compute),
-                "lerobot PolicyServer": (lerobot.call, lerobot.compute),
-            }
-            for fn, timer in calls.values():  # warm-up, not counted
-                measure(lambda fn=fn: fn(obs[0]), timer)
-            rows: dict[str, list[float]] = {name: [] for name in calls}
-            names = list(calls)
-            for i, o in enumerate(obs):
-                k = i % len(names)
-                for name in names[k:] + names[:k]:  # the order rotates: none always goes first
-                    fn, timer = calls[name]
-                    rows[name].append(measure(lambda fn=fn, o=o: fn(o), timer)[1])
-            parts = breakdown(backbone, obs[0], repeats=max(5, requests // 2))
+        with our_servers(checkpoint, size) as ours:
+            for link in links:
+                rows += run_link(link, size, encodings, obs, lerobot, ours, proxy)
+            parts = breakdown(ours.backbone, obs[0], repeats=max(5, requests // 2)) if show_breakdown else {}
     finally:
         lerobot.close()
-    med = {name: 1e3 * statistics.median(v) for name, v in rows.items()}
-    mb = parts.pop("(observation on the wire, MB)")
+    print(f"\n### {size[0]}x{size[1]}, two cameras, {requests} requests each (medians)\n")
     print(
-        f"\n### {size[0]}x{size[1]}, two cameras ({mb:.2f} MB an observation on our wire), {requests} requests each\n"
+        "| link | system | encoding | frames sent | bytes per observation | round trip (ms) | overhead beyond compute (ms) |"
     )
-    print("| path | overhead beyond compute, median (ms) | lerobot / this |")
-    print("|---|---|---|")
-    for name, ms in med.items():
-        print(f"| {name} | {ms:.2f} | {med['lerobot PolicyServer'] / ms:.1f}x |")
-    print("\nwhere our PredictChunk's time goes (in process, no gRPC; median ms):\n")
-    print("| piece | ms |")
-    print("|---|---|")
-    for name, ms in parts.items():
-        print(f"| {name} | {ms:.2f} |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['link']} | {r['system']} | {r['encoding']} | {r['sent_size']} | {r['bytes_per_obs']:,} "
+            f"| {r['rtt_ms']:.2f} | {r['overhead_ms']:.2f} |"
+        )
+    if parts:
+        parts.pop("(observation on the wire, MB)")
+        print("\nwhere our PredictChunk's time goes (in process, no gRPC; median ms):\n")
+        print("| piece | ms |")
+        print("|---|---|")
+        for name, ms in parts.items():
+            print(f"| {name} | {ms:.2f} |")
+    return rows
+
+
+def run(
+    links: list[Link],
+    encodings: list[FrameEncoding],
+    sizes: list[tuple[int, int]],
+    requests: int,
+    show_breakdown: bool = False,
+) -> list[dict[str, Any]]:
+    """The rows of every size and link (toxiproxy started here when a link is shaped)."""
+    source = tiny_smolvla_checkpoint(cache_dir() / "checkpoints")
+    rows: list[dict[str, Any]] = []
+    with contextlib.ExitStack() as stack:
+        proxy = stack.enter_context(Toxiproxy()) if any(link.shaped for link in links) else None
+        tmp = stack.enter_context(tempfile.TemporaryDirectory())
+        cwd = os.getcwd()
+        os.chdir(tmp)  # lerobot's server writes its logs/ into the working directory
+        stack.callback(os.chdir, cwd)
+        for size in sizes:
+            rows += run_size(source, size, links, encodings, requests, Path(tmp), proxy, show_breakdown)
+    return rows
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    parser.add_argument(
+        "--links", default="loopback,1gbit,100mbit", help=f"links, comma-separated: {', '.join(LINKS)}"
+    )
+    parser.add_argument(
+        "--encodings", default="raw,jpeg,png", help="our frame encodings: raw, jpeg, jpegNN, png"
+    )
     parser.add_argument("--sizes", default="256x256,480x640", help="camera frame sizes HxW, comma-separated")
-    parser.add_argument("--requests", type=int, default=20, help="requests per server and size")
+    parser.add_argument(
+        "--requests", type=int, default=5, help="requests per system, encoding, link and size"
+    )
+    parser.add_argument(
+        "--resize-at-client",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="resize frames to the backbone's encoder input before encoding (where it names one)",
+    )
+    parser.add_argument("--breakdown", action="store_true", help="also where our PredictChunk's time goes")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    source = tiny_smolvla_checkpoint(cache_dir() / "checkpoints")
-    sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",") if s.strip()]
-    with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)  # lerobot's server writes its logs/ into the working directory
-        try:
-            for size in sizes:
-                run_size(source, (size[0], size[1]), args.requests, Path(tmp))
-        finally:
-            os.chdir(cwd)
+    try:
+        links = links_from(args.links)
+        encodings = [
+            encoding_from(e.strip(), args.resize_at_client) for e in args.encodings.split(",") if e.strip()
+        ]
+    except ValueError as exc:
+        parser.error(str(exc))
+    sizes = [(int(h), int(w)) for h, w in (s.split("x") for s in args.sizes.split(",") if s.strip())]
+    rows = run(links, encodings, sizes, args.requests, args.breakdown)
+    print(json.dumps({"results": rows}))
     return 0
 
 
