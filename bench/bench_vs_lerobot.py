@@ -62,6 +62,7 @@ from services.policy.server import PolicyServiceConfig, build_policy_server  # n
 from testing.checkpoints import tiny_smolvla_checkpoint  # noqa: E402
 from testing.synthetic import (  # noqa: E402
     SyntheticBackbone,
+    SyntheticChain,
     cached_synthetic_bundle,
     embeddings_by_decision,
     start_chain,
@@ -286,6 +287,19 @@ class OurServers:
     info: tensor_pb2.BackboneInfo
 
 
+def gateway_chain(size: tuple[int, int], policy_target: str) -> SyntheticChain:
+    """A gateway on ``policy_target`` with synthetic embedding, real scoring and router, that routes
+    INSTRUCTION to Act."""
+    synthetic = SyntheticBackbone(
+        image_shape=size, cameras=CAMERAS, state_dim=8, action_dim=7, chunk_length=8
+    )
+    bundle = cached_synthetic_bundle(cache_dir(), synthetic)
+    from detector import CalibrationBundle
+
+    synthetic.embeddings[INSTRUCTION] = embeddings_by_decision(CalibrationBundle.load(bundle), synthetic)[0]
+    return start_chain(synthetic, bundle, policy_target=policy_target)
+
+
 @contextlib.contextmanager
 def our_servers(checkpoint: Path, size: tuple[int, int]) -> Iterator[OurServers]:
     """Our policy service on the checkpoint, and a gateway (synthetic embedding, real scoring and router) on it."""
@@ -294,15 +308,8 @@ def our_servers(checkpoint: Path, size: tuple[int, int]) -> Iterator[OurServers]
         PolicyServiceConfig(backbone=BackboneConfig(checkpoint=str(checkpoint)), server=ServerConfig(port=0)),
         backend=LerobotPolicyBackend(backbone),
     )
-    synthetic = SyntheticBackbone(
-        image_shape=size, cameras=CAMERAS, state_dim=8, action_dim=7, chunk_length=8
-    )
-    bundle = cached_synthetic_bundle(cache_dir(), synthetic)
-    from detector import CalibrationBundle
-
-    synthetic.embeddings[INSTRUCTION] = embeddings_by_decision(CalibrationBundle.load(bundle), synthetic)[0]
     target = f"127.0.0.1:{server.port}"
-    chain = start_chain(synthetic, bundle, policy_target=target)
+    chain = gateway_chain(size, target)
     try:
         with PolicyClient(target) as probe:
             info = probe.stub.GetBackboneInfo(tensor_pb2.GetBackboneInfoRequest(), timeout=30)
