@@ -19,6 +19,7 @@ from backbone.chunks import (
     RTCUnsupported,
     resolve_chunk_length,
 )
+from backbone.frames import decode_frame_on, frame_tensor
 from backbone.loader import load_backbone
 
 __all__ = [
@@ -32,6 +33,8 @@ __all__ = [
     "RTCConditioning",
     "RTCUnsupported",
     "check_device",
+    "decode_frame_on",
+    "frame_tensor",
     "load_backbone",
     "observation_digest",
     "resolve_chunk_length",
