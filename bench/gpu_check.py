@@ -12,7 +12,10 @@ Sections, each written to the JSON file as soon as it is done (a run cut short k
    StartEpisode and Step p50 / p99 through the gateway, and their non-model overhead (StartEpisode against the
    in-process Embed + PredictChunk on separate vision passes of section 3, which is the model work of the stack's
    separate embedding and policy processes; Step against a direct PredictChunk to the policy service);
-5. ``memory``: peak GPU memory of Embedding + Policy in one process (one model) and in two (one model each).
+5. ``memory``: peak GPU memory of Embedding + Policy in one process (one model) and in two (one model each);
+6. ``frames``: a 480x640 JPEG (q90) camera frame decoded on the GPU (backbone.decode_frame_on, nvJPEG) equals
+   the CPU's decode (Pillow) within GPU_JPEG_MAX_LEVELS / GPU_JPEG_MEAN_LEVELS grey levels, and both decodes'
+   medians; without CUDA (the dry run) only the CPU decode is timed and the GPU half says why it did not run.
 
 ``--device cpu --dry-run`` runs the same code on the tiny SmolVLA with few repeats (tests/test_gpu.py runs it
 on the CPU): only the figures differ.
@@ -47,6 +50,9 @@ from bench.common import latency_summary, start_stack  # noqa: E402
 
 PAPER_ACT_TTFA_OVERHEAD_MS = 523.0  # Section IV-C, SmolVLA and pi0 on an RTX Quadro 6000
 DTYPES = ("float32", "bfloat16")
+# nvJPEG against libjpeg-turbo (Pillow) on one frame: IDCT rounding and chroma upsampling differ by a few levels.
+GPU_JPEG_MAX_LEVELS = 24.0
+GPU_JPEG_MEAN_LEVELS = 1.0
 
 
 class HardTimeout(Exception):
@@ -246,6 +252,40 @@ def memory_section(checkpoint: str, device: str) -> dict[str, Any]:
     return bench_backbone.peak_rss(checkpoint, "float32", threads=1, device=device)
 
 
+def frames_section(device: str, repeats: int) -> dict[str, Any]:
+    """GPU JPEG decode against the CPU's: the largest and mean difference in grey levels, and medians."""
+    from att_wire.frames import FrameEncoding, encode_frame
+    from backbone import decode_frame_on
+    from bench.bench_frames import HEIGHT, WIDTH, synthetic_frame
+
+    cam = encode_frame(synthetic_frame(0, HEIGHT, WIDTH), FrameEncoding("jpeg", 90))
+    out: dict[str, Any] = {
+        "frame": f"{HEIGHT}x{WIDTH} synthetic, Pillow JPEG q90",
+        "jpeg_bytes": len(cam.jpeg),
+    }
+    on_cpu = decode_frame_on(cam, "frame", "cpu")
+    out["cpu_decode_ms"] = (
+        bench_backbone._median_s(lambda: decode_frame_on(cam, "frame", "cpu"), repeats) * 1e3
+    )
+    if not device.startswith("cuda"):
+        out["gpu"] = f"not run: --device {device} (needs CUDA)"
+        return out
+    decode_frame_on(cam, "frame", device)  # nvJPEG's first call sets up its handle
+    on_gpu = decode_frame_on(cam, "frame", device)
+    diff = (on_gpu.cpu() - on_cpu).abs() * 255.0
+    out["max_diff_levels"], out["mean_diff_levels"] = float(diff.max()), float(diff.mean())
+    out["gpu_decode_ms"] = (
+        bench_backbone._median_s(lambda: decode_frame_on(cam, "frame", device), repeats, device) * 1e3
+    )
+    out["gpu"] = "ran"
+    if out["max_diff_levels"] > GPU_JPEG_MAX_LEVELS or out["mean_diff_levels"] > GPU_JPEG_MEAN_LEVELS:
+        raise AssertionError(
+            f"GPU JPEG decode differs from the CPU's by {out['max_diff_levels']:.1f} grey levels at most, "
+            f"{out['mean_diff_levels']:.2f} on average (allowed {GPU_JPEG_MAX_LEVELS}, {GPU_JPEG_MEAN_LEVELS})"
+        )
+    return out
+
+
 def _ms(value: float | None) -> str:
     return "-" if value is None else f"{value:.1f} ms"
 
@@ -305,6 +345,15 @@ def table(result: dict[str, Any]) -> str:
             f"| {what}, in two processes | {mem[f'two_processes_{key}']:.0f} MiB "
             f"({mem[f'embedding_process_{key}']:.0f} + {mem[f'policy_process_{key}']:.0f}) |",
         ]
+    fr = sections.get("frames", {})
+    if fr.get("status") == "ok":
+        gpu = (
+            f"GPU {_ms(fr['gpu_decode_ms'])} (max {fr['max_diff_levels']:.1f}, mean {fr['mean_diff_levels']:.2f} "
+            "grey levels from the CPU's)"
+            if fr["gpu"] == "ran"
+            else f"GPU {fr['gpu']}"
+        )
+        lines.append(f"| JPEG decode, {fr['frame']} | CPU {_ms(fr['cpu_decode_ms'])}; {gpu} |")
     return "\n".join(lines)
 
 
@@ -366,6 +415,7 @@ def main(argv: list[str] | None = None) -> int:
             lambda: stack_section(checkpoint, args.device, episodes, steps, warmup, ttfa),
         )
         check.section("memory", 60, lambda: memory_section(checkpoint, args.device))
+    check.section("frames", 20, lambda: frames_section(args.device, 20 if args.dry_run else 100))
     check.write()
     text = table(check.result)
     out.with_suffix(".md").write_text(text + "\n")

@@ -135,7 +135,7 @@ def test_gpu_check_dry_run_on_the_cpu_runs_every_section(tmp_path: Path) -> None
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     result = json.loads(out.read_text())
     sections = result["sections"]
-    assert list(sections) == ["device", "tests", "checkpoint", "latency", "stack", "memory"]
+    assert list(sections) == ["device", "tests", "checkpoint", "latency", "stack", "memory", "frames"]
     assert all(s["status"] == "ok" for s in sections.values()), sections
     assert result["failed"] == []
     # On the CPU the gpu-marked tests are collected and skipped (with the reason), none fails.
@@ -149,9 +149,12 @@ def test_gpu_check_dry_run_on_the_cpu_runs_every_section(tmp_path: Path) -> None
     assert "start_overhead_p50_ms" in stack and "step_overhead_p50_ms" in stack
     memory = sections["memory"]
     assert memory["one_process_mib"] > 0 and memory["two_processes_mib"] > memory["one_process_mib"]
+    frames = sections["frames"]
+    assert frames["cpu_decode_ms"] > 0 and frames["gpu"] == "not run: --device cpu (needs CUDA)"
     table = out.with_suffix(".md").read_text()
     assert "DRY RUN" in table and "TTFA routed, vision pass shared" in table
     assert "stack StartEpisode p50 / p99" in table and "Embedding + Policy in one process" in table
+    assert "| JPEG decode, 480x640 synthetic, Pillow JPEG q90 | CPU " in table
 
 
 # ---- on a CUDA GPU only -----------------------------------------------------------------------------------
@@ -242,3 +245,21 @@ def test_the_stack_serves_with_device_cuda(tiny_checkpoint: Path, tmp_path: Path
     for name in [p.name for p in stack.services if p.name in ("embedding", "policy")]:
         log = Path(stack.by_name(name).log).read_text()
         assert "on cuda" in log, log[-2000:]
+
+
+@pytest.mark.gpu
+def test_jpeg_frames_decode_on_cuda_as_on_the_cpu() -> None:
+    from att_wire.frames import FrameEncoding, encode_frame
+    from backbone import decode_frame_on
+    from bench.bench_frames import synthetic_frame
+    from bench.gpu_check import GPU_JPEG_MAX_LEVELS, GPU_JPEG_MEAN_LEVELS
+
+    cam = encode_frame(synthetic_frame(0, 120, 160), FrameEncoding("jpeg", 90))
+    on_gpu = decode_frame_on(cam, "cam", "cuda")
+    assert on_gpu.device.type == "cuda" and on_gpu.dtype == torch.float32
+    # nvJPEG's IDCT and chroma upsampling differ from libjpeg-turbo's by a few grey levels at most
+    diff = (on_gpu.cpu() - decode_frame_on(cam, "cam", "cpu")).abs() * 255
+    assert diff.max() <= GPU_JPEG_MAX_LEVELS and diff.mean() <= GPU_JPEG_MEAN_LEVELS, (
+        diff.max(),
+        diff.mean(),
+    )
