@@ -78,12 +78,13 @@ class ObservationSpec:
         the encoder's input. Empty: any size."""
         if self.image_shape is None:
             return ()
-        sizes = [tuple(self.image_shape)]
+        height, width = self.image_shape
+        sizes: list[tuple[int, int]] = [(height, width)]
         entry = self.encoder_input(camera)
         resized = entry.client_size(*self.image_shape) if entry is not None else None
         if resized is not None:
             sizes.append(resized)
-        return tuple(sizes)  # type: ignore[return-value]
+        return tuple(sizes)
 
 
 @dataclass
