@@ -6,8 +6,11 @@ server below. The servers are the real five, in this process on port 0: embeddin
 offline SmolVLA, scoring and router on a synthetic bundle of that backbone's sizes, the gateway in front of them.
 
 Each request is either built from the descriptor alone (every field random: huge and empty strings, NUL bytes,
-NaN and infinities, unknown enum values, tensors of wrong shapes, dtypes and byte counts) or a well-formed request
-with a few fields replaced that way, so that the fuzz also gets past the first validation. Every answer must be
+NaN and infinities, unknown enum values, tensors of wrong shapes, dtypes and byte counts, camera frames as raw,
+JPEG or PNG that are valid, cut short, corrupted, of the wrong size or bombs) or a well-formed request (its frames
+raw, JPEG or PNG, at the camera's size or resized at the client) with a few fields replaced that way, so that the
+fuzz also gets past the first validation. No request message carries a BackboneInfo (its camera_inputs are only
+ever answered), so those are checked in the answers, not fuzzed. Every answer must be
 OK with a non-empty response whose tensors decode, or a status other than UNKNOWN and INTERNAL; afterwards the
 server must still be SERVING on grpc.health.v1. Hypothesis is derandomized (CI runs the same examples) and has
 no deadline (a slow CI core is not a failure).
@@ -17,16 +20,19 @@ no deadline (a slow CI core is not a failure).
 from __future__ import annotations
 
 import importlib
+import io
 import itertools
 import os
 import pkgutil
-from collections.abc import Iterator
+import zlib
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import grpc
 import numpy as np
 import pytest
 from backbone_fixtures import make_observation, tiny_backbone, tiny_checkpoint  # noqa: F401
+from frame_cases import bad_frames, noisy_frame, png_declaring, with_jpeg_size
 from google.protobuf import message_factory
 from google.protobuf.descriptor import Descriptor, FieldDescriptor, MethodDescriptor
 from google.protobuf.message import Message
@@ -35,6 +41,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import att_wire.pb
+from att_wire.frames import (
+    EncoderInput,
+    FrameEncoding,
+    encode_frame,
+    encoder_inputs_from_proto,
+    read_header,
+)
 from att_wire.observation import observation_to_proto
 from att_wire.pb import tensor_pb2
 from att_wire.tensors import TensorError, from_proto, to_proto
@@ -171,26 +184,99 @@ def tensors(draw: st.DrawFn) -> tensor_pb2.Tensor:
     return tensor_pb2.Tensor(dtype=dtype, shape=shape, data=data)
 
 
-def _fill(draw: st.DrawFn, message: Message, depth: int) -> None:
+# --------------------------------------------------------------------------------------------- camera frames
+
+Frames = Sequence[tensor_pb2.CameraImage]
+
+
+def _camera_image(kind: str, data: bytes) -> tensor_pb2.CameraImage:
+    msg = tensor_pb2.CameraImage()
+    setattr(msg, kind, data)
+    return msg
+
+
+def frame_pool(sizes: Sequence[tuple[int, int]]) -> list[tensor_pb2.CameraImage]:
+    """Frames for a service that takes frames of ``sizes`` (the camera's, the client-resized): at each size
+    valid raw, JPEG, PNG (also grey JPEG and RGBA PNG, which decode to RGB), the bad frames of frame_cases
+    (corrupt, truncated, bombs), a PNG whose data inflates to 200x what its header needs, headers one pixel
+    off, and a bomb that declares 4000x4000 (under the decode cap, over any camera's size)."""
+    from PIL import Image
+
+    pool = []
+    for height, width in sizes:
+        image = noisy_frame(height, width, seed=height * 7 + width)
+        pool += [encode_frame(image, FrameEncoding(e)) for e in ("raw", "jpeg", "png")]
+        pool.append(encode_frame(image, FrameEncoding("jpeg", jpeg_quality=1)))
+        for mode, fmt in (("L", "JPEG"), ("RGBA", "PNG")):
+            buffer = io.BytesIO()
+            Image.fromarray(image).convert(mode).save(buffer, format=fmt)
+            pool.append(_camera_image(fmt.lower(), buffer.getvalue()))
+        pool += [frame for frame, _ in bad_frames(height, width).values()]
+        inflating = png_declaring(height, width)
+        idat = zlib.compress(bytes(200 * height * (3 * width + 1)), 9)
+        at = inflating.index(b"IDAT") - 4
+        chunk = len(idat).to_bytes(4, "big") + b"IDAT" + idat + zlib.crc32(b"IDAT" + idat).to_bytes(4, "big")
+        pool.append(_camera_image("png", inflating[:at] + chunk + inflating[-12:]))
+        jpeg = encode_frame(image, FrameEncoding("jpeg")).jpeg
+        pool += [
+            _camera_image("jpeg", with_jpeg_size(jpeg, height - 1, width)),
+            _camera_image("jpeg", with_jpeg_size(jpeg, height, width + 1)),
+            _camera_image("png", png_declaring(height + 1, width)),
+            _camera_image("png", png_declaring(4000, 4000)),
+        ]
+    return pool
+
+
+@st.composite
+def camera_images(draw: st.DrawFn, frames: Frames) -> tensor_pb2.CameraImage:
+    """One of ``frames`` as it is, or a JPEG or PNG of them damaged: cut at any byte, bytes overwritten at any
+    place, or random bytes behind the right signature."""
+    how = draw(st.sampled_from(["pool", "pool", "cut", "overwrite", "signature"]))
+    if how == "pool":
+        return draw(st.sampled_from(frames))
+    if how == "signature":
+        kind = draw(st.sampled_from(["jpeg", "png"]))
+        head = b"\xff\xd8\xff" if kind == "jpeg" else b"\x89PNG\r\n\x1a\n"
+        return _camera_image(kind, head + draw(st.binary(max_size=256)))
+    encoded = [f for f in frames if f.WhichOneof("payload") in ("jpeg", "png")]
+    frame = draw(st.sampled_from(encoded))
+    kind = frame.WhichOneof("payload")
+    data = getattr(frame, kind)
+    at = draw(st.integers(0, len(data) - 1))
+    if how == "cut":
+        return _camera_image(kind, data[:at])
+    patch = draw(st.binary(min_size=1, max_size=16))
+    return _camera_image(kind, data[:at] + patch + data[at + len(patch) :])
+
+
+def _is_map(field: FieldDescriptor) -> bool:
+    return field.message_type is not None and field.message_type.GetOptions().map_entry
+
+
+def _fill(draw: st.DrawFn, message: Message, depth: int, frames: Frames) -> None:
     """Sets a random subset of the fields of ``message`` to random values (messages to depth 3)."""
     for field in message.DESCRIPTOR.fields:
         if not draw(st.booleans()):
             continue
-        _set_random(draw, message, field, depth)
+        _set_random(draw, message, field, depth, frames)
 
 
-def _random_message(draw: st.DrawFn, descriptor: Descriptor, depth: int) -> Message:
+def _random_message(draw: st.DrawFn, descriptor: Descriptor, depth: int, frames: Frames) -> Message:
     if descriptor.full_name == "att.v1.Tensor":
         return draw(tensors())
+    if descriptor.full_name == "att.v1.CameraImage" and draw(st.integers(0, 3)):
+        return draw(camera_images(frames))
     message = _message_class(descriptor)()
     if depth < 3:
-        _fill(draw, message, depth + 1)
+        _fill(draw, message, depth + 1, frames)
     return message
 
 
-def _set_random(draw: st.DrawFn, message: Message, field: FieldDescriptor, depth: int) -> None:
+def _set_random(
+    draw: st.DrawFn, message: Message, field: FieldDescriptor, depth: int, frames: Frames
+) -> None:
     name = field.name
-    if field.message_type is not None and field.message_type.GetOptions().map_entry:
+    if _is_map(field):
         key_field, value_field = (
             field.message_type.fields_by_name["key"],
             field.message_type.fields_by_name["value"],
@@ -199,7 +285,7 @@ def _set_random(draw: st.DrawFn, message: Message, field: FieldDescriptor, depth
         for _ in range(draw(st.integers(0, 3))):
             key = draw(_SCALARS[key_field.type])
             if value_field.message_type is not None:
-                target[key].CopyFrom(_random_message(draw, value_field.message_type, depth))
+                target[key].CopyFrom(_random_message(draw, value_field.message_type, depth, frames))
             else:
                 target[key] = draw(_SCALARS[value_field.type])
         return
@@ -208,12 +294,12 @@ def _set_random(draw: st.DrawFn, message: Message, field: FieldDescriptor, depth
         del target[:]
         count = draw(st.integers(0, 3 if field.message_type is not None else 6))
         if field.message_type is not None:
-            target.extend(_random_message(draw, field.message_type, depth) for _ in range(count))
+            target.extend(_random_message(draw, field.message_type, depth, frames) for _ in range(count))
         else:
             target.extend(draw(_SCALARS[field.type]) for _ in range(count))
         return
     if field.message_type is not None:
-        getattr(message, name).CopyFrom(_random_message(draw, field.message_type, depth))
+        getattr(message, name).CopyFrom(_random_message(draw, field.message_type, depth, frames))
         return
     setattr(message, name, draw(_SCALARS[field.type]))
 
@@ -246,13 +332,19 @@ def _perturb_tensor(draw: st.DrawFn, tensor: tensor_pb2.Tensor) -> None:
         tensor.data = tensor.data[: draw(st.integers(0, max(len(tensor.data) - 1, 0)))]
 
 
-def _mutate(draw: st.DrawFn, message: Message) -> None:
-    """Replaces or clears one field somewhere in ``message`` (descending into set sub-messages)."""
+def _mutate(draw: st.DrawFn, message: Message, frames: Frames) -> None:
+    """Replaces or clears one field somewhere in ``message`` (descending into set sub-messages, and into one
+    entry of a map of messages, e.g. one camera's frame under its right name)."""
     fields = message.DESCRIPTOR.fields
     if not fields:
         return
     field = draw(st.sampled_from(list(fields)))
     value = getattr(message, field.name)
+    entry_type = field.message_type.fields_by_name["value"] if _is_map(field) else None
+    if entry_type is not None and entry_type.message_type is not None and len(value) and draw(st.booleans()):
+        key = draw(st.sampled_from(sorted(value)))
+        value[key].CopyFrom(_random_message(draw, entry_type.message_type, 1, frames))
+        return
     if (
         field.message_type is not None
         and field.message_type.full_name == "att.v1.Tensor"
@@ -270,22 +362,45 @@ def _mutate(draw: st.DrawFn, message: Message) -> None:
         and draw(st.booleans())
     )
     if descend:
-        _mutate(draw, value)
+        _mutate(draw, value, frames)
     elif draw(st.integers(0, 4)) == 0:
         message.ClearField(field.name)
     else:
-        _set_random(draw, message, field, 1)
+        _set_random(draw, message, field, 1, frames)
 
 
 # ------------------------------------------------------------------------------------------- well-formed seeds
 
 
+def _frame_values(
+    images: dict[str, np.ndarray],
+    state: np.ndarray,
+    instruction: str,
+    encoder_inputs: dict[str, EncoderInput],
+) -> dict[str, Any]:
+    """The seed observation raw (the one "observation" starts with), JPEG and PNG at the camera's size, JPEG
+    and PNG resized at the client to the encoder's size; and the frame pool at both sizes."""
+    sizes = {c: encoder_inputs[c].client_size(*i.shape[:2]) for c, i in images.items() if c in encoder_inputs}
+    resized = {c: size for c, size in sizes.items() if size is not None}
+    seeds = [
+        observation_to_proto(images, state, instruction, encoding=FrameEncoding(e), sizes=at)
+        for at, encodings in (({}, ("raw", "jpeg", "png")), (resized, ("jpeg", "png") if resized else ()))
+        for e in encodings
+    ]
+    camera = next(iter(images.values())).shape[:2]
+    return {
+        "observation": seeds[0],
+        "observations": [seeds[0]],
+        "observation_seeds": seeds,
+        "frames": frame_pool([camera, *sorted(set(resized.values()))]),
+    }
+
+
 def _seed_values(world: dict[str, Any]) -> dict[str, Any]:
     """Well-formed values by field name: a request of any att.v1 method starts from these where it has them."""
-    observation = observation_to_proto(*_obs_parts(make_observation(7, size=world["image_size"])))
+    obs = make_observation(7, size=world["image_size"])
     return {
-        "observation": observation,
-        "observations": [observation],
+        **_frame_values(obs.images, obs.state, obs.instruction, world["encoder_inputs"]),
         "episode_id": "fuzz-episode",  # the world replaces it with a fresh id per request
         "z_vis": to_proto(np.zeros((1, world["vision_dim"]), np.float32)),
         "z_text": to_proto(np.zeros((1, world["text_dim"]), np.float32)),
@@ -318,14 +433,39 @@ def _seed(service: str, descriptor: Descriptor, values: dict[str, Any]) -> Messa
     return message
 
 
+def _observations_in(message: Message) -> list[Message]:
+    """Every att.v1.Observation inside ``message`` (in singular and repeated fields, at any depth)."""
+    found = []
+    for field, value in message.ListFields():
+        if field.message_type is None or _is_map(field):
+            continue
+        for item in value if field.is_repeated else [value]:
+            found += (
+                [item] if field.message_type.full_name == "att.v1.Observation" else _observations_in(item)
+            )
+    return found
+
+
 @st.composite
 def requests(draw: st.DrawFn, service: str, descriptor: Descriptor, values: dict[str, Any]) -> Message:
-    if draw(st.booleans()):
-        message = _random_message(draw, descriptor, 0)
-    else:
-        message = _seed(service, descriptor, values)
-        for _ in range(draw(st.integers(0, 3))):
-            _mutate(draw, message)
+    """A random request; or a seed with a few fields replaced; or, where the request holds observations, a seed
+    with one camera's frame replaced by a hostile one under its right name (so it reaches the decoder)."""
+    frames = values["frames"]
+    observation = draw(st.sampled_from(values["observation_seeds"]))
+    message = _seed(
+        service, descriptor, {**values, "observation": observation, "observations": [observation]}
+    )
+    inside = _observations_in(message)
+    # Half of an observation-taking RPC's examples go to its frames: the decoder is where the bytes get far.
+    how = draw(st.sampled_from(["random", "mutated", "frame", "frame"] if inside else ["random", "mutated"]))
+    if how == "random":
+        return _random_message(draw, descriptor, 0, frames)
+    if how == "frame":
+        images = draw(st.sampled_from(inside)).images
+        images[draw(st.sampled_from(sorted(images)))].CopyFrom(draw(camera_images(frames)))
+        return message
+    for _ in range(draw(st.integers(0, 3))):
+        _mutate(draw, message, frames)
     return message
 
 
@@ -404,20 +544,21 @@ def world(tiny_backbone, tiny_checkpoint) -> Iterator[dict[str, Any]]:  # noqa: 
         channels = {
             name: grpc.insecure_channel(f"127.0.0.1:{port}", options=options) for name, port in ports.items()
         }
+        from att_wire.pb import gateway_pb2, gateway_pb2_grpc
         from detector import CalibrationBundle
 
+        gateway_stub = gateway_pb2_grpc.GatewayStub(channels["att.v1.Gateway"])
+        answered = gateway_stub.GetBackboneInfo(tensor_pb2.GetBackboneInfoRequest(), timeout=TIMEOUT_S)
         world = {
             "channels": channels,
             "image_size": info.image_height or 64,
+            "encoder_inputs": encoder_inputs_from_proto(answered),
             "vision_dim": info.vision_dim,
             "text_dim": info.text_dim,
             "score_dim": len(CalibrationBundle.load(bundle).score_vector_names),
             "bundle_name": bundle.name,
         }
         world["values"] = _seed_values(world)
-        from att_wire.pb import gateway_pb2, gateway_pb2_grpc
-
-        gateway_stub = gateway_pb2_grpc.GatewayStub(channels["att.v1.Gateway"])
         observation = world["values"]["observation"]
 
         fresh = itertools.count()
@@ -449,11 +590,28 @@ def test_every_service_has_a_server(world):
     assert len(RPCS) >= 19
 
 
-def test_the_well_formed_seeds_are_answered_ok(world):
-    """The seeds reach past validation (else the mutations around them would test little)."""
+def test_every_backbone_info_says_the_encoder_inputs(world, tiny_backbone):  # noqa: F811
+    """The encoder inputs the seeds are resized to are the backbone's, and every service that answers
+    GetBackboneInfo says the same (the tiny backbone's 64x64 frames need no resize: the routing world below
+    fuzzes frames resized at the client)."""
+    assert world["encoder_inputs"] == tiny_backbone.encoder_inputs
+    assert sorted(world["encoder_inputs"]) == ["image", "wrist_image"]
+    for service, method in RPCS:
+        if method.name == "GetBackboneInfo":
+            answer = _call(world, service, method, tensor_pb2.GetBackboneInfoRequest())
+            assert encoder_inputs_from_proto(answer) == world["encoder_inputs"], service
+
+
+@pytest.mark.parametrize("seed", range(3), ids=["raw", "jpeg", "png"])
+def test_the_well_formed_seeds_are_answered_ok(world, seed: int):
+    """The seeds, with frames in every encoding, reach past validation (else the mutations around them would
+    test little)."""
+    seeds = world["values"]["observation_seeds"]
+    assert len(seeds) == 3
+    values = {**world["values"], "observation": seeds[seed], "observations": [seeds[seed]]}
     ok = set()
     for service, method in RPCS:
-        request = _seed(service, method.input_type, world["values"])
+        request = _seed(service, method.input_type, values)
         try:
             _call(world, service, method, request)
             ok.add(method.name)
@@ -546,7 +704,10 @@ def acting_world(tmp_path_factory) -> Iterator[dict[str, Any]]:
     from detector import CalibrationBundle
     from testing.synthetic import embeddings_by_decision, start_chain
 
-    backbone = SyntheticBackbone()
+    # Its 32x32 frames may come resized at the client to the 16x16 its encoder is said to take.
+    backbone = SyntheticBackbone(
+        camera_inputs=tuple(EncoderInput(c, 16, 16, "center") for c in ("image", "wrist_image"))
+    )
     path = cached_synthetic_bundle(cache_dir(), backbone, seed=0)
     bundle = CalibrationBundle.load(path)
     backbone.embeddings["act task"] = embeddings_by_decision(bundle, backbone)[0]
@@ -580,7 +741,9 @@ def acting_world(tmp_path_factory) -> Iterator[dict[str, Any]]:
                 return "fuzz-episode"
 
         values = {
-            "observation": observation,
+            **_frame_values(
+                obs["images"], obs["state"], obs["instruction"], {e.camera: e for e in backbone.camera_inputs}
+            ),
             "episode_id": episode_id,
             "z_vis": to_proto(np.zeros((1, backbone.vision_dim), np.float32)),
             "z_text": to_proto(np.zeros((1, backbone.text_dim), np.float32)),
@@ -592,6 +755,28 @@ def acting_world(tmp_path_factory) -> Iterator[dict[str, Any]]:
     finally:
         channel.close()
         chain.stop()
+
+
+def test_every_routing_seed_starts_an_episode(acting_world):
+    """Raw, JPEG and PNG frames at the camera's size and JPEG and PNG resized at the client all get past
+    validation: StartEpisode answers OK and Acts."""
+    from att_wire.pb import gateway_pb2, gateway_pb2_grpc
+
+    gateway = gateway_pb2_grpc.GatewayStub(acting_world["channels"]["att.v1.Gateway"])
+    seeds = acting_world["values"]["observation_seeds"]
+    headers = [read_header(s.images["image"], "image") for s in seeds]
+    assert [(h.encoding, h.height, h.width) for h in headers] == [
+        ("raw", 32, 32),
+        ("jpeg", 32, 32),
+        ("png", 32, 32),
+        ("jpeg", 16, 16),
+        ("png", 16, 16),
+    ]
+    for observation in seeds:
+        start = gateway.StartEpisode(
+            gateway_pb2.StartEpisodeRequest(observation=observation), timeout=TIMEOUT_S
+        )
+        assert start.decision == tensor_pb2.DECISION_ACT, start.reason
 
 
 @pytest.mark.parametrize(("service", "method"), GATEWAY_RPCS, ids=_ids(GATEWAY_RPCS))
