@@ -487,6 +487,30 @@ def test_dashboard_references_only_existing_metrics_and_recording_rules() -> Non
     assert provisioned["datasources"][0]["uid"] == "att-prometheus"
 
 
+def test_dashboard_shows_frame_bytes_and_decode_time_by_service_and_encoding() -> None:
+    dashboard = json.loads(DASHBOARD.read_text())
+    panels = {p["title"]: [t["expr"] for t in p["targets"]] for p in dashboard["panels"]}
+    [per_observation] = panels["Bytes per observation by service and encoding"]
+    assert per_observation == (
+        "sum by (service, encoding) (rate(att_observation_bytes_total[5m]))"
+        " / sum by (service, encoding) (rate(att_observations_total[5m]))"
+    )
+    assert panels["Frame decode time p50 / p99 by service and encoding"] == [
+        f"histogram_quantile({q}, sum by (le, service, encoding) (rate(att_frame_decode_seconds_bucket[5m])))"
+        for q in ("0.5", "0.99")
+    ]
+    # The services label these series with exactly the two labels the panels group by.
+    from prometheus_client import CollectorRegistry
+
+    from services.common.observations import ObservationMetrics
+
+    registry = CollectorRegistry()
+    ObservationMetrics(registry).of("embedding")
+    for family in registry.collect():
+        for sample in family.samples:
+            assert set(sample.labels) - {"le"} == {"service", "encoding"}, sample
+
+
 def test_metric_name_check_catches_an_unknown_metric() -> None:
     known = set(recording_rules()) | exported_metric_names()
     assert referenced_names('sum by (decision) (rate(att_decisionz_total{decision="act"}[5m]))') - known == {
