@@ -287,11 +287,16 @@ class OurServers:
     info: tensor_pb2.BackboneInfo
 
 
-def gateway_chain(size: tuple[int, int], policy_target: str) -> SyntheticChain:
-    """A gateway on ``policy_target`` with synthetic embedding, real scoring and router, that routes
-    INSTRUCTION to Act."""
+def gateway_chain(size: tuple[int, int], policy_target: str, info: tensor_pb2.BackboneInfo) -> SyntheticChain:
+    """A gateway on ``policy_target`` with synthetic embedding (the policy's encoder inputs, as an embedding
+    service on the same backbone says), real scoring and router, that routes INSTRUCTION to Act."""
     synthetic = SyntheticBackbone(
-        image_shape=size, cameras=CAMERAS, state_dim=8, action_dim=7, chunk_length=8
+        image_shape=size,
+        cameras=CAMERAS,
+        state_dim=8,
+        action_dim=7,
+        chunk_length=8,
+        camera_inputs=tuple(encoder_inputs_from_proto(info).values()),
     )
     bundle = cached_synthetic_bundle(cache_dir(), synthetic)
     from detector import CalibrationBundle
@@ -309,10 +314,10 @@ def our_servers(checkpoint: Path, size: tuple[int, int]) -> Iterator[OurServers]
         backend=LerobotPolicyBackend(backbone),
     )
     target = f"127.0.0.1:{server.port}"
-    chain = gateway_chain(size, target)
+    with PolicyClient(target) as probe:
+        info = probe.stub.GetBackboneInfo(tensor_pb2.GetBackboneInfoRequest(), timeout=30)
+    chain = gateway_chain(size, target, info)
     try:
-        with PolicyClient(target) as probe:
-            info = probe.stub.GetBackboneInfo(tensor_pb2.GetBackboneInfoRequest(), timeout=30)
         yield OurServers(backbone, ComputeTimer(backbone.policy), target, chain.target, info)
     finally:
         chain.stop()
