@@ -20,6 +20,7 @@ import hashlib
 import json
 import logging
 import platform
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ import numpy.typing as npt
 from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
+from att_wire.frames import UNKNOWN
 from detector.baselines import (
     BASELINE_ESTIMATORS,
     BASELINE_INPUTS,
@@ -66,6 +68,27 @@ ROUTER_FILE = "router.safetensors"
 MONITOR_FILE = "monitor.safetensors"
 GMM_NAMES = ("gmm_vision", "gmm_text", "gmm_fused")
 BASELINE_PREFIX = "baseline."
+
+
+def frames_record(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest's ``frame_encoding`` (att_wire.frames.FrameEncoding.label(), e.g. ``jpeg90``) and
+    ``frame_sizes`` (per camera the size the client resized to, ``none`` where it did not) of the frames the
+    dataset was embedded from, as its meta says (``unknown`` where it says nothing: a dataset from before)."""
+    sizes = meta.get("frame_sizes")
+    return {
+        "frame_encoding": str(meta.get("frame_encoding") or UNKNOWN),
+        "frame_sizes": {str(k): str(v) for k, v in sizes.items()} if isinstance(sizes, Mapping) else UNKNOWN,
+    }
+
+
+def manifest_frames(manifest: Mapping[str, Any]) -> tuple[str, dict[str, str]]:
+    """(frame_encoding, frame_sizes) a bundle was calibrated on; ("", {}) for an older bundle without them."""
+    encoding = manifest.get("frame_encoding")
+    sizes = manifest.get("frame_sizes")
+    return (
+        "" if not isinstance(encoding, str) or encoding == UNKNOWN else encoding,
+        {str(k): str(v) for k, v in sizes.items()} if isinstance(sizes, Mapping) else {},
+    )
 
 
 class BundleError(ValueError):

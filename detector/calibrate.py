@@ -20,6 +20,7 @@ from detector.bundle import (
     CalibrationBundle,
     DetectorBank,
     RouterSpec,
+    frames_record,
     input_names,
     needs_think_router,
 )
@@ -287,9 +288,11 @@ def conformal_entry(
 def fit_record(
     dataset: Dataset, splits: Splits, detectors: DetectorBank, dataset_path: str | None
 ) -> dict[str, Any]:
-    """The manifest's record of what a bundle was fitted on: the dataset, its splits, the validation episodes
-    (``att evaluate`` scores those) and the detector bank's sizes; the same for ours and the baselines."""
+    """The manifest's record of what a bundle was fitted on: the frames its embeddings came from, the dataset, its
+    splits, the validation episodes (``att evaluate`` scores those) and the detector bank's sizes; the same for
+    ours and the baselines."""
     return {
+        **frames_record(dataset.meta),
         "dataset": {
             "sha256": dataset.content_hash(),
             "path": dataset_path,

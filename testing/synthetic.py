@@ -163,6 +163,7 @@ class SyntheticEmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
     def __init__(self, backbone: SyntheticBackbone, controls: PeerControls):
         self.backbone = backbone
         self.controls = controls
+        self.last_observation: tensor_pb2.Observation | None = None  # as Embed got it: its frames as sent
 
     def Embed(
         self, request: embedding_pb2.EmbedRequest, context: grpc.ServicerContext
@@ -172,6 +173,7 @@ class SyntheticEmbeddingServicer(embedding_pb2_grpc.EmbeddingServicer):
             if not request.observations:
                 raise ValueError("observations: empty batch")
             rows = []
+            self.last_observation = request.observations[-1]
             for i, obs in enumerate(request.observations):
                 decoded = observation_from_proto(obs, self.backbone.spec, field=f"observations[{i}]")
                 z_text = self.backbone.embedding_of(decoded.instruction)[1]

@@ -20,6 +20,7 @@ def att_options(argv: list[str], cls: type) -> Any:
 
 def _commands() -> list[tuple[list[str], Any]]:
     """(the command, a configuration of it with every kind of field changed from its default)."""
+    from att_wire.frames import FrameEncoding
     from clients.connection import Connection
     from clients.robot.cli import RobotClientConfig, RobotReportOptions
     from clients.robot.config import CameraSpec, ControlLoopConfig, So101HardwareConfig
@@ -57,6 +58,7 @@ def _commands() -> list[tuple[list[str], Any]]:
         timeout_s=9.0,
         perturb="move:basket_1:0,0.2@60",
         retry_errored=True,
+        frames=FrameEncoding("png", resize_at_client=False),
         progress=False,
         render_every_step=True,
         video_dir="v",
@@ -94,7 +96,7 @@ def _commands() -> list[tuple[list[str], Any]]:
         start_timeout_s=30.0,
         step_timeout_s=2.0,
         image_size=(240, 320),
-        jpeg_quality=80,
+        frames=FrameEncoding("jpeg", 80, resize_at_client=False),
         tags={"lab": "a", "arm": "b"},
         regime="partial",
         policy="10.0.0.2:50055",
@@ -124,6 +126,7 @@ def _commands() -> list[tuple[list[str], Any]]:
                 image_size=64,
                 max_steps=-1,
                 detector_config="gmm_vision",
+                frames=FrameEncoding("jpeg", 75),
                 calibration_seed=1,
                 decision="mlp",
                 alpha=0.3,
@@ -381,6 +384,29 @@ def test_the_clients_read_their_old_spellings_with_a_warning(caplog: pytest.LogC
     base = ["robot", "--port", "p", "--robot-id", "a", "--instruction", "x"]
     robot = att_options([*base, "--no-confirm", "--keep-torque-on-exit"], RobotClientConfig)
     assert not robot.loop.confirm_start and not robot.hardware.disable_torque_on_disconnect
+
+
+def test_att_robot_jpeg_quality_alone_still_sends_jpeg_with_a_warning(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from att_wire.frames import FrameEncoding
+    from clients.robot.cli import config_from_args
+
+    base = ["robot", "--port", "p", "--robot-id", "a", "--instruction", "x"]
+    with caplog.at_level("WARNING", logger="att_wire.options"):
+        old = config_from_args(cli._parser("robot").parse_args([*base, "--jpeg-quality", "70"]))
+    assert old.frames == FrameEncoding("jpeg", 70)
+    assert caplog.messages == [
+        "--jpeg-quality 70 alone is deprecated and goes in the next release: write --image-encoding jpeg "
+        "--jpeg-quality N"
+    ]
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="att_wire.options"):
+        new = config_from_args(
+            cli._parser("robot").parse_args([*base, "--image-encoding", "png", "--jpeg-quality", "70"])
+        )
+    assert new.frames == FrameEncoding("png", 70) and not caplog.messages
+    assert config_from_args(cli._parser("robot").parse_args(base)).frames == FrameEncoding()
 
 
 def test_att_sim_still_needs_its_suites(capsys: pytest.CaptureFixture[str]) -> None:

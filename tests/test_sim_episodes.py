@@ -362,6 +362,9 @@ def test_collection_is_a_detector_dataset(run, stack) -> None:
     ]
     assert ds.vision_dim == DV and ds.text_dim == DT and ds.outcome.tolist() == [0, 0, 0, 0]
     assert ds.backbone_id == "test-backbone"  # from Embedding.GetBackboneInfo
+    # the frames Embed got (the run's default encoding; this backbone says no encoder size, so none resized)
+    assert ds.meta["frame_encoding"] == "raw"
+    assert ds.meta["frame_sizes"] == {"image": "none", "wrist_image": "none"}
     assert ds.has_think.tolist() == [False, False, False, True]
     np.testing.assert_array_equal(ds.z_text_think[3], np.full(DT, 0.5, np.float32))
     # z_vis is the embedding of the first observation of that episode

@@ -26,7 +26,7 @@ from lerobot.robots.robot import Robot
 
 from att_wire.client import GatewayClient, PolicyClient
 from att_wire.frames import FrameEncoding
-from att_wire.options import ConfigError, add_dataclass_arguments, dataclass_from_args
+from att_wire.options import ConfigError, add_dataclass_arguments, dataclass_from_args, deprecated
 from clients.connection import SECURITY_GROUP, Connection
 from clients.robot.config import ControlLoopConfig, So101HardwareConfig, make_so101_robot
 from clients.robot.metrics import PipelineMetrics
@@ -86,9 +86,8 @@ class RobotClientConfig:
             "default_text": "the size the gateway asks for",
         },
     )
-    jpeg_quality: int | None = field(
-        default=None,
-        metadata={"help": "send frames as JPEG of this quality (1-100)", "default_text": "raw pixels"},
+    frames: FrameEncoding = field(
+        default_factory=FrameEncoding, metadata={"help": "how camera frames travel", "flatten": True}
     )
     tags: dict[str, str] = field(
         default_factory=dict,
@@ -163,8 +162,6 @@ class RobotClientConfig:
             raise ValueError(f"gateway must be HOST:PORT, got {self.gateway!r}")
         if not (self.start_timeout_s > 0 and self.step_timeout_s > 0):
             raise ValueError("start_timeout_s and step_timeout_s must be positive")
-        if self.jpeg_quality is not None and not 1 <= self.jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) <= 0):
             raise ValueError(f"image_size must be (height, width) > 0, got {self.image_size}")
 
@@ -295,6 +292,11 @@ def episode_writer(config: RobotClientConfig, robot: Robot) -> Callable[[Episode
 
 def config_from_args(args: argparse.Namespace) -> RobotClientConfig:
     """The configuration the options ask for; ValueError naming what is wrong or missing."""
+    given = vars(args)
+    if "jpeg_quality" in given and "encoding" not in given:
+        # `att robot --jpeg-quality N` alone used to send JPEG: it still does, for one release.
+        deprecated(f"--jpeg-quality {given['jpeg_quality']} alone", "--image-encoding jpeg --jpeg-quality N")
+        args.encoding = "jpeg"
     return dataclass_from_args(RobotClientConfig, args)
 
 
@@ -327,9 +329,7 @@ def run(
             config.gateway,
             config.start_timeout_s,
             config.step_timeout_s,
-            None
-            if config.jpeg_quality is None
-            else FrameEncoding("jpeg", config.jpeg_quality, resize_at_client=False),
+            config.frames,
             config.connection,
         )
     )

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from att_wire.frames import UNKNOWN
 from clients.sim.records import EpisodeRecord, RunnerError
 
 logger = logging.getLogger(__name__)
@@ -107,6 +108,7 @@ def write_collection(
     think_unparsed = 0
     any_think = False
     backbones: set[str] = set()
+    frames: set[tuple[str, tuple[tuple[str, str], ...]]] = set()
     for rec in records:
         if rec.errored:
             skipped["errored"] += 1
@@ -128,6 +130,7 @@ def write_collection(
         any_think |= z_think is not None
         think_unparsed += int(z_think is None and bool(rec.think_offline))
         backbones.add(rec.backbone_id)
+        frames.add((rec.frame_encoding or UNKNOWN, tuple(sorted(rec.frame_sizes.items()))))
         rows["z_vis"].append(z_vis)
         rows["z_text"].append(z_text)
         rows["z_text_think"].append(z_think)
@@ -160,11 +163,19 @@ def write_collection(
             f"backbone_id: the episodes were embedded by different backbones {sorted(backbones)}"
         )
     backbone = next(iter(backbones - {""}), "")
+    if len(frames) > 1:  # a bundle is calibrated on one kind of frame: the one its manifest says it serves
+        raise RunnerError(
+            "frame_encoding: the episodes were embedded from different frames "
+            f"{[(label, dict(sizes)) for label, sizes in sorted(frames)]}; collect into a fresh --report"
+        )
+    encoding, sizes = next(iter(frames))
     full_meta = {
         "created_by": "clients.sim",
         "backbone_id": backbone,
         "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "embedding_source": "Embedding.Embed on the first observation",
+        "frame_encoding": encoding,
+        "frame_sizes": dict(sizes) if encoding != UNKNOWN else UNKNOWN,
         **(meta or {}),
     }
     summary.path = save_dataset(

@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from att_wire.frames import FrameEncoding
 from att_wire.options import comma_list
 from clients.connection import Connection
 from clients.pipelining import check_pipelining, check_rtc
@@ -127,6 +128,13 @@ class RunConfig:
         default=60.0,
         metadata={"help": "deadline of each policy / gateway call, seconds", "aliases": ("timeout",)},
     )
+    frames: FrameEncoding = field(
+        default_factory=FrameEncoding,
+        metadata={
+            "help": "how camera frames travel, to the gateway and (--collect) to Embed",
+            "flatten": True,
+        },
+    )
     cache_path: str = field(
         default="sim_cache/episodes.jsonl", metadata={"help": "resumable JSONL cache", **_DERIVED}
     )
@@ -223,6 +231,8 @@ class RunConfig:
     )
 
     def __post_init__(self) -> None:
+        if isinstance(self.frames, dict):  # to_dict's form, in the worker processes
+            self.frames = FrameEncoding(**self.frames)
         self.suites = _csv(self.suites)
         self.variants = _csv(self.variants)
         self.modes = _csv(self.modes)

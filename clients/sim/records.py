@@ -104,6 +104,10 @@ class EpisodeRecord:
     think_offline: dict[str, Any] = field(default_factory=dict)
     video_file: str = ""
     backbone_id: str = ""  # of the Embedding service that gave the collected embeddings
+    # The frames the collected embeddings were computed on (FrameEncoding.label(), and per camera the size
+    # the client resized to, "none" where it sent the camera's size); "" / {}: not collected, or an older cache.
+    frame_encoding: str = ""
+    frame_sizes: dict[str, str] = field(default_factory=dict)
     finished_at: float = 0.0
     worker_pid: int = 0
     # Pipelined routed episodes (sync False or control_fps): clients.pipelining's stats, seam jerk and

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from att_wire.client import MonitorStopped
+from att_wire.frames import size_label
 from clients.pipelining import ChunkPipeline, seam_jerk
 from clients.sim.collection import StepTrace
 from clients.sim.libero_env import ACTION_DIM, LiberoEpisodeEnv, list_tasks, parse_perturbations
@@ -134,7 +135,10 @@ class EpisodeWorker:
             from att_wire.client import GatewayClient
 
             self._gateway = GatewayClient(
-                self.config.gateway, timeout_s=self.config.timeout_s, **self.config.connection.security
+                self.config.gateway,
+                timeout_s=self.config.timeout_s,
+                encoding=self.config.frames,
+                **self.config.connection.security,
             )
         return self._gateway
 
@@ -143,8 +147,12 @@ class EpisodeWorker:
         if self._embedding is None:
             from att_wire.client import EmbeddingClient
 
+            # the gateway's frames: what is collected for calibration is what a serving gateway forwards
             self._embedding = EmbeddingClient(
-                self.config.embedding, timeout_s=self.config.timeout_s, **self.config.connection.security
+                self.config.embedding,
+                timeout_s=self.config.timeout_s,
+                encoding=self.config.frames,
+                **self.config.connection.security,
             )
         return self._embedding
 
@@ -209,9 +217,15 @@ class EpisodeWorker:
                 finished_at=time.time(),
             )
         embeddings: dict[str, np.ndarray] = {}
+        frame_sizes: dict[str, str] = {}
         if self.config.collect:
             try:
-                z_vis, z_text = self.embedding.embed([observation_for_wire(obs)])
+                first = observation_for_wire(obs)
+                z_vis, z_text = self.embedding.embed([first])
+                frame_sizes = {
+                    camera: size_label(size)
+                    for camera, size in self.embedding.frames.sizes(first["images"]).items()
+                }
                 embeddings = {
                     "z_vis": np.asarray(z_vis, np.float32),
                     "z_text": np.asarray(z_text, np.float32),
@@ -271,6 +285,8 @@ class EpisodeWorker:
         if self.config.collect and embeddings and not record.errored:
             record.embedding_file = self._save_embeddings(record, embeddings)
             record.backbone_id = str(self._embedding_backbone().get("backbone_id", ""))
+            record.frame_encoding = self.config.frames.label()
+            record.frame_sizes = frame_sizes
         return record
 
     def _think_offline(self, obs: dict[str, Any], embeddings: dict[str, np.ndarray]) -> dict[str, Any]:

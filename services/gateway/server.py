@@ -35,6 +35,7 @@ from services.common.security import peer_channel_security
 from services.common.server import ServerHandle, build_server, serve_forever
 from services.gateway.config import GatewayServiceConfig
 from services.gateway.core import Gateway
+from services.gateway.frames import BundleFrames
 from services.gateway.monitoring import load_monitor
 from services.gateway.peers import (
     GrpcEmbeddingPeer,
@@ -56,6 +57,8 @@ logger = logging.getLogger(__name__)
 
 # How long a peer has to answer GetBackboneInfo / GetBundleInfo at startup (it is SERVING by then), seconds.
 INFO_TIMEOUT_S = 30
+# GetBundleInfo once per new bundle id, inside the first StartEpisode routed on it, seconds.
+BUNDLE_FRAMES_TIMEOUT_S = 2.0
 
 
 @dataclass
@@ -264,7 +267,24 @@ def compose_gateway(
         shadow=shadow_router(config, embedding_info, registry),
         monitor=monitor,
     )
-    return GatewayServicer(gateway, metrics, info)
+    return GatewayServicer(gateway, metrics, info, bundle_frames_of(router))
+
+
+def bundle_frames_of(router: InProcessRouterPeer | GrpcRouterPeer) -> BundleFrames:
+    """What each bundle the router serves was calibrated on: its own holder's answer when routing in process,
+    else the router service's GetBundleInfo."""
+    if isinstance(router, InProcessRouterPeer):
+        holder = router.router.holder
+        return BundleFrames(
+            lambda: (str(holder.info.get("bundle_id", "")), str(holder.info.get("frame_encoding", "")))
+        )
+    stub = router_pb2_grpc.RouterStub(router.channel)
+
+    def current() -> tuple[str, str]:
+        info = stub.GetBundleInfo(scoring_pb2.GetBundleInfoRequest(), timeout=BUNDLE_FRAMES_TIMEOUT_S)
+        return info.bundle_id, info.frame_encoding
+
+    return BundleFrames(current)
 
 
 def first_chunk_settings(config: GatewayServiceConfig, peers: GatewayPeers) -> GatewaySettings:

@@ -4,11 +4,14 @@ its metrics and the conversions of the core's results to their answers."""
 from __future__ import annotations
 
 import functools
+import logging
 import math
 
 import grpc
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
+from att_wire.frames import ENCODINGS
+from att_wire.observation import check_observation
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import to_proto
 from detector.constants import Decision
@@ -29,8 +32,11 @@ from services.gateway.errors import (
     TimestepOutOfOrder,
     TooManyEpisodes,
 )
+from services.gateway.frames import BundleFrames, encoding_mismatch
 from services.gateway.monitoring import MonitorVerdict
 from services.gateway.results import StartResult
+
+logger = logging.getLogger(__name__)
 
 STAGES = ("embed", "score", "route", "think", "policy", "total")
 PEER_STATUS = {"unavailable": grpc.StatusCode.UNAVAILABLE, "deadline": grpc.StatusCode.DEADLINE_EXCEEDED}
@@ -164,6 +170,14 @@ class GatewayMetrics:
             ["signal", "action"],
             registry=registry,
         )
+        # Episodes whose frames are not the kind (raw / jpeg / png) the serving bundle was calibrated on.
+        self.encoding_mismatches = Counter(
+            "att_encoding_mismatch_total",
+            "Episodes whose camera frames differ in encoding from the frames the routing bundle was calibrated "
+            "on (its manifest's frame_encoding; raw, jpeg or png, a JPEG's quality not told apart).",
+            ["bundle_encoding", "episode_encoding"],
+            registry=registry,
+        )
         self.monitor_score = Histogram(
             "att_monitor_score",
             "The run-time monitor's standardised score per Step, by signal ((s - c) / sigma of its band).",
@@ -194,6 +208,10 @@ class GatewayMetrics:
             self.monitor_score.labels(signal)
             for action in MONITOR_ACTIONS:
                 self.monitor_alarms.labels(signal, action)
+        for bundle_kind in ENCODINGS:
+            for episode_kind in ENCODINGS:
+                if bundle_kind != episode_kind:
+                    self.encoding_mismatches.labels(bundle_kind, episode_kind)
 
     def observe_monitor(self, verdict: MonitorVerdict) -> None:
         """One Step's monitor verdict: the standardised score of each signal, and an alarm's signals."""
@@ -223,10 +241,20 @@ def _token_owner() -> str | None:
 
 
 class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
-    def __init__(self, gateway: Gateway, metrics: GatewayMetrics, backbone_info: tensor_pb2.BackboneInfo):
+    """``bundle_frames``: what each routing bundle was calibrated on, to count episodes sent otherwise (None:
+    not compared)."""
+
+    def __init__(
+        self,
+        gateway: Gateway,
+        metrics: GatewayMetrics,
+        backbone_info: tensor_pb2.BackboneInfo,
+        bundle_frames: BundleFrames | None = None,
+    ):
         self.gateway = gateway
         self.metrics = metrics
         self.backbone_info = backbone_info
+        self.bundle_frames = bundle_frames
         metrics.open.set_function(gateway.open_episodes)
 
     @handle_errors(extra=ERRORS)
@@ -244,7 +272,28 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
             context.abort(PEER_STATUS.get(exc.error.kind, grpc.StatusCode.UNAVAILABLE), str(exc))
         self.metrics.frames.received(request.observation)
         self._observe_start(result)
+        self._compare_frames(request.observation, result)
         return start_result_to_proto(result)
+
+    def _compare_frames(self, observation: tensor_pb2.Observation, result: StartResult) -> None:
+        """Counts (and logs) an episode whose frames are not the kind its bundle was calibrated on."""
+        if self.bundle_frames is None or result.verdict is None or not result.verdict.bundle_id:
+            return
+        bundle_id = result.verdict.bundle_id
+        # headers only (start_episode has checked them already): microseconds, no decode
+        episode = check_observation(observation, self.gateway.spec, "observation").encoding()
+        mismatch = encoding_mismatch(self.bundle_frames.encoding_of(bundle_id), episode)
+        if mismatch is None:
+            return
+        self.metrics.encoding_mismatches.labels(*mismatch).inc()
+        logger.warning(
+            "episode %s: %s frames, but bundle %s was calibrated on %s frames (its scores may be off; calibrate "
+            "on frames sent as this client sends them)",
+            result.episode_id,
+            mismatch[1],
+            bundle_id,
+            mismatch[0],
+        )
 
     def _observe_start(self, result: StartResult) -> None:
         m = self.metrics

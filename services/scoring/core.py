@@ -94,7 +94,10 @@ def load_bundle(path: str | Path, expectation: BundleExpectation, *, name: str |
 
 def bundle_info(bundle: Any, path: str) -> dict[str, Any]:
     """The BundleInfo fields of a loaded bundle."""
+    from detector.bundle import manifest_frames
+
     manifest = getattr(bundle, "manifest", {}) or {}
+    frame_encoding, frame_sizes = manifest_frames(manifest)
     return {
         "bundle_id": str(bundle.bundle_id),
         "path": path,
@@ -103,6 +106,8 @@ def bundle_info(bundle: Any, path: str) -> dict[str, Any]:
         "vision_dim": int(bundle.vision_dim),
         "text_dim": int(bundle.text_dim),
         "manifest_json": json.dumps(manifest, sort_keys=True, default=str),
+        "frame_encoding": frame_encoding,
+        "frame_sizes": frame_sizes,
     }
 
 

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from att_wire.frames import FrameEncoding
 from att_wire.options import comma_list, to_argv
 
 # Steps an episode may run past the longest demonstration (max_steps=-1): objects settle, then nothing moves.
@@ -68,6 +69,13 @@ class DemoConfig:
             "help": "cap on env steps per episode; 0: the suite limit (LIBERO's protocol; some expert "
             "demonstrations of libero_object take 250 steps, so a lower cap fails seen scenes); -1: the longest "
             f"demonstration + {HOLD_MARGIN_STEPS} (past its demonstration the retrieval policy holds still)"
+        },
+    )
+    frames: FrameEncoding = field(
+        default_factory=FrameEncoding,
+        metadata={
+            "help": "how att sim sends camera frames (collection and routed runs alike)",
+            "flatten": True,
         },
     )
     detector_config: str = field(default="gmm_fused", metadata={"help": "att calibrate --config"})

@@ -15,6 +15,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from att_wire.options import to_argv
 from tools.demo.config import HOLD_MARGIN_STEPS, DemoConfig
 from tools.demo.results import read_json
 from tools.demo.runner import RECIPE_VERSION, Stage, StageFailed, StageResult, StageRunner, config_key, say
@@ -145,7 +146,12 @@ class Demo(StageRunner):
         ]
         if self.max_steps:
             args += ["--max-steps", str(self.max_steps)]
-        return args
+        return args + to_argv(c.frames)
+
+    @property
+    def frames_key(self) -> list[str]:
+        """How att sim sends frames: part of every key of a stage that runs it (its embeddings depend on it)."""
+        return to_argv(self.config.frames)
 
     def stage_checkpoint(self, result: StageResult) -> None:
         from services.common.config import cache_dir
@@ -227,6 +233,7 @@ class Demo(StageRunner):
                 c.seeds,
                 self.image_size,
                 self.max_steps,
+                self.frames_key,
                 "think_offline",
             ],
         )
@@ -259,6 +266,7 @@ class Demo(StageRunner):
                 c.seeds,
                 self.image_size,
                 self.max_steps,
+                self.frames_key,
                 SIM_RECIPE_VERSION,
             ],
         )
@@ -277,7 +285,16 @@ class Demo(StageRunner):
             return
         key = self.key(
             "collect_perturbed",
-            [c.suites, c.perturb, c.task_ids, c.init_states, c.seeds, self.image_size, self.max_steps],
+            [
+                c.suites,
+                c.perturb,
+                c.task_ids,
+                c.init_states,
+                c.seeds,
+                self.image_size,
+                self.max_steps,
+                self.frames_key,
+            ],
         )
         if self.cached(result, key, {"dataset": str(dataset), "report": str(report / "report.json")}):
             return
@@ -421,7 +438,9 @@ class Demo(StageRunner):
         variants = tuple(variants or c.variants)
         # The episode cache of att sim stays valid while policy, bundle and rendering are unchanged; the plan
         # (variants, seeds, ...) may grow, and att sim runs only what its cache lacks.
-        cache_key = self.key(recipe, [self.image_size, self.max_steps, SIM_RECIPE_VERSION, *flags])
+        cache_key = self.key(
+            recipe, [self.image_size, self.max_steps, self.frames_key, SIM_RECIPE_VERSION, *flags]
+        )
         key = config_key([cache_key, c.suites, variants, c.task_ids, c.init_states, c.seeds])
         if self.cached(
             result, key, {"report": str(report / "report.json"), "markdown": str(report / "report.md")}

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +24,11 @@ from att_wire.pb import tensor_pb2
 from att_wire.tensors import TensorError
 
 ENCODINGS = ("raw", "jpeg", "png")
+# What every client sends unless told otherwise (att sim, att robot, att demo, RoutedPolicy): one place to change.
+DEFAULT_ENCODING = "raw"
 DEFAULT_JPEG_QUALITY = 90
+# A bundle's manifest (and a dataset D) without a record of the frames it was calibrated on.
+UNKNOWN = "unknown"
 # The largest frame decoded: 16.8 Mpx, 50 MB as uint8 RGB, 8x a 1080p frame. A header that asks for more is
 # refused before anything is allocated.
 DEFAULT_MAX_IMAGE_PIXELS = 4096 * 4096
@@ -40,7 +45,10 @@ _PNG_RGB, _PNG_RGBA = 2, 6
 class FrameEncoding:
     """How a client puts camera frames on the wire."""
 
-    encoding: str = field(default="raw", metadata={"help": "camera frames on the wire: raw, jpeg or png"})
+    encoding: str = field(
+        default=DEFAULT_ENCODING,
+        metadata={"help": "camera frames on the wire", "flag": "image_encoding", "choices": ENCODINGS},
+    )
     jpeg_quality: int = field(
         default=DEFAULT_JPEG_QUALITY, metadata={"help": "JPEG quality, 1..100 (with --image-encoding jpeg)"}
     )
@@ -61,6 +69,17 @@ class FrameEncoding:
     def label(self) -> str:
         """e.g. ``jpeg90`` or ``raw``: what a bundle's manifest and the metrics call this encoding."""
         return f"jpeg{self.jpeg_quality}" if self.encoding == "jpeg" else self.encoding
+
+
+def encoding_kind(label: str) -> str:
+    """raw, jpeg or png of a label (``jpeg90`` -> ``jpeg``); UNKNOWN for anything else (an old manifest's "")."""
+    kind = "jpeg" if label.startswith("jpeg") else label
+    return kind if kind in ENCODINGS else UNKNOWN
+
+
+def size_label(size: tuple[int, int] | None) -> str:
+    """``224x224``, or ``none`` for a frame sent at its camera's size: what D and a manifest record per camera."""
+    return "none" if size is None else f"{size[0]}x{size[1]}"
 
 
 @dataclass(frozen=True)
@@ -100,6 +119,17 @@ def encoder_inputs_from_proto(info: tensor_pb2.BackboneInfo) -> dict[str, Encode
         for c in info.camera_inputs
         if c.encoder_height > 0 and c.encoder_width > 0
     }
+
+
+def client_sizes(
+    inputs: Mapping[str, EncoderInput], images: Mapping[str, np.ndarray]
+) -> dict[str, tuple[int, int] | None]:
+    """Per camera, the size a client resizes its frame to before encoding (None: sent as it is)."""
+    out: dict[str, tuple[int, int] | None] = {}
+    for camera, image in images.items():
+        entry = inputs.get(camera)
+        out[camera] = entry.client_size(*np.shape(image)[:2]) if entry is not None else None
+    return out
 
 
 def encoder_input_to_proto(entry: EncoderInput, out: tensor_pb2.CameraInput) -> tensor_pb2.CameraInput:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -9,6 +11,8 @@ import grpc
 import numpy as np
 
 from att_wire.channel import MiB, create_channel
+from att_wire.frames import EncoderInput, FrameEncoding, client_sizes, encoder_inputs_from_proto
+from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import router_pb2, tensor_pb2
 from att_wire.services import IDEMPOTENT
 from att_wire.tensors import from_proto
@@ -75,6 +79,38 @@ def think_trace_dict(t: router_pb2.ThinkTrace) -> dict[str, Any] | None:
 
 
 _Client = TypeVar("_Client", bound="ServiceClient")
+
+
+class FramePacker:
+    """Observations as a client puts them on the wire: frames in ``encoding`` (raw when None) and, with its
+    ``resize_at_client``, each first resized to the size the service's backbone feeds its vision encoder. That
+    size comes from ``backbone_info`` (the service's GetBackboneInfo, under the client's deadline), asked once,
+    at the first observation sent; a backbone that says none gets its frames as they are."""
+
+    def __init__(
+        self, encoding: FrameEncoding | None, backbone_info: Callable[[], tensor_pb2.BackboneInfo]
+    ) -> None:
+        self.encoding = encoding
+        self._backbone_info = backbone_info
+        self._inputs: dict[str, EncoderInput] | None = None
+        self._lock = threading.Lock()
+
+    def encoder_inputs(self) -> dict[str, EncoderInput]:
+        """Per camera, what the backbone resizes its frames to (empty without resize_at_client)."""
+        if self.encoding is None or not self.encoding.resize_at_client:
+            return {}
+        with self._lock:  # one GetBackboneInfo however many threads send their first observation at once
+            if self._inputs is None:
+                self._inputs = encoder_inputs_from_proto(self._backbone_info())
+            return self._inputs
+
+    def sizes(self, images: Mapping[str, np.ndarray]) -> dict[str, tuple[int, int] | None]:
+        """Per camera, the size its frame is resized to before encoding (None: sent at its own size)."""
+        return client_sizes(self.encoder_inputs(), images)
+
+    def to_proto(self, observation: Mapping[str, Any]) -> tensor_pb2.Observation:
+        sizes = {c: s for c, s in self.sizes(observation["images"]).items() if s is not None}
+        return observation_dict_to_proto(observation, encoding=self.encoding, sizes=sizes)
 
 
 class ServiceClient:

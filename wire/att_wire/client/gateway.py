@@ -10,6 +10,7 @@ import numpy as np
 
 from att_wire.channel import ChannelSecurity, MiB
 from att_wire.client._base import (
+    FramePacker,
     ServiceClient,
     backbone_info_dict,
     decision_name,
@@ -17,7 +18,6 @@ from att_wire.client._base import (
     timings_dict,
 )
 from att_wire.frames import FrameEncoding
-from att_wire.observation import observation_dict_to_proto
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import from_proto
 
@@ -120,7 +120,10 @@ def monitor_dict(m: gateway_pb2.MonitorVerdict) -> dict[str, Any]:
 
 
 class GatewayClient(ServiceClient):
-    """The episode API. ``encoding`` says how camera frames travel (att_wire.frames.FrameEncoding; raw when None).
+    """The episode API. ``encoding`` says how camera frames travel (att_wire.frames.FrameEncoding; raw at the
+    camera's size when None); with its ``resize_at_client`` the first observation also asks GetBackboneInfo
+    (once) for the size the backbone feeds its encoder, and every frame is resized to it before encoding, inside
+    the call (so the client's round trip counts both).
     ``tls_ca``, ``tls_cert``, ``tls_key`` and ``token`` (ChannelSecurity) as for every client."""
 
     def __init__(
@@ -135,12 +138,13 @@ class GatewayClient(ServiceClient):
         super().__init__(target, timeout_s=timeout_s, max_message_bytes=max_message_bytes, **security)
         self.encoding = encoding
         self.stub = gateway_pb2_grpc.GatewayStub(self.channel)
+        self.frames = FramePacker(encoding, self._backbone_info)
 
     def start_episode(
         self, observation: Mapping[str, Any], tags: Mapping[str, str] | None = None
     ) -> EpisodeStart:
         request = gateway_pb2.StartEpisodeRequest(
-            observation=observation_dict_to_proto(observation, encoding=self.encoding),
+            observation=self.frames.to_proto(observation),
             tags=dict(tags or {}),
         )
         return episode_start_from_proto(self.stub.StartEpisode(request, timeout=self.timeout_s))
@@ -149,7 +153,7 @@ class GatewayClient(ServiceClient):
         """The next action chunk, float32 (T, action_dim); MonitorStopped when the gateway's monitor stopped it."""
         request = gateway_pb2.StepRequest(
             episode_id=episode_id,
-            observation=observation_dict_to_proto(observation, encoding=self.encoding),
+            observation=self.frames.to_proto(observation),
         )
         return _step_actions(episode_id, self.stub.Step(request, timeout=self.timeout_s))
 
@@ -168,7 +172,7 @@ class GatewayClient(ServiceClient):
         the policy cannot)."""
         request = gateway_pb2.StepRequest(
             episode_id=episode_id,
-            observation=observation_dict_to_proto(observation, encoding=self.encoding),
+            observation=self.frames.to_proto(observation),
             timestep=timestep,
             rtc=rtc,
             inference_delay_steps=inference_delay_steps,
@@ -188,11 +192,12 @@ class GatewayClient(ServiceClient):
         )
         return EpisodeEnd(r.recorded, decision_name(r.decision), r.reason, r.steps, timings_dict(r.timings))
 
+    def _backbone_info(self) -> tensor_pb2.BackboneInfo:
+        return self.stub.GetBackboneInfo(tensor_pb2.GetBackboneInfoRequest(), timeout=self.timeout_s)
+
     def backbone_info(self) -> dict[str, Any]:
         """Cameras, image size, state and action sizes the services expect."""
-        return backbone_info_dict(
-            self.stub.GetBackboneInfo(tensor_pb2.GetBackboneInfoRequest(), timeout=self.timeout_s)
-        )
+        return backbone_info_dict(self._backbone_info())
 
 
 class EpisodeNotActing(RuntimeError):
@@ -204,13 +209,24 @@ class RoutedPolicy:
 
     ``start(obs)`` routes the episode and returns its EpisodeStart (the first chunk, when it acts);
     ``infer(obs)`` returns the next chunk of the acting episode; ``end(success)`` records the outcome.
+    Given a target, it opens its own client with ``encoding`` (default: att_wire.frames.FrameEncoding(), what
+    the ``att`` commands send); given a client, that client's encoding.
     """
 
     def __init__(
-        self, client: GatewayClient | str, *, timeout_s: float = 30.0, tags: Mapping[str, str] | None = None
+        self,
+        client: GatewayClient | str,
+        *,
+        timeout_s: float = 30.0,
+        tags: Mapping[str, str] | None = None,
+        encoding: FrameEncoding | None = None,
     ):
         self._owns_client = isinstance(client, str)
-        self.client = GatewayClient(client, timeout_s=timeout_s) if isinstance(client, str) else client
+        if isinstance(client, str):
+            client = GatewayClient(client, timeout_s=timeout_s, encoding=encoding or FrameEncoding())
+        elif encoding is not None:
+            raise ValueError("encoding: give it to the GatewayClient passed in, not to RoutedPolicy")
+        self.client = client
         self.tags = dict(tags or {})
         self.episode: EpisodeStart | None = None
         self._ended = True
