@@ -85,7 +85,8 @@ class FramePacker:
     """Observations as a client puts them on the wire: frames in ``encoding`` (raw when None) and, with its
     ``resize_at_client``, each first resized to the size the service's backbone feeds its vision encoder. That
     size comes from ``backbone_info`` (the service's GetBackboneInfo, under the client's deadline), asked once,
-    at the first observation sent; a backbone that says none gets its frames as they are."""
+    at the first observation sent; a backbone that says none (or a server without GetBackboneInfo) gets its
+    frames as they are."""
 
     def __init__(
         self, encoding: FrameEncoding | None, backbone_info: Callable[[], tensor_pb2.BackboneInfo]
@@ -101,7 +102,12 @@ class FramePacker:
             return {}
         with self._lock:  # one GetBackboneInfo however many threads send their first observation at once
             if self._inputs is None:
-                self._inputs = encoder_inputs_from_proto(self._backbone_info())
+                try:
+                    self._inputs = encoder_inputs_from_proto(self._backbone_info())
+                except grpc.RpcError as exc:
+                    if exc.code() != grpc.StatusCode.UNIMPLEMENTED:
+                        raise  # asked again with the next observation
+                    self._inputs = {}  # a server without GetBackboneInfo says no size either
             return self._inputs
 
     def sizes(self, images: Mapping[str, np.ndarray]) -> dict[str, tuple[int, int] | None]:
