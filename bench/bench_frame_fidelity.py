@@ -9,7 +9,10 @@ then observation_from_proto) in each variant:
 - ``jpeg95`` / ``jpeg90`` / ``jpeg75``: camera-size frames as Pillow JPEG;
 - ``resized``: resized at the client to the backbone's fitted encoder size (att_wire.frames.resize_frame to
   EncoderInput.fitted), raw, so the backbone only pads;
-- ``resized+jpeg90``: both (the client's defaults with ``--image-encoding jpeg``).
+- ``resized+jpeg90``: both (the client's defaults with ``--image-encoding jpeg``);
+- ``float-resize``: camera-size frames, raw, resized by lerobot's own float interpolation inside the policy's
+  preprocessing (the path before the services shrank frames in uint8): how far the references a bundle embedded
+  before that change lie from what the services embed now.
 
 For each variant, ``Backbone.embed`` gives z_vis and z_text; the figure is the median over observations of
 ||z_vis_variant - z_vis_raw|| relative to the median pairwise distance between the raw observations' z_vis (the
@@ -46,7 +49,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from bench.bench_frames import HEIGHT, WIDTH, libero_frames, synthetic_frame  # noqa: E402
 
-VARIANTS = ("raw", "jpeg95", "jpeg90", "jpeg75", "resized", "resized+jpeg90")
+VARIANTS = ("raw", "jpeg95", "jpeg90", "jpeg75", "resized", "resized+jpeg90", "float-resize")
 INSTRUCTION = "pick up the alphabet soup and place it in the basket"
 
 
@@ -96,7 +99,13 @@ def fidelity(checkpoint: Path, frames: list[dict[str, np.ndarray]], label: str) 
     )
     z: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for variant in VARIANTS:
-        rows = [backbone.embed([through_the_wire(f, variant, fitted)]) for f in frames]
+        inputs = backbone.encoder_inputs
+        if variant == "float-resize":  # no encoder inputs: to_batch leaves the resize to lerobot's float one
+            backbone.encoder_inputs = {}
+        try:
+            rows = [backbone.embed([through_the_wire(f, variant, fitted)]) for f in frames]
+        finally:
+            backbone.encoder_inputs = inputs
         z[variant] = (np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows]))
     vis_raw, text_raw = z["raw"]
     spread_vis = _median_pairwise(vis_raw)
