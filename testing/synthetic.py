@@ -237,6 +237,7 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
     def __init__(self, backbone: SyntheticBackbone, controls: PeerControls):
         self.backbone = backbone
         self.controls = controls
+        self.last_observation: tensor_pb2.Observation | None = None
         self.resets: list[str] = []
         self.instructions: list[str] = []
         # Set: each chunk's first action dimension is the observation's state[0], so a test can tell whose
@@ -264,6 +265,7 @@ class SyntheticPolicyServicer(policy_pb2_grpc.PolicyServicer):
     ) -> policy_pb2.PredictChunkResponse:
         self.controls.enter("PredictChunk", context)
         with rpc_errors(context):
+            self.last_observation = request.observation  # as PredictChunk got it: its frames as sent
             decoded = observation_from_proto(request.observation, self.backbone.spec)
             self.instructions.append(decoded.instruction)
             self.chunk_episodes.append(request.episode_id)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from metrics_page import metrics_text
 
-from att_wire.client import EmbeddingClient, GatewayClient, RoutedPolicy
+from att_wire.client import EmbeddingClient, GatewayClient, PolicyClient, RoutedPolicy
 from att_wire.frames import EncoderInput, FrameEncoding
 from att_wire.observation import check_observation
 from detector import CalibrationBundle, DetectorSettings, TrainSettings, calibrate, load_dataset
@@ -27,6 +27,7 @@ from testing.synthetic import (
     embeddings_by_decision,
     start_chain,
     start_synthetic_embedding,
+    start_synthetic_policy,
     synthetic_dataset,
 )
 
@@ -111,6 +112,29 @@ def test_the_embedding_client_sends_what_the_gateway_client_does(world) -> None:
                 "wrist_image": ("jpeg", 5, 8),
             }
             assert client.frames.sizes(observation["images"]) == {"image": None, "wrist_image": (5, 8)}
+    finally:
+        peer.stop()
+
+
+def test_the_policy_client_sends_what_the_gateway_client_does(world) -> None:
+    # a baseline episode (straight to the policy) travels as a routed one
+    backbone = dataclasses.replace(
+        world["backbone"], image_shape=(32, 48), camera_inputs=(EncoderInput("image", 16, 16),)
+    )
+    peer = start_synthetic_policy(backbone)
+    try:
+        with PolicyClient(peer.target, encoding=FrameEncoding("jpeg", 80)) as client:
+            client.predict_chunk("baseline-1", backbone.observation("act task"))
+            assert _frames(peer.servicer.last_observation) == {
+                "image": ("jpeg", 10, 16),
+                "wrist_image": ("jpeg", 32, 48),
+            }
+        with PolicyClient(peer.target) as client:  # no encoding: raw at the camera's size, as before
+            client.predict_chunk("baseline-2", backbone.observation("act task"))
+            assert _frames(peer.servicer.last_observation) == {
+                "image": ("raw", 32, 48),
+                "wrist_image": ("raw", 32, 48),
+            }
     finally:
         peer.stop()
 

@@ -255,8 +255,8 @@ def baseline_session(config: RobotClientConfig) -> BaselineSession:
     """The policy service alone, with the StartEpisode and the Step deadlines (its calls need a service token)."""
     security = config.connection.security
     return BaselineSession(
-        PolicyClient(config.policy, timeout_s=config.start_timeout_s, **security),
-        PolicyClient(config.policy, timeout_s=config.step_timeout_s, **security),
+        PolicyClient(config.policy, timeout_s=config.start_timeout_s, encoding=config.frames, **security),
+        PolicyClient(config.policy, timeout_s=config.step_timeout_s, encoding=config.frames, **security),
     )
 
 

@@ -125,7 +125,10 @@ class EpisodeWorker:
             from att_wire.client import PolicyClient
 
             self._policy = PolicyClient(
-                self.config.policy, timeout_s=self.config.timeout_s, **self.config.connection.security
+                self.config.policy,
+                timeout_s=self.config.timeout_s,
+                encoding=self.config.frames,
+                **self.config.connection.security,
             )
         return self._policy
 
