@@ -17,6 +17,8 @@ import grpc
 import numpy as np
 import pytest
 
+from att_wire.frames import FrameEncoding
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -408,6 +410,19 @@ def test_think_offline_on_the_first_frame_gives_z_text_think(run, stack, tmp_pat
     assert (cached.ran, cached.cached) == (0, 2)
     with pytest.raises(RunnerError, match="think_offline: needs collect"):
         dataclasses.replace(thinking, collect=False)
+
+
+def test_episodes_cached_in_another_encoding_run_again(run, tmp_path) -> None:
+    config = dataclasses.replace(run["config"], cache_path=str(tmp_path / "episodes.jsonl"), video_dir=None)
+    specs = [EpisodeSpec("libero_object", "base", 0, 0, 0, "baseline")]
+    env: RecordingEnv = run["env"]
+    first = run_episodes(config, specs, env_factory=lambda *a: env)
+    assert [r.frame_encoding for r in first.records] == ["raw"]
+    jpeg = dataclasses.replace(config, frames=FrameEncoding("jpeg", 80))
+    again = run_episodes(jpeg, specs, env_factory=lambda *a: env)
+    assert (again.ran, again.cached) == (1, 0) and [r.frame_encoding for r in again.records] == ["jpeg80"]
+    cached = run_episodes(jpeg, specs, env_factory=lambda *a: pytest.fail("nothing should run"))
+    assert (cached.ran, cached.cached) == (0, 1)
 
 
 @pytest.mark.slow

@@ -27,9 +27,13 @@ class RunSummary:
 
 
 def _rerun(config: RunConfig, cached: EpisodeRecord) -> bool:
-    """An errored episode with --retry-errored; a collected one that lacks the Think that --think-offline asks."""
+    """An errored episode with --retry-errored; a collected one that lacks the Think that --think-offline asks;
+    one whose frames travelled in another encoding than --image-encoding says (the detector saw other pixels; a
+    record from before encodings were recorded, which sent raw frames, is kept)."""
     if cached.errored:
         return config.retry_errored
+    if cached.frame_encoding and cached.frame_encoding != config.frames.label():
+        return True
     return config.think_offline and not cached.think_offline
 
 
