@@ -19,6 +19,7 @@ from att_wire.observation import check_observation
 from detector import CalibrationBundle, DetectorSettings, TrainSettings, calibrate, load_dataset
 from detector.bundle import manifest_frames
 from services.common.config import cache_dir
+from services.gateway.store import EpisodeStore
 from services.common.server import ServerConfig
 from services.scoring.core import bundle_info
 from testing.synthetic import (
@@ -186,6 +187,27 @@ def test_the_manifest_records_the_frames_of_its_dataset_and_old_ones_read_unknow
         evaluate=False,
     )
     assert (unknown.manifest["frame_encoding"], unknown.manifest["frame_sizes"]) == ("unknown", "unknown")
+
+
+def test_the_gateway_store_records_the_frames_kind_for_recalibration(world, tmp_path) -> None:
+    store_dir = tmp_path / "episodes"
+    chain = start_chain(world["backbone"], world["bundle_path"], episode_store=store_dir)
+    try:
+        observation = world["backbone"].observation("act task")
+        for encoding in ("jpeg", "jpeg"):
+            with GatewayClient(chain.target, encoding=FrameEncoding(encoding)) as client:
+                start = client.start_episode(observation)
+                client.end_episode(start.episode_id, success=True)
+        store = EpisodeStore(store_dir)
+        assert [r["frame_encoding"] for r in store.records()] == ["jpeg", "jpeg"]
+        assert load_dataset(store.export(tmp_path / "d.npz")).meta["frame_encoding"] == "jpeg"
+        with GatewayClient(chain.target, encoding=FrameEncoding("png")) as client:
+            start = client.start_episode(observation)
+            client.end_episode(start.episode_id, success=True)
+        # episodes in two encodings: the exported dataset does not claim either
+        assert "frame_encoding" not in load_dataset(store.export(tmp_path / "mixed.npz")).meta
+    finally:
+        chain.stop()
 
 
 def test_collection_records_one_encoding_and_refuses_a_mix(tmp_path) -> None:

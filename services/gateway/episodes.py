@@ -53,6 +53,7 @@ class Episode:
     policy_failure: str = ""  # what the policy's failure said, once it ended the episode at a Step
     outcome: str = ""
     owner: str = ""  # who started it, for the per-owner quota (the caller's token name or host)
+    frame_encoding: str = ""  # raw, jpeg, png or mixed: how its first observation's frames travelled
     watch: EpisodeWatch | None = None  # the run-time monitor's state, when one watches this episode
     timeline: StepTimeline = field(default_factory=StepTimeline)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)

@@ -76,6 +76,7 @@ class EpisodeRecorder:
             tags=ep.tags,
             started_at=ep.started_at,
             ended_at=self.wall_clock(),
+            frame_encoding=ep.frame_encoding,
             **((ep.watch.trace() or {}) if ep.watch is not None else {}),
         )
 

@@ -333,6 +333,7 @@ def opened_episode(request: StartRequest, progress: StartProgress, started_at: f
         z_text_think=None if z_text_think is None else np.array(z_text_think[0], dtype=np.float32),
         enriched_instruction=verdict.think.enriched_instruction if verdict is not None else "",
         owner=request.owner,
+        frame_encoding=request.checked.encoding(),
     )
 
 

@@ -54,6 +54,7 @@ class EpisodeRecord:
     tags: Mapping[str, str] = field(default_factory=dict)
     started_at: float = 0.0
     ended_at: float = 0.0
+    frame_encoding: str = ""  # raw, jpeg, png (a JPEG's quality is not in its bytes) or mixed
     # The run-time monitor's trace, when one watched the episode: z_vis (T, Dv) at each chunk boundary (the
     # first frame's included), the env step of each (T,) and the chunk disagreement (T,), NaN where unknown.
     steps_z_vis: np.ndarray | None = None
@@ -96,6 +97,7 @@ class EpisodeStore:
             "tags": dict(record.tags),
             "started_at": record.started_at,
             "ended_at": record.ended_at,
+            "frame_encoding": record.frame_encoding,
         }
         arrays = {
             "episode_id": np.array(record.episode_id),
@@ -187,6 +189,10 @@ class EpisodeStore:
                 f"backbone_id: the store mixes backbones {backbones}; pass backbone_id to pick one"
             )
         tags = [r.get("tags", {}) for r in rows]
+        # What a recalibrated bundle's manifest says it was embedded from: the one kind of every episode, or
+        # unknown (older shards, or episodes sent in several encodings).
+        kinds = {r.get("frame_encoding") or "" for r in rows}
+        frame_encoding = kinds.pop() if len(kinds) == 1 and "" not in kinds and "mixed" not in kinds else ""
         return save_dataset(
             path,
             steps=_step_arrays(rows),
@@ -203,6 +209,7 @@ class EpisodeStore:
                 "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "source": str(self.directory),
                 "bundle_ids": sorted({r["bundle_id"] for r in rows}),
+                **({"frame_encoding": frame_encoding} if frame_encoding else {}),
             },
         )
 
