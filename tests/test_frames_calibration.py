@@ -19,8 +19,8 @@ from att_wire.observation import check_observation
 from detector import CalibrationBundle, DetectorSettings, TrainSettings, calibrate, load_dataset
 from detector.bundle import manifest_frames
 from services.common.config import cache_dir
-from services.gateway.store import EpisodeStore
 from services.common.server import ServerConfig
+from services.gateway.store import EpisodeStore
 from services.scoring.core import bundle_info
 from testing.synthetic import (
     SyntheticBackbone,
