@@ -2,7 +2,8 @@
 (bench/bench_vs_lerobot.py), in its small setting: one link (100 Mbit/s, 2 ms each way), one frame size, two
 requests per system and encoding.
 
-Only what physics holds is asserted: a raw 480x640 pair of frames is 1.8 MB, at least 147 ms at 12.5 MB/s, so
+Frames go at the camera's size (no resize at the client), so only what physics holds is asserted: a raw
+480x640 pair of frames is 1.8 MB, at least 147 ms at 12.5 MB/s, so
 its round trip is longer than that of the same frames as JPEG, which are several times smaller on the wire."""
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ def test_100mbit_rows_say_bytes_round_trips_and_overheads_for_every_system() -> 
     from att_wire.frames import FrameEncoding
     from bench import bench_vs_lerobot
 
-    encodings = [FrameEncoding("raw"), FrameEncoding("jpeg")]
+    encodings = [FrameEncoding("raw", resize_at_client=False), FrameEncoding("jpeg", resize_at_client=False)]
     rows = bench_vs_lerobot.run([LINKS["100mbit"]], encodings, [(480, 640)], requests=2)
 
     keys = {"link", "size", "encoding", "system", "sent_size", "bytes_per_obs", "rtt_ms", "overhead_ms"}
@@ -35,6 +36,7 @@ def test_100mbit_rows_say_bytes_round_trips_and_overheads_for_every_system() -> 
         ("gateway Step", "jpeg90"),
     }
     assert all(r["link"] == "100mbit" and r["size"] == "480x640" for r in rows)
+    assert {r["sent_size"] for r in rows} == {"480x640"}
     seconds_at_link_rate = 2 * 480 * 640 * 3 / (LINKS["100mbit"].rate_kb_s * 1000)
     for system in ("policy service", "gateway Step"):
         raw, jpeg = by[(system, "raw")], by[(system, "jpeg90")]
