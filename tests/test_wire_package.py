@@ -97,8 +97,11 @@ def test_wheel_carries_every_module_the_generated_code_its_stubs_and_py_typed(fr
             assert f"att_wire/pb/{proto.stem}{suffix}" in names, (proto.stem, suffix)
     assert "att_wire/py.typed" in names
     metadata = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA")))
-    requires = set(re.findall(r"^Requires-Dist: (\S+)", metadata.decode(), re.MULTILINE))
-    assert requires == set(DEPENDENCIES)
+    requires = re.findall(r"^Requires-Dist: (.+)$", metadata.decode(), re.MULTILINE)
+    assert {r for r in requires if ";" not in r} == set(DEPENDENCIES)
+    # the codecs are the images extra only: a robot sending raw frames installs neither
+    extra = {r.split(";")[0].strip() for r in requires if "extra ==" in r and "images" in r}
+    assert extra == {"pillow", "opencv-python-headless"} and len(requires) == len(DEPENDENCIES) + len(extra)
 
 
 CHECK_IMPORTS = """
