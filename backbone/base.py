@@ -35,6 +35,7 @@ from backbone.chunks import (
     RTCUnsupported,
     resolve_chunk_length,
 )
+from backbone.frames import frame_tensor
 from backbone.pooling import masked_mean, vision_embedding
 from backbone.think import ThinkResult, parse_think_output, think_prompt
 
@@ -306,8 +307,7 @@ class Backbone:
             fitted = entry.client_size(img.shape[0], img.shape[1]) if entry is not None else None
             if fitted is not None:
                 img = resize_frame(img, fitted)
-            # One pass from the uint8 frame (a read-only view of the wire) to a float32 array torch may own.
-            frame[key] = torch.from_numpy(img.astype(np.float32)).permute(2, 0, 1).div_(255.0)
+            frame[key] = frame_tensor(img, "cpu")  # the preprocessor moves the batch to the device
         if self.state_dim:
             if observation.state is None and require_state:
                 raise ValueError("observation.state: is required by this policy")

@@ -11,14 +11,13 @@ import grpc
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from att_wire.frames import ENCODINGS
-from att_wire.observation import check_observation
 from att_wire.pb import gateway_pb2, gateway_pb2_grpc, tensor_pb2
 from att_wire.tensors import to_proto
 from detector.constants import Decision
 from services.common.bundles import BundleMismatch, BundleMissing, NoBundle
 from services.common.errors import handle_errors
 from services.common.messages import decision_to_proto, floats, think_trace_to_proto, timings_to_proto
-from services.common.observations import ObservationMetrics
+from services.common.observations import ObservationMetrics, observation_encoding
 from services.common.peers import Deadline, failure_labels
 from services.common.security import client_of, current_caller
 from services.common.server import LATENCY_BUCKETS_S
@@ -280,8 +279,7 @@ class GatewayServicer(gateway_pb2_grpc.GatewayServicer):
         if self.bundle_frames is None or result.verdict is None or not result.verdict.bundle_id:
             return
         bundle_id = result.verdict.bundle_id
-        # headers only (start_episode has checked them already): microseconds, no decode
-        episode = check_observation(observation, self.gateway.spec, "observation").encoding()
+        episode = observation_encoding(observation)  # start_episode has checked the frames already
         mismatch = encoding_mismatch(self.bundle_frames.encoding_of(bundle_id), episode)
         if mismatch is None:
             return
